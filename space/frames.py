@@ -25,7 +25,12 @@ from space.errors import FrameFolderError
 CSV_NAME = "frames.csv"
 REQUIRED_COLUMNS = ("file", "camera", "bracket", "timestamp_ns", "exposure_s", "current_ma")
 KNOWN_COLUMNS = (*REQUIRED_COLUMNS, "distance_m")
-EXPOSURE_MATCH_S = 1e-6
+EXPOSURE_MATCH_REL = 0.02
+
+
+def same_exposure(a_s: float, b_s: float) -> bool:
+    """Whether two exposures name the same setting (cameras round and offset them slightly)."""
+    return abs(a_s - b_s) <= max(1e-6, EXPOSURE_MATCH_REL * min(a_s, b_s))
 
 
 @dataclass(frozen=True)
@@ -92,9 +97,7 @@ class FrameFolder:
     def check_reference(self, reference_exposure_s: float) -> None:
         """Raise unless every bracket has a frame at ``reference_exposure_s``."""
         for (camera, bracket), frames in self.brackets().items():
-            if not any(
-                abs(r.exposure_s - reference_exposure_s) <= EXPOSURE_MATCH_S for r in frames
-            ):
+            if not any(same_exposure(r.exposure_s, reference_exposure_s) for r in frames):
                 got = ", ".join(f"{r.exposure_s:g}" for r in frames)
                 raise FrameFolderError(
                     f"{self.path / CSV_NAME}: bracket {bracket} of camera {camera!r} has no frame "
@@ -240,7 +243,8 @@ class FrameFolderWriter:
         }
         unknown = set(extra) - set(self.columns)
         if unknown:
-            raise FrameFolderError(f"{self.path}: undeclared column(s) {', '.join(sorted(unknown))}")
+            names = ", ".join(sorted(unknown))
+            raise FrameFolderError(f"{self.path}: undeclared column(s) {names}")
         row.update({k: str(v) for k, v in extra.items()})
         self._writer.writerow(row)
         self._handle.flush()

@@ -1,0 +1,185 @@
+"""Per-camera calibration files: versioned TOML (design §6).
+
+One file per camera holds every number its node needs. Sections are optional so that each
+calibration step can write what it produced and later steps add to the same file:
+
+- ``[response]``: the inverse response lookup table (``bits``, ``inverse``, one value per
+  grey level, relative irradiance);
+- ``[radiometric]``: the differential model (k1, k3, k5, k6, covariance, residuals) and the
+  measurement settings it was calibrated with (ROI size, background handling, combination).
+
+Files only grow: readers ignore sections and keys they do not know.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import tomli_w
+
+from space.errors import CalibrationError
+from space.radiometry import DifferentialModel
+from space.response import InverseResponse
+
+SCHEMA = "space.calibration/1"
+
+
+@dataclass(frozen=True)
+class MeasureSettings:
+    """How E_r is measured; calibration and measurement must use the same settings."""
+
+    roi_px: int = 100
+    subtract_background: bool = True
+    combine: str = "mean"
+
+    def __post_init__(self) -> None:
+        if self.roi_px < 8:
+            raise CalibrationError(f"radiometric.roi_px must be at least 8, got {self.roi_px}")
+        if self.combine not in ("mean", "slope"):
+            raise CalibrationError(
+                f"radiometric.combine must be 'mean' or 'slope', got {self.combine!r}"
+            )
+
+
+@dataclass(frozen=True)
+class CameraCalibration:
+    camera: str = ""
+    response: InverseResponse | None = None
+    response_info: dict[str, Any] = field(default_factory=dict)
+    radiometric: DifferentialModel | None = None
+    radiometric_info: dict[str, Any] = field(default_factory=dict)
+    settings: MeasureSettings = MeasureSettings()
+    created: str = ""
+
+    def require_response(self, path: Path | str) -> InverseResponse:
+        if self.response is None:
+            raise CalibrationError(f"{path}: no [response] section (run space calibrate response)")
+        return self.response
+
+    def require_radiometric(self, path: Path | str) -> DifferentialModel:
+        if self.radiometric is None:
+            raise CalibrationError(
+                f"{path}: no [radiometric] section (run space calibrate radiometric)"
+            )
+        return self.radiometric
+
+    def with_(self, **changes: Any) -> CameraCalibration:
+        return replace(self, **changes)
+
+
+def _get(table: dict, key: str, kind: type | tuple[type, ...], where: str):
+    if key not in table:
+        raise CalibrationError(f"{where}: missing key {key!r}")
+    value = table[key]
+    if isinstance(value, bool) and kind is not bool:
+        raise CalibrationError(f"{where}.{key}: expected a number, got {value!r}")
+    if not isinstance(value, kind):
+        raise CalibrationError(f"{where}.{key}: expected {kind}, got {type(value).__name__}")
+    return value
+
+
+def read_calibration(path: str | Path) -> CameraCalibration:
+    """Load a calibration file; every problem is a one-line CalibrationError naming the key."""
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise CalibrationError(f"{p}: calibration file does not exist") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise CalibrationError(f"{p}: not valid TOML ({exc})") from None
+    schema = data.get("schema", "")
+    if not isinstance(schema, str) or not schema.startswith("space.calibration/"):
+        raise CalibrationError(f"{p}: schema is {schema!r}, expected {SCHEMA!r}")
+    if schema != SCHEMA:
+        raise CalibrationError(f"{p}: schema {schema!r} is newer than this version reads")
+    calib = CameraCalibration(
+        camera=str(data.get("camera", "")), created=str(data.get("created", ""))
+    )
+    if "response" in data:
+        sec, where = data["response"], f"{p} [response]"
+        bits = _get(sec, "bits", int, where)
+        inverse = _get(sec, "inverse", list, where)
+        try:
+            table = np.asarray(inverse, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise CalibrationError(f"{where}.inverse: values are not all numbers") from None
+        try:
+            response = InverseResponse(bits, table, int(sec.get("saturation_level", -1)))
+        except CalibrationError as exc:
+            raise CalibrationError(f"{where}: {exc}") from None
+        info = {k: v for k, v in sec.items() if k not in ("bits", "inverse", "saturation_level")}
+        calib = calib.with_(response=response, response_info=info)
+    if "radiometric" in data:
+        sec, where = data["radiometric"], f"{p} [radiometric]"
+        k = [float(_get(sec, name, (int, float), where)) for name in ("k1", "k3", "k5", "k6")]
+        cov = _get(sec, "covariance", list, where)
+        try:
+            model = DifferentialModel(
+                k=np.array(k),
+                covariance=np.asarray(cov, dtype=np.float64),
+                reference_exposure_s=float(_get(sec, "reference_exposure_s", (int, float), where)),
+                rms_residual=float(sec.get("rms_residual", 0.0)),
+                rel_model_sigma=float(sec.get("rel_model_sigma", 0.0)),
+            )
+            settings = MeasureSettings(
+                roi_px=int(sec.get("roi_px", 100)),
+                subtract_background=bool(sec.get("subtract_background", True)),
+                combine=str(sec.get("combine", "mean")),
+            )
+        except (ValueError, TypeError) as exc:
+            raise CalibrationError(f"{where}: {exc}") from None
+        known = {
+            "k1", "k3", "k5", "k6", "covariance", "reference_exposure_s", "rms_residual",
+            "rel_model_sigma", "roi_px",
+            "subtract_background", "combine",
+        }  # fmt: skip
+        info = {key: v for key, v in sec.items() if key not in known}
+        calib = calib.with_(radiometric=model, radiometric_info=info, settings=settings)
+    return calib
+
+
+def calibration_to_toml(calib: CameraCalibration) -> str:
+    """Serialise to TOML text (sections in a fixed order)."""
+    doc: dict[str, Any] = {
+        "schema": SCHEMA,
+        "camera": calib.camera,
+        "created": calib.created or _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+    }
+    if calib.response is not None:
+        r = calib.response
+        doc["response"] = {
+            "bits": r.bits,
+            "saturation_level": r.saturation_level,
+            **calib.response_info,
+            "inverse": [float(x) for x in r.inverse],
+        }
+    if calib.radiometric is not None:
+        m, s = calib.radiometric, calib.settings
+        doc["radiometric"] = {
+            "reference_exposure_s": m.reference_exposure_s,
+            "pe_unit": "current_ma",
+            **dict(zip(("k1", "k3", "k5", "k6"), (float(x) for x in m.k), strict=True)),
+            "covariance": [[float(x) for x in row] for row in m.covariance],
+            "rms_residual": m.rms_residual,
+            "rel_model_sigma": m.rel_model_sigma,
+            "roi_px": s.roi_px,
+            "subtract_background": s.subtract_background,
+            "combine": s.combine,
+            **{k: v for k, v in calib.radiometric_info.items() if k != "pe_unit"},
+        }
+    return tomli_w.dumps(doc)
+
+
+def write_calibration(path: str | Path, calib: CameraCalibration) -> Path:
+    """Write atomically (a partial file never replaces a good one)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(p.name + ".tmp")
+    tmp.write_text(calibration_to_toml(calib))
+    tmp.replace(p)
+    return p

@@ -1,0 +1,352 @@
+"""Radiometric distance from grey levels (Lázaro et al. 2009), pure numpy.
+
+Notation as in the paper: ``E_r`` accumulated image irradiance over a region of interest
+(eq. 1), ``t`` exposure time, ``Pe`` emitter drive level (the drive current in mA unless a
+calibration says otherwise), ``d`` camera–IRED distance. SI units: seconds and metres.
+
+- eq. 2: ``E_r = (τ1 t + τ2)(ρ1 Pe + ρ2)(δ1/d² + δ2)``; eq. 3 is its expansion with k1..k8.
+- eq. 4 (differential model): ``E_r(t_n) − E_r(t_r) = Δt (k1 Pe/d² + k3/d² + k5 Pe + k6)``,
+  linear in (k1, k3, k5, k6) and fitted by least squares from calibration captures.
+- eq. 5: ``d² = gain·Δt (k1 Pe + k3) / (ΔE − Δt (k5 Pe + k6))``; ``gain`` is the relative
+  transmission of an off-axis geometry (camera falloff × emitter pattern, 1 on axis). A
+  non-positive denominator is "no estimate" (NaN with ``valid = False``), never a number.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from space.errors import CalibrationError
+
+K_NAMES = ("k1", "k3", "k5", "k6")
+
+
+# --- eq. 1 -------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RoiMeasurement:
+    """E_r of one image over one ROI.
+
+    ``e_r``: mean linear irradiance per ROI pixel, background removed when requested.
+    ``background``: per-pixel background level that was removed (0 when none).
+    ``variance``: estimated variance of ``e_r`` from the ROI border's pixel scatter.
+    ``saturated``: how many ROI pixels are saturated (then ``e_r`` carries no information).
+    """
+
+    e_r: float
+    background: float
+    variance: float
+    pixels: int
+    saturated: int
+
+
+def roi_box(
+    centre_px: tuple[float, float], roi_px: int, shape: tuple[int, int]
+) -> tuple[tuple[int, int, int, int], bool]:
+    """ROI of ``roi_px`` × ``roi_px`` centred on ``centre_px = (u, v)``, clipped to ``shape``.
+
+    Returns ``(row0, row1, col0, col1)`` and whether clipping happened.
+    """
+    u, v = centre_px
+    half = roi_px // 2
+    c0, r0 = round(u) - half, round(v) - half
+    c1, r1 = c0 + roi_px, r0 + roi_px
+    h, w = shape
+    box = (max(r0, 0), min(r1, h), max(c0, 0), min(c1, w))
+    clipped = box != (r0, r1, c0, c1)
+    if box[1] <= box[0] or box[3] <= box[2]:
+        raise ValueError(f"ROI centred at ({u:.1f}, {v:.1f}) lies outside a {w}x{h} image")
+    return box, clipped
+
+
+def accumulated_irradiance(
+    linear: np.ndarray,
+    saturated: np.ndarray,
+    box: tuple[int, int, int, int],
+    *,
+    subtract_background: bool = True,
+    border_px: int = 2,
+) -> RoiMeasurement:
+    """Eq. 1 over ``box`` of a linearised image.
+
+    ``linear``: (H, W) relative irradiance (``InverseResponse.linearise``);
+    ``saturated``: (H, W) bool mask of saturated pixels. With ``subtract_background`` the
+    ROI's outer ``border_px`` ring gives a per-pixel background that is removed, which keeps
+    E_r independent of ambient IR and dark current that changed since calibration.
+    """
+    r0, r1, c0, c1 = box
+    roi = linear[r0:r1, c0:c1].astype(np.float64, copy=False)
+    n = roi.size
+    ring = np.ones(roi.shape, dtype=bool)
+    b = min(border_px, roi.shape[0] // 4, roi.shape[1] // 4)
+    if b > 0:
+        ring[b:-b, b:-b] = False
+    border = roi[ring]
+    spread = float(np.var(border)) if border.size > 1 else 0.0
+    background = float(np.mean(border)) if subtract_background and border.size else 0.0
+    e_r = float(np.mean(roi)) - background
+    variance = spread / n
+    if subtract_background and border.size:
+        variance += spread / border.size
+    return RoiMeasurement(
+        e_r=e_r,
+        background=background,
+        variance=variance,
+        pixels=n,
+        saturated=int(np.count_nonzero(saturated[r0:r1, c0:c1])),
+    )
+
+
+# --- eq. 2 and eq. 3 ----------------------------------------------------------------------
+
+
+def full_model(
+    exposure_s: np.ndarray,
+    pe: np.ndarray,
+    distance_m: np.ndarray,
+    tau: tuple[float, float],
+    rho: tuple[float, float],
+    delta: tuple[float, float],
+) -> np.ndarray:
+    """Eq. 2: ``E_r = (τ1 t + τ2)(ρ1 Pe + ρ2)(δ1/d² + δ2)``, broadcasting over the inputs."""
+    t, p, d = np.asarray(exposure_s), np.asarray(pe), np.asarray(distance_m)
+    return (tau[0] * t + tau[1]) * (rho[0] * p + rho[1]) * (delta[0] / d**2 + delta[1])
+
+
+def expanded_coefficients(
+    tau: tuple[float, float], rho: tuple[float, float], delta: tuple[float, float]
+) -> np.ndarray:
+    """k1..k8 of eq. 3 from the factors of eq. 2; returns (8,)."""
+    t1, t2 = tau
+    r1, r2 = rho
+    d1, d2 = delta
+    return np.array(
+        [
+            t1 * r1 * d1,  # k1: Pe t / d²
+            t2 * r1 * d1,  # k2: Pe / d²
+            t1 * r2 * d1,  # k3: t / d²
+            t2 * r2 * d1,  # k4: 1 / d²
+            t1 * r1 * d2,  # k5: Pe t
+            t1 * r2 * d2,  # k6: t
+            t2 * r1 * d2,  # k7: Pe
+            t2 * r2 * d2,  # k8: 1
+        ]
+    )
+
+
+def expanded_model(
+    exposure_s: np.ndarray, pe: np.ndarray, distance_m: np.ndarray, k: np.ndarray
+) -> np.ndarray:
+    """Eq. 3 with ``k``: (8,) = k1..k8."""
+    t, p, d = np.asarray(exposure_s), np.asarray(pe), np.asarray(distance_m)
+    inv_d2 = 1.0 / d**2
+    k1, k2, k3, k4, k5, k6, k7, k8 = np.asarray(k, dtype=np.float64)
+    return (
+        k1 * p * t * inv_d2
+        + k2 * p * inv_d2
+        + k3 * t * inv_d2
+        + k4 * inv_d2
+        + k5 * p * t
+        + k6 * t
+        + k7 * p
+        + k8
+    )
+
+
+# --- eq. 4: the differential model and its fit ---------------------------------------------
+
+
+def design_matrix(dt_s: np.ndarray, pe: np.ndarray, distance_m: np.ndarray) -> np.ndarray:
+    """Columns of eq. 4 for (k1, k3, k5, k6): (N, 4)."""
+    dt, p, d = np.broadcast_arrays(
+        np.asarray(dt_s, dtype=np.float64),
+        np.asarray(pe, dtype=np.float64),
+        np.asarray(distance_m, dtype=np.float64),
+    )
+    inv_d2 = 1.0 / d**2
+    return np.stack([p * dt * inv_d2, dt * inv_d2, p * dt, dt], axis=-1)
+
+
+@dataclass(frozen=True)
+class DistanceEstimate:
+    """Distances (m) with standard deviations; NaN where ``valid`` is False (no estimate)."""
+
+    distance_m: np.ndarray
+    sigma_m: np.ndarray
+    valid: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class DifferentialModel:
+    """Calibrated eq. 4: ``k = (k1, k3, k5, k6)`` with their covariance (4, 4).
+
+    ``rel_model_sigma`` is the relative scatter of calibration ΔE_r around the model that the
+    fit leaves; it is added to every distance's uncertainty.
+    """
+
+    k: np.ndarray
+    covariance: np.ndarray
+    reference_exposure_s: float
+    rms_residual: float = 0.0
+    rel_model_sigma: float = 0.0
+
+    def __post_init__(self) -> None:
+        k = np.asarray(self.k, dtype=np.float64).reshape(4)
+        cov = np.asarray(self.covariance, dtype=np.float64).reshape(4, 4)
+        if not (np.all(np.isfinite(k)) and np.all(np.isfinite(cov))):
+            raise CalibrationError("radiometric: k or covariance not finite")
+        object.__setattr__(self, "k", k)
+        object.__setattr__(self, "covariance", cov)
+
+    def delta_e(self, dt_s, pe, distance_m, gain=1.0) -> np.ndarray:
+        """Predicted ΔE_r (eq. 4) for broadcastable inputs; ``gain`` scales the 1/d² terms."""
+        a = design_matrix(dt_s, pe, distance_m)
+        k1, k3, k5, k6 = self.k
+        signal = a[..., 0] * k1 + a[..., 1] * k3
+        return np.asarray(gain) * signal + a[..., 2] * k5 + a[..., 3] * k6
+
+    def distance_from_slope(self, slope, pe, *, sigma_slope=0.0, gain=1.0) -> DistanceEstimate:
+        """Eq. 5 written for the slope ``S = ΔE_r/Δt`` (per second).
+
+        ``d² = gain (k1 Pe + k3) / (S − (k5 Pe + k6))``. ``sigma_slope`` is the slope's standard
+        deviation; the k covariance and the relative model scatter are added.
+        """
+        s = np.asarray(slope, dtype=np.float64)
+        p = np.asarray(pe, dtype=np.float64)
+        k1, k3, k5, k6 = self.k
+        num = k1 * p + k3
+        den = s - (k5 * p + k6)
+        valid = (den > 0) & (num * np.asarray(gain) > 0) & np.isfinite(den)
+        safe_den = np.where(valid, den, 1.0)
+        d2 = np.where(valid, np.asarray(gain) * num / safe_den, np.nan)
+        d = np.sqrt(d2)
+        # ln d = ½ (ln gain + ln num − ln den): partial derivatives of ln d.
+        safe_num = np.where(valid, num, 1.0)
+        grad = 0.5 * np.stack(
+            np.broadcast_arrays(p / safe_num, 1.0 / safe_num, p / safe_den, 1.0 / safe_den),
+            axis=-1,
+        )
+        var_k = np.einsum("...i,ij,...j->...", grad, self.covariance, grad)
+        var_s = (0.5 * np.asarray(sigma_slope) / safe_den) ** 2
+        var_model = (0.5 * self.rel_model_sigma * s / safe_den) ** 2
+        sigma = np.where(valid, d * np.sqrt(var_k + var_s + var_model), np.nan)
+        return DistanceEstimate(distance_m=d, sigma_m=sigma, valid=np.asarray(valid))
+
+    def distance(self, delta_e, dt_s, pe, *, sigma_delta_e=0.0, gain=1.0) -> DistanceEstimate:
+        """Eq. 5 for one pair (t_n, t_r): ``ΔE_r`` observed over ``Δt = t_n − t_r``."""
+        dt = np.asarray(dt_s, dtype=np.float64)
+        if np.any(dt <= 0):
+            raise ValueError("Δt must be positive (t_n > t_r)")
+        return self.distance_from_slope(
+            np.asarray(delta_e) / dt, pe, sigma_slope=np.asarray(sigma_delta_e) / dt, gain=gain
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class DifferentialFit:
+    """Result of fitting eq. 4: the model, per-sample residuals (ΔE units) and relative ones."""
+
+    model: DifferentialModel
+    residuals: np.ndarray
+    relative_residuals: np.ndarray
+
+
+def fit_differential(
+    dt_s: np.ndarray,
+    pe: np.ndarray,
+    distance_m: np.ndarray,
+    delta_e: np.ndarray,
+    *,
+    reference_exposure_s: float,
+    sigma_delta_e: np.ndarray | None = None,
+    relative: bool = True,
+) -> DifferentialFit:
+    """Least-squares fit of (k1, k3, k5, k6) to calibration samples (all (N,)).
+
+    With ``relative`` (default) each sample is weighted by 1/ΔE, so that near and far samples
+    count by their relative error, which is what distance accuracy depends on (``d ∝ ΔE^-½``);
+    otherwise ``sigma_delta_e`` (or unit) weights. The covariance scales the normal-matrix
+    inverse by the reduced χ² of the weighted residuals.
+    """
+    y = np.asarray(delta_e, dtype=np.float64)
+    a = design_matrix(dt_s, pe, distance_m)
+    if a.ndim != 2 or a.shape[0] != y.shape[0]:
+        raise CalibrationError("radiometric: samples of unequal length")
+    n = y.shape[0]
+    if n < 5:
+        raise CalibrationError(f"radiometric: {n} samples, at least 5 are needed to fit 4 k's")
+    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(y))):
+        raise CalibrationError("radiometric: samples hold values that are not finite")
+    if relative:
+        if np.any(y <= 0):
+            raise CalibrationError("radiometric: a calibration ΔE_r is not positive")
+        w = 1.0 / y
+    elif sigma_delta_e is not None:
+        w = 1.0 / np.asarray(sigma_delta_e, dtype=np.float64)
+    else:
+        w = np.ones(n)
+    aw = a * w[:, None]
+    scale = np.linalg.norm(aw, axis=0)
+    if np.any(scale == 0):
+        raise CalibrationError("radiometric: a model term never varies in the samples")
+    an = aw / scale
+    if np.linalg.matrix_rank(an, tol=1e-10) < 4:
+        raise CalibrationError(
+            "radiometric: samples do not constrain all four k's; capture at least two "
+            "distances and two drive currents"
+        )
+    sol, *_ = np.linalg.lstsq(an, y * w, rcond=None)
+    k = sol / scale
+    residuals = y - a @ k
+    wres = residuals * w
+    dof = max(n - 4, 1)
+    chi2 = float(wres @ wres) / dof
+    cov_n = np.linalg.inv(an.T @ an)
+    covariance = cov_n / np.outer(scale, scale) * chi2
+    rel = residuals / np.where(y != 0, y, 1.0)
+    model = DifferentialModel(
+        k=k,
+        covariance=covariance,
+        reference_exposure_s=reference_exposure_s,
+        rms_residual=float(np.sqrt(np.mean(residuals**2))),
+        rel_model_sigma=float(np.sqrt(np.mean(rel**2))),
+    )
+    return DifferentialFit(model=model, residuals=residuals, relative_residuals=rel)
+
+
+# --- combining several t_n against t_r -----------------------------------------------------
+
+
+def combine_mean(estimates: DistanceEstimate) -> tuple[float, float, bool]:
+    """The paper's combination: the mean of the valid per-t_n distances (last axis).
+
+    Returns (distance_m, sigma_m, valid). The estimates share the reference frame, so their
+    errors are correlated: the standard deviation is taken as the mean of theirs, not reduced.
+    """
+    ok = np.asarray(estimates.valid, dtype=bool)
+    if not ok.any():
+        return float("nan"), float("nan"), False
+    d = np.asarray(estimates.distance_m)[ok]
+    s = np.asarray(estimates.sigma_m)[ok]
+    return float(np.mean(d)), float(np.mean(s)), True
+
+
+def slope_through_origin(
+    dt_s: np.ndarray, delta_e: np.ndarray, variance: np.ndarray | None = None
+) -> tuple[float, float, float]:
+    """Weighted least-squares slope of ΔE_r against Δt through the origin.
+
+    ``dt_s``, ``delta_e``: (N,) with N ≥ 1. Returns (slope, sigma_slope, rms_residual).
+    """
+    dt = np.asarray(dt_s, dtype=np.float64)
+    y = np.asarray(delta_e, dtype=np.float64)
+    w = np.ones_like(dt) if variance is None else 1.0 / np.maximum(np.asarray(variance), 1e-300)
+    sxx = float(np.sum(w * dt * dt))
+    slope = float(np.sum(w * dt * y)) / sxx
+    res = y - slope * dt
+    rms = float(np.sqrt(np.mean(res**2)))
+    sigma = float(np.sqrt(1.0 / sxx)) if variance is not None else rms / np.sqrt(sxx)
+    return slope, sigma, rms
