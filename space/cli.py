@@ -1,16 +1,151 @@
-"""The ``space`` command: one entry point with subcommands."""
+"""The ``space`` command: one entry point with subcommands.
+
+Each subcommand's handler imports what it needs when it runs, so ``space --help`` stays fast.
+Errors a user can cause (``SpaceError``) print one line and exit 2; no traceback.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+from pathlib import Path
 
 from space.errors import SpaceError
 
 
+def _calibrate_response(args: argparse.Namespace) -> int:
+    from calibration.response import estimate_from_folder
+    from space.calibfile import CameraCalibration, write_calibration
+
+    kwargs = {"method": args.method} if args.method else {}
+    fit = estimate_from_folder(args.frames, **kwargs)
+    calib = CameraCalibration(
+        camera=args.camera,
+        response=fit.response,
+        response_info={
+            "method": fit.method,
+            "residual_rms": fit.residual_rms,
+            "samples": fit.samples,
+        },
+    )
+    write_calibration(args.out, calib)
+    print(
+        f"response ({fit.method}, {fit.response.bits} bit) from {fit.samples} samples, "
+        f"residual rms {fit.residual_rms:.4g} -> {args.out}"
+    )
+    return 0
+
+
+def _calibrate_radiometric(args: argparse.Namespace) -> int:
+    from calibration.radiometric import calibrate_radiometric
+    from space.calibfile import MeasureSettings, read_calibration, write_calibration
+    from space.frames import read_frame_folder
+
+    base = read_calibration(args.response)
+    response = base.require_response(args.response)
+    settings = MeasureSettings(
+        roi_px=args.roi_px, subtract_background=not args.no_background, combine=args.combine
+    )
+    result = calibrate_radiometric(
+        read_frame_folder(args.frames), response, settings, args.reference_exposure_s
+    )
+    calib = base.with_(
+        camera=args.camera or base.camera,
+        radiometric=result.model,
+        radiometric_info={"samples": len(result.samples.dt_s)},
+        settings=settings,
+        created="",
+    )
+    write_calibration(args.out, calib)
+    k1, k3, k5, k6 = result.model.k
+    print(
+        f"k1={k1:.6g} k3={k3:.6g} k5={k5:.6g} k6={k6:.6g} from {len(result.samples.dt_s)} "
+        f"samples, relative rms residual {100 * result.model.rel_model_sigma:.3f} % -> {args.out}"
+    )
+    for line in result.samples.excluded:
+        print(f"  left out: {line}")
+    return 0
+
+
+def _measure(args: argparse.Namespace) -> int:
+    from space.calibfile import read_calibration
+    from space.frames import read_frame_folder
+    from space.measure import measure_folder
+
+    calib = read_calibration(args.calibration)
+    results = measure_folder(read_frame_folder(args.frames), calib, str(args.calibration))
+    for r in results:
+        if args.json:
+            print(json.dumps(r.to_json()))
+        else:
+            d = "no estimate" if r.distance_m is None else f"{r.distance_m:.4f} ± {r.sigma_m:.4f} m"
+            flags = f"  [{', '.join(r.flags)}]" if r.flags else ""
+            print(f"{r.camera} bracket {r.bracket}: {d} at ({r.u_px:.2f}, {r.v_px:.2f}) px{flags}")
+    return 0
+
+
+def _bench_paper(args: argparse.Namespace) -> int:
+    from space.bench.paper import format_report, run_paper_bench
+    from space.calibfile import MeasureSettings
+
+    settings = MeasureSettings(roi_px=args.roi_px, combine=args.combine)
+    bench = run_paper_bench(
+        args.workdir,
+        profile=args.profile,
+        renderer=args.renderer,
+        seed=args.seed,
+        settings=settings,
+    )
+    print(json.dumps(bench.to_json()) if args.json else format_report(bench))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="space", description=__doc__)
-    parser.add_subparsers(dest="command", required=True)
+    parser = argparse.ArgumentParser(
+        prog="space", description="Multi-camera IRED positioning: calibrate, measure, run."
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    cal = sub.add_parser("calibrate", help="produce calibration files").add_subparsers(
+        dest="what", required=True, metavar="WHAT"
+    )
+    p = cal.add_parser("response", help="inverse camera response from an exposure stack")
+    p.add_argument("--frames", type=Path, required=True, help="frame folder of one stack")
+    p.add_argument("--out", type=Path, required=True, help="calibration TOML to write")
+    p.add_argument("--method", choices=("polynomial", "debevec"), default=None)
+    p.add_argument("--camera", default="", help="camera id recorded in the file")
+    p.set_defaults(run=_calibrate_response)
+
+    p = cal.add_parser("radiometric", help="differential-model k's from calibration captures")
+    p.add_argument("--frames", type=Path, required=True, help="frame folder with distance_m")
+    p.add_argument("--response", type=Path, required=True, help="TOML with a [response]")
+    p.add_argument("--out", type=Path, required=True, help="calibration TOML to write")
+    p.add_argument("--roi-px", type=int, default=100, help="ROI side in pixels (paper: 100)")
+    p.add_argument("--combine", choices=("mean", "slope"), default="mean")
+    p.add_argument("--no-background", action="store_true", help="keep the ROI background in")
+    p.add_argument("--reference-exposure-s", type=float, default=None)
+    p.add_argument("--camera", default="")
+    p.set_defaults(run=_calibrate_radiometric)
+
+    p = sub.add_parser("measure", help="distance per bracket of a frame folder")
+    p.add_argument("--frames", type=Path, required=True)
+    p.add_argument("--calibration", type=Path, required=True)
+    p.add_argument("--json", action="store_true", help="JSON lines")
+    p.set_defaults(run=_measure)
+
+    bench = sub.add_parser("bench", help="benchmarks").add_subparsers(
+        dest="what", required=True, metavar="WHAT"
+    )
+    p = bench.add_parser("paper", help="the paper's protocol end to end in simulation")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--profile", default="paper")
+    p.add_argument("--renderer", choices=("main", "alt"), default="main")
+    p.add_argument("--seed", type=int, default=2009)
+    p.add_argument("--roi-px", type=int, default=100)
+    p.add_argument("--combine", choices=("mean", "slope"), default="mean")
+    p.add_argument("--workdir", type=Path, default=None, help="keep frame folders here")
+    p.set_defaults(run=_bench_paper)
     return parser
 
 
