@@ -90,7 +90,11 @@ def collect_samples(
         ref = reference_index(t, reference_exposure_s)
         rois = [
             accumulated_irradiance(
-                lin, sat, spot.box, subtract_background=settings.subtract_background
+                lin,
+                sat,
+                spot.box,
+                subtract_background=settings.subtract_background,
+                area_px=settings.roi_px**2,
             )
             for lin, sat in zip(spot.linear, spot.saturated, strict=True)
         ]

@@ -65,18 +65,22 @@ def spot_radiometry(
     gain: float = 1.0,
     combine: str = "mean",
     subtract_background: bool = True,
+    area_px: int | None = None,
 ) -> SpotRadiometry:
     """Distance of the spot inside ``box`` from a bracket.
 
     ``linear``: M linearised frames (H, W); ``saturated``: M bool masks; ``exposures_s``: (M,);
-    ``gain``: relative off-axis transmission (1 on axis).
+    ``gain``: relative off-axis transmission (1 on axis); ``area_px``: the nominal ROI area
+    (A of eq. 1) when ``box`` is clipped or shrunk.
     """
     if combine not in COMBINE_METHODS:
         raise ValueError(f"combine must be one of {COMBINE_METHODS}, got {combine!r}")
     t = np.asarray(exposures_s, dtype=np.float64)
     ref = reference_index(t, model.reference_exposure_s)
     rois = [
-        accumulated_irradiance(lin, sat, box, subtract_background=subtract_background)
+        accumulated_irradiance(
+            lin, sat, box, subtract_background=subtract_background, area_px=area_px
+        )
         for lin, sat in zip(linear, saturated, strict=True)
     ]
     e_r = np.array([r.e_r for r in rois])

@@ -74,6 +74,7 @@ def measure_folder(
             model,
             combine=settings.combine,
             subtract_background=settings.subtract_background,
+            area_px=settings.roi_px**2,
         )
         flags = rad.flags + (("clipped",) if spot.clipped else ())
         mid_ns = (records[0].timestamp_ns + records[-1].timestamp_ns) // 2

@@ -69,6 +69,7 @@ def accumulated_irradiance(
     *,
     subtract_background: bool = True,
     border_px: int = 2,
+    area_px: int | None = None,
 ) -> RoiMeasurement:
     """Eq. 1 over ``box`` of a linearised image.
 
@@ -76,6 +77,9 @@ def accumulated_irradiance(
     ``saturated``: (H, W) bool mask of saturated pixels. With ``subtract_background`` the
     ROI's outer ``border_px`` ring gives a per-pixel background that is removed, which keeps
     E_r independent of ambient IR and dark current that changed since calibration.
+    ``area_px`` is the A of eq. 1 (default: the box's area); with the background removed, a
+    box clipped at the image border or shrunk beside another spot keeps the nominal A, so
+    E_r stays comparable with calibration as long as the spot's light is inside the box.
     """
     r0, r1, c0, c1 = box
     roi = linear[r0:r1, c0:c1].astype(np.float64, copy=False)
@@ -87,10 +91,11 @@ def accumulated_irradiance(
     border = roi[ring]
     spread = float(np.var(border)) if border.size > 1 else 0.0
     background = float(np.mean(border)) if subtract_background and border.size else 0.0
-    e_r = float(np.mean(roi)) - background
-    variance = spread / n
+    area = n if area_px is None else area_px
+    e_r = (float(np.sum(roi)) - n * background) / area
+    variance = spread * n / area**2
     if subtract_background and border.size:
-        variance += spread / border.size
+        variance += spread * (n / area) ** 2 / border.size
     return RoiMeasurement(
         e_r=e_r,
         background=background,
