@@ -1,0 +1,855 @@
+"""Room configuration: one TOML file describing a room, its cameras, its robots and its network.
+
+``load_room(path)`` reads the file (stdlib ``tomllib``) into frozen dataclasses and validates it.
+Every mistake raises :class:`ConfigError` with one line naming the file, the field as a dotted
+path (``cameras[2].bracket.exposures_s``) and what is wrong; a misspelt key suggests the closest
+known key. Paths inside the file (calibration files, frame folders, a Zenoh config file) are
+resolved relative to the file's own folder.
+
+The room frame has its origin on the floor in one corner, x along the first dimension of
+``size_m``, y along the second, z up; metres. ``dump_room`` writes a configuration back to TOML
+(so a program can derive a smaller room and hand it to other processes).
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import os
+import re
+import tomllib
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar, NoReturn
+
+import numpy as np
+import tomli_w
+
+from space.errors import ConfigError
+
+ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}")
+TRACK_PREFIX = "track-"
+ZENOH_MODES = ("peer", "client", "router")
+ROBUST_LOSSES = ("linear", "huber", "soft_l1", "cauchy", "arctan")
+_ENDPOINT = re.compile(
+    r"(?P<proto>tcp|udp|tls|quic|ws)/(?P<host>\[[0-9A-Fa-f:.]+\]|[^:/\[\]]+):(?P<port>\d+)"
+)
+_ENDPOINT_SUFFIX = re.compile(r"[?#].*")
+
+
+# ----------------------------------------------------------------------------- dataclasses
+
+
+@dataclass(frozen=True)
+class ZenohSettings:
+    """How a process joins the Zenoh network.
+
+    ``mode``: peer | client | router. Endpoints are Zenoh locators such as
+    ``tcp/127.0.0.1:7447``. Multicast scouting is off unless asked for, so a session only uses the
+    configured links. ``gossip`` lets peers that meet through a router discover each other.
+    ``connect_timeout_s``: how long a session keeps trying its connect endpoints before failing
+    (None: Zenoh's default, which for a client is to fail at once). ``config_file``: an optional
+    Zenoh JSON5 file loaded first; the fields here override it.
+    """
+
+    mode: str = "peer"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    multicast_scouting: bool = False
+    gossip: bool = False
+    connect_timeout_s: float | None = None
+    config_file: Path | None = None
+
+
+@dataclass(frozen=True)
+class FusionParams:
+    """Parameters of the fusion node (solver, tracker, identity decoder, health reporting).
+
+    ``gate_chi2``: Mahalanobis gate on a spot's pixel innovation (χ², 2 degrees of freedom).
+    ``robust_loss``/``robust_loss_scale``: scipy ``least_squares`` loss and ``f_scale`` in units of
+    normalised residuals. ``identity_cycle_ns``: duration of one bit of the robots' identity codes;
+    bit k of a code of length L is active during [k·T, (k+1)·T) modulo L·T on the room's clock.
+    ``identity_bind_cycles``: bits of evidence needed before a track is bound to a robot.
+    ``max_timestamp_skew_s``: observations further than this from the node's clock are dropped.
+    ``camera_timeout_s``: a camera silent for longer is reported missing.
+    """
+
+    gate_chi2: float = 16.0
+    track_timeout_s: float = 1.0
+    confirm_updates: int = 3
+    birth_gate_m: float = 0.1
+    process_noise_m_s2: float = 2.0
+    robust_loss: str = "huber"
+    robust_loss_scale: float = 2.5
+    use_height_prior: bool = True
+    height_prior_sigma_m: float = 0.01
+    identity_cycle_ns: int = 200_000_000
+    identity_bind_cycles: int = 16
+    max_timestamp_skew_s: float = 2.0
+    camera_timeout_s: float = 2.0
+    status_period_s: float = 1.0
+
+
+@dataclass(frozen=True)
+class SimSource:
+    """The simulator renders this camera's view. ``position_m``/``look_at_m`` are the simulated
+    world's true camera pose (what the simulator uses), never the calibration's estimate."""
+
+    kind: ClassVar[str] = "sim"
+    seed: int
+    position_m: tuple[float, float, float]
+    look_at_m: tuple[float, float, float]
+    profile: str = "room"
+    renderer: str = "main"
+
+
+@dataclass(frozen=True)
+class FolderSource:
+    """A frame folder (``frames.csv`` plus grey PNGs) replayed as captures."""
+
+    kind: ClassVar[str] = "folder"
+    path: Path
+    loop: bool = False
+
+
+@dataclass(frozen=True)
+class OpenCVSource:
+    """A ``cv2.VideoCapture`` device (V4L2 index) with manual exposure."""
+
+    kind: ClassVar[str] = "opencv"
+    device: int = 0
+
+
+@dataclass(frozen=True)
+class PylonSource:
+    """A Basler camera through pypylon; ``emulation`` uses pylon's camera emulation."""
+
+    kind: ClassVar[str] = "pylon"
+    serial: str | None = None
+    emulation: bool = False
+
+
+Source = SimSource | FolderSource | OpenCVSource | PylonSource
+
+
+@dataclass(frozen=True)
+class BracketConfig:
+    """One exposure bracket: the reference exposure t_r and the exposures t_n compared with it
+    (the paper's cycle by default); ``rate_hz``: brackets per second, None: as fast as it can."""
+
+    reference_exposure_s: float = 0.002
+    exposures_s: tuple[float, ...] = (0.009, 0.010, 0.011)
+    rate_hz: float | None = None
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """A camera of the room: its frame source, calibration file, bracket and image size."""
+
+    id: str
+    source: Source
+    calibration: Path
+    bracket: BracketConfig = BracketConfig()
+    resolution_px: tuple[int, int] = (1280, 1024)
+
+
+def _as_time(time_s: float | np.ndarray) -> np.ndarray:
+    return np.asarray(time_s, dtype=np.float64)
+
+
+def _stack(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    return np.stack([x, y], axis=-1)
+
+
+@dataclass(frozen=True)
+class CircleTrajectory:
+    """Circle about ``centre_m`` of ``radius_m``, one lap per ``period_s``, counter-clockwise seen
+    from above unless ``clockwise``; at t = 0 the robot is at angle ``phase_rad`` from +x."""
+
+    kind: ClassVar[str] = "circle"
+    centre_m: tuple[float, float]
+    radius_m: float
+    period_s: float
+    phase_rad: float = 0.0
+    clockwise: bool = False
+
+    def xy_m(self, time_s: float | np.ndarray) -> np.ndarray:
+        """Floor position at ``time_s`` (s, scalar or (N,)) -> (2,) or (N, 2) metres."""
+        sign = -1.0 if self.clockwise else 1.0
+        phi = self.phase_rad + sign * 2.0 * math.pi * _as_time(time_s) / self.period_s
+        cx, cy = self.centre_m
+        return _stack(cx + self.radius_m * np.cos(phi), cy + self.radius_m * np.sin(phi))
+
+
+@dataclass(frozen=True)
+class LineTrajectory:
+    """Back and forth between ``start_m`` and ``end_m``, one round trip per ``period_s``, with a
+    smooth (cosine) speed profile: s = (1 − cos φ)/2 along the segment, φ = phase_rad + 2πt/T."""
+
+    kind: ClassVar[str] = "line"
+    start_m: tuple[float, float]
+    end_m: tuple[float, float]
+    period_s: float
+    phase_rad: float = 0.0
+
+    def xy_m(self, time_s: float | np.ndarray) -> np.ndarray:
+        """Floor position at ``time_s`` (s, scalar or (N,)) -> (2,) or (N, 2) metres."""
+        phi = self.phase_rad + 2.0 * math.pi * _as_time(time_s) / self.period_s
+        s = 0.5 * (1.0 - np.cos(phi))
+        (x0, y0), (x1, y1) = self.start_m, self.end_m
+        return _stack(x0 + s * (x1 - x0), y0 + s * (y1 - y0))
+
+
+@dataclass(frozen=True)
+class Figure8Trajectory:
+    """Figure eight about ``centre_m``: x = cx + ax·sin φ, y = cy + ay·sin 2φ with
+    (ax, ay) = ``half_size_m`` and φ = phase_rad + 2πt/T; it crosses its centre twice per lap."""
+
+    kind: ClassVar[str] = "figure8"
+    centre_m: tuple[float, float]
+    half_size_m: tuple[float, float]
+    period_s: float
+    phase_rad: float = 0.0
+
+    def xy_m(self, time_s: float | np.ndarray) -> np.ndarray:
+        """Floor position at ``time_s`` (s, scalar or (N,)) -> (2,) or (N, 2) metres."""
+        phi = self.phase_rad + 2.0 * math.pi * _as_time(time_s) / self.period_s
+        (cx, cy), (ax, ay) = self.centre_m, self.half_size_m
+        return _stack(cx + ax * np.sin(phi), cy + ay * np.sin(2.0 * phi))
+
+
+@dataclass(frozen=True)
+class WaypointsTrajectory:
+    """Straight legs through ``points_m`` at constant ``speed_m_s``, starting at the first point;
+    ``closed``: back to the first point and round again, otherwise back and forth."""
+
+    kind: ClassVar[str] = "waypoints"
+    points_m: tuple[tuple[float, float], ...]
+    speed_m_s: float
+    closed: bool = True
+
+    @property
+    def period_s(self) -> float:
+        """Duration of one lap (closed) or one round trip (open), s."""
+        return self._arc_lengths()[-1] / self.speed_m_s * (1.0 if self.closed else 2.0)
+
+    def _polyline(self) -> np.ndarray:
+        pts = np.asarray(self.points_m, dtype=np.float64)
+        return np.vstack([pts, pts[:1]]) if self.closed else pts
+
+    def _arc_lengths(self) -> np.ndarray:
+        steps = np.linalg.norm(np.diff(self._polyline(), axis=0), axis=1)
+        return np.concatenate([[0.0], np.cumsum(steps)])
+
+    def xy_m(self, time_s: float | np.ndarray) -> np.ndarray:
+        """Floor position at ``time_s`` (s, scalar or (N,)) -> (2,) or (N, 2) metres."""
+        arc = self._arc_lengths()
+        length = arc[-1]
+        s = self.speed_m_s * _as_time(time_s)
+        s = np.mod(s, length) if self.closed else length - np.abs(np.mod(s, 2 * length) - length)
+        poly = self._polyline()
+        return _stack(np.interp(s, arc, poly[:, 0]), np.interp(s, arc, poly[:, 1]))
+
+
+Trajectory = CircleTrajectory | LineTrajectory | Figure8Trajectory | WaypointsTrajectory
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """A robot carrying one IRED: drive current, IRED height above the floor and pointing axis
+    (unit, room frame), identity code (on/off per identity cycle), optional simulated trajectory."""
+
+    id: str
+    current_ma: float
+    ired_height_m: float
+    identity_code: str
+    ired_axis: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    trajectory: Trajectory | None = None
+
+    def position_m(self, time_s: float | np.ndarray) -> np.ndarray:
+        """IRED position on the simulated trajectory at ``time_s`` (s, scalar or (N,)) ->
+        (3,) or (N, 3) metres in the room frame."""
+        if self.trajectory is None:
+            raise ConfigError(f"robot {self.id!r} has no trajectory")
+        xy = self.trajectory.xy_m(time_s)
+        z = np.full((*xy.shape[:-1], 1), self.ired_height_m)
+        return np.concatenate([xy, z], axis=-1)
+
+    def ired_on(self, timestamp_ns: int, identity_cycle_ns: int) -> bool:
+        """Whether the identity code has the IRED on at ``timestamp_ns`` on the room's clock."""
+        bit = (timestamp_ns // identity_cycle_ns) % len(self.identity_code)
+        return self.identity_code[bit] == "1"
+
+
+@dataclass(frozen=True)
+class RoomConfig:
+    """A whole room configuration, as loaded from ``path``."""
+
+    path: Path
+    room: str
+    size_m: tuple[float, float, float]
+    zenoh: ZenohSettings
+    router: ZenohSettings
+    fusion: FusionParams
+    cameras: tuple[CameraConfig, ...]
+    robots: tuple[RobotConfig, ...]
+
+    @property
+    def camera_ids(self) -> tuple[str, ...]:
+        return tuple(c.id for c in self.cameras)
+
+    @property
+    def robot_ids(self) -> tuple[str, ...]:
+        return tuple(r.id for r in self.robots)
+
+    def camera(self, camera_id: str) -> CameraConfig:
+        """The camera called ``camera_id``; ConfigError naming the known ids otherwise."""
+        for cam in self.cameras:
+            if cam.id == camera_id:
+                return cam
+        raise ConfigError(
+            f"{self.path}: no camera {camera_id!r} (known: {', '.join(self.camera_ids) or 'none'})"
+        )
+
+    def robot(self, robot_id: str) -> RobotConfig:
+        """The robot called ``robot_id``; ConfigError naming the known ids otherwise."""
+        for robot in self.robots:
+            if robot.id == robot_id:
+                return robot
+        raise ConfigError(
+            f"{self.path}: no robot {robot_id!r} (known: {', '.join(self.robot_ids) or 'none'})"
+        )
+
+
+# ----------------------------------------------------------------------------- field readers
+
+
+class _Bad(Exception):
+    """A value is wrong; ``suffix`` extends the field path (e.g. an index into a list)."""
+
+    def __init__(self, what: str, suffix: str = "") -> None:
+        super().__init__(what)
+        self.what = what
+        self.suffix = suffix
+
+
+def _describe(value: Any) -> str:
+    names = {str: "string", int: "integer", float: "number", bool: "boolean", list: "array"}
+    kind = "table" if isinstance(value, dict) else names.get(type(value), type(value).__name__)
+    text = repr(value)
+    return f"{kind} {text}" if len(text) <= 40 and kind != "table" else kind
+
+
+def _str(value: Any) -> str:
+    if not isinstance(value, str):
+        raise _Bad(f"expected a string, got {_describe(value)}")
+    return value
+
+
+def _id(value: Any) -> str:
+    text = _str(value)
+    if not ID_PATTERN.fullmatch(text):
+        raise _Bad(
+            f"{text!r} is not a valid id (letters, digits, '_', '.', '-'; starting with a "
+            "letter or digit; at most 64 characters)"
+        )
+    return text
+
+
+def _bool(value: Any) -> bool:
+    if not isinstance(value, bool):
+        raise _Bad(f"expected true or false, got {_describe(value)}")
+    return value
+
+
+def _int(value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise _Bad(f"expected an integer, got {_describe(value)}")
+    return value
+
+
+def _float(value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise _Bad(f"expected a number, got {_describe(value)}")
+    if not math.isfinite(value):
+        raise _Bad(f"must be finite, got {value}")
+    return float(value)
+
+
+def _positive(convert: Callable[[Any], Any]) -> Callable[[Any], Any]:
+    def check(value: Any) -> Any:
+        number = convert(value)
+        if number <= 0:
+            raise _Bad(f"must be positive, got {number}")
+        return number
+
+    return check
+
+
+def _non_negative(convert: Callable[[Any], Any]) -> Callable[[Any], Any]:
+    def check(value: Any) -> Any:
+        number = convert(value)
+        if number < 0:
+            raise _Bad(f"must not be negative, got {number}")
+        return number
+
+    return check
+
+
+def _one_of(choices: Sequence[str]) -> Callable[[Any], str]:
+    def check(value: Any) -> str:
+        text = _str(value)
+        if text not in choices:
+            raise _Bad(f"{text!r} is not one of {', '.join(choices)}")
+        return text
+
+    return check
+
+
+def _array(
+    item: Callable[[Any], Any], length: int | None = None, min_length: int = 0
+) -> Callable[[Any], tuple]:
+    def check(value: Any) -> tuple:
+        if not isinstance(value, list):
+            raise _Bad(f"expected an array, got {_describe(value)}")
+        if length is not None and len(value) != length:
+            raise _Bad(f"expected {length} values, got {len(value)}")
+        if len(value) < min_length:
+            raise _Bad(f"expected at least {min_length} values, got {len(value)}")
+        out = []
+        for index, element in enumerate(value):
+            try:
+                out.append(item(element))
+            except _Bad as bad:
+                raise _Bad(bad.what, f"[{index}]{bad.suffix}") from None
+        return tuple(out)
+
+    return check
+
+
+def _endpoint(listen: bool) -> Callable[[Any], str]:
+    def check(value: Any) -> str:
+        text = _str(value)
+        core = _ENDPOINT_SUFFIX.sub("", text)
+        if core.startswith("unixsock-stream/") and len(core) > len("unixsock-stream/"):
+            return text
+        match = _ENDPOINT.fullmatch(core)
+        if match is None:
+            raise _Bad(
+                f"{text!r} is not a Zenoh endpoint like 'tcp/127.0.0.1:7447' "
+                "(protocol/host:port; protocols tcp, udp, tls, quic, ws, unixsock-stream)"
+            )
+        port = int(match["port"])
+        if port > 65535 or (port == 0 and not listen):
+            raise _Bad(f"{text!r} has port {port}, outside 1..65535")
+        return text
+
+    return check
+
+
+_VEC2 = _array(_float, 2)
+_VEC3 = _array(_float, 3)
+_REQUIRED = object()
+
+
+class _Table:
+    """A TOML table being read: typed access by key, and a check for unknown keys at the end."""
+
+    def __init__(self, file: Path, where: str, data: Any) -> None:
+        self.file = file
+        self.where = where
+        if not isinstance(data, dict):
+            self.fail(None, f"expected a table, got {_describe(data)}")
+        self.data = data
+        self.used: set[str] = set()
+
+    def field(self, key: str | None) -> str:
+        if key is None:
+            return self.where or "(top level)"
+        return f"{self.where}.{key}" if self.where else key
+
+    def fail(self, key: str | None, what: str) -> NoReturn:
+        raise ConfigError(f"{self.file}: {self.field(key)}: {what}")
+
+    def has(self, key: str) -> bool:
+        return key in self.data
+
+    def get(self, key: str, convert: Callable[[Any], Any], default: Any = _REQUIRED) -> Any:
+        self.used.add(key)
+        if key not in self.data:
+            if default is _REQUIRED:
+                self.fail(key, "missing required field")
+            return default
+        try:
+            return convert(self.data[key])
+        except _Bad as bad:
+            raise ConfigError(f"{self.file}: {self.field(key)}{bad.suffix}: {bad.what}") from None
+
+    def table(self, key: str) -> _Table:
+        self.used.add(key)
+        return _Table(self.file, self.field(key), self.data.get(key, {}))
+
+    def tables(self, key: str) -> list[_Table]:
+        self.used.add(key)
+        items = self.data.get(key, [])
+        if not isinstance(items, list):
+            self.fail(key, f"expected an array of tables ([[{key}]]), got {_describe(items)}")
+        return [_Table(self.file, f"{self.field(key)}[{i}]", item) for i, item in enumerate(items)]
+
+    def done(self) -> None:
+        for key in self.data:
+            if key not in self.used:
+                close = difflib.get_close_matches(key, sorted(self.used), n=1, cutoff=0.6)
+                hint = f"did you mean {close[0]!r}?" if close else f"known: {', '.join(self.used)}"
+                self.fail(key, f"unknown key; {hint}")
+
+
+# ----------------------------------------------------------------------------- sections
+
+
+def _resolve(base: Path, value: Any) -> Path:
+    text = _str(value)
+    if not text:
+        raise _Bad("empty path")
+    return (base / Path(text).expanduser()).resolve()
+
+
+def _read_zenoh(t: _Table, base: Path, mode: str | None = None) -> ZenohSettings:
+    mode = mode or t.get("mode", _one_of(ZENOH_MODES), "peer")
+    timeout = t.get("connect_timeout_s", _non_negative(_float), None)
+    settings = ZenohSettings(
+        mode=mode,
+        listen=t.get("listen", _array(_endpoint(listen=True)), ()),
+        connect=t.get("connect", _array(_endpoint(listen=False)), ()),
+        multicast_scouting=t.get("multicast_scouting", _bool, False),
+        gossip=t.get("gossip", _bool, False),
+        connect_timeout_s=timeout,
+        config_file=t.get("config_file", lambda v: _resolve(base, v), None),
+    )
+    alone = not (settings.multicast_scouting or settings.config_file)
+    if mode == "client" and not settings.connect and alone:
+        t.fail(
+            "connect", "a client needs at least one connect endpoint (multicast scouting is off)"
+        )
+    if mode == "router" and not settings.listen and not settings.config_file:
+        t.fail("listen", "a router needs at least one listen endpoint")
+    if mode == "peer" and not (settings.listen or settings.connect) and alone:
+        t.fail(
+            "listen", "a peer without listen or connect endpoints (and no scouting) meets no one"
+        )
+    return settings
+
+
+def _read_fusion(t: _Table) -> FusionParams:
+    d = FusionParams()
+    pos_f, pos_i = _positive(_float), _positive(_int)
+    params = FusionParams(
+        gate_chi2=t.get("gate_chi2", pos_f, d.gate_chi2),
+        track_timeout_s=t.get("track_timeout_s", pos_f, d.track_timeout_s),
+        confirm_updates=t.get("confirm_updates", pos_i, d.confirm_updates),
+        birth_gate_m=t.get("birth_gate_m", pos_f, d.birth_gate_m),
+        process_noise_m_s2=t.get("process_noise_m_s2", pos_f, d.process_noise_m_s2),
+        robust_loss=t.get("robust_loss", _one_of(ROBUST_LOSSES), d.robust_loss),
+        robust_loss_scale=t.get("robust_loss_scale", pos_f, d.robust_loss_scale),
+        use_height_prior=t.get("use_height_prior", _bool, d.use_height_prior),
+        height_prior_sigma_m=t.get("height_prior_sigma_m", pos_f, d.height_prior_sigma_m),
+        identity_cycle_ns=t.get("identity_cycle_ns", pos_i, d.identity_cycle_ns),
+        identity_bind_cycles=t.get("identity_bind_cycles", pos_i, d.identity_bind_cycles),
+        max_timestamp_skew_s=t.get("max_timestamp_skew_s", pos_f, d.max_timestamp_skew_s),
+        camera_timeout_s=t.get("camera_timeout_s", pos_f, d.camera_timeout_s),
+        status_period_s=t.get("status_period_s", pos_f, d.status_period_s),
+    )
+    t.done()
+    return params
+
+
+def _inside(t: _Table, key: str, point: Sequence[float], size_m: Sequence[float]) -> None:
+    for axis, (value, size) in enumerate(zip(point, size_m, strict=False)):
+        if not -1e-9 <= value <= size + 1e-9:
+            t.fail(
+                key, f"{'xyz'[axis]} = {value:g} m is outside the room (0..{size:g} m on that axis)"
+            )
+
+
+def _read_source(t: _Table, base: Path, size_m: tuple[float, float, float]) -> Source:
+    kind = t.get("kind", _one_of(("sim", "folder", "opencv", "pylon")))
+    source: Source
+    if kind == "sim":
+        source = SimSource(
+            seed=t.get("seed", _non_negative(_int)),
+            position_m=t.get("position_m", _VEC3),
+            look_at_m=t.get("look_at_m", _VEC3),
+            profile=t.get("profile", _str, "room"),
+            renderer=t.get("renderer", _one_of(("main", "alt")), "main"),
+        )
+        _inside(t, "position_m", source.position_m, size_m)
+        if math.dist(source.position_m, source.look_at_m) < 1e-6:
+            t.fail("look_at_m", "is the camera's own position")
+    elif kind == "folder":
+        source = FolderSource(
+            path=t.get("path", lambda v: _resolve(base, v)), loop=t.get("loop", _bool, False)
+        )
+    elif kind == "opencv":
+        source = OpenCVSource(device=t.get("device", _non_negative(_int), 0))
+    else:
+        serial = t.get("serial", _str, None)
+        source = PylonSource(serial=serial or None, emulation=t.get("emulation", _bool, False))
+    t.done()
+    return source
+
+
+def _read_bracket(t: _Table) -> BracketConfig:
+    d = BracketConfig()
+    ref = t.get("reference_exposure_s", _positive(_float), d.reference_exposure_s)
+    exposures = t.get("exposures_s", _array(_positive(_float), min_length=1), d.exposures_s)
+    rate = t.get("rate_hz", _positive(_float), None)
+    t.done()
+    for index, exposure in enumerate(exposures):
+        if exposure <= ref:
+            t.fail(
+                f"exposures_s[{index}]",
+                f"{exposure:g} s must be longer than reference_exposure_s ({ref:g} s)",
+            )
+    if rate is not None and ref + sum(exposures) > 1.0 / rate:
+        t.fail(
+            "rate_hz",
+            f"{rate:g} Hz leaves {1e3 / rate:.1f} ms per bracket but its exposures take "
+            f"{1e3 * (ref + sum(exposures)):.1f} ms",
+        )
+    return BracketConfig(reference_exposure_s=ref, exposures_s=exposures, rate_hz=rate)
+
+
+def _read_camera(t: _Table, base: Path, size_m: tuple[float, float, float]) -> CameraConfig:
+    camera_id = t.get("id", _id)
+    source = _read_source(t.table("source"), base, size_m)
+    calibration = t.get(
+        "calibration", lambda v: _resolve(base, v), (base / "calibration" / f"{camera_id}.toml")
+    )
+    bracket = _read_bracket(t.table("bracket"))
+    resolution = t.get("resolution_px", _array(_positive(_int), 2), (1280, 1024))
+    t.done()
+    return CameraConfig(camera_id, source, Path(calibration), bracket, resolution)
+
+
+def _read_trajectory(t: _Table) -> Trajectory:
+    kind = t.get("kind", _one_of(("circle", "line", "figure8", "waypoints")))
+    pos = _positive(_float)
+    trajectory: Trajectory
+    if kind == "circle":
+        trajectory = CircleTrajectory(
+            centre_m=t.get("centre_m", _VEC2),
+            radius_m=t.get("radius_m", pos),
+            period_s=t.get("period_s", pos),
+            phase_rad=t.get("phase_rad", _float, 0.0),
+            clockwise=t.get("clockwise", _bool, False),
+        )
+    elif kind == "line":
+        trajectory = LineTrajectory(
+            start_m=t.get("start_m", _VEC2),
+            end_m=t.get("end_m", _VEC2),
+            period_s=t.get("period_s", pos),
+            phase_rad=t.get("phase_rad", _float, 0.0),
+        )
+    elif kind == "figure8":
+        trajectory = Figure8Trajectory(
+            centre_m=t.get("centre_m", _VEC2),
+            half_size_m=t.get("half_size_m", _array(pos, 2)),
+            period_s=t.get("period_s", pos),
+            phase_rad=t.get("phase_rad", _float, 0.0),
+        )
+    else:
+        points = t.get("points_m", _array(_VEC2, min_length=2))
+        trajectory = WaypointsTrajectory(
+            points_m=points, speed_m_s=t.get("speed_m_s", pos), closed=t.get("closed", _bool, True)
+        )
+        if trajectory._arc_lengths()[-1] <= 0:
+            t.fail("points_m", "all waypoints are the same point")
+    t.done()
+    return trajectory
+
+
+def _read_robot(t: _Table, size_m: tuple[float, float, float]) -> RobotConfig:
+    robot_id = t.get("id", _id)
+    if robot_id.startswith(TRACK_PREFIX):
+        t.fail("id", f"{robot_id!r}: ids starting with {TRACK_PREFIX!r} name unbound tracks")
+    current = t.get("current_ma", _positive(_float))
+    height = t.get("ired_height_m", _non_negative(_float))
+    if height > size_m[2]:
+        t.fail("ired_height_m", f"{height:g} m is above the ceiling ({size_m[2]:g} m)")
+    axis = t.get("ired_axis", _VEC3, (0.0, 0.0, 1.0))
+    norm = math.hypot(*axis)
+    if norm < 1e-9:
+        t.fail("ired_axis", "must not be the zero vector")
+    code = t.get("identity_code", _str)
+    if not code or set(code) - {"0", "1"}:
+        t.fail("identity_code", f"{code!r} must be a string of 0s and 1s, like '11011101'")
+    if "1" not in code:
+        t.fail("identity_code", f"{code!r} never switches the IRED on")
+    trajectory = _read_trajectory(t.table("trajectory")) if t.has("trajectory") else None
+    t.done()
+    robot = RobotConfig(
+        id=robot_id,
+        current_ma=current,
+        ired_height_m=height,
+        identity_code=code,
+        ired_axis=tuple(a / norm for a in axis),
+        trajectory=trajectory,
+    )
+    if trajectory is not None:
+        _check_on_floor(t, robot, size_m)
+    return robot
+
+
+def _check_on_floor(t: _Table, robot: RobotConfig, size_m: tuple[float, float, float]) -> None:
+    assert robot.trajectory is not None
+    times_s = np.linspace(0.0, robot.trajectory.period_s, 721)
+    xy = robot.trajectory.xy_m(times_s)
+    outside = (xy < -1e-9) | (xy > np.asarray(size_m[:2]) + 1e-9)
+    if outside.any():
+        row, axis = np.argwhere(outside)[0]
+        t.fail(
+            "trajectory",
+            f"leaves the floor: {'xy'[axis]} = {xy[row, axis]:.3f} m at t = {times_s[row]:.2f} s "
+            f"(floor 0..{size_m[0]:g} × 0..{size_m[1]:g} m)",
+        )
+
+
+def _unique(tables: list[_Table], ids: list[str], what: str) -> None:
+    seen: dict[str, int] = {}
+    for table, item_id in zip(tables, ids, strict=True):
+        if item_id in seen:
+            table.fail("id", f"duplicate {what} id {item_id!r} (also {what}s[{seen[item_id]}])")
+        seen[item_id] = len(seen)
+
+
+def room_from_dict(data: dict[str, Any], path: Path) -> RoomConfig:
+    """Validate a parsed TOML document as a room configuration read from ``path`` (used to
+    name the file in errors and to resolve relative paths)."""
+    path = Path(path).resolve()
+    base = path.parent
+    top = _Table(path, "", data)
+    room_t = top.table("room")
+    room_id = room_t.get("id", _id)
+    size_m = room_t.get("size_m", _array(_positive(_float), 3))
+    room_t.done()
+
+    zenoh_t = top.table("zenoh")
+    zenoh = _read_zenoh(zenoh_t, base)
+    router_t = zenoh_t.table("router")
+    if not router_t.has("listen"):
+        router_t.data = {**router_t.data, "listen": list(zenoh.connect or ["tcp/127.0.0.1:7447"])}
+    router = _read_zenoh(router_t, base, mode="router")
+    router_t.done()
+    zenoh_t.done()
+
+    fusion = _read_fusion(top.table("fusion"))
+
+    camera_tables = top.tables("cameras")
+    if not camera_tables:
+        top.fail("cameras", "at least one [[cameras]] table is needed")
+    cameras = [_read_camera(t, base, size_m) for t in camera_tables]
+    _unique(camera_tables, [c.id for c in cameras], "camera")
+    seeds: dict[int, str] = {}
+    for table, cam in zip(camera_tables, cameras, strict=True):
+        if isinstance(cam.source, SimSource):
+            if cam.source.seed in seeds:
+                table.fail(
+                    "source.seed",
+                    f"seed {cam.source.seed} is already used by camera {seeds[cam.source.seed]!r}",
+                )
+            seeds[cam.source.seed] = cam.id
+
+    robot_tables = top.tables("robots")
+    robots = [_read_robot(t, size_m) for t in robot_tables]
+    _unique(robot_tables, [r.id for r in robots], "robot")
+    for table, robot in zip(robot_tables, robots, strict=True):
+        first = robots[0]
+        if len(robot.identity_code) != len(first.identity_code):
+            table.fail(
+                "identity_code",
+                f"{robot.identity_code!r} has {len(robot.identity_code)} bits but robot "
+                f"{first.id!r} has {len(first.identity_code)}; all codes must be the same length",
+            )
+        for other in robots[: robots.index(robot)]:
+            if other.identity_code == robot.identity_code:
+                table.fail(
+                    "identity_code", f"{robot.identity_code!r} is also robot {other.id!r}'s code"
+                )
+    top.done()
+    return RoomConfig(
+        path=path,
+        room=room_id,
+        size_m=size_m,
+        zenoh=zenoh,
+        router=router,
+        fusion=fusion,
+        cameras=tuple(cameras),
+        robots=tuple(robots),
+    )
+
+
+def load_room(path: str | os.PathLike[str]) -> RoomConfig:
+    """Read and validate the room configuration at ``path`` (TOML)."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not UTF-8 text") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: invalid TOML: {exc}") from None
+    return room_from_dict(data, path)
+
+
+# ----------------------------------------------------------------------------- writing
+
+
+def _rel(path: Path, base: Path) -> str:
+    """``path`` relative to ``base`` when it lies inside it, absolute otherwise."""
+    return str(path.relative_to(base)) if path.is_relative_to(base) else str(path)
+
+
+def _plain(obj: Any, base: Path) -> Any:
+    """Dataclass values as TOML-ready values: tuples to lists, paths relative to ``base``."""
+    if isinstance(obj, Path):
+        return _rel(obj, base)
+    if isinstance(obj, tuple):
+        return [_plain(v, base) for v in obj]
+    if hasattr(obj, "__dataclass_fields__"):
+        out: dict[str, Any] = {}
+        if hasattr(type(obj), "kind"):
+            out["kind"] = type(obj).kind
+        for name in obj.__dataclass_fields__:
+            value = getattr(obj, name)
+            if value is not None:
+                out[name] = _plain(value, base)
+        return out
+    return obj
+
+
+def room_to_dict(room: RoomConfig, path: Path) -> dict[str, Any]:
+    """The TOML document (as a dict) that ``load_room`` would read back as ``room`` if written
+    at ``path`` (relative paths are made relative to ``path``'s folder)."""
+    base = Path(path).resolve().parent
+    zenoh = _plain(room.zenoh, base)
+    router = _plain(room.router, base)
+    router.pop("mode")
+    zenoh["router"] = router
+    return {
+        "room": {"id": room.room, "size_m": list(room.size_m)},
+        "zenoh": zenoh,
+        "fusion": _plain(room.fusion, base),
+        "cameras": [_plain(c, base) for c in room.cameras],
+        "robots": [_plain(r, base) for r in room.robots],
+    }
+
+
+def dump_room(room: RoomConfig, path: str | os.PathLike[str]) -> Path:
+    """Write ``room`` as TOML at ``path``; returns the path written."""
+    path = Path(path)
+    path.write_text(tomli_w.dumps(room_to_dict(room, path)), encoding="utf-8")
+    return path

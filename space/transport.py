@@ -1,0 +1,344 @@
+"""Publish/subscribe/query transport: the one module that talks to Zenoh.
+
+Nodes take a :class:`Transport` as a parameter. :class:`ZenohTransport` (made by
+:func:`open_transport` from the room config's :class:`~space.config.ZenohSettings`) is the real
+network; :class:`LocalBus` delivers in-process and synchronously with the same key-expression
+semantics (``*`` one chunk, ``**`` any number, intersection as computed by ``zenoh.KeyExpr``), so
+tests and single-process runs drive nodes without sockets.
+
+Semantics shared by both: ``publish`` sends bytes on a concrete or wildcard key to every
+subscriber whose key expression intersects it; ``get`` asks every queryable whose key expression
+intersects the selector and returns all their replies (no consolidation); a queryable may only
+reply on keys that intersect the query. A callback or handler that raises is logged (the first,
+10th, 100th, ... time per subscription) and counted in ``callback_errors``; the subscription
+lives on. Publishers are declared once per key and cached, so publishing costs microseconds.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+import threading
+from collections.abc import Callable
+from typing import Protocol, Self
+
+import zenoh
+
+from space.config import ZenohSettings
+from space.errors import SpaceError
+
+log = logging.getLogger(__name__)
+
+Callback = Callable[[str, bytes], None]
+Handler = Callable[[str], list[tuple[str, bytes]]]
+_RUST_LOCATION = re.compile(r"\s+at\s+\S+\.rs:\d+\.?")
+_log_initialised = False
+
+
+class TransportError(SpaceError):
+    """A session cannot be opened, or a key expression is invalid."""
+
+
+class Closeable(Protocol):
+    def close(self) -> None: ...
+
+
+class Transport(Protocol):
+    """What nodes need from the network."""
+
+    def publish(self, key: str, payload: bytes) -> None: ...
+
+    def subscribe(self, key_expr: str, callback: Callback) -> Closeable: ...
+
+    def declare_queryable(self, key_expr: str, handler: Handler) -> Closeable: ...
+
+    def get(self, selector: str, timeout_s: float = 1.0) -> list[tuple[str, bytes]]: ...
+
+    def close(self) -> None: ...
+
+
+def _clean(error: BaseException) -> str:
+    """A Zenoh error as one line, without the Rust source locations."""
+    return " ".join(_RUST_LOCATION.sub("", str(error)).split()).rstrip(". ")
+
+
+def as_key_expr(text: str) -> zenoh.KeyExpr:
+    """``text`` as a canonical Zenoh key expression; TransportError naming it otherwise."""
+    try:
+        return zenoh.KeyExpr(text)
+    except (zenoh.ZError, TypeError) as exc:
+        raise TransportError(f"invalid key expression {text!r}: {_clean(exc)}") from None
+
+
+def _split_selector(selector: str) -> zenoh.KeyExpr:
+    return as_key_expr(selector.split("?", 1)[0])
+
+
+class _Handle:
+    """A subscription or queryable; ``close()`` is idempotent."""
+
+    def __init__(self, close: Callable[[], None]) -> None:
+        self._close: Callable[[], None] | None = close
+
+    def close(self) -> None:
+        close, self._close = self._close, None
+        if close is not None:
+            close()
+
+    def __enter__(self) -> _Handle:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class _Guard:
+    """Runs user code for one subscription/queryable; errors are logged sparsely and counted."""
+
+    def __init__(self, owner: _Base, what: str) -> None:
+        self.owner = owner
+        self.what = what
+        self.errors = 0
+
+    def failed(self, exc: BaseException) -> None:
+        self.errors += 1
+        self.owner.callback_errors += 1
+        if self.errors in (1, 10, 100) or self.errors % 1000 == 0:
+            name = type(exc).__name__
+            log.warning("%s raised %s: %s (%d so far)", self.what, name, exc, self.errors)
+
+
+class _Base:
+    """Shared by both transports: the error counter and use as a context manager."""
+
+    callback_errors: int = 0
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:  # overridden
+        pass
+
+
+# ----------------------------------------------------------------------------- in-process
+
+
+class LocalBus(_Base):
+    """In-process transport: ``publish`` calls matching subscribers synchronously, in the
+    publisher's thread, in subscription order; ``get`` calls matching queryables in turn."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._subscribers: list[tuple[zenoh.KeyExpr, Callback, _Guard]] = []
+        self._queryables: list[tuple[zenoh.KeyExpr, Handler, _Guard]] = []
+        self._keys: dict[str, zenoh.KeyExpr] = {}
+        self.callback_errors = 0
+        self.closed = False
+
+    def _key(self, text: str) -> zenoh.KeyExpr:
+        ke = self._keys.get(text)
+        if ke is None:
+            ke = self._keys[text] = as_key_expr(text)
+        return ke
+
+    def _check_open(self) -> None:
+        if self.closed:
+            raise TransportError("the local bus is closed")
+
+    def publish(self, key: str, payload: bytes) -> None:
+        self._check_open()
+        ke = self._key(key)
+        for sub_ke, callback, guard in list(self._subscribers):
+            if sub_ke.intersects(ke):
+                try:
+                    callback(key, bytes(payload))
+                except Exception as exc:
+                    guard.failed(exc)
+
+    def _add(self, table: list, entry: tuple) -> _Handle:
+        with self._lock:
+            table.append(entry)
+
+        def remove() -> None:
+            with self._lock:
+                if entry in table:
+                    table.remove(entry)
+
+        return _Handle(remove)
+
+    def subscribe(self, key_expr: str, callback: Callback) -> _Handle:
+        self._check_open()
+        guard = _Guard(self, f"subscriber callback on {key_expr}")
+        return self._add(self._subscribers, (self._key(key_expr), callback, guard))
+
+    def declare_queryable(self, key_expr: str, handler: Handler) -> _Handle:
+        self._check_open()
+        guard = _Guard(self, f"queryable handler on {key_expr}")
+        return self._add(self._queryables, (self._key(key_expr), handler, guard))
+
+    def get(self, selector: str, timeout_s: float = 1.0) -> list[tuple[str, bytes]]:
+        self._check_open()
+        query_ke = _split_selector(selector)
+        replies: list[tuple[str, bytes]] = []
+        for q_ke, handler, guard in list(self._queryables):
+            if not q_ke.intersects(query_ke):
+                continue
+            try:
+                answered = handler(selector)
+                for key, payload in answered:
+                    if not self._key(key).intersects(query_ke):
+                        raise TransportError(f"reply on {key!r} does not match {selector!r}")
+                    replies.append((key, bytes(payload)))
+            except Exception as exc:
+                guard.failed(exc)
+        return replies
+
+    def close(self) -> None:
+        with self._lock:
+            self.closed = True
+            self._subscribers.clear()
+            self._queryables.clear()
+
+
+# ----------------------------------------------------------------------------- Zenoh
+
+
+def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
+    """The Zenoh session configuration for ``settings`` (listen endpoints are always set
+    explicitly, so a session never falls back to listening on every interface)."""
+    try:
+        conf = (
+            zenoh.Config.from_file(str(settings.config_file))
+            if settings.config_file
+            else zenoh.Config()
+        )
+        conf.insert_json5("mode", json.dumps(settings.mode))
+        conf.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
+        conf.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
+        conf.insert_json5("scouting/gossip/enabled", json.dumps(settings.gossip))
+        if settings.connect_timeout_s is not None:
+            timeout_ms = round(settings.connect_timeout_s * 1000)
+            conf.insert_json5("connect/timeout_ms", json.dumps(timeout_ms))
+            conf.insert_json5("connect/exit_on_failure", "true")
+    except zenoh.ZError as exc:
+        source = f" from {settings.config_file}" if settings.config_file else ""
+        raise TransportError(f"zenoh configuration{source}: {_clean(exc)}") from None
+    return conf
+
+
+def _describe(settings: ZenohSettings) -> str:
+    parts = [f"zenoh {settings.mode}"]
+    if settings.listen:
+        parts.append(f"listening on {', '.join(settings.listen)}")
+    if settings.connect:
+        parts.append(f"connecting to {', '.join(settings.connect)}")
+    return " ".join(parts)
+
+
+def open_transport(settings: ZenohSettings) -> ZenohTransport:
+    """Open a Zenoh session; TransportError with one line (e.g. no router at the connect
+    endpoints, a listen port already in use) if it cannot be opened."""
+    global _log_initialised
+    if not _log_initialised:
+        zenoh.init_log_from_env_or("error")
+        _log_initialised = True
+    conf = zenoh_config(settings)
+    try:
+        session = zenoh.open(conf)
+    except zenoh.ZError as exc:
+        raise TransportError(f"{_describe(settings)}: {_clean(exc)}") from None
+    return ZenohTransport(session, settings)
+
+
+class ZenohTransport(_Base):
+    """A Zenoh session. Callbacks and queryable handlers run on Zenoh's threads."""
+
+    def __init__(self, session: zenoh.Session, settings: ZenohSettings) -> None:
+        self.session = session
+        self.settings = settings
+        self.callback_errors = 0
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._handles: list[_Handle] = []
+        self._lock = threading.Lock()
+
+    def _publisher(self, key: str) -> zenoh.Publisher:
+        with self._lock:
+            publisher = self._publishers.get(key)
+            if publisher is None:
+                ke = as_key_expr(key)
+                publisher = self.session.declare_publisher(
+                    ke, encoding=zenoh.Encoding.APPLICATION_JSON, express=True
+                )
+                self._publishers[key] = publisher
+            return publisher
+
+    def publish(self, key: str, payload: bytes) -> None:
+        publisher = self._publishers.get(key) or self._publisher(key)
+        publisher.put(payload)
+
+    def _keep(self, entity: zenoh.Subscriber | zenoh.Queryable) -> _Handle:
+        def undeclare() -> None:
+            if not self.session.is_closed():
+                entity.undeclare()
+
+        handle = _Handle(undeclare)
+        self._handles.append(handle)
+        return handle
+
+    def subscribe(self, key_expr: str, callback: Callback) -> _Handle:
+        guard = _Guard(self, f"subscriber callback on {key_expr}")
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                callback(str(sample.key_expr), sample.payload.to_bytes())
+            except Exception as exc:
+                guard.failed(exc)
+
+        ke = as_key_expr(key_expr)
+        return self._keep(self.session.declare_subscriber(ke, on_sample))
+
+    def declare_queryable(self, key_expr: str, handler: Handler) -> _Handle:
+        guard = _Guard(self, f"queryable handler on {key_expr}")
+
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                for key, payload in handler(str(query.selector)):
+                    query.reply(key, payload, encoding=zenoh.Encoding.APPLICATION_JSON)
+            except Exception as exc:
+                guard.failed(exc)
+            finally:
+                query.drop()
+
+        ke = as_key_expr(key_expr)
+        return self._keep(self.session.declare_queryable(ke, on_query))
+
+    def get(self, selector: str, timeout_s: float = 1.0) -> list[tuple[str, bytes]]:
+        _split_selector(selector)
+        replies = self.session.get(
+            selector,
+            target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=timeout_s,
+        )
+        out = []
+        for reply in replies:
+            sample = reply.ok
+            if sample is not None:
+                out.append((str(sample.key_expr), sample.payload.to_bytes()))
+        return out
+
+    def close(self) -> None:
+        if self.session.is_closed():
+            return
+        for handle in self._handles:
+            handle.close()
+        with self._lock:
+            for publisher in self._publishers.values():
+                publisher.undeclare()
+            self._publishers.clear()
+        self.session.close()
