@@ -763,19 +763,17 @@ def room_from_dict(data: dict[str, Any], path: Path) -> RoomConfig:
     robot_tables = top.tables("robots")
     robots = [_read_robot(t, size_m) for t in robot_tables]
     _unique(robot_tables, [r.id for r in robots], "robot")
-    for table, robot in zip(robot_tables, robots, strict=True):
-        first = robots[0]
-        if len(robot.identity_code) != len(first.identity_code):
+    for index, (table, robot) in enumerate(zip(robot_tables, robots, strict=True)):
+        code, first = robot.identity_code, robots[0]
+        if len(code) != len(first.identity_code):
             table.fail(
                 "identity_code",
-                f"{robot.identity_code!r} has {len(robot.identity_code)} bits but robot "
-                f"{first.id!r} has {len(first.identity_code)}; all codes must be the same length",
+                f"{code!r} has {len(code)} bits but robot {first.id!r} has "
+                f"{len(first.identity_code)}; all codes must be the same length",
             )
-        for other in robots[: robots.index(robot)]:
-            if other.identity_code == robot.identity_code:
-                table.fail(
-                    "identity_code", f"{robot.identity_code!r} is also robot {other.id!r}'s code"
-                )
+        for other in robots[:index]:
+            if other.identity_code == code:
+                table.fail("identity_code", f"{code!r} is already the code of robot {other.id!r}")
     top.done()
     return RoomConfig(
         path=path,

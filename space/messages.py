@@ -26,7 +26,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import MISSING, dataclass, field, fields
 from importlib import resources
 from types import MappingProxyType
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar, NamedTuple, TypeVar
 
 from space.errors import SpaceError
 
@@ -113,8 +113,7 @@ def room_key(room: str) -> str:
     return f"space/{_chunk('room', room)}/**"
 
 
-@dataclass(frozen=True)
-class KeyInfo:
+class KeyInfo(NamedTuple):
     """What a concrete key names: ``kind`` (observations, camera_status, preview, position,
     fusion_status), the room, and the camera or robot id (None for fusion_status)."""
 

@@ -8,10 +8,12 @@ tests and single-process runs drive nodes without sockets.
 
 Semantics shared by both: ``publish`` sends bytes on a concrete or wildcard key to every
 subscriber whose key expression intersects it; ``get`` asks every queryable whose key expression
-intersects the selector and returns all their replies (no consolidation); a queryable may only
-reply on keys that intersect the query. A callback or handler that raises is logged (the first,
-10th, 100th, ... time per subscription) and counted in ``callback_errors``; the subscription
-lives on. Publishers are declared once per key and cached, so publishing costs microseconds.
+intersects the selector and returns all their replies (no consolidation); a handler may return
+everything it has, and replies on keys outside the query are left out (so one handler serves
+both ``robots/*/position`` and ``robots/alpha/position``). A callback or handler that raises is
+logged (the first, 10th, 100th, ... time per subscription) and counted in ``callback_errors``;
+the subscription lives on. Publishers are declared once per key and cached (express, not
+batched), so publishing costs microseconds.
 """
 
 from __future__ import annotations
@@ -188,11 +190,9 @@ class LocalBus(_Base):
             if not q_ke.intersects(query_ke):
                 continue
             try:
-                answered = handler(selector)
-                for key, payload in answered:
-                    if not self._key(key).intersects(query_ke):
-                        raise TransportError(f"reply on {key!r} does not match {selector!r}")
-                    replies.append((key, bytes(payload)))
+                for key, payload in handler(selector):
+                    if self._key(key).intersects(query_ke):
+                        replies.append((key, bytes(payload)))
             except Exception as exc:
                 guard.failed(exc)
         return replies
@@ -307,8 +307,10 @@ class ZenohTransport(_Base):
 
         def on_query(query: zenoh.Query) -> None:
             try:
+                query_ke = query.key_expr
                 for key, payload in handler(str(query.selector)):
-                    query.reply(key, payload, encoding=zenoh.Encoding.APPLICATION_JSON)
+                    if query_ke.intersects(as_key_expr(key)):
+                        query.reply(key, payload, encoding=zenoh.Encoding.APPLICATION_JSON)
             except Exception as exc:
                 guard.failed(exc)
             finally:
