@@ -1,0 +1,123 @@
+"""What a camera's radiometric range measures, as a function of the IRED's position.
+
+A camera node corrects its range for its own off-axis falloff V(θc) but cannot know the
+emitter angle θe (between the IRED axis and the direction from the IRED to the camera), so it
+reports the on-axis-equivalent range: the received irradiance scales as P(θe) / d², hence
+
+    range_m = d / sqrt(P(θe)),    d = |X − C|,    cos θe = axis · (C − X) / d.
+
+The fusion predicts that from a candidate position X and needs its gradient in X. Patterns are
+callables θ (rad) -> relative intensity (P(0) = 1) taking numpy arrays.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from space.fusion.errors import FusionError
+
+# θe beyond acos(0.02) ≈ 88.9° is clamped: the pattern carries no usable light there.
+_MIN_COS = 0.02
+_DEFAULT_HALF_ANGLE_RAD = math.radians(60.0)
+
+
+@dataclass(frozen=True)
+class CosinePowerPattern:
+    """P(θ) = cos^m θ for θ < 90°, 0 beyond (a Lambertian-like IRED with exponent m)."""
+
+    exponent: float
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.exponent) and self.exponent >= 0.0):
+            raise FusionError(f"emitter pattern: exponent must be >= 0, got {self.exponent}")
+
+    @classmethod
+    def from_half_angle(cls, half_angle_rad: float) -> CosinePowerPattern:
+        """The exponent whose intensity halves at ``half_angle_rad`` (datasheet half-angle)."""
+        if not 0.0 < half_angle_rad < math.pi / 2:
+            raise FusionError(f"emitter pattern: half-angle {half_angle_rad} rad not in (0, π/2)")
+        return cls(math.log(0.5) / math.log(math.cos(half_angle_rad)))
+
+    def __call__(self, theta_rad: np.ndarray) -> np.ndarray:
+        return np.maximum(np.cos(theta_rad), 0.0) ** self.exponent
+
+    def of_cos(self, cos_theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """P and dP/d(cos θ) at ``cos_theta`` (positive values)."""
+        value = cos_theta**self.exponent
+        return value, self.exponent * value / cos_theta
+
+
+def default_pattern() -> CosinePowerPattern:
+    """cos^m θ with the intensity halved at 60° (m = 1)."""
+    return CosinePowerPattern.from_half_angle(_DEFAULT_HALF_ANGLE_RAD)
+
+
+def no_correction(theta_rad: np.ndarray) -> np.ndarray:
+    """P(θ) = 1: ranges are taken as true distances."""
+    return np.ones_like(np.asarray(theta_rad, dtype=np.float64))
+
+
+def _pattern_of_cos(
+    pattern: Callable[[np.ndarray], np.ndarray], cos_theta: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """P and dP/d(cos θ) of any pattern callable; central differences where not analytic."""
+    if isinstance(pattern, CosinePowerPattern):
+        return pattern.of_cos(cos_theta)
+    step = 1e-6
+    upper = np.minimum(cos_theta + step, 1.0)
+    lower = cos_theta - step
+    value = np.asarray(pattern(np.arccos(cos_theta)), dtype=np.float64)
+    slope = (pattern(np.arccos(upper)) - pattern(np.arccos(lower))) / (upper - lower)
+    return value, slope
+
+
+def predict_range(
+    points_m: np.ndarray,
+    centres_m: np.ndarray,
+    emitter_axis: np.ndarray,
+    pattern: Callable[[np.ndarray], np.ndarray] | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """On-axis-equivalent range each camera would report for an IRED at each point.
+
+    ``points_m``: (N, 3) IRED positions; ``centres_m``: (N, 3) or (3,) camera centres;
+    ``emitter_axis``: (3,) unit IRED axis in the room; ``pattern``: P(θe), None for the default.
+    Returns ``range_m`` (N,) and its gradient d(range)/d(point) (N, 3), dimensionless.
+    """
+    pattern = default_pattern() if pattern is None else pattern
+    to_camera = centres_m - points_m
+    distance = np.sqrt(np.einsum("ij,ij->i", to_camera, to_camera))
+    distance = np.maximum(distance, 1e-9)
+    unit = to_camera / distance[:, None]
+    cos_raw = unit @ emitter_axis
+    clamped = cos_raw < _MIN_COS
+    cos_theta = np.where(clamped, _MIN_COS, cos_raw)
+    intensity, slope = _pattern_of_cos(pattern, cos_theta)
+    intensity = np.maximum(intensity, 1e-12)
+    scale = 1.0 / np.sqrt(intensity)
+    range_m = distance * scale
+    # d(cos θ)/d(C − X) = (axis − cos θ · unit) / d; zero where clamped.
+    dcos = (emitter_axis[None, :] - cos_theta[:, None] * unit) / distance[:, None]
+    dcos[clamped] = 0.0
+    d_range_d_vector = unit * scale[:, None] - (0.5 * range_m * slope / intensity)[:, None] * dcos
+    return range_m, -d_range_d_vector
+
+
+def distance_from_range(
+    range_m: np.ndarray,
+    ray_world: np.ndarray,
+    emitter_axis: np.ndarray,
+    pattern: Callable[[np.ndarray], np.ndarray] | None,
+) -> np.ndarray:
+    """Inverse of ``predict_range`` along a known ray: true distance d for each reported range.
+
+    ``ray_world``: (N, 3) unit rays from the camera towards the IRED. θe depends only on the
+    ray's direction (the IRED looks back along −ray), so d = range · sqrt(P(θe)).
+    """
+    pattern = default_pattern() if pattern is None else pattern
+    cos_theta = np.maximum(-(ray_world @ emitter_axis), _MIN_COS)
+    intensity, _ = _pattern_of_cos(pattern, cos_theta)
+    return np.asarray(range_m) * np.sqrt(np.maximum(intensity, 1e-12))
