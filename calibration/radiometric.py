@@ -155,5 +155,6 @@ def calibrate_radiometric(
         samples.distance_m,
         samples.delta_e,
         reference_exposure_s=t_r,
+        variance=samples.variance,
     )
     return RadiometricCalibration(fit=fit, samples=samples, reference_exposure_s=t_r)

@@ -97,14 +97,18 @@ def spot_radiometry(
         return SpotRadiometry(e_r, used, distances, nan, nan, nan, nan, nan, tuple(flags))
     dt = t[used] - t[ref]
     de = e_r[used] - e_r[ref]
-    de_var = var[used] + var[ref]
-    per_tn: DistanceEstimate = model.distance(
-        de, dt, current_ma, sigma_delta_e=np.sqrt(de_var), gain=gain
-    )
+    # The t_n share the reference frame, so their ΔE_r noise is correlated through it.
+    de_cov = np.diag(var[used]) + var[ref]
+    per_tn: DistanceEstimate = model.distance(de, dt, current_ma, gain=gain)
     distances[used] = per_tn.distance_m
-    slope, sigma_slope, residual = slope_through_origin(dt, de, de_var)
+    slope, sigma_slope, residual = slope_through_origin(dt, de, de_cov)
     if combine == "mean":
         distance, sigma, valid = combine_mean(per_tn)
+        if valid:
+            ok = np.asarray(per_tn.valid)
+            denominator = de[ok] - dt[ok] * model.background_slope(current_ma)
+            grad = -per_tn.distance_m[ok] / (2.0 * denominator) / ok.sum()
+            sigma = float(np.hypot(sigma, np.sqrt(grad @ de_cov[np.ix_(ok, ok)] @ grad)))
     else:
         est = model.distance_from_slope(slope, current_ma, sigma_slope=sigma_slope, gain=gain)
         distance, sigma, valid = float(est.distance_m), float(est.sigma_m), bool(est.valid)

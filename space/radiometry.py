@@ -213,6 +213,10 @@ class DifferentialModel:
         signal = a[..., 0] * k1 + a[..., 1] * k3
         return np.asarray(gain) * signal + a[..., 2] * k5 + a[..., 3] * k6
 
+    def background_slope(self, pe) -> np.ndarray:
+        """``k5 Pe + k6``: the part of ΔE_r/Δt that does not come from the IRED's 1/d² light."""
+        return self.k[2] * np.asarray(pe, dtype=np.float64) + self.k[3]
+
     def distance_from_slope(self, slope, pe, *, sigma_slope=0.0, gain=1.0) -> DistanceEstimate:
         """Eq. 5 written for the slope ``S = ΔE_r/Δt`` (per second).
 
@@ -266,15 +270,17 @@ def fit_differential(
     delta_e: np.ndarray,
     *,
     reference_exposure_s: float,
-    sigma_delta_e: np.ndarray | None = None,
-    relative: bool = True,
+    variance: np.ndarray | None = None,
+    iterations: int = 6,
 ) -> DifferentialFit:
-    """Least-squares fit of (k1, k3, k5, k6) to calibration samples (all (N,)).
+    """Weighted least-squares fit of (k1, k3, k5, k6) to calibration samples (all (N,)).
 
-    With ``relative`` (default) each sample is weighted by 1/ΔE, so that near and far samples
-    count by their relative error, which is what distance accuracy depends on (``d ∝ ΔE^-½``);
-    otherwise ``sigma_delta_e`` (or unit) weights. The covariance scales the normal-matrix
-    inverse by the reduced χ² of the weighted residuals.
+    Each sample's variance is its measurement noise ``variance`` (ΔE² units, e.g. from the ROI
+    pixel scatter) plus ``(s·ΔE)²``, a relative model scatter ``s`` found so that the reduced
+    χ² is one (``s = 0`` where the noise explains the residuals). Without ``variance`` every
+    sample is weighted by its relative error alone. Relative weighting is what distance
+    accuracy asks for: ``d ∝ ΔE^-½``, so near and far samples count by their relative error.
+    The covariance is the inverse of the weighted normal matrix.
     """
     y = np.asarray(delta_e, dtype=np.float64)
     a = design_matrix(dt_s, pe, distance_m)
@@ -285,41 +291,56 @@ def fit_differential(
         raise CalibrationError(f"radiometric: {n} samples, at least 5 are needed to fit 4 k's")
     if not (np.all(np.isfinite(a)) and np.all(np.isfinite(y))):
         raise CalibrationError("radiometric: samples hold values that are not finite")
-    if relative:
-        if np.any(y <= 0):
-            raise CalibrationError("radiometric: a calibration ΔE_r is not positive")
-        w = 1.0 / y
-    elif sigma_delta_e is not None:
-        w = 1.0 / np.asarray(sigma_delta_e, dtype=np.float64)
-    else:
-        w = np.ones(n)
-    aw = a * w[:, None]
-    scale = np.linalg.norm(aw, axis=0)
-    if np.any(scale == 0):
-        raise CalibrationError("radiometric: a model term never varies in the samples")
-    an = aw / scale
-    if np.linalg.matrix_rank(an, tol=1e-10) < 4:
-        raise CalibrationError(
-            "radiometric: samples do not constrain all four k's; capture at least two "
-            "distances and two drive currents"
-        )
-    sol, *_ = np.linalg.lstsq(an, y * w, rcond=None)
-    k = sol / scale
-    residuals = y - a @ k
-    wres = residuals * w
+    if np.any(y <= 0):
+        raise CalibrationError("radiometric: a calibration ΔE_r is not positive")
+    noise = np.zeros(n) if variance is None else np.asarray(variance, dtype=np.float64)
     dof = max(n - 4, 1)
-    chi2 = float(wres @ wres) / dof
-    cov_n = np.linalg.inv(an.T @ an)
-    covariance = cov_n / np.outer(scale, scale) * chi2
-    rel = residuals / np.where(y != 0, y, 1.0)
+    rel = 0.01
+    for _ in range(iterations):
+        sigma2 = noise + (rel * y) ** 2
+        w = 1.0 / np.sqrt(sigma2)
+        aw = a * w[:, None]
+        scale = np.linalg.norm(aw, axis=0)
+        if np.any(scale == 0):
+            raise CalibrationError("radiometric: a model term never varies in the samples")
+        an = aw / scale
+        if np.linalg.matrix_rank(an, tol=1e-10) < 4:
+            raise CalibrationError(
+                "radiometric: samples do not constrain all four k's; capture at least two "
+                "distances and two drive currents"
+            )
+        sol, *_ = np.linalg.lstsq(an, y * w, rcond=None)
+        k = sol / scale
+        residuals = y - a @ k
+        rel = _relative_scatter(residuals, y, noise, dof)
+    sigma2 = noise + (rel * y) ** 2
+    aw = a / np.sqrt(sigma2)[:, None]
+    covariance = np.linalg.pinv(aw.T @ aw)
     model = DifferentialModel(
         k=k,
         covariance=covariance,
         reference_exposure_s=reference_exposure_s,
         rms_residual=float(np.sqrt(np.mean(residuals**2))),
-        rel_model_sigma=float(np.sqrt(np.mean(rel**2))),
+        rel_model_sigma=rel,
     )
-    return DifferentialFit(model=model, residuals=residuals, relative_residuals=rel)
+    return DifferentialFit(model=model, residuals=residuals, relative_residuals=residuals / y)
+
+
+def _relative_scatter(residuals: np.ndarray, y: np.ndarray, noise: np.ndarray, dof: int) -> float:
+    """The ``s ≥ 0`` with ``Σ r² / (noise + s² y²) = dof`` (χ² per degree of freedom of one)."""
+
+    def chi2(s: float) -> float:
+        return float(np.sum(residuals**2 / np.maximum(noise + (s * y) ** 2, 1e-300)))
+
+    if np.all(noise > 0) and chi2(0.0) <= dof:
+        return 0.0
+    lo, hi = 0.0, 1.0
+    while chi2(hi) > dof and hi < 1e6:
+        lo, hi = hi, hi * 10
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if chi2(mid) > dof else (lo, mid)
+    return hi
 
 
 # --- combining several t_n against t_r -----------------------------------------------------
@@ -340,18 +361,24 @@ def combine_mean(estimates: DistanceEstimate) -> tuple[float, float, bool]:
 
 
 def slope_through_origin(
-    dt_s: np.ndarray, delta_e: np.ndarray, variance: np.ndarray | None = None
+    dt_s: np.ndarray, delta_e: np.ndarray, covariance: np.ndarray | None = None
 ) -> tuple[float, float, float]:
-    """Weighted least-squares slope of ΔE_r against Δt through the origin.
+    """Generalised least-squares slope of ΔE_r against Δt through the origin.
 
-    ``dt_s``, ``delta_e``: (N,) with N ≥ 1. Returns (slope, sigma_slope, rms_residual).
+    ``dt_s``, ``delta_e``: (N,) with N ≥ 1; ``covariance``: (N,) variances or (N, N) (the
+    t_n of a bracket share its reference frame). Returns (slope, sigma_slope, rms_residual);
+    without a covariance the sigma comes from the residual scatter.
     """
     dt = np.asarray(dt_s, dtype=np.float64)
     y = np.asarray(delta_e, dtype=np.float64)
-    w = np.ones_like(dt) if variance is None else 1.0 / np.maximum(np.asarray(variance), 1e-300)
-    sxx = float(np.sum(w * dt * dt))
-    slope = float(np.sum(w * dt * y)) / sxx
+    if covariance is None:
+        cinv = np.eye(dt.size)
+    else:
+        c = np.asarray(covariance, dtype=np.float64)
+        cinv = np.linalg.pinv(np.diag(c) if c.ndim == 1 else c)
+    sxx = float(dt @ cinv @ dt)
+    slope = float(dt @ cinv @ y) / sxx
     res = y - slope * dt
     rms = float(np.sqrt(np.mean(res**2)))
-    sigma = float(np.sqrt(1.0 / sxx)) if variance is not None else rms / np.sqrt(sxx)
+    sigma = float(np.sqrt(1.0 / sxx)) if covariance is not None else rms / np.sqrt(sxx)
     return slope, sigma, rms

@@ -151,3 +151,29 @@ def test_slope_through_origin():
     dt = np.array([0.007, 0.008, 0.009])
     slope, _sigma, rms = slope_through_origin(dt, 3.0 * dt)
     assert slope == pytest.approx(3.0) and rms == pytest.approx(0.0, abs=1e-15)
+
+
+def test_noise_aware_fit_finds_no_model_scatter_when_noise_explains_residuals():
+    rng = np.random.default_rng(5)
+    dt, pe, d, de = _samples(rng)
+    sigma = 0.002 * de.mean() * np.ones_like(de)  # constant noise, as from ROI pixel scatter
+    fit = fit_differential(
+        dt, pe, d, de + sigma * rng.standard_normal(de.shape),
+        reference_exposure_s=0.002, variance=sigma**2,
+    )  # fmt: skip
+    assert fit.model.rel_model_sigma < 0.002
+    z = (fit.model.k - TRUE_K) / np.sqrt(np.diag(fit.model.covariance))
+    assert np.all(np.abs(z) < 4)
+
+
+def test_gls_slope_accounts_for_the_shared_reference():
+    dt = np.array([0.007, 0.008, 0.009])
+    var_n, var_r = 1e-6, 4e-6
+    cov = np.diag(np.full(3, var_n)) + var_r
+    _, sigma_gls, _ = slope_through_origin(dt, 2.0 * dt, cov)
+    _, sigma_diag, _ = slope_through_origin(dt, 2.0 * dt, np.full(3, var_n + var_r))
+    rng = np.random.default_rng(6)
+    noise = rng.multivariate_normal(np.zeros(3), cov, size=4000)
+    slopes = [slope_through_origin(dt, 2.0 * dt + e, cov)[0] for e in noise]
+    assert np.std(slopes) == pytest.approx(sigma_gls, rel=0.06)
+    assert sigma_gls != pytest.approx(sigma_diag, rel=0.06)
