@@ -6,7 +6,15 @@ calibration step can write what it produced and later steps add to the same file
 - ``[response]``: the inverse response lookup table (``bits``, ``inverse``, one value per
   grey level, relative irradiance);
 - ``[radiometric]``: the differential model (k1, k3, k5, k6, covariance, residuals) and the
-  measurement settings it was calibrated with (ROI size, background handling, combination).
+  measurement settings it was calibrated with (ROI size, background handling, combination);
+- ``[falloff]``: the camera's off-axis falloff V(θc) (``coefficients`` of θ², θ⁴, …);
+- ``[intrinsics]``: ``fx, fy, cx, cy, distortion`` (OpenCV k1, k2, p1, p2, k3), ``width``,
+  ``height`` and the calibration's ``rms_px``;
+- ``[extrinsics]``: ``R_world_from_cam`` (3×3) and ``t_world_from_cam`` (3, metres: the
+  camera centre in the room), with the calibration's ``rms_px``.
+
+Each section may carry further keys (residuals, uncertainties, provenance) that are kept in
+the section's ``*_info`` dict.
 
 Files only grow: readers ignore sections and keys they do not know.
 """
@@ -22,7 +30,9 @@ from typing import Any
 import numpy as np
 import tomli_w
 
-from space.errors import CalibrationError
+from space.errors import CalibrationError, SpaceError
+from space.geometry import CameraModel, Intrinsics, Pose
+from space.offaxis import Falloff
 from space.radiometry import DifferentialModel
 from space.response import InverseResponse
 
@@ -54,6 +64,12 @@ class CameraCalibration:
     radiometric: DifferentialModel | None = None
     radiometric_info: dict[str, Any] = field(default_factory=dict)
     settings: MeasureSettings = MeasureSettings()
+    falloff: Falloff | None = None
+    falloff_info: dict[str, Any] = field(default_factory=dict)
+    intrinsics: Intrinsics | None = None
+    intrinsics_info: dict[str, Any] = field(default_factory=dict)
+    extrinsics: Pose | None = None
+    extrinsics_info: dict[str, Any] = field(default_factory=dict)
     created: str = ""
 
     def require_response(self, path: Path | str) -> InverseResponse:
@@ -67,6 +83,18 @@ class CameraCalibration:
                 f"{path}: no [radiometric] section (run space calibrate radiometric)"
             )
         return self.radiometric
+
+    def camera_model(self, path: Path | str, camera_id: str | None = None) -> CameraModel:
+        """Intrinsics and extrinsics as a CameraModel; names the missing section otherwise."""
+        if self.intrinsics is None:
+            raise CalibrationError(
+                f"{path}: no [intrinsics] section (run space calibrate intrinsics)"
+            )
+        if self.extrinsics is None:
+            raise CalibrationError(
+                f"{path}: no [extrinsics] section (run space calibrate extrinsics)"
+            )
+        return CameraModel(camera_id or self.camera, self.intrinsics, self.extrinsics)
 
     def with_(self, **changes: Any) -> CameraCalibration:
         return replace(self, **changes)
@@ -140,6 +168,45 @@ def read_calibration(path: str | Path) -> CameraCalibration:
         }  # fmt: skip
         info = {key: v for key, v in sec.items() if key not in known}
         calib = calib.with_(radiometric=model, radiometric_info=info, settings=settings)
+    if "falloff" in data:
+        sec, where = data["falloff"], f"{p} [falloff]"
+        coefficients = _get(sec, "coefficients", list, where)
+        try:
+            falloff = Falloff(
+                np.asarray(coefficients, dtype=np.float64),
+                float(sec.get("max_theta_rad", np.pi / 2)),
+            )
+        except (ValueError, TypeError, SpaceError) as exc:
+            raise CalibrationError(f"{where}: {exc}") from None
+        info = {k: v for k, v in sec.items() if k not in ("coefficients", "max_theta_rad")}
+        calib = calib.with_(falloff=falloff, falloff_info=info)
+    if "intrinsics" in data:
+        sec, where = data["intrinsics"], f"{p} [intrinsics]"
+        names = ("fx", "fy", "cx", "cy")
+        values = {n: float(_get(sec, n, (int, float), where)) for n in names}
+        try:
+            intrinsics = Intrinsics(
+                **values,
+                distortion=np.asarray(_get(sec, "distortion", list, where), dtype=np.float64),
+                width=_get(sec, "width", int, where),
+                height=_get(sec, "height", int, where),
+            )
+        except (ValueError, TypeError, SpaceError) as exc:
+            raise CalibrationError(f"{where}: {exc}") from None
+        known = {*names, "distortion", "width", "height"}
+        info = {k: v for k, v in sec.items() if k not in known}
+        calib = calib.with_(intrinsics=intrinsics, intrinsics_info=info)
+    if "extrinsics" in data:
+        sec, where = data["extrinsics"], f"{p} [extrinsics]"
+        try:
+            pose = Pose(
+                np.asarray(_get(sec, "R_world_from_cam", list, where), dtype=np.float64),
+                np.asarray(_get(sec, "t_world_from_cam", list, where), dtype=np.float64),
+            )
+        except (ValueError, TypeError, SpaceError) as exc:
+            raise CalibrationError(f"{where}: {exc}") from None
+        info = {k: v for k, v in sec.items() if k not in ("R_world_from_cam", "t_world_from_cam")}
+        calib = calib.with_(extrinsics=pose, extrinsics_info=info)
     return calib
 
 
@@ -171,6 +238,32 @@ def calibration_to_toml(calib: CameraCalibration) -> str:
             "subtract_background": s.subtract_background,
             "combine": s.combine,
             **{k: v for k, v in calib.radiometric_info.items() if k != "pe_unit"},
+        }
+    if calib.falloff is not None:
+        doc["falloff"] = {
+            "model": "1 + sum a_i theta^(2i)",
+            **calib.falloff_info,
+            "coefficients": [float(x) for x in calib.falloff.coefficients],
+            "max_theta_rad": float(calib.falloff.max_theta_rad),
+        }
+    if calib.intrinsics is not None:
+        i = calib.intrinsics
+        doc["intrinsics"] = {
+            "fx": i.fx,
+            "fy": i.fy,
+            "cx": i.cx,
+            "cy": i.cy,
+            "distortion": [float(x) for x in i.distortion],
+            "width": i.width,
+            "height": i.height,
+            **calib.intrinsics_info,
+        }
+    if calib.extrinsics is not None:
+        e = calib.extrinsics
+        doc["extrinsics"] = {
+            "R_world_from_cam": [[float(x) for x in row] for row in e.R_world_from_cam],
+            "t_world_from_cam": [float(x) for x in e.t_world_from_cam],
+            **calib.extrinsics_info,
         }
     return tomli_w.dumps(doc)
 

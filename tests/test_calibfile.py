@@ -5,6 +5,8 @@ import pytest
 
 from space.calibfile import CameraCalibration, MeasureSettings, read_calibration, write_calibration
 from space.errors import CalibrationError
+from space.geometry import Intrinsics, Pose
+from space.offaxis import EmitterPattern, Falloff
 from space.radiometry import DifferentialModel
 from space.response import InverseResponse
 
@@ -77,3 +79,34 @@ def test_decreasing_inverse_is_refused():
 def test_missing_file(tmp_path):
     with pytest.raises(CalibrationError, match="does not exist"):
         read_calibration(tmp_path / "none.toml")
+
+
+def test_geometry_and_falloff_sections_round_trip(tmp_path):
+    intrinsics = Intrinsics(900.0, 901.0, 640.5, 511.5, np.array([-0.2, 0.05, 1e-4, -1e-4, 0.0]),
+                            1280, 1024)  # fmt: skip
+    pose = Pose.look_at(np.array([0.2, 0.2, 2.8]), np.array([3.0, 2.5, 0.0]))
+    calib = _calib().with_(
+        falloff=Falloff(np.array([-0.4, 0.05])),
+        intrinsics=intrinsics,
+        intrinsics_info={"rms_px": 0.12},
+        extrinsics=pose,
+    )
+    back = read_calibration(write_calibration(tmp_path / "c.toml", calib))
+    model = back.camera_model(tmp_path / "c.toml", "cam0")
+    np.testing.assert_array_equal(model.intrinsics.K, intrinsics.K)
+    np.testing.assert_array_equal(model.intrinsics.distortion, intrinsics.distortion)
+    np.testing.assert_allclose(model.pose.R_world_from_cam, pose.R_world_from_cam, atol=1e-15)
+    np.testing.assert_array_equal(model.pose.t_world_from_cam, pose.t_world_from_cam)
+    assert back.intrinsics_info["rms_px"] == 0.12
+    assert float(back.falloff(0.5)) == pytest.approx(1 - 0.4 * 0.25 + 0.05 * 0.0625)
+    with pytest.raises(CalibrationError, match=r"no \[extrinsics\] section"):
+        back.with_(extrinsics=None).camera_model("c.toml")
+
+
+def test_offaxis_models():
+    assert float(Falloff(np.zeros(0))(0.7)) == 1.0
+    pattern = EmitterPattern.from_half_angle(60.0)
+    assert float(pattern(np.radians(60.0))) == pytest.approx(0.5)
+    assert float(pattern(0.0)) == 1.0 and float(pattern(np.radians(100))) == 0.0
+    with pytest.raises(CalibrationError, match="half-angle"):
+        EmitterPattern.from_half_angle(95.0)
