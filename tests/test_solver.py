@@ -9,7 +9,6 @@ from hypothesis import strategies as st
 
 from space.fusion.errors import FusionError
 from space.fusion.range_model import (
-    CosinePowerPattern,
     default_pattern,
     distance_from_range,
     no_correction,
@@ -18,6 +17,7 @@ from space.fusion.range_model import (
 from space.fusion.solver import PointObservation, solve_point, triangulate_dlt
 from space.fusion.synthetic import NoiseModel, observe_point, room_cameras
 from space.geometry import CameraModel, Pose
+from space.offaxis import EmitterPattern
 
 CAMERAS = room_cameras()
 LOW, HIGH = np.array([0.5, 0.5, 0.1]), np.array([5.5, 4.5, 1.0])
@@ -209,7 +209,7 @@ finite = {"allow_nan": False, "allow_infinity": False}
     st.floats(-1.5, 2.0, **finite),
 )
 def test_range_model_inverts_and_differentiates(exponent, dx, dy, dz):
-    pattern = CosinePowerPattern(exponent)
+    pattern = EmitterPattern(exponent)
     centre = np.array([0.2, 0.2, 2.8])
     point = np.array([[3.0 + dx, 2.5 + dy, 0.3 + dz]])
     axis = np.array([0.0, 0.0, 1.0])
@@ -237,8 +237,3 @@ def test_range_model_inverts_and_differentiates(exponent, dx, dy, dz):
 
 def test_default_pattern_halves_at_60_degrees():
     assert default_pattern()(np.array(math.radians(60.0))) == pytest.approx(0.5)
-    assert CosinePowerPattern.from_half_angle(math.radians(30.0))(
-        np.array(math.radians(30.0))
-    ) == pytest.approx(0.5)
-    with pytest.raises(FusionError):
-        CosinePowerPattern.from_half_angle(2.0)

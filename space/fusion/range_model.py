@@ -12,48 +12,20 @@ callables θ (rad) -> relative intensity (P(0) = 1) taking numpy arrays.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
 
-from space.fusion.errors import FusionError
+from space.offaxis import EmitterPattern
 
 # θe beyond acos(0.02) ≈ 88.9° is clamped: the pattern carries no usable light there.
 _MIN_COS = 0.02
-_DEFAULT_HALF_ANGLE_RAD = math.radians(60.0)
+_DEFAULT_HALF_ANGLE_DEG = 60.0
 
 
-@dataclass(frozen=True)
-class CosinePowerPattern:
-    """P(θ) = cos^m θ for θ < 90°, 0 beyond (a Lambertian-like IRED with exponent m)."""
-
-    exponent: float
-
-    def __post_init__(self) -> None:
-        if not (math.isfinite(self.exponent) and self.exponent >= 0.0):
-            raise FusionError(f"emitter pattern: exponent must be >= 0, got {self.exponent}")
-
-    @classmethod
-    def from_half_angle(cls, half_angle_rad: float) -> CosinePowerPattern:
-        """The exponent whose intensity halves at ``half_angle_rad`` (datasheet half-angle)."""
-        if not 0.0 < half_angle_rad < math.pi / 2:
-            raise FusionError(f"emitter pattern: half-angle {half_angle_rad} rad not in (0, π/2)")
-        return cls(math.log(0.5) / math.log(math.cos(half_angle_rad)))
-
-    def __call__(self, theta_rad: np.ndarray) -> np.ndarray:
-        return np.maximum(np.cos(theta_rad), 0.0) ** self.exponent
-
-    def of_cos(self, cos_theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """P and dP/d(cos θ) at ``cos_theta`` (positive values)."""
-        value = cos_theta**self.exponent
-        return value, self.exponent * value / cos_theta
-
-
-def default_pattern() -> CosinePowerPattern:
+def default_pattern() -> EmitterPattern:
     """cos^m θ with the intensity halved at 60° (m = 1)."""
-    return CosinePowerPattern.from_half_angle(_DEFAULT_HALF_ANGLE_RAD)
+    return EmitterPattern.from_half_angle(_DEFAULT_HALF_ANGLE_DEG)
 
 
 def no_correction(theta_rad: np.ndarray) -> np.ndarray:
@@ -65,8 +37,9 @@ def _pattern_of_cos(
     pattern: Callable[[np.ndarray], np.ndarray], cos_theta: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """P and dP/d(cos θ) of any pattern callable; central differences where not analytic."""
-    if isinstance(pattern, CosinePowerPattern):
-        return pattern.of_cos(cos_theta)
+    if isinstance(pattern, EmitterPattern):
+        value = cos_theta**pattern.m
+        return value, pattern.m * value / cos_theta
     step = 1e-6
     upper = np.minimum(cos_theta + step, 1.0)
     lower = cos_theta - step

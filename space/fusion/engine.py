@@ -1,0 +1,91 @@
+"""The fusion core in one object: tracker plus identity decoder, camera brackets in, named
+robot estimates out.
+
+It wires the decoder's ``known_off`` into the tracker's association, feeds each bracket's
+association to the decoder, and names tracks: a bound track by its robot id, others
+``track-<n>``. No I/O: the fusion node drives it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import NamedTuple
+
+import numpy as np
+
+from space.fusion.errors import FusionError
+from space.fusion.identity import IdentityConfig, IdentityDecoder, longest_off_s
+from space.fusion.tracker import Spot, Tracker, TrackerConfig, TrackEstimate
+from space.geometry import CameraModel
+
+
+class RobotEstimate(NamedTuple):
+    """A published position: ``name`` (robot id, or ``track-<n>`` while unbound), the bound
+    ``robot_id`` or None, the ``track_id``, and the track's state at ``timestamp_ns``:
+    ``position_m`` (3,), ``velocity_m_s`` (3,), ``covariance_m2`` (3, 3), ``cameras`` used."""
+
+    name: str
+    robot_id: str | None
+    track_id: int
+    timestamp_ns: int
+    position_m: np.ndarray
+    velocity_m_s: np.ndarray
+    covariance_m2: np.ndarray
+    cameras: tuple[str, ...]
+
+    @property
+    def bound(self) -> bool:
+        return self.robot_id is not None
+
+
+class Fusion:
+    """Tracks and identifies robots from asynchronous camera brackets.
+
+    ``codes``: robot id -> identity code. The tracker's timeout must outlast every code's
+    longest off stretch, or tracks would die while their IRED is dark.
+    """
+
+    def __init__(
+        self,
+        cameras: Sequence[CameraModel] | Mapping[str, CameraModel],
+        codes: Mapping[str, str],
+        *,
+        tracker: TrackerConfig | None = None,
+        identity: IdentityConfig | None = None,
+    ) -> None:
+        tracker = tracker or TrackerConfig()
+        identity = identity or IdentityConfig()
+        for robot, code in codes.items():
+            dark_s = longest_off_s(code, identity.cycle_s)
+            if dark_s + identity.cycle_s > tracker.timeout_s:
+                raise FusionError(
+                    f"fusion: robot {robot!r} code {code!r} is dark for {dark_s:.2f} s; the "
+                    f"track timeout {tracker.timeout_s} s must exceed that plus one cycle"
+                )
+        self.identity = IdentityDecoder(codes, identity)
+        self.tracker = Tracker(cameras, tracker, known_off=self.identity.known_off)
+
+    def update(
+        self, camera_id: str, timestamp_ns: int, spots: Sequence[Spot]
+    ) -> list[RobotEstimate]:
+        """Apply one bracket; returns the confirmed tracks it updated, named."""
+        estimates = self.tracker.update(camera_id, timestamp_ns, spots)
+        self.identity.observe(self.tracker.last_association)
+        return [self._named(e) for e in estimates]
+
+    def estimates(self, now_ns: int | None = None) -> list[RobotEstimate]:
+        """Every live confirmed track predicted to ``now_ns``, named."""
+        return [self._named(e) for e in self.tracker.estimates(now_ns)]
+
+    def _named(self, estimate: TrackEstimate) -> RobotEstimate:
+        robot = self.identity.robot_of(estimate.track_id)
+        return RobotEstimate(
+            robot or f"track-{estimate.track_id}",
+            robot,
+            estimate.track_id,
+            estimate.timestamp_ns,
+            estimate.position_m,
+            estimate.velocity_m_s,
+            estimate.covariance_m2,
+            estimate.cameras,
+        )

@@ -1,0 +1,168 @@
+"""The tracker's measurement model: what one camera should report for each track.
+
+For IRED positions X (T, 3) it predicts the distorted pixel and the on-axis-equivalent range,
+their Jacobian d[u, v, range]/dX and whether the camera can see the IRED (in front, inside the
+image, within the distortion model's valid radius, the IRED facing the camera).
+
+Two paths compute the same thing: numpy over all tracks (``geometry.project_cam_points`` and
+``range_model.predict_range``), and plain Python floats per track for the few tracks of a
+room with the cos^m emitter pattern, where numpy's per-call overhead would dominate. Tests
+hold the two together.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from space.fusion.range_model import default_pattern, predict_range
+from space.geometry import CameraModel, project_cam_points
+from space.offaxis import EmitterPattern
+
+_SCALAR_MAX_TRACKS = 12
+_MIN_COS = 0.02  # as range_model: θe beyond ≈ 88.9° is clamped
+
+
+@dataclass(frozen=True, eq=False)
+class CameraView:
+    """A camera's parameters unpacked for fast per-bracket prediction."""
+
+    model: CameraModel
+    R_cam_from_world: np.ndarray
+    centre_m: np.ndarray
+    focal_px: float
+    rows: tuple[tuple[float, float, float], ...]
+    centre: tuple[float, float, float]
+    lens: tuple[float, ...]
+
+    @classmethod
+    def of(cls, camera: CameraModel) -> CameraView:
+        k = camera.intrinsics
+        R = np.ascontiguousarray(camera.pose.R_cam_from_world)
+        lens = (
+            k.fx,
+            k.fy,
+            k.cx,
+            k.cy,
+            *k.distortion.tolist(),
+            k.max_radius**2,
+            k.width - 0.5,
+            k.height - 0.5,
+        )
+        return cls(
+            camera,
+            R,
+            camera.centre_m.copy(),
+            math.sqrt(k.fx * k.fy),
+            tuple(tuple(row) for row in R.tolist()),
+            tuple(camera.centre_m.tolist()),
+            lens,
+        )
+
+
+def measure(
+    view: CameraView,
+    positions_m: np.ndarray,
+    emitter_axis: np.ndarray,
+    pattern: Callable[[np.ndarray], np.ndarray] | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Predicted [u px, v px, range m] (T, 3), Jacobian (T, 3, 3) w.r.t. the IRED position
+    and visibility (T,) bool for IREDs at ``positions_m`` (T, 3) with unit ``emitter_axis``."""
+    pattern = default_pattern() if pattern is None else pattern
+    if isinstance(pattern, EmitterPattern) and positions_m.shape[0] <= _SCALAR_MAX_TRACKS:
+        return _measure_scalar(view, positions_m, emitter_axis, pattern.m)
+    return _measure_vector(view, positions_m, emitter_axis, pattern)
+
+
+def _measure_vector(view, positions_m, emitter_axis, pattern):
+    rel = positions_m - view.centre_m
+    cam = rel @ view.R_cam_from_world.T
+    fx, fy, cx, cy, k1, k2, p1, p2, k3, max_r2, u_max, v_max = view.lens
+    pixels, jac = project_cam_points(
+        cam, fx, fy, cx, cy, np.array([k1, k2, p1, p2, k3]), jacobian=True
+    )
+    ranges, d_range = predict_range(positions_m, view.centre_m, emitter_axis, pattern)
+    n = positions_m.shape[0]
+    h = np.empty((n, 3))
+    h[:, :2] = pixels
+    h[:, 2] = ranges
+    J = np.empty((n, 3, 3))
+    J[:, :2] = jac @ view.R_cam_from_world
+    J[:, 2] = d_range
+    depth = cam[:, 2]
+    radius2 = (cam[:, 0] ** 2 + cam[:, 1] ** 2) / np.maximum(depth * depth, 1e-12)
+    visible = (
+        (depth > 0)
+        & (radius2 <= max_r2)
+        & (pixels[:, 0] >= -0.5)
+        & (pixels[:, 0] < u_max)
+        & (pixels[:, 1] >= -0.5)
+        & (pixels[:, 1] < v_max)
+        & (rel @ emitter_axis < 0)
+    )
+    return h, J, visible
+
+
+def _measure_scalar(view, positions_m, emitter_axis, exponent):
+    """The same model in Python floats, one track at a time (see module docstring)."""
+    (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = view.rows
+    ox, oy, oz = view.centre
+    ex, ey, ez = emitter_axis.tolist()
+    fx, fy, cx, cy, k1, k2, p1, p2, k3, max_r2, u_max, v_max = view.lens
+    h, J, visible = [], [], []
+    for X, Y, Z in positions_m.tolist():
+        rx, ry, rz = X - ox, Y - oy, Z - oz
+        xc = a0 * rx + a1 * ry + a2 * rz
+        yc = b0 * rx + b1 * ry + b2 * rz
+        zc = c0 * rx + c1 * ry + c2 * rz
+        iz = 1.0 / max(zc, 1e-6)
+        x, y = xc * iz, yc * iz
+        xx, yy, xy = x * x, y * y, x * y
+        r2 = xx + yy
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        u = fx * (x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx)) + cx
+        v = fy * (y * radial + p1 * (r2 + 2.0 * yy) + 2.0 * p2 * xy) + cy
+        g2 = 2.0 * (k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2))
+        cross = g2 * xy + 2.0 * p1 * x + 2.0 * p2 * y
+        ja = fx * (radial + g2 * xx + 2.0 * p1 * y + 6.0 * p2 * x) * iz
+        jb = fx * cross * iz
+        jc = fy * cross * iz
+        jd = fy * (radial + g2 * yy + 6.0 * p1 * y + 2.0 * p2 * x) * iz
+        je, jf = -(ja * x + jb * y), -(jc * x + jd * y)
+        # Range: d / sqrt(P), P = cos^m θe, cos θe = axis · (C − X) / d.
+        d = math.sqrt(rx * rx + ry * ry + rz * rz)
+        inv_d = 1.0 / max(d, 1e-9)
+        cos = -(ex * rx + ey * ry + ez * rz) * inv_d
+        factor = cos ** (-0.5 * exponent) if cos >= _MIN_COS else _MIN_COS ** (-0.5 * exponent)
+        rng = d * factor
+        # d(range)/dX = range · (r̂ / d − (m / 2) · d(cos θe)/dX / cos θe), r̂ = (X − C) / d.
+        if cos >= _MIN_COS:
+            g = 0.5 * exponent / cos * inv_d
+            gx = (rx * inv_d) * (inv_d * rng) + rng * g * (ex + cos * rx * inv_d)
+            gy = (ry * inv_d) * (inv_d * rng) + rng * g * (ey + cos * ry * inv_d)
+            gz = (rz * inv_d) * (inv_d * rng) + rng * g * (ez + cos * rz * inv_d)
+        else:
+            gx, gy, gz = rx * inv_d * factor, ry * inv_d * factor, rz * inv_d * factor
+        h.append((u, v, rng))
+        J.append(
+            (
+                (
+                    ja * a0 + jb * b0 + je * c0,
+                    ja * a1 + jb * b1 + je * c1,
+                    ja * a2 + jb * b2 + je * c2,
+                ),
+                (
+                    jc * a0 + jd * b0 + jf * c0,
+                    jc * a1 + jd * b1 + jf * c1,
+                    jc * a2 + jd * b2 + jf * c2,
+                ),
+                (gx, gy, gz),
+            )
+        )
+        visible.append(
+            zc > 1e-6 and r2 <= max_r2 and -0.5 <= u < u_max and -0.5 <= v < v_max and cos > 0.0
+        )
+    return np.array(h).reshape(-1, 3), np.array(J).reshape(-1, 3, 3), np.array(visible, dtype=bool)

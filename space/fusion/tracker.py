@@ -1,0 +1,680 @@
+"""Multi-IRED tracker: constant-velocity Kalman filters updated asynchronously by each camera.
+
+State per track: [x y z vx vy vz] (m, m/s) in the room, with white-noise acceleration. Cameras
+are not synchronised: each bracket (one camera, its own capture time) is applied on its own.
+All tracks share one filter time, the latest capture time seen:
+- a bracket newer than that predicts every track to its time, then updates;
+- a bracket older by at most ``max_lag_s`` is applied as an out-of-sequence measurement by
+  retrodiction: the measurement is modelled at the past position p − Δ·v with the process noise
+  over Δ added to its covariance, and the tracks stay at the current time; older brackets are
+  dropped and counted. Nothing waits in a buffer, so latency is the processing time alone.
+
+Measurements per spot: the distorted pixel (2D, through the projection Jacobian) and, where
+given, the on-axis-equivalent range (1D, through the emitter pattern P(θe)). Spots are
+associated to tracks by a χ² gate on the Mahalanobis distance in innovation space and optimal
+assignment (``scipy.optimize.linear_sum_assignment``) on d² + ln|S|. Unassigned spots give
+births: from one camera's bearing × range, or, without range, from two cameras' rays that meet.
+Tracks are tentative until ``confirm_hits`` updates and die ``timeout_s`` after their last.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.stats import chi2
+
+from space.fusion.errors import FusionError
+from space.fusion.measurement import CameraView, measure
+from space.fusion.range_model import default_pattern, distance_from_range
+from space.fusion.solver import PointObservation, solve_point
+from space.geometry import CameraModel
+
+_UNRANGED_VARIANCE = 1e12  # a range "measurement" this loose carries no information
+_NO_ROWS = np.zeros(0, dtype=np.int64)
+_EYE3 = np.eye(3)
+_LOG_UNRANGED = math.log(_UNRANGED_VARIANCE)
+
+
+@dataclass(frozen=True, eq=False)
+class Spot:
+    """One IRED spot in one camera bracket.
+
+    ``pixel_px`` (2,) distorted pixel, ``sigma_px`` its σ per axis; ``range_m`` the camera's
+    on-axis-equivalent radiometric range and ``sigma_range_m`` its σ (both or neither);
+    ``flags`` the camera's flags (e.g. "saturated").
+    """
+
+    pixel_px: np.ndarray
+    sigma_px: float
+    range_m: float | None = None
+    sigma_range_m: float | None = None
+    flags: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Tracker parameters.
+
+    ``accel_noise_m_s2``: σ of the white acceleration noise (its spectral density is the
+    square, m²/s³). ``gate_probability``: χ² quantile of the association gate.
+    ``birth_velocity_sigma_m_s``: initial velocity σ; ``birth_inflation``: factor on the
+    initial position σ. ``confirm_hits``: updates before a track is confirmed.
+    ``manoeuvre_accel_m_s2``/``manoeuvre_window_s``: the process noise added when a confirmed
+    track misses its gate, to try again before a spot gives a new track. ``timeout_s``:
+    time without updates before a track dies (must outlast an identity code's off slots).
+    ``max_lag_s``: oldest out-of-sequence bracket applied. ``range_ignored_flags``: spot flags
+    that make its range unusable. ``pair_window_s``/``pair_gap_m``: rangeless births need two
+    cameras' rays this close in time and space. ``duplicate_probability``: χ² quantile under
+    which a tentative track coincides with an older one and is removed. ``emitter_axis`` and
+    ``emitter_pattern``: the IREDs' axis and P(θe) (None: cos^m, 60° half-angle).
+    """
+
+    accel_noise_m_s2: float = 0.5
+    gate_probability: float = 0.9999
+    birth_velocity_sigma_m_s: float = 0.5
+    birth_inflation: float = 2.0
+    confirm_hits: int = 5
+    manoeuvre_accel_m_s2: float = 3.0
+    manoeuvre_window_s: float = 0.05
+    timeout_s: float = 1.0
+    max_lag_s: float = 0.2
+    range_ignored_flags: frozenset[str] = frozenset({"saturated"})
+    pair_window_s: float = 0.08
+    pair_gap_m: float = 0.05
+    duplicate_probability: float = 0.99
+    emitter_axis: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    emitter_pattern: Callable[[np.ndarray], np.ndarray] | None = None
+
+    def __post_init__(self) -> None:
+        for name in (
+            "accel_noise_m_s2",
+            "birth_velocity_sigma_m_s",
+            "birth_inflation",
+            "timeout_s",
+            "pair_window_s",
+            "pair_gap_m",
+        ):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise FusionError(f"tracker config: {name} must be > 0, got {value}")
+        if not (math.isfinite(self.max_lag_s) and self.max_lag_s >= 0):
+            raise FusionError(f"tracker config: max_lag_s must be >= 0, got {self.max_lag_s}")
+        for name in ("gate_probability", "duplicate_probability"):
+            if not 0 < getattr(self, name) < 1:
+                raise FusionError(f"tracker config: {name} must be in (0, 1)")
+        object.__setattr__(self, "range_ignored_flags", frozenset(self.range_ignored_flags))
+        if self.confirm_hits < 1:
+            raise FusionError(f"tracker config: confirm_hits must be >= 1, got {self.confirm_hits}")
+        axis = np.asarray(self.emitter_axis, dtype=np.float64)
+        if axis.shape != (3,) or not np.all(np.isfinite(axis)) or np.linalg.norm(axis) == 0:
+            raise FusionError(f"tracker config: emitter_axis {self.emitter_axis} is not usable")
+
+
+class TrackEstimate(NamedTuple):
+    """One track's state at ``timestamp_ns``: position (3,) m, velocity (3,) m/s, their
+    covariances (3, 3) m² and m²/s², whether confirmed, updates so far, its last update time
+    and the cameras that updated it within the timeout."""
+
+    track_id: int
+    timestamp_ns: int
+    position_m: np.ndarray
+    velocity_m_s: np.ndarray
+    covariance_m2: np.ndarray
+    velocity_covariance_m2_s2: np.ndarray
+    confirmed: bool
+    hits: int
+    last_update_ns: int
+    cameras: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class Association:
+    """What one bracket did: tracks it updated (``seen``), tracks it should have seen — in
+    the camera's image and facing it — but did not (``expected``), tracks ``born`` and
+    tracks that ``died`` (timed out or merged) while processing it."""
+
+    camera_id: str
+    timestamp_ns: int
+    seen: tuple[int, ...]
+    expected: tuple[int, ...]
+    born: tuple[int, ...]
+    died: tuple[int, ...]
+
+
+@dataclass
+class _Bracket:
+    """One bracket being applied: its camera, capture time, how far it lags the tracker
+    (s, for retrodiction), the spots as arrays and which are still unassigned; ``h``/``H``
+    the tracks' predicted measurements and Jacobians in this camera."""
+
+    camera: CameraView
+    timestamp_ns: int
+    retro_s: float
+    z: np.ndarray
+    variance: np.ndarray
+    ranged: np.ndarray
+    unassigned: np.ndarray = field(init=False)
+    h: np.ndarray | None = None
+    H: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        self.unassigned = np.ones(self.z.shape[0], dtype=bool)
+
+
+@dataclass
+class _Pending:
+    """An unassigned rangeless spot waiting for a second camera's ray to meet."""
+
+    camera_id: str
+    timestamp_ns: int
+    pixel_px: np.ndarray
+    sigma_px: float
+    centre_m: np.ndarray
+    ray: np.ndarray
+
+
+@dataclass
+class _Tracks:
+    """All tracks' states as stacked arrays (one row per track)."""
+
+    ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    x: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))
+    P: np.ndarray = field(default_factory=lambda: np.zeros((0, 6, 6)))
+    hits: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    last_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    confirmed: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+
+    def keep(self, mask: np.ndarray) -> None:
+        for name in ("ids", "x", "P", "hits", "last_ns", "confirmed"):
+            setattr(self, name, getattr(self, name)[mask])
+
+    def add(self, track_id: int, x: np.ndarray, P: np.ndarray, time_ns: int) -> None:
+        self.ids = np.append(self.ids, track_id)
+        self.x = np.concatenate([self.x, x[None]])
+        self.P = np.concatenate([self.P, P[None]])
+        self.hits = np.append(self.hits, 1)
+        self.last_ns = np.append(self.last_ns, time_ns)
+        self.confirmed = np.append(self.confirmed, False)
+
+
+def _noise_block(rows: slice, cols: slice) -> np.ndarray:
+    block = np.zeros((6, 6))
+    block[rows, cols] = np.eye(3)
+    return block
+
+
+_POS, _VEL = slice(0, 3), slice(3, 6)
+_Q_PP = _noise_block(_POS, _POS)
+_Q_PV = _noise_block(_POS, _VEL) + _noise_block(_VEL, _POS)
+_Q_VV = _noise_block(_VEL, _VEL)
+
+
+def _process_noise(dt_s: float, q: float) -> np.ndarray:
+    """(6, 6) white-noise-acceleration process noise over ``dt_s`` with spectral density q."""
+    return (q * dt_s**3 / 3) * _Q_PP + (q * dt_s * dt_s / 2) * _Q_PV + (q * dt_s) * _Q_VV
+
+
+def _transition(dt_s: float) -> np.ndarray:
+    F = np.eye(6)
+    F[0, 3] = F[1, 4] = F[2, 5] = dt_s
+    return F
+
+
+class Tracker:
+    """Tracks IREDs from asynchronous camera brackets.
+
+    ``cameras``: the room's calibrated cameras. ``known_off``: optional callable
+    (track_ids (T,), timestamp_ns) -> (T,) bool, True where a track's IRED is known to be off
+    then (from its identity code); such tracks are not associated and coast.
+    """
+
+    def __init__(
+        self,
+        cameras: Sequence[CameraModel] | Mapping[str, CameraModel],
+        config: TrackerConfig = TrackerConfig(),
+        *,
+        known_off: Callable[[np.ndarray, int], np.ndarray] | None = None,
+    ) -> None:
+        models = list(cameras.values()) if isinstance(cameras, Mapping) else list(cameras)
+        self._cameras = {c.id: CameraView.of(c) for c in models}
+        if len(self._cameras) != len(models):
+            raise FusionError("tracker: camera ids are not unique")
+        self.config = config
+        self._known_off = known_off
+        self._axis = np.asarray(config.emitter_axis, dtype=np.float64)
+        self._axis = self._axis / np.linalg.norm(self._axis)
+        self._q = config.accel_noise_m_s2**2
+        self._pattern = config.emitter_pattern or default_pattern()
+        self._timeout_ns = int(config.timeout_s * 1e9)
+        self._manoeuvre_noise = _process_noise(
+            config.manoeuvre_window_s, config.manoeuvre_accel_m_s2**2
+        )
+        self._gate = {
+            2: chi2.ppf(config.gate_probability, 2),
+            3: chi2.ppf(config.gate_probability, 3),
+        }
+        self._duplicate = chi2.ppf(config.duplicate_probability, 3)
+        self._tracks = _Tracks()
+        self._track_cameras: dict[int, dict[str, int]] = {}
+        self._pending: list[_Pending] = []
+        self._next_id = 1
+        self.time_ns: int | None = None
+        self.dropped: dict[str, int] = {"late": 0}
+        self.last_association: Association | None = None
+
+    # -- public ----------------------------------------------------------------------------
+
+    def update(
+        self, camera_id: str, timestamp_ns: int, spots: Sequence[Spot]
+    ) -> list[TrackEstimate]:
+        """Apply one camera bracket captured at ``timestamp_ns`` (mid-exposure, shared clock).
+
+        Returns the confirmed tracks this bracket updated, at the tracker's time. Brackets
+        older than ``max_lag_s`` behind the newest are dropped (counted in ``dropped``).
+        """
+        camera = self._cameras.get(camera_id)
+        if camera is None:
+            raise FusionError(f"tracker: unknown camera {camera_id!r}")
+        timestamp_ns = int(timestamp_ns)
+        z, variance, ranged = self._measurements(camera_id, spots)
+        if self.time_ns is None:
+            self.time_ns = timestamp_ns
+        lag_s = (self.time_ns - timestamp_ns) * 1e-9
+        if lag_s > self.config.max_lag_s:
+            self.dropped["late"] += 1
+            self.last_association = Association(camera_id, timestamp_ns, (), (), (), ())
+            return []
+        died = self._expire(max(timestamp_ns, self.time_ns))
+        retro_s = max(lag_s, 0.0)
+        if lag_s < 0:
+            self._predict(-lag_s)
+            self.time_ns = timestamp_ns
+        tracks = self._tracks
+        bracket = _Bracket(camera, timestamp_ns, retro_s, z, variance, ranged)
+        rows, expected = _NO_ROWS, ()
+        if tracks.ids.size:
+            bracket.h, bracket.H, S, visible = self._predict_measurements(camera, retro_s)
+            if z.shape[0]:
+                rows = self._assign_all(bracket, S)
+                visible[rows] = False
+            expected = tuple(tracks.ids[visible].tolist())
+        seen = tracks.ids[rows].tolist()
+        result = self._estimates(self.time_ns, rows[tracks.confirmed[rows]]) if rows.size else []
+        born = self._births(bracket)
+        if born or not tracks.confirmed.all():
+            died += self._prune_duplicates()
+        self.last_association = Association(
+            camera_id, timestamp_ns, tuple(seen), expected, tuple(born), tuple(died)
+        )
+        return result
+
+    def estimates(
+        self, now_ns: int | None = None, *, include_tentative: bool = False
+    ) -> list[TrackEstimate]:
+        """Live tracks predicted to ``now_ns`` (default: the tracker's time), confirmed ones
+        unless ``include_tentative``. Tracks past their timeout at ``now_ns`` are left out."""
+        if self.time_ns is None:
+            return []
+        now_ns = self.time_ns if now_ns is None else int(now_ns)
+        tracks = self._tracks
+        alive = (now_ns - tracks.last_ns) * 1e-9 <= self.config.timeout_s
+        if not include_tentative:
+            alive &= tracks.confirmed
+        return self._estimates(now_ns, np.nonzero(alive)[0])
+
+    # -- steps -----------------------------------------------------------------------------
+
+    def _measurements(
+        self, camera_id: str, spots: Sequence[Spot]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Spots -> measurements z (S, 3) [u, v, range], variances (S, 3), ranged (S,)."""
+        ignored = self.config.range_ignored_flags
+        rows = []
+        ok = True
+        isfinite = math.isfinite
+        for spot in spots:
+            u, v = spot.pixel_px
+            sigma, r, sigma_r = spot.sigma_px, spot.range_m, spot.sigma_range_m
+            if r is None or sigma_r is None or (spot.flags and not ignored.isdisjoint(spot.flags)):
+                r, sigma_r = 0.0, math.nan
+            elif not (isfinite(r) and isfinite(sigma_r) and r > 0 and sigma_r > 0):
+                ok = False
+            ok = ok and isfinite(u) and isfinite(v) and isfinite(sigma) and sigma > 0
+            rows.append((u, v, r, sigma, sigma_r))
+            if not ok:
+                raise FusionError(
+                    f"tracker: camera {camera_id!r} spot {len(rows) - 1} has a non-finite or "
+                    "non-positive pixel, sigma or range"
+                )
+        table = np.array(rows, dtype=np.float64).reshape(-1, 5)
+        ranged = table[:, 4] == table[:, 4]
+        z = table[:, :3]
+        variance = np.empty((table.shape[0], 3))
+        variance[:, 0] = variance[:, 1] = table[:, 3] ** 2
+        variance[:, 2] = np.where(ranged, table[:, 4] ** 2, _UNRANGED_VARIANCE)
+        return z, variance, ranged
+
+    def _expire(self, now_ns: int) -> list[int]:
+        tracks = self._tracks
+        if not tracks.ids.size or now_ns - int(tracks.last_ns.min()) <= self._timeout_ns:
+            return []
+        dead = now_ns - tracks.last_ns > self._timeout_ns
+        died = tracks.ids[dead].tolist()
+        tracks.keep(~dead)
+        for track_id in died:
+            self._track_cameras.pop(track_id, None)
+        return died
+
+    def _predict(self, dt_s: float) -> None:
+        tracks = self._tracks
+        if not tracks.ids.size or dt_s == 0:
+            return
+        # F P Fᵀ for F = [[I, dt·I], [0, I]], as row then column operations.
+        x, P = tracks.x, tracks.P
+        x[:, :3] += dt_s * x[:, 3:]
+        P[:, :3, :] += dt_s * P[:, 3:, :]
+        P[:, :, :3] += dt_s * P[:, :, 3:]
+        P += _process_noise(dt_s, self._q)
+
+    def _predict_measurements(self, camera: CameraView, retro_s: float):
+        """Predicted measurements h (T, 3), Jacobians H (T, 3, 6), innovation covariances
+        without measurement noise S (T, 3, 3) and visibility (T,) of every track in ``camera``."""
+        tracks = self._tracks
+        position = tracks.x[:, :3]
+        if retro_s > 0:
+            position = position - retro_s * tracks.x[:, 3:]
+        h, J, visible = measure(camera, position, self._axis, self._pattern)
+        H = np.zeros((position.shape[0], 3, 6))
+        H[:, :, :3] = J
+        if retro_s > 0:
+            H[:, :, 3:] = -retro_s * J
+            S = H @ (tracks.P + _process_noise(retro_s, self._q)) @ H.transpose(0, 2, 1)
+        else:
+            S = J @ tracks.P[:, :3, :3] @ J.transpose(0, 2, 1)
+        return h, H, S, visible
+
+    def _assign_all(self, bracket: _Bracket, S: np.ndarray) -> np.ndarray:
+        """Associate the bracket's spots and update the tracks that take one, in up to three
+        passes; returns the updated rows. The later passes run only for spots left over:
+        1. pixel and range together, every track;
+        2. pixel alone, tracks not yet updated: a spot whose range alone is off (a
+           reflection, a partly hidden IRED) still updates its track, without its range;
+        3. pixel alone with the process noise of a manoeuvre (``manoeuvre_accel_m_s2`` over
+           ``manoeuvre_window_s``) added, confirmed tracks not yet updated: a robot that
+           brakes or turns hard keeps its track instead of spawning a new one.
+        """
+        tracks = self._tracks
+        everyone = np.arange(tracks.ids.size)
+        updated = self._assign(bracket, everyone, S, with_range=True)
+        if bracket.unassigned.any():
+            rest = np.setdiff1d(everyone, updated)
+            if rest.size:
+                more = self._assign(bracket, rest, S[rest], with_range=False)
+                updated = np.concatenate([updated, more])
+        if bracket.unassigned.any():
+            rest = np.setdiff1d(np.nonzero(tracks.confirmed)[0], updated)
+            if rest.size:
+                updated = np.concatenate([updated, self._assign_manoeuvring(bracket, rest)])
+        return updated
+
+    def _assign(self, bracket: _Bracket, rows: np.ndarray, S: np.ndarray, with_range: bool):
+        """Associate the still unassigned spots to tracks ``rows`` (whose innovation
+        covariances without measurement noise are ``S``) and update the tracks that take one;
+        marks those spots and returns the updated rows."""
+        cols = np.nonzero(bracket.unassigned)[0]
+        variance, ranged = bracket.variance[cols], bracket.ranged[cols]
+        if not with_range:
+            variance = variance.copy()
+            variance[:, 2] = _UNRANGED_VARIANCE
+            ranged = np.zeros_like(ranged)
+        picked, spots, S_inv, nu = self._associate(
+            self._tracks.ids[rows],
+            bracket.timestamp_ns,
+            bracket.h[rows],
+            S,
+            bracket.z[cols],
+            variance,
+            ranged,
+        )
+        if not picked.size:
+            return _NO_ROWS
+        picked = rows[picked]
+        self._correct(
+            picked, bracket.H[picked], S_inv, nu, bracket.camera.model.id, bracket.timestamp_ns
+        )
+        bracket.unassigned[cols[spots]] = False
+        return picked
+
+    def _assign_manoeuvring(self, bracket: _Bracket, rows: np.ndarray) -> np.ndarray:
+        """Pass 3 of ``_assign_all``: tracks that take a spot keep the inflated covariance."""
+        tracks = self._tracks
+        saved = tracks.P[rows].copy()
+        P = saved + self._manoeuvre_noise
+        H = bracket.H[rows]
+        if bracket.retro_s > 0:
+            S = H @ (P + _process_noise(bracket.retro_s, self._q)) @ H.transpose(0, 2, 1)
+        else:
+            S = H @ P @ H.transpose(0, 2, 1)
+        tracks.P[rows] = P
+        picked = self._assign(bracket, rows, S, with_range=False)
+        untouched = ~np.isin(rows, picked)
+        tracks.P[rows[untouched]] = saved[untouched]
+        return picked
+
+    def _associate(self, track_ids, timestamp_ns, h, S, z, variance, ranged):
+        """Gate and assign spots to tracks. Returns track rows, spot columns and, per pair,
+        the inverse innovation covariance (k, 3, 3) and the innovation (k, 3)."""
+        nu = z[None, :, :] - h[:, None, :]
+        nu[..., 2] *= ranged
+        S_all = S[:, None] + (variance[:, :, None] * _EYE3)[None]
+        S_inv = np.linalg.inv(S_all)
+        d2 = np.einsum("tsi,tsij,tsj->ts", nu, S_inv, nu)
+        allowed = d2 < np.where(ranged, self._gate[3], self._gate[2])
+        if self._known_off is not None:
+            off = np.asarray(self._known_off(track_ids, timestamp_ns), dtype=bool)
+            allowed &= ~off[:, None]
+        if not allowed.any():
+            return _NO_ROWS, _NO_ROWS, None, None
+        # ln|S| penalises loose tracks (tentative, long coasting) against tight ones.
+        # Rangeless spots carry the loose range variance in S: take its logarithm back out.
+        logdet = np.linalg.slogdet(S_all)[1] - np.where(ranged, 0.0, _LOG_UNRANGED)
+        cost = np.where(allowed, d2 + logdet, 1e9)
+        if cost.shape[0] == 1 or cost.shape[1] == 1:
+            flat = int(cost.argmin())
+            rows, cols = np.array([flat // cost.shape[1]]), np.array([flat % cost.shape[1]])
+        else:
+            rows, cols = linear_sum_assignment(cost)
+        keep = allowed[rows, cols]
+        rows, cols = rows[keep], cols[keep]
+        return rows, cols, S_inv[rows, cols], nu[rows, cols]
+
+    def _correct(self, rows, H, S_inv, nu, camera_id: str, timestamp_ns: int) -> None:
+        """Kalman update of tracks ``rows`` with innovations ``nu`` (k, 3) whose inverse
+        covariances are ``S_inv`` (k, 3, 3)."""
+        tracks = self._tracks
+        P = tracks.P[rows]
+        HP = H @ P
+        gain = HP.transpose(0, 2, 1) @ S_inv
+        tracks.x[rows] += (gain @ nu[:, :, None])[:, :, 0]
+        P = P - gain @ HP
+        tracks.P[rows] = 0.5 * (P + P.transpose(0, 2, 1))
+        tracks.hits[rows] += 1
+        tracks.last_ns[rows] = np.maximum(tracks.last_ns[rows], timestamp_ns)
+        tracks.confirmed[rows] |= tracks.hits[rows] >= self.config.confirm_hits
+        for track_id in tracks.ids[rows].tolist():
+            self._track_cameras.setdefault(track_id, {})[camera_id] = timestamp_ns
+
+    def _births(self, bracket: _Bracket) -> list[int]:
+        """New tentative tracks from the unassigned spots; returns their ids."""
+        if not bracket.unassigned.any():
+            return []
+        camera, z = bracket.camera, bracket.z
+        idx = np.nonzero(bracket.unassigned)[0]
+        rays = camera.model.rays_world(z[idx, :2])
+        cutoff = bracket.timestamp_ns - int(self.config.pair_window_s * 1e9)
+        self._pending = [p for p in self._pending if p.timestamp_ns >= cutoff]
+        born = []
+        for i, ray in zip(idx, rays, strict=True):
+            if bracket.ranged[i]:
+                born.append(self._birth_from_range(bracket, i, ray))
+                continue
+            sigma_px = math.sqrt(bracket.variance[i, 0])
+            pending = _Pending(
+                camera.model.id,
+                bracket.timestamp_ns,
+                z[i, :2].copy(),
+                sigma_px,
+                camera.centre_m,
+                ray,
+            )
+            track_id = self._birth_from_rays(bracket, pending)
+            if track_id is not None:
+                born.append(track_id)
+        return born
+
+    def _birth_from_range(self, bracket: _Bracket, i: int, ray: np.ndarray) -> int:
+        """A track at bearing × range; σ across the ray from the pixel σ, along it from the
+        range σ (both scaled to the true distance)."""
+        camera = bracket.camera
+        range_m = bracket.z[i, 2]
+        distance = distance_from_range(np.array([range_m]), ray[None], self._axis, self._pattern)[0]
+        lateral = math.sqrt(bracket.variance[i, 0]) / camera.focal_px * distance
+        radial = math.sqrt(bracket.variance[i, 2]) * distance / range_m
+        along = np.outer(ray, ray)
+        cov = lateral**2 * (_EYE3 - along) + radial**2 * along
+        return self._spawn(
+            camera.centre_m + ray * distance,
+            cov,
+            camera.model.id,
+            bracket.timestamp_ns,
+            bracket.retro_s,
+        )
+
+    def _birth_from_rays(self, bracket: _Bracket, pending: _Pending) -> int | None:
+        """A track where this rangeless spot's ray meets another camera's recent one; else
+        the spot waits (``pair_window_s``) for a partner."""
+        partner = self._meeting_ray(pending)
+        if partner is None:
+            self._pending.append(pending)
+            return None
+        self._pending.remove(partner)
+        solution = solve_point(
+            [
+                PointObservation(self._cameras[p.camera_id].model, p.pixel_px, p.sigma_px)
+                for p in (partner, pending)
+            ],
+            emitter_axis=self._axis,
+            emitter_pattern=self._pattern,
+            initial_m=_closest_approach(partner, pending)[0],
+        )
+        if not solution.ok:
+            return None
+        return self._spawn(
+            solution.position_m,
+            solution.covariance_m2,
+            pending.camera_id,
+            bracket.timestamp_ns,
+            bracket.retro_s,
+        )
+
+    def _meeting_ray(self, pending: _Pending) -> _Pending | None:
+        best, best_gap = None, self.config.pair_gap_m
+        for other in self._pending:
+            if other.camera_id == pending.camera_id:
+                continue
+            approach = _closest_approach(other, pending)
+            if approach is not None and approach[1] < best_gap:
+                best, best_gap = other, approach[1]
+        return best
+
+    def _spawn(self, position, cov, camera_id, timestamp_ns, retro_s) -> int:
+        inflation = self.config.birth_inflation**2
+        sigma_v2 = self.config.birth_velocity_sigma_m_s**2
+        P = np.zeros((6, 6))
+        P[:3, :3] = cov * inflation + np.eye(3) * sigma_v2 * retro_s**2
+        P[3:, 3:] = np.eye(3) * sigma_v2
+        x = np.concatenate([position, np.zeros(3)])
+        track_id = self._next_id
+        self._next_id += 1
+        self._tracks.add(track_id, x, P, timestamp_ns)
+        self._track_cameras[track_id] = {camera_id: timestamp_ns}
+        if self.config.confirm_hits <= 1:
+            self._tracks.confirmed[-1] = True
+        return track_id
+
+    def _prune_duplicates(self) -> list[int]:
+        """Remove tentative tracks statistically identical to an older track."""
+        tracks = self._tracks
+        tentative = np.nonzero(~tracks.confirmed)[0]
+        if not tentative.size or tracks.ids.size < 2:
+            return []
+        drop = np.zeros(tracks.ids.size, dtype=bool)
+        for i in tentative:
+            older = np.nonzero((tracks.ids < tracks.ids[i]) & ~drop)[0]
+            if not older.size:
+                continue
+            delta = tracks.x[older, :3] - tracks.x[i, :3]
+            S = tracks.P[older, :3, :3] + tracks.P[i, :3, :3]
+            d2 = (delta[:, None, :] @ np.linalg.solve(S, delta[:, :, None]))[:, 0, 0]
+            drop[i] = bool(np.any(d2 < self._duplicate))
+        if not np.any(drop):
+            return []
+        died = tracks.ids[drop].tolist()
+        tracks.keep(~drop)
+        for track_id in died:
+            self._track_cameras.pop(track_id, None)
+        return died
+
+    def _estimates(self, now_ns: int, rows: np.ndarray) -> list[TrackEstimate]:
+        """Estimates of track ``rows`` predicted to ``now_ns``."""
+        if not rows.size:
+            return []
+        tracks = self._tracks
+        dt_s = (now_ns - self.time_ns) * 1e-9
+        x, P = tracks.x[rows], tracks.P[rows]
+        if dt_s != 0:
+            F = _transition(dt_s)
+            x = x @ F.T
+            P = F @ P @ F.T + (_process_noise(dt_s, self._q) if dt_s > 0 else 0.0)
+        horizon = int(self.config.timeout_s * 1e9)
+        out = []
+        for k, row in enumerate(rows.tolist()):
+            track_id = int(tracks.ids[row])
+            cams = self._track_cameras.get(track_id, {})
+            out.append(
+                TrackEstimate(
+                    track_id=track_id,
+                    timestamp_ns=now_ns,
+                    position_m=x[k, :3],
+                    velocity_m_s=x[k, 3:],
+                    covariance_m2=P[k, :3, :3],
+                    velocity_covariance_m2_s2=P[k, 3:, 3:],
+                    confirmed=bool(tracks.confirmed[row]),
+                    hits=int(tracks.hits[row]),
+                    last_update_ns=int(tracks.last_ns[row]),
+                    cameras=tuple(sorted(c for c, t in cams.items() if now_ns - t <= horizon)),
+                )
+            )
+        return out
+
+
+def _closest_approach(a: _Pending, b: _Pending) -> tuple[np.ndarray, float] | None:
+    """Midpoint of two rays' closest approach and the gap there (m); None if the rays are
+    parallel or meet behind either camera."""
+    w = a.centre_m - b.centre_m
+    ab = float(a.ray @ b.ray)
+    denominator = 1.0 - ab * ab
+    if denominator < 1e-9:
+        return None
+    aw, bw = float(a.ray @ w), float(b.ray @ w)
+    sa = (ab * bw - aw) / denominator
+    sb = (bw - ab * aw) / denominator
+    if sa <= 0 or sb <= 0:
+        return None
+    on_a, on_b = a.centre_m + sa * a.ray, b.centre_m + sb * b.ray
+    return 0.5 * (on_a + on_b), float(np.linalg.norm(on_a - on_b))
