@@ -1,13 +1,57 @@
-"""Finding IRED spots and their sub-pixel centroids (pure).
+"""Finding IRED spots and measuring them in one exposure bracket (pure).
 
 Spots are found on raw grey levels (the response is monotone, so thresholds carry over) and
 measured on linearised, background-subtracted pixels.
+
+:func:`measure_bracket` is the camera node's hot path. It reads each frame's full area at most
+once, on the longest exposure only: a block-maximum view (every ``decimation`` × ``decimation``
+block reduced to its brightest pixel, so no spot can fall between samples) is thresholded
+against a background and noise level taken from a sparse sample of pixels. Everything after
+that works on small windows: a sub-pixel centroid from a window around each peak, then one ROI
+per spot, the same in every frame, and E_r (eq. 1) per exposure from the ROI pixels alone. Only
+ROI pixels are ever linearised, which is where the speed comes from.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
 import cv2
 import numpy as np
+
+from space.errors import SpaceError
+from space.radiometry import (
+    DifferentialModel,
+    DistanceEstimate,
+    accumulated_irradiance,
+    roi_box,
+    slope_through_origin,
+)
+from space.response import InverseResponse
+
+# Canonical order of per-spot flags.
+FLAGS = (
+    "saturated",  # a t_n was left out because spot pixels saturate in it
+    "reference_saturated",  # the reference frame saturates: no slope
+    "no_estimate",  # no slope (reference saturated or no usable t_n)
+    "clipped",  # the ROI is cut by the image border
+    "crowded",  # the ROI was shrunk so as not to overlap another spot's
+    "border",  # the centroid window is cut by the image border: light is missing
+    "low_signal",  # slope not positive or below low_signal_snr standard deviations
+    "inconsistent",  # E_r does not grow linearly with exposure (the IRED changed mid-bracket)
+)
+# A spot with one of these flags has no usable slope, so no distance.
+NO_DISTANCE_FLAGS = ("no_estimate", "inconsistent")
+# How far a frame's exposure may be from the reference exposure and still be the reference.
+REFERENCE_TOLERANCE = 0.1
+# Margin (px) of a spot's linearised patch around its ROI, for the ROI to follow the centroid.
+ROI_PAD_PX = 2
+
+
+class BracketError(SpaceError):
+    """A bracket's frames or exposures are malformed (size, type, count, exposures)."""
 
 
 def brightest_spot(image: np.ndarray, blur_px: int = 5) -> tuple[int, int, int]:
@@ -38,3 +82,648 @@ def centroid(
     v = float(window.sum(axis=1) @ rows) / total
     u = float(window.sum(axis=0) @ cols) / total
     return u, v
+
+
+# --- settings and results ------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SpotSettings:
+    """Detection and measurement knobs of :func:`measure_bracket` (grey levels are raw).
+
+    ``decimation``: block size of the detection view (px). ``noise_sigmas``: detection
+    threshold above the background in background standard deviations (the threshold is the
+    larger of this and ``min_signal``). ``min_pixels``: full-resolution pixels above the
+    threshold a detection needs (rejects hot pixels). ``valley``: two peaks are one spot when
+    the linearised level between them never drops below this fraction of the weaker peak.
+    ``min_separation_px``: centroids closer than this are one spot. ``max_centroid_radius_px``:
+    largest centroid window half-size. ``centroid_threshold_sigmas``: window pixels count only
+    above the window's border level plus this many of its standard deviations.
+    ``low_signal_snr``: a slope below this many of its standard deviations is ``low_signal``.
+    ``inconsistent_rel``/``inconsistent_chi2``: a slope fit is inconsistent when its RMS
+    residual exceeds this fraction of the fitted ΔE_r's RMS and its reduced χ² exceeds this.
+    Exposure advice: spots' brightest pixels should stay below ``headroom`` of the saturation
+    level and reach ``dim_fraction`` of it (aiming at ``target_fraction``); the longest t_n
+    stays within [``min_tn_ratio`` · t_r, ``max_exposure_s``]; changes under ``hysteresis``
+    (relative) are not suggested.
+    """
+
+    decimation: int = 4
+    noise_sigmas: float = 6.0
+    min_pixels: int = 2
+    valley: float = 0.6
+    min_separation_px: float = 3.0
+    max_centroid_radius_px: int = 20
+    centroid_threshold_sigmas: float = 2.0
+    low_signal_snr: float = 5.0
+    inconsistent_rel: float = 0.05
+    inconsistent_chi2: float = 16.0
+    headroom: float = 0.8
+    dim_fraction: float = 0.2
+    target_fraction: float = 0.5
+    min_tn_ratio: float = 1.5
+    max_exposure_s: float = 0.02
+    hysteresis: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.decimation < 1:
+            raise ValueError(f"spot settings: decimation must be >= 1, got {self.decimation}")
+        if not 0 < self.dim_fraction < self.target_fraction < self.headroom <= 1:
+            raise ValueError(
+                "spot settings: need 0 < dim_fraction < target_fraction < headroom <= 1"
+            )
+
+
+@dataclass(frozen=True, eq=False)
+class MeasuredSpot:
+    """One IRED spot in one bracket.
+
+    ``u_px, v_px``: sub-pixel centroid (OpenCV convention, pixel centres at integers);
+    ``sigma_px``: its standard deviation per axis. ``box``: the ROI ``(row0, row1, col0,
+    col1)``, the same in every frame. Per exposure, in bracket order, all (M,): ``e_r`` (eq. 1
+    over ``box`` with A = roi_px², background removed), ``e_r_variance``, ``saturated_px``
+    (saturated pixels in the ROI), ``used`` (the t_n in the slope). ``slope``: ΔE_r/Δt through
+    the origin (linear units per second), ``sigma_slope``, ``slope_residual`` (RMS, ΔE_r
+    units); NaN when there is no estimate. ``peak_grey``: the brightest raw grey level in the
+    longest exposure. ``flags``: names from :data:`FLAGS`, in that order.
+    """
+
+    u_px: float
+    v_px: float
+    sigma_px: float
+    box: tuple[int, int, int, int]
+    e_r: np.ndarray
+    e_r_variance: np.ndarray
+    saturated_px: np.ndarray
+    used: np.ndarray
+    slope: float
+    sigma_slope: float
+    slope_residual: float
+    peak_grey: int
+    flags: tuple[str, ...]
+
+    def has(self, flag: str) -> bool:
+        return flag in self.flags
+
+
+@dataclass(frozen=True, eq=False)
+class BracketSpots:
+    """Every spot found in one bracket, brightest first.
+
+    ``exposures_s``: (M,) as given; ``reference_index``: the t_r frame. ``background_grey``,
+    ``noise_grey``, ``threshold_grey``: the detection frame's background level, its standard
+    deviation and the detection threshold (raw grey levels). ``suggested_exposures_s``: the
+    bracket to use next (t_r unchanged, the t_n scaled), equal to ``exposures_s`` when no
+    change is needed; ``suggestion``: ``""``, ``"shorter"`` (a spot saturates or would) or
+    ``"longer"`` (every spot is dim).
+    """
+
+    spots: tuple[MeasuredSpot, ...]
+    exposures_s: np.ndarray
+    reference_index: int
+    background_grey: float
+    noise_grey: float
+    threshold_grey: float
+    suggested_exposures_s: tuple[float, ...]
+    suggestion: str = ""
+    detection_index: int = field(default=-1)
+
+    @property
+    def adapted(self) -> bool:
+        return bool(self.suggestion)
+
+
+# --- validation -----------------------------------------------------------------------------
+
+
+def _check_bracket(
+    frames: Sequence[np.ndarray],
+    exposures_s: Sequence[float] | np.ndarray,
+    response: InverseResponse,
+    reference_exposure_s: float,
+) -> tuple[np.ndarray, int]:
+    """Exposures as (M,) float64 and the reference index; raises BracketError."""
+    m = len(frames)
+    if m < 2:
+        raise BracketError(f"bracket: {m} frame(s), at least a reference and one t_n needed")
+    first = frames[0]
+    for i, frame in enumerate(frames):
+        if not isinstance(frame, np.ndarray) or frame.ndim != 2:
+            shape = getattr(frame, "shape", type(frame).__name__)
+            raise BracketError(f"bracket frame {i}: expected a grey (H, W) array, got {shape}")
+        if frame.dtype not in (np.uint8, np.uint16):
+            raise BracketError(f"bracket frame {i}: dtype {frame.dtype}, expected uint8 or uint16")
+        if frame.shape != first.shape or frame.dtype != first.dtype:
+            raise BracketError(
+                f"bracket frame {i}: {frame.shape[1]}x{frame.shape[0]} {frame.dtype}, expected "
+                f"{first.shape[1]}x{first.shape[0]} {first.dtype} like frame 0"
+            )
+    if response.bits > 8 * first.itemsize:
+        raise BracketError(
+            f"bracket: {first.dtype} frames cannot hold the response's {response.bits}-bit levels"
+        )
+    t = np.asarray(exposures_s, dtype=np.float64).reshape(-1)
+    if t.shape != (m,):
+        raise BracketError(f"bracket: {t.size} exposures for {m} frames")
+    if not np.all(np.isfinite(t) & (t > 0)):
+        raise BracketError(f"bracket: exposures must be positive seconds, got {t.tolist()}")
+    ref = int(np.argmin(np.abs(t - reference_exposure_s)))
+    if abs(t[ref] - reference_exposure_s) > REFERENCE_TOLERANCE * reference_exposure_s:
+        raise BracketError(
+            f"bracket: no frame at the reference exposure {reference_exposure_s * 1e3:g} ms "
+            f"(exposures {', '.join(f'{x * 1e3:g}' for x in t)} ms)"
+        )
+    if not np.any(t > t[ref]):
+        raise BracketError("bracket: no exposure is longer than the reference")
+    return t, ref
+
+
+# --- detection ------------------------------------------------------------------------------
+
+
+def _max_rows(image: np.ndarray, factor: int) -> np.ndarray:
+    h = image.shape[0]
+    n = h // factor
+    parts = []
+    if n:
+        out = image[0 : n * factor : factor]
+        for k in range(1, factor):
+            out = cv2.max(out, image[k : n * factor : factor])
+        parts.append(out)
+    if n * factor < h:
+        parts.append(image[n * factor :].max(axis=0, keepdims=True))
+    return parts[0] if len(parts) == 1 else np.vstack(parts)
+
+
+def block_max(image: np.ndarray, factor: int) -> np.ndarray:
+    """Brightest pixel of each ``factor`` × ``factor`` block of ``image`` (H, W).
+
+    Returns (ceil(H/factor), ceil(W/factor)); the last row and column of blocks may be partial.
+    """
+    if factor == 1:
+        return image
+    return cv2.transpose(_max_rows(cv2.transpose(_max_rows(image, factor)), factor))
+
+
+def background_level(image: np.ndarray, samples: int = 8000) -> tuple[float, float]:
+    """Median grey level and a robust standard deviation of a sparse sample of ``image``.
+
+    About ``samples`` pixels on a regular grid; spots cover too few of them to move the
+    percentiles. The deviation is half the 16–84 % spread (floor 0.5 grey level).
+    """
+    h, w = image.shape
+    step = max(1, int(math.sqrt(h * w / samples)))
+    sample = image[step // 2 :: step, step // 2 :: step].ravel()
+    cdf = np.cumsum(np.bincount(sample))
+    p16, p50, p84 = np.searchsorted(cdf, np.array([0.16, 0.5, 0.84]) * sample.size)
+    return float(p50), max(0.5 * float(p84 - p16), 0.5)
+
+
+def _same_spot(
+    small: np.ndarray,
+    table: np.ndarray,
+    a: tuple[int, int],
+    b: tuple[int, int],
+    bg: float,
+    valley: float,
+) -> bool:
+    """Whether peaks ``a`` and ``b`` (row, col) of the block-max view are one spot: the
+    linearised level along the segment between them stays above ``valley`` of the weaker."""
+    n = max(abs(a[0] - b[0]), abs(a[1] - b[1]))
+    if n <= 1:
+        return True
+    floor = bg + valley * (min(table[small[a]], table[small[b]]) - bg)
+    if table[small[(a[0] + b[0]) // 2, (a[1] + b[1]) // 2]] < floor:
+        return False
+    k = np.arange(n + 1)
+    rr = a[0] + ((b[0] - a[0]) * k + n // 2) // n
+    cc = a[1] + ((b[1] - a[1]) * k + n // 2) // n
+    return bool(table[small[rr, cc]].min() >= floor)
+
+
+def find_peaks(
+    image: np.ndarray,
+    table: np.ndarray,
+    threshold_grey: float,
+    background_linear: float,
+    max_spots: int,
+    settings: SpotSettings,
+) -> list[tuple[int, int]]:
+    """Full-resolution peaks (column, row) of distinct spots in a raw frame (H, W), brightest
+    first, at most ``max_spots``. ``table``: the inverse response (grey level -> linear)."""
+    f = settings.decimation
+    small = block_max(image, f)
+    level = math.ceil(threshold_grey)
+    if level > int(small.max()):
+        return []
+    dilated = cv2.dilate(small, np.ones((3, 3), np.uint8))
+    idx = np.flatnonzero((small >= level) & (small == dilated))
+    cap = 64 * max(max_spots, 1)
+    values = small.ravel()[idx]
+    if idx.size > cap:
+        keep = np.argpartition(values, -cap)[-cap:]
+        idx, values = idx[keep], values[keep]
+    order = np.argsort(-values.astype(np.int64), kind="stable")
+    ws = small.shape[1]
+    accepted: list[tuple[int, int]] = []
+    for i in idx[order]:
+        cand = (int(i) // ws, int(i) % ws)
+        if any(
+            _same_spot(small, table, cand, a, background_linear, settings.valley) for a in accepted
+        ):
+            continue
+        accepted.append(cand)
+        if len(accepted) == max_spots:
+            break
+    h, w = image.shape
+    peaks = []
+    for r, c in accepted:
+        r0, r1 = max((r - 1) * f, 0), min((r + 2) * f, h)
+        c0, c1 = max((c - 1) * f, 0), min((c + 2) * f, w)
+        _, _, _, (u, v) = cv2.minMaxLoc(image[r0:r1, c0:c1])
+        window = image[max(r0 + v - 2, 0) : r0 + v + 3, max(c0 + u - 2, 0) : c0 + u + 3]
+        if np.count_nonzero(window >= level) >= settings.min_pixels:
+            peaks.append((c0 + u, r0 + v))
+    return peaks
+
+
+# --- centroid -------------------------------------------------------------------------------
+
+
+def _window(shape: tuple[int, int], u: int, v: int, radius: int) -> tuple[int, int, int, int]:
+    h, w = shape
+    return max(v - radius, 0), min(v + radius + 1, h), max(u - radius, 0), min(u + radius + 1, w)
+
+
+def _inside(box: Sequence[int], region: Sequence[int]) -> bool:
+    return (
+        region[0] <= box[0] and box[1] <= region[1] and region[2] <= box[2] and box[3] <= region[3]
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class _Patch:
+    """A spot's region of every frame of the bracket, linearised once.
+
+    ``region``: (row0, row1, col0, col1) in the frame; ``linear``: (M, h, w) float32;
+    ``saturated``: (M, h, w) bool.
+    """
+
+    region: tuple[int, int, int, int]
+    linear: np.ndarray
+    saturated: np.ndarray
+
+    @classmethod
+    def cut(
+        cls, frames: Sequence[np.ndarray], response: InverseResponse, region: tuple[int, ...]
+    ) -> _Patch:
+        r0, r1, c0, c1 = region
+        raw = np.stack([f[r0:r1, c0:c1] for f in frames])
+        return cls(tuple(region), response.linearise(raw), response.saturated(raw))  # type: ignore[arg-type]
+
+    def view(self, box: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+        """Linear and saturated (M, ·, ·) views of ``box`` (frame coordinates, inside)."""
+        r0, c0 = self.region[0], self.region[2]
+        rows = slice(box[0] - r0, box[1] - r0)
+        cols = slice(box[2] - c0, box[3] - c0)
+        return self.linear[:, rows, cols], self.saturated[:, rows, cols]
+
+
+@dataclass(frozen=True)
+class _Centroid:
+    u_px: float
+    v_px: float
+    sigma_px: float
+    radius_px: int
+    peak_linear: np.ndarray  # (M,) brightest linear value in the window per frame
+    window_saturated: np.ndarray  # (M,) saturated pixels in the window per frame
+
+
+def _radius(raw: np.ndarray, table: np.ndarray, bg_linear: float, settings: SpotSettings) -> int:
+    """Centroid window half-size from the spot's area above half its peak, counted on the raw
+    window ``raw`` (h, w) at the grey level where the linear level is half-way up."""
+    half = 0.5 * (float(table[int(raw.max())]) + bg_linear)
+    level = int(np.searchsorted(table, half))
+    r_half = math.sqrt(np.count_nonzero(raw >= level) / math.pi)
+    return int(min(max(math.ceil(2.5 * r_half) + 2, 3), settings.max_centroid_radius_px))
+
+
+def _centroid_in(
+    lin: np.ndarray, sat: np.ndarray, box: Sequence[int], threshold_sigmas: float
+) -> _Centroid:
+    """Weighted centroid over the frames of a linear window stack ``lin`` (M, h, w) at ``box``.
+
+    Each frame's window border gives its background and noise; pixels count by how far they
+    rise above background + ``threshold_sigmas`` noise. Frames with saturated window pixels
+    are left out unless every frame has some (then those with the fewest count). ``sigma_px``
+    is the larger of the background-limited estimate and the scatter of the frames' own
+    centroids (which carries the shot noise a border cannot show).
+    """
+    r0, r1, c0, c1 = box
+    m = lin.shape[0]
+    nsat = np.count_nonzero(sat.reshape(m, -1), axis=1)
+    peak = lin.reshape(m, -1).max(axis=1)
+    low = nsat.min()
+    x = lin if nsat.max() == low else lin[nsat == low]
+    ring = np.concatenate([x[:, 0], x[:, -1], x[:, 1:-1, 0], x[:, 1:-1, -1]], axis=1)
+    n = ring.shape[1]
+    bg = ring.sum(axis=1, dtype=np.float64) / n
+    sd2 = np.maximum(np.einsum("ij,ij->i", ring, ring, dtype=np.float64) / n - bg**2, 0.0)
+    wts = x - (bg + threshold_sigmas * np.sqrt(sd2)).astype(np.float32)[:, None, None]
+    np.maximum(wts, 0.0, out=wts)
+    wy = wts.sum(axis=2, dtype=np.float64)  # (k, h)
+    wx = wts.sum(axis=1, dtype=np.float64)  # (k, w)
+    total = wy.sum(axis=1)  # (k,)
+    big = float(total.sum())
+    radius = (r1 - r0) // 2
+    if big <= 0:
+        return _Centroid(0.5 * (c0 + c1 - 1), 0.5 * (r0 + r1 - 1), math.nan, radius, peak, nsat)
+    rows = np.arange(r0, r1, dtype=np.float64)
+    cols = np.arange(c0, c1, dtype=np.float64)
+    uf, vf = wx @ cols, wy @ rows  # (k,) first moments
+    u, v = float(uf.sum()) / big, float(vf.sum()) / big
+    on = wts > 0
+    spread = on.sum(axis=(0, 2)) @ (rows - v) ** 2 + on.sum(axis=(0, 1)) @ (cols - u) ** 2
+    var = float(np.mean(sd2)) * float(spread) / (2 * big**2)
+    good = total > 0
+    k = int(good.sum())
+    if k >= 2:
+        frame_spread = (uf[good] / total[good] - u) ** 2 + (vf[good] / total[good] - v) ** 2
+        scatter = float(((total[good] / big) ** 2 * frame_spread).sum()) / 2 * k / (k - 1)
+        var = max(var, scatter)
+    return _Centroid(u, v, math.sqrt(var), radius, peak, nsat)
+
+
+def _measure_centroid(
+    frames: Sequence[np.ndarray],
+    response: InverseResponse,
+    peak: tuple[int, int],
+    detect: int,
+    bg_linear: float,
+    roi_px: int,
+    settings: SpotSettings,
+) -> tuple[_Centroid, _Patch]:
+    """Centroid of the spot whose brightest pixel in frame ``detect`` is ``peak`` (u, v), and
+    the spot's linearised patch, big enough for its ROI.
+
+    The window is centred on the peak pixel, one pixel wider than the spot needs so that the
+    true centre's offset from that pixel cannot cut it; it is moved once if the centroid lands
+    more than a pixel away (a saturated plateau's first pixel is not its centre).
+    """
+    shape = frames[0].shape
+    u0, v0 = peak
+    reach = settings.max_centroid_radius_px + 1
+    r0, r1, c0, c1 = _window(shape, u0, v0, reach - 1)
+    radius = _radius(frames[detect][r0:r1, c0:c1], response.inverse, bg_linear, settings) + 1
+    half = max(roi_px // 2, reach) + ROI_PAD_PX
+    patch = _Patch.cut(frames, response, _window(shape, u0, v0, half))
+    cu, cv = u0, v0
+    for _ in range(2):
+        box = _window(shape, cu, cv, radius)
+        if not _inside(box, patch.region):
+            patch = _Patch.cut(frames, response, _window(shape, cu, cv, half))
+        c = _centroid_in(*patch.view(box), box, settings.centroid_threshold_sigmas)
+        if not math.isfinite(c.sigma_px) or (
+            abs(round(c.u_px) - cu) <= 1 and abs(round(c.v_px) - cv) <= 1
+        ):
+            break
+        cu, cv = round(c.u_px), round(c.v_px)
+    return c, patch
+
+
+# --- ROIs -----------------------------------------------------------------------------------
+
+
+def _overlap(a: list[int], b: list[int]) -> bool:
+    return a[0] < b[1] and b[0] < a[1] and a[2] < b[3] and b[2] < a[3]
+
+
+def separate_boxes(
+    centres_px: Sequence[tuple[float, float]], boxes: Sequence[tuple[int, int, int, int]]
+) -> tuple[list[tuple[int, int, int, int]], list[bool]]:
+    """Shrink overlapping ROIs so that none overlap: each overlapping pair is split at the
+    midline between the two centres (u, v), across the axis on which they are further apart.
+
+    Returns the boxes ``(row0, row1, col0, col1)`` and, per box, whether it was shrunk.
+    """
+    out = [list(b) for b in boxes]
+    crowded = [False] * len(out)
+    for i in range(len(out)):
+        for j in range(i + 1, len(out)):
+            if not _overlap(out[i], out[j]):
+                continue
+            (ui, vi), (uj, vj) = centres_px[i], centres_px[j]
+            axis, ci, cj = (2, ui, uj) if abs(uj - ui) >= abs(vj - vi) else (0, vi, vj)
+            lo, hi = (i, j) if ci <= cj else (j, i)
+            split = math.floor(0.5 * (ci + cj)) + 1
+            out[lo][axis + 1] = min(out[lo][axis + 1], split)
+            out[hi][axis] = max(out[hi][axis], split)
+            crowded[i] = crowded[j] = True
+    return [tuple(b) for b in out], crowded  # type: ignore[misc]
+
+
+# --- the bracket ----------------------------------------------------------------------------
+
+
+def _slope(
+    e_r: np.ndarray,
+    var: np.ndarray,
+    sat: np.ndarray,
+    t: np.ndarray,
+    ref: int,
+    settings: SpotSettings,
+) -> tuple[float, float, float, np.ndarray, list[str]]:
+    """Slope of ΔE_r against Δt over the unsaturated t_n; (slope, sigma, rms, used, flags)."""
+    flags: list[str] = []
+    longer = t > t[ref]
+    used = longer & ~sat
+    if np.any(longer & sat):
+        flags.append("saturated")
+    nan = float("nan")
+    if sat[ref]:
+        flags += ["reference_saturated", "no_estimate"]
+        return nan, nan, nan, np.zeros_like(used), flags
+    if not used.any():
+        flags.append("no_estimate")
+        return nan, nan, nan, used, flags
+    dt = t[used] - t[ref]
+    de = e_r[used] - e_r[ref]
+    # The t_n share the reference frame, so their ΔE_r noise is correlated through it.
+    var_n, var_r = var[used], float(var[ref])
+    slope, sigma, rms = slope_through_origin(dt, de, np.diag(var_n) + var_r)
+    if slope <= 0 or slope < settings.low_signal_snr * sigma:
+        flags.append("low_signal")
+    n = dt.size
+    if n >= 2:
+        fitted_rms = abs(slope) * math.sqrt(float(np.mean(dt**2)))
+        chi2 = _chi2_shared(de - slope * dt, var_n, var_r) / (n - 1)
+        if rms > settings.inconsistent_rel * fitted_rms and chi2 > settings.inconsistent_chi2:
+            flags.append("inconsistent")
+    return slope, sigma, rms, used, flags
+
+
+def _chi2_shared(res: np.ndarray, var_n: np.ndarray, var_r: float) -> float:
+    """``r' C⁻¹ r`` for ``C = diag(var_n) + var_r`` (Sherman–Morrison), inf without noise."""
+    if np.any(var_n <= 0):
+        return math.inf
+    a = res / var_n
+    return float(res @ a) - var_r * float(a.sum()) ** 2 / (1 + var_r * float(np.sum(1 / var_n)))
+
+
+def _suggest(
+    t: np.ndarray,
+    ref: int,
+    rates: list[float],
+    saturation_linear: float,
+    settings: SpotSettings,
+) -> tuple[tuple[float, ...], str]:
+    """Next bracket from each spot's peak linear rate (per second)."""
+    keep = tuple(float(x) for x in t)
+    if not rates or saturation_linear <= 0:
+        return keep, ""
+    longest = float(t.max())
+    t_r = float(t[ref])
+    t_bright = settings.headroom * saturation_linear / max(rates)
+    target = longest
+    reason = ""
+    if longest > t_bright:
+        target, reason = t_bright, "shorter"
+    elif min(rates) * longest < settings.dim_fraction * saturation_linear:
+        want = settings.target_fraction * saturation_linear / min(rates)
+        target, reason = min(want, t_bright, settings.max_exposure_s), "longer"
+    target = max(target, settings.min_tn_ratio * t_r)
+    if abs(target / longest - 1) < settings.hysteresis:
+        return keep, ""
+    scale = (target - t_r) / (longest - t_r)
+    out = np.where(t > t_r, t_r + (t - t_r) * scale, t)
+    return tuple(float(x) for x in np.round(out, 7)), reason
+
+
+def measure_bracket(
+    frames: Sequence[np.ndarray],
+    exposures_s: Sequence[float] | np.ndarray,
+    response: InverseResponse,
+    *,
+    reference_exposure_s: float,
+    roi_px: int = 100,
+    max_spots: int = 16,
+    min_signal: float = 0.03,
+    settings: SpotSettings | None = None,
+) -> BracketSpots:
+    """Find and measure every IRED spot in one exposure bracket.
+
+    ``frames``: M ≥ 2 raw grey frames (H, W) of one static scene, all uint8 or all uint16 and
+    of one size; ``exposures_s``: (M,) the exposures actually applied (s), one of them within
+    10 % of ``reference_exposure_s`` (t_r). ``roi_px``: ROI side (px), also the nominal A =
+    roi_px² of eq. 1. ``max_spots``: at most this many spots, the brightest. ``min_signal``:
+    smallest peak above the background that counts as a spot, as a fraction of the grey-level
+    full scale (the response's saturation level).
+
+    Spots are detected on the longest exposure. Outcomes: no spot gives an empty tuple; a spot
+    whose ROI crosses the image edge is ``clipped`` (``border`` too when its centroid window
+    is cut); ROIs of nearby spots are shrunk at their midline and ``crowded``; a t_n whose ROI
+    holds saturated pixels is left out of the slope and the spot flagged ``saturated``; a
+    saturated reference gives ``reference_saturated``/``no_estimate``; E_r that is not linear
+    in the exposure gives ``inconsistent``. Raises :class:`BracketError` for frames of
+    different sizes or types, a wrong exposure count, or no reference frame.
+    """
+    s = settings or SpotSettings()
+    t, ref = _check_bracket(frames, exposures_s, response, reference_exposure_s)
+    if roi_px < 4:
+        raise BracketError(f"bracket: roi_px must be at least 4, got {roi_px}")
+    detect = int(np.argmax(t))
+    image = frames[detect]
+    table = response.inverse
+    full_scale = response.saturation_level
+    bg_grey, noise_grey = background_level(image)
+    threshold = bg_grey + max(s.noise_sigmas * noise_grey, min_signal * full_scale)
+    bg_linear = float(table[min(round(bg_grey), table.size - 1)])
+    peaks = find_peaks(image, table, threshold, bg_linear, max_spots, s)
+
+    found: list[tuple[tuple[int, int], _Centroid, _Patch]] = []
+    for peak in peaks:
+        c, patch = _measure_centroid(frames, response, peak, detect, bg_linear, roi_px, s)
+        if all(
+            math.hypot(c.u_px - o.u_px, c.v_px - o.v_px) >= s.min_separation_px for _, o, _ in found
+        ):
+            found.append((peak, c, patch))
+
+    shape = image.shape
+    centres = [(c.u_px, c.v_px) for _, c, _ in found]
+    placed = [roi_box(centre, roi_px, shape) for centre in centres]
+    boxes, crowded = separate_boxes(centres, [b for b, _ in placed])
+    area = roi_px * roi_px
+    h, w = shape
+    saturation_linear = float(table[max(response.saturation_level - 1, 0)])
+    spots: list[MeasuredSpot] = []
+    rates: list[float] = []
+    for (peak, c, patch), box, (_, clipped), shrunk in zip(
+        found, boxes, placed, crowded, strict=True
+    ):
+        if not _inside(box, patch.region):
+            patch = _Patch.cut(frames, response, box)
+        lin, sat = patch.view(box)
+        local = (0, lin.shape[1], 0, lin.shape[2])
+        rois = [
+            accumulated_irradiance(lin[m], sat[m], local, area_px=area) for m in range(len(frames))
+        ]
+        e_r = np.array([r.e_r for r in rois])
+        var = np.array([r.variance for r in rois])
+        nsat = np.array([r.saturated for r in rois])
+        slope, sigma, rms, used, flags = _slope(e_r, var, nsat > 0, t, ref, s)
+        if clipped:
+            flags.append("clipped")
+        if shrunk:
+            flags.append("crowded")
+        r = c.radius_px
+        if c.u_px - r < 0 or c.v_px - r < 0 or c.u_px + r > w - 1 or c.v_px + r > h - 1:
+            flags.append("border")
+        ok = c.window_saturated == 0
+        rates.append(
+            float(np.max(c.peak_linear[ok] / t[ok]))
+            if ok.any()
+            else saturation_linear / float(t.min())
+        )
+        spots.append(
+            MeasuredSpot(
+                u_px=c.u_px,
+                v_px=c.v_px,
+                sigma_px=c.sigma_px,
+                box=box,
+                e_r=e_r,
+                e_r_variance=var,
+                saturated_px=nsat,
+                used=used,
+                slope=slope,
+                sigma_slope=sigma,
+                slope_residual=rms,
+                peak_grey=int(image[peak[1], peak[0]]),
+                flags=tuple(f for f in FLAGS if f in flags),
+            )
+        )
+    suggested, reason = _suggest(t, ref, rates, saturation_linear, s)
+    return BracketSpots(
+        spots=tuple(spots),
+        exposures_s=t,
+        reference_index=ref,
+        background_grey=bg_grey,
+        noise_grey=noise_grey,
+        threshold_grey=threshold,
+        suggested_exposures_s=suggested,
+        suggestion=reason,
+        detection_index=detect,
+    )
+
+
+def spot_distance(
+    spot: MeasuredSpot, model: DifferentialModel, current_ma: float, gain: float = 1.0
+) -> DistanceEstimate:
+    """Eq. 5 for a spot's slope at drive ``current_ma``; ``gain``: off-axis transmission V(θc)
+    (× emitter pattern), 1 on axis. 0-d arrays; invalid (NaN) when the spot has no usable
+    slope (a flag in :data:`NO_DISTANCE_FLAGS`)."""
+    if any(f in spot.flags for f in NO_DISTANCE_FLAGS) or not math.isfinite(spot.slope):
+        nan = np.array(np.nan)
+        return DistanceEstimate(distance_m=nan, sigma_m=nan.copy(), valid=np.array(False))
+    return model.distance_from_slope(
+        spot.slope, current_ma, sigma_slope=spot.sigma_slope, gain=gain
+    )
