@@ -12,8 +12,8 @@ intersects the selector and returns all their replies (no consolidation); a hand
 everything it has, and replies on keys outside the query are left out (so one handler serves
 both ``robots/*/position`` and ``robots/alpha/position``). A callback or handler that raises is
 logged (the first, 10th, 100th, ... time per subscription) and counted in ``callback_errors``;
-the subscription lives on. Publishers are declared once per key and cached (express, not
-batched), so publishing costs microseconds.
+the subscription lives on. Publishers are declared once per key and cached, so publishing
+costs microseconds (Zenoh batches only while its queue is busy, so latency stays low).
 """
 
 from __future__ import annotations
@@ -272,7 +272,7 @@ class ZenohTransport(_Base):
             if publisher is None:
                 ke = as_key_expr(key)
                 publisher = self.session.declare_publisher(
-                    ke, encoding=zenoh.Encoding.APPLICATION_JSON, express=True
+                    ke, encoding=zenoh.Encoding.APPLICATION_JSON
                 )
                 self._publishers[key] = publisher
             return publisher
