@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -42,12 +42,13 @@ FLAGS = (
     "low_signal",  # slope not positive or below low_signal_snr standard deviations
     "inconsistent",  # E_r does not grow linearly with exposure (the IRED changed mid-bracket)
 )
-# A spot with one of these flags has no usable slope, so no distance.
-NO_DISTANCE_FLAGS = ("no_estimate", "inconsistent")
+# A spot with one of these flags has no usable slope (or its light is cut), so no distance.
+NO_DISTANCE_FLAGS = ("no_estimate", "inconsistent", "border")
 # How far a frame's exposure may be from the reference exposure and still be the reference.
 REFERENCE_TOLERANCE = 0.1
-# Margin (px) of a spot's linearised patch around its ROI, for the ROI to follow the centroid.
-ROI_PAD_PX = 2
+_KERNEL_3X3 = np.ones((3, 3), np.uint8)
+# Width (px) of the ROI border ring whose pixels give the background removed from E_r.
+BORDER_PX = 2
 
 
 class BracketError(SpaceError):
@@ -314,12 +315,19 @@ def find_peaks(
     f = settings.decimation
     small = block_max(image, f)
     level = math.ceil(threshold_grey)
-    if level > int(small.max()):
+    top = int(small.max())
+    if top >= table.size:
+        raise BracketError(
+            f"bracket: grey level {top} exceeds the response's {table.size}-level table"
+        )
+    if level > top:
         return []
-    dilated = cv2.dilate(small, np.ones((3, 3), np.uint8))
-    idx = np.flatnonzero((small >= level) & (small == dilated))
+    flat = small.ravel()
+    idx = np.flatnonzero(flat >= level)
+    values = flat[idx]
+    local_max = values == cv2.dilate(small, _KERNEL_3X3).ravel()[idx]
+    idx, values = idx[local_max], values[local_max]
     cap = 64 * max(max_spots, 1)
-    values = small.ravel()[idx]
     if idx.size > cap:
         keep = np.argpartition(values, -cap)[-cap:]
         idx, values = idx[keep], values[keep]
@@ -395,6 +403,7 @@ class _Centroid:
     v_px: float
     sigma_px: float
     radius_px: int
+    centre_px: tuple[int, int]  # (u, v) of the window's centre pixel, where the ROI is centred
     peak_linear: np.ndarray  # (M,) brightest linear value in the window per frame
     window_saturated: np.ndarray  # (M,) saturated pixels in the window per frame
 
@@ -437,7 +446,8 @@ def _centroid_in(
     big = float(total.sum())
     radius = (r1 - r0) // 2
     if big <= 0:
-        return _Centroid(0.5 * (c0 + c1 - 1), 0.5 * (r0 + r1 - 1), math.nan, radius, peak, nsat)
+        u, v = 0.5 * (c0 + c1 - 1), 0.5 * (r0 + r1 - 1)
+        return _Centroid(u, v, math.nan, radius, (round(u), round(v)), peak, nsat)
     rows = np.arange(r0, r1, dtype=np.float64)
     cols = np.arange(c0, c1, dtype=np.float64)
     uf, vf = wx @ cols, wy @ rows  # (k,) first moments
@@ -451,7 +461,7 @@ def _centroid_in(
         frame_spread = (uf[good] / total[good] - u) ** 2 + (vf[good] / total[good] - v) ** 2
         scatter = float(((total[good] / big) ** 2 * frame_spread).sum()) / 2 * k / (k - 1)
         var = max(var, scatter)
-    return _Centroid(u, v, math.sqrt(var), radius, peak, nsat)
+    return _Centroid(u, v, math.sqrt(var), radius, (round(u), round(v)), peak, nsat)
 
 
 def _measure_centroid(
@@ -464,7 +474,7 @@ def _measure_centroid(
     settings: SpotSettings,
 ) -> tuple[_Centroid, _Patch]:
     """Centroid of the spot whose brightest pixel in frame ``detect`` is ``peak`` (u, v), and
-    the spot's linearised patch, big enough for its ROI.
+    the spot's linearised patch, which holds its ROI centred on the centroid window's centre.
 
     The window is centred on the peak pixel, one pixel wider than the spot needs so that the
     true centre's offset from that pixel cannot cut it; it is moved once if the centroid lands
@@ -475,20 +485,19 @@ def _measure_centroid(
     reach = settings.max_centroid_radius_px + 1
     r0, r1, c0, c1 = _window(shape, u0, v0, reach - 1)
     radius = _radius(frames[detect][r0:r1, c0:c1], response.inverse, bg_linear, settings) + 1
-    half = max(roi_px // 2, reach) + ROI_PAD_PX
+    half = max(roi_px // 2, reach)
     patch = _Patch.cut(frames, response, _window(shape, u0, v0, half))
     cu, cv = u0, v0
     for _ in range(2):
         box = _window(shape, cu, cv, radius)
-        if not _inside(box, patch.region):
-            patch = _Patch.cut(frames, response, _window(shape, cu, cv, half))
         c = _centroid_in(*patch.view(box), box, settings.centroid_threshold_sigmas)
         if not math.isfinite(c.sigma_px) or (
             abs(round(c.u_px) - cu) <= 1 and abs(round(c.v_px) - cv) <= 1
         ):
             break
         cu, cv = round(c.u_px), round(c.v_px)
-    return c, patch
+        patch = _Patch.cut(frames, response, _window(shape, cu, cv, half))
+    return replace(c, centre_px=(cu, cv)), patch
 
 
 # --- ROIs -----------------------------------------------------------------------------------
@@ -560,6 +569,19 @@ def _slope(
         if rms > settings.inconsistent_rel * fitted_rms and chi2 > settings.inconsistent_chi2:
             flags.append("inconsistent")
     return slope, sigma, rms, used, flags
+
+
+def _quantisation_variance(shape: tuple[int, ...], area: int, step: float) -> float:
+    """Least variance of an E_r over an ROI of ``shape`` (M, h, w): that of eq. 1 with its
+    border background (as :func:`accumulated_irradiance` computes it) when the pixel scatter
+    is only the quantisation of one grey level, ``step`` in linear units. A border of equal
+    grey levels does not mean an exact background."""
+    h, w = shape[-2:]
+    n = h * w
+    b = min(BORDER_PX, h // 4, w // 4)
+    ring = n - (h - 2 * b) * (w - 2 * b)
+    spread = step * step / 12
+    return spread * n / area**2 + (spread * (n / area) ** 2 / ring if ring else 0.0)
 
 
 def _chi2_shared(res: np.ndarray, var_n: np.ndarray, var_r: float) -> float:
@@ -643,6 +665,8 @@ def measure_bracket(
     found: list[tuple[tuple[int, int], _Centroid, _Patch]] = []
     for peak in peaks:
         c, patch = _measure_centroid(frames, response, peak, detect, bg_linear, roi_px, s)
+        if not math.isfinite(c.sigma_px):
+            continue  # nothing in the window rises above its border's noise: not a spot
         if all(
             math.hypot(c.u_px - o.u_px, c.v_px - o.v_px) >= s.min_separation_px for _, o, _ in found
         ):
@@ -650,11 +674,13 @@ def measure_bracket(
 
     shape = image.shape
     centres = [(c.u_px, c.v_px) for _, c, _ in found]
-    placed = [roi_box(centre, roi_px, shape) for centre in centres]
+    placed = [roi_box(c.centre_px, roi_px, shape) for _, c, _ in found]
     boxes, crowded = separate_boxes(centres, [b for b, _ in placed])
     area = roi_px * roi_px
     h, w = shape
     saturation_linear = float(table[max(response.saturation_level - 1, 0)])
+    level = min(round(bg_grey), table.size - 2)
+    step = float(table[level + 1] - table[level])
     spots: list[MeasuredSpot] = []
     rates: list[float] = []
     for (peak, c, patch), box, (_, clipped), shrunk in zip(
@@ -665,10 +691,11 @@ def measure_bracket(
         lin, sat = patch.view(box)
         local = (0, lin.shape[1], 0, lin.shape[2])
         rois = [
-            accumulated_irradiance(lin[m], sat[m], local, area_px=area) for m in range(len(frames))
+            accumulated_irradiance(lin[m], sat[m], local, border_px=BORDER_PX, area_px=area)
+            for m in range(len(frames))
         ]
         e_r = np.array([r.e_r for r in rois])
-        var = np.array([r.variance for r in rois])
+        var = np.maximum([r.variance for r in rois], _quantisation_variance(lin.shape, area, step))
         nsat = np.array([r.saturated for r in rois])
         slope, sigma, rms, used, flags = _slope(e_r, var, nsat > 0, t, ref, s)
         if clipped:

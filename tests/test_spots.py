@@ -35,6 +35,8 @@ from space.spots import (
 
 # A noisier camera than the bench's: more ambient light and read noise.
 CAMERA = SyntheticCamera(width_px=320, height_px=256, read_noise_e=20.0, background_e_per_s=3e4)
+# The slope and flags do not depend on the k's; distances only need some valid model.
+MODEL = DifferentialModel(np.array([1.0, 0.1, 0.0, 0.0]), np.zeros((4, 4)), REFERENCE_S)
 QUIET = SyntheticCamera(width_px=320, height_px=256)
 CAMERA16 = SyntheticCamera(width_px=320, height_px=256, bits=12, read_noise_e=20.0)
 
@@ -159,6 +161,8 @@ def test_spot_cut_by_the_image_edge_is_flagged_border(response):
     found = measure(CAMERA.bracket(truth, BRACKET_S, rng), response)
     assert len(found.spots) == 1
     assert {"clipped", "border"} <= set(found.spots[0].flags)
+    # Part of its light is outside the image: no distance from it.
+    assert not bool(spot_distance(found.spots[0], MODEL, 5.0).valid)
 
 
 def test_saturated_core_leaves_those_tn_out_and_suggests_shorter(response):
@@ -191,8 +195,7 @@ def test_saturated_reference_gives_no_estimate(response):
     (spot,) = found.spots
     assert {"saturated", "reference_saturated", "no_estimate"} <= set(spot.flags)
     assert math.isnan(spot.slope) and not spot.used.any()
-    model = DifferentialModel(np.array([1.0, 0.1, 0.0, 0.0]), np.zeros((4, 4)), REFERENCE_S)
-    est = spot_distance(spot, model, 5.0)
+    est = spot_distance(spot, MODEL, 5.0)
     assert not bool(est.valid) and math.isnan(float(est.distance_m))
 
 
@@ -217,11 +220,16 @@ def test_ired_switching_mid_bracket_is_inconsistent(response):
     found = measure(CAMERA.bracket(truth, BRACKET_S, rng, lit=lit), response)
     (spot,) = found.spots
     assert "inconsistent" in spot.flags
-    model = DifferentialModel(np.array([1.0, 0.1, 0.0, 0.0]), np.zeros((4, 4)), REFERENCE_S)
-    assert not bool(spot_distance(spot, model, 5.0).valid)
+    assert not bool(spot_distance(spot, MODEL, 5.0).valid)
     steady = measure(CAMERA.bracket(truth, BRACKET_S, rng), response)
     assert "inconsistent" not in steady.spots[0].flags
-    assert bool(spot_distance(steady.spots[0], model, 5.0).valid)
+    estimate = spot_distance(steady.spots[0], MODEL, 5.0)
+    expected = MODEL.distance_from_slope(
+        steady.spots[0].slope, 5.0, sigma_slope=steady.spots[0].sigma_slope
+    )
+    assert bool(estimate.valid)
+    assert float(estimate.distance_m) == pytest.approx(float(expected.distance_m))
+    assert float(estimate.sigma_m) == pytest.approx(float(expected.sigma_m))
 
 
 def test_dim_spots_suggest_a_longer_bracket(response):
@@ -250,10 +258,9 @@ def test_max_spots_keeps_the_brightest(response):
 
 def test_16_bit_frames(response16):
     rng = np.random.default_rng(13)
-    core = 0.9 / (2 * math.pi * 1.5**2)
     truth = [
-        SyntheticSpot(80.6, 70.2, 0.5 * CAMERA16.full_well_e / (0.011 * core), 1.5),
-        SyntheticSpot(230.1, 180.9, 0.3 * CAMERA16.full_well_e / (0.011 * core), 1.5),
+        SyntheticSpot(80.6, 70.2, flux_for(0.5, 2.5), 2.5),
+        SyntheticSpot(230.1, 180.9, flux_for(0.4, 2.0), 2.0),
     ]
     frames = CAMERA16.bracket(truth, BRACKET_S, rng)
     assert frames[0].dtype == np.uint16 and int(frames[3].max()) > 255
@@ -274,16 +281,37 @@ def test_slope_equals_the_reference_path_on_the_same_box(response):
     found = measure(frames, response)
     linear = [response.linearise(f) for f in frames]
     saturated = [response.saturated(f) for f in frames]
-    model = DifferentialModel(np.array([1.0, 0.1, 0.0, 0.0]), np.zeros((4, 4)), REFERENCE_S)
     assert len(found.spots) == 2
     for spot in found.spots:
         ref = spot_radiometry(
-            linear, saturated, np.array(BRACKET_S), spot.box, 5.0, model,
+            linear, saturated, np.array(BRACKET_S), spot.box, 5.0, MODEL,
             combine="slope", area_px=100 * 100,
         )  # fmt: skip
         assert spot.slope == pytest.approx(ref.slope, rel=1e-6)
         assert spot.sigma_slope == pytest.approx(ref.sigma_slope, rel=1e-6)
         assert np.allclose(spot.e_r, ref.e_r, rtol=1e-6)
+
+
+def test_noise_free_background_still_gives_a_slope_and_sigma(quiet_response):
+    # No dark current, ambient or read noise: ROI borders hold one grey level.
+    camera = SyntheticCamera(width_px=200, height_px=160, read_noise_e=0.0, background_e_per_s=0.0)
+    rng = np.random.default_rng(16)
+    truth = [SyntheticSpot(100.4, 80.6, flux_for(0.5, 2.0), 2.0)]
+    found = measure(camera.bracket(truth, BRACKET_S, rng), quiet_response)
+    (spot,) = found.spots
+    assert np.all(spot.e_r_variance > 0)
+    assert spot.slope > 0 and 0 < spot.sigma_slope < 0.1 * spot.slope
+    assert math.isfinite(spot.sigma_px)
+
+
+def test_grey_levels_beyond_the_table_are_an_error(response16):
+    frames = [np.full((64, 64), 100, np.uint16) for _ in BRACKET_S]
+    frames[3][10, 10] = 65535
+    table = response16.inverse.size
+    small = type(response16)(12, response16.inverse[: 2**12], 4000)
+    assert table >= 2**12
+    with pytest.raises(BracketError, match=r"grey level 65535 exceeds the response's 4096-level"):
+        measure(frames, small)
 
 
 def test_malformed_brackets_raise_clear_errors(response):
