@@ -146,23 +146,20 @@ def _measure_scalar(view, positions_m, emitter_axis, exponent):
             gz = (rz * inv_d) * (inv_d * rng) + rng * g * (ez + cos * rz * inv_d)
         else:
             gx, gy, gz = rx * inv_d * factor, ry * inv_d * factor, rz * inv_d * factor
-        h.append((u, v, rng))
-        J.append(
-            (
-                (
-                    ja * a0 + jb * b0 + je * c0,
-                    ja * a1 + jb * b1 + je * c1,
-                    ja * a2 + jb * b2 + je * c2,
-                ),
-                (
-                    jc * a0 + jd * b0 + jf * c0,
-                    jc * a1 + jd * b1 + jf * c1,
-                    jc * a2 + jd * b2 + jf * c2,
-                ),
-                (gx, gy, gz),
-            )
+        h += (u, v, rng)
+        J += (
+            ja * a0 + jb * b0 + je * c0,
+            ja * a1 + jb * b1 + je * c1,
+            ja * a2 + jb * b2 + je * c2,
+            jc * a0 + jd * b0 + jf * c0,
+            jc * a1 + jd * b1 + jf * c1,
+            jc * a2 + jd * b2 + jf * c2,
+            gx,
+            gy,
+            gz,
         )
         visible.append(
             zc > 1e-6 and r2 <= max_r2 and -0.5 <= u < u_max and -0.5 <= v < v_max and cos > 0.0
         )
-    return np.array(h).reshape(-1, 3), np.array(J).reshape(-1, 3, 3), np.array(visible, dtype=bool)
+    n = len(visible)
+    return np.array(h).reshape(n, 3), np.array(J).reshape(n, 3, 3), np.array(visible, dtype=bool)

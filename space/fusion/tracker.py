@@ -11,10 +11,13 @@ All tracks share one filter time, the latest capture time seen:
 
 Measurements per spot: the distorted pixel (2D, through the projection Jacobian) and, where
 given, the on-axis-equivalent range (1D, through the emitter pattern P(θe)). Spots are
-associated to tracks by a χ² gate on the Mahalanobis distance in innovation space and optimal
-assignment (``scipy.optimize.linear_sum_assignment``) on d² + ln|S|. Unassigned spots give
+associated to tracks by a χ² gate on the Mahalanobis distance in innovation space and, where
+gates overlap, optimal assignment (``scipy.optimize.linear_sum_assignment``) on d² + ln|S|.
+Spots left over get a second chance without their range (a range outlier) and then against
+confirmed tracks with a manoeuvre's process noise (hard braking). Still unassigned spots give
 births: from one camera's bearing × range, or, without range, from two cameras' rays that meet.
-Tracks are tentative until ``confirm_hits`` updates and die ``timeout_s`` after their last.
+Tracks are tentative until ``confirm_hits`` updates and die ``timeout_s`` after their last;
+a tentative track indistinguishable from an older one is removed.
 """
 
 from __future__ import annotations
@@ -335,28 +338,23 @@ class Tracker:
         """Spots -> measurements z (S, 3) [u, v, range], variances (S, 3), ranged (S,)."""
         ignored = self.config.range_ignored_flags
         rows = []
-        ok = True
         isfinite = math.isfinite
         for spot in spots:
             u, v = spot.pixel_px
             sigma, r, sigma_r = spot.sigma_px, spot.range_m, spot.sigma_range_m
+            ok = isfinite(u) and isfinite(v) and isfinite(sigma) and sigma > 0
             if r is None or sigma_r is None or (spot.flags and not ignored.isdisjoint(spot.flags)):
-                r, sigma_r = 0.0, math.nan
-            elif not (isfinite(r) and isfinite(sigma_r) and r > 0 and sigma_r > 0):
-                ok = False
-            ok = ok and isfinite(u) and isfinite(v) and isfinite(sigma) and sigma > 0
-            rows.append((u, v, r, sigma, sigma_r))
+                rows.append((u, v, 0.0, sigma * sigma, sigma * sigma, _UNRANGED_VARIANCE, 0.0))
+            else:
+                ok = ok and isfinite(r) and isfinite(sigma_r) and r > 0 and sigma_r > 0
+                rows.append((u, v, r, sigma * sigma, sigma * sigma, sigma_r * sigma_r, 1.0))
             if not ok:
                 raise FusionError(
                     f"tracker: camera {camera_id!r} spot {len(rows) - 1} has a non-finite or "
                     "non-positive pixel, sigma or range"
                 )
-        table = np.array(rows, dtype=np.float64).reshape(-1, 5)
-        ranged = table[:, 4] == table[:, 4]
-        z = table[:, :3]
-        variance = np.empty((table.shape[0], 3))
-        variance[:, 0] = variance[:, 1] = table[:, 3] ** 2
-        variance[:, 2] = np.where(ranged, table[:, 4] ** 2, _UNRANGED_VARIANCE)
+        table = np.array(rows, dtype=np.float64).reshape(-1, 7)
+        z, variance, ranged = table[:, :3], table[:, 3:6], table[:, 6] > 0
         return z, variance, ranged
 
     def _expire(self, now_ns: int) -> list[int]:
@@ -426,20 +424,21 @@ class Tracker:
         """Associate the still unassigned spots to tracks ``rows`` (whose innovation
         covariances without measurement noise are ``S``) and update the tracks that take one;
         marks those spots and returns the updated rows."""
-        cols = np.nonzero(bracket.unassigned)[0]
-        variance, ranged = bracket.variance[cols], bracket.ranged[cols]
+        first = with_range and rows.size == self._tracks.ids.size
+        if first:  # every spot and every track: no subsets to gather
+            cols = np.arange(bracket.z.shape[0])
+            ids, h, z = self._tracks.ids, bracket.h, bracket.z
+            variance, ranged = bracket.variance, bracket.ranged
+        else:
+            cols = np.nonzero(bracket.unassigned)[0]
+            ids, h, z = self._tracks.ids[rows], bracket.h[rows], bracket.z[cols]
+            variance, ranged = bracket.variance[cols], bracket.ranged[cols]
         if not with_range:
             variance = variance.copy()
             variance[:, 2] = _UNRANGED_VARIANCE
             ranged = np.zeros_like(ranged)
         picked, spots, S_inv, nu = self._associate(
-            self._tracks.ids[rows],
-            bracket.timestamp_ns,
-            bracket.h[rows],
-            S,
-            bracket.z[cols],
-            variance,
-            ranged,
+            ids, bracket.timestamp_ns, h, S, z, variance, ranged
         )
         if not picked.size:
             return _NO_ROWS
@@ -480,8 +479,17 @@ class Tracker:
             allowed &= ~off[:, None]
         if not allowed.any():
             return _NO_ROWS, _NO_ROWS, None, None
-        # ln|S| penalises loose tracks (tentative, long coasting) against tight ones.
-        # Rangeless spots carry the loose range variance in S: take its logarithm back out.
+        if allowed.sum(axis=0).max() == 1 and allowed.sum(axis=1).max() == 1:
+            rows, cols = np.nonzero(allowed)  # disjoint gates: nothing to choose
+        else:
+            rows, cols = self._best_pairs(S_all, d2, allowed, ranged)
+        return rows, cols, S_inv[rows, cols], nu[rows, cols]
+
+    @staticmethod
+    def _best_pairs(S_all, d2, allowed, ranged) -> tuple[np.ndarray, np.ndarray]:
+        """Optimal one-to-one assignment within the gates, cost d² + ln|S|: the log-determinant
+        penalises loose tracks (tentative, long coasting) against tight ones. Rangeless spots
+        carry the loose range variance in S, whose logarithm is taken back out."""
         logdet = np.linalg.slogdet(S_all)[1] - np.where(ranged, 0.0, _LOG_UNRANGED)
         cost = np.where(allowed, d2 + logdet, 1e9)
         if cost.shape[0] == 1 or cost.shape[1] == 1:
@@ -490,8 +498,7 @@ class Tracker:
         else:
             rows, cols = linear_sum_assignment(cost)
         keep = allowed[rows, cols]
-        rows, cols = rows[keep], cols[keep]
-        return rows, cols, S_inv[rows, cols], nu[rows, cols]
+        return rows[keep], cols[keep]
 
     def _correct(self, rows, H, S_inv, nu, camera_id: str, timestamp_ns: int) -> None:
         """Kalman update of tracks ``rows`` with innovations ``nu`` (k, 3) whose inverse
@@ -503,9 +510,11 @@ class Tracker:
         tracks.x[rows] += (gain @ nu[:, :, None])[:, :, 0]
         P = P - gain @ HP
         tracks.P[rows] = 0.5 * (P + P.transpose(0, 2, 1))
-        tracks.hits[rows] += 1
-        tracks.last_ns[rows] = np.maximum(tracks.last_ns[rows], timestamp_ns)
-        tracks.confirmed[rows] |= tracks.hits[rows] >= self.config.confirm_hits
+        hits = tracks.hits[rows] + 1
+        tracks.hits[rows] = hits
+        tracks.confirmed[rows] |= hits >= self.config.confirm_hits
+        last = tracks.last_ns[rows]
+        tracks.last_ns[rows] = np.where(last > timestamp_ns, last, timestamp_ns)
         for track_id in tracks.ids[rows].tolist():
             self._track_cameras.setdefault(track_id, {})[camera_id] = timestamp_ns
 
@@ -643,21 +652,27 @@ class Tracker:
             P = F @ P @ F.T + (_process_noise(dt_s, self._q) if dt_s > 0 else 0.0)
         horizon = int(self.config.timeout_s * 1e9)
         out = []
-        for k, row in enumerate(rows.tolist()):
-            track_id = int(tracks.ids[row])
+        columns = zip(
+            tracks.ids[rows].tolist(),
+            tracks.confirmed[rows].tolist(),
+            tracks.hits[rows].tolist(),
+            tracks.last_ns[rows].tolist(),
+            strict=True,
+        )
+        for k, (track_id, confirmed, hits, last_ns) in enumerate(columns):
             cams = self._track_cameras.get(track_id, {})
             out.append(
                 TrackEstimate(
-                    track_id=track_id,
-                    timestamp_ns=now_ns,
-                    position_m=x[k, :3],
-                    velocity_m_s=x[k, 3:],
-                    covariance_m2=P[k, :3, :3],
-                    velocity_covariance_m2_s2=P[k, 3:, 3:],
-                    confirmed=bool(tracks.confirmed[row]),
-                    hits=int(tracks.hits[row]),
-                    last_update_ns=int(tracks.last_ns[row]),
-                    cameras=tuple(sorted(c for c, t in cams.items() if now_ns - t <= horizon)),
+                    track_id,
+                    now_ns,
+                    x[k, :3],
+                    x[k, 3:],
+                    P[k, :3, :3],
+                    P[k, 3:, 3:],
+                    confirmed,
+                    hits,
+                    last_ns,
+                    tuple(sorted(c for c, t in cams.items() if now_ns - t <= horizon)),
                 )
             )
         return out
