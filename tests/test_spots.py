@@ -43,17 +43,17 @@ CAMERA16 = SyntheticCamera(width_px=320, height_px=256, bits=12, read_noise_e=20
 
 @pytest.fixture(scope="module")
 def response():
-    return estimate_response(CAMERA, seed=101)
+    return estimate_response(CAMERA, seed=101, max_samples=2000)
 
 
 @pytest.fixture(scope="module")
 def quiet_response():
-    return estimate_response(QUIET, seed=103)
+    return estimate_response(QUIET, seed=103, max_samples=2000)
 
 
 @pytest.fixture(scope="module")
 def response16():
-    return estimate_response(CAMERA16, seed=102)
+    return estimate_response(CAMERA16, seed=102, max_samples=2000)
 
 
 def flux_for(peak_fraction: float, sigma_px: float, exposure_s: float = 0.011) -> float:
@@ -385,3 +385,19 @@ def test_separated_boxes_never_overlap_and_keep_their_centres(centres, roi_px):
         for j in range(i + 1, len(placed)):
             if overlap(a, placed[j]):
                 assert crowded[i] or crowded[j]
+
+
+def test_camera_bench_reports_its_figures():
+    from space.bench.camera import format_camera_bench, run_camera_bench
+
+    result = run_camera_bench(repeats=3, centroid_brackets=3, response_samples=2000)
+    assert result["spots_found"] == result["spots_rendered"] == 3
+    assert result["max_position_error_px"] < 0.05
+    assert result["centroid_rms_px"] < 0.05
+    for key in ("ms_per_bracket", "baseline_ms_per_bracket", "speedup", "read_frame_ms"):
+        assert result[key] > 0
+    assert result["speedup"] == pytest.approx(
+        result["baseline_ms_per_bracket"] / result["ms_per_bracket"]
+    )
+    text = format_camera_bench(result)
+    assert "measure_bracket" in text and "baseline" in text and "speedup" in text

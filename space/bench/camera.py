@@ -33,6 +33,7 @@ from space.spots import measure_bracket
 
 BRACKET_S = (0.002, 0.009, 0.010, 0.011)
 REFERENCE_S = 0.002
+BASELINE_EVERY = 10
 
 
 @dataclass(frozen=True)
@@ -134,8 +135,11 @@ def _add_spot(lam: np.ndarray, spot: SyntheticSpot, exposure_s: float) -> None:
         lam[r0:r1, c0:c1] += total * fraction * np.outer(py, px)
 
 
-def estimate_response(camera: SyntheticCamera, seed: int) -> InverseResponse:
-    """Inverse response from a rendered exposure stack of a smooth ramp scene (own seed)."""
+def estimate_response(
+    camera: SyntheticCamera, seed: int, max_samples: int = 20_000
+) -> InverseResponse:
+    """Inverse response from a rendered exposure stack of a smooth ramp scene (own seed);
+    ``max_samples`` pixel locations are fitted (fewer: faster, slightly less linear)."""
     from calibration.response import estimate_inverse_response
 
     small = SyntheticCamera(**{**camera.__dict__, "width_px": 128, "height_px": 96})
@@ -145,7 +149,7 @@ def estimate_response(camera: SyntheticCamera, seed: int) -> InverseResponse:
     scene = ramp * small.full_well_e / 0.004
     exposures = np.geomspace(0.0002, 0.02, 14)
     images = [small.capture([], float(t), rng, scene) for t in exposures]
-    return estimate_inverse_response(images, exposures, seed=seed).response
+    return estimate_inverse_response(images, exposures, seed=seed, max_samples=max_samples).response
 
 
 def bench_spots(camera: SyntheticCamera, rng: np.random.Generator) -> list[SyntheticSpot]:
@@ -197,14 +201,24 @@ def baseline_bracket(
 # --- timing and accuracy --------------------------------------------------------------------
 
 
-def _median_ms(fn: Callable[[], object], repeats: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
+def _times_ms(
+    fns: Sequence[Callable[[], object]], repeats: int, every: Sequence[int]
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Wall and thread-CPU times (ms) of interleaved calls: ``fns[k]`` runs on every
+    ``every[k]``-th of ``repeats`` rounds, so that all see the same machine load. One warm-up
+    call each. CPU time leaves out the time the thread waited for a core."""
+    for fn in fns:
         fn()
-        times.append(time.perf_counter() - start)
-    return 1e3 * float(np.median(times))
+    wall: list[list[float]] = [[] for _ in fns]
+    cpu: list[list[float]] = [[] for _ in fns]
+    for i in range(repeats):
+        for k, fn in enumerate(fns):
+            if i % every[k] == 0:
+                start, start_cpu = time.perf_counter(), time.thread_time()
+                fn()
+                cpu[k].append(time.thread_time() - start_cpu)
+                wall[k].append(time.perf_counter() - start)
+    return [(1e3 * np.array(w), 1e3 * np.array(c)) for w, c in zip(wall, cpu, strict=True)]
 
 
 def centroid_errors(
@@ -240,18 +254,24 @@ def run_camera_bench(
     repeats: int = 300,
     centroid_brackets: int = 60,
     threads: int = 1,
+    response_samples: int = 20_000,
 ) -> dict:
     """Time :func:`measure_bracket` and the baseline on one rendered bracket; centroid RMS.
 
     Returns the JSON-ready figures: ``ms_per_bracket``, ``baseline_ms_per_bracket``,
-    ``speedup``, ``read_frame_ms`` (medians over ``repeats``), spot counts, and the centroid
-    RMS error (px) with the median reported ``sigma_px`` over ``centroid_brackets`` spots.
+    ``speedup``, ``read_frame_ms`` (medians over ``repeats`` interleaved rounds; the baseline
+    runs in every ``BASELINE_EVERY``-th round), ``ms_per_bracket_p10`` (10th percentile: the
+    cost when nothing else competes for the machine), ``cpu_ms_per_bracket``,
+    ``baseline_cpu_ms_per_bracket`` and ``cpu_speedup`` (thread CPU time, which time spent
+    waiting for a core on a busy machine does not inflate), spot counts, and the centroid RMS error
+    (px per axis) with the median reported ``sigma_px`` over ``centroid_brackets`` spots.
+    ``response_samples``: pixel locations of the response calibration.
     """
     previous = cv2.getNumThreads()
     cv2.setNumThreads(threads)
     try:
         camera = SyntheticCamera()
-        response = estimate_response(camera, seed + 1000)
+        response = estimate_response(camera, seed + 1000, response_samples)
         rng = np.random.default_rng(seed)
         truth = bench_spots(camera, rng)
         frames = camera.bracket(truth, BRACKET_S, rng)
@@ -263,9 +283,11 @@ def run_camera_bench(
             return baseline_bracket(frames, BRACKET_S, response)
 
         found, base = ours(), baseline()
-        ms = _median_ms(ours, repeats)
-        base_ms = _median_ms(baseline, max(repeats // 10, 5))
-        read_ms = _median_ms(frames[0].copy, repeats)
+        (ours_ms, ours_cpu), (base_all, base_cpu), (read_all, _) = _times_ms(
+            (ours, baseline, frames[0].copy), repeats, (1, BASELINE_EVERY, 1)
+        )
+        ms, base_ms, read_ms = (float(np.median(x)) for x in (ours_ms, base_all, read_all))
+        cpu_ms, base_cpu_ms = float(np.median(ours_cpu)), float(np.median(base_cpu))
         matched = [
             min(math.hypot(s.u_px - p.u_px, s.v_px - p.v_px) for s in found.spots) for p in truth
         ]
@@ -284,6 +306,10 @@ def run_camera_bench(
         "baseline_spots_found": len(base),
         "max_position_error_px": float(max(matched)) if found.spots else None,
         "ms_per_bracket": ms,
+        "ms_per_bracket_p10": float(np.percentile(ours_ms, 10)),
+        "cpu_ms_per_bracket": cpu_ms,
+        "baseline_cpu_ms_per_bracket": base_cpu_ms,
+        "cpu_speedup": base_cpu_ms / cpu_ms,
         "baseline_ms_per_bracket": base_ms,
         "speedup": base_ms / ms,
         "read_frame_ms": read_ms,
@@ -306,8 +332,11 @@ def format_camera_bench(result: dict) -> str:
             f"(baseline {result['baseline_spots_found']}), worst position error "
             f"{result['max_position_error_px']:.3f} px",
             f"measure_bracket: {result['ms_per_bracket']:.3f} ms per bracket "
-            f"(target <= {result['targets']['ms_per_bracket']})",
+            f"(10th percentile {result['ms_per_bracket_p10']:.3f}; "
+            f"target <= {result['targets']['ms_per_bracket']})",
             f"baseline:        {result['baseline_ms_per_bracket']:.3f} ms per bracket",
+            f"thread CPU time: {result['cpu_ms_per_bracket']:.3f} ms vs baseline "
+            f"{result['baseline_cpu_ms_per_bracket']:.3f} ms ({result['cpu_speedup']:.1f}x)",
             f"speedup:         {result['speedup']:.1f}x "
             f"(target >= {result['targets']['speedup']:g})",
             f"read one frame:  {result['read_frame_ms']:.3f} ms (the floor)",
