@@ -16,12 +16,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from space.errors import SpaceError
+from space.errors import ConfigError, SpaceError
 from space.radiometry import (
     DifferentialModel,
     DistanceEstimate,
@@ -128,9 +128,9 @@ class SpotSettings:
 
     def __post_init__(self) -> None:
         if self.decimation < 1:
-            raise ValueError(f"spot settings: decimation must be >= 1, got {self.decimation}")
+            raise ConfigError(f"spot settings: decimation must be >= 1, got {self.decimation}")
         if not 0 < self.dim_fraction < self.target_fraction < self.headroom <= 1:
-            raise ValueError(
+            raise ConfigError(
                 "spot settings: need 0 < dim_fraction < target_fraction < headroom <= 1"
             )
 
@@ -176,7 +176,8 @@ class BracketSpots:
     deviation and the detection threshold (raw grey levels). ``suggested_exposures_s``: the
     bracket to use next (t_r unchanged, the t_n scaled), equal to ``exposures_s`` when no
     change is needed; ``suggestion``: ``""``, ``"shorter"`` (a spot saturates or would) or
-    ``"longer"`` (every spot is dim).
+    ``"longer"`` (every spot is dim). ``detection_index``: the frame spots were found on (the
+    longest exposure).
     """
 
     spots: tuple[MeasuredSpot, ...]
@@ -187,7 +188,7 @@ class BracketSpots:
     threshold_grey: float
     suggested_exposures_s: tuple[float, ...]
     suggestion: str = ""
-    detection_index: int = field(default=-1)
+    detection_index: int = -1
 
     @property
     def adapted(self) -> bool:
@@ -209,7 +210,7 @@ def _check_bracket(
         raise BracketError(f"bracket: {m} frame(s), at least a reference and one t_n needed")
     first = frames[0]
     for i, frame in enumerate(frames):
-        if not isinstance(frame, np.ndarray) or frame.ndim != 2:
+        if not isinstance(frame, np.ndarray) or frame.ndim != 2 or frame.size == 0:
             shape = getattr(frame, "shape", type(frame).__name__)
             raise BracketError(f"bracket frame {i}: expected a grey (H, W) array, got {shape}")
         if frame.dtype not in (np.uint8, np.uint16):
@@ -383,11 +384,14 @@ class _Patch:
 
     @classmethod
     def cut(
-        cls, frames: Sequence[np.ndarray], response: InverseResponse, region: tuple[int, ...]
+        cls,
+        frames: Sequence[np.ndarray],
+        response: InverseResponse,
+        region: tuple[int, int, int, int],
     ) -> _Patch:
         r0, r1, c0, c1 = region
         raw = np.stack([f[r0:r1, c0:c1] for f in frames])
-        return cls(tuple(region), response.linearise(raw), response.saturated(raw))  # type: ignore[arg-type]
+        return cls(region, response.linearise(raw), response.saturated(raw))
 
     def view(self, box: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
         """Linear and saturated (M, ·, ·) views of ``box`` (frame coordinates, inside)."""
@@ -419,14 +423,16 @@ def _radius(raw: np.ndarray, table: np.ndarray, bg_linear: float, settings: Spot
 
 def _centroid_in(
     lin: np.ndarray, sat: np.ndarray, box: Sequence[int], threshold_sigmas: float
-) -> _Centroid:
+) -> tuple[float, float, float, np.ndarray, np.ndarray]:
     """Weighted centroid over the frames of a linear window stack ``lin`` (M, h, w) at ``box``.
 
     Each frame's window border gives its background and noise; pixels count by how far they
     rise above background + ``threshold_sigmas`` noise. Frames with saturated window pixels
     are left out unless every frame has some (then those with the fewest count). ``sigma_px``
     is the larger of the background-limited estimate and the scatter of the frames' own
-    centroids (which carries the shot noise a border cannot show).
+    centroids (which carries the shot noise a border cannot show). Returns (u, v, sigma_px,
+    peak linear value per frame (M,), saturated pixels per frame (M,)); sigma is NaN when no
+    pixel rises above the threshold.
     """
     r0, r1, c0, c1 = box
     m = lin.shape[0]
@@ -444,10 +450,8 @@ def _centroid_in(
     wx = wts.sum(axis=1, dtype=np.float64)  # (k, w)
     total = wy.sum(axis=1)  # (k,)
     big = float(total.sum())
-    radius = (r1 - r0) // 2
     if big <= 0:
-        u, v = 0.5 * (c0 + c1 - 1), 0.5 * (r0 + r1 - 1)
-        return _Centroid(u, v, math.nan, radius, (round(u), round(v)), peak, nsat)
+        return 0.5 * (c0 + c1 - 1), 0.5 * (r0 + r1 - 1), math.nan, peak, nsat
     rows = np.arange(r0, r1, dtype=np.float64)
     cols = np.arange(c0, c1, dtype=np.float64)
     uf, vf = wx @ cols, wy @ rows  # (k,) first moments
@@ -461,7 +465,7 @@ def _centroid_in(
         frame_spread = (uf[good] / total[good] - u) ** 2 + (vf[good] / total[good] - v) ** 2
         scatter = float(((total[good] / big) ** 2 * frame_spread).sum()) / 2 * k / (k - 1)
         var = max(var, scatter)
-    return _Centroid(u, v, math.sqrt(var), radius, (round(u), round(v)), peak, nsat)
+    return u, v, math.sqrt(var), peak, nsat
 
 
 def _measure_centroid(
@@ -490,14 +494,14 @@ def _measure_centroid(
     cu, cv = u0, v0
     for _ in range(2):
         box = _window(shape, cu, cv, radius)
-        c = _centroid_in(*patch.view(box), box, settings.centroid_threshold_sigmas)
-        if not math.isfinite(c.sigma_px) or (
-            abs(round(c.u_px) - cu) <= 1 and abs(round(c.v_px) - cv) <= 1
-        ):
+        u, v, sigma, peak_linear, nsat = _centroid_in(
+            *patch.view(box), box, settings.centroid_threshold_sigmas
+        )
+        if not math.isfinite(sigma) or (abs(round(u) - cu) <= 1 and abs(round(v) - cv) <= 1):
             break
-        cu, cv = round(c.u_px), round(c.v_px)
+        cu, cv = round(u), round(v)
         patch = _Patch.cut(frames, response, _window(shape, cu, cv, half))
-    return replace(c, centre_px=(cu, cv)), patch
+    return _Centroid(u, v, sigma, radius, (cu, cv), peak_linear, nsat), patch
 
 
 # --- ROIs -----------------------------------------------------------------------------------
