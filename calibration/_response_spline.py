@@ -53,8 +53,9 @@ class MonotoneBasis:
 
 
 def level_of(table: np.ndarray, value: np.ndarray | float) -> np.ndarray:
-    """Invert a non-decreasing (L,) table: the fractional grey level(s) where ``table`` reaches
-    ``value``, linear between levels, clamped to the table's ends."""
+    """Invert a non-decreasing (L,) table: the fractional grey level(s) where ``table`` takes
+    ``value``, linear between levels (on a flat run, its last level), clamped to the ends."""
     levels = np.arange(table.size, dtype=np.float64)
-    rising = np.concatenate(([True], np.diff(table) > 0))
-    return np.interp(value, table[rising], levels[rising])
+    running = np.maximum.accumulate(np.asarray(table, dtype=np.float64))
+    rising = np.concatenate((running[1:] > running[:-1], [True]))
+    return np.interp(value, running[rising], levels[rising])

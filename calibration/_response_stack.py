@@ -86,15 +86,6 @@ class Samples:
     bits: int
     window: ExposureWindow
 
-    @property
-    def pixels(self) -> int:
-        return int(self.levels.shape[0])
-
-    @property
-    def count(self) -> int:
-        """Number of usable (location, exposure) samples."""
-        return int(self.usable.sum())
-
 
 def _grey(image: object, index: int) -> np.ndarray:
     if not isinstance(image, np.ndarray):
@@ -150,17 +141,18 @@ def make_stack(images: Sequence[np.ndarray], exposures_s: Sequence[float]) -> St
     return Stack(frames=frames, exposures_s=sorted_t, bits=8 * first.dtype.itemsize)
 
 
-def exposure_window(
-    stack: Stack, under: float = UNDER_FRACTION, over: float = OVER_FRACTION
-) -> ExposureWindow:
+def exposure_window(stack: Stack) -> ExposureWindow:
     """Black level, clip level and the usable grey-level window, from the stack's own data."""
     black = float(np.percentile(stack.frames[0], BLACK_PERCENTILE))
     floor, clip = int(stack.frames.min()), int(stack.frames.max())
     longest = stack.frames[-1]
-    clipped = bool(np.count_nonzero(longest == clip) >= CLIP_PIXEL_FRACTION * longest.size)
+    # The container's top level is the converter's limit, a clip however few pixels reach it.
+    clipped = clip == 2**stack.bits - 1 or bool(
+        np.count_nonzero(longest == clip) >= CLIP_PIXEL_FRACTION * longest.size
+    )
     span = max(clip - black, 0.0)
-    low = black + under * span
-    high = clip - over * span if clipped else clip + 0.5
+    low = black + UNDER_FRACTION * span
+    high = clip - OVER_FRACTION * span if clipped else clip + 0.5
     return ExposureWindow(black, floor, clip, clipped, low, high)
 
 

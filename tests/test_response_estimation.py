@@ -8,6 +8,7 @@ response (not a gamma) and quantisation.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -133,6 +134,7 @@ def test_recovers_curve_of_12_bit_data_in_16_bit_images():
 
 
 def test_recovers_curve_from_colour_stack():
+    # A neutral scene (as behind an infrared filter) with independent noise per channel.
     images, exposures = make_stack(4, colour=True)
     assert images[0].shape == (96, 128, 3)
     fit = estimate_inverse_response(images, exposures)
@@ -140,6 +142,9 @@ def test_recovers_curve_from_colour_stack():
     assert absolute < 0.01
     assert relative < 0.015
     assert shape < 0.005
+    grey = [cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) for image in images]
+    as_grey = estimate_inverse_response(grey, exposures)
+    np.testing.assert_array_equal(fit.response.inverse, as_grey.response.inverse)
 
 
 def test_pedestal_is_found_and_removed(fit8):
@@ -163,11 +168,14 @@ def test_beats_debevec_on_linearity(stack8, fit8):
     assert debevec.method == "debevec"
     assert debevec.pedestal == 0.0 and debevec.black_level is None
     assert debevec.response.inverse[-1] == pytest.approx(1.0)
-    # Scored on a second stack of the same camera, which neither fit has seen.
-    other = make_stack(11)
+    # Scored on a larger stack of the same camera, which neither fit has seen; the true
+    # inverse scores ~0.0012 there (what is left is noise and quantisation).
+    other = make_stack(11, shape=(384, 512))
+    truth = InverseResponse(8, np.maximum.accumulate(true_table(255, 0.04)))
     ours = linearity_error(fit8.response, *other)
     theirs = linearity_error(debevec.response, *other)
-    assert ours < 0.7 * theirs
+    assert ours < 0.5 * theirs
+    assert ours < 1.3 * linearity_error(truth, *other)
     assert errors_in_range(fit8, 255, 0.04)[2] < 0.5 * errors_in_range(debevec, 255, 0.04)[2]
 
 
@@ -177,7 +185,7 @@ def test_linearity_error_tells_right_from_wrong_inverse(stack8):
     assert linearity_error(InverseResponse.identity(8), *stack8) > 0.05
 
 
-def test_same_seed_same_table_and_folder_matches_arrays(tmp_path, stack8, fit8):
+def test_folder_and_any_frame_order_give_the_same_table(tmp_path, stack8, fit8):
     images, exposures = stack8
     with FrameFolderWriter(tmp_path / "stack") as writer:
         for bracket, (image, t) in enumerate(zip(images, exposures, strict=True)):
@@ -192,6 +200,9 @@ def test_same_seed_same_table_and_folder_matches_arrays(tmp_path, stack8, fit8):
     from_folder = estimate_from_folder(tmp_path / "stack")
     np.testing.assert_array_equal(from_folder.response.inverse, fit8.response.inverse)
     assert from_folder.exposures_s == pytest.approx(tuple(exposures))
+    order = np.random.default_rng(0).permutation(len(images))
+    shuffled = estimate_inverse_response([images[j] for j in order], [exposures[j] for j in order])
+    np.testing.assert_array_equal(shuffled.response.inverse, fit8.response.inverse)
 
 
 def test_folder_of_two_cameras_is_refused(tmp_path, stack8):
