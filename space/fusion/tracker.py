@@ -135,8 +135,7 @@ class TrackEstimate(NamedTuple):
     cameras: tuple[str, ...]
 
 
-@dataclass(frozen=True)
-class Association:
+class Association(NamedTuple):
     """What one bracket did: tracks it updated (``seen``), tracks it should have seen — in
     the camera's image and facing it — but did not (``expected``), tracks ``born`` and
     tracks that ``died`` (timed out or merged) while processing it."""
