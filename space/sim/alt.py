@@ -41,6 +41,7 @@ from space.sim.scene import (
 
 WINDOW_HALF_PX = 70
 TILE_MARGIN_PX = 64
+TILE_CACHE = 6  # background tiles kept, one per background level (exposure)
 SOBOL_LOG2 = 18  # noise-free photon samples per spot: 2**18
 HALO_CUT = 8.0  # halo photons beyond this many scale lengths are dropped (and renormalised)
 
@@ -271,8 +272,10 @@ class AltSimCamera:
             shape = (p.rows + TILE_MARGIN_PX, p.columns + TILE_MARGIN_PX)
             sigma = math.sqrt(background_e * p.photon_noise + p.read_sigma_e**2)
             charge = background_e + sigma * self._rng.standard_normal(shape, dtype=np.float32)
-            dn = np.floor(charge / p.electrons_per_dn + p.offset_dn)
-            self._tiles = {background_e: self._lut[np.clip(dn, 0, self._adc_max).astype(np.uint16)]}
+            dn = np.clip(np.floor(charge / p.electrons_per_dn + p.offset_dn), 0, self._adc_max)
+            if len(self._tiles) >= TILE_CACHE:
+                self._tiles.pop(next(iter(self._tiles)))
+            self._tiles[background_e] = self._lut[dn.astype(np.uint16)]
         return self._tiles[background_e]
 
     # --- capture ---------------------------------------------------------------------------

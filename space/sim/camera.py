@@ -304,7 +304,13 @@ class SimCamera:
         return integration_s * (s.dark_current_e_per_s + scale * s.ambient_e_per_s)
 
     def _background_mean(
-        self, integration_s: float, scale: float, row0: int, row1: int, col0: int = 0, col1=None
+        self,
+        integration_s: float,
+        scale: float,
+        row0: int,
+        row1: int,
+        col0: int = 0,
+        col1: int | None = None,
     ) -> np.ndarray:
         """Expected dark + ambient electrons over rows [row0, row1) × cols [col0, col1)."""
         s = self.profile.sensor

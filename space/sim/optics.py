@@ -4,8 +4,11 @@
   inside the radius where the distortion polynomial still grows (beyond it, points would fold
   back into the image).
 - Falloff: the aperture is foreshortened by ``cos θc``; a wide-angle pupil grows off axis; a
-  stop in front of the pupil clips the beam (the overlap of two circles). The filter's
-  transmission shift is spectral and lives in :mod:`space.sim.ired`.
+  stop in front of the pupil clips the beam (the overlap of two circles). For a point source
+  at a known distance that is all of natural vignetting: the other cos³ of the cos⁴ law
+  (distance to a flat scene, obliquity on the sensor) spread an extended scene's light, they
+  do not remove a point's. The filter's off-axis shift is spectral and lives in
+  :mod:`space.sim.ired`.
 - Spot: thin-lens defocus blur circle (a pillbox) convolved with a Gaussian (aberrations,
   diffraction, the IRED's geometric image), plus a faint wide Gaussian halo (flare). The
   pillbox ⊗ Gaussian radial profile is exact (non-central χ² CDF) and integrated over pixel
