@@ -63,6 +63,8 @@ class ResponseFit:
     :func:`linearity_error` on this stack: the inverse's own systematic error.
     ``scored``: samples those two figures pool. ``samples``/``pixels``: (pixel, exposure)
     samples and pixel locations the method fitted (Debevec: its grid, all exposures).
+    ``exposure_offset_s``: actual minus commanded exposure time as the spline fit found it
+    (0 for Debevec, which assumes none); the two scores use commanded time plus this offset.
     ``residual_levels``: the spline fit's RMS residual in grey levels (None for Debevec).
     ``low_level``/``high_level``: the exposure window, in grey levels; ``saturation_level``
     is in ``response``.
@@ -77,6 +79,7 @@ class ResponseFit:
     samples: int
     pixels: int
     black_level: float | None
+    exposure_offset_s: float
     residual_levels: float | None
     low_level: float
     high_level: float
@@ -90,6 +93,7 @@ class ResponseFit:
             "saturation_level": self.response.saturation_level,
             "pedestal": self.pedestal,
             "black_level": self.black_level,
+            "exposure_offset_s": self.exposure_offset_s,
             "residual_rms": self.residual_rms,
             "linearity": self.linearity,
             "residual_levels": self.residual_levels,
@@ -117,7 +121,9 @@ def _debevec_table(stack: Stack, pixels: int) -> np.ndarray:
     return table / table[-1]
 
 
-def _scored_samples(response: InverseResponse, stack: Stack, max_samples: int, seed: int):
+def _scored_samples(
+    response: InverseResponse, stack: Stack, offset_s: float, max_samples: int, seed: int
+) -> Samples:
     if response.bits != stack.bits:
         raise CalibrationError(
             f"response: a {response.bits}-bit table cannot score a {stack.bits}-bit stack"
@@ -125,7 +131,8 @@ def _scored_samples(response: InverseResponse, stack: Stack, max_samples: int, s
     window = exposure_window(stack)
     if response.saturation_level < window.high_level:
         window = replace(window, high_level=float(response.saturation_level))
-    return sample_stack(stack, window, max_samples, seed)
+    samples = sample_stack(stack, window, max_samples, seed)
+    return replace(samples, exposures_s=samples.exposures_s + offset_s)
 
 
 def _scores(response: InverseResponse, samples: Samples) -> tuple[float, float, int]:
@@ -168,13 +175,14 @@ def estimate_inverse_response(
         fit = fit_monotone_spline(samples)
         response = InverseResponse(stack.bits, fit.table, saturation)
         pedestal, black, residual_levels = fit.pedestal, fit.black_level, fit.residual_levels
-        fitted, pixels = fit.samples, fit.pixels
+        fitted, pixels, offset = fit.samples, fit.pixels, fit.exposure_offset_s
     else:
         pixels = min(max_samples, DEBEVEC_MAX_PIXELS)
         response = InverseResponse(stack.bits, _debevec_table(stack, pixels), saturation)
-        pedestal, black, residual_levels = 0.0, None, None
+        pedestal, black, residual_levels, offset = 0.0, None, None, 0.0
         fitted = pixels * len(stack.exposures_s)
-    rms, linearity, scored = _scores(response, _scored_samples(response, stack, max_samples, seed))
+    scoring = _scored_samples(response, stack, offset, max_samples, seed)
+    rms, linearity, scored = _scores(response, scoring)
     return ResponseFit(
         response=response,
         method=method,
@@ -185,6 +193,7 @@ def estimate_inverse_response(
         samples=fitted,
         pixels=pixels,
         black_level=black,
+        exposure_offset_s=offset,
         residual_levels=residual_levels,
         low_level=window.low_level,
         high_level=window.high_level,
@@ -197,6 +206,7 @@ def linearity_error(
     images: Sequence[np.ndarray],
     exposures_s: Sequence[float],
     *,
+    exposure_offset_s: float = 0.0,
     max_samples: int = DEFAULT_MAX_PIXELS,
     seed: int = 0,
 ) -> float:
@@ -206,12 +216,18 @@ def linearity_error(
     Pixel locations are sampled as by :func:`estimate_inverse_response`; of each, the
     well-exposed samples below the table's saturation level and at least
     ``SCORE_MIN_IRRADIANCE`` of full scale are scored. Each sample ``g(M_pj)`` is compared with
-    ``E_p t_j``, ``E_p`` the least-squares irradiance from the location's other samples; the
-    relative deviations are averaged per grey level (which cancels sensor noise and keeps the
-    inverse's error) and the RMS is taken over all scored samples.
+    ``E_p (t_j + exposure_offset_s)``, ``E_p`` the least-squares irradiance from the location's
+    other samples; the relative deviations are averaged per grey level (which cancels sensor
+    noise and keeps the inverse's error) and the RMS is taken over all scored samples.
     """
     stack = make_stack(images, exposures_s)
-    return _scores(response, _scored_samples(response, stack, max_samples, seed))[1]
+    if not np.isfinite(exposure_offset_s) or exposure_offset_s <= -stack.exposures_s[0]:
+        raise CalibrationError(
+            f"response: exposure offset {exposure_offset_s:g} s leaves the shortest exposure "
+            f"({stack.exposures_s[0]:g} s) not positive"
+        )
+    scoring = _scored_samples(response, stack, exposure_offset_s, max_samples, seed)
+    return _scores(response, scoring)[1]
 
 
 def estimate_from_folder(

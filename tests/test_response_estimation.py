@@ -1,9 +1,9 @@
 """Inverse response estimation on synthetic exposure stacks with a known response.
 
 The stacks come from a small camera model written here (independent of the product's
-simulator): log-uniform scene irradiance with a dark band, Poisson shot noise and Gaussian
-read noise in electrons, a black-level pedestal, full-well clipping, a toe-and-shoulder
-response (not a gamma) and quantisation.
+simulator): log-uniform scene irradiance with a dark band, an optional exposure offset,
+Poisson shot noise and Gaussian read noise in electrons, a black-level pedestal, full-well
+clipping, a toe-and-shoulder response (not a gamma) and quantisation.
 """
 
 from __future__ import annotations
@@ -53,21 +53,27 @@ def make_stack(
     pedestal: float = 0.04,
     colour: bool = False,
     shape: tuple[int, int] = (96, 128),
+    exposures_s: np.ndarray = EXPOSURES_S,
+    exposure_offset_s: float = 0.0,
 ) -> tuple[list[np.ndarray], list[float]]:
+    """A stack at ``exposures_s`` (commanded) of a camera integrating ``exposure_offset_s``
+    longer than commanded."""
     rng = np.random.default_rng(seed)
-    irradiance = 10 ** rng.uniform(np.log10(0.3), np.log10(800.0), size=shape)
+    brightest = 0.8 / exposures_s[0]  # full well at 80 % of the shortest exposure
+    irradiance = 10 ** rng.uniform(np.log10(brightest / 2700), np.log10(brightest), size=shape)
     irradiance[: shape[0] // 16] = 0.0
     images = []
-    for t in EXPOSURES_S:
+    for t in exposures_s:
         channels = []
         for _ in range(3 if colour else 1):
-            electrons = rng.poisson(irradiance * t * FULL_WELL_E) + rng.normal(
+            actual = t + exposure_offset_s
+            electrons = rng.poisson(irradiance * actual * FULL_WELL_E) + rng.normal(
                 0.0, READ_NOISE_E, shape
             )
             signal = electrons / FULL_WELL_E + pedestal
             channels.append(np.round(top * response(signal)).astype(dtype))
         images.append(np.dstack(channels) if colour else channels[0])
-    return images, list(EXPOSURES_S)
+    return images, [float(t) for t in exposures_s]
 
 
 def errors_in_range(fit, top: int, pedestal: float) -> tuple[float, float, float]:
@@ -163,10 +169,27 @@ def test_pedestal_is_found_and_removed(fit8):
     assert errors_in_range(none, 255, 0.0)[2] < 0.01
 
 
+def test_exposure_offset_is_found():
+    # Real sensors integrate a little longer than commanded; at 0.25 ms, 14 us is 5.6 %.
+    exposures = 0.25e-3 * 2 ** (np.arange(15) / 2)
+    fit = estimate_inverse_response(*make_stack(6, exposures_s=exposures, exposure_offset_s=14e-6))
+    assert fit.exposure_offset_s == pytest.approx(14e-6, abs=1e-6)
+    assert errors_in_range(fit, 255, 0.04)[2] < 0.005
+    other = make_stack(7, exposures_s=exposures, exposure_offset_s=14e-6)
+    offset = fit.exposure_offset_s
+    assert linearity_error(fit.response, *other, exposure_offset_s=offset) < 0.003
+    assert linearity_error(fit.response, *other) > 0.006  # the offset is real
+    assert (
+        abs(estimate_inverse_response(*make_stack(8, exposures_s=exposures)).exposure_offset_s)
+        < 1e-6
+    )
+
+
 def test_beats_debevec_on_linearity(stack8, fit8):
     debevec = estimate_inverse_response(*stack8, method="debevec")
     assert debevec.method == "debevec"
     assert debevec.pedestal == 0.0 and debevec.black_level is None
+    assert debevec.exposure_offset_s == 0.0
     assert debevec.response.inverse[-1] == pytest.approx(1.0)
     # Scored on a larger stack of the same camera, which neither fit has seen; the true
     # inverse scores ~0.0012 there (what is left is noise and quantisation).
@@ -280,18 +303,23 @@ def test_bad_method_and_bit_depth_are_refused(stack8):
 @given(
     weights=st.lists(st.floats(0.0, 10.0), min_size=5, max_size=16).filter(lambda w: sum(w) > 1e-3),
     top=st.sampled_from([255, 1023, 4095]),
+    fractions=st.lists(st.floats(0.0, 1.0), min_size=1, max_size=20),
 )
-def test_monotone_model_is_monotone_and_inverts(weights, top):
+def test_monotone_model_is_monotone_and_inverts(weights, top, fractions):
     basis = MonotoneBasis(len(weights), float(top))
     w = np.asarray(weights)
     levels = np.arange(top + 1, dtype=np.float64)
     curve = basis.values(levels) @ w
+    rise = w.sum()
     assert curve[0] == pytest.approx(0.0, abs=1e-12)
-    assert curve[-1] == pytest.approx(w.sum())
-    assert np.all(np.diff(curve) >= -1e-12 * w.sum())
-    # Where the curve rises, level_of turns its values back into the levels.
-    rising = np.flatnonzero(np.diff(curve) > 1e-9 * w.sum()) + 1
-    np.testing.assert_allclose(level_of(curve, curve[rising]), levels[rising], atol=1e-6)
-    midpoints = 0.5 * (curve[rising] + curve[rising - 1])
-    back = np.interp(level_of(curve, midpoints), levels, curve)
-    np.testing.assert_allclose(back, midpoints, rtol=1e-9, atol=1e-12 * w.sum())
+    assert curve[-1] == pytest.approx(rise)
+    assert np.all(np.diff(curve) >= -1e-12 * rise)
+    # level_of is the curve's inverse: any value in range maps to a level whose curve value
+    # (linear between levels) is that value ...
+    values = curve[0] + np.asarray(fractions) * (curve[-1] - curve[0])
+    back = np.interp(level_of(curve, values), levels, curve)
+    np.testing.assert_allclose(back, values, rtol=0, atol=1e-9 * rise)
+    # ... and where the curve rises on both sides of a level, it gives that level back.
+    step = np.diff(curve)
+    inside = np.flatnonzero((step[:-1] > 1e-6 * rise) & (step[1:] > 1e-6 * rise)) + 1
+    np.testing.assert_allclose(level_of(curve, curve[inside]), levels[inside], atol=1e-6)
