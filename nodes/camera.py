@@ -1,0 +1,388 @@
+"""The camera node: frame source -> per-bracket step -> observations on Zenoh.
+
+``main`` wires a :class:`~space.sources.base.FrameSource`, a
+:class:`~space.camera_step.CameraStep` built from the camera's calibration file and a
+:class:`~space.transport.Transport`: one ``space.observation/1`` per bracket on
+``space/<room>/cameras/<camera>/observations`` and a ``space.camera_status/1`` about once a
+second (wall time) on ``.../status``.
+
+Faults never end the node: a source that cannot open, fails or disappears is retried with
+exponential backoff (state ``retrying``; after ``reopen_after`` failed captures in a row it is
+closed and opened again); frames the step cannot use (wrong size or type) count as errors with
+state ``failed`` until good frames come again. Each error's one-line text is the status's
+``last_error``. A replayed recording that ends stops the node (state ``stopped``).
+
+``space camera --config ROOM.toml --camera ID`` runs it (:func:`add_arguments`, :func:`run`);
+SIGINT and SIGTERM stop it cleanly within a second.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from space.calibfile import read_calibration
+from space.camera_step import CameraStep, StepResult, StepSettings, assumed_current_ma
+from space.config import RoomConfig, load_room
+from space.errors import SpaceError
+from space.messages import CameraStatus, camera_status_key, encode, observations_key
+from space.sources import Capture, FrameSource, SourceExhausted, make_source
+from space.sources.base import check_image
+from space.sources.clock import Clock, SimulatedClock, WallClock
+from space.transport import Transport, open_transport
+
+log = logging.getLogger("space.camera")
+
+
+@dataclass(frozen=True)
+class NodeOptions:
+    """Status period (s, wall time), retry backoff (initial and largest wait, s, doubling),
+    failed captures in a row before the source is reopened, and an optional number of
+    brackets after which the node ends (None: run until stopped)."""
+
+    status_period_s: float = 1.0
+    backoff_initial_s: float = 0.1
+    backoff_max_s: float = 5.0
+    reopen_after: int = 3
+    max_brackets: int | None = None
+
+
+@dataclass
+class NodeStats:
+    """Counters since start and the present state, as the status message reports them."""
+
+    state: str = "retrying"
+    frames: int = 0
+    brackets: int = 0
+    errors: int = 0
+    last_error: str | None = None
+
+
+BracketCallback = Callable[[list[Capture], StepResult], None]
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return text if isinstance(exc, SpaceError) and text else f"{type(exc).__name__}: {text}"
+
+
+class _Node:
+    """The node's loop and its bookkeeping (see :func:`main`)."""
+
+    def __init__(
+        self,
+        room: RoomConfig,
+        camera_id: str,
+        source: FrameSource,
+        transport: Transport,
+        clock: Clock,
+        stop: threading.Event,
+        options: NodeOptions,
+        step: CameraStep,
+        on_bracket: BracketCallback | None,
+    ) -> None:
+        self.room = room
+        self.camera = room.camera(camera_id)
+        self.source = source
+        self.transport = transport
+        self.clock = clock
+        self.stop = stop
+        self.options = options
+        self.step = step
+        self.on_bracket = on_bracket
+        self.stats = NodeStats()
+        self.obs_key = observations_key(room.room, camera_id)
+        self.status_key = camera_status_key(room.room, camera_id)
+        self.next_status = time.monotonic()
+        self.backoff_s = options.backoff_initial_s
+        self.failures = 0
+        self.opened = False
+
+    # --- status and errors -------------------------------------------------------------------
+
+    def publish_status(self) -> None:
+        s = self.stats
+        status = CameraStatus(
+            room=self.room.room,
+            camera=self.camera.id,
+            timestamp_ns=max(self.clock.now_ns(), 0),
+            state=s.state,
+            frames=s.frames,
+            brackets=s.brackets,
+            errors=s.errors,
+            last_error=s.last_error,
+            source=self.source.describe(),
+        )
+        try:
+            self.transport.publish(self.status_key, encode(status))
+        except Exception as exc:  # the network may be down; the node goes on
+            log.warning("status not published: %s", _one_line(exc))
+        self.next_status = time.monotonic() + self.options.status_period_s
+
+    def status_due(self) -> None:
+        if time.monotonic() >= self.next_status:
+            self.publish_status()
+
+    def error(self, exc: BaseException, state: str) -> None:
+        s = self.stats
+        s.errors += 1
+        s.last_error = _one_line(exc)
+        s.state = state
+        if s.errors in (1, 10, 100) or s.errors % 1000 == 0:
+            log.warning("%s (%d errors so far)", s.last_error, s.errors)
+        if not isinstance(exc, SpaceError):
+            log.debug("unexpected error", exc_info=exc)
+
+    def wait(self, seconds: float) -> None:
+        """Wait ``seconds`` of wall time (or until stopped), publishing status when due."""
+        deadline = time.monotonic() + seconds
+        while not self.stop.is_set():
+            now = time.monotonic()
+            if now >= deadline:
+                return
+            self.status_due()
+            self.stop.wait(min(deadline, self.next_status) - now)
+
+    def back_off(self) -> None:
+        self.publish_status()
+        self.wait(self.backoff_s)
+        self.backoff_s = min(2 * self.backoff_s, self.options.backoff_max_s)
+
+    def failed(self, exc: BaseException, state: str) -> None:
+        self.error(exc, state)
+        self.failures += 1
+        if self.failures >= self.options.reopen_after and self.opened:
+            self.close_source()
+        self.back_off()
+
+    def close_source(self) -> None:
+        self.opened = False
+        try:
+            self.source.close()
+        except Exception as exc:
+            self.error(exc, self.stats.state)
+
+    # --- the loop ----------------------------------------------------------------------------
+
+    def bracket(self) -> None:
+        captures = self.source.capture_bracket(self.step.exposures_s)
+        self.stats.frames += len(captures)
+        try:
+            for index, capture in enumerate(captures):
+                check_image(
+                    capture.image,
+                    self.camera.resolution_px,
+                    f"{self.source.describe()} frame {index} of the bracket",
+                )
+            result = self.step.process(
+                [c.image for c in captures],
+                [c.exposure_s for c in captures],
+                [c.timestamp_ns for c in captures],
+            )
+        except (SpaceError, ValueError) as exc:
+            raise _BadFrames(exc) from exc
+        self.transport.publish(self.obs_key, encode(result.observation))
+        self.stats.brackets += 1
+        if self.on_bracket is not None:
+            self.on_bracket(captures, result)
+
+    def run(self) -> NodeStats:
+        rate = self.camera.bracket.rate_hz
+        period_ns = round(1e9 / rate) if rate else 0
+        next_start_ns: int | None = None
+        try:
+            while not self.stop.is_set():
+                limit = self.options.max_brackets
+                if limit is not None and self.stats.brackets >= limit:
+                    break
+                if not self.opened:
+                    try:
+                        self.source.open()
+                    except Exception as exc:
+                        self.failed(exc, "retrying")
+                        continue
+                    self.opened = True
+                    if self.stats.state == "retrying":
+                        self.stats.state = "ok"
+                self.status_due()
+                if period_ns:
+                    now_ns = self.clock.now_ns()
+                    if next_start_ns is None or next_start_ns < now_ns - period_ns:
+                        next_start_ns = now_ns
+                    if not self.clock.sleep_until(next_start_ns, self.stop):
+                        break
+                    next_start_ns += period_ns
+                try:
+                    self.bracket()
+                except SourceExhausted as exc:
+                    log.info("%s", _one_line(exc))
+                    break
+                except _BadFrames as bad:
+                    self.failed(bad.cause, "failed")
+                    continue
+                except Exception as exc:
+                    self.failed(exc, "retrying")
+                    continue
+                self.failures = 0
+                self.backoff_s = self.options.backoff_initial_s
+                self.stats.state = "ok"
+        finally:
+            self.close_source()
+            self.stats.state = "stopped"
+            self.publish_status()
+        return self.stats
+
+
+class _BadFrames(Exception):
+    """Frames came but the step cannot use them (wrong size or type, no reference)."""
+
+    def __init__(self, cause: BaseException) -> None:
+        super().__init__(str(cause))
+        self.cause = cause
+
+
+def make_step(room: RoomConfig, camera_id: str, *, adapt: bool = True) -> CameraStep:
+    """The camera's step from its calibration file and the room's robots (CalibrationError
+    naming the file when a section is missing)."""
+    camera = room.camera(camera_id)
+    calibration = read_calibration(camera.calibration)
+    current_ma, note = assumed_current_ma(room.robots)
+    if note:
+        log.warning("camera %s: %s", camera_id, note)
+    return CameraStep(
+        camera_id,
+        room.room,
+        calibration,
+        camera.bracket,
+        current_ma,
+        calibration_path=str(camera.calibration),
+        settings=StepSettings(adapt=adapt),
+    )
+
+
+def main(
+    config: RoomConfig,
+    camera_id: str,
+    *,
+    source: FrameSource,
+    transport: Transport,
+    clock: Clock | None = None,
+    stop_event: threading.Event | None = None,
+    options: NodeOptions | None = None,
+    step: CameraStep | None = None,
+    on_bracket: BracketCallback | None = None,
+) -> NodeStats:
+    """Run camera ``camera_id`` of ``config`` until ``stop_event`` is set, the source's
+    recording ends or ``options.max_brackets`` brackets are published; returns the counters.
+
+    ``clock`` paces brackets (the camera's ``bracket.rate_hz``) and stamps status messages
+    (wall time by default; pass the simulated source's clock to run in simulated time).
+    ``step`` defaults to one built from the camera's calibration file (exposure adaptation
+    on when the source controls its exposure). ``on_bracket(captures, result)`` is called
+    after each published observation (benches, viewers, tests).
+    """
+    step = step or make_step(config, camera_id, adapt=source.controls_exposure)
+    if not source.controls_exposure and step.settings.adapt:
+        step.settings = replace(step.settings, adapt=False)
+    node = _Node(
+        config,
+        camera_id,
+        source,
+        transport,
+        clock or WallClock(),
+        stop_event or threading.Event(),
+        options or NodeOptions(),
+        step,
+        on_bracket,
+    )
+    return node.run()
+
+
+# ----------------------------------------------------------------------------- command line
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``space camera``."""
+    parser.add_argument("--config", type=Path, required=True, help="room configuration TOML")
+    parser.add_argument("--camera", required=True, help="camera id in the room configuration")
+    parser.add_argument(
+        "--simulated-time",
+        action="store_true",
+        help="sim sources: run in simulated time, as fast as frames render (default: paced "
+        "to wall time)",
+    )
+    parser.add_argument(
+        "--max-brackets", type=int, default=None, help="stop after this many brackets"
+    )
+    parser.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
+
+
+@contextmanager
+def stop_on_signals(stop: threading.Event) -> Iterator[None]:
+    """SIGINT and SIGTERM set ``stop`` while inside (main thread only)."""
+    previous = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        previous[sig] = signal.signal(sig, lambda *_: stop.set())
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def run(args: argparse.Namespace) -> int:
+    """``space camera``: run one camera node until SIGINT/SIGTERM; SpaceError on bad input."""
+    logging.basicConfig(
+        level=getattr(logging, str(args.log_level).upper(), logging.INFO),
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+    )
+    room = load_room(args.config)
+    room.camera(args.camera)
+    clock: Clock = SimulatedClock() if args.simulated_time else WallClock()
+    source = make_source(room, args.camera, clock=clock)
+    step = make_step(room, args.camera, adapt=source.controls_exposure)
+    stop = threading.Event()
+    options = NodeOptions(max_brackets=args.max_brackets)
+    with stop_on_signals(stop), open_transport(room.zenoh) as transport:
+        log.info("camera %s: %s, publishing on %s", args.camera, source.describe(), room.room)
+        stats = main(
+            room,
+            args.camera,
+            source=source,
+            transport=transport,
+            clock=clock,
+            stop_event=stop,
+            options=options,
+            step=step,
+        )
+    log.info(
+        "camera %s stopped: %d brackets, %d frames, %d errors",
+        args.camera,
+        stats.brackets,
+        stats.frames,
+        stats.errors,
+    )
+    return 0
+
+
+def _cli(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="space camera", description="Run one camera node.")
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except SpaceError as exc:
+        print(f"space camera: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(_cli())

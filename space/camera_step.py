@@ -1,0 +1,263 @@
+"""One camera's per-bracket step (pure): the frames of a bracket -> a ``space.observation/1``.
+
+:class:`CameraStep` holds what a camera node knows from its calibration file (response, the
+differential model, off-axis falloff, intrinsics and extrinsics) and its bracket. Per bracket
+it calls :func:`space.spots.measure_bracket`, then for every spot: the unit ray in the room
+frame and θc from the calibrated camera model, V(θc) from the calibrated falloff, and the
+distance of eq. 5 with ``gain = V(θc)``. The emitter angle θe is unknown here (it needs the
+IRED's position), so the distance is the on-axis-equivalent range ``d / sqrt(P(θe))`` that
+the fusion refines. No estimate (no usable slope, a non-positive denominator, θc outside the
+falloff calibration) is ``null`` with a flag, never NaN.
+
+Drive current: the camera cannot tell robots apart, so every spot is measured with one
+assumed current, which each spot reports (:func:`assumed_current_ma` picks it).
+
+Exposure adaptation: when a spot saturates or every spot is too dim, ``measure_bracket``
+suggests other t_n; the step uses them from the next bracket on, and each observation
+reports the exposures it used and whether they differ from the configured ones
+(``adapted``). A bracket without any spot goes back to the configured t_n.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from space.calibfile import CameraCalibration
+from space.config import BracketConfig, RobotConfig
+from space.errors import CalibrationError
+from space.frames import same_exposure
+from space.geometry import CameraModel
+from space.messages import Observation, Spot
+from space.offaxis import Falloff
+from space.radiometry import DifferentialModel
+from space.response import InverseResponse
+from space.spots import (
+    BracketError,
+    BracketSpots,
+    MeasuredSpot,
+    SpotSettings,
+    measure_bracket,
+    spot_distance,
+)
+
+# Flags this step adds to those of space.spots.FLAGS.
+OUTSIDE_FALLOFF = "outside_falloff"  # θc beyond the falloff calibration's range: no distance
+NO_ESTIMATE = "no_estimate"
+NO_CENTROID = "no_centroid"  # no light above the window's noise: σ is the window's half-size
+REFERENCE_TOLERANCE = 0.1  # bracket and calibration t_r must agree this well (relative)
+
+
+def assumed_current_ma(robots: Sequence[RobotConfig]) -> tuple[float, str]:
+    """The drive current a camera assumes for every spot, and a note when robots differ.
+
+    All robots at one current: that current and ``""``. Otherwise the most common current
+    (the lowest among equally common ones) and a one-line note naming the robots it is wrong
+    for. No robots: 5 mA (the paper's) and a note.
+    """
+    if not robots:
+        return 5.0, "no robots configured: assuming 5 mA"
+    counts = Counter(r.current_ma for r in robots)
+    best = max(counts.values())
+    current = min(c for c, n in counts.items() if n == best)
+    others = [f"{r.id} ({r.current_ma:g} mA)" for r in robots if r.current_ma != current]
+    if not others:
+        return current, ""
+    return current, f"robots differ in drive current; assuming {current:g} mA, wrong for " + (
+        ", ".join(others)
+    )
+
+
+@dataclass(frozen=True)
+class StepSettings:
+    """Knobs of the step: at most ``max_spots`` spots per bracket; ``min_signal`` (fraction of
+    full scale) and ``spots`` as in :func:`space.spots.measure_bracket`; ``adapt``: follow
+    the exposure suggestions (off for sources that replay fixed exposures)."""
+
+    max_spots: int = 16
+    min_signal: float = 0.03
+    spots: SpotSettings = field(default_factory=SpotSettings)
+    adapt: bool = True
+
+
+@dataclass(frozen=True, eq=False)
+class StepResult:
+    """One bracket's outcome: the message, the spots as measured (same order as the
+    message's), and the bracket (t_r first, then the t_n) the next capture should use."""
+
+    observation: Observation
+    bracket: BracketSpots
+    next_exposures_s: tuple[float, ...]
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+class CameraStep:
+    """Frames of one bracket -> an :class:`~space.messages.Observation`, for one camera.
+
+    ``calibration``: the camera's calibration (response, radiometric, falloff, intrinsics and
+    extrinsics are all needed; ``calibration_path`` names the file in errors). ``bracket``:
+    the configured exposures. ``current_ma``: the drive current assumed for every spot.
+    """
+
+    def __init__(
+        self,
+        camera_id: str,
+        room_id: str,
+        calibration: CameraCalibration,
+        bracket: BracketConfig,
+        current_ma: float,
+        *,
+        calibration_path: str = "calibration",
+        settings: StepSettings | None = None,
+    ) -> None:
+        path = calibration_path
+        self.camera_id = camera_id
+        self.room_id = room_id
+        self.response: InverseResponse = calibration.require_response(path)
+        self.model: DifferentialModel = calibration.require_radiometric(path)
+        self.camera: CameraModel = calibration.camera_model(path, camera_id)
+        if calibration.falloff is None:
+            raise CalibrationError(f"{path}: no [falloff] section (run space calibrate falloff)")
+        self.falloff: Falloff = calibration.falloff
+        if not calibration.settings.subtract_background:
+            raise CalibrationError(
+                f"{path}: [radiometric] was calibrated without background subtraction; the "
+                "camera node always removes the ROI background"
+            )
+        t_model = self.model.reference_exposure_s
+        if abs(bracket.reference_exposure_s - t_model) > REFERENCE_TOLERANCE * t_model:
+            raise CalibrationError(
+                f"{path}: [radiometric] was calibrated with t_r = {t_model * 1e3:g} ms, the "
+                f"bracket uses {bracket.reference_exposure_s * 1e3:g} ms"
+            )
+        if not (math.isfinite(current_ma) and current_ma > 0):
+            raise CalibrationError(f"camera {camera_id}: assumed current {current_ma!r} mA")
+        self.roi_px = calibration.settings.roi_px
+        self.configured = bracket
+        self.current_ma = float(current_ma)
+        self.settings = settings or StepSettings()
+        self.sequence = 0
+        self._exposures_s: tuple[float, ...] = tuple(bracket.exposures_s)
+
+    @property
+    def exposures_s(self) -> tuple[float, ...]:
+        """The bracket to capture next: t_r, then the t_n in use."""
+        return (self.configured.reference_exposure_s, *self._exposures_s)
+
+    @property
+    def adapted(self) -> bool:
+        """Whether the t_n in use differ from the configured ones."""
+        return not all(
+            same_exposure(a, b)
+            for a, b in zip(self._exposures_s, self.configured.exposures_s, strict=True)
+        )
+
+    def _check_size(self, frames: Sequence[np.ndarray]) -> None:
+        k = self.camera.intrinsics
+        for index, frame in enumerate(frames):
+            shape = getattr(frame, "shape", None)
+            if shape is None or len(shape) != 2 or (shape[1], shape[0]) != (k.width, k.height):
+                got = f"{shape[1]}x{shape[0]} px" if shape and len(shape) == 2 else f"{shape}"
+                raise BracketError(
+                    f"camera {self.camera_id}: bracket frame {index} is {got}, the calibration "
+                    f"is for {k.width}x{k.height} px grey frames"
+                )
+
+    def _spot(self, spot: MeasuredSpot, ray: np.ndarray, theta_c: float) -> Spot:
+        flags = list(spot.flags)
+        sigma_px = spot.sigma_px
+        if not math.isfinite(sigma_px):
+            r0, r1, c0, c1 = spot.box
+            sigma_px = 0.5 * max(r1 - r0, c1 - c0)
+            flags.append(NO_CENTROID)
+        distance = sigma = None
+        if theta_c > self.falloff.max_theta_rad:
+            flags.append(OUTSIDE_FALLOFF)
+        else:
+            gain = float(self.falloff(theta_c))
+            if gain > 0:
+                estimate = spot_distance(spot, self.model, self.current_ma, gain=gain)
+                if bool(estimate.valid):
+                    distance = _finite(float(estimate.distance_m))
+                    sigma = _finite(float(estimate.sigma_m))
+        if distance is None or sigma is None:
+            distance = sigma = None
+            flags.append(NO_ESTIMATE)
+        return Spot(
+            u_px=spot.u_px,
+            v_px=spot.v_px,
+            sigma_px=sigma_px,
+            ray_world=tuple(float(x) for x in ray),
+            theta_c_rad=theta_c,
+            slope=spot.slope if math.isfinite(spot.slope) else 0.0,
+            slope_residual=spot.slope_residual if math.isfinite(spot.slope_residual) else 0.0,
+            distance_m=distance,
+            sigma_m=sigma,
+            current_ma=self.current_ma,
+            flags=tuple(dict.fromkeys(flags)),
+        )
+
+    def process(
+        self,
+        frames: Sequence[np.ndarray],
+        exposures_s: Sequence[float],
+        timestamps_ns: Sequence[int],
+    ) -> StepResult:
+        """One bracket: ``frames`` (M, each (H, W) uint8/uint16) with the exposures actually
+        applied (s) and their mid-exposure timestamps (ns). Raises BracketError for frames of
+        the wrong size or type, or a bracket without its reference frame."""
+        self._check_size(frames)
+        if len(timestamps_ns) != len(frames):
+            raise BracketError(
+                f"camera {self.camera_id}: {len(timestamps_ns)} timestamps for {len(frames)} frames"
+            )
+        t = np.asarray(exposures_s, dtype=np.float64)
+        found = measure_bracket(
+            frames,
+            t,
+            self.response,
+            reference_exposure_s=self.configured.reference_exposure_s,
+            roi_px=self.roi_px,
+            max_spots=self.settings.max_spots,
+            min_signal=self.settings.min_signal,
+            settings=self.settings.spots,
+        )
+        used_tn = tuple(float(x) for x in np.delete(t, found.reference_index))
+        adapted = self.adapted
+        spots: tuple[Spot, ...] = ()
+        if found.spots:
+            pixels = np.array([[s.u_px, s.v_px] for s in found.spots])
+            rays = self.camera.rays_world(pixels)
+            thetas = self.camera.off_axis_angle(pixels)
+            spots = tuple(
+                self._spot(s, ray, float(th))
+                for s, ray, th in zip(found.spots, rays, thetas, strict=True)
+            )
+        start = min(ts - round(e * 5e8) for ts, e in zip(timestamps_ns, t, strict=True))
+        end = max(ts + round(e * 5e8) for ts, e in zip(timestamps_ns, t, strict=True))
+        observation = Observation(
+            room=self.room_id,
+            camera=self.camera_id,
+            sequence=self.sequence,
+            timestamp_ns=max((start + end) // 2, 0),
+            reference_exposure_s=float(t[found.reference_index]),
+            exposures_s=used_tn,
+            adapted=adapted,
+            spots=spots,
+        )
+        self.sequence += 1
+        if self.settings.adapt:
+            if not found.spots:
+                self._exposures_s = tuple(self.configured.exposures_s)
+            elif found.suggestion:
+                suggested = list(found.suggested_exposures_s)
+                del suggested[found.reference_index]
+                self._exposures_s = tuple(suggested)
+        return StepResult(observation, found, self.exposures_s)
