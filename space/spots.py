@@ -645,10 +645,11 @@ def measure_bracket(
     smallest peak above the background that counts as a spot, as a fraction of the grey-level
     full scale (the response's saturation level).
 
-    Spots are detected on the longest exposure. Outcomes: no spot gives an empty tuple; a spot
-    whose ROI crosses the image edge is ``clipped`` (``border`` too when its centroid window
-    is cut); ROIs of nearby spots are shrunk at their midline and ``crowded``; a t_n whose ROI
-    holds saturated pixels is left out of the slope and the spot flagged ``saturated``; a
+    Spots are detected on the longest exposure (an IRED dark in that frame is not found).
+    Outcomes: no spot gives an empty tuple; a spot whose ROI crosses the image edge is
+    ``clipped`` (``border`` too when its centroid window is cut, and then it gives no
+    distance); ROIs of nearby spots are shrunk at their midline and ``crowded``; a t_n whose
+    ROI holds saturated pixels is left out of the slope and the spot flagged ``saturated``; a
     saturated reference gives ``reference_saturated``/``no_estimate``; E_r that is not linear
     in the exposure gives ``inconsistent``. Raises :class:`BracketError` for frames of
     different sizes or types, a wrong exposure count, or no reference frame.

@@ -232,6 +232,13 @@ def test_ired_switching_mid_bracket_is_inconsistent(response):
     assert float(estimate.sigma_m) == pytest.approx(float(expected.sigma_m))
 
 
+def test_ired_dark_in_the_longest_exposure_is_not_found(response):
+    rng = np.random.default_rng(17)
+    truth = [SyntheticSpot(150.3, 110.8, flux_for(0.6, 1.5), 1.5)]
+    lit = np.array([[True], [True], [True], [False]])
+    assert measure(CAMERA.bracket(truth, BRACKET_S, rng, lit=lit), response).spots == ()
+
+
 def test_dim_spots_suggest_a_longer_bracket(response):
     rng = np.random.default_rng(11)
     truth = [SyntheticSpot(150.3, 110.8, flux_for(0.08, 2.0), 2.0)]
