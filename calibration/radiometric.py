@@ -4,12 +4,14 @@ Input is a frame folder of brackets of an on-axis IRED at known distances (``dis
 column) and drive currents, each bracket holding the reference exposure ``t_r`` and several
 ``t_n``. Every unsaturated ``t_n`` gives one sample ``(Δt, Pe, d, ΔE_r)``; k1, k3, k5, k6
 come from a least-squares fit over all samples; the relative scatter around the fit that
-remains becomes part of every later distance's uncertainty.
+remains becomes part of every later distance's uncertainty. The ROI border's level against
+exposure time is recorded too (median and spread over the brackets), so measurements can tell
+when the room's background has changed since calibration.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -22,6 +24,7 @@ from space.radiometry import (
     DifferentialModel,
     accumulated_irradiance,
     fit_differential,
+    slope_through_origin,
 )
 from space.response import InverseResponse
 
@@ -37,6 +40,7 @@ class CalibrationSamples:
     variance: np.ndarray
     bracket: np.ndarray
     excluded: tuple[str, ...]
+    border_slopes: np.ndarray
 
 
 @dataclass(frozen=True, eq=False)
@@ -77,6 +81,7 @@ def collect_samples(
     folder.check_reference(reference_exposure_s)
     rows: list[tuple[float, float, float, float, float, int]] = []
     excluded: list[str] = []
+    border_slopes: list[float] = []
     for (camera, bracket), records in brackets.items():
         missing = [r for r in records if r.distance_m is None]
         if missing:
@@ -95,12 +100,22 @@ def collect_samples(
                 spot.box,
                 subtract_background=settings.subtract_background,
                 area_px=settings.roi_px**2,
+                centre_px=(spot.u_px, spot.v_px),
+                exclude_radius_px=settings.roi_px / 4,
             )
             for lin, sat in zip(spot.linear, spot.saturated, strict=True)
         ]
         if rois[ref].saturated:
             excluded.append(f"camera {camera} bracket {bracket}: reference frame saturated")
             continue
+        longer = [i for i in range(len(rois)) if i != ref and not rois[i].saturated]
+        if longer:
+            border_slopes.append(
+                slope_through_origin(
+                    t[longer] - t[ref],
+                    np.array([rois[i].border_level - rois[ref].border_level for i in longer]),
+                )[0]
+            )
         for i, (rec, roi) in enumerate(zip(records, rois, strict=True)):
             if i == ref:
                 continue
@@ -131,6 +146,7 @@ def collect_samples(
         variance=a[:, 4],
         bracket=a[:, 5].astype(int),
         excluded=tuple(excluded),
+        border_slopes=np.array(border_slopes),
     )
     return samples, reference_exposure_s
 
@@ -157,4 +173,9 @@ def calibrate_radiometric(
         reference_exposure_s=t_r,
         variance=samples.variance,
     )
+    slopes = samples.border_slopes
+    centre = float(np.median(slopes))
+    spread = 1.4826 * float(np.median(np.abs(slopes - centre)))
+    model = replace(fit.model, border_slope_per_s=centre, border_slope_sigma=spread)
+    fit = replace(fit, model=model)
     return RadiometricCalibration(fit=fit, samples=samples, reference_exposure_s=t_r)

@@ -36,6 +36,7 @@ class SpotRadiometry:
     ``e_r``: (M,) E_r per exposure (in bracket order); ``used``: (M,) frames that entered the
     estimate; ``distances_m``: (M,) per-t_n eq. 5 estimates (NaN for the reference and for
     excluded frames). ``distance_m``/``sigma_m`` are NaN when there is no estimate.
+    ``border_slope``/``sigma_border_slope``: the ROI border's per-pixel level against Δt.
     """
 
     e_r: np.ndarray
@@ -47,6 +48,11 @@ class SpotRadiometry:
     distance_m: float
     sigma_m: float
     flags: tuple[str, ...]
+    border_slope: float = float("nan")
+    sigma_border_slope: float = float("nan")
+
+
+AMBIENT_SIGMAS = 5.0
 
 
 def reference_index(exposures_s: np.ndarray, reference_exposure_s: float) -> int:
@@ -66,25 +72,36 @@ def spot_radiometry(
     combine: str = "mean",
     subtract_background: bool = True,
     area_px: int | None = None,
+    centre_px: tuple[float, float] | None = None,
 ) -> SpotRadiometry:
     """Distance of the spot inside ``box`` from a bracket.
 
     ``linear``: M linearised frames (H, W); ``saturated``: M bool masks; ``exposures_s``: (M,);
     ``gain``: relative off-axis transmission (1 on axis); ``area_px``: the nominal ROI area
-    (A of eq. 1) when ``box`` is clipped or shrunk.
+    (A of eq. 1) when ``box`` is clipped or shrunk; ``centre_px``: the spot's centroid, whose
+    surroundings beyond a quarter of the ROI side give the background.
     """
     if combine not in COMBINE_METHODS:
         raise ValueError(f"combine must be one of {COMBINE_METHODS}, got {combine!r}")
     t = np.asarray(exposures_s, dtype=np.float64)
     ref = reference_index(t, model.reference_exposure_s)
+    side = float(np.sqrt(area_px)) if area_px else float(box[1] - box[0])
     rois = [
         accumulated_irradiance(
-            lin, sat, box, subtract_background=subtract_background, area_px=area_px
+            lin,
+            sat,
+            box,
+            subtract_background=subtract_background,
+            area_px=area_px,
+            centre_px=centre_px,
+            exclude_radius_px=side / 4,
         )
         for lin, sat in zip(linear, saturated, strict=True)
     ]
     e_r = np.array([r.e_r for r in rois])
     var = np.array([r.variance for r in rois])
+    border = np.array([r.border_level for r in rois])
+    border_var = np.array([r.border_variance for r in rois])
     sat = np.array([r.saturated > 0 for r in rois])
     flags: list[str] = []
     if sat.any():
@@ -102,6 +119,13 @@ def spot_radiometry(
     per_tn: DistanceEstimate = model.distance(de, dt, current_ma, gain=gain)
     distances[used] = per_tn.distance_m
     slope, sigma_slope, residual = slope_through_origin(dt, de, de_cov)
+    b_slope, b_sigma, _ = slope_through_origin(
+        dt, border[used] - border[ref], np.diag(border_var[used]) + border_var[ref]
+    )
+    if not subtract_background and model.border_slope_sigma > 0:
+        limit = AMBIENT_SIGMAS * np.hypot(b_sigma, model.border_slope_sigma)
+        if abs(b_slope - model.border_slope_per_s) > limit:
+            flags.append("ambient_changed")
     if combine == "mean":
         distance, sigma, valid = combine_mean(per_tn)
         if valid:
@@ -118,7 +142,17 @@ def spot_radiometry(
         flags.append("no_estimate")
         distance = sigma = nan
     return SpotRadiometry(
-        e_r, used, distances, slope, sigma_slope, residual, distance, sigma, tuple(flags)
+        e_r,
+        used,
+        distances,
+        slope,
+        sigma_slope,
+        residual,
+        distance,
+        sigma,
+        tuple(flags),
+        b_slope,
+        b_sigma,
     )
 
 

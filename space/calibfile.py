@@ -153,6 +153,8 @@ def read_calibration(path: str | Path) -> CameraCalibration:
                 reference_exposure_s=float(_get(sec, "reference_exposure_s", (int, float), where)),
                 rms_residual=float(sec.get("rms_residual", 0.0)),
                 rel_model_sigma=float(sec.get("rel_model_sigma", 0.0)),
+                border_slope_per_s=float(sec.get("border_slope_per_s", 0.0)),
+                border_slope_sigma=float(sec.get("border_slope_sigma", 0.0)),
             )
             settings = MeasureSettings(
                 roi_px=int(sec.get("roi_px", 100)),
@@ -163,7 +165,7 @@ def read_calibration(path: str | Path) -> CameraCalibration:
             raise CalibrationError(f"{where}: {exc}") from None
         known = {
             "k1", "k3", "k5", "k6", "covariance", "reference_exposure_s", "rms_residual",
-            "rel_model_sigma", "roi_px",
+            "rel_model_sigma", "border_slope_per_s", "border_slope_sigma", "roi_px",
             "subtract_background", "combine",
         }  # fmt: skip
         info = {key: v for key, v in sec.items() if key not in known}
@@ -210,6 +212,11 @@ def read_calibration(path: str | Path) -> CameraCalibration:
     return calib
 
 
+def _defined(info: dict[str, Any]) -> dict[str, Any]:
+    """TOML has no null: keys whose value is None are left out."""
+    return {k: v for k, v in info.items() if v is not None}
+
+
 def calibration_to_toml(calib: CameraCalibration) -> str:
     """Serialise to TOML text (sections in a fixed order)."""
     doc: dict[str, Any] = {
@@ -222,7 +229,7 @@ def calibration_to_toml(calib: CameraCalibration) -> str:
         doc["response"] = {
             "bits": r.bits,
             "saturation_level": r.saturation_level,
-            **calib.response_info,
+            **_defined(calib.response_info),
             "inverse": [float(x) for x in r.inverse],
         }
     if calib.radiometric is not None:
@@ -234,15 +241,17 @@ def calibration_to_toml(calib: CameraCalibration) -> str:
             "covariance": [[float(x) for x in row] for row in m.covariance],
             "rms_residual": m.rms_residual,
             "rel_model_sigma": m.rel_model_sigma,
+            "border_slope_per_s": m.border_slope_per_s,
+            "border_slope_sigma": m.border_slope_sigma,
             "roi_px": s.roi_px,
             "subtract_background": s.subtract_background,
             "combine": s.combine,
-            **{k: v for k, v in calib.radiometric_info.items() if k != "pe_unit"},
+            **{k: v for k, v in _defined(calib.radiometric_info).items() if k != "pe_unit"},
         }
     if calib.falloff is not None:
         doc["falloff"] = {
             "model": "1 + sum a_i theta^(2i)",
-            **calib.falloff_info,
+            **_defined(calib.falloff_info),
             "coefficients": [float(x) for x in calib.falloff.coefficients],
             "max_theta_rad": float(calib.falloff.max_theta_rad),
         }
@@ -256,14 +265,14 @@ def calibration_to_toml(calib: CameraCalibration) -> str:
             "distortion": [float(x) for x in i.distortion],
             "width": i.width,
             "height": i.height,
-            **calib.intrinsics_info,
+            **_defined(calib.intrinsics_info),
         }
     if calib.extrinsics is not None:
         e = calib.extrinsics
         doc["extrinsics"] = {
             "R_world_from_cam": [[float(x) for x in row] for row in e.R_world_from_cam],
             "t_world_from_cam": [float(x) for x in e.t_world_from_cam],
-            **calib.extrinsics_info,
+            **_defined(calib.extrinsics_info),
         }
     return tomli_w.dumps(doc)
 

@@ -45,7 +45,7 @@ def _calibrate_radiometric(args: argparse.Namespace) -> int:
     base = read_calibration(args.response)
     response = base.require_response(args.response)
     settings = MeasureSettings(
-        roi_px=args.roi_px, subtract_background=not args.no_background, combine=args.combine
+        roi_px=args.roi_px, subtract_background=not args.keep_background, combine=args.combine
     )
     result = calibrate_radiometric(
         read_frame_folder(args.frames), response, settings, args.reference_exposure_s
@@ -89,7 +89,9 @@ def _bench_paper(args: argparse.Namespace) -> int:
     from space.bench.paper import format_report, run_paper_bench
     from space.calibfile import MeasureSettings
 
-    settings = MeasureSettings(roi_px=args.roi_px, combine=args.combine)
+    settings = MeasureSettings(
+        roi_px=args.roi_px, combine=args.combine, subtract_background=not args.keep_background
+    )
     bench = run_paper_bench(
         args.workdir,
         profile=args.profile,
@@ -113,7 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = cal.add_parser("response", help="inverse camera response from an exposure stack")
     p.add_argument("--frames", type=Path, required=True, help="frame folder of one stack")
     p.add_argument("--out", type=Path, required=True, help="calibration TOML to write")
-    p.add_argument("--method", choices=("polynomial", "debevec"), default=None)
+    p.add_argument("--method", choices=("spline", "debevec"), default="spline")
     p.add_argument("--camera", default="", help="camera id recorded in the file")
     p.set_defaults(run=_calibrate_response)
 
@@ -123,7 +125,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="calibration TOML to write")
     p.add_argument("--roi-px", type=int, default=100, help="ROI side in pixels (paper: 100)")
     p.add_argument("--combine", choices=("mean", "slope"), default="mean")
-    p.add_argument("--no-background", action="store_true", help="keep the ROI background in")
+    p.add_argument(
+        "--keep-background",
+        action="store_true",
+        help="keep the ROI's background in E_r (the paper's way; k5, k6 absorb it)",
+    )
     p.add_argument("--reference-exposure-s", type=float, default=None)
     p.add_argument("--camera", default="")
     p.set_defaults(run=_calibrate_radiometric)
@@ -144,6 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=2009)
     p.add_argument("--roi-px", type=int, default=100)
     p.add_argument("--combine", choices=("mean", "slope"), default="mean")
+    p.add_argument("--keep-background", action="store_true")
     p.add_argument("--workdir", type=Path, default=None, help="keep frame folders here")
     p.set_defaults(run=_bench_paper)
     return parser

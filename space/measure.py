@@ -75,6 +75,7 @@ def measure_folder(
             combine=settings.combine,
             subtract_background=settings.subtract_background,
             area_px=settings.roi_px**2,
+            centre_px=(spot.u_px, spot.v_px),
         )
         flags = rad.flags + (("clipped",) if spot.clipped else ())
         mid_ns = (records[0].timestamp_ns + records[-1].timestamp_ns) // 2

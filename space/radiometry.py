@@ -32,12 +32,16 @@ class RoiMeasurement:
 
     ``e_r``: mean linear irradiance per ROI pixel, background removed when requested.
     ``background``: per-pixel background level that was removed (0 when none).
+    ``border_level``, ``border_variance``: the ROI border ring's mean per-pixel level and the
+    variance of that mean, measured whether or not it is removed (ambient monitoring).
     ``variance``: estimated variance of ``e_r`` from the ROI border's pixel scatter.
     ``saturated``: how many ROI pixels are saturated (then ``e_r`` carries no information).
     """
 
     e_r: float
     background: float
+    border_level: float
+    border_variance: float
     variance: float
     pixels: int
     saturated: int
@@ -70,13 +74,19 @@ def accumulated_irradiance(
     subtract_background: bool = True,
     border_px: int = 2,
     area_px: int | None = None,
+    centre_px: tuple[float, float] | None = None,
+    exclude_radius_px: float | None = None,
 ) -> RoiMeasurement:
     """Eq. 1 over ``box`` of a linearised image.
 
     ``linear``: (H, W) relative irradiance (``InverseResponse.linearise``);
-    ``saturated``: (H, W) bool mask of saturated pixels. With ``subtract_background`` the
-    ROI's outer ``border_px`` ring gives a per-pixel background that is removed, which keeps
-    E_r independent of ambient IR and dark current that changed since calibration.
+    ``saturated``: (H, W) bool mask of saturated pixels. With ``subtract_background`` a
+    per-pixel background is removed, which keeps E_r independent of ambient IR and dark
+    current that changed since calibration. The background comes from the ROI's pixels
+    farther than ``exclude_radius_px`` from the spot at ``centre_px = (u, v)`` (an aperture
+    with a local sky annulus, as in astronomical photometry: most ROI pixels then estimate
+    the background, so removing it adds little noise), or, without a centre, from the ROI's
+    outer ``border_px`` ring.
     ``area_px`` is the A of eq. 1 (default: the box's area); with the background removed, a
     box clipped at the image border or shrunk beside another spot keeps the nominal A, so
     E_r stays comparable with calibration as long as the spot's light is inside the box.
@@ -84,13 +94,19 @@ def accumulated_irradiance(
     r0, r1, c0, c1 = box
     roi = linear[r0:r1, c0:c1].astype(np.float64, copy=False)
     n = roi.size
-    ring = np.ones(roi.shape, dtype=bool)
-    b = min(border_px, roi.shape[0] // 4, roi.shape[1] // 4)
-    if b > 0:
-        ring[b:-b, b:-b] = False
+    if centre_px is not None and exclude_radius_px is not None:
+        rows = np.arange(r0, r1, dtype=np.float64)[:, None] - centre_px[1]
+        cols = np.arange(c0, c1, dtype=np.float64)[None, :] - centre_px[0]
+        ring = rows**2 + cols**2 > exclude_radius_px**2
+    else:
+        ring = np.ones(roi.shape, dtype=bool)
+        b = min(border_px, roi.shape[0] // 4, roi.shape[1] // 4)
+        if b > 0:
+            ring[b:-b, b:-b] = False
     border = roi[ring]
     spread = float(np.var(border)) if border.size > 1 else 0.0
-    background = float(np.mean(border)) if subtract_background and border.size else 0.0
+    level = float(np.mean(border)) if border.size else 0.0
+    background = level if subtract_background else 0.0
     area = n if area_px is None else area_px
     e_r = (float(np.sum(roi)) - n * background) / area
     variance = spread * n / area**2
@@ -99,6 +115,8 @@ def accumulated_irradiance(
     return RoiMeasurement(
         e_r=e_r,
         background=background,
+        border_level=level,
+        border_variance=spread / max(border.size, 1),
         variance=variance,
         pixels=n,
         saturated=int(np.count_nonzero(saturated[r0:r1, c0:c1])),
@@ -189,7 +207,10 @@ class DifferentialModel:
     """Calibrated eq. 4: ``k = (k1, k3, k5, k6)`` with their covariance (4, 4).
 
     ``rel_model_sigma`` is the relative scatter of calibration ΔE_r around the model that the
-    fit leaves; it is added to every distance's uncertainty.
+    fit leaves; it is added to every distance's uncertainty. ``border_slope_per_s`` and
+    ``border_slope_sigma`` describe the ROI border's per-pixel level against exposure time
+    at calibration (dark current and ambient IR then): a bracket whose border slope departs
+    from it says the room's background has changed since calibration.
     """
 
     k: np.ndarray
@@ -197,6 +218,8 @@ class DifferentialModel:
     reference_exposure_s: float
     rms_residual: float = 0.0
     rel_model_sigma: float = 0.0
+    border_slope_per_s: float = 0.0
+    border_slope_sigma: float = 0.0
 
     def __post_init__(self) -> None:
         k = np.asarray(self.k, dtype=np.float64).reshape(4)

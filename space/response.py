@@ -19,9 +19,10 @@ from space.errors import CalibrationError
 class InverseResponse:
     """Inverse response table.
 
-    ``inverse``: (2**bits,) float64, non-decreasing, relative irradiance per grey level with
-    ``inverse[0] == 0`` at the black level. ``saturation_level``: the lowest grey level that
-    counts as saturated (carries no radiometric information); defaults to the top level.
+    ``inverse``: (2**bits,) float64, non-decreasing, relative irradiance per grey level,
+    about 0 at the black level (levels below it may be slightly negative).
+    ``saturation_level``: the lowest grey level that counts as saturated (carries no
+    radiometric information); defaults to the top level.
     """
 
     bits: int
