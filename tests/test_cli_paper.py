@@ -7,7 +7,15 @@ import sys
 import pytest
 
 from space.calibfile import read_calibration
-from space.sim.sessions import render_distance_series, render_response_stack
+from space.frames import FrameFolderWriter, read_frame_folder
+from space.measure import measure_folder
+from space.sim.sessions import (
+    bench_emitter,
+    bench_pose,
+    make_camera,
+    render_distance_series,
+    render_response_stack,
+)
 
 
 def _space(*args, check=True):
@@ -38,6 +46,10 @@ def calibrated(tmp_path_factory):
     _space(
         "calibrate", "radiometric", "--frames", calib_frames,
         "--response", root / "response.toml", "--out", root / "cam.toml",
+    )  # fmt: skip
+    _space(
+        "calibrate", "radiometric", "--frames", calib_frames, "--keep-background",
+        "--response", root / "response.toml", "--out", root / "cam_kept.toml",
     )  # fmt: skip
     return root
 
@@ -80,3 +92,41 @@ def test_bad_input_is_one_line_error(calibrated, tmp_path):
     assert proc.returncode == 2
     assert proc.stderr.count("\n") == 1 and "missing column(s)" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def _ambient_folder(path, ambient_scale, distances_m=(2.6, 3.4)):
+    """On-axis brackets with the room's ambient IR scaled since calibration."""
+    R, t = bench_pose()
+    cam = make_camera("main", "paper", 14, R, t, "cam0")
+    t_ns = 0
+    with FrameFolderWriter(path) as writer:
+        for bracket, distance in enumerate(distances_m):
+            for exposure in (0.002, 0.009, 0.010, 0.011):
+                frame = cam.capture(
+                    [bench_emitter(distance, 5.0)], exposure, t_ns, ambient_scale=ambient_scale
+                )
+                writer.add(
+                    frame.image, camera="cam0", bracket=bracket, timestamp_ns=t_ns,
+                    exposure_s=frame.exposure_s, current_ma=5.0, distance_m=distance,
+                )  # fmt: skip
+                t_ns += 20_000_000
+    return read_frame_folder(path)
+
+
+def test_ambient_change_is_removed_or_flagged(calibrated, tmp_path):
+    calib = read_calibration(calibrated / "cam.toml")
+    folder = _ambient_folder(tmp_path / "bright", ambient_scale=20.0)
+    # Default: the ROI's annulus gives each frame's background, so the distance holds.
+    for r in measure_folder(folder, calib):
+        assert r.distance_m == pytest.approx(r.true_distance_m, rel=0.02)
+        assert "ambient_changed" not in r.flags
+    # The paper's way (background kept, absorbed by k5, k6 at calibration) is biased by the
+    # change; the border's level against exposure time shows it and the result says so.
+    kept = read_calibration(calibrated / "cam_kept.toml")
+    assert kept.settings.subtract_background is False
+    for r in measure_folder(_ambient_folder(tmp_path / "same", ambient_scale=1.0), kept):
+        assert r.distance_m == pytest.approx(r.true_distance_m, rel=0.02)
+        assert "ambient_changed" not in r.flags
+    for r in measure_folder(folder, kept):
+        assert "ambient_changed" in r.flags
+        assert r.distance_m is None or abs(r.distance_m / r.true_distance_m - 1) > 0.02
