@@ -1,0 +1,225 @@
+"""The recorder: ``space record --config ROOM.toml [--rrd FILE] [--connect URL] [--serve]``.
+
+Subscribes to everything published in the room (``space/<room>/**``) and logs it to Rerun
+through ``space.viz``: to a file, to a running viewer, and/or serving the web viewer and a gRPC
+server on 127.0.0.1 (``--bind`` to open it wider). Zenoh's callbacks only queue what they
+hear; one worker thread draws it, so a slow sink never blocks the network. The queue is
+bounded: if logging falls behind, messages are dropped and counted rather than memory grown.
+
+Flushing: data is written out every ``--flush-s`` seconds (1 s by default: the batcher's tick
+plus an explicit flush), so a recorder killed with SIGKILL loses at most the last period; its
+file has no RRD footer (``rerun rrd verify --check-footers=false`` accepts it, and ``rerun rrd
+optimize`` or :func:`space.viz.finalise_rrd` adds one). On SIGINT/SIGTERM the recorder drains
+its queue and finalises the file with a footer.
+
+The recording also keeps the room configuration and the cameras' calibration files (static,
+under ``raw/config``), so ``space replay FILE.rrd`` can re-run fusion without them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import queue
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from space.config import RoomConfig, load_room
+from space.messages import room_key
+from space.transport import Transport
+from space.viz import Recording, RoomLogger, Scene, Sinks, scene_from_room
+
+_STOP = object()
+
+
+@dataclass
+class RecorderStats:
+    """Messages logged (``received``, and by kind), dropped because the queue was full,
+    unreadable ones and worker errors."""
+
+    received: int = 0
+    dropped: int = 0
+    bad: int = 0
+    errors: int = 0
+    kinds: dict[str, int] = field(default_factory=dict)
+
+
+class Recorder:
+    """Logs a room's traffic into a :class:`~space.viz.Recording`; ``start(transport)``
+    subscribes, ``stop()`` unsubscribes and drains. ``clock_ns``: the receive clock."""
+
+    def __init__(
+        self,
+        room: RoomConfig,
+        recording: Recording,
+        *,
+        scene: Scene | None = None,
+        queue_size: int = 20_000,
+        clock_ns: Callable[[], int] = time.time_ns,
+    ) -> None:
+        self.room = room
+        self.recording = recording
+        self.logger = RoomLogger(recording.stream, scene or scene_from_room(room))
+        self.stats = RecorderStats()
+        self._queue: queue.Queue[Any] = queue.Queue(maxsize=queue_size)
+        self._clock_ns = clock_ns
+        self._handle: Any = None
+        self._worker = threading.Thread(target=self._work, name="recorder", daemon=True)
+
+    def _on_sample(self, key: str, payload: bytes) -> None:
+        try:
+            self._queue.put_nowait((key, payload, self._clock_ns()))
+        except queue.Full:
+            self.stats.dropped += 1
+
+    def _work(self) -> None:
+        while True:
+            try:
+                item = self._queue.get(timeout=self.logger.batch_s)
+            except queue.Empty:
+                self.logger.flush()
+                continue
+            if item is _STOP:
+                self.logger.flush()
+                return
+            self.stats.received += 1
+            try:
+                self.logger.handle(*item)
+            except Exception as exc:  # a drawing bug must not stop the recording
+                self.stats.errors += 1
+                if self.stats.errors in (1, 10, 100) or self.stats.errors % 1000 == 0:
+                    print(f"space record: {item[0]}: {exc}", file=sys.stderr)
+
+    def start(self, transport: Transport) -> None:
+        self.logger.log_scene()
+        self.logger.log_config(self.room)
+        self._worker.start()
+        self._handle = transport.subscribe(room_key(self.room.room), self._on_sample)
+
+    def worker_cpu_s(self) -> float:
+        """CPU time (s) the drawing thread has used so far (0 before start, after stop)."""
+        ident = self._worker.ident
+        if ident is None or not self._worker.is_alive():
+            return 0.0
+        return time.clock_gettime(time.pthread_getcpuclockid(ident))
+
+    def stop(self) -> RecorderStats:
+        if self._handle is not None:
+            self._handle.close()
+            self._handle = None
+        if self._worker.is_alive():
+            self._queue.put(_STOP)
+            self._worker.join()
+        self.stats.bad = self.logger.bad
+        self.stats.kinds = dict(self.logger.counts)
+        return self.stats
+
+
+def main(
+    room: RoomConfig,
+    transport: Transport,
+    sinks: Sinks,
+    *,
+    stop_event: threading.Event,
+    finalise: bool = True,
+    on_ready: Callable[[Recording], None] | None = None,
+) -> RecorderStats:
+    """Record ``room`` from ``transport`` into ``sinks`` until ``stop_event`` is set, flushing
+    every ``sinks.flush_s``; then drain, close and (``finalise``) give the file its footer."""
+    recording = Recording(scene_from_room(room), sinks)
+    recorder = Recorder(room, recording)
+    try:
+        recorder.start(transport)
+        if on_ready is not None:
+            on_ready(recording)
+        while not stop_event.wait(sinks.flush_s):
+            recording.flush()
+    finally:
+        stats = recorder.stop()
+        recording.close(finalise=finalise)
+    return stats
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``space record``."""
+    parser.add_argument("--config", type=Path, required=True, help="room TOML")
+    parser.add_argument("--rrd", type=Path, default=None, help="write the recording here")
+    parser.add_argument(
+        "--connect", default=None, metavar="URL", help="a viewer, rerun+http://HOST:PORT/proxy"
+    )
+    parser.add_argument("--serve", action="store_true", help="serve the web viewer")
+    parser.add_argument(
+        "--bind", default="127.0.0.1", help="address --serve listens on (default 127.0.0.1)"
+    )
+    parser.add_argument("--grpc-port", type=int, default=9876, help="--serve's gRPC port")
+    parser.add_argument("--web-port", type=int, default=9090, help="--serve's web viewer port")
+    parser.add_argument(
+        "--server-memory-limit", default="1GiB", help="what --serve buffers for late viewers"
+    )
+    parser.add_argument("--flush-s", type=float, default=1.0, help="flush period (s)")
+    parser.add_argument("--duration-s", type=float, default=None, help="stop after this long (s)")
+
+
+def _describe(sinks: Sinks, recording: Recording) -> str:
+    parts = []
+    if sinks.rrd is not None:
+        parts.append(f"file {sinks.rrd}")
+    if sinks.connect is not None:
+        parts.append(f"viewer {sinks.connect}")
+    if recording.web_url is not None:
+        parts.append(f"web viewer {recording.web_url}")
+    return ", ".join(parts)
+
+
+def run(args: argparse.Namespace) -> int:
+    """``space record``: record until SIGINT/SIGTERM (or ``--duration-s``)."""
+    from space.transport import open_transport
+
+    room = load_room(args.config)
+    sinks = Sinks(
+        rrd=args.rrd,
+        connect=args.connect,
+        serve=args.serve,
+        bind=args.bind,
+        grpc_port=args.grpc_port,
+        web_port=args.web_port,
+        server_memory_limit=args.server_memory_limit,
+        flush_s=args.flush_s,
+    )
+    stop_event = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop_event.set())
+    if args.duration_s is not None:
+        timer = threading.Timer(args.duration_s, stop_event.set)
+        timer.daemon = True
+        timer.start()
+
+    def ready(recording: Recording) -> None:
+        print(
+            f"recording room {room.room} -> {_describe(sinks, recording)} "
+            f"(flush every {sinks.flush_s:g} s)",
+            flush=True,
+        )
+
+    with open_transport(room.zenoh) as transport:
+        stats = main(room, transport, sinks, stop_event=stop_event, on_ready=ready)
+    kinds = ", ".join(f"{k} {v}" for k, v in sorted(stats.kinds.items())) or "nothing"
+    print(f"recorded {stats.received} messages ({kinds}); dropped {stats.dropped}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    from space.errors import SpaceError
+
+    cli = argparse.ArgumentParser(prog="space record", description=__doc__.splitlines()[0])
+    add_arguments(cli)
+    try:
+        sys.exit(run(cli.parse_args()))
+    except SpaceError as exc:
+        print(f"space record: {exc}", file=sys.stderr)
+        sys.exit(2)

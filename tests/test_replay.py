@@ -1,0 +1,185 @@
+"""Replay: fusion re-run offline from a recording's observations reproduces the recorded
+positions; other parameters give other results; observations put back on Zenoh keep their
+recorded timing."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import socket
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from nodes.recorder import main as recorder_main
+from space.bench.recorder import publish_session, write_synthetic_room
+from space.config import ZenohSettings, dump_room, load_room
+from space.messages import Observation, Position, decode, encode, observations_key
+from space.messages import Spot as MessageSpot
+from space.replay import (
+    FusionStep,
+    ReplayError,
+    add_arguments,
+    camera_models,
+    code_period_ns,
+    publish_recording,
+    replay_offline,
+    run,
+)
+from space.transport import LocalBus, open_transport
+from space.viz import Recording, RoomLogger, Sinks, read_raw, scene_from_room
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT / "deploy" / "room.example.toml"
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    folder = tmp_path_factory.mktemp("replay")
+    room = write_synthetic_room(load_room(EXAMPLE), folder)
+    bus = LocalBus()
+    rrd = folder / "session.rrd"
+    stop, ready = threading.Event(), threading.Event()
+    thread = threading.Thread(
+        target=recorder_main,
+        args=(room, bus, Sinks(rrd=rrd, flush_s=0.2)),
+        kwargs={"stop_event": stop, "on_ready": lambda r: ready.set()},
+    )
+    thread.start()
+    assert ready.wait(20)
+    published: list[Position] = []
+    bus.subscribe("space/demo/robots/*/position", lambda k, p: published.append(decode(p)))
+    publish_session(room, bus, duration_s=5.0, seed=11)
+    stop.set()
+    thread.join(60)
+    return {"room": room, "rrd": rrd, "published": published, "folder": folder}
+
+
+def replay_json(capsys: pytest.CaptureFixture, *argv: str) -> dict:
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    assert run(parser.parse_args(list(argv))) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_offline_replay_reproduces_the_published_positions_within_1_mm(
+    session: dict, capsys: pytest.CaptureFixture
+) -> None:
+    # No --config: the recording's own room configuration and calibration files are used.
+    result = replay_json(capsys, str(session["rrd"]), "--json")
+    robots = {r["robot"]: r for r in result["robots"]}
+    published = session["published"]
+    assert {"alpha", "bravo", "charlie"} <= set(robots)
+    assert sum(r["recorded"] for r in robots.values()) == len(published)
+    for r in robots.values():
+        assert r["matched"] == r["recorded"] == r["positions"] > 0
+        assert r["max_diff_m"] < 1e-3
+    last = {p.robot: p for p in published}
+    for name, r in robots.items():
+        np.testing.assert_allclose(r["last_position_m"], last[name].position_m, atol=1e-3)
+        assert r["last_timestamp_ns"] == last[name].timestamp_ns
+
+
+def test_replay_with_other_parameters_gives_other_positions(
+    session: dict, capsys: pytest.CaptureFixture
+) -> None:
+    room = session["room"]
+    slower = dataclasses.replace(
+        room, fusion=dataclasses.replace(room.fusion, confirm_updates=12, process_noise_m_s2=0.2)
+    )
+    config = dump_room(slower, session["folder"] / "slower.toml")
+    result = replay_json(capsys, str(session["rrd"]), "--json", "--config", str(config))
+    robots = {r["robot"]: r for r in result["robots"]}
+    assert sum(r["positions"] for r in robots.values()) < len(session["published"])
+    assert max(r["max_diff_m"] or 0.0 for r in robots.values()) > 1e-5
+
+
+def test_replay_needs_observations(session: dict) -> None:
+    room = session["room"]
+    step = FusionStep(room, camera_models(room))
+    positions_only = [m for m in read_raw(session["rrd"]) if m.key.endswith("/position")]
+    with pytest.raises(ReplayError, match="no observations"):
+        replay_offline(positions_only, step)
+
+
+# ----------------------------------------------------------------------------- onto Zenoh
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def timed_recording(room, path: Path, gaps_s: list[float]) -> list:
+    """A recording of observations that arrived ``gaps_s`` apart (recorder clock)."""
+    recording = Recording(scene_from_room(room), Sinks(rrd=path))
+    logger = RoomLogger(recording.stream, scene_from_room(room))
+    spot = MessageSpot(640.0, 512.0, 0.1, (0.0, 0.0, 1.0), 0.1, 1.0, 0.0, 3.0, 0.01, 5.0)
+    received = 1_000_000_000
+    for i, gap in enumerate([0.0, *gaps_s]):
+        received += round(gap * 1e9)
+        obs = Observation(
+            room.room, "cam0", i, 5_000_000_000 + i * 40_000_000, 0.002, (0.009,), False, (spot,)
+        )
+        logger.handle(observations_key(room.room, "cam0"), encode(obs), received)
+    logger.flush()
+    recording.close()
+    return read_raw(path)
+
+
+def test_publish_puts_observations_on_zenoh_with_their_recorded_timing(tmp_path: Path) -> None:
+    room = load_room(EXAMPLE)
+    rng = np.random.default_rng(3)
+    gaps = list(rng.choice([0.0, 0.02, 0.06, 0.15], size=24))
+    messages = timed_recording(room, tmp_path / "timed.rrd", gaps)
+    recorded = np.array([m.received_ns for m in messages]) / 1e9
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    arrivals: list[tuple[float, bytes]] = []
+    with (
+        open_transport(ZenohSettings(listen=(endpoint,))) as publisher,
+        open_transport(ZenohSettings(connect=(endpoint,))) as subscriber,
+    ):
+        subscriber.subscribe(
+            "space/demo/cameras/*/observations",
+            lambda k, p: arrivals.append((time.monotonic(), p)),
+        )
+        probe = publisher.session.declare_publisher("space/demo/cameras/cam0/observations")
+        deadline = time.monotonic() + 10
+        while not probe.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.02)
+        probe.undeclare()
+        speed = 2.0
+        done = publish_recording(
+            messages, publisher, speed=speed, restamp_period_ns=code_period_ns(room)
+        )
+        deadline = time.monotonic() + 5
+        while len(arrivals) < len(messages) and time.monotonic() < deadline:
+            time.sleep(0.02)
+    assert done.published == len(arrivals) == len(messages)
+    wanted = (recorded - recorded[0]) / speed
+    got = np.array([t for t, _ in arrivals]) - arrivals[0][0]
+    assert got[-1] == pytest.approx(wanted[-1], rel=0.15)
+    np.testing.assert_allclose(got, wanted, atol=0.05)
+    # Restamped onto the current clock by whole identity-code periods.
+    shift = done.shift_ns
+    assert shift > 0 and shift % code_period_ns(room) == 0
+    for (_, payload), original in zip(arrivals, messages, strict=True):
+        assert decode(payload).timestamp_ns == original.timestamp_ns + shift
+    assert abs(time.time_ns() - (messages[0].timestamp_ns + shift)) < 60 * 10**9
+
+
+def test_publish_keeps_the_recorded_bytes_unless_asked_to_restamp(tmp_path: Path) -> None:
+    room = load_room(EXAMPLE)
+    messages = timed_recording(room, tmp_path / "keep.rrd", [0.001, 0.001])
+    bus = LocalBus()
+    got: list[bytes] = []
+    bus.subscribe("space/demo/**", lambda k, p: got.append(p))
+    done = publish_recording(messages, bus, speed=10.0)
+    assert done.shift_ns == 0 and got == [m.payload for m in messages]
+    with pytest.raises(ReplayError, match="speed"):
+        publish_recording(messages, bus, speed=0.0)

@@ -1,0 +1,272 @@
+"""The visualisation module: what the room, cameras and robots look like in a recording, the
+timelines, the truth message, and reading recordings back (also after a crash)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from rerun.chunk import RrdReader
+from scipy.spatial.transform import Rotation
+
+from space.bench.recorder import truth_message, write_synthetic_room
+from space.config import load_room
+from space.messages import MessageError, Observation, Position, encode, observations_key
+from space.messages import Spot as MessageSpot
+from space.viz import (
+    CAPTURE_TIMELINE,
+    POSE_FROM_CALIBRATION,
+    POSE_FROM_SIM,
+    Recording,
+    RoomLogger,
+    Sinks,
+    _covariance_ellipsoid,
+    _History,
+    parse_truth,
+    read_config,
+    read_raw,
+    scene_from_room,
+    truth_key,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT / "deploy" / "room.example.toml"
+
+
+# ----------------------------------------------------------------------------- pure helpers
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.lists(st.floats(-1.0, 1.0), min_size=4, max_size=4).filter(
+        lambda q: np.linalg.norm(q) > 0.1
+    ),
+    st.lists(st.floats(1e-8, 1e-2), min_size=3, max_size=3),
+)
+def test_covariance_ellipsoid_reproduces_the_covariance(q: list, variances: list) -> None:
+    R = Rotation.from_quat(np.array(q) / np.linalg.norm(q)).as_matrix()
+    cov = R @ np.diag(variances) @ R.T
+    half_sizes, quaternion = _covariance_ellipsoid(cov, 3.0)
+    assert np.linalg.norm(quaternion) == pytest.approx(1.0)
+    axes = Rotation.from_quat(quaternion).as_matrix()
+    rebuilt = axes @ np.diag((half_sizes / 3.0) ** 2) @ axes.T
+    np.testing.assert_allclose(rebuilt, cov, atol=1e-12 + 1e-9 * max(variances))
+
+
+def test_history_thins_keeps_a_window_and_interpolates() -> None:
+    history = _History(keep_s=1.0, spacing_s=0.1)
+    for i in range(40):  # every 50 ms
+        history.add(i * 50_000_000, np.array([i * 0.05, 0.0, 0.0]))
+    points = history.points()
+    assert len(points) == 11  # one per 100 ms over the last second
+    np.testing.assert_allclose(points[-1], [39 * 0.05, 0, 0])
+    assert points[0][0] >= 39 * 0.05 - 1.0 - 1e-9
+    middle = history.at(1_825_000_000, 200_000_000)
+    assert middle is not None and middle[0] == pytest.approx(1.825)
+    assert history.at(5_000_000_000, 200_000_000) is None
+
+
+def test_truth_message_round_trip_and_refusals() -> None:
+    payload = truth_message("demo", 123, {"alpha": np.array([1.0, 2.0, 0.3])})
+    stamp, robots = parse_truth(payload)
+    assert stamp == 123 and list(robots) == ["alpha"]
+    np.testing.assert_allclose(robots["alpha"], [1.0, 2.0, 0.3])
+    assert truth_key("demo") == "space/demo/sim/truth"
+    bad = [
+        b"not json",
+        b'{"schema": "space.position/1"}',
+        json.dumps({"schema": "space.truth/1", "timestamp_ns": -1, "robots": []}).encode(),
+        json.dumps(
+            {"schema": "space.truth/1", "timestamp_ns": 1, "robots": [{"robot": "a"}]}
+        ).encode(),
+        json.dumps(
+            {
+                "schema": "space.truth/1",
+                "timestamp_ns": 1,
+                "robots": [{"robot": "a", "position_m": [1, 2]}],
+            }
+        ).encode(),
+    ]
+    for payload in bad:
+        with pytest.raises(MessageError):
+            parse_truth(payload)
+
+
+# ----------------------------------------------------------------------------- the scene
+
+
+def test_scene_takes_calibrated_poses_and_labels_sim_truth_poses(tmp_path: Path) -> None:
+    example = load_room(EXAMPLE)
+    calibrated = write_synthetic_room(example, tmp_path)
+    only_cam0 = dataclasses.replace(
+        example,
+        cameras=(calibrated.cameras[0], *example.cameras[1:]),
+    )
+    scene = scene_from_room(only_cam0)
+    sources = {c.model.id: c.pose_source for c in scene.cameras}
+    assert sources == {
+        "cam0": POSE_FROM_CALIBRATION,
+        "cam1": POSE_FROM_SIM,
+        "cam2": POSE_FROM_SIM,
+        "cam3": POSE_FROM_SIM,
+    }
+    for cam in scene.cameras[1:]:
+        source = example.camera(cam.model.id).source
+        # The sim camera sits where the config says and looks at its target.
+        np.testing.assert_allclose(cam.model.centre_m, source.position_m)
+        pixel, visible = cam.model.project(np.array([source.look_at_m]))
+        k = cam.model.intrinsics
+        assert visible[0]
+        np.testing.assert_allclose(pixel[0], [k.cx, k.cy], atol=1e-6)
+
+
+# ----------------------------------------------------------------------------- a recording
+
+
+def observation(room: str, camera: str, t_ns: int, pixels: list) -> Observation:
+    spots = tuple(
+        MessageSpot(u, v, 0.1, (0.0, 0.0, 1.0), 0.1, 1.0, 0.0, 3.0, 0.01, 5.0) for u, v in pixels
+    )
+    return Observation(room, camera, 0, t_ns, 0.002, (0.009,), False, spots)
+
+
+def position(room: str, robot: str, t_ns: int, p: tuple, cameras: tuple) -> Position:
+    return Position(room, robot, 1, t_ns, p, np.eye(3) * 1e-6, (0.0, 0.0, 0.0), cameras, True)
+
+
+def columns(path: Path, entity: str) -> dict[str, list]:
+    """Every component and timeline column logged at ``entity`` (rows joined in order)."""
+    out: dict[str, list] = {}
+    for chunk in RrdReader(path).stream().filter(content=entity):
+        batch = chunk.to_record_batch()
+        for name in batch.schema.names[1:]:
+            column = batch.column(name)
+            if pa.types.is_timestamp(column.type) or pa.types.is_duration(column.type):
+                column = column.cast(pa.int64())
+            out.setdefault(name, []).extend(column.to_pylist())
+    return out
+
+
+@pytest.fixture()
+def logged(tmp_path: Path) -> dict:
+    room = write_synthetic_room(load_room(EXAMPLE), tmp_path)
+    scene = scene_from_room(room)
+    rrd = tmp_path / "viz.rrd"
+    recording = Recording(scene, Sinks(rrd=rrd))
+    logger = RoomLogger(recording.stream, scene)
+    logger.log_scene()
+    logger.log_config(room)
+    cam0 = scene.cameras[0].model
+    target = np.array([3.0, 2.5, 0.3])
+    pixel = cam0.project(target[None, :])[0][0]
+    t0 = 5_000_000_000  # a simulated clock: 5 s
+    obs = observation("demo", "cam0", t0, [tuple(pixel + np.array([0.3, -0.4]))])
+    logger.handle(observations_key("demo", "cam0"), encode(obs), 10)
+    logger.handle(truth_key("demo"), truth_message("demo", t0, {"alpha": target + 0.002}), 20)
+    pos = position("demo", "alpha", t0, tuple(target), ("cam0", "cam1"))
+    logger.handle("space/demo/robots/alpha/position", encode(pos), 30)
+    later = position("demo", "alpha", t0 + 40_000_000, tuple(target), ("cam0",))
+    logger.handle("space/demo/robots/alpha/position", encode(later), 40)
+    logger.handle("space/demo/robots/alpha/position", b"{broken", 50)
+    logger.handle("space/demo/cameras/cam0/preview", b"not a png", 60)
+    # bravo appears much later: alpha, silent for longer than stale_s, is cleared.
+    t1 = t0 + 10_000_000_000
+    logger.handle(
+        "space/demo/robots/bravo/position",
+        encode(position("demo", "bravo", t1, (1.0, 1.0, 0.25), ("cam0",))),
+        70,
+    )
+    logger.flush()
+    recording.close(finalise=False)  # as a recorder leaves it before it stops
+    return {"rrd": rrd, "room": room, "scene": scene, "logger": logger, "t0": t0, "t1": t1}
+
+
+def test_cameras_are_posed_pinholes_looking_where_the_calibration_says(logged: dict) -> None:
+    for cam in logged["scene"].cameras:
+        got = columns(logged["rrd"], f"/world/cameras/{cam.model.id}")
+        R = np.array(got["Transform3D:mat3x3"][0]).reshape(3, 3, order="F")
+        t = np.array(got["Transform3D:translation"][0]).reshape(3)
+        np.testing.assert_allclose(R, cam.model.pose.R_world_from_cam, atol=1e-6)
+        np.testing.assert_allclose(t, cam.model.centre_m, atol=1e-6)
+        # The optical axis (camera +z, OpenCV) points down into the room, towards its centre.
+        axis = R[:, 2]
+        to_centre = np.array([3.0, 2.5, 0.0]) - t
+        assert axis @ to_centre / np.linalg.norm(to_centre) > 0.9
+        k = cam.model.intrinsics
+        assert got["Pinhole:resolution"][0] == [[k.width, k.height]]
+
+
+def test_positions_spots_truth_and_plots_are_drawn_on_the_capture_timeline(logged: dict) -> None:
+    rrd, t0 = logged["rrd"], logged["t0"]
+    points = columns(rrd, "/world/robots/alpha/position")
+    assert points[CAPTURE_TIMELINE] == [t0, t0 + 40_000_000]  # a duration: simulated clock
+    np.testing.assert_allclose(points["Points3D:positions"][0], [[3.0, 2.5, 0.3]])
+    spots = columns(rrd, "/world/cameras/cam0/spots")
+    assert spots["Points2D:labels"][0] == ["3.00 m"]
+    rays = columns(rrd, "/world/robots/alpha/rays")
+    assert len(rays["LineStrips3D:strips"][0]) == 2  # from cam0 and cam1
+    error = columns(rrd, "/plots/error_mm/alpha")
+    # Truth at the same capture time only: none for the second position.
+    assert error["Scalars:scalars"] == [pytest.approx([1e3 * np.sqrt(3) * 0.002])]
+    residual = columns(rrd, "/plots/residual_px/alpha")
+    assert residual["Scalars:scalars"][0] == pytest.approx([0.5], abs=1e-6)
+    cameras = columns(rrd, "/plots/cameras/alpha")
+    assert cameras["Scalars:scalars"] == [[2.0], [1.0]]
+
+
+def test_a_robot_silent_for_longer_than_stale_s_is_cleared(logged: dict) -> None:
+    cleared = columns(logged["rrd"], "/world/robots/alpha")
+    assert cleared[CAPTURE_TIMELINE] == [logged["t0"] + 40_000_000 + 2_000_000_000]
+
+
+def test_bad_messages_are_kept_raw_and_counted(logged: dict) -> None:
+    logger = logged["logger"]
+    assert logger.bad == 2 and logger.counts["bad"] == 2
+    raw = read_raw(logged["rrd"])
+    assert [m.payload for m in raw if m.timestamp_ns is None] == [b"{broken", b"not a png"]
+    assert [m.received_ns for m in raw] == [10, 20, 30, 40, 50, 60, 70]
+
+
+def test_the_recording_keeps_the_room_config_and_calibrations(logged: dict) -> None:
+    files = read_config(logged["rrd"])
+    assert set(files) == {"room.toml"} | {f"calibration/cam{i}.toml" for i in range(4)}
+    for cam in logged["room"].cameras:
+        assert files[f"calibration/{cam.id}.toml"] == cam.calibration.read_text()
+
+
+def test_epoch_clocks_make_the_capture_timeline_a_timestamp(tmp_path: Path) -> None:
+    room = load_room(EXAMPLE)
+    rrd = tmp_path / "epoch.rrd"
+    recording = Recording(scene_from_room(room), Sinks(rrd=rrd))
+    logger = RoomLogger(recording.stream, scene_from_room(room))
+    t = 1_765_000_000_000_000_000
+    logger.handle(
+        "space/demo/robots/alpha/position",
+        encode(position("demo", "alpha", t, (1.0, 1.0, 0.3), ())),
+        t,
+    )
+    logger.flush()
+    recording.close()
+    entity = "/world/robots/alpha/position"
+    for chunk in RrdReader(rrd).stream().filter(content=entity, is_static=False):
+        column = chunk.to_record_batch().column(CAPTURE_TIMELINE)
+        assert pa.types.is_timestamp(column.type)
+        assert column.cast(pa.int64()).to_pylist() == [t]
+
+
+def test_a_truncated_recording_is_read_up_to_its_last_complete_message(logged: dict) -> None:
+    whole = read_raw(logged["rrd"])
+    cut = logged["rrd"].with_name("cut.rrd")
+    data = logged["rrd"].read_bytes()
+    cut.write_bytes(data[: int(len(data) * 0.8)])
+    with pytest.raises(RuntimeError):
+        list(RrdReader(cut).stream())
+    part = read_raw(cut)
+    assert 0 < len(part) <= len(whole)
+    assert set(part) <= set(whole)
