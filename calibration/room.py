@@ -1,0 +1,237 @@
+"""A whole room calibrated from nothing: every procedure on simulated captures, one complete
+calibration file per camera.
+
+Per camera, as a person would do it with each unit:
+
+1. response: an exposure stack of a static IR-lit target -> inverse response;
+2. radiometric: the paper's on-axis bench (IRED facing the camera at known distances and
+   currents) -> k1, k3, k5, k6;
+3. intrinsics: chessboard views -> fx, fy, cx, cy, distortion;
+4. falloff: a pan-tilt sweep of one IRED across the image -> V(θc);
+
+then for the room: an IRED set on surveyed points, seen by all cameras -> each camera's pose
+(and, with ``extrinsics="wand"``, refined by a wand-free session's bundle adjustment).
+
+The simulator renders the captures into frame folders and image files
+(:mod:`calibration.sim_sessions`, seeds of their own); the procedures read only those files
+and the positions a person knows (board geometry, surveyed points, bench distances).
+"""
+
+from __future__ import annotations
+
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from calibration.extrinsics import PoseFit, calibrate_survey, read_survey
+from calibration.intrinsics import Chessboard, IntrinsicsResult, calibrate_intrinsics
+from calibration.observe import observe_folder
+from calibration.offaxis import FalloffFit, falloff_from_observations
+from calibration.radiometric import RadiometricCalibration, calibrate_radiometric
+from calibration.response import ResponseFit, estimate_from_folder
+from calibration.sim_sessions import (
+    SURVEY_CSV,
+    profile_of,
+    render_board_views,
+    render_falloff_sweep,
+    render_survey_session,
+    session_seed,
+    survey_points,
+)
+from space.calibfile import CameraCalibration, MeasureSettings, write_calibration
+from space.config import CameraConfig, RoomConfig
+from space.errors import CalibrationError
+from space.frames import read_frame_folder
+from space.sim.sessions import render_distance_series, render_response_stack
+
+BOARD = Chessboard(9, 6, 0.05)
+STACK_EXPOSURES_S = tuple(0.25e-3 * 2 ** (k / 2) for k in range(0, 15, 2))
+STACK_SAMPLES = 6000
+BENCH_DISTANCES_M = (2.5, 3.5, 4.5, 6.0)
+BENCH_CURRENTS_MA = (3.0, 5.0, 7.0)
+BENCH_EXPOSURES_S = (0.002, 0.004, 0.006, 0.009, 0.011)
+# The sweep's spot is small: a smaller ROI than the node's keeps the same share of its light
+# everywhere in the image and less background noise (the ratio V(θc) does not depend on it).
+SWEEP_ROI_PX = 32
+
+Progress = Callable[[str], None]
+
+
+@dataclass(frozen=True, eq=False)
+class CameraResults:
+    """What each per-camera procedure produced (for reports)."""
+
+    camera: str
+    response: ResponseFit
+    radiometric: RadiometricCalibration
+    intrinsics: IntrinsicsResult
+    falloff: FalloffFit
+
+
+def _quiet(_: str) -> None:
+    return None
+
+
+def calibrate_camera_sim(
+    cam: CameraConfig,
+    index: int,
+    work_dir: Path,
+    *,
+    seed: int = 7,
+    board: Chessboard = BOARD,
+    board_views: int = 10,
+    settings: MeasureSettings | None = None,
+    progress: Progress = _quiet,
+) -> CameraResults:
+    """The per-camera procedures of one simulated camera (captures rendered into
+    ``work_dir``): response, radiometric bench, intrinsics, falloff sweep."""
+    settings = settings or MeasureSettings()
+    profile = profile_of(cam)
+    work = work_dir / cam.id
+    progress(f"{cam.id}: response stack")
+    stack = render_response_stack(
+        work / "stack",
+        profile,
+        session_seed(seed, index, 0),
+        STACK_EXPOSURES_S,
+        camera_id=cam.id,
+    )
+    response = estimate_from_folder(stack, max_samples=STACK_SAMPLES)
+    progress(f"{cam.id}: radiometric bench")
+    bench = render_distance_series(
+        work / "bench",
+        profile,
+        session_seed(seed, index, 1),
+        BENCH_DISTANCES_M,
+        BENCH_CURRENTS_MA,
+        BENCH_EXPOSURES_S,
+        camera_id=cam.id,
+    )
+    radiometric = calibrate_radiometric(read_frame_folder(bench), response.response, settings)
+    progress(f"{cam.id}: chessboard views")
+    paths = render_board_views(
+        work / "boards",
+        board,
+        profile=profile,
+        seed=session_seed(seed, index, 2),
+        camera_id=cam.id,
+        views=board_views,
+    )
+    images = [(p.name, cv2.imread(str(p), cv2.IMREAD_UNCHANGED)) for p in paths]
+    intrinsics = calibrate_intrinsics(images, board)
+    progress(f"{cam.id}: falloff sweep")
+    sweep = render_falloff_sweep(
+        work / "falloff", profile=profile, seed=session_seed(seed, index, 5), camera_id=cam.id
+    )
+    observations, _ = observe_folder(
+        read_frame_folder(sweep), response.response, roi_px=SWEEP_ROI_PX
+    )
+    falloff = falloff_from_observations(observations, intrinsics.intrinsics)
+    return CameraResults(cam.id, response, radiometric, intrinsics, falloff)
+
+
+def camera_calibration(results: CameraResults, settings: MeasureSettings) -> CameraCalibration:
+    """A calibration file's content from the per-camera procedures (no extrinsics yet)."""
+    r, rad = results.response, results.radiometric
+    return CameraCalibration(
+        camera=results.camera,
+        response=r.response,
+        response_info={
+            "method": r.method,
+            "residual_rms": r.residual_rms,
+            "linearity": r.linearity,
+            "samples": r.samples,
+        },
+        radiometric=rad.model,
+        radiometric_info={
+            "samples": len(rad.samples.dt_s),
+            "distances_m": sorted({float(d) for d in rad.samples.distance_m}),
+            "currents_ma": sorted({float(c) for c in rad.samples.current_ma}),
+        },
+        settings=settings,
+        falloff=results.falloff.falloff,
+        falloff_info=results.falloff.info(),
+        intrinsics=results.intrinsics.intrinsics,
+        intrinsics_info=results.intrinsics.info(),
+    )
+
+
+def _out_paths(room: RoomConfig, out_dir: Path | None) -> dict[str, Path]:
+    paths = {
+        c.id: (c.calibration if out_dir is None else Path(out_dir) / c.calibration.name)
+        for c in room.cameras
+    }
+    if len(set(paths.values())) != len(paths):
+        raise CalibrationError(
+            f"{room.path}: cameras share a calibration file name; give each its own"
+        )
+    return paths
+
+
+def calibrate_room_sim(
+    room: RoomConfig,
+    out_dir: Path | None,
+    *,
+    seed: int = 7,
+    work_dir: Path | None = None,
+    board_views: int = 10,
+    progress: Progress = _quiet,
+) -> dict[str, Path]:
+    """Calibrate every camera of ``room`` (all ``sim`` sources) from simulated captures and
+    write one complete calibration file per camera (response, radiometric, falloff,
+    intrinsics, extrinsics).
+
+    Files go to ``out_dir / <name of each camera's calibration file>`` (``out_dir`` None: the
+    paths the room config names). Captures are rendered into ``work_dir`` (kept) or a
+    temporary folder (removed). Returns ``{camera id: file written}``.
+    """
+    paths = _out_paths(room, out_dir)
+    settings = MeasureSettings()
+    with tempfile.TemporaryDirectory(prefix="space-calib-") as tmp:
+        work = Path(work_dir) if work_dir is not None else Path(tmp)
+        results = {
+            cam.id: calibrate_camera_sim(
+                cam, i, work, seed=seed, board_views=board_views, settings=settings,
+                progress=progress,
+            )
+            for i, cam in enumerate(room.cameras)
+        }  # fmt: skip
+        progress("room: surveyed points")
+        poses = survey_extrinsics(room, work, results, seed=seed, settings=settings)
+    written = {}
+    for cam in room.cameras:
+        calib = camera_calibration(results[cam.id], settings)
+        fit = poses[cam.id]
+        calib = calib.with_(extrinsics=fit.pose, extrinsics_info=fit.info())
+        written[cam.id] = write_calibration(paths[cam.id], calib)
+    return written
+
+
+def survey_extrinsics(
+    room: RoomConfig,
+    work: Path,
+    results: dict[str, CameraResults],
+    *,
+    seed: int,
+    settings: MeasureSettings,
+) -> dict[str, PoseFit]:
+    """Render the surveyed-points session and fit every camera's pose to it."""
+    folder_path = render_survey_session(room, work / "survey", survey_points(room), seed=seed)
+    folder = read_frame_folder(folder_path)
+    responses = {c: r.response.response for c, r in results.items()}
+    observations, _ = observe_folder(folder, responses, roi_px=settings.roi_px)
+    survey = read_survey(folder_path / SURVEY_CSV)
+    intrinsics = {c: r.intrinsics.intrinsics for c, r in results.items()}
+    return calibrate_survey(observations, survey, intrinsics)
+
+
+def pose_errors(fit_pose, true_pose) -> tuple[float, float]:
+    """(camera-centre error m, orientation error deg) between two poses."""
+    dc = float(np.linalg.norm(fit_pose.t_world_from_cam - true_pose.t_world_from_cam))
+    R = fit_pose.R_world_from_cam.T @ true_pose.R_world_from_cam
+    angle = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
+    return dc, angle
