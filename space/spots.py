@@ -47,8 +47,6 @@ NO_DISTANCE_FLAGS = ("no_estimate", "inconsistent", "border")
 # How far a frame's exposure may be from the reference exposure and still be the reference.
 REFERENCE_TOLERANCE = 0.1
 _KERNEL_3X3 = np.ones((3, 3), np.uint8)
-# Width (px) of the ROI border ring whose pixels give the background removed from E_r.
-BORDER_PX = 2
 
 
 class BracketError(SpaceError):
@@ -142,11 +140,13 @@ class MeasuredSpot:
     ``u_px, v_px``: sub-pixel centroid (OpenCV convention, pixel centres at integers);
     ``sigma_px``: its standard deviation per axis. ``box``: the ROI ``(row0, row1, col0,
     col1)``, the same in every frame. Per exposure, in bracket order, all (M,): ``e_r`` (eq. 1
-    over ``box`` with A = roi_px², background removed), ``e_r_variance``, ``saturated_px``
+    over ``box`` with A = roi_px²), ``e_r_variance``, ``saturated_px``
     (saturated pixels in the ROI), ``used`` (the t_n in the slope). ``slope``: ΔE_r/Δt through
     the origin (linear units per second), ``sigma_slope``, ``slope_residual`` (RMS, ΔE_r
-    units); NaN when there is no estimate. ``peak_grey``: the brightest raw grey level in the
-    longest exposure. ``flags``: names from :data:`FLAGS`, in that order.
+    units); NaN when there is no estimate. ``border_level``: (M,) the background per pixel
+    (linear) beyond roi_px/4 of the centroid; ``border_slope``/``sigma_border_slope``: its
+    slope against Δt over the same t_n (per second). ``peak_grey``: the brightest raw grey
+    level in the longest exposure. ``flags``: names from :data:`FLAGS`, in that order.
     """
 
     u_px: float
@@ -160,6 +160,9 @@ class MeasuredSpot:
     slope: float
     sigma_slope: float
     slope_residual: float
+    border_level: np.ndarray
+    border_slope: float
+    sigma_border_slope: float
     peak_grey: int
     flags: tuple[str, ...]
 
@@ -575,17 +578,35 @@ def _slope(
     return slope, sigma, rms, used, flags
 
 
-def _quantisation_variance(shape: tuple[int, ...], area: int, step: float) -> float:
-    """Least variance of an E_r over an ROI of ``shape`` (M, h, w): that of eq. 1 with its
-    border background (as :func:`accumulated_irradiance` computes it) when the pixel scatter
-    is only the quantisation of one grey level, ``step`` in linear units. A border of equal
-    grey levels does not mean an exact background."""
-    h, w = shape[-2:]
-    n = h * w
-    b = min(BORDER_PX, h // 4, w // 4)
-    ring = n - (h - 2 * b) * (w - 2 * b)
+def _border_slope(
+    level: np.ndarray, var: np.ndarray, used: np.ndarray, t: np.ndarray, ref: int
+) -> tuple[float, float]:
+    """Slope (per second) of the background level per pixel against Δt and its sigma, over the
+    t_n in the spot's slope; NaN without any. Ambient light that changed since calibration
+    shows here (compare with the calibration's border slope)."""
+    if not used.any():
+        return float("nan"), float("nan")
+    b_slope, b_sigma, _ = slope_through_origin(
+        t[used] - t[ref], level[used] - level[ref], np.diag(var[used]) + var[ref]
+    )
+    return b_slope, b_sigma
+
+
+def _quantisation_variance(
+    shape: tuple[int, ...], area: int, step: float, exclude_radius_px: float, subtract: bool
+) -> tuple[float, float]:
+    """Least variances of an E_r over an ROI of ``shape`` (…, h, w) and of its background
+    level, as :func:`accumulated_irradiance` computes them, when the pixel scatter is only the
+    quantisation of one grey level, ``step`` in linear units: ROI borders of equal grey levels
+    do not mean an exact E_r. The background pixels are about those beyond
+    ``exclude_radius_px`` of the centre."""
+    n = shape[-2] * shape[-1]
     spread = step * step / 12
-    return spread * n / area**2 + (spread * (n / area) ** 2 / ring if ring else 0.0)
+    background = max(n - math.pi * exclude_radius_px**2, 1.0)
+    floor = spread * n / area**2
+    if subtract:
+        floor += spread * (n / area) ** 2 / background
+    return floor, spread / background
 
 
 def _chi2_shared(res: np.ndarray, var_n: np.ndarray, var_r: float) -> float:
@@ -634,6 +655,7 @@ def measure_bracket(
     roi_px: int = 100,
     max_spots: int = 16,
     min_signal: float = 0.03,
+    subtract_background: bool = True,
     settings: SpotSettings | None = None,
 ) -> BracketSpots:
     """Find and measure every IRED spot in one exposure bracket.
@@ -643,7 +665,11 @@ def measure_bracket(
     10 % of ``reference_exposure_s`` (t_r). ``roi_px``: ROI side (px), also the nominal A =
     roi_px² of eq. 1. ``max_spots``: at most this many spots, the brightest. ``min_signal``:
     smallest peak above the background that counts as a spot, as a fraction of the grey-level
-    full scale (the response's saturation level).
+    full scale (the response's saturation level). ``subtract_background``: remove the
+    background per pixel from E_r, taken from the ROI's pixels beyond roi_px/4 of the
+    centroid; as the calibration did (``MeasureSettings.subtract_background``), since the k's
+    hold the background when it was not removed. Either way each spot reports that
+    background's level and its slope against Δt, which shows ambient light that changed.
 
     Spots are detected on the longest exposure (an IRED dark in that frame is not found).
     Outcomes: no spot gives an empty tuple; a spot whose ROI crosses the image edge is
@@ -682,6 +708,7 @@ def measure_bracket(
     placed = [roi_box(c.centre_px, roi_px, shape) for _, c, _ in found]
     boxes, crowded = separate_boxes(centres, [b for b, _ in placed])
     area = roi_px * roi_px
+    exclude = roi_px / 4
     h, w = shape
     saturation_linear = float(table[max(response.saturation_level - 1, 0)])
     level = min(round(bg_grey), table.size - 2)
@@ -695,14 +722,29 @@ def measure_bracket(
             patch = _Patch.cut(frames, response, box)
         lin, sat = patch.view(box)
         local = (0, lin.shape[1], 0, lin.shape[2])
+        centre = (c.u_px - box[2], c.v_px - box[0])
         rois = [
-            accumulated_irradiance(lin[m], sat[m], local, border_px=BORDER_PX, area_px=area)
+            accumulated_irradiance(
+                lin[m],
+                sat[m],
+                local,
+                subtract_background=subtract_background,
+                area_px=area,
+                centre_px=centre,
+                exclude_radius_px=exclude,
+            )
             for m in range(len(frames))
         ]
         e_r = np.array([r.e_r for r in rois])
-        var = np.maximum([r.variance for r in rois], _quantisation_variance(lin.shape, area, step))
+        floor, border_floor = _quantisation_variance(
+            lin.shape, area, step, exclude, subtract_background
+        )
+        var = np.maximum([r.variance for r in rois], floor)
         nsat = np.array([r.saturated for r in rois])
+        border = np.array([r.border_level for r in rois])
+        border_var = np.maximum([r.border_variance for r in rois], border_floor)
         slope, sigma, rms, used, flags = _slope(e_r, var, nsat > 0, t, ref, s)
+        border_slope, sigma_border_slope = _border_slope(border, border_var, used, t, ref)
         if clipped:
             flags.append("clipped")
         if shrunk:
@@ -729,6 +771,9 @@ def measure_bracket(
                 slope=slope,
                 sigma_slope=sigma,
                 slope_residual=rms,
+                border_level=border,
+                border_slope=border_slope,
+                sigma_border_slope=sigma_border_slope,
                 peak_grey=int(image[peak[1], peak[0]]),
                 flags=tuple(f for f in FLAGS if f in flags),
             )

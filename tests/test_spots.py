@@ -278,25 +278,29 @@ def test_16_bit_frames(response16):
         assert spot.flags == () and spot.slope > 0
 
 
-def test_slope_equals_the_reference_path_on_the_same_box(response):
+@pytest.mark.parametrize("subtract", [True, False])
+def test_slope_equals_the_reference_path_on_the_same_box(response, subtract):
     rng = np.random.default_rng(14)
     truth = [
         SyntheticSpot(100.3, 90.7, flux_for(0.5, 1.5), 1.5),
         SyntheticSpot(128.0, 150.0, flux_for(0.4, 2.0), 2.0),
     ]
     frames = CAMERA.bracket(truth, BRACKET_S, rng)
-    found = measure(frames, response)
+    found = measure(frames, response, subtract_background=subtract)
     linear = [response.linearise(f) for f in frames]
     saturated = [response.saturated(f) for f in frames]
     assert len(found.spots) == 2
     for spot in found.spots:
         ref = spot_radiometry(
             linear, saturated, np.array(BRACKET_S), spot.box, 5.0, MODEL,
-            combine="slope", area_px=100 * 100,
+            combine="slope", subtract_background=subtract, area_px=100 * 100,
+            centre_px=(spot.u_px, spot.v_px),
         )  # fmt: skip
         assert spot.slope == pytest.approx(ref.slope, rel=1e-6)
         assert spot.sigma_slope == pytest.approx(ref.sigma_slope, rel=1e-6)
         assert np.allclose(spot.e_r, ref.e_r, rtol=1e-6)
+        assert spot.border_slope == pytest.approx(ref.border_slope, rel=1e-6)
+        assert spot.sigma_border_slope == pytest.approx(ref.sigma_border_slope, rel=1e-6)
 
 
 def test_noise_free_background_still_gives_a_slope_and_sigma(quiet_response):
