@@ -441,8 +441,9 @@ def _centroid_in(
     m = lin.shape[0]
     nsat = np.count_nonzero(sat.reshape(m, -1), axis=1)
     peak = lin.reshape(m, -1).max(axis=1)
-    low = nsat.min()
-    x = lin if nsat.max() == low else lin[nsat == low]
+    counts = nsat.tolist()
+    low = min(counts)
+    x = lin if max(counts) == low else lin[nsat == low]
     ring = np.concatenate([x[:, 0], x[:, -1], x[:, 1:-1, 0], x[:, 1:-1, -1]], axis=1)
     n = ring.shape[1]
     bg = ring.sum(axis=1, dtype=np.float64) / n
@@ -451,23 +452,23 @@ def _centroid_in(
     np.maximum(wts, 0.0, out=wts)
     wy = wts.sum(axis=2, dtype=np.float64)  # (k, h)
     wx = wts.sum(axis=1, dtype=np.float64)  # (k, w)
-    total = wy.sum(axis=1)  # (k,)
-    big = float(total.sum())
-    if big <= 0:
-        return 0.5 * (c0 + c1 - 1), 0.5 * (r0 + r1 - 1), math.nan, peak, nsat
     rows = np.arange(r0, r1, dtype=np.float64)
     cols = np.arange(c0, c1, dtype=np.float64)
-    uf, vf = wx @ cols, wy @ rows  # (k,) first moments
-    u, v = float(uf.sum()) / big, float(vf.sum()) / big
+    # Per-frame weight and first moments; k <= M is a handful, so plain floats from here.
+    totals = wy.sum(axis=1).tolist()
+    ufs, vfs = (wx @ cols).tolist(), (wy @ rows).tolist()
+    big = sum(totals)
+    if big <= 0:
+        return 0.5 * (c0 + c1 - 1), 0.5 * (r0 + r1 - 1), math.nan, peak, nsat
+    u, v = sum(ufs) / big, sum(vfs) / big
     on = wts > 0
     spread = on.sum(axis=(0, 2)) @ (rows - v) ** 2 + on.sum(axis=(0, 1)) @ (cols - u) ** 2
-    var = float(np.mean(sd2)) * float(spread) / (2 * big**2)
-    good = total > 0
-    k = int(good.sum())
+    var = float(sd2.mean()) * float(spread) / (2 * big**2)
+    frames = [(w, uf / w, vf / w) for w, uf, vf in zip(totals, ufs, vfs, strict=True) if w > 0]
+    k = len(frames)
     if k >= 2:
-        frame_spread = (uf[good] / total[good] - u) ** 2 + (vf[good] / total[good] - v) ** 2
-        scatter = float(((total[good] / big) ** 2 * frame_spread).sum()) / 2 * k / (k - 1)
-        var = max(var, scatter)
+        scatter = sum((w / big) ** 2 * ((uc - u) ** 2 + (vc - v) ** 2) for w, uc, vc in frames)
+        var = max(var, scatter / 2 * k / (k - 1))
     return u, v, math.sqrt(var), peak, nsat
 
 
@@ -611,10 +612,13 @@ def _quantisation_variance(
 
 def _chi2_shared(res: np.ndarray, var_n: np.ndarray, var_r: float) -> float:
     """``r' C⁻¹ r`` for ``C = diag(var_n) + var_r`` (Sherman–Morrison), inf without noise."""
-    if np.any(var_n <= 0):
+    pairs = list(zip(res.tolist(), var_n.tolist(), strict=True))
+    if any(v <= 0 for _, v in pairs):
         return math.inf
-    a = res / var_n
-    return float(res @ a) - var_r * float(a.sum()) ** 2 / (1 + var_r * float(np.sum(1 / var_n)))
+    a = sum(r / v for r, v in pairs)
+    return sum(r * r / v for r, v in pairs) - var_r * a * a / (
+        1 + var_r * sum(1 / v for _, v in pairs)
+    )
 
 
 def _suggest(
@@ -752,12 +756,9 @@ def measure_bracket(
         r = c.radius_px
         if c.u_px - r < 0 or c.v_px - r < 0 or c.u_px + r > w - 1 or c.v_px + r > h - 1:
             flags.append("border")
-        ok = c.window_saturated == 0
-        rates.append(
-            float(np.max(c.peak_linear[ok] / t[ok]))
-            if ok.any()
-            else saturation_linear / float(t.min())
-        )
+        peaks_t = zip(c.peak_linear.tolist(), t.tolist(), c.window_saturated.tolist(), strict=True)
+        unsaturated = [p / te for p, te, n in peaks_t if n == 0]
+        rates.append(max(unsaturated) if unsaturated else saturation_linear / float(t.min()))
         spots.append(
             MeasuredSpot(
                 u_px=c.u_px,
