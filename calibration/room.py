@@ -24,7 +24,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from calibration.extrinsics import PoseFit, calibrate_survey, read_survey
@@ -85,10 +84,12 @@ def calibrate_camera_sim(
     board: Chessboard = BOARD,
     board_views: int = 10,
     settings: MeasureSettings | None = None,
+    keep: bool = True,
     progress: Progress = _quiet,
 ) -> CameraResults:
-    """The per-camera procedures of one simulated camera (captures rendered into
-    ``work_dir``): response, radiometric bench, intrinsics, falloff sweep."""
+    """The per-camera procedures of one simulated camera: response, radiometric bench,
+    intrinsics, falloff sweep. Captures are rendered into ``work_dir`` (the board views and
+    the sweep only if ``keep``; otherwise they stay in memory)."""
     settings = settings or MeasureSettings()
     profile = profile_of(cam)
     work = work_dir / cam.id
@@ -113,23 +114,23 @@ def calibrate_camera_sim(
     )
     radiometric = calibrate_radiometric(read_frame_folder(bench), response.response, settings)
     progress(f"{cam.id}: chessboard views")
-    paths = render_board_views(
-        work / "boards",
+    images = render_board_views(
+        work / "boards" if keep else None,
         board,
         profile=profile,
         seed=session_seed(seed, index, 2),
         camera_id=cam.id,
         views=board_views,
     )
-    images = [(p.name, cv2.imread(str(p), cv2.IMREAD_UNCHANGED)) for p in paths]
     intrinsics = calibrate_intrinsics(images, board)
     progress(f"{cam.id}: falloff sweep")
     sweep = render_falloff_sweep(
-        work / "falloff", profile=profile, seed=session_seed(seed, index, 5), camera_id=cam.id
+        work / "falloff" if keep else None,
+        profile=profile,
+        seed=session_seed(seed, index, 5),
+        camera_id=cam.id,
     )
-    observations, _ = observe_folder(
-        read_frame_folder(sweep), response.response, roi_px=SWEEP_ROI_PX
-    )
+    observations, _ = observe_folder(sweep, response.response, roi_px=SWEEP_ROI_PX)
     falloff = falloff_from_observations(observations, intrinsics.intrinsics)
     return CameraResults(cam.id, response, radiometric, intrinsics, falloff)
 
@@ -191,17 +192,20 @@ def calibrate_room_sim(
     """
     paths = _out_paths(room, out_dir)
     settings = MeasureSettings()
+    keep = work_dir is not None
     with tempfile.TemporaryDirectory(prefix="space-calib-") as tmp:
-        work = Path(work_dir) if work_dir is not None else Path(tmp)
+        work = Path(work_dir) if keep else Path(tmp)
         results = {
             cam.id: calibrate_camera_sim(
                 cam, i, work, seed=seed, board_views=board_views, settings=settings,
-                progress=progress,
+                keep=keep, progress=progress,
             )
             for i, cam in enumerate(room.cameras)
         }  # fmt: skip
         progress("room: surveyed points")
-        poses = survey_extrinsics(room, work, results, seed=seed, settings=settings)
+        poses = survey_extrinsics(
+            room, work if keep else None, results, seed=seed, settings=settings
+        )
     written = {}
     for cam in room.cameras:
         calib = camera_calibration(results[cam.id], settings)
@@ -213,18 +217,20 @@ def calibrate_room_sim(
 
 def survey_extrinsics(
     room: RoomConfig,
-    work: Path,
+    work: Path | None,
     results: dict[str, CameraResults],
     *,
     seed: int,
     settings: MeasureSettings,
 ) -> dict[str, PoseFit]:
-    """Render the surveyed-points session and fit every camera's pose to it."""
-    folder_path = render_survey_session(room, work / "survey", survey_points(room), seed=seed)
-    folder = read_frame_folder(folder_path)
+    """Render the surveyed-points session (into ``work``, or memory if None) and fit every
+    camera's pose to it."""
+    out = None if work is None else work / "survey"
+    folder, survey = render_survey_session(room, out, survey_points(room), seed=seed)
+    if out is not None:
+        survey = read_survey(out / SURVEY_CSV)
     responses = {c: r.response.response for c, r in results.items()}
     observations, _ = observe_folder(folder, responses, roi_px=settings.roi_px)
-    survey = read_survey(folder_path / SURVEY_CSV)
     intrinsics = {c: r.intrinsics.intrinsics for c, r in results.items()}
     return calibrate_survey(observations, survey, intrinsics)
 

@@ -34,9 +34,10 @@ import cv2
 import numpy as np
 
 from calibration.intrinsics import Chessboard
+from calibration.memframes import MemoryFolderWriter
 from space.config import CameraConfig, RoomConfig, SimSource
 from space.errors import ConfigError
-from space.frames import FrameFolderWriter
+from space.frames import FrameFolder, FrameFolderWriter, read_frame_folder
 from space.geometry import Pose
 from space.sim import optics
 from space.sim.camera import SimCamera
@@ -285,30 +286,30 @@ def board_poses(
 
 
 def render_board_views(
-    out_dir: str | Path,
+    out_dir: str | Path | None,
     board: Chessboard,
     *,
     profile: str = "room",
     seed: int = 0,
     camera_id: str = "cam0",
     views: int = 12,
-) -> list[Path]:
-    """PNG images ``board_NNN.png`` of ``board`` held before one camera; returns their paths."""
+) -> list[tuple[str, np.ndarray]]:
+    """``views`` captures of ``board`` held before one camera, as ``(name, image)`` pairs;
+    also written as ``board_NNN.png`` into ``out_dir`` unless it is None."""
     cam = SimCamera(profile, seed, camera_id=camera_id)
     rng = np.random.default_rng([seed, 0xB0A])
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = []
+    out = None if out_dir is None else Path(out_dir)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    images = []
     for index, (R, t) in enumerate(board_poses(cam, board, views, rng)):
         gradient = (rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5))
         image = render_board_image(cam, board, R, t, light_gradient=gradient)
-        path = out / f"board_{index:03d}.png"
-        cv2.imwrite(str(path), image)
-        paths.append(path)
-    return paths
-
-
-# ------------------------------------------------------------------------------ IRED sessions
+        name = f"board_{index:03d}.png"
+        if out is not None:
+            cv2.imwrite(str(out / name), image)
+        images.append((name, image))
+    return images
 
 
 def _aim(direction_cam: np.ndarray, roll: float = 0.0) -> np.ndarray:
@@ -336,8 +337,33 @@ class SweepSettings:
     exposures_s: tuple[float, ...] = (0.001, 0.004, 0.007)
 
 
+class _Output:
+    """Where a session's frames go: a frame folder on disk, or memory when ``out_dir`` is
+    None; ``folder()`` gives them back as a :class:`FrameFolder` either way."""
+
+    def __init__(self, out_dir: str | Path | None, name: str, extra: tuple[str, ...] = ()):
+        self.path = None if out_dir is None else Path(out_dir)
+        self.writer: FrameFolderWriter | MemoryFolderWriter = (
+            MemoryFolderWriter(name, extra)
+            if self.path is None
+            else FrameFolderWriter(self.path, extra)
+        )
+
+    def __enter__(self) -> FrameFolderWriter | MemoryFolderWriter:
+        return self.writer
+
+    def __exit__(self, *exc) -> None:
+        if isinstance(self.writer, FrameFolderWriter):
+            self.writer.close()
+
+    def folder(self) -> FrameFolder:
+        if isinstance(self.writer, MemoryFolderWriter):
+            return self.writer.folder()
+        return read_frame_folder(self.path)
+
+
 def _write_bracket(
-    writer: FrameFolderWriter,
+    writer: FrameFolderWriter | MemoryFolderWriter,
     cam: SimCamera,
     emitters: Sequence[Emitter],
     exposures_s: Sequence[float],
@@ -366,17 +392,18 @@ def _write_bracket(
 
 
 def render_falloff_sweep(
-    out_dir: str | Path,
+    out_dir: str | Path | None,
     *,
     profile: str = "room",
     seed: int = 0,
     camera_id: str = "cam0",
     grid: tuple[int, int] = (7, 5),
     settings: SweepSettings = SweepSettings(),
-) -> Path:
-    """Frame folder: the camera on a pan-tilt head turned so the IRED's spot lands on a grid
-    of ``grid`` (columns, rows) image positions (and the centre, three times), one bracket
-    each; the IRED stays at ``distance_m`` pointing at the camera (``distance_m`` column)."""
+) -> FrameFolder:
+    """Frame folder (``out_dir``, or memory if None): the camera on a pan-tilt head turned
+    so the IRED's spot lands on a grid of ``grid`` (columns, rows) image positions (and the
+    centre, three times), one bracket each; the IRED stays at ``distance_m`` pointing at the
+    camera (``distance_m`` column)."""
     probe = SimCamera(profile, seed, camera_id=camera_id)
     k = probe.true_intrinsics
     rays = _pixel_rays(profile)
@@ -387,9 +414,9 @@ def render_falloff_sweep(
     targets.append((k.cx, k.cy))
     emitter = Emitter((settings.distance_m, 0.0, 0.0), (-1.0, 0.0, 0.0), settings.current_ma)
     t_ns = _start_ns(seed, None)
-    out = Path(out_dir)
     cam = SimCamera(profile, seed, camera_id=camera_id)
-    with FrameFolderWriter(out) as writer:
+    output = _Output(out_dir, "falloff sweep")
+    with output as writer:
         for bracket, (col, row) in enumerate(targets):
             xn, yn = rays[round(row), round(col)]
             cam.R_world_from_cam = _aim(np.array([xn, yn, 1.0]))
@@ -404,25 +431,26 @@ def render_falloff_sweep(
                 settings.distance_m,
             )
             t_ns += int(2e9)  # turning the head
-    return out
+    return output.folder()
 
 
 def render_emitter_sweep(
-    out_dir: str | Path,
+    out_dir: str | Path | None,
     *,
     profile: str = "room",
     seed: int = 0,
     camera_id: str = "cam0",
     angles_deg: Sequence[float] = (0, 10, 20, 30, 40, 50, 60, 70, 0),
     settings: SweepSettings = SweepSettings(),
-) -> Path:
-    """Frame folder: the IRED on the camera's optical axis at ``distance_m``, turned about
-    itself by ``angles_deg`` (column ``emitter_angle_deg``), one bracket per angle."""
+) -> FrameFolder:
+    """Frame folder (``out_dir``, or memory if None): the IRED on the camera's optical axis
+    at ``distance_m``, turned about itself by ``angles_deg`` (column ``emitter_angle_deg``),
+    one bracket per angle."""
     R = _aim(np.array([0.0, 0.0, 1.0]))
     cam = SimCamera(profile, seed, R, np.zeros(3), camera_id)
     t_ns = _start_ns(seed, None)
-    out = Path(out_dir)
-    with FrameFolderWriter(out, extra_columns=("emitter_angle_deg",)) as writer:
+    output = _Output(out_dir, "emitter sweep", ("emitter_angle_deg",))
+    with output as writer:
         for bracket, angle in enumerate(angles_deg):
             a = math.radians(float(angle))
             axis = (-math.cos(a), 0.0, math.sin(a))
@@ -439,7 +467,7 @@ def render_emitter_sweep(
                 emitter_angle_deg=float(angle),
             )
             t_ns += int(3e9)
-    return out
+    return output.folder()
 
 
 def survey_points(room: RoomConfig, *, floor: int = 3, heights_m: Sequence[float] = (0.8, 1.4)):
@@ -469,24 +497,23 @@ def write_survey(path: Path, points_m: np.ndarray, names: Sequence[str] | None =
 
 def render_survey_session(
     room: RoomConfig,
-    out_dir: str | Path,
+    out_dir: str | Path | None,
     points_m: np.ndarray,
     *,
     seed: int = 0,
     current_ma: float = 5.0,
     axis: tuple[float, float, float] = (0.0, 0.0, 1.0),
-) -> Path:
-    """Frame folder of every camera of ``room``: the IRED (pointing along ``axis``) on each
+) -> tuple[FrameFolder, dict[str, np.ndarray]]:
+    """Frame folder (``out_dir``, or memory if None) of every camera of ``room``, and the
+    survey ``{point name: (3,) m}``: the IRED (pointing along ``axis``) on each
     surveyed point in turn, one bracket per point (bracket number = point index, column
     ``point``) of each camera's reference and first t_n (centroids need no more);
     ``survey.csv`` beside the frames."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     names = [f"p{i:02d}" for i in range(len(points_m))]
-    write_survey(out / SURVEY_CSV, points_m, names)
     cams = [room_camera(c, session_seed(seed, i, 3)) for i, c in enumerate(room.cameras)]
     t_ns = _start_ns(seed, None)
-    with FrameFolderWriter(out, extra_columns=("point",)) as writer:
+    output = _Output(out_dir, "survey", ("point",))
+    with output as writer:
         for index, (name, p) in enumerate(zip(names, points_m, strict=True)):
             emitter = Emitter(p, axis, current_ma, drift_seed=seed)
             for cam, cfg in zip(cams, room.cameras, strict=True):
@@ -495,7 +522,10 @@ def render_survey_session(
                 _write_bracket(writer, cam, [emitter], exposures, index, t_ns, current_ma,
                                point=name)  # fmt: skip
             t_ns += int(30e9)
-    return out
+    if output.path is not None:
+        write_survey(output.path / SURVEY_CSV, points_m, names)
+    survey = {n: np.array(p, dtype=np.float64) for n, p in zip(names, points_m, strict=True)}
+    return output.folder(), survey
 
 
 def wand_path(room: RoomConfig, samples: int, rng: np.random.Generator) -> np.ndarray:
@@ -511,22 +541,23 @@ def wand_path(room: RoomConfig, samples: int, rng: np.random.Generator) -> np.nd
 
 def render_wand_session(
     room: RoomConfig,
-    out_dir: str | Path,
+    out_dir: str | Path | None,
     positions_m: np.ndarray,
     *,
     seed: int = 0,
     current_ma: float = 5.0,
     axis: tuple[float, float, float] = (0.0, 0.0, 1.0),
     camera_ids: Sequence[str] | None = None,
-) -> Path:
-    """Frame folder: the IRED at each of ``positions_m`` in turn (bracket = index), captured
-    by every camera (or those of ``camera_ids``) with its configured bracket. No positions
-    are written: a wand-free session knows only the images."""
-    out = Path(out_dir)
+) -> FrameFolder:
+    """Frame folder (``out_dir``, or memory if None): the IRED at each of ``positions_m`` in
+    turn (bracket = index), captured by every camera (or those of ``camera_ids``) with its
+    configured bracket. No positions are written: a wand-free session knows only the
+    images."""
     chosen = [c for c in room.cameras if camera_ids is None or c.id in camera_ids]
     cams = [room_camera(c, session_seed(seed, i, 4)) for i, c in enumerate(chosen)]
     t_ns = _start_ns(seed, None)
-    with FrameFolderWriter(out) as writer:
+    output = _Output(out_dir, "wand session")
+    with output as writer:
         for index, p in enumerate(np.asarray(positions_m, dtype=np.float64)):
             emitter = Emitter(p, axis, current_ma, drift_seed=seed)
             for cam, cfg in zip(cams, chosen, strict=True):
@@ -534,7 +565,7 @@ def render_wand_session(
                 exposures = (b.reference_exposure_s, *b.exposures_s)
                 _write_bracket(writer, cam, [emitter], exposures, index, t_ns, current_ma)
             t_ns += int(0.5e9)
-    return out
+    return output.folder()
 
 
 def profile_of(cam: CameraConfig) -> str:
