@@ -381,7 +381,14 @@ def room_from_recording(path: str | Path, workdir: str | Path) -> RoomConfig:
         target = Path(workdir) / name
         target.parent.mkdir(parents=True, exist_ok=True)
         target.write_text(text, encoding="utf-8")
-    return load_room(Path(workdir) / CONFIG_ROOM_FILE)
+    room = load_room(Path(workdir) / CONFIG_ROOM_FILE)
+    missing = [cam.id for cam in room.cameras if not cam.calibration.is_file()]
+    if missing:
+        raise ReplayError(
+            f"{path}: recorded without calibration files for {', '.join(missing)}; "
+            "give --config with the room's calibrated cameras"
+        )
+    return room
 
 
 def _publish(args: argparse.Namespace, messages: list[RawMessage]) -> int:

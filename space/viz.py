@@ -7,8 +7,9 @@ What a recording holds (entity paths; ids escaped as Rerun path parts):
   centres saying where each pose came from;
 - ``world/cameras/<id>``: each camera's pose (``Transform3D``, camera -> room) and ``Pinhole``
   (OpenCV camera frame, x right, y down, z forward); beneath it, in the camera's pixels,
-  ``spots`` (the observation's spots, labelled with their radiometric distance),
-  ``robots`` (the robots' latest fused positions projected into the image) and ``preview``;
+  ``spots`` (the observation's spots; their radiometric distance is the label shown on
+  hover), ``robots`` (the robots' latest fused positions projected into the image, labelled)
+  and ``preview``;
 - ``world/robots/<name>``: ``position`` (labelled point), ``trail`` (recent positions),
   ``covariance`` (3σ ellipsoid), ``rays`` (from the cameras used to the fused point); cleared
   when the robot has not been updated for a while;
@@ -16,7 +17,8 @@ What a recording holds (entity paths; ids escaped as Rerun path parts):
 - ``plots/cameras``, ``plots/residual_px``, ``plots/latency_ms``, ``plots/error_mm``: one series
   per robot; ``logs``: camera and fusion status changes;
 - ``raw/<key>``: every JSON message as received (``key``, ``payload``, ``received_ns``), so a
-  recording can be replayed (:func:`read_raw`).
+  recording can be replayed (:func:`read_raw`); ``config``: the room configuration and the
+  cameras' calibration files as text (static, :func:`read_config`).
 
 Timelines: ``capture_time`` (the message's ``timestamp_ns``; a timestamp on an epoch clock, a
 duration on a simulated clock that starts near zero) and ``sequence`` (order of arrival at the
@@ -42,6 +44,7 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
+from urllib.parse import quote
 
 import numpy as np
 import pyarrow as pa
@@ -180,7 +183,7 @@ def blueprint(scene: Scene) -> rrb.Blueprint:
     a grid, and the four plots."""
     x, y, z = scene.size_m
     eye = rrb.archetypes.EyeControls3D(
-        position=(x * 0.5, -1.1 * y, 2.6 * z),
+        position=(x * 0.5, -0.8 * y, 2.1 * z),
         look_target=(x * 0.5, y * 0.5, 0.0),
         eye_up=(0.0, 0.0, 1.0),
     )
@@ -198,14 +201,27 @@ def blueprint(scene: Scene) -> rrb.Blueprint:
         )
         for c in scene.cameras
     ]
+    legend = rrb.PlotLegend(corner="LeftTop")
+    cameras_axis = rrb.ScalarAxis(range=(0.0, len(scene.cameras) + 0.5))
     plots = [
-        rrb.TimeSeriesView(origin="plots/cameras", name="cameras per robot"),
-        rrb.TimeSeriesView(origin="plots/residual_px", name="reprojection residual (px)"),
-        rrb.TimeSeriesView(origin="plots/latency_ms", name="latency capture → position (ms)"),
-        rrb.TimeSeriesView(origin="plots/error_mm", name="error against truth (mm)"),
+        rrb.TimeSeriesView(
+            origin="plots/cameras",
+            name="cameras per robot",
+            axis_y=cameras_axis,
+            plot_legend=legend,
+        ),
+        rrb.TimeSeriesView(
+            origin="plots/residual_px", name="reprojection residual (px)", plot_legend=legend
+        ),
+        rrb.TimeSeriesView(
+            origin="plots/latency_ms", name="latency capture → position (ms)", plot_legend=legend
+        ),
+        rrb.TimeSeriesView(
+            origin="plots/error_mm", name="error against truth (mm)", plot_legend=legend
+        ),
     ]
     left = rrb.Vertical(
-        room_view, rrb.TextLogView(origin="logs", name="status"), row_shares=[4.0, 1.0]
+        room_view, rrb.TextLogView(origin="logs", name="status"), row_shares=[5.0, 1.0]
     )
     right = rrb.Vertical(
         rrb.Grid(*camera_views, grid_columns=2) if camera_views else rrb.TextLogView(),
@@ -333,8 +349,7 @@ class Recording:
             raise
         host = "127.0.0.1" if s.bind in ("0.0.0.0", "::", "") else s.bind
         self.grpc_url = f"rerun+http://{host}:{s.grpc_port}/proxy"
-        quoted = self.grpc_url.replace(":", "%3A").replace("/", "%2F").replace("+", "%2B")
-        self.web_url = f"http://{host}:{s.web_port}/?url={quoted}"
+        self.web_url = f"http://{host}:{s.web_port}/?url={quote(self.grpc_url, safe='')}"
 
     def flush(self) -> None:
         self.stream.flush()
@@ -791,7 +806,10 @@ class RoomLogger:
         if obs.camera not in self.cameras:
             return
         base = f"world/cameras/{_part(obs.camera)}"
-        self._style(f"{base}/spots", lambda: rr.Points2D.from_fields(radii=6.0, draw_order=20.0))
+        self._style(
+            f"{base}/spots",
+            lambda: rr.Points2D.from_fields(radii=6.0, draw_order=20.0, show_labels=False),
+        )
         self._add(
             f"{base}/spots",
             rr.Points2D,
@@ -948,13 +966,13 @@ class RoomLogger:
         size = _png_size(png)
         if size is None:
             raise MessageError("invalid_field", f"preview of {camera} is not a PNG image")
+        cam = self.cameras.get(camera)
+        if cam is None:  # without its pinhole an image has no place in the room
+            return
         self._set_time(self.camera_time_ns.get(camera, self.latest_ns or None))
         path = f"world/cameras/{_part(camera)}/preview"
-        cam = self.cameras.get(camera)
-        if cam is not None:
-            k = cam.model.intrinsics
-            scale = (k.width / size[0], k.height / size[1], 1.0)
-            self.rec.log(path, rr.Transform3D(scale=scale))
+        k = cam.model.intrinsics
+        self.rec.log(path, rr.Transform3D(scale=(k.width / size[0], k.height / size[1], 1.0)))
         self.rec.log(path, rr.EncodedImage(contents=png, media_type="image/png", draw_order=-10))
 
     def log_camera_status(self, status: CameraStatus) -> None:

@@ -3,6 +3,7 @@ killed with SIGKILL; the web viewer it serves, bound to loopback."""
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import os
 import signal
@@ -18,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from nodes.recorder import add_arguments
 from nodes.recorder import main as recorder_main
 from space.bench.recorder import publish_session, write_synthetic_room
 from space.config import ZenohSettings, dump_room, load_room
@@ -194,6 +196,9 @@ def listening_addresses(port: int) -> set[str]:
 
 
 def test_serve_binds_the_viewer_and_grpc_server_to_loopback_by_default(tmp_path: Path) -> None:
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    assert parser.parse_args(["--config", "room.toml", "--serve"]).bind == "127.0.0.1"
     grpc_port, web_port = free_port(), free_port()
     sinks = Sinks(serve=True, grpc_port=grpc_port, web_port=web_port)
     assert sinks.bind == "127.0.0.1"

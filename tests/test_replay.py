@@ -183,3 +183,22 @@ def test_publish_keeps_the_recorded_bytes_unless_asked_to_restamp(tmp_path: Path
     assert done.shift_ns == 0 and got == [m.payload for m in messages]
     with pytest.raises(ReplayError, match="speed"):
         publish_recording(messages, bus, speed=0.0)
+
+
+def test_replaying_a_recording_without_calibration_files_says_what_to_give(
+    tmp_path: Path,
+) -> None:
+    room = load_room(EXAMPLE)  # its calibration files do not exist
+    rrd = tmp_path / "uncalibrated.rrd"
+    recording = Recording(scene_from_room(room), Sinks(rrd=rrd))
+    logger = RoomLogger(recording.stream, scene_from_room(room))
+    logger.log_config(room)
+    spot = MessageSpot(640.0, 512.0, 0.1, (0.0, 0.0, 1.0), 0.1, 1.0, 0.0, 3.0, 0.01, 5.0)
+    obs = Observation("demo", "cam0", 0, 10**9, 0.002, (0.009,), False, (spot,))
+    logger.handle(observations_key("demo", "cam0"), encode(obs), 1)
+    logger.flush()
+    recording.close()
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    with pytest.raises(ReplayError, match=r"without calibration files for cam0, cam1, cam2, cam3"):
+        run(parser.parse_args([str(rrd)]))
