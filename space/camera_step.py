@@ -9,6 +9,12 @@ IRED's position), so the distance is the on-axis-equivalent range ``d / sqrt(P(�
 the fusion refines. No estimate (no usable slope, a non-positive denominator, θc outside the
 falloff calibration) is ``null`` with a flag, never NaN.
 
+Background: E_r is measured as the calibration measured it (``[radiometric]
+subtract_background``). When the background is removed, ambient IR that changed since
+calibration does not matter; when it is kept (the k's then hold the calibration's ambient),
+a spot whose background grows with exposure unlike at calibration is flagged
+``background_changed``.
+
 Drive current: the camera cannot tell robots apart, so every spot is measured with one
 assumed current, which each spot reports (:func:`assumed_current_ma` picks it).
 
@@ -27,6 +33,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from space.bracket import AMBIENT_SIGMAS
 from space.calibfile import CameraCalibration
 from space.config import BracketConfig, RobotConfig
 from space.errors import CalibrationError
@@ -48,6 +55,7 @@ from space.spots import (
 # Flags this step adds to those of space.spots.FLAGS.
 OUTSIDE_FALLOFF = "outside_falloff"  # θc beyond the falloff calibration's range: no distance
 NO_ESTIMATE = "no_estimate"
+BACKGROUND_CHANGED = "background_changed"  # ambient unlike at calibration (background kept)
 NO_CENTROID = "no_centroid"  # no light above the window's noise: σ is the window's half-size
 REFERENCE_TOLERANCE = 0.1  # bracket and calibration t_r must agree this well (relative)
 
@@ -126,11 +134,6 @@ class CameraStep:
         if calibration.falloff is None:
             raise CalibrationError(f"{path}: no [falloff] section (run space calibrate falloff)")
         self.falloff: Falloff = calibration.falloff
-        if not calibration.settings.subtract_background:
-            raise CalibrationError(
-                f"{path}: [radiometric] was calibrated without background subtraction; the "
-                "camera node always removes the ROI background"
-            )
         t_model = self.model.reference_exposure_s
         if abs(bracket.reference_exposure_s - t_model) > REFERENCE_TOLERANCE * t_model:
             raise CalibrationError(
@@ -140,6 +143,7 @@ class CameraStep:
         if not (math.isfinite(current_ma) and current_ma > 0):
             raise CalibrationError(f"camera {camera_id}: assumed current {current_ma!r} mA")
         self.roi_px = calibration.settings.roi_px
+        self.subtract_background = calibration.settings.subtract_background
         self.configured = bracket
         self.current_ma = float(current_ma)
         self.settings = settings or StepSettings()
@@ -170,8 +174,21 @@ class CameraStep:
                     f"is for {k.width}x{k.height} px grey frames"
                 )
 
+    def _background_changed(self, spot: MeasuredSpot) -> bool:
+        """Whether the ROI background grows with exposure unlike at calibration; only
+        matters when it is not removed (the k's then hold the calibration's background)."""
+        model = self.model
+        if self.subtract_background or model.border_slope_sigma <= 0:
+            return False
+        if not (math.isfinite(spot.border_slope) and math.isfinite(spot.sigma_border_slope)):
+            return False
+        limit = AMBIENT_SIGMAS * math.hypot(spot.sigma_border_slope, model.border_slope_sigma)
+        return abs(spot.border_slope - model.border_slope_per_s) > limit
+
     def _spot(self, spot: MeasuredSpot, ray: np.ndarray, theta_c: float) -> Spot:
         flags = list(spot.flags)
+        if self._background_changed(spot):
+            flags.append(BACKGROUND_CHANGED)
         sigma_px = spot.sigma_px
         if not math.isfinite(sigma_px):
             r0, r1, c0, c1 = spot.box
@@ -227,6 +244,7 @@ class CameraStep:
             roi_px=self.roi_px,
             max_spots=self.settings.max_spots,
             min_signal=self.settings.min_signal,
+            subtract_background=self.subtract_background,
             settings=self.settings.spots,
         )
         used_tn = tuple(float(x) for x in np.delete(t, found.reference_index))

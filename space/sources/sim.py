@@ -92,6 +92,7 @@ class SimFrameSource(FrameSource):
             np.asarray(camera.source.position_m), np.asarray(camera.source.look_at_m)
         )
         self._sim = None
+        self._open = False
 
     def describe(self) -> str:
         s = self.camera.source
@@ -99,6 +100,7 @@ class SimFrameSource(FrameSource):
 
     def open(self) -> None:
         if self._sim is not None:
+            self._open = True
             return
         s = self.camera.source
         try:
@@ -116,9 +118,11 @@ class SimFrameSource(FrameSource):
                 f"is configured as {w}x{h}"
             )
         self._sim = sim
+        self._open = True
 
     def close(self) -> None:
-        self._sim = None
+        # The simulated camera is kept: opened again, it is the same unit, its noise goes on.
+        self._open = False
 
     def emitters(self, timestamp_ns: int) -> list[Emitter]:
         """The robots' IREDs at ``timestamp_ns`` on the room's clock."""
@@ -136,7 +140,7 @@ class SimFrameSource(FrameSource):
 
     def capture(self, exposure_s: float) -> Capture:
         sim = self._sim
-        if sim is None:
+        if sim is None or not self._open:
             raise SourceError(f"{self.describe()}: capture before open")
         exposure = check_exposure(exposure_s, self.describe())
         start_ns = self.clock.now_ns()

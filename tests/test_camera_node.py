@@ -1,0 +1,285 @@
+"""The camera node: in-process on a LocalBus (faults, retries, replays), and end to end as a
+real process on a loopback Zenoh network (router + client sessions) with a schema check."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+
+from nodes.camera import NodeOptions, main, make_step, stop_on_signals
+from space.config import ZenohSettings, dump_room
+from space.frames import FrameFolderWriter
+from space.messages import (
+    CameraStatus,
+    Observation,
+    camera_status_key,
+    decode,
+    observations_key,
+    schema_document,
+)
+from space.sources import Capture, FrameSource, SimulatedClock, SourceError
+from space.sources.folder import FolderFrameSource
+from space.sources.sim import SimFrameSource
+from space.transport import LocalBus, open_transport
+
+FAST = NodeOptions(status_period_s=0.05, backoff_initial_s=0.01, backoff_max_s=0.04)
+
+
+class Recorder:
+    """Every message a LocalBus carries, decoded, by kind."""
+
+    def __init__(self, bus: LocalBus, room: str, camera: str) -> None:
+        self.observations: list[Observation] = []
+        self.statuses: list[CameraStatus] = []
+        bus.subscribe(observations_key(room, camera), lambda k, p: self.observations.append(
+            decode(p, Observation)))  # fmt: skip
+        bus.subscribe(camera_status_key(room, camera), lambda k, p: self.statuses.append(
+            decode(p, CameraStatus)))  # fmt: skip
+
+
+class FlakySource(FrameSource):
+    """A simulated camera that cannot be opened the first ``open_failures`` times and whose
+    captures fail (as a camera unplugged and plugged back) for brackets in ``lost``."""
+
+    def __init__(self, inner: FrameSource, open_failures: int = 0, lost=(), wrong=()) -> None:
+        self.inner = inner
+        self.open_failures = open_failures
+        self.lost = set(lost)
+        self.wrong = set(wrong)
+        self.opens = 0
+        self.closes = 0
+        self.brackets = 0
+
+    def describe(self) -> str:
+        return "flaky " + self.inner.describe()
+
+    def open(self) -> None:
+        self.opens += 1
+        if self.opens <= self.open_failures:
+            raise SourceError(f"{self.describe()}: device not found (attempt {self.opens})")
+        self.inner.open()
+
+    def close(self) -> None:
+        self.closes += 1
+        self.inner.close()
+
+    def capture(self, exposure_s: float) -> Capture:
+        return self.inner.capture(exposure_s)
+
+    def capture_bracket(self, exposures_s) -> list[Capture]:
+        index = self.brackets
+        self.brackets += 1
+        if index in self.lost:
+            raise OSError("USB device disconnected")
+        captures = self.inner.capture_bracket(exposures_s)
+        if index in self.wrong:
+            return [replace(c, image=c.image[:480, :640]) for c in captures]
+        return captures
+
+
+def sim_source(room, camera_id="cam0", start_ns=10**9):
+    clock = SimulatedClock(start_ns)
+    return SimFrameSource(room, camera_id, clock=clock), clock
+
+
+def test_node_publishes_one_observation_per_bracket_and_status(room_calibration):
+    room = room_calibration
+    bus = LocalBus()
+    got = Recorder(bus, room.room, "cam0")
+    source, clock = sim_source(room)
+    seen: list[tuple] = []
+    stats = main(
+        room, "cam0", source=source, transport=bus, clock=clock,
+        options=replace(FAST, max_brackets=5), on_bracket=lambda c, r: seen.append((c, r)),
+    )  # fmt: skip
+    assert [o.sequence for o in got.observations] == [0, 1, 2, 3, 4]
+    assert stats.brackets == 5 and stats.frames == 20 and stats.errors == 0
+    stamps = [o.timestamp_ns for o in got.observations]
+    assert stamps == sorted(stamps) and stamps[0] > 10**9
+    # paced at the configured 25 Hz in simulated time (brackets take longer: as fast as that)
+    assert np.all(np.diff(stamps) >= 40_000_000)
+    assert any(o.spots for o in got.observations)
+    for captures, result in seen:
+        assert result.observation in got.observations
+        assert len(captures) == 4 and captures[0].truth is not None
+    assert got.statuses[-1].state == "stopped"
+    assert got.statuses[-1].brackets == 5 and got.statuses[-1].frames == 20
+    assert got.statuses[-1].source.startswith("sim camera cam0")
+
+
+def test_failing_source_is_retried_with_backoff_and_the_status_says_so(room_calibration):
+    room = room_calibration
+    bus = LocalBus()
+    got = Recorder(bus, room.room, "cam1")
+    inner, clock = sim_source(room, "cam1")
+    flaky = FlakySource(inner, open_failures=2, lost={1, 2, 3})
+    stats = main(
+        room, "cam1", source=flaky, transport=bus, clock=clock,
+        options=replace(FAST, max_brackets=3, reopen_after=3),
+    )  # fmt: skip
+    assert stats.brackets == 3 and stats.errors == 5
+    retrying = [s for s in got.statuses if s.state == "retrying"]
+    assert retrying[0].last_error.endswith("device not found (attempt 1)")
+    assert any(s.last_error == "OSError: USB device disconnected" for s in retrying)
+    # three lost brackets in a row: the source was closed and opened again
+    assert flaky.opens == 4 and flaky.closes >= 2
+    assert [o.sequence for o in got.observations] == [0, 1, 2]
+    assert got.statuses[-1].state == "stopped" and got.statuses[-1].errors == 5
+
+
+def test_wrong_frames_are_named_and_the_node_recovers(room_calibration):
+    room = room_calibration
+    bus = LocalBus()
+    got = Recorder(bus, room.room, "cam2")
+    inner, clock = sim_source(room, "cam2")
+    stats = main(
+        room, "cam2", source=FlakySource(inner, wrong={0}), transport=bus, clock=clock,
+        options=replace(FAST, max_brackets=2),
+    )  # fmt: skip
+    failed = [s for s in got.statuses if s.state == "failed"]
+    assert failed and "frame 0 of the bracket: frame is 640x480 px" in failed[0].last_error
+    assert stats.errors == 1 and stats.brackets == 2
+    assert any(s.state == "ok" for s in got.statuses[got.statuses.index(failed[0]) :])
+
+
+def test_stop_event_ends_a_node_that_never_gets_a_camera(room_calibration):
+    room = room_calibration
+    bus = LocalBus()
+    got = Recorder(bus, room.room, "cam3")
+    inner, clock = sim_source(room, "cam3")
+    stop = threading.Event()
+    never = FlakySource(inner, open_failures=10**9)
+    runner = threading.Thread(
+        target=main, args=(room, "cam3"), daemon=True,
+        kwargs=dict(source=never, transport=bus, clock=clock, stop_event=stop, options=FAST),
+    )  # fmt: skip
+    runner.start()
+    deadline = time.monotonic() + 10
+    while never.opens < 4 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    stop.set()
+    runner.join(5)
+    assert not runner.is_alive()
+    assert never.opens >= 4
+    assert got.observations == []
+    assert got.statuses[-1].state == "stopped" and got.statuses[-1].errors == never.opens
+
+
+def test_folder_replay_gives_the_observations_of_the_live_run(room_calibration, tmp_path):
+    """Recorded brackets replay through the same path: the same spots as when captured; a
+    gap in the recording is one named error; the end of the recording stops the node."""
+    room = room_calibration
+    live_bus = LocalBus()
+    live = Recorder(live_bus, room.room, "cam0")
+    source, clock = sim_source(room)
+    records = []
+    main(
+        room, "cam0", source=source, transport=live_bus, clock=clock,
+        options=replace(FAST, max_brackets=4), on_bracket=lambda c, r: records.append(c),
+        step=make_step(room, "cam0", adapt=False),
+    )  # fmt: skip
+    with FrameFolderWriter(tmp_path) as writer:
+        for b, captures in enumerate(records):
+            for c in captures:
+                if (b, round(c.exposure_s, 4)) == (2, 0.01):
+                    continue
+                writer.add(c.image, camera="cam0", bracket=b, timestamp_ns=c.timestamp_ns,
+                           exposure_s=c.exposure_s, current_ma=5.0)  # fmt: skip
+    bus = LocalBus()
+    replay = Recorder(bus, room.room, "cam0")
+    stats = main(
+        room, "cam0", source=FolderFrameSource(tmp_path, "cam0", resolution_px=(1280, 1024)),
+        transport=bus, options=FAST,
+    )  # fmt: skip
+    assert stats.brackets == 3 and stats.errors == 1
+    assert any("bracket 2 of camera 'cam0' has no frame at 10 ms" in (s.last_error or "")
+               for s in replay.statuses)  # fmt: skip
+    kept = [o for o in live.observations if o.sequence != 2]
+    assert [o.timestamp_ns for o in replay.observations] == [o.timestamp_ns for o in kept]
+    for a, b in zip(replay.observations, kept, strict=True):
+        assert a.spots == b.spots and not a.adapted
+    assert replay.statuses[-1].state == "stopped"
+
+
+# ----------------------------------------------------------------------------- end to end
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def test_sigint_and_sigterm_set_the_stop_event_instead_of_raising():
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        stop = threading.Event()
+        with stop_on_signals(stop):
+            os.kill(os.getpid(), sig)
+            assert stop.wait(1)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_node_process_on_loopback_zenoh_publishes_schema_valid_messages(room_calibration, tmp_path):
+    room = room_calibration
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    client = ZenohSettings(mode="client", connect=(endpoint,), connect_timeout_s=10.0)
+    config = dump_room(replace(room, zenoh=client), tmp_path / "room.toml")
+    observation_schema = schema_document(Observation)
+    status_schema = schema_document(CameraStatus)
+    observations: list[dict] = []
+    statuses: list[dict] = []
+    received = threading.Event()
+
+    def on_observation(key: str, payload: bytes) -> None:
+        observations.append(json.loads(payload))
+        if len(observations) >= 3:
+            received.set()
+
+    with (
+        open_transport(ZenohSettings(mode="router", listen=(endpoint,))),
+        open_transport(ZenohSettings(mode="client", connect=(endpoint,))) as bus,
+    ):
+        bus.subscribe(observations_key(room.room, "cam1"), on_observation)
+        bus.subscribe(camera_status_key(room.room, "cam1"),
+                      lambda k, p: statuses.append(json.loads(p)))  # fmt: skip
+        node = subprocess.Popen(
+            [sys.executable, "-m", "nodes.camera", "--config", str(config), "--camera", "cam1",
+             "--simulated-time", "--log-level", "WARNING"],
+            cwd=Path(__file__).resolve().parents[1], stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )  # fmt: skip
+        try:
+            assert received.wait(60), node.stderr.read() if node.poll() is not None else ""
+            node.send_signal(signal.SIGTERM)
+            code = node.wait(10)
+        finally:
+            if node.poll() is None:
+                node.kill()
+                node.wait(5)
+        deadline = time.monotonic() + 5
+        while not (statuses and statuses[-1]["state"] == "stopped"):
+            assert time.monotonic() < deadline, statuses[-1:]
+            time.sleep(0.01)
+    assert code == 0, node.stderr.read()
+    for message in observations:
+        jsonschema.validate(message, observation_schema)
+    for message in statuses:
+        jsonschema.validate(message, status_schema)
+    sequences = [m["sequence"] for m in observations]
+    assert sequences == list(range(len(sequences)))
+    assert any(m["spots"] for m in observations)
+    assert all(
+        s["distance_m"] is None or s["distance_m"] > 0 for m in observations for s in m["spots"]
+    )
+    assert statuses[-1]["brackets"] == len(observations)
