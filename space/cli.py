@@ -98,6 +98,7 @@ def _bench_paper(args: argparse.Namespace) -> int:
         renderer=args.renderer,
         seed=args.seed,
         settings=settings,
+        budget_repeats=args.budget,
     )
     print(json.dumps(bench.to_json()) if args.json else format_report(bench))
     return 0
@@ -151,6 +152,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--roi-px", type=int, default=100)
     p.add_argument("--combine", choices=("mean", "slope"), default="mean")
     p.add_argument("--keep-background", action="store_true")
+    p.add_argument(
+        "--budget", type=int, default=0, metavar="N", help="N repeated brackets per distance"
+    )
     p.add_argument("--workdir", type=Path, default=None, help="keep frame folders here")
     p.set_defaults(run=_bench_paper)
     return parser

@@ -47,6 +47,9 @@ PAPER_TABLE2 = {
 }  # fmt: skip
 
 
+BUDGET_DISTANCES_M = (2.0, 3.0, 4.0, 5.0, 6.0)
+
+
 @dataclass(frozen=True)
 class PaperBench:
     experiment1: list[dict]
@@ -55,6 +58,7 @@ class PaperBench:
     response_residual: float
     profile: str
     renderer: str
+    budget: list[dict] | None = None
 
     def to_json(self) -> dict:
         m = self.calibration.model
@@ -71,6 +75,7 @@ class PaperBench:
             },
             "figure2": self.calibration.figure2(2.5),
             "response_residual_rms": self.response_residual,
+            **({"budget": self.budget} if self.budget is not None else {}),
             "max_rel_err_pct": {
                 "experiment1": max(r["rel_err_pct"] for r in self.experiment1),
                 "experiment2": max(r["rel_err_pct"] for r in self.experiment2),
@@ -104,8 +109,14 @@ def run_paper_bench(
     renderer: str = "main",
     seed: int = 2009,
     settings: MeasureSettings | None = None,
+    budget_repeats: int = 0,
 ) -> PaperBench:
-    """Run the whole protocol; frame folders and calibration files go to ``workdir``."""
+    """Run the whole protocol; frame folders and calibration files go to ``workdir``.
+
+    With ``budget_repeats`` > 0, that many brackets at each of 2–6 m split the error into its
+    systematic part (mean error) and its statistical part (scatter), beside the mean σ the
+    estimator reports.
+    """
     settings = settings or MeasureSettings()
     with tempfile.TemporaryDirectory(prefix="space-bench-") as tmp:
         root = Path(workdir) if workdir else Path(tmp)
@@ -146,6 +157,18 @@ def run_paper_bench(
                 **common,
             )
             tables.append(_rows(measure_folder(read_frame_folder(folder), calib)))
+        budget = None
+        if budget_repeats > 0:
+            folder = render_distance_series(
+                root / "budget",
+                seed=seed + 5,
+                distances_m=BUDGET_DISTANCES_M,
+                currents_ma=(TEST_CURRENT_MA,),
+                exposures_s=TEST_EXPOSURES_S,
+                repeats=budget_repeats,
+                **common,
+            )
+            budget = _budget(measure_folder(read_frame_folder(folder), calib))
     return PaperBench(
         experiment1=tables[0],
         experiment2=tables[1],
@@ -153,7 +176,26 @@ def run_paper_bench(
         response_residual=response_fit.residual_rms,
         profile=profile,
         renderer=renderer,
+        budget=budget,
     )
+
+
+def _budget(results: list[BracketMeasurement]) -> list[dict]:
+    rows = []
+    for d in sorted({float(r.true_distance_m) for r in results}):
+        got = [r for r in results if r.true_distance_m == d and r.distance_m is not None]
+        est = np.array([r.distance_m for r in got])
+        sig = np.array([r.sigma_m for r in got])
+        rows.append(
+            {
+                "real_cm": round(100 * d, 3),
+                "brackets": len(got),
+                "mean_err_pct": round(100 * (est.mean() - d) / d, 4),
+                "std_pct": round(100 * est.std(ddof=1) / d, 4) if len(got) > 1 else None,
+                "mean_sigma_pct": round(100 * sig.mean() / d, 4),
+            }
+        )
+    return rows
 
 
 def _fmt(x: float | None, spec: str) -> str:
@@ -186,6 +228,18 @@ def format_report(bench: PaperBench) -> str:
         worst = max(r["rel_err_pct"] for r in rows)
         paper_worst = max(v[2] for v in paper.values())
         lines += [f"max relative error: {worst:.2f} % (paper: {paper_worst:.1f} %)", ""]
+    if bench.budget:
+        lines += [
+            "Error budget — repeated brackets per distance (systematic vs statistical)",
+            f"{'Real (cm)':>9} {'brackets':>8} {'mean err %':>10} {'scatter %':>9} "
+            f"{'reported σ %':>12}",
+        ]
+        for row in bench.budget:
+            lines.append(
+                f"{row['real_cm']:9.0f} {row['brackets']:8d} {row['mean_err_pct']:10.3f} "
+                f"{_fmt(row['std_pct'], '9.3f')} {row['mean_sigma_pct']:12.3f}"
+            )
+        lines.append("")
     m = bench.calibration.model
     k1, k3, k5, k6 = m.k
     lines += [
