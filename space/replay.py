@@ -429,3 +429,15 @@ def run(args: argparse.Namespace) -> int:
     result = replay_offline(messages, step, order=args.order)
     print(json.dumps(result.to_json()) if args.json else format_result(result))
     return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    cli = argparse.ArgumentParser(prog="space replay", description=__doc__.splitlines()[0])
+    add_arguments(cli)
+    try:
+        sys.exit(run(cli.parse_args()))
+    except SpaceError as exc:
+        print(f"space replay: {exc}", file=sys.stderr)
+        sys.exit(2)

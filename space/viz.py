@@ -13,7 +13,8 @@ What a recording holds (entity paths; ids escaped as Rerun path parts):
 - ``world/robots/<name>``: ``position`` (labelled point), ``trail`` (recent positions),
   ``covariance`` (3σ ellipsoid), ``rays`` (from the cameras used to the fused point); cleared
   when the robot has not been updated for a while;
-- ``world/truth/<robot>``: simulated ground truth, white, with its own trail;
+- ``world/truth/<robot>``: simulated ground truth, a magenta wire sphere round the true position,
+  with its own trail;
 - ``plots/cameras``, ``plots/residual_px``, ``plots/latency_ms``, ``plots/error_mm``: one series
   per robot; ``logs``: camera and fusion status changes;
 - ``raw/<key>``: every JSON message as received (``key``, ``payload``, ``received_ns``), so a
@@ -94,7 +95,7 @@ _PALETTE = (
     (0, 114, 178),
 )
 _TRACK_COLOUR = (150, 150, 150)
-_TRUTH_COLOUR = (245, 245, 245)
+_TRUTH_COLOUR = (220, 0, 220)  # magenta: on light and dark backgrounds, unlike the robots
 _CAMERA_COLOUR = (120, 170, 255)
 _SPOT_COLOUR = (255, 230, 60)
 _SATURATED_COLOUR = (255, 60, 60)
@@ -936,7 +937,8 @@ class RoomLogger:
         return None
 
     def log_truth(self, timestamp_ns: int, robots: Mapping[str, np.ndarray]) -> None:
-        """Simulated ground truth: white points labelled ``<robot> truth``, with trails."""
+        """Simulated ground truth: a magenta wire sphere (8 cm) round each true position,
+        so it shows beside the estimate's 5 cm ball, with a magenta trail."""
         t = timestamp_ns
         self.latest_ns = max(self.latest_ns, t)
         for name, position in robots.items():
@@ -946,8 +948,13 @@ class RoomLogger:
                 history = self.truth[name] = _History(self.trail_s, 0.02)
                 self._style(
                     f"{base}/position",
-                    lambda label=f"{name} truth": rr.Points3D.from_fields(
-                        labels=[label], colors=_TRUTH_COLOUR, radii=0.02
+                    lambda label=f"{name} truth": rr.Ellipsoids3D.from_fields(
+                        half_sizes=[(0.08, 0.08, 0.08)],
+                        labels=[label],
+                        show_labels=False,
+                        colors=_TRUTH_COLOUR,
+                        fill_mode="MajorWireframe",
+                        line_radii=0.003,
                     ),
                 )
                 self._style(
@@ -955,7 +962,7 @@ class RoomLogger:
                     lambda: rr.LineStrips3D.from_fields(colors=_TRUTH_COLOUR, radii=0.004),
                 )
             history.add(t, np.asarray(position, dtype=np.float64))
-            self._add(f"{base}/position", rr.Points3D, t, positions=[position])
+            self._add(f"{base}/position", rr.Ellipsoids3D, t, centers=[position])
             if t - history.logged_ns >= _TRAIL_PERIOD_NS:
                 history.logged_ns = t
                 self._add(f"{base}/trail", rr.LineStrips3D, t, strips=[history.points()])
