@@ -84,12 +84,14 @@ def assumed_current_ma(robots: Sequence[RobotConfig]) -> tuple[float, str]:
 class StepSettings:
     """Knobs of the step: at most ``max_spots`` spots per bracket; ``min_signal`` (fraction of
     full scale) and ``spots`` as in :func:`space.spots.measure_bracket`; ``adapt``: follow
-    the exposure suggestions (off for sources that replay fixed exposures)."""
+    the exposure suggestions (off for sources that replay fixed exposures), rounded to
+    multiples of ``exposure_step_s`` (V4L2's unit), so cameras see few distinct settings."""
 
     max_spots: int = 16
     min_signal: float = 0.03
     spots: SpotSettings = field(default_factory=SpotSettings)
     adapt: bool = True
+    exposure_step_s: float = 1e-4
 
 
 @dataclass(frozen=True, eq=False)
@@ -162,6 +164,18 @@ class CameraStep:
             same_exposure(a, b)
             for a, b in zip(self._exposures_s, self.configured.exposures_s, strict=True)
         )
+
+    def _on_grid(self, exposures_s: Sequence[float]) -> tuple[float, ...]:
+        """t_n rounded to the exposure grid, each at least one step above t_r and above the
+        one before it."""
+        step = self.settings.exposure_step_s
+        out: list[float] = []
+        floor = self.configured.reference_exposure_s
+        for t in exposures_s:
+            value = max(round(t / step) * step, floor + step)
+            out.append(round(value, 9))
+            floor = value
+        return tuple(out)
 
     def _check_size(self, frames: Sequence[np.ndarray]) -> None:
         k = self.camera.intrinsics
@@ -277,5 +291,5 @@ class CameraStep:
             elif found.suggestion:
                 suggested = list(found.suggested_exposures_s)
                 del suggested[found.reference_index]
-                self._exposures_s = tuple(suggested)
+                self._exposures_s = self._on_grid(suggested)
         return StepResult(observation, found, self.exposures_s)

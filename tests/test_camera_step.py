@@ -15,8 +15,9 @@ import jsonschema
 import numpy as np
 import pytest
 
-from space.calibfile import read_calibration
+from space.calibfile import MeasureSettings, read_calibration
 from space.camera_step import (
+    BACKGROUND_CHANGED,
     NO_ESTIMATE,
     OUTSIDE_FALLOFF,
     CameraStep,
@@ -291,6 +292,31 @@ def test_spot_beyond_the_calibrated_falloff_has_no_distance(room_calibration):
     spot = process(step, frames).observation.spots[0]
     assert spot.theta_c_rad > 0.2
     assert spot.distance_m is None and {OUTSIDE_FALLOFF, NO_ESTIMATE} <= set(spot.flags)
+
+
+def test_ambient_change_is_removed_or_flagged(room_calibration):
+    """Three times the calibration's ambient IR: with the background removed (as calibrated)
+    the distance holds; with a calibration that kept the background, the spot is flagged."""
+    room, paths = calibrated(room_calibration)
+    sim = world_camera(room, "cam0", 5801)
+    emitter = facing_emitter(sim, 640.0, 512.0, 4.0)
+    calibration = read_calibration(paths["cam0"])
+    assert calibration.settings.subtract_background
+    kept = calibration.with_(
+        settings=MeasureSettings(roi_px=calibration.settings.roi_px, subtract_background=False)
+    )
+    bracket = room.camera("cam0").bracket
+    for scale in (1.0, 3.0):
+        frames = [
+            sim.capture([emitter], t, 10**12 + k * 10**7, full_frame=False, ambient_scale=scale)
+            for k, t in enumerate(BRACKET_S)
+        ]
+        removed = process(CameraStep("cam0", room.room, calibration, bracket, 5.0), frames)
+        spot = removed.observation.spots[0]
+        assert BACKGROUND_CHANGED not in spot.flags
+        assert spot.distance_m == pytest.approx(frames[0].truth[0].distance_m, rel=0.02)
+        flags = process(CameraStep("cam0", room.room, kept, bracket, 5.0), frames)
+        assert (BACKGROUND_CHANGED in flags.observation.spots[0].flags) == (scale > 1)
 
 
 # ----------------------------------------------------------------------------- bad input
