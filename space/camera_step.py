@@ -134,7 +134,7 @@ class CameraStep:
         self.model: DifferentialModel = calibration.require_radiometric(path)
         self.camera: CameraModel = calibration.camera_model(path, camera_id)
         if calibration.falloff is None:
-            raise CalibrationError(f"{path}: no [falloff] section (run space calibrate falloff)")
+            raise CalibrationError(f"{path}: no [falloff] section (calibrate the off-axis falloff)")
         self.falloff: Falloff = calibration.falloff
         t_model = self.model.reference_exposure_s
         if abs(bracket.reference_exposure_s - t_model) > REFERENCE_TOLERANCE * t_model:
