@@ -104,11 +104,33 @@ def _bench_paper(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+# Subcommands whose module defines add_arguments(parser) and run(args); the module is imported
+# only when its subcommand runs, so one command does not pay for the others' imports.
+MODULE_COMMANDS = {
+    "camera": ("nodes.camera", "run one camera node"),
+    "record": ("nodes.recorder", "log the room to Rerun (file, viewer or web viewer)"),
+    "replay": ("space.replay", "re-run fusion from a recording, or publish it again"),
+}
+
+
+def _add_module_commands(sub: argparse._SubParsersAction, argv: list[str]) -> None:
+    import importlib
+
+    chosen = next((a for a in argv if not a.startswith("-")), None)
+    for name, (module_name, help_text) in MODULE_COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        if name == chosen:
+            module = importlib.import_module(module_name)
+            module.add_arguments(p)
+            p.set_defaults(run=module.run)
+
+
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="space", description="Multi-camera IRED positioning: calibrate, measure, run."
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_module_commands(sub, sys.argv[1:] if argv is None else argv)
 
     cal = sub.add_parser("calibrate", help="produce calibration files").add_subparsers(
         dest="what", required=True, metavar="WHAT"
@@ -161,7 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     try:
         return int(args.run(args) or 0)
