@@ -34,20 +34,25 @@ from calibration.radiometric import RadiometricCalibration, calibrate_radiometri
 from calibration.response import ResponseFit, estimate_from_folder
 from calibration.sim_sessions import (
     SURVEY_CSV,
+    floor_marks,
     profile_of,
     render_board_views,
     render_falloff_sweep,
     render_survey_session,
+    render_wand_session,
     session_seed,
     survey_points,
+    wand_path,
 )
+from calibration.wand import WandCamera, WandResult, calibrate_wand
 from space.calibfile import CameraCalibration, MeasureSettings, write_calibration
 from space.config import CameraConfig, RoomConfig
 from space.errors import CalibrationError
 from space.frames import read_frame_folder
+from space.offaxis import EmitterPattern
 from space.sim.sessions import render_distance_series, render_response_stack
 
-BOARD = Chessboard(9, 6, 0.05)
+BOARD = Chessboard(12, 8, 0.04)
 STACK_EXPOSURES_S = tuple(0.25e-3 * 2 ** (k / 2) for k in range(0, 15, 2))
 STACK_SAMPLES = 6000
 BENCH_DISTANCES_M = (2.5, 3.5, 4.5, 6.0)
@@ -56,6 +61,10 @@ BENCH_EXPOSURES_S = (0.002, 0.004, 0.006, 0.009, 0.011)
 # The sweep's spot is small: a smaller ROI than the node's keeps the same share of its light
 # everywhere in the image and less background noise (the ratio V(θc) does not depend on it).
 SWEEP_ROI_PX = 32
+
+EXTRINSICS_METHODS = ("survey", "wand")
+# The simulated IRED's datasheet half-angle (±60°), what a person would read off the datasheet.
+SIM_EMITTER = EmitterPattern.from_half_angle(60.0)
 
 Progress = Callable[[str], None]
 
@@ -82,7 +91,7 @@ def calibrate_camera_sim(
     *,
     seed: int = 7,
     board: Chessboard = BOARD,
-    board_views: int = 10,
+    board_views: int = 14,
     settings: MeasureSettings | None = None,
     keep: bool = True,
     progress: Progress = _quiet,
@@ -179,17 +188,27 @@ def calibrate_room_sim(
     *,
     seed: int = 7,
     work_dir: Path | None = None,
-    board_views: int = 10,
+    board_views: int = 14,
+    extrinsics: str = "survey",
+    wand_positions: int = 160,
     progress: Progress = _quiet,
 ) -> dict[str, Path]:
     """Calibrate every camera of ``room`` (all ``sim`` sources) from simulated captures and
     write one complete calibration file per camera (response, radiometric, falloff,
     intrinsics, extrinsics).
 
+    ``extrinsics``: ``"survey"`` (an IRED on surveyed points, PnP per camera) or ``"wand"``
+    (a wand-free session of ``wand_positions`` IRED positions and the floor marks,
+    bundle-adjusted; it also refines the intrinsics).
+
     Files go to ``out_dir / <name of each camera's calibration file>`` (``out_dir`` None: the
-    paths the room config names). Captures are rendered into ``work_dir`` (kept) or a
-    temporary folder (removed). Returns ``{camera id: file written}``.
+    paths the room config names). Captures are rendered into ``work_dir`` (kept) or kept in
+    memory. Returns ``{camera id: file written}``.
     """
+    if extrinsics not in EXTRINSICS_METHODS:
+        raise CalibrationError(
+            f"extrinsics must be one of {', '.join(EXTRINSICS_METHODS)}, got {extrinsics!r}"
+        )
     paths = _out_paths(room, out_dir)
     settings = MeasureSettings()
     keep = work_dir is not None
@@ -202,17 +221,55 @@ def calibrate_room_sim(
             )
             for i, cam in enumerate(room.cameras)
         }  # fmt: skip
-        progress("room: surveyed points")
-        poses = survey_extrinsics(
-            room, work if keep else None, results, seed=seed, settings=settings
-        )
+        calibs = {c: camera_calibration(r, settings) for c, r in results.items()}
+        if extrinsics == "survey":
+            progress("room: surveyed points")
+            poses = survey_extrinsics(
+                room, work if keep else None, results, seed=seed, settings=settings
+            )
+        else:
+            progress("room: wand-free session")
+            wand = wand_extrinsics(
+                room, work if keep else None, calibs, seed=seed, positions=wand_positions
+            )
+            poses = wand.poses
+            for c, k in wand.intrinsics.items():
+                info = {**calibs[c].intrinsics_info, "refined_by": "wand bundle adjustment"}
+                calibs[c] = calibs[c].with_(intrinsics=k, intrinsics_info=info)
     written = {}
     for cam in room.cameras:
-        calib = camera_calibration(results[cam.id], settings)
         fit = poses[cam.id]
-        calib = calib.with_(extrinsics=fit.pose, extrinsics_info=fit.info())
+        calib = calibs[cam.id].with_(extrinsics=fit.pose, extrinsics_info=fit.info())
         written[cam.id] = write_calibration(paths[cam.id], calib)
     return written
+
+
+def wand_extrinsics(
+    room: RoomConfig,
+    work: Path | None,
+    calibs: dict[str, CameraCalibration],
+    *,
+    seed: int,
+    positions: int,
+    scale: str = "radiometric",
+) -> WandResult:
+    """Render a wand-free session (into ``work``, or memory if None) and bundle-adjust it."""
+    rng = np.random.default_rng([seed, 0x3A4D])
+    marks = floor_marks(room)
+    folder = render_wand_session(
+        room, None if work is None else work / "wand", wand_path(room, positions, rng),
+        marks=marks, seed=seed,
+    )  # fmt: skip
+    responses = {c: k.require_response(c) for c, k in calibs.items()}
+    roi = next(iter(calibs.values())).settings.roi_px
+    observations, _ = observe_folder(folder, responses, roi_px=roi)
+    cameras = {
+        c: WandCamera.from_info(
+            k.intrinsics, k.require_radiometric(c), k.falloff, k.intrinsics_info
+        )
+        for c, k in calibs.items()
+    }
+    return calibrate_wand(observations, cameras, marks, emitter=SIM_EMITTER, scale=scale)
 
 
 def survey_extrinsics(

@@ -539,31 +539,45 @@ def wand_path(room: RoomConfig, samples: int, rng: np.random.Generator) -> np.nd
     return np.stack([x, y, z], axis=1)
 
 
+def floor_marks(room: RoomConfig) -> dict[str, np.ndarray]:
+    """Surveyed floor marks for a wand session: four marks near the floor's corners and one
+    in the middle, ``{name: (3,) m}``."""
+    sx, sy, _ = room.size_m
+    xy = ((0.25, 0.25), (0.75, 0.25), (0.75, 0.75), (0.25, 0.75), (0.5, 0.5))
+    return {f"floor{i}": np.array([x * sx, y * sy, 0.0]) for i, (x, y) in enumerate(xy)}
+
+
 def render_wand_session(
     room: RoomConfig,
     out_dir: str | Path | None,
     positions_m: np.ndarray,
     *,
+    marks: dict[str, np.ndarray] | None = None,
     seed: int = 0,
     current_ma: float = 5.0,
     axis: tuple[float, float, float] = (0.0, 0.0, 1.0),
     camera_ids: Sequence[str] | None = None,
 ) -> FrameFolder:
     """Frame folder (``out_dir``, or memory if None): the IRED at each of ``positions_m`` in
-    turn (bracket = index), captured by every camera (or those of ``camera_ids``) with its
-    configured bracket. No positions are written: a wand-free session knows only the
-    images."""
+    turn, then on each floor mark of ``marks`` (column ``point`` names it), one bracket per
+    position, captured by every camera (or those of ``camera_ids``) with its configured
+    bracket. The carried positions are not written: a wand-free session knows only the
+    images and the marks."""
     chosen = [c for c in room.cameras if camera_ids is None or c.id in camera_ids]
     cams = [room_camera(c, session_seed(seed, i, 4)) for i, c in enumerate(chosen)]
     t_ns = _start_ns(seed, None)
-    output = _Output(out_dir, "wand session")
+    stops = [("", p) for p in np.asarray(positions_m, dtype=np.float64)]
+    stops += [(name, np.asarray(p, dtype=np.float64)) for name, p in (marks or {}).items()]
+    output = _Output(out_dir, "wand session", ("point",))
     with output as writer:
-        for index, p in enumerate(np.asarray(positions_m, dtype=np.float64)):
+        for index, (name, p) in enumerate(stops):
             emitter = Emitter(p, axis, current_ma, drift_seed=seed)
             for cam, cfg in zip(cams, chosen, strict=True):
                 b = cfg.bracket
                 exposures = (b.reference_exposure_s, *b.exposures_s)
-                _write_bracket(writer, cam, [emitter], exposures, index, t_ns, current_ma)
+                _write_bracket(
+                    writer, cam, [emitter], exposures, index, t_ns, current_ma, point=name
+                )
             t_ns += int(0.5e9)
     return output.folder()
 
