@@ -125,7 +125,7 @@ def spot_radiometry(
     if not subtract_background and model.border_slope_sigma > 0:
         limit = AMBIENT_SIGMAS * np.hypot(b_sigma, model.border_slope_sigma)
         if abs(b_slope - model.border_slope_per_s) > limit:
-            flags.append("ambient_changed")
+            flags.append("background_changed")
     if combine == "mean":
         distance, sigma, valid = combine_mean(per_tn)
         if valid:

@@ -125,6 +125,14 @@ def _add_module_commands(sub: argparse._SubParsersAction, argv: list[str]) -> No
             p.set_defaults(run=module.run)
 
 
+def _bench_camera(args: argparse.Namespace) -> int:
+    from space.bench.camera import format_camera_bench, run_camera_bench
+
+    result = run_camera_bench(seed=args.seed, repeats=args.repeats)
+    print(json.dumps(result) if args.json else format_camera_bench(result))
+    return 0
+
+
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="space", description="Multi-camera IRED positioning: calibrate, measure, run."
@@ -179,6 +187,12 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     )
     p.add_argument("--workdir", type=Path, default=None, help="keep frame folders here")
     p.set_defaults(run=_bench_paper)
+
+    p = bench.add_parser("camera", help="one bracket of spot measurement against a baseline")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--repeats", type=int, default=300, help="timed rounds (medians reported)")
+    p.set_defaults(run=_bench_camera)
     return parser
 
 

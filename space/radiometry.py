@@ -109,9 +109,12 @@ def accumulated_irradiance(
     background = level if subtract_background else 0.0
     area = n if area_px is None else area_px
     e_r = (float(np.sum(roi)) - n * background) / area
-    variance = spread * n / area**2
     if subtract_background and border.size:
-        variance += spread * (n / area) ** 2 / border.size
+        # A·e_r = Σ_inside − (n_inside / n_ring) Σ_ring once the ring's mean is removed.
+        inside = n - border.size
+        variance = spread * (inside + inside**2 / border.size) / area**2
+    else:
+        variance = spread * n / area**2
     return RoiMeasurement(
         e_r=e_r,
         background=background,

@@ -170,11 +170,6 @@ def test_distance_error_target_across_the_field(field):
     assert max(abs(b[0]) for b in brackets) <= 0.03
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="E_r variance with an annulus background counts every ROI pixel's noise, not only "
-    "those inside the annulus (space.radiometry.accumulated_irradiance): σ about 3x too large",
-)
 def test_reported_sigma_matches_the_scatter(field):
     """Distance σ neither too small nor too large: z = error / σ has an RMS near 1."""
     brackets, _ = field
