@@ -33,7 +33,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from calibration.intrinsics import Chessboard
+from calibration.intrinsics import Board, CharucoSpec, Chessboard
 from calibration.memframes import MemoryFolderWriter
 from space.config import CameraConfig, RoomConfig, SimSource
 from space.errors import ConfigError
@@ -152,13 +152,8 @@ def board_reflectance(
     if window is None:
         return reflectance, u_full, v_full
     r0, r1, c0, c1 = window
-    x, y = rays[r0:r1, c0:c1, 0], rays[r0:r1, c0:c1, 1]
-    n, t = R_cam_from_board[:, 2], t_cam_from_board
-    denominator = n[0] * x + n[1] * y + n[2]
-    scale = float(n @ t) / np.where(np.abs(denominator) < 1e-12, 1e-12, denominator)
-    e1, e2 = R_cam_from_board[:, 0], R_cam_from_board[:, 1]
-    u = (scale * (e1[0] * x + e1[1] * y + e1[2]) - float(e1 @ t)) / board.square_m
-    v = (scale * (e2[0] * x + e2[1] * y + e2[2]) - float(e2 @ t)) / board.square_m
+    X, Y, ahead = _board_coords(rays[r0:r1, c0:c1], R_cam_from_board, t_cam_from_board)
+    u, v = X / board.square_m, Y / board.square_m
     hu, hv = _footprint(u), _footprint(v)
     # Squares span [-1, cols] × [-1, rows] in square units; a black square at (-1, -1).
     checker = _box_square_wave(u + 1.0, hu) * _box_square_wave(v + 1.0, hv)
@@ -172,23 +167,99 @@ def board_reflectance(
         _ramp(np.minimum(u + 2.0, board.cols + 1.0 - u), hu),
         _ramp(np.minimum(v + 2.0, board.rows + 1.0 - v), hv),
     )
-    on_board = np.where(scale > 0, on_board, 0.0)
+    on_board = np.where(ahead, on_board, 0.0)
     reflectance[r0:r1, c0:c1] = on_board * face + (1.0 - on_board) * WALL_REFLECTANCE
     u_full[r0:r1, c0:c1] = u
     v_full[r0:r1, c0:c1] = v
     return reflectance, u_full, v_full
 
 
-def _board_outline_m(board: Chessboard, steps: int = 8) -> np.ndarray:
-    """(M, 3) points along the board's outer edge (board frame, m)."""
-    a = np.linspace(-2.0, board.cols + 1.0, steps)
-    b = np.linspace(-2.0, board.rows + 1.0, steps)
-    edge = [(x, -2.0) for x in a] + [(x, board.rows + 1.0) for x in a]
-    edge += [(-2.0, y) for y in b] + [(board.cols + 1.0, y) for y in b]
+CHARUCO_TEXELS_PER_SQUARE = 160
+
+
+@functools.lru_cache(maxsize=4)
+def _charuco_texture(spec: CharucoSpec) -> np.ndarray:
+    """(H, W) float32 reflectance of the printed ChArUco board, slightly pre-filtered."""
+    n = CHARUCO_TEXELS_PER_SQUARE
+    image = spec.board().generateImage((spec.cols * n, spec.rows * n), marginSize=0)
+    texture = BLACK_REFLECTANCE + (1.0 - BLACK_REFLECTANCE) * image.astype(np.float32) / 255.0
+    texture = cv2.GaussianBlur(texture, (0, 0), 0.8)
+    texture.setflags(write=False)
+    return texture
+
+
+def charuco_reflectance(
+    cam: SimCamera, spec: CharucoSpec, R_cam_from_board: np.ndarray, t_cam_from_board: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """As :func:`board_reflectance` for a ChArUco board (texture sampled per pixel, with a
+    4×4 supersample so fine markers do not alias); ``u, v`` in squares."""
+    rays = _pixel_rays(cam.profile.name)
+    h, w = rays.shape[:2]
+    reflectance = np.full((h, w), WALL_REFLECTANCE, dtype=np.float32)
+    u_full = np.full((h, w), np.nan)
+    v_full = np.full((h, w), np.nan)
+    window = _board_window(cam, spec, R_cam_from_board, t_cam_from_board)
+    if window is None:
+        return reflectance, u_full, v_full
+    r0, r1, c0, c1 = window
+    texture = _charuco_texture(spec)
+    n = CHARUCO_TEXELS_PER_SQUARE
+    sheet = np.pad(texture, n // 2, constant_values=1.0)  # the white margin
+    patch = rays[r0:r1, c0:c1]
+    acc = np.zeros(patch.shape[:2], dtype=np.float32)
+    # Neighbouring rays approximate the sub-pixel ray offsets (the map is smooth).
+    dx = np.gradient(patch, axis=1)
+    dy = np.gradient(patch, axis=0)
+    offsets = (np.arange(4) + 0.5) / 4 - 0.5
+    for oy in offsets:
+        for ox in offsets:
+            sub = patch + ox * dx + oy * dy
+            X, Y, ahead = _board_coords(sub, R_cam_from_board, t_cam_from_board)
+            map_x = (X / spec.square_m * n + n // 2 - 0.5).astype(np.float32)
+            map_y = (Y / spec.square_m * n + n // 2 - 0.5).astype(np.float32)
+            sample = cv2.remap(
+                sheet, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                borderValue=WALL_REFLECTANCE,
+            )  # fmt: skip
+            acc += np.where(ahead, sample, WALL_REFLECTANCE)
+    reflectance[r0:r1, c0:c1] = acc / offsets.size**2
+    X, Y, _ = _board_coords(patch, R_cam_from_board, t_cam_from_board)
+    u_full[r0:r1, c0:c1] = X / spec.square_m
+    v_full[r0:r1, c0:c1] = Y / spec.square_m
+    return reflectance, u_full, v_full
+
+
+def _sheet(board: Board) -> tuple[float, float, float, float]:
+    """The printed sheet ``(x0, x1, y0, y1)`` in squares of the board frame: a chessboard's
+    squares span [-1, cols] × [-1, rows] plus a one-square margin, a ChArUco board's
+    [0, cols] × [0, rows] plus half a square."""
+    if isinstance(board, Chessboard):
+        return -2.0, board.cols + 1.0, -2.0, board.rows + 1.0
+    return -0.5, board.cols + 0.5, -0.5, board.rows + 0.5
+
+
+def _board_outline_m(board: Board, steps: int = 8) -> np.ndarray:
+    """(M, 3) points along the sheet's edge (board frame, m)."""
+    x0, x1, y0, y1 = _sheet(board)
+    a, b = np.linspace(x0, x1, steps), np.linspace(y0, y1, steps)
+    edge = [(x, y0) for x in a] + [(x, y1) for x in a] + [(x0, y) for y in b] + [(x1, y) for y in b]
     return np.array([(x, y, 0.0) for x, y in edge]) * board.square_m
 
 
-def _board_window(cam: SimCamera, board: Chessboard, R: np.ndarray, t: np.ndarray):
+def _board_coords(rays_xy: np.ndarray, R: np.ndarray, t: np.ndarray):
+    """Board-frame (X, Y) m where each pixel's ray meets the board plane, and whether it
+    meets it in front of the camera; ``rays_xy`` (h, w, 2) normalised coordinates."""
+    x, y = rays_xy[..., 0], rays_xy[..., 1]
+    n = R[:, 2]
+    denominator = n[0] * x + n[1] * y + n[2]
+    scale = float(n @ t) / np.where(np.abs(denominator) < 1e-12, 1e-12, denominator)
+    e1, e2 = R[:, 0], R[:, 1]
+    X = scale * (e1[0] * x + e1[1] * y + e1[2]) - float(e1 @ t)
+    Y = scale * (e2[0] * x + e2[1] * y + e2[2]) - float(e2 @ t)
+    return X, Y, scale > 0
+
+
+def _board_window(cam: SimCamera, board: Board, R: np.ndarray, t: np.ndarray):
     """Pixel window ``(row0, row1, col0, col1)`` holding the board's image, or None."""
     k = cam.true_intrinsics
     points = _board_outline_m(board) @ R.T + t
@@ -204,7 +275,7 @@ def _board_window(cam: SimCamera, board: Chessboard, R: np.ndarray, t: np.ndarra
 
 def render_board_image(
     cam: SimCamera,
-    board: Chessboard,
+    board: Board,
     R_cam_from_board: np.ndarray,
     t_cam_from_board: np.ndarray,
     *,
@@ -215,10 +286,14 @@ def render_board_image(
 
     ``light_gradient``: relative change of the lamp's light across the board along its x and
     y (uneven lighting)."""
-    reflectance, u, v = board_reflectance(cam, board, R_cam_from_board, t_cam_from_board)
+    shade = board_reflectance if isinstance(board, Chessboard) else charuco_reflectance
+    reflectance, u, v = shade(cam, board, R_cam_from_board, t_cam_from_board)
     gx, gy = light_gradient
-    light = 1.0 + gx * (u / board.cols - 0.5) + gy * (v / board.rows - 0.5)
-    light = np.where(np.isfinite(light), np.clip(light, 0.2, None), 1.0).astype(np.float32)
+    x0, x1, y0, y1 = _sheet(board)
+    with np.errstate(invalid="ignore"):
+        on_sheet = (u >= x0) & (u <= x1) & (v >= y0) & (v <= y1)
+    light = 1.0 + gx * ((u - x0) / (x1 - x0) - 0.5) + gy * ((v - y0) / (y1 - y0) - 0.5)
+    light = np.where(on_sheet, np.clip(light, 0.2, None), 1.0).astype(np.float32)
     peak = np.float32(WHITE_FILL * cam.full_well_e / exposure_s)
     signal = peak * reflectance * light * _lens_falloff_map(cam.profile.name)
     p = cam.profile
@@ -235,20 +310,20 @@ def _rotation(rx: float, ry: float, rz: float) -> np.ndarray:
 
 
 def board_poses(
-    cam: SimCamera, board: Chessboard, views: int, rng: np.random.Generator
+    cam: SimCamera, board: Board, views: int, rng: np.random.Generator, *, partial: bool = False
 ) -> list[tuple[np.ndarray, np.ndarray]]:
-    """``views`` board poses (R_cam_from_board, t_cam_from_board) that show the whole board,
-    spread over the image (a grid of target cells) at 0.55–1.3 m, tilted up to ±40°."""
+    """``views`` board poses (R_cam_from_board, t_cam_from_board) that show the whole sheet
+    (or, with ``partial``, its centre), spread over the image (a grid of target cells) at
+    0.55–1.3 m, tilted up to ±40°."""
     k = cam.true_intrinsics
     ncols = 4 if views >= 8 else 2
     cells = [(i, j) for j in range(3) for i in range(ncols)]
     rays = _pixel_rays(cam.profile.name)
-    half = np.array([(board.cols - 1) / 2, (board.rows - 1) / 2, 0.0]) * board.square_m
-    outline = (
-        np.array([[-2, -2, 0], [board.cols + 1, -2, 0], [-2, board.rows + 1, 0]]) * board.square_m
-    )
-    outline = np.vstack([outline, [[board.cols + 1, board.rows + 1, 0]]])
-    outline = np.asarray(outline, dtype=np.float64) * [1, 1, 1]
+    x0, x1, y0, y1 = _sheet(board)
+    half = np.array([(x0 + x1) / 2, (y0 + y1) / 2, 0.0]) * board.square_m
+    outline = np.array([[x0, y0, 0], [x1, y0, 0], [x0, y1, 0], [x1, y1, 0]]) * board.square_m
+    gx, gy = np.meshgrid(np.linspace(x0, x1, 7), np.linspace(y0, y1, 7))
+    grid = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=1) * board.square_m
     poses: list[tuple[np.ndarray, np.ndarray]] = []
     attempts = 0
     while len(poses) < views:
@@ -257,8 +332,10 @@ def board_poses(
             raise ConfigError("board_poses: the board does not fit the image; use a smaller one")
         ci, cj = cells[len(poses) % len(cells)]
         depth = rng.uniform(0.55, 1.3)
-        hx = 0.8 * (board.cols + 3) / 2 * board.square_m * k.fx / depth
-        hy = 0.8 * (board.rows + 3) / 2 * board.square_m * k.fy / depth
+        hx = 0.8 * (x1 - x0) / 2 * board.square_m * k.fx / depth
+        hy = 0.8 * (y1 - y0) / 2 * board.square_m * k.fy / depth
+        if partial:
+            hx, hy = 0.3 * hx, 0.3 * hy
         if 2 * hx >= k.width or 2 * hy >= k.height:
             continue
         col = hx + (ci + rng.uniform(0.1, 0.9)) / ncols * (k.width - 2 * hx)
@@ -277,32 +354,46 @@ def board_poses(
         px, _ = cv2.projectPoints(corners_cam, np.zeros(3), np.zeros(3), k.K, k.distortion)
         px = px.reshape(-1, 2)
         radius = np.hypot(corners_cam[:, 0], corners_cam[:, 1]) / corners_cam[:, 2]
-        if np.any(radius > 0.9 * k.max_radius):
+        if not partial and np.any(radius > 0.9 * k.max_radius):
             continue
         margin = 8
-        if np.all((px > margin) & (px < np.array([k.width, k.height]) - margin)):
+        inside = (px > margin) & (px < np.array([k.width, k.height]) - margin)
+        if np.all(inside) or (partial and _visible_share(k, grid @ R.T + t) >= 0.5):
             poses.append((R, t))
     return poses
 
 
+def _visible_share(k, points_cam: np.ndarray) -> float:
+    """Share of ``points_cam`` (N, 3) inside the image and the lens's valid field."""
+    z = points_cam[:, 2]
+    radius = np.hypot(points_cam[:, 0], points_cam[:, 1]) / np.maximum(z, 1e-9)
+    ok = (z > 0.2) & (radius < 0.9 * k.max_radius)
+    px, _ = cv2.projectPoints(points_cam, np.zeros(3), np.zeros(3), k.K, k.distortion)
+    px = px.reshape(-1, 2)
+    ok &= (px[:, 0] > 8) & (px[:, 0] < k.width - 8) & (px[:, 1] > 8) & (px[:, 1] < k.height - 8)
+    return float(ok.mean())
+
+
 def render_board_views(
     out_dir: str | Path | None,
-    board: Chessboard,
+    board: Board,
     *,
     profile: str = "room",
     seed: int = 0,
     camera_id: str = "cam0",
     views: int = 12,
+    partial: bool = False,
 ) -> list[tuple[str, np.ndarray]]:
-    """``views`` captures of ``board`` held before one camera, as ``(name, image)`` pairs;
-    also written as ``board_NNN.png`` into ``out_dir`` unless it is None."""
+    """``views`` captures of ``board`` (chessboard or ChArUco) held before one camera, as
+    ``(name, image)`` pairs; also written as ``board_NNN.png`` into ``out_dir`` unless it is
+    None. ``partial``: the board may be partly out of view (for ChArUco)."""
     cam = SimCamera(profile, seed, camera_id=camera_id)
     rng = np.random.default_rng([seed, 0xB0A])
     out = None if out_dir is None else Path(out_dir)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
     images = []
-    for index, (R, t) in enumerate(board_poses(cam, board, views, rng)):
+    for index, (R, t) in enumerate(board_poses(cam, board, views, rng, partial=partial)):
         gradient = (rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5))
         image = render_board_image(cam, board, R, t, light_gradient=gradient)
         name = f"board_{index:03d}.png"
@@ -310,6 +401,15 @@ def render_board_views(
             cv2.imwrite(str(out / name), image)
         images.append((name, image))
     return images
+
+
+def render_charuco_views(out_dir: str | Path | None, board: CharucoSpec, **kwargs):
+    """:func:`render_board_views` for a ChArUco board, some views partly out of the image."""
+    kwargs.setdefault("partial", True)
+    return render_board_views(out_dir, board, **kwargs)
+
+
+# ------------------------------------------------------------------------------ IRED sessions
 
 
 def _aim(direction_cam: np.ndarray, roll: float = 0.0) -> np.ndarray:

@@ -1,0 +1,436 @@
+"""Command-line front ends of the calibration procedures (``space calibrate …``).
+
+Each command is an ``add_*_arguments(parser)`` and a ``run_*(args) -> int`` pair; ``COMMANDS``
+lists them by subcommand name for the ``space`` entry point. Every command reads and writes
+the files a person keeps (images, frame folders, a survey CSV, calibration TOML files), adds
+its section to an existing calibration file rather than replacing the file, prints what it
+found and left out, and with ``--report DIR`` writes PNG reports. ``--sim`` first renders the
+procedure's captures for the example room's simulated cameras into the input paths.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from space.calibfile import CameraCalibration, read_calibration, write_calibration
+from space.errors import CalibrationError
+
+BoardArg = tuple[int, int]
+
+
+def _board_size(text: str) -> BoardArg:
+    try:
+        cols, rows = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not COLSxROWS, like 9x6") from None
+    return cols, rows
+
+
+def _load_or_new(path: Path, camera: str = "") -> CameraCalibration:
+    return read_calibration(path) if path.exists() else CameraCalibration(camera=camera)
+
+
+def _say(*lines: str) -> None:
+    for line in lines:
+        print(line)
+
+
+def _progress(message: str) -> None:
+    print(f"  … {message}", file=sys.stderr, flush=True)
+
+
+# ------------------------------------------------------------------------------ intrinsics
+
+
+def add_intrinsics_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--images", help="glob of the board images, e.g. 'boards/*.png'")
+    p.add_argument(
+        "--board",
+        type=_board_size,
+        required=True,
+        help="chessboard inner corners COLSxROWS (ChArUco: squares)",
+    )
+    p.add_argument("--square-m", type=float, required=True, help="square side in metres")
+    p.add_argument(
+        "--out", type=Path, required=True, help="calibration TOML to add [intrinsics] to"
+    )
+    p.add_argument("--charuco", action="store_true", help="the board is a ChArUco board")
+    p.add_argument("--marker-m", type=float, default=None, help="ChArUco marker side (m)")
+    p.add_argument("--dictionary", default="DICT_5X5_100", help="ChArUco ArUco dictionary")
+    p.add_argument("--fix-k3", action="store_true", help="keep k3 at 0 (few or narrow views)")
+    p.add_argument("--camera", default="", help="camera id recorded in a new file")
+    p.add_argument("--report", type=Path, default=None, help="folder for PNG reports")
+    p.add_argument(
+        "--sim",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="first render simulated board views into DIR (and use them)",
+    )
+    p.add_argument("--profile", default="room", help="simulator profile for --sim")
+    p.add_argument("--seed", type=int, default=1, help="simulator seed for --sim")
+    p.add_argument("--views", type=int, default=14, help="views to render with --sim")  # fmt: skip
+
+
+def run_intrinsics(args: argparse.Namespace) -> int:
+    from calibration.intrinsics import CharucoSpec, Chessboard, calibrate_intrinsics
+    from calibration.report import reprojection_png
+    from space.frames import load_grey
+
+    cols, rows = args.board
+    if args.charuco:
+        board = CharucoSpec(cols, rows, args.square_m, args.marker_m or 0.7 * args.square_m,
+                            args.dictionary)  # fmt: skip
+    else:
+        board = Chessboard(cols, rows, args.square_m)
+    pattern = args.images
+    if args.sim is not None:
+        from calibration.sim_sessions import render_board_views, render_charuco_views
+
+        render = render_charuco_views if args.charuco else render_board_views
+        render(args.sim, board, profile=args.profile, seed=args.seed, views=args.views,
+               camera_id=args.camera or "cam0")  # fmt: skip
+        pattern = str(args.sim / "board_*.png")
+    if not pattern:
+        raise CalibrationError("intrinsics: give --images GLOB (or --sim DIR)")
+    files = sorted(glob.glob(pattern))
+    if not files:
+        raise CalibrationError(f"intrinsics: no files match {pattern!r}")
+    images = [(Path(f).name, load_grey(Path(f))) for f in files]
+    result = calibrate_intrinsics(images, board, fix_k3=args.fix_k3)
+    calib = _load_or_new(args.out, args.camera)
+    calib = calib.with_(intrinsics=result.intrinsics, intrinsics_info=result.info(), created="")
+    write_calibration(args.out, calib)
+    k = result.intrinsics
+    _say(
+        f"intrinsics from {len(result.used)} of {len(images)} images of the {board.name}:",
+        f"  fx {k.fx:.2f} ± {result.sigma.get('fx', 0):.2f}, fy {k.fy:.2f}, "
+        f"cx {k.cx:.2f} ± {result.sigma.get('cx', 0):.2f}, cy {k.cy:.2f} px; "
+        f"distortion {np.round(k.distortion, 5).tolist()}",
+        f"  rms_px {result.rms_px:.4f} -> {args.out}",
+    )
+    for v in result.views:
+        state = f"{v.rms_px:.3f} px" if v.used else f"left out: {v.reason}"
+        _say(f"  {v.name}: {v.corners} corners, {state}")
+    if args.report:
+        path = reprojection_png(args.report / "intrinsics_residuals.png", result.points_px,
+                                result.residuals_px, k.width, k.height)  # fmt: skip
+        _say(f"  report: {path}")
+    return 0
+
+
+# ------------------------------------------------------------------------------ extrinsics
+
+
+def add_extrinsics_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, required=True, help="room TOML (cameras' files)")
+    p.add_argument("--frames", type=Path, required=True, help="frame folder of the session")
+    p.add_argument("--method", choices=("survey", "wand"), default="survey")
+    p.add_argument(
+        "--survey",
+        type=Path,
+        default=None,
+        help="CSV point,x_m,y_m,z_m: surveyed points (survey) or floor marks (wand); "
+        "default: survey.csv beside the frames",
+    )
+    p.add_argument(
+        "--scale",
+        choices=("radiometric", "floor"),
+        default="radiometric",
+        help="wand: metric scale from the IRED's ranges or from the floor marks",
+    )
+    p.add_argument("--emitter", type=Path, default=None, help="emitter TOML (P(θe)) for ranges")
+    p.add_argument(
+        "--half-angle-deg",
+        type=float,
+        default=60.0,
+        help="datasheet half-angle when no --emitter file is given",
+    )
+    p.add_argument("--report", type=Path, default=None, help="folder for PNG reports")
+    p.add_argument("--sim", action="store_true", help="first render the session into --frames")
+    p.add_argument("--seed", type=int, default=3, help="simulator seed for --sim")
+    p.add_argument("--positions", type=int, default=160, help="wand positions (--sim)")  # fmt: skip
+
+
+def _emitter_pattern(args: argparse.Namespace):
+    from calibration.emitter import read_emitter
+    from space.offaxis import EmitterPattern
+
+    if args.emitter is not None:
+        return read_emitter(args.emitter).pattern
+    return EmitterPattern.from_half_angle(args.half_angle_deg)
+
+
+def run_extrinsics(args: argparse.Namespace) -> int:
+    from calibration.extrinsics import calibrate_survey, read_survey
+    from calibration.observe import observe_folder
+    from calibration.report import camera_residuals_png
+    from calibration.sim_sessions import (
+        SURVEY_CSV,
+        floor_marks,
+        render_survey_session,
+        render_wand_session,
+        survey_points,
+        wand_path,
+        write_survey,
+    )  # fmt: skip
+    from calibration.wand import WandCamera, calibrate_wand
+    from space.config import load_room
+    from space.frames import read_frame_folder
+
+    room = load_room(args.config)
+    survey_path = args.survey or args.frames / SURVEY_CSV
+    if args.sim:
+        if args.method == "survey":
+            render_survey_session(room, args.frames, survey_points(room), seed=args.seed)
+        else:
+            marks = floor_marks(room)
+            rng = np.random.default_rng(args.seed)
+            render_wand_session(room, args.frames, wand_path(room, args.positions, rng),
+                                marks=marks, seed=args.seed)  # fmt: skip
+            write_survey(survey_path, np.array(list(marks.values())), list(marks))
+    calibs = {c.id: read_calibration(c.calibration) for c in room.cameras}
+    for c, k in calibs.items():
+        k.require_response(room.camera(c).calibration)
+        if k.intrinsics is None:
+            raise CalibrationError(
+                f"{room.camera(c).calibration}: no [intrinsics] section; run space calibrate "
+                "intrinsics for this camera first"
+            )
+    survey = read_survey(survey_path)
+    folder = read_frame_folder(args.frames)
+    responses = {c: k.response for c, k in calibs.items()}
+    roi = next(iter(calibs.values())).settings.roi_px
+    _progress(f"measuring {len(folder.brackets())} brackets")
+    observations, missing = observe_folder(folder, responses, roi_px=roi)
+    if args.method == "survey":
+        fits = calibrate_survey(observations, survey, {c: k.intrinsics for c, k in calibs.items()})
+        refined = {}
+    else:
+        cams = {
+            c: WandCamera.from_info(k.intrinsics, k.require_radiometric(c), k.falloff,
+                                    k.intrinsics_info)
+            for c, k in calibs.items()
+        }  # fmt: skip
+        _progress(f"bundle adjustment over {len(observations)} sightings")
+        result = calibrate_wand(observations, cams, survey, emitter=_emitter_pattern(args),
+                                scale=args.scale)  # fmt: skip
+        fits, refined = result.poses, result.intrinsics
+        _say(
+            f"wand: {len(result.points_m)} IRED positions; floor marks' scale / radiometric "
+            f"scale = {result.scale_ratio:.5f}, floor marks rms {1e3 * result.floor_rms_m:.1f} mm"
+        )
+    for cam in room.cameras:
+        fit = fits[cam.id]
+        calib = calibs[cam.id].with_(extrinsics=fit.pose, extrinsics_info=fit.info(), created="")
+        if cam.id in refined:
+            info = {**calib.intrinsics_info, "refined_by": "wand bundle adjustment"}
+            calib = calib.with_(intrinsics=refined[cam.id], intrinsics_info=info)
+        write_calibration(cam.calibration, calib)
+        c = fit.pose.t_world_from_cam
+        _say(
+            f"{cam.id}: centre {np.round(c, 4).tolist()} m ± "
+            f"{np.round(1e3 * fit.sigma_centre_m, 2).tolist()} mm, rotation ± "
+            f"{fit.sigma_rotation_deg:.4f}°, {fit.points} sightings, rms {fit.rms_px:.3f} px "
+            f"-> {cam.calibration}"
+        )
+    if missing:
+        _say(f"  {len(missing)} camera-brackets without a spot (IRED out of view)")
+    if args.report:
+        path = camera_residuals_png(args.report / "extrinsics_residuals.png",
+                                    {c: f.residuals_px for c, f in fits.items()})  # fmt: skip
+        _say(f"  report: {path}")
+    return 0
+
+
+# ------------------------------------------------------------------------------ falloff
+
+
+def add_falloff_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--frames", type=Path, required=True, help="frame folder of a pan-tilt sweep")
+    p.add_argument(
+        "--calibration",
+        type=Path,
+        required=True,
+        help="the camera's TOML (needs [response] and [intrinsics]); [falloff] is added",
+    )
+    p.add_argument("--roi-px", type=int, default=32, help="ROI side for the sweep's spots")
+    p.add_argument("--report", type=Path, default=None)
+    p.add_argument("--sim", action="store_true", help="first render a sweep into --frames")
+    p.add_argument("--profile", default="room")
+    p.add_argument("--seed", type=int, default=5)
+    p.add_argument("--camera", default="cam0")  # fmt: skip
+
+
+def run_falloff(args: argparse.Namespace) -> int:
+    from calibration.observe import observe_folder
+    from calibration.offaxis import falloff_from_observations
+    from calibration.report import falloff_png
+    from calibration.sim_sessions import render_falloff_sweep
+    from space.frames import read_frame_folder
+
+    if args.sim:
+        render_falloff_sweep(args.frames, profile=args.profile, seed=args.seed,
+                             camera_id=args.camera)  # fmt: skip
+    calib = read_calibration(args.calibration)
+    response = calib.require_response(args.calibration)
+    if calib.intrinsics is None:
+        raise CalibrationError(f"{args.calibration}: no [intrinsics]; they give θc of each spot")
+    observations, missing = observe_folder(
+        read_frame_folder(args.frames), response, roi_px=args.roi_px
+    )
+    fit = falloff_from_observations(observations, calib.intrinsics)
+    write_calibration(
+        args.calibration, calib.with_(falloff=fit.falloff, falloff_info=fit.info(), created="")
+    )
+    _say(
+        f"falloff from {fit.theta_rad.size} spots up to {np.degrees(fit.theta_rad.max()):.1f}°: "
+        f"coefficients {np.round(fit.falloff.coefficients, 5).tolist()}, rms "
+        f"{100 * fit.rms_rel:.2f} % -> {args.calibration}"
+    )
+    for line in fit.left_out:
+        _say(f"  left out: {line}")
+    for camera, bracket in missing:
+        _say(f"  left out: bracket {bracket} of {camera}: no spot")
+    if args.report:
+        _say(f"  report: {falloff_png(args.report / 'falloff.png', fit)}")
+    return 0
+
+
+# ------------------------------------------------------------------------------ emitter
+
+
+def add_emitter_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", type=Path, required=True, help="emitter TOML to write")
+    p.add_argument(
+        "--frames",
+        type=Path,
+        default=None,
+        help="frame folder of an emitter sweep (column emitter_angle_deg)",
+    )
+    p.add_argument("--calibration", type=Path, default=None, help="camera TOML with [response]")
+    p.add_argument(
+        "--half-angle-deg",
+        type=float,
+        default=None,
+        help="no captures: write the datasheet's half-angle pattern",
+    )
+    p.add_argument("--name", default="", help="the IRED model")
+    p.add_argument("--sim", action="store_true", help="first render a sweep into --frames")
+    p.add_argument("--seed", type=int, default=6)  # fmt: skip
+
+
+def run_emitter(args: argparse.Namespace) -> int:
+    from calibration.emitter import calibrated_emitter, datasheet_emitter, write_emitter
+    from calibration.observe import observe_folder
+    from calibration.offaxis import emitter_from_observations
+    from calibration.sim_sessions import render_emitter_sweep
+    from space.frames import read_frame_folder
+
+    if args.frames is None:
+        if args.half_angle_deg is None:
+            raise CalibrationError("emitter: give --frames and --calibration, or --half-angle-deg")
+        emitter = datasheet_emitter(args.half_angle_deg, args.name)
+    else:
+        if args.calibration is None:
+            raise CalibrationError("emitter: --frames needs --calibration (the camera's response)")
+        if args.sim:
+            render_emitter_sweep(args.frames, seed=args.seed)
+        response = read_calibration(args.calibration).require_response(args.calibration)
+        observations, _ = observe_folder(read_frame_folder(args.frames), response, roi_px=32)
+        emitter = calibrated_emitter(emitter_from_observations(observations), args.name)
+    write_emitter(args.out, emitter)
+    _say(
+        f"emitter pattern cos^{emitter.pattern.m:.3f} (half-angle {emitter.half_angle_deg:.1f}°, "
+        f"{emitter.source}) -> {args.out}"
+    )
+    return 0
+
+
+# ------------------------------------------------------------------------------ check
+
+
+def add_check_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, required=True, help="room TOML")
+    p.add_argument(
+        "--frames",
+        type=Path,
+        default=None,
+        help="recorded frame folder, one bracket per point, to compare the cameras on",
+    )
+    p.add_argument("--no-sim", action="store_true", help="no simulated points")
+    p.add_argument("--emitter", type=Path, default=None, help="emitter TOML for ranges")
+    p.add_argument("--half-angle-deg", type=float, default=60.0)
+    p.add_argument("--json", action="store_true")  # fmt: skip
+
+
+def run_check(args: argparse.Namespace) -> int:
+    from calibration.check import check_room
+    from space.config import load_room
+    from space.frames import read_frame_folder
+
+    room = load_room(args.config)
+    frames = read_frame_folder(args.frames) if args.frames else None
+    report = check_room(
+        room, frames=frames, simulate=False if args.no_sim else None, emitter=_emitter_pattern(args)
+    )
+    if args.json:
+        print(json.dumps({
+            "ok": report.ok,
+            "findings": [{"camera": f.camera, "level": f.level, "message": f.message}
+                         for f in report.findings],
+            "agreement": report.summary() if report.points else None,
+        }))  # fmt: skip
+    else:
+        _say(*report.lines())
+    return 0 if report.ok else 1
+
+
+# ------------------------------------------------------------------------------ room
+
+
+def add_room_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, required=True, help="room TOML with sim cameras")
+    p.add_argument(
+        "--sim",
+        action="store_true",
+        required=True,
+        help="render every procedure's captures (the only mode)",
+    )
+    p.add_argument("--method", choices=("survey", "wand"), default="survey")
+    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--work", type=Path, default=None, help="keep the rendered captures here")
+    p.add_argument("--out", type=Path, default=None,
+                   help="folder for the files (default: the paths the config names)")  # fmt: skip
+
+
+def run_room(args: argparse.Namespace) -> int:
+    from calibration.room import calibrate_room_sim
+    from space.config import load_room
+
+    room = load_room(args.config)
+    written = calibrate_room_sim(room, args.out, seed=args.seed, work_dir=args.work,
+                                 extrinsics=args.method, progress=_progress)  # fmt: skip
+    for camera, path in written.items():
+        _say(f"{camera}: {path}")
+    return 0
+
+
+COMMANDS: dict[str, tuple[str, Callable, Callable]] = {
+    "intrinsics": ("camera intrinsics from board images", add_intrinsics_arguments, run_intrinsics),
+    "extrinsics": ("camera poses: surveyed points or a wand-free session",
+                   add_extrinsics_arguments, run_extrinsics),
+    "falloff": ("camera off-axis falloff V(θc) from a pan-tilt sweep",
+                add_falloff_arguments, run_falloff),
+    "emitter": ("an IRED's radiation pattern P(θe)", add_emitter_arguments, run_emitter),
+    "check": ("check a room's calibration files and how well its cameras agree",
+              add_check_arguments, run_check),
+    "room": ("calibrate a simulated room from nothing", add_room_arguments, run_room),
+}  # fmt: skip
