@@ -15,6 +15,7 @@ determine the focal length) raises :class:`CalibrationError` saying what to capt
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -29,6 +30,8 @@ MIN_CHARUCO_CORNERS = 6
 OUTLIER_FACTOR = 3.0  # a view is an outlier above this many times the median view RMS ...
 OUTLIER_FLOOR_PX = 0.3  # ... and above this absolute RMS
 MAX_FOCAL_REL_SIGMA = 0.01  # focal length standard deviation above this: views too similar
+MIN_TILT_DEG = 10.0  # some view must be tilted at least this much for the focal length
+DETECT_MAX_SIDE_PX = 800
 _CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 60, 1e-4)
 
@@ -164,18 +167,26 @@ def _subpix_window(corners: np.ndarray, board: Chessboard) -> int:
 
 
 def detect_chessboard(image: np.ndarray, board: Chessboard) -> np.ndarray | None:
-    """(H, W) uint8 grey image -> (cols·rows, 2) sub-pixel corners in OpenCV order, or None."""
+    """(H, W) uint8 grey image -> (cols·rows, 2) sub-pixel corners in OpenCV order, or None.
+
+    The board is searched on a copy at most ``DETECT_MAX_SIDE_PX`` wide (OpenCV's detector
+    takes seconds to give up on a large image), then its corners are refined on the full
+    image; the sector-based detector is the fallback for blur and strong distortion."""
     size = (board.cols, board.rows)
-    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
-    found, corners = cv2.findChessboardCorners(image, size, flags=flags)
+    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
+    scale = min(1.0, DETECT_MAX_SIDE_PX / max(image.shape))
+    small = (
+        image
+        if scale == 1.0
+        else cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    )
+    found, corners = cv2.findChessboardCorners(small, size, flags=flags)
     if found:
+        corners = ((corners + 0.5) / scale - 0.5).astype(np.float32)
         window = _subpix_window(corners.reshape(-1, 2), board)
         corners = cv2.cornerSubPix(image, corners, (window, window), (-1, -1), _SUBPIX_CRITERIA)
         return corners.reshape(-1, 2).astype(np.float64)
-    # The sector-based detector copes better with blur, strong distortion and uneven light.
-    found, corners = cv2.findChessboardCornersSB(
-        image, size, flags=cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
-    )
+    found, corners = cv2.findChessboardCornersSB(image, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
     return corners.reshape(-1, 2).astype(np.float64) if found else None
 
 
@@ -291,7 +302,8 @@ def calibrate_views(
     names = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
     sigma = {n: float(s) for n, s in zip(names, std[: len(names)], strict=False)}
     fx = float(K[0, 0])
-    if sigma.get("fx", 0.0) > MAX_FOCAL_REL_SIGMA * fx:
+    tilts = [math.degrees(math.acos(min(abs(cv2.Rodrigues(r)[0][2, 2]), 1.0))) for r in rvecs]
+    if sigma.get("fx", 0.0) > MAX_FOCAL_REL_SIGMA * fx or max(tilts) < MIN_TILT_DEG:
         raise CalibrationError(
             f"intrinsics: focal length poorly determined (fx = {fx:.1f} ± {sigma['fx']:.1f} px "
             f"from {len(active)} views); capture views with the board tilted 20-45° in "

@@ -491,6 +491,12 @@ def _problem(
         k = cameras[c].intrinsics
         pix = np.array([[kept[i].u_px, kept[i].v_px] for i in sel])
         xy[sel] = k.normalise(pix)
+        spread = np.linalg.svd(xy[sel] - xy[sel].mean(axis=0), compute_uv=False)
+        if len(sel) < 3 or spread[-1] < 0.01 * max(spread[0], 1e-12):
+            raise CalibrationError(
+                f"wand: camera {c} saw the IRED only along one line in its image; carry it "
+                "through the room in all directions and at different heights"
+            )
         f = 0.5 * (k.fx + k.fy)
         sig = np.array([max(kept[i].sigma_px, 0.01) for i in sel])
         weight[sel] = f / sig
