@@ -143,10 +143,11 @@ class MeasuredSpot:
     over ``box`` with A = roi_px²), ``e_r_variance``, ``saturated_px``
     (saturated pixels in the ROI), ``used`` (the t_n in the slope). ``slope``: ΔE_r/Δt through
     the origin (linear units per second), ``sigma_slope``, ``slope_residual`` (RMS, ΔE_r
-    units); NaN when there is no estimate. ``border_level``: (M,) the background per pixel
-    (linear) beyond roi_px/4 of the centroid; ``border_slope``/``sigma_border_slope``: its
-    slope against Δt over the same t_n (per second). ``peak_grey``: the brightest raw grey
-    level in the longest exposure. ``flags``: names from :data:`FLAGS`, in that order.
+    units); NaN when there is no estimate. ``border_level``, ``border_variance``: (M,) the
+    background per pixel (linear) beyond roi_px/4 of the centroid and the variance of that
+    mean (:func:`border_slope` turns them into its slope against Δt). ``peak_grey``: the
+    brightest raw grey level in the longest exposure. ``flags``: names from :data:`FLAGS`,
+    in that order.
     """
 
     u_px: float
@@ -161,8 +162,7 @@ class MeasuredSpot:
     sigma_slope: float
     slope_residual: float
     border_level: np.ndarray
-    border_slope: float
-    sigma_border_slope: float
+    border_variance: np.ndarray
     peak_grey: int
     flags: tuple[str, ...]
 
@@ -579,20 +579,6 @@ def _slope(
     return slope, sigma, rms, used, flags
 
 
-def _border_slope(
-    level: np.ndarray, var: np.ndarray, used: np.ndarray, t: np.ndarray, ref: int
-) -> tuple[float, float]:
-    """Slope (per second) of the background level per pixel against Δt and its sigma, over the
-    t_n in the spot's slope; NaN without any. Ambient light that changed since calibration
-    shows here (compare with the calibration's border slope)."""
-    if not used.any():
-        return float("nan"), float("nan")
-    b_slope, b_sigma, _ = slope_through_origin(
-        t[used] - t[ref], level[used] - level[ref], np.diag(var[used]) + var[ref]
-    )
-    return b_slope, b_sigma
-
-
 def _quantisation_variance(
     shape: tuple[int, ...], area: int, step: float, exclude_radius_px: float, subtract: bool
 ) -> tuple[float, float]:
@@ -673,7 +659,8 @@ def measure_bracket(
     background per pixel from E_r, taken from the ROI's pixels beyond roi_px/4 of the
     centroid; as the calibration did (``MeasureSettings.subtract_background``), since the k's
     hold the background when it was not removed. Either way each spot reports that
-    background's level and its slope against Δt, which shows ambient light that changed.
+    background's level, whose slope against Δt (:func:`border_slope`) shows ambient light
+    that changed.
 
     Spots are detected on the longest exposure (an IRED dark in that frame is not found).
     Outcomes: no spot gives an empty tuple; a spot whose ROI crosses the image edge is
@@ -748,7 +735,6 @@ def measure_bracket(
         border = np.array([r.border_level for r in rois])
         border_var = np.maximum([r.border_variance for r in rois], border_floor)
         slope, sigma, rms, used, flags = _slope(e_r, var, nsat > 0, t, ref, s)
-        border_slope, sigma_border_slope = _border_slope(border, border_var, used, t, ref)
         if clipped:
             flags.append("clipped")
         if shrunk:
@@ -773,8 +759,7 @@ def measure_bracket(
                 sigma_slope=sigma,
                 slope_residual=rms,
                 border_level=border,
-                border_slope=border_slope,
-                sigma_border_slope=sigma_border_slope,
+                border_variance=border_var,
                 peak_grey=int(image[peak[1], peak[0]]),
                 flags=tuple(f for f in FLAGS if f in flags),
             )
@@ -791,6 +776,22 @@ def measure_bracket(
         suggestion=reason,
         detection_index=detect,
     )
+
+
+def border_slope(spot: MeasuredSpot, bracket: BracketSpots) -> tuple[float, float]:
+    """Slope (linear units per pixel per second) of a spot's background level against Δt over
+    the t_n of its slope, and its sigma; NaN without any. Ambient light that changed since
+    calibration shows as a departure from the calibration's border slope. Computed on demand:
+    the bracket's hot path does not need it."""
+    used = spot.used
+    if not used.any():
+        return float("nan"), float("nan")
+    t, ref = bracket.exposures_s, bracket.reference_index
+    level, var = spot.border_level, spot.border_variance
+    b_slope, b_sigma, _ = slope_through_origin(
+        t[used] - t[ref], level[used] - level[ref], np.diag(var[used]) + var[ref]
+    )
+    return b_slope, b_sigma
 
 
 def spot_distance(
