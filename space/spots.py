@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import cv2
 import numpy as np
@@ -145,7 +146,8 @@ class MeasuredSpot:
     the origin (linear units per second), ``sigma_slope``, ``slope_residual`` (RMS, ΔE_r
     units); NaN when there is no estimate. ``border_level``, ``border_variance``: (M,) the
     background per pixel (linear) beyond roi_px/4 of the centroid and the variance of that
-    mean (:func:`border_slope` turns them into its slope against Δt). ``peak_grey``: the
+    mean (:attr:`border_slope`: its slope against Δt). ``exposures_s``, ``reference_index``:
+    the bracket's, as in :class:`BracketSpots`. ``peak_grey``: the
     brightest raw grey level in the longest exposure. ``flags``: names from :data:`FLAGS`,
     in that order.
     """
@@ -163,11 +165,37 @@ class MeasuredSpot:
     slope_residual: float
     border_level: np.ndarray
     border_variance: np.ndarray
+    exposures_s: np.ndarray
+    reference_index: int
     peak_grey: int
     flags: tuple[str, ...]
 
     def has(self, flag: str) -> bool:
         return flag in self.flags
+
+    @cached_property
+    def _border_fit(self) -> tuple[float, float]:
+        used = self.used
+        if not used.any():
+            return float("nan"), float("nan")
+        t, ref = self.exposures_s, self.reference_index
+        level, var = self.border_level, self.border_variance
+        slope, sigma, _ = slope_through_origin(
+            t[used] - t[ref], level[used] - level[ref], np.diag(var[used]) + var[ref]
+        )
+        return slope, sigma
+
+    @property
+    def border_slope(self) -> float:
+        """Slope of the background level per pixel against Δt over the t_n of the spot's
+        slope (linear units per second; NaN without any), computed when first asked for.
+        Ambient light that changed since calibration departs from the calibration's."""
+        return self._border_fit[0]
+
+    @property
+    def sigma_border_slope(self) -> float:
+        """Standard deviation of :attr:`border_slope`."""
+        return self._border_fit[1]
 
 
 @dataclass(frozen=True, eq=False)
@@ -659,8 +687,8 @@ def measure_bracket(
     background per pixel from E_r, taken from the ROI's pixels beyond roi_px/4 of the
     centroid; as the calibration did (``MeasureSettings.subtract_background``), since the k's
     hold the background when it was not removed. Either way each spot reports that
-    background's level, whose slope against Δt (:func:`border_slope`) shows ambient light
-    that changed.
+    background's level, whose slope against Δt (``border_slope``) shows ambient light that
+    changed.
 
     Spots are detected on the longest exposure (an IRED dark in that frame is not found).
     Outcomes: no spot gives an empty tuple; a spot whose ROI crosses the image edge is
@@ -760,6 +788,8 @@ def measure_bracket(
                 slope_residual=rms,
                 border_level=border,
                 border_variance=border_var,
+                exposures_s=t,
+                reference_index=ref,
                 peak_grey=int(image[peak[1], peak[0]]),
                 flags=tuple(f for f in FLAGS if f in flags),
             )
@@ -776,22 +806,6 @@ def measure_bracket(
         suggestion=reason,
         detection_index=detect,
     )
-
-
-def border_slope(spot: MeasuredSpot, bracket: BracketSpots) -> tuple[float, float]:
-    """Slope (linear units per pixel per second) of a spot's background level against Δt over
-    the t_n of its slope, and its sigma; NaN without any. Ambient light that changed since
-    calibration shows as a departure from the calibration's border slope. Computed on demand:
-    the bracket's hot path does not need it."""
-    used = spot.used
-    if not used.any():
-        return float("nan"), float("nan")
-    t, ref = bracket.exposures_s, bracket.reference_index
-    level, var = spot.border_level, spot.border_variance
-    b_slope, b_sigma, _ = slope_through_origin(
-        t[used] - t[ref], level[used] - level[ref], np.diag(var[used]) + var[ref]
-    )
-    return b_slope, b_sigma
 
 
 def spot_distance(

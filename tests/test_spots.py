@@ -28,7 +28,6 @@ from space.radiometry import DifferentialModel
 from space.spots import (
     BracketError,
     block_max,
-    border_slope,
     measure_bracket,
     separate_boxes,
     spot_distance,
@@ -300,9 +299,8 @@ def test_slope_equals_the_reference_path_on_the_same_box(response, subtract):
         assert spot.slope == pytest.approx(ref.slope, rel=1e-6)
         assert spot.sigma_slope == pytest.approx(ref.sigma_slope, rel=1e-6)
         assert np.allclose(spot.e_r, ref.e_r, rtol=1e-6)
-        b_slope, b_sigma = border_slope(spot, found)
-        assert b_slope == pytest.approx(ref.border_slope, rel=1e-6)
-        assert b_sigma == pytest.approx(ref.sigma_border_slope, rel=1e-6)
+        assert spot.border_slope == pytest.approx(ref.border_slope, rel=1e-6)
+        assert spot.sigma_border_slope == pytest.approx(ref.sigma_border_slope, rel=1e-6)
 
 
 def test_noise_free_background_still_gives_a_slope_and_sigma(quiet_response):
