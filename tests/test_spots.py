@@ -303,6 +303,22 @@ def test_slope_equals_the_reference_path_on_the_same_box(response, subtract):
         assert spot.sigma_border_slope == pytest.approx(ref.sigma_border_slope, rel=1e-6)
 
 
+def test_border_slope_follows_the_ambient_light(quiet_response):
+    truth = [SyntheticSpot(150.3, 110.8, flux_for(0.5, 2.0), 2.0)]
+    slopes = []
+    for ambient in (2e4, 4e4):
+        camera = SyntheticCamera(width_px=320, height_px=256, background_e_per_s=ambient)
+        found = measure(camera.bracket(truth, BRACKET_S, np.random.default_rng(18)), quiet_response)
+        (spot,) = found.spots
+        assert spot.sigma_border_slope < 0.05 * spot.border_slope
+        slopes.append(spot.border_slope)
+    # The estimated inverse response is 0 at the black level and 1 at the top grey level
+    # (full well), so a background of B electrons/s grows by B / full well per second.
+    expected = 2e4 / QUIET.full_well_e
+    assert slopes[0] == pytest.approx(expected, rel=0.1)
+    assert slopes[1] / slopes[0] == pytest.approx(2.0, rel=0.05)
+
+
 def test_noise_free_background_still_gives_a_slope_and_sigma(quiet_response):
     # No dark current, ambient or read noise: ROI borders hold one grey level.
     camera = SyntheticCamera(width_px=200, height_px=160, read_noise_e=0.0, background_e_per_s=0.0)
