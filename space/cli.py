@@ -133,6 +133,28 @@ def _bench_camera(args: argparse.Namespace) -> int:
     return 0
 
 
+ROOM_CALIBRATION_COMMANDS = {
+    "intrinsics": "intrinsics from chessboard or ChArUco images (OpenCV calibration)",
+    "extrinsics": "camera poses in the room: surveyed IRED points or a wand-free session",
+    "falloff": "the camera's off-axis falloff V(θc) from IRED captures across the image",
+    "emitter": "an IRED's radiation pattern P(θe) from captures at several angles",
+    "check": "what is missing, stale or inconsistent in a room's calibration files",
+    "room": "calibrate every camera of a room (with --sim, from simulated sessions)",
+}
+
+
+def _add_room_calibration_commands(cal: argparse._SubParsersAction, argv: list[str]) -> None:
+    words = [a for a in argv if not a.startswith("-")]
+    chosen = words[1] if len(words) > 1 and words[0] == "calibrate" else None
+    for name, help_text in ROOM_CALIBRATION_COMMANDS.items():
+        p = cal.add_parser(name, help=help_text, description=help_text)
+        if name == chosen:
+            from calibration import commands
+
+            getattr(commands, f"add_{name}_arguments")(p)
+            p.set_defaults(run=getattr(commands, f"run_{name}"))
+
+
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="space", description="Multi-camera IRED positioning: calibrate, measure, run."
@@ -164,6 +186,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     p.add_argument("--reference-exposure-s", type=float, default=None)
     p.add_argument("--camera", default="")
     p.set_defaults(run=_calibrate_radiometric)
+    _add_room_calibration_commands(cal, sys.argv[1:] if argv is None else argv)
 
     p = sub.add_parser("measure", help="distance per bracket of a frame folder")
     p.add_argument("--frames", type=Path, required=True)
