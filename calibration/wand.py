@@ -315,6 +315,42 @@ class _Full:
     weight: np.ndarray  # (M,) 1/σ px
     prior: np.ndarray  # (C, 9) board intrinsics
     prior_weight: np.ndarray  # (C, 9) 1/σ
+    frame: np.ndarray  # (F, 3N) linear functionals of the points that fix the room frame
+    frame_target: np.ndarray  # (F,) their surveyed values (already divided by σ)
+
+
+def frame_rows(
+    mark_idx: Sequence[int], mark_xyz: np.ndarray, n_points: int, sigma_m: float, full: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """Rows ``G`` (F, 3N) and targets (F,) with ``G @ points − target`` in units of σ.
+
+    ``full``: every mark's x, y, z (the marks also set the scale). Otherwise only what fixes
+    the frame and not the scale: every mark's height, the first mark's x and y, and the
+    direction (not the distance) from it to the farthest mark.
+    """
+    rows, targets = [], []
+
+    def row(entries: dict[tuple[int, int], float], target: float) -> None:
+        g = np.zeros(3 * n_points)
+        for (point, axis), c in entries.items():
+            g[3 * point + axis] += c / sigma_m
+        rows.append(g)
+        targets.append(target / sigma_m)
+
+    for q, xyz in zip(mark_idx, mark_xyz, strict=True):
+        for axis in range(3) if full else (2,):
+            row({(q, axis): 1.0}, float(xyz[axis]))
+    if not full:
+        a = 0
+        b = int(np.argmax(np.linalg.norm(mark_xyz[:, :2] - mark_xyz[a, :2], axis=1)))
+        row({(mark_idx[a], 0): 1.0}, float(mark_xyz[a, 0]))
+        row({(mark_idx[a], 1): 1.0}, float(mark_xyz[a, 1]))
+        d = mark_xyz[b, :2] - mark_xyz[a, :2]
+        ux, uy = d / np.linalg.norm(d)
+        # (B − A) × u = 0: B lies on the surveyed direction from A, at any distance.
+        row({(mark_idx[b], 0): uy, (mark_idx[a], 0): -uy,
+             (mark_idx[b], 1): -ux, (mark_idx[a], 1): ux}, 0.0)  # fmt: skip
+    return np.array(rows), np.array(targets)
 
 
 def _intrinsic_vector(k: Intrinsics) -> np.ndarray:
@@ -347,12 +383,13 @@ def _full_residuals(
     ok = np.isfinite(ranges)
     rng = np.where(ok, (d - np.where(ok, ranges, 0.0)) * range_weight, 0.0)
     prior = ((intr - f.prior) * f.prior_weight).ravel()
-    return np.concatenate([reproj.ravel(), rng, prior])
+    frame = f.frame @ points.ravel() - f.frame_target
+    return np.concatenate([reproj.ravel(), rng, prior, frame])
 
 
-def _full_sparsity(p: _Problem, free_mask: np.ndarray):
+def _full_sparsity(p: _Problem, f: _Full, free_mask: np.ndarray):
     n, m = len(p.cameras), len(p.cam_index)
-    A = lil_matrix((3 * m + 9 * n, free_mask.size), dtype=np.int8)
+    A = lil_matrix((3 * m + 9 * n + len(f.frame), free_mask.size), dtype=np.int8)
     for s in range(m):
         c, q = p.cam_index[s], p.point_index[s]
         cam_cols = list(range(6 * c, 6 * c + 6))
@@ -363,20 +400,21 @@ def _full_sparsity(p: _Problem, free_mask: np.ndarray):
         A[2 * m + s, cam_cols + point_cols] = 1
     for i in range(9 * n):
         A[3 * m + i, 6 * n + i] = 1
+    for r, row in enumerate(f.frame):
+        A[3 * m + 9 * n + r, 15 * n + np.nonzero(row)[0]] = 1
     return A.tocsr()[:, free_mask]
 
 
 def _adjust_full(
     params: np.ndarray, p: _Problem, f: _Full, ranges: np.ndarray, range_weight: np.ndarray
 ):
-    """Poses, intrinsics and points together (camera 0's pose holds the rigid gauge)."""
+    """Poses, intrinsics and points together; the floor-mark rows hold the room frame."""
     free_mask = np.ones(params.size, dtype=bool)
-    free_mask[:6] = False
     result = least_squares(
         _full_residuals,
         params[free_mask],
         args=(p, f, params, free_mask, ranges, range_weight),
-        jac_sparsity=_full_sparsity(p, free_mask),
+        jac_sparsity=_full_sparsity(p, f, free_mask),
         loss="huber",
         f_scale=ROBUST_SCALE,
         x_scale="jac",
@@ -551,11 +589,15 @@ def calibrate_wand(
     ired_axis: Sequence[float] = (0.0, 0.0, 1.0),
     scale: str = "radiometric",
     point_column: str = "point",
+    floor_sigma_m: float = 0.001,
 ) -> WandResult:
     """Camera poses in the room from a wand-free session's spot observations (one IRED, one
     position per bracket, seen by several cameras), their calibrations and the surveyed floor
     marks ``{name: (3,) m}`` that some brackets name in ``point_column``. ``ired_axis``: the
-    IRED's pointing direction in the room during the session (unit)."""
+    IRED's pointing direction in the room during the session (unit). ``floor_sigma_m``: the
+    marks' survey accuracy. With ``scale="radiometric"`` the marks fix only the frame (their
+    heights, one mark's position and the direction to another), the ranges the scale; with
+    ``"floor"`` the marks' full coordinates enter and set the scale too."""
     if scale not in SCALES:
         raise CalibrationError(f"wand: scale must be one of {', '.join(SCALES)}, got {scale!r}")
     p, kept = _problem(observations, cameras)
@@ -575,8 +617,8 @@ def calibrate_wand(
         raise CalibrationError("wand: the floor marks lie on one line; add a mark off that line")
 
     params = _initialise(p)
-    points0 = params[6 * n_cams :].reshape(-1, 3)
-    _check_line(points0, "wand")
+    carried = ~np.isin(p.brackets, mark_brackets)
+    _check_line(params[6 * n_cams :].reshape(-1, 3)[carried], "wand")
     b = int(np.argmax([np.linalg.norm(params[6 * c + 3 : 6 * c + 6]) for c in range(n_cams)]))
     params, _, _ = _adjust(params, p, baseline=(b, 1.0))
 
@@ -591,12 +633,17 @@ def calibrate_wand(
     params = _transform(params, n_cams, s, R, t)
     up = np.asarray(ired_axis, dtype=np.float64)
     up = up / np.linalg.norm(up)
+    frame, frame_target = frame_rows(
+        mark_idx, mark_xyz, len(p.brackets), floor_sigma_m, full=scale == "floor"
+    )
     full = _Full(
         pixels=np.array([[o.u_px, o.v_px] for o in kept]),
         weight=p.weight / p.focal[p.cam_index],
         prior=np.array([_intrinsic_vector(cameras[c].intrinsics) for c in p.cameras]),
         prior_weight=1.0
         / np.maximum(np.array([cameras[c].intrinsics_sigma for c in p.cameras]), 1e-9),
+        frame=frame,
+        frame_target=frame_target,
     )
     intr = full.prior.copy()
     for _ in range(2):
@@ -611,12 +658,7 @@ def calibrate_wand(
         )
         params, intr = _split(refined, n_cams)
         p = _renormalise(p, kept, intr)
-        # Keep the solution in the room frame (rigid) so θe stays meaningful.
-        _, R, t = align(params, False)
-        params = _transform(params, n_cams, 1.0, R, t)
     s_floor, _, _ = align(params, True)
-    s, R, t = align(params, scale == "floor")
-    params = _transform(params, n_cams, s, R, t)
     ranges, _ = _gains_and_ranges(p, params, kept, cameras, emitter, up)
     floor_pts = params[6 * n_cams :].reshape(-1, 3)[mark_idx]
     floor_rms = float(np.sqrt(np.mean(np.sum((floor_pts - mark_xyz) ** 2, axis=1))))
