@@ -1,0 +1,341 @@
+"""The fusion node: every camera's observations -> identified robot positions on Zenoh.
+
+:class:`FusionNode` subscribes to ``space/<room>/cameras/*/observations`` and runs each
+observation, in the subscriber's callback thread, through :class:`~space.replay.FusionStep`
+(the same step offline replay uses, so a replayed recording reproduces the published
+positions). Every position the step gives is published at once on
+``space/<room>/robots/<robot>/position`` (``space.position/1``; publishers are declared once
+per key by the transport); a queryable on ``space/<room>/robots/*/position`` answers the latest
+position of every live robot or track, and ``space/<room>/fusion/status``
+(``space.fusion_status/1``) reports rates, live tracks, dropped messages by reason, each
+camera's last capture time and the cameras gone silent, once per ``status_period_s``.
+
+Bad input never ends the node: a message that does not decode (its :class:`MessageError`
+reason: malformed_json, unknown_schema, unsupported_version, invalid_field, non_finite), from
+a camera the room does not have (``unknown_camera``), on another camera's key
+(``key_mismatch``) or room (``wrong_room``), stamped further than ``max_timestamp_skew_s`` in
+the past (``stale_timestamp``) or future (``future_timestamp``) of the node's clock, too late
+for the tracker (``late``), or that the step refuses (``fusion_error``) is dropped, counted
+and logged the 1st, 10th, 100th, then every 1000th time per reason.
+
+``space fusion --config ROOM.toml`` runs it (:func:`add_arguments`, :func:`run`); SIGINT and
+SIGTERM stop it cleanly within a second.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from space.config import RoomConfig, load_room
+from space.errors import SpaceError
+from space.geometry import CameraModel
+from space.messages import (
+    FusionStatus,
+    MessageError,
+    Observation,
+    Position,
+    all_observations_key,
+    all_positions_key,
+    decode,
+    encode,
+    fusion_status_key,
+    observations_key,
+    position_key,
+)
+from space.replay import FusionStep, camera_models
+from space.sources.clock import Clock, WallClock
+from space.transport import Closeable, Transport
+
+log = logging.getLogger("space.fusion")
+
+
+@dataclass
+class FusionStats:
+    """Counters since start: observations fused, positions published, messages dropped by
+    reason, and errors of the transport when publishing."""
+
+    observations: int = 0
+    positions: int = 0
+    dropped: dict[str, int] = field(default_factory=dict)
+    publish_errors: int = 0
+
+
+def _sparse(count: int) -> bool:
+    """Log the 1st, 10th, 100th and every 1000th occurrence."""
+    return count in (1, 10, 100) or count % 1000 == 0
+
+
+class FusionNode:
+    """The fusion node's state and callbacks (see the module notes); :func:`main` runs it.
+
+    ``cameras``: camera id -> calibrated model. ``clock``: the room's clock, against which
+    observation timestamps are checked and status messages stamped (wall time by default).
+    ``on_positions(observation, positions)`` is called after each fused observation
+    (benches, viewers, tests).
+    """
+
+    def __init__(
+        self,
+        room: RoomConfig,
+        cameras: Mapping[str, CameraModel],
+        *,
+        clock: Clock | None = None,
+        on_positions: Callable[[Observation, list[Position]], None] | None = None,
+    ) -> None:
+        self.room = room
+        self.params = room.fusion
+        self.step = FusionStep(room, cameras)
+        self.clock = clock or WallClock()
+        self.on_positions = on_positions
+        self.stats = FusionStats()
+        self.skew_ns = round(self.params.max_timestamp_skew_s * 1e9)
+        self._lock = threading.RLock()
+        self._obs_keys = {c.id: observations_key(room.room, c.id) for c in room.cameras}
+        self._position_keys: dict[str, str] = {}
+        self._latest: dict[str, bytes] = {}
+        self._last_capture_ns: dict[str, int] = {}
+        self._last_heard_ns: dict[str, int] = {}
+        self._started_ns = self.clock.now_ns()
+        self._status_key = fusion_status_key(room.room)
+        self._rate_mark = (time.monotonic(), 0, 0)
+        self._transport: Transport | None = None
+        self._handles: list[Closeable] = []
+
+    # --- wiring ------------------------------------------------------------------------------
+
+    def start(self, transport: Transport) -> None:
+        """Subscribe to the room's observations and declare the positions queryable."""
+        self._transport = transport
+        self._handles = [
+            transport.subscribe(all_observations_key(self.room.room), self.on_observation),
+            transport.declare_queryable(all_positions_key(self.room.room), self.answer),
+        ]
+
+    def stop(self) -> None:
+        """Undeclare the subscription and the queryable (idempotent)."""
+        handles, self._handles = self._handles, []
+        for handle in handles:
+            handle.close()
+
+    # --- observations in, positions out ------------------------------------------------------
+
+    def drop(self, reason: str, key: str, detail: object) -> None:
+        """Count and (sparsely) log one dropped message."""
+        with self._lock:
+            count = self.stats.dropped.get(reason, 0) + 1
+            self.stats.dropped[reason] = count
+        if _sparse(count):
+            log.warning("dropped %s on %s: %s (%d so far)", reason, key, detail, count)
+
+    def on_observation(self, key: str, payload: bytes) -> None:
+        """The subscriber callback: check, fuse and publish one observation."""
+        now_ns = self.clock.now_ns()
+        try:
+            obs = decode(payload, Observation)
+        except MessageError as exc:
+            self.drop(exc.reason, key, exc)
+            return
+        expected_key = self._obs_keys.get(obs.camera)
+        if obs.room != self.room.room:
+            self.drop("wrong_room", key, f"observation of room {obs.room!r}")
+            return
+        if expected_key is None:
+            self.drop("unknown_camera", key, f"camera {obs.camera!r} is not in the room")
+            return
+        if key != expected_key:
+            self.drop("key_mismatch", key, f"observation of camera {obs.camera!r}")
+            return
+        skew_ns = obs.timestamp_ns - now_ns
+        if abs(skew_ns) > self.skew_ns:
+            reason = "stale_timestamp" if skew_ns < 0 else "future_timestamp"
+            self.drop(reason, key, f"timestamp {skew_ns / 1e9:+.3f} s from the node's clock")
+            return
+        with self._lock:
+            self._last_heard_ns[obs.camera] = now_ns
+            last = self._last_capture_ns.get(obs.camera, 0)
+            self._last_capture_ns[obs.camera] = max(last, obs.timestamp_ns)
+            late = self.step.engine.tracker.dropped.get("late", 0)
+            try:
+                positions = self.step(obs)
+            except Exception as exc:  # the node never ends on one observation
+                self.drop("fusion_error", key, f"{type(exc).__name__}: {exc}")
+                return
+            if self.step.engine.tracker.dropped.get("late", 0) > late:
+                self.drop("late", key, f"more than {self.step.engine.tracker.config.max_lag_s} "
+                          "s behind the newest observation")  # fmt: skip
+                return
+            self.stats.observations += 1
+            self._publish(positions)
+        if self.on_positions is not None:
+            self.on_positions(obs, positions)
+
+    def _publish(self, positions: list[Position]) -> None:
+        transport = self._transport
+        for pos in positions:
+            key = self._position_keys.get(pos.robot)
+            if key is None:
+                key = self._position_keys[pos.robot] = position_key(self.room.room, pos.robot)
+            payload = encode(pos)
+            self._latest[pos.robot] = payload
+            if transport is None:
+                continue
+            try:
+                transport.publish(key, payload)
+            except Exception as exc:  # the network may be down; the node goes on
+                self.stats.publish_errors += 1
+                if _sparse(self.stats.publish_errors):
+                    log.warning("position not published on %s: %s", key, exc)
+                continue
+            self.stats.positions += 1
+
+    # --- queries and status ------------------------------------------------------------------
+
+    def _now_ns(self) -> int:
+        tracker_ns = self.step.engine.tracker.time_ns
+        now_ns = self.clock.now_ns()
+        return now_ns if tracker_ns is None else max(now_ns, tracker_ns)
+
+    def latest(self) -> dict[str, bytes]:
+        """Robot or track name -> the encoded latest position of every live confirmed track
+        (positions of tracks that died or were renamed on binding are forgotten)."""
+        with self._lock:
+            live = {e.name for e in self.step.engine.estimates(self._now_ns())}
+            for name in [n for n in self._latest if n not in live]:
+                del self._latest[name]
+            return dict(self._latest)
+
+    def answer(self, selector: str) -> list[tuple[str, bytes]]:
+        """The queryable handler: every live latest position (the transport keeps those
+        matching the selector)."""
+        return [(self._position_keys[name], payload) for name, payload in self.latest().items()]
+
+    def status(self) -> FusionStatus:
+        """The status message now; rates are over the time since the previous call."""
+        now_ns = self.clock.now_ns()
+        timeout_ns = round(self.params.camera_timeout_s * 1e9)
+        with self._lock:
+            mark_s, mark_obs, mark_pos = self._rate_mark
+            wall_s = time.monotonic()
+            self._rate_mark = (wall_s, self.stats.observations, self.stats.positions)
+            period_s = max(wall_s - mark_s, 1e-9)
+            tracks = len(self.step.engine.estimates(self._now_ns()))
+            heard = dict(self._last_heard_ns)
+            captured = dict(self._last_capture_ns)
+            observations = self.stats.observations - mark_obs
+            dropped = dict(self.stats.dropped)
+            positions = self.stats.positions - mark_pos
+        missing = tuple(
+            cam.id
+            for cam in self.room.cameras
+            if now_ns - heard.get(cam.id, self._started_ns) > timeout_ns
+        )
+        return FusionStatus(
+            room=self.room.room,
+            timestamp_ns=max(now_ns, 0),
+            observations_per_s=observations / period_s,
+            positions_per_s=positions / period_s,
+            tracks=tracks,
+            dropped=dropped,
+            cameras=captured,
+            missing_cameras=missing,
+        )
+
+    def publish_status(self) -> FusionStatus:
+        """Publish (and return) the status message."""
+        status = self.status()
+        if self._transport is not None:
+            try:
+                self._transport.publish(self._status_key, encode(status))
+            except Exception as exc:
+                log.warning("status not published: %s", exc)
+        return status
+
+
+def main(
+    room: RoomConfig,
+    *,
+    transport: Transport,
+    cameras: Mapping[str, CameraModel] | None = None,
+    stop_event: threading.Event | None = None,
+    clock: Clock | None = None,
+    status_period_s: float | None = None,
+    on_ready: Callable[[FusionNode], None] | None = None,
+) -> FusionStats:
+    """Run the fusion node of ``room`` on ``transport`` until ``stop_event`` is set; returns
+    its counters.
+
+    ``cameras`` defaults to the models in the cameras' calibration files. ``clock``: the
+    room's clock (wall time by default). ``status_period_s`` defaults to the room's
+    ``fusion.status_period_s``. ``on_ready(node)`` is called once subscribed.
+    """
+    node = FusionNode(room, camera_models(room) if cameras is None else cameras, clock=clock)
+    stop = stop_event or threading.Event()
+    period_s = status_period_s or room.fusion.status_period_s
+    node.start(transport)
+    try:
+        if on_ready is not None:
+            on_ready(node)
+        node.publish_status()
+        while not stop.wait(period_s):
+            node.publish_status()
+    finally:
+        node.stop()
+        node.publish_status()
+    return node.stats
+
+
+# ----------------------------------------------------------------------------- command line
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``space fusion``."""
+    parser.add_argument("--config", type=Path, required=True, help="room configuration TOML")
+    parser.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
+
+
+def run(args: argparse.Namespace) -> int:
+    """``space fusion``: run the room's fusion node until SIGINT/SIGTERM."""
+    from nodes.camera import stop_on_signals
+    from space.transport import open_transport
+
+    logging.basicConfig(
+        level=getattr(logging, str(args.log_level).upper(), logging.INFO),
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+    )
+    room = load_room(args.config)
+    cameras = camera_models(room)
+    stop = threading.Event()
+    with stop_on_signals(stop), open_transport(room.zenoh) as transport:
+        log.info("fusion of room %s: %d cameras, %d robots", room.room, len(cameras),
+                 len(room.robots))  # fmt: skip
+        stats = main(room, transport=transport, cameras=cameras, stop_event=stop)
+    dropped = ", ".join(f"{k} {v}" for k, v in sorted(stats.dropped.items())) or "none"
+    log.info(
+        "fusion stopped: %d observations, %d positions, dropped: %s",
+        stats.observations,
+        stats.positions,
+        dropped,
+    )
+    return 0
+
+
+def _cli(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="space fusion", description="Run the fusion node.")
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except SpaceError as exc:
+        print(f"space fusion: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(_cli())
