@@ -295,7 +295,9 @@ def check_room(
     truth = names = None
     if frames is None and simulate and len(usable) >= 2:
         points = sim_points(room)
-        frames, survey = render_survey_session(room, None, points, seed=session_seed(seed, 0, 7))
+        frames, survey = render_survey_session(
+            room, None, points, seed=session_seed(seed, 0, 7), full_bracket=True
+        )
         names = {i: n for i, n in enumerate(survey)}
         truth = {i: p for i, p in enumerate(survey.values())}
     if frames is None:

@@ -603,12 +603,13 @@ def render_survey_session(
     seed: int = 0,
     current_ma: float = 5.0,
     axis: tuple[float, float, float] = (0.0, 0.0, 1.0),
+    full_bracket: bool = False,
 ) -> tuple[FrameFolder, dict[str, np.ndarray]]:
     """Frame folder (``out_dir``, or memory if None) of every camera of ``room``, and the
     survey ``{point name: (3,) m}``: the IRED (pointing along ``axis``) on each
     surveyed point in turn, one bracket per point (bracket number = point index, column
-    ``point``) of each camera's reference and first t_n (centroids need no more);
-    ``survey.csv`` beside the frames."""
+    ``point``) of each camera's reference and first t_n (centroids need no more), or its
+    whole bracket with ``full_bracket``; ``survey.csv`` beside the frames."""
     names = [f"p{i:02d}" for i in range(len(points_m))]
     cams = [room_camera(c, session_seed(seed, i, 3)) for i, c in enumerate(room.cameras)]
     t_ns = _start_ns(seed, None)
@@ -618,7 +619,7 @@ def render_survey_session(
             emitter = Emitter(p, axis, current_ma, drift_seed=seed)
             for cam, cfg in zip(cams, room.cameras, strict=True):
                 b = cfg.bracket
-                exposures = (b.reference_exposure_s, b.exposures_s[0])
+                exposures = (b.reference_exposure_s, *b.exposures_s[: None if full_bracket else 1])
                 _write_bracket(writer, cam, [emitter], exposures, index, t_ns, current_ma,
                                point=name)  # fmt: skip
             t_ns += int(30e9)
