@@ -14,6 +14,7 @@ calibration says otherwise), ``d`` camera–IRED distance. SI units: seconds and
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -80,49 +81,152 @@ def accumulated_irradiance(
     """Eq. 1 over ``box`` of a linearised image.
 
     ``linear``: (H, W) relative irradiance (``InverseResponse.linearise``);
-    ``saturated``: (H, W) bool mask of saturated pixels. With ``subtract_background`` a
-    per-pixel background is removed, which keeps E_r independent of ambient IR and dark
-    current that changed since calibration. The background comes from the ROI's pixels
-    farther than ``exclude_radius_px`` from the spot at ``centre_px = (u, v)`` (an aperture
-    with a local sky annulus, as in astronomical photometry: most ROI pixels then estimate
-    the background, so removing it adds little noise), or, without a centre, from the ROI's
-    outer ``border_px`` ring.
-    ``area_px`` is the A of eq. 1 (default: the box's area); with the background removed, a
-    box clipped at the image border or shrunk beside another spot keeps the nominal A, so
-    E_r stays comparable with calibration as long as the spot's light is inside the box.
+    ``saturated``: (H, W) bool mask of saturated pixels; ``centre_px`` in frame pixels. See
+    :func:`roi_stack_irradiance` for the background and the other arguments.
     """
     r0, r1, c0, c1 = box
-    roi = linear[r0:r1, c0:c1].astype(np.float64, copy=False)
-    n = roi.size
+    centre = None if centre_px is None else (centre_px[0] - c0, centre_px[1] - r0)
+    stack = roi_stack_irradiance(
+        linear[None, r0:r1, c0:c1],
+        saturated[None, r0:r1, c0:c1],
+        subtract_background=subtract_background,
+        border_px=border_px,
+        area_px=area_px,
+        centre_px=centre,
+        exclude_radius_px=exclude_radius_px,
+    )
+    return RoiMeasurement(
+        e_r=float(stack.e_r[0]),
+        background=float(stack.background[0]),
+        border_level=float(stack.border_level[0]),
+        border_variance=float(stack.border_variance[0]),
+        variance=float(stack.variance[0]),
+        pixels=stack.pixels,
+        saturated=int(stack.saturated[0]),
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class RoiStack:
+    """E_r of the M frames of a bracket over one ROI; every field but ``pixels`` is (M,).
+
+    The fields mean what :class:`RoiMeasurement`'s do, per frame.
+    """
+
+    e_r: np.ndarray
+    background: np.ndarray
+    border_level: np.ndarray
+    border_variance: np.ndarray
+    variance: np.ndarray
+    pixels: int
+    saturated: np.ndarray
+
+
+def background_mask(
+    shape: tuple[int, int],
+    *,
+    centre_px: tuple[float, float] | None = None,
+    exclude_radius_px: float | None = None,
+    border_px: int = 2,
+) -> np.ndarray:
+    """(h, w) bool: the ROI pixels that estimate its background.
+
+    Those farther than ``exclude_radius_px`` from the spot at ``centre_px = (u, v)`` (ROI
+    coordinates), or, without a centre, the outer ``border_px`` ring.
+    """
+    h, w = shape
     if centre_px is not None and exclude_radius_px is not None:
-        rows = np.arange(r0, r1, dtype=np.float64)[:, None] - centre_px[1]
-        cols = np.arange(c0, c1, dtype=np.float64)[None, :] - centre_px[0]
-        ring = rows**2 + cols**2 > exclude_radius_px**2
+        rows = np.arange(h, dtype=np.float64)[:, None] - centre_px[1]
+        cols = np.arange(w, dtype=np.float64)[None, :] - centre_px[0]
+        return rows**2 + cols**2 > exclude_radius_px**2
+    mask = np.ones(shape, dtype=bool)
+    b = min(border_px, h // 4, w // 4)
+    if b > 0:
+        mask[b:-b, b:-b] = False
+    return mask
+
+
+@functools.lru_cache(maxsize=4096)
+def _excluded_part(
+    shape: tuple[int, int],
+    centre_px: tuple[float, float] | None,
+    exclude_radius_px: float | None,
+    border_px: int,
+) -> tuple[tuple[int, int, int, int], np.ndarray] | None:
+    """Bounding box and (bh, bw) mask of the ROI pixels that are not background, or None."""
+    mask = background_mask(
+        shape, centre_px=centre_px, exclude_radius_px=exclude_radius_px, border_px=border_px
+    )
+    rows, cols = np.nonzero(~mask)
+    if not rows.size:
+        return None
+    r0, r1, c0, c1 = int(rows.min()), int(rows.max()) + 1, int(cols.min()), int(cols.max()) + 1
+    keep = ~mask[r0:r1, c0:c1]
+    keep.setflags(write=False)
+    return (r0, r1, c0, c1), keep
+
+
+def roi_stack_irradiance(
+    linear: np.ndarray,
+    saturated: np.ndarray,
+    *,
+    subtract_background: bool = True,
+    border_px: int = 2,
+    area_px: int | None = None,
+    centre_px: tuple[float, float] | None = None,
+    exclude_radius_px: float | None = None,
+) -> RoiStack:
+    """Eq. 1 over the same ROI of M frames: ``linear`` (M, h, w), ``saturated`` (M, h, w) bool.
+
+    With ``subtract_background`` a per-pixel background is removed from every frame, which
+    keeps E_r independent of ambient IR and dark current that changed since calibration. The
+    background comes from the pixels of :func:`background_mask`: with ``centre_px`` (ROI
+    coordinates) those beyond ``exclude_radius_px`` of the spot (an aperture with a local sky
+    annulus, as in astronomical photometry: most ROI pixels then estimate the background, so
+    removing it adds little noise), else the outer ``border_px`` ring. ``area_px`` is the A of
+    eq. 1 (default: the ROI's area); with the background removed, an ROI clipped at the image
+    border or shrunk beside another spot keeps the nominal A, so E_r stays comparable with
+    calibration as long as the spot's light is inside it.
+    """
+    m, h, w = linear.shape
+    n = h * w
+    flat = linear.reshape(m, n).astype(np.float64)
+    total = flat.sum(axis=1)
+    total_sq = np.einsum("ij,ij->i", flat, flat)
+    # Sums over the ROI minus sums over the (small) excluded part: no gather of the ring.
+    centre = None if centre_px is None else (float(centre_px[0]), float(centre_px[1]))
+    excluded = _excluded_part((h, w), centre, exclude_radius_px, border_px)
+    if excluded is not None:
+        (r0, r1, c0, c1), keep = excluded
+        part = linear[:, r0:r1, c0:c1].astype(np.float64) * keep
+        inside_sum = part.sum(axis=(1, 2))
+        inside_sq = np.einsum("ijk,ijk->i", part, part)
+        inside = int(np.count_nonzero(keep))
     else:
-        ring = np.ones(roi.shape, dtype=bool)
-        b = min(border_px, roi.shape[0] // 4, roi.shape[1] // 4)
-        if b > 0:
-            ring[b:-b, b:-b] = False
-    border = roi[ring]
-    spread = float(np.var(border)) if border.size > 1 else 0.0
-    level = float(np.mean(border)) if border.size else 0.0
-    background = level if subtract_background else 0.0
+        inside_sum = inside_sq = np.zeros(m)
+        inside = 0
+    n_ring = n - inside
+    if n_ring:
+        level = (total - inside_sum) / n_ring
+        spread = np.maximum((total_sq - inside_sq) / n_ring - level**2, 0.0)
+    else:
+        level = spread = np.zeros(m)
     area = n if area_px is None else area_px
-    e_r = (float(np.sum(roi)) - n * background) / area
-    if subtract_background and border.size:
+    background = level if subtract_background else np.zeros(m)
+    e_r = (total - n * background) / area
+    if subtract_background and n_ring:
         # A·e_r = Σ_inside − (n_inside / n_ring) Σ_ring once the ring's mean is removed.
-        inside = n - border.size
-        variance = spread * (inside + inside**2 / border.size) / area**2
+        variance = spread * (inside + inside**2 / n_ring) / area**2
     else:
         variance = spread * n / area**2
-    return RoiMeasurement(
+    return RoiStack(
         e_r=e_r,
         background=background,
         border_level=level,
-        border_variance=spread / max(border.size, 1),
+        border_variance=spread / max(n_ring, 1),
         variance=variance,
         pixels=n,
-        saturated=int(np.count_nonzero(saturated[r0:r1, c0:c1])),
+        saturated=saturated.reshape(m, n).sum(axis=1),
     )
 
 
@@ -392,8 +496,9 @@ def slope_through_origin(
     """Generalised least-squares slope of ΔE_r against Δt through the origin.
 
     ``dt_s``, ``delta_e``: (N,) with N ≥ 1; ``covariance``: (N,) variances or (N, N) (the
-    t_n of a bracket share its reference frame). Returns (slope, sigma_slope, rms_residual);
-    without a covariance the sigma comes from the residual scatter.
+    t_n of a bracket share its reference frame: :func:`slope_shared_reference` is the fast
+    form of that case). Returns (slope, sigma_slope, rms_residual); without a covariance the
+    sigma comes from the residual scatter.
     """
     dt = np.asarray(dt_s, dtype=np.float64)
     y = np.asarray(delta_e, dtype=np.float64)
@@ -408,3 +513,24 @@ def slope_through_origin(
     rms = float(np.sqrt(np.mean(res**2)))
     sigma = float(np.sqrt(1.0 / sxx)) if covariance is not None else rms / np.sqrt(sxx)
     return slope, sigma, rms
+
+
+def slope_shared_reference(
+    dt_s: np.ndarray, delta_e: np.ndarray, var_n: np.ndarray, var_r: float
+) -> tuple[float, float, float]:
+    """:func:`slope_through_origin` for ``covariance = diag(var_n) + var_r`` (every ΔE_r
+    shares the reference frame's noise ``var_r``), in closed form by Sherman–Morrison.
+
+    ``var_n``: (N,) positive variances of the t_n frames' E_r.
+    """
+    dt = np.asarray(dt_s, dtype=np.float64)
+    y = np.asarray(delta_e, dtype=np.float64)
+    w = 1.0 / np.asarray(var_n, dtype=np.float64)
+    wx, wy = w * dt, w * y
+    sx, sy, s1 = float(wx.sum()), float(wy.sum()), float(w.sum())
+    shrink = var_r / (1.0 + var_r * s1)
+    sxx = float(wx @ dt) - shrink * sx * sx
+    sxy = float(wx @ y) - shrink * sx * sy
+    slope = sxy / sxx
+    res = y - slope * dt
+    return slope, float(np.sqrt(1.0 / sxx)), float(np.sqrt(np.mean(res**2)))

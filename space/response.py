@@ -58,11 +58,11 @@ class InverseResponse:
         """``image``: integer grey levels of any shape -> float32 relative irradiance."""
         if image.dtype.kind not in "ui":
             raise CalibrationError(f"response: image of type {image.dtype} is not integer")
-        if image.size and int(image.max()) >= 2**self.bits:
+        if image.dtype.itemsize * 8 > self.bits and image.size and int(image.max()) >= 2**self.bits:
             raise CalibrationError(
                 f"response: grey level {int(image.max())} exceeds the {self.bits}-bit table"
             )
-        return self._table32[image]
+        return np.take(self._table32, image)
 
     def saturated(self, image: np.ndarray) -> np.ndarray:
         """Boolean mask of pixels at or above the saturation level."""

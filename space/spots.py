@@ -26,8 +26,9 @@ from space.errors import ConfigError, SpaceError
 from space.radiometry import (
     DifferentialModel,
     DistanceEstimate,
-    accumulated_irradiance,
     roi_box,
+    roi_stack_irradiance,
+    slope_shared_reference,
     slope_through_origin,
 )
 from space.response import InverseResponse
@@ -595,7 +596,7 @@ def _slope(
     de = e_r[used] - e_r[ref]
     # The t_n share the reference frame, so their ΔE_r noise is correlated through it.
     var_n, var_r = var[used], float(var[ref])
-    slope, sigma, rms = slope_through_origin(dt, de, np.diag(var_n) + var_r)
+    slope, sigma, rms = slope_shared_reference(dt, de, var_n, var_r)
     if slope <= 0 or slope < settings.low_signal_snr * sigma:
         flags.append("low_signal")
     n = dt.size
@@ -617,10 +618,12 @@ def _quantisation_variance(
     ``exclude_radius_px`` of the centre."""
     n = shape[-2] * shape[-1]
     spread = step * step / 12
-    background = max(n - math.pi * exclude_radius_px**2, 1.0)
-    floor = spread * n / area**2
+    inside = min(math.pi * exclude_radius_px**2, n - 1.0)
+    background = n - inside
     if subtract:
-        floor += spread * (n / area) ** 2 / background
+        floor = spread * (inside + inside**2 / background) / area**2
+    else:
+        floor = spread * n / area**2
     return floor, spread / background
 
 
@@ -740,28 +743,23 @@ def measure_bracket(
         if not _inside(box, patch.region):
             patch = _Patch.cut(frames, response, box)
         lin, sat = patch.view(box)
-        local = (0, lin.shape[1], 0, lin.shape[2])
         centre = (c.u_px - box[2], c.v_px - box[0])
-        rois = [
-            accumulated_irradiance(
-                lin[m],
-                sat[m],
-                local,
-                subtract_background=subtract_background,
-                area_px=area,
-                centre_px=centre,
-                exclude_radius_px=exclude,
-            )
-            for m in range(len(frames))
-        ]
-        e_r = np.array([r.e_r for r in rois])
+        rois = roi_stack_irradiance(
+            lin,
+            sat,
+            subtract_background=subtract_background,
+            area_px=area,
+            centre_px=centre,
+            exclude_radius_px=exclude,
+        )
+        e_r = rois.e_r
         floor, border_floor = _quantisation_variance(
             lin.shape, area, step, exclude, subtract_background
         )
-        var = np.maximum([r.variance for r in rois], floor)
-        nsat = np.array([r.saturated for r in rois])
-        border = np.array([r.border_level for r in rois])
-        border_var = np.maximum([r.border_variance for r in rois], border_floor)
+        var = np.maximum(rois.variance, floor)
+        nsat = rois.saturated
+        border = rois.border_level
+        border_var = np.maximum(rois.border_variance, border_floor)
         slope, sigma, rms, used, flags = _slope(e_r, var, nsat > 0, t, ref, s)
         if clipped:
             flags.append("clipped")

@@ -16,6 +16,8 @@ from space.radiometry import (
     fit_differential,
     full_model,
     roi_box,
+    roi_stack_irradiance,
+    slope_shared_reference,
     slope_through_origin,
 )
 
@@ -177,3 +179,51 @@ def test_gls_slope_accounts_for_the_shared_reference():
     slopes = [slope_through_origin(dt, 2.0 * dt + e, cov)[0] for e in noise]
     assert np.std(slopes) == pytest.approx(sigma_gls, rel=0.06)
     assert sigma_gls != pytest.approx(sigma_diag, rel=0.06)
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    n=st.integers(1, 8),
+    var_r=st.floats(1e-8, 1e-2),
+    seed=st.integers(0, 2**31),
+)
+def test_shared_reference_slope_is_the_gls_slope(n, var_r, seed):
+    rng = np.random.default_rng(seed)
+    dt = np.sort(rng.uniform(1e-3, 1e-2, n))
+    de = 3.0 * dt + rng.normal(0, 1e-3, n)
+    var_n = rng.uniform(1e-7, 1e-3, n)
+    fast = slope_shared_reference(dt, de, var_n, var_r)
+    full = slope_through_origin(dt, de, np.diag(var_n) + var_r)
+    np.testing.assert_allclose(fast, full, rtol=1e-7, atol=1e-12)
+
+
+def test_roi_stack_matches_single_frames():
+    rng = np.random.default_rng(8)
+    frames = rng.normal(0.05, 0.01, (4, 60, 80)).astype(np.float32)
+    frames[:, 28:33, 38:43] += np.arange(1, 5)[:, None, None] * 0.2
+    sat = np.zeros(frames.shape, bool)
+    sat[3, 30, 40] = True
+    box = (5, 55, 15, 65)
+    stack = roi_stack_irradiance(
+        frames[:, 5:55, 15:65], sat[:, 5:55, 15:65], area_px=2500,
+        centre_px=(40 - 15, 30 - 5), exclude_radius_px=12.5,
+    )  # fmt: skip
+    for m in range(4):
+        one = accumulated_irradiance(
+            frames[m], sat[m], box, area_px=2500, centre_px=(40, 30), exclude_radius_px=12.5
+        )
+        assert one.e_r == pytest.approx(stack.e_r[m], rel=1e-9)
+        assert one.variance == pytest.approx(stack.variance[m], rel=1e-9)
+        assert one.saturated == stack.saturated[m]
+    assert stack.e_r[3] > stack.e_r[0]  # the spot's light counts, the background does not
+    assert stack.background == pytest.approx(0.05, abs=0.002)
+
+
+def test_annulus_variance_matches_scatter():
+    """E_r's reported variance is the scatter of E_r over noise draws."""
+    rng = np.random.default_rng(9)
+    draws = rng.normal(0.0, 0.01, (3000, 40, 40))
+    stack = roi_stack_irradiance(
+        draws, np.zeros(draws.shape, bool), centre_px=(20, 20), exclude_radius_px=10
+    )
+    assert np.var(stack.e_r) == pytest.approx(np.mean(stack.variance), rel=0.08)
