@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from calibration.progress import bar
 from space.calibfile import CameraCalibration, read_calibration, write_calibration
 from space.errors import CalibrationError
 
@@ -208,8 +209,9 @@ def run_extrinsics(args: argparse.Namespace) -> int:
     folder = read_frame_folder(args.frames)
     responses = {c: k.response for c, k in calibs.items()}
     roi = next(iter(calibs.values())).settings.roi_px
-    _progress(f"measuring {len(folder.brackets())} brackets")
-    observations, missing = observe_folder(folder, responses, roi_px=roi)
+    meter = bar(len(folder.brackets()), "measuring spots")
+    observations, missing = observe_folder(folder, responses, roi_px=roi, progress=meter.update)
+    meter.close()
     if args.method == "survey":
         fits = calibrate_survey(observations, survey, {c: k.intrinsics for c, k in calibs.items()})
         refined = {}
@@ -266,7 +268,9 @@ def add_falloff_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sim", action="store_true", help="first render a sweep into --frames")
     p.add_argument("--profile", default="room")
     p.add_argument("--seed", type=int, default=5)
-    p.add_argument("--camera", default="cam0")  # fmt: skip
+    p.add_argument("--camera", default="cam0")
+    p.add_argument("--grid", type=_board_size, default=(7, 5),
+                   help="--sim: spot positions COLSxROWS across the image")  # fmt: skip
 
 
 def run_falloff(args: argparse.Namespace) -> int:
@@ -278,7 +282,7 @@ def run_falloff(args: argparse.Namespace) -> int:
 
     if args.sim:
         render_falloff_sweep(args.frames, profile=args.profile, seed=args.seed,
-                             camera_id=args.camera)  # fmt: skip
+                             camera_id=args.camera, grid=args.grid)  # fmt: skip
     calib = read_calibration(args.calibration)
     response = calib.require_response(args.calibration)
     if calib.intrinsics is None:

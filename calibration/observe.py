@@ -8,7 +8,7 @@ gives no observation, one with several keeps the brightest and says so in its fl
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -49,12 +49,14 @@ def observe_folder(
     *,
     roi_px: int = 100,
     reference_exposure_s: float | None = None,
+    progress: Callable[[], None] | None = None,
 ) -> tuple[list[SpotObservation], list[tuple[str, int]]]:
     """Measure the spot of every ``(camera, bracket)``.
 
     ``responses``: one inverse response per camera id, or one for all. The reference exposure
     is each bracket's shortest unless given. Returns the observations and the
-    ``(camera, bracket)`` pairs where no spot was found.
+    ``(camera, bracket)`` pairs where no spot was found. ``progress`` is called once per
+    bracket.
     """
     observations: list[SpotObservation] = []
     missing: list[tuple[str, int]] = []
@@ -77,6 +79,8 @@ def observe_folder(
         t_r = float(t.min()) if reference_exposure_s is None else reference_exposure_s
         frames = [folder.load(r) for r in records]
         result = measure_bracket(frames, t, response, reference_exposure_s=t_r, roi_px=roi_px)
+        if progress is not None:
+            progress()
         if not result.spots:
             missing.append((camera, bracket))
             continue

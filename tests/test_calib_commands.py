@@ -62,13 +62,14 @@ def test_falloff_from_a_simulated_sweep(room_copy, tmp_path):
     before = read_calibration(cam.calibration)
     code = _run(
         "falloff", "--frames", tmp_path / "sweep", "--calibration", cam.calibration,
-        "--sim", "--seed", 81, "--camera", cam.id, "--report", tmp_path / "report",
+        "--sim", "--seed", 81, "--camera", cam.id, "--grid", "5x4", "--report",
+        tmp_path / "report",
     )  # fmt: skip
     assert code == 0
     after = read_calibration(cam.calibration)
     theta = np.radians([10.0, 25.0, 40.0])
     assert after.falloff(theta) == pytest.approx(before.falloff(theta), rel=0.03)
-    assert after.falloff_info["spots"] >= 30
+    assert after.falloff_info["spots"] >= 20
     assert _drawn(tmp_path / "report" / "falloff.png")
 
 

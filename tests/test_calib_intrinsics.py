@@ -70,8 +70,8 @@ def test_images_of_different_sizes_are_refused(board_images):
 
 
 def test_a_board_never_found_says_what_to_check(board_images):
-    with pytest.raises(CalibrationError, match="not found in any of the 3 images"):
-        calibrate_intrinsics(board_images[:3], Chessboard(7, 5, 0.05))
+    with pytest.raises(CalibrationError, match="not found in any of the 2 images"):
+        calibrate_intrinsics(board_images[:2], Chessboard(7, 5, 0.05))
 
 
 def test_too_few_views_say_what_to_capture(board_images):

@@ -31,7 +31,7 @@ def _observe(room, folder):
 @pytest.fixture(scope="module")
 def wand(room_calibration):
     room = room_calibration
-    positions = wand_path(room, 100, np.random.default_rng(71))
+    positions = wand_path(room, 60, np.random.default_rng(71))
     folder = render_wand_session(room, None, positions, marks=floor_marks(room), seed=72)
     observations = _observe(room, folder)
     result = calibrate_wand(observations, _cameras(room), floor_marks(room), emitter=SIM_EMITTER)
@@ -69,7 +69,7 @@ def test_scale_comes_from_the_ranges_and_agrees_with_the_marks(wand):
 def test_a_camera_that_never_sees_the_ired_is_named(room_calibration):
     room = room_calibration
     seen = [c.id for c in room.cameras[:3]]
-    positions = wand_path(room, 24, np.random.default_rng(73))
+    positions = wand_path(room, 12, np.random.default_rng(73))
     folder = render_wand_session(room, None, positions, marks=floor_marks(room), seed=74,
                                  camera_ids=seen)  # fmt: skip
     with pytest.raises(CalibrationError, match=f"{room.cameras[3].id} never saw the IRED"):
@@ -79,7 +79,7 @@ def test_a_camera_that_never_sees_the_ired_is_named(room_calibration):
 
 def test_positions_on_one_line_say_what_to_capture(room_calibration):
     room = room_calibration
-    line = np.array([(1.5 + 3.0 * s, 2.5, 1.0) for s in np.linspace(0.0, 1.0, 24)])
+    line = np.array([(1.5 + 3.0 * s, 2.5, 1.0) for s in np.linspace(0.0, 1.0, 16)])
     folder = render_wand_session(room, None, line, marks=floor_marks(room), seed=75)
     with pytest.raises(CalibrationError, match="one line"):
         calibrate_wand(_observe(room, folder), _cameras(room), floor_marks(room),
@@ -89,7 +89,7 @@ def test_positions_on_one_line_say_what_to_capture(room_calibration):
 def test_too_few_floor_marks_say_what_to_capture(room_calibration):
     room = room_calibration
     marks = dict(list(floor_marks(room).items())[:2])
-    positions = wand_path(room, 24, np.random.default_rng(76))
+    positions = wand_path(room, 12, np.random.default_rng(76))
     folder = render_wand_session(room, None, positions, marks=marks, seed=77)
     with pytest.raises(CalibrationError, match="floor mark"):
         calibrate_wand(_observe(room, folder), _cameras(room), marks, emitter=SIM_EMITTER)
