@@ -1,0 +1,77 @@
+"""The room's Zenoh router: ``space router --config ROOM.toml``.
+
+Every node of a room (cameras, fusion, recorder, programs reading positions) joins the network
+as a Zenoh *client* of one router per room (the room config's ``[zenoh]``: ``mode = "client"``,
+``connect`` = the router's endpoints). Clients are chosen over peers because in Zenoh 1.10 a
+router does not relay between two peers (peers would need gossip, and then open links to each
+other, which crosses firewalls and NAT badly); a client needs one outgoing TCP link to the
+router and nothing else, so a camera host needs no open port at all.
+
+The router listens on ``[zenoh.router] listen`` (default: the nodes' connect endpoints) and may
+``connect`` to other rooms' routers to federate them (their keys differ by room id, so a
+program subscribed to ``space/*/robots/*/position`` hears every room). Multicast scouting stays
+off, so the router only uses the links written in the config.
+
+This is the Zenoh router of the Python binding, in this process. For production, the official
+``zenohd`` router does the same job from a JSON5 configuration (``deploy/zenoh-router.json5``)
+and adds its admin space, plugins and storage; nodes cannot tell the difference.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+from dataclasses import replace
+from pathlib import Path
+
+from space.config import load_room
+from space.errors import SpaceError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``space router``."""
+    parser.add_argument("--config", type=Path, required=True, help="room configuration TOML")
+    parser.add_argument(
+        "--listen",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="listen here instead of [zenoh.router] listen (repeatable), e.g. tcp/0.0.0.0:7447",
+    )
+
+
+def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
+    """``space router``: run the room's router until SIGINT/SIGTERM (or ``stop`` is set);
+    SpaceError (one line) when it cannot start, e.g. its port is in use."""
+    from nodes.camera import stop_on_signals
+    from space.transport import open_transport
+
+    room = load_room(args.config)
+    settings = room.router
+    if args.listen:
+        settings = replace(settings, listen=tuple(args.listen))
+    stop = stop or threading.Event()
+    with stop_on_signals(stop), open_transport(settings):
+        links = ", ".join(settings.listen)
+        peers = f"; federated with {', '.join(settings.connect)}" if settings.connect else ""
+        print(f"router of room {room.room} listening on {links}{peers}", flush=True)
+        while not stop.wait(0.5):
+            pass
+    print(f"router of room {room.room} stopped", flush=True)
+    return 0
+
+
+def _cli(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="space router", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except SpaceError as exc:
+        print(f"space router: {exc}", file=sys.stderr, flush=True)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(_cli())

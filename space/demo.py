@@ -1,0 +1,667 @@
+"""``space demo``: a simulated room run end to end as separate processes over Zenoh, scored.
+
+What runs (each its own process, all on loopback unless told otherwise): the room's Zenoh
+router (``space router``), one camera node per camera, the fusion node and the recorder
+(writing ``space-demo.rrd``). This process conducts the room's simulated clock, publishes the
+simulated truth for the recording (``space/<room>/sim/truth``), listens to observations and
+positions, shows progress, and at the end prints per robot the error of the fused positions
+against the true trajectories and the observation -> position latency
+(:mod:`space.demo_summary`).
+
+Time: four cameras rendering 25 brackets/s each cannot run in real time on a small machine, so
+the room runs in *simulated time*, shared by every process (:mod:`space.simclock`): time moves
+on when every camera has rendered its frame, never faster than real time. ``--seconds`` is
+simulated time; the summary says how long it took. Latency is wall time: how long the fusion
+node took to turn an observation into positions, as one subscriber hears both.
+
+Calibration: the nodes only know what calibration files say. Unless ``--calibration-dir`` is
+given, the room's cameras are calibrated from simulated captures with seeds of their own, once,
+and cached (:mod:`space.demo_room`; about a minute for four cameras here).
+
+Stopping: Ctrl-C (or SIGTERM) ends the run early; the cameras finish their bracket, the fusion
+node and recorder drain, the recording gets its footer and the summary is printed. A second
+Ctrl-C kills what is left. A node that fails (its one-line error is shown) is left out and the
+others go on; if the router, fusion node or recorder fails the run ends cleanly.
+
+``--exec-prefix ROLE=COMMAND`` runs a node through a launcher (``ip netns exec NS``, ``ssh
+HOST`` with the same installation there), ROLE being ``router``, ``fusion``, ``record`` or a
+camera id; with ``--router-listen`` naming an address every host can reach, that spreads the
+room over several hosts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import contextlib
+import ctypes
+import json
+import math
+import os
+import shlex
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TextIO
+
+from space.config import RoomConfig, load_room
+from space.demo_room import (
+    EXAMPLE_ROOM,
+    default_cache_dir,
+    demo_room,
+    ensure_calibration,
+    write_room,
+)
+from space.demo_summary import Summary, format_summary, summarise
+from space.errors import SpaceError
+from space.messages import (
+    MessageError,
+    Observation,
+    Position,
+    all_observations_key,
+    all_positions_key,
+    decode,
+)
+from space.simclock import ClockConductor
+from space.transport import Transport, open_transport
+
+STARTUP_S = 120.0  # a node has this long to say it is ready (imports, calibration files)
+STOP_S = 15.0  # a node has this long to stop after SIGTERM before it is killed
+NO_PROGRESS_S = 60.0  # the run ends when simulated time has not moved for this long
+TRUTH_PERIOD_NS = 40_000_000  # simulated truth is published at most every 40 ms
+# The room's simulated clock starts here (2027-01-15 08:00:00 UTC), whole periods of the example
+# room's trajectories and identity codes after the epoch: every run replays the same stretch of
+# the room's life, so runs with the same options see the same frames.
+ROOM_START_NS = 1_800_000_000 * 10**9
+ROUTER_READY = "router of room"
+
+
+class DemoError(SpaceError):
+    """The demo cannot start or run (bad options, a node that does not start)."""
+
+
+@dataclass(frozen=True)
+class DemoOptions:
+    """What ``space demo`` runs (see :func:`add_arguments` for each option)."""
+
+    seconds: float = 30.0
+    cameras: int | None = None
+    robots: int | None = None
+    seed: int = 0
+    rrd: Path = Path("space-demo.rrd")
+    config: Path = EXAMPLE_ROOM
+    calibration_dir: Path | None = None
+    cache_dir: Path | None = None
+    router_listen: str | None = None
+    exec_prefix: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    positions_out: Path | None = None
+    max_speed: float = 1.0
+    log_dir: Path | None = None
+
+
+# ----------------------------------------------------------------------------- processes
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port nothing listens on at ``host`` now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind((host, 0))
+        return sock.getsockname()[1]
+
+
+def _die_with_parent() -> None:
+    """In the child before exec: SIGTERM when the demo dies, whatever way (Linux)."""
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+class Child:
+    """A node process: its output goes to ``log`` and the last lines are kept; ``ready`` is
+    set when it prints a line starting with ``ready_text``."""
+
+    def __init__(self, name: str, argv: list[str], log_path: Path, ready_text: str) -> None:
+        self.name = name
+        self.argv = argv
+        self.ready = threading.Event()
+        self.lines: collections.deque[str] = collections.deque(maxlen=30)
+        self._ready_text = ready_text
+        self._log = open(log_path, "w", encoding="utf-8")
+        self.proc = subprocess.Popen(
+            argv,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            errors="replace",
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            start_new_session=True,  # Ctrl-C reaches the demo only, which stops nodes in order
+            preexec_fn=_die_with_parent,
+        )
+        self._reader = threading.Thread(target=self._read, name=f"{name}-output", daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        with self._log:
+            for line in self.proc.stdout:
+                self._log.write(line)
+                self._log.flush()
+                text = line.rstrip()
+                if text:
+                    self.lines.append(text)
+                if text.startswith(self._ready_text):
+                    self.ready.set()
+
+    def running(self) -> bool:
+        return self.proc.poll() is None
+
+    def error_line(self) -> str:
+        """The node's last words: its last line of output, or how it ended."""
+        self._reader.join(1.0)
+        code = self.proc.poll()
+        last = self.lines[-1] if self.lines else ""
+        how = "still running" if code is None else f"exit status {code}"
+        return f"{last} ({how})" if last else how
+
+    def stop(self, sig: int = signal.SIGTERM) -> None:
+        if self.running():
+            with contextlib.suppress(ProcessLookupError):
+                self.proc.send_signal(sig)
+
+    def wait(self, timeout_s: float) -> int:
+        try:
+            return self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            return self.proc.wait(5)
+
+
+def _node_argv(opts: DemoOptions, role: str, *args: str) -> list[str]:
+    prefix = list(opts.exec_prefix.get(role, ()))
+    return [*prefix, sys.executable, "-m", *args]
+
+
+# ----------------------------------------------------------------------------- listening
+
+
+class Listener:
+    """What the demo hears: observations (count per camera, first arrival per timestamp) and
+    positions (with their arrival times), all on the wall clock."""
+
+    def __init__(self, room: RoomConfig, positions_out: TextIO | None) -> None:
+        self.room = room
+        self.lock = threading.Lock()
+        self.observations = {c: 0 for c in room.camera_ids}
+        self.observation_arrivals_ns: dict[int, int] = {}
+        self.positions: list[tuple[int, Position]] = []
+        self.bound: set[str] = set()
+        self.bad = 0
+        self._out = positions_out
+
+    def on_observation(self, key: str, payload: bytes) -> None:
+        arrived = time.time_ns()
+        try:
+            obs = decode(payload, Observation)
+        except MessageError:
+            self.bad += 1
+            return
+        with self.lock:
+            self.observations[obs.camera] = self.observations.get(obs.camera, 0) + 1
+            self.observation_arrivals_ns.setdefault(obs.timestamp_ns, arrived)
+
+    def on_position(self, key: str, payload: bytes) -> None:
+        arrived = time.time_ns()
+        try:
+            pos = decode(payload, Position)
+        except MessageError:
+            self.bad += 1
+            return
+        with self.lock:
+            self.positions.append((arrived, pos))
+            if pos.identity_bound:
+                self.bound.add(pos.robot)
+            if self._out is not None:
+                self._out.write(payload.decode() + "\n")
+
+    def start(self, transport: Transport) -> list:
+        return [
+            transport.subscribe(all_observations_key(self.room.room), self.on_observation),
+            transport.subscribe(all_positions_key(self.room.room), self.on_position),
+        ]
+
+
+def end_of_run_ns(room: RoomConfig, start_ns: int, seconds: float) -> int:
+    """Where the room's clock stops: just before the first bracket start at or after
+    ``seconds``, when every camera paces the same bracket rate (the cameras then end waiting
+    for their next bracket, not inside one, and a run with the same options ends the same)."""
+    rates = {cam.bracket.rate_hz for cam in room.cameras}
+    if len(rates) != 1 or None in rates:
+        return start_ns + round(seconds * 1e9)
+    period_ns = round(1e9 / rates.pop())
+    return start_ns + math.ceil(seconds * 1e9 / period_ns) * period_ns - 1
+
+
+def truth_payload(room: RoomConfig, timestamp_ns: int) -> bytes:
+    """A ``space.truth/1`` message: every robot's true IRED position at ``timestamp_ns``."""
+    t_s = timestamp_ns * 1e-9
+    robots = [{"robot": r.id, "position_m": r.position_m(t_s).tolist()} for r in room.robots]
+    body = {"schema": "space.truth/1", "room": room.room, "timestamp_ns": timestamp_ns}
+    return json.dumps({**body, "robots": robots}).encode()
+
+
+# ----------------------------------------------------------------------------- progress
+
+
+class Progress:
+    """One status line on ``stream``: rewritten in place on a terminal, every few seconds
+    otherwise."""
+
+    def __init__(self, stream: TextIO, quiet: bool = False) -> None:
+        self.stream = stream
+        self.quiet = quiet
+        self.tty = stream.isatty()
+        self._last = 0.0
+        self._width = 0
+
+    def say(self, text: str) -> None:
+        """A line that stays."""
+        if self.quiet:
+            return
+        self.clear()
+        print(text, file=self.stream, flush=True)
+
+    def status(self, text: str) -> None:
+        if self.quiet:
+            return
+        if self.tty:
+            pad = max(0, self._width - len(text))
+            self.stream.write("\r" + text + " " * pad)
+            self.stream.flush()
+            self._width = len(text)
+        elif time.monotonic() - self._last >= 5.0:
+            print(text, file=self.stream, flush=True)
+            self._last = time.monotonic()
+
+    def clear(self) -> None:
+        if self.tty and self._width:
+            self.stream.write("\r" + " " * self._width + "\r")
+            self.stream.flush()
+            self._width = 0
+
+
+# ----------------------------------------------------------------------------- the run
+
+
+class _Interrupt:
+    """SIGINT/SIGTERM: the first asks the run to end, a second kills the nodes."""
+
+    def __init__(self, children: list[Child]) -> None:
+        self.requested = threading.Event()
+        self.children = children
+
+    def handler(self, signum: int, frame: object) -> None:
+        if self.requested.is_set():
+            for child in self.children:
+                child.stop(signal.SIGKILL)
+            raise KeyboardInterrupt
+        self.requested.set()
+
+    @contextlib.contextmanager
+    def installed(self) -> Iterator[None]:
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+        previous = {s: signal.signal(s, self.handler) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            yield
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+
+
+class DemoRun:
+    """One run of the demo (see the module notes); :func:`run_demo` drives it."""
+
+    def __init__(self, opts: DemoOptions, progress: Progress, run_dir: Path) -> None:
+        self.opts = opts
+        self.progress = progress
+        self.run_dir = run_dir
+        self.log_dir = Path(opts.log_dir) if opts.log_dir else run_dir
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.children: list[Child] = []
+        self.cameras: dict[str, Child] = {}
+        self.notes: list[str] = []
+        self.interrupt = _Interrupt(self.children)
+        self.conductor: ClockConductor | None = None
+        self._last_truth_ns = -(10**18)
+        self._stopped = False
+
+    # --- setup ---------------------------------------------------------------------------
+
+    def prepare_room(self) -> RoomConfig:
+        opts = self.opts
+        base = load_room(opts.config)
+        endpoint = opts.router_listen or f"tcp/127.0.0.1:{free_port()}"
+        calibration = opts.calibration_dir
+        if calibration is None:
+            probe = demo_room(base, endpoint=endpoint, calibration_dir=self.run_dir,
+                              cameras=opts.cameras, robots=opts.robots, seed=opts.seed)  # fmt: skip
+            cache = opts.cache_dir or default_cache_dir()
+            self.progress.say(
+                f"calibration of {len(probe.cameras)} simulated cameras (cached in {cache})"
+            )
+            started = time.monotonic()
+            calibration = ensure_calibration(
+                probe, cache, progress=lambda step: self.progress.status(f"calibrating: {step}")
+            )
+            if time.monotonic() - started > 1.0:
+                self.progress.say(f"calibrated in {time.monotonic() - started:.0f} s")
+        room = demo_room(base, endpoint=endpoint, calibration_dir=Path(calibration),
+                         cameras=opts.cameras, robots=opts.robots, seed=opts.seed)  # fmt: skip
+        for cam in room.cameras:
+            if not cam.calibration.is_file():
+                self.notes.append(f"{cam.id}: no calibration file {cam.calibration}")
+        return write_room(room, self.run_dir / "room.toml")
+
+    def spawn(self, name: str, role: str, args: list[str], ready_text: str = "ready") -> Child:
+        child = Child(name, _node_argv(self.opts, role, *args), self.log_dir / f"{name}.log",
+                      ready_text)  # fmt: skip
+        self.children.append(child)
+        return child
+
+    def wait_ready(self, children: list[Child], what: str) -> None:
+        deadline = time.monotonic() + STARTUP_S
+        while not all(c.ready.is_set() for c in children):
+            for c in children:
+                if not c.running() and not c.ready.is_set():
+                    raise DemoError(f"the {c.name} did not start: {c.error_line()}")
+            if self.interrupt.requested.is_set():
+                raise DemoError(f"interrupted while starting the {what}")
+            if time.monotonic() > deadline:
+                late = ", ".join(c.name for c in children if not c.ready.is_set())
+                raise DemoError(f"{late} not ready after {STARTUP_S:.0f} s")
+            time.sleep(0.05)
+
+    def on_grant(self, room: RoomConfig, transport: Transport, granted_ns: int) -> None:
+        if granted_ns - self._last_truth_ns < TRUTH_PERIOD_NS:
+            return
+        self._last_truth_ns = granted_ns
+        from space.viz import truth_key
+
+        with contextlib.suppress(Exception):
+            transport.publish(truth_key(room.room), truth_payload(room, granted_ns))
+
+    # --- the loop ------------------------------------------------------------------------
+
+    def watch(self, room: RoomConfig, listener: Listener, start_ns: int, wall0: float) -> None:
+        conductor = self.conductor
+        assert conductor is not None and conductor.limit_ns is not None
+        end_ns = conductor.limit_ns
+        last_grant, last_move = conductor.granted_ns, time.monotonic()
+        essentials = [c for c in self.children if c.name in ("router", "fusion node", "recorder")]
+        while not self.interrupt.requested.is_set():
+            for cam_id, child in list(self.cameras.items()):
+                if not child.running():
+                    conductor.remove(cam_id)
+                    del self.cameras[cam_id]
+                    self.note(f"camera {cam_id} stopped: {child.error_line()}")
+            for child in essentials:
+                if not child.running():
+                    self.note(f"the {child.name} stopped: {child.error_line()}; ending the run")
+                    return
+            if not self.cameras:
+                self.note("no camera is running; ending the run")
+                return
+            granted = conductor.granted_ns
+            if granted >= end_ns:
+                return
+            now = time.monotonic()
+            if granted != last_grant:
+                last_grant, last_move = granted, now
+            elif now - last_move > NO_PROGRESS_S:
+                self.note(f"simulated time has not moved for {NO_PROGRESS_S:.0f} s; ending")
+                return
+            self.progress.status(self.status_line(listener, granted - start_ns, now - wall0))
+            time.sleep(0.2)
+        self.note("interrupted: stopping every node")
+
+    def status_line(self, listener: Listener, sim_ns: int, wall_s: float) -> str:
+        sim_s = sim_ns / 1e9
+        with listener.lock:
+            brackets = " ".join(f"{c} {n}" for c, n in listener.observations.items())
+            positions = len(listener.positions)
+            bound = ", ".join(sorted(listener.bound)) or "none yet"
+        speed = f"{sim_s / wall_s:.2f}×" if wall_s > 0 and sim_s > 0 else "starting"
+        return (
+            f"room time {sim_s:5.1f}/{self.opts.seconds:g} s ({speed} real time) | brackets "
+            f"{brackets} | positions {positions} | identified: {bound}"
+        )
+
+    def note(self, text: str) -> None:
+        self.notes.append(text)
+        self.progress.say(text)
+
+    # --- shutdown ------------------------------------------------------------------------
+
+    def stop_all(self) -> None:
+        """Cameras first (they finish their bracket while the clock still runs), then the
+        clock, the fusion node, the recorder (it finalises the file) and the router."""
+        if self._stopped:
+            return
+        self._stopped = True
+        for child in self.cameras.values():
+            child.stop()
+        for cam_id, child in list(self.cameras.items()):
+            if child.wait(STOP_S) not in (0, -signal.SIGTERM):
+                self.note(f"camera {cam_id} did not stop cleanly: {child.error_line()}")
+        if self.conductor is not None:
+            self.conductor.stop()
+        time.sleep(0.3)  # the last observations reach the fusion node, its positions the recorder
+        for name in ("fusion node", "recorder", "router"):
+            for child in self.children:
+                if child.name == name:
+                    child.stop()
+                    child.wait(STOP_S if name != "recorder" else 4 * STOP_S)
+        for child in self.children:  # anything left (a failed start)
+            if child.running():
+                child.stop()
+                child.wait(STOP_S)
+
+    # --- everything ----------------------------------------------------------------------
+
+    def run(self) -> Summary:
+        opts = self.opts
+        wall0 = time.monotonic()
+        with self.interrupt.installed():
+            room = self.prepare_room()
+            config = str(room.path)
+            router = self.spawn("router", "router", ["nodes.router", "--config", config],
+                                ROUTER_READY)  # fmt: skip
+            out = open(opts.positions_out, "w", encoding="utf-8") if opts.positions_out else None
+            start_ns = ROOM_START_NS
+            listener = Listener(room, out)
+            try:
+                self.wait_ready([router], "router")
+                with open_transport(room.zenoh) as transport:
+                    handles = listener.start(transport)
+                    self.conductor = ClockConductor(
+                        transport, room.room, room.camera_ids, start_ns,
+                        max_speed=opts.max_speed, startup_s=STARTUP_S,
+                        limit_ns=end_of_run_ns(room, start_ns, opts.seconds),
+                        on_grant=lambda g: self.on_grant(room, transport, g),
+                    )  # fmt: skip
+                    try:
+                        self.run_nodes(room, config, start_ns, listener, wall0)
+                    finally:
+                        self.stop_all()
+                        for handle in handles:
+                            handle.close()
+                        self.conductor.stop()
+            finally:
+                self.stop_all()
+                if out is not None:
+                    out.close()
+        end_ns = self.conductor.granted_ns if self.conductor else start_ns
+        with listener.lock:
+            positions = list(listener.positions)
+            arrivals = dict(listener.observation_arrivals_ns)
+            observations = dict(listener.observations)
+        return summarise(
+            room.robots, positions, arrivals, observations, start_ns, end_ns,
+            wall_s=time.monotonic() - wall0, rrd=str(opts.rrd), notes=self.notes,
+        )  # fmt: skip
+
+    def run_nodes(
+        self, room: RoomConfig, config: str, start_ns: int, listener: Listener, wall0: float
+    ) -> None:
+        stamp = ["--start-ns", str(start_ns)]
+        rrd = str(Path(self.opts.rrd).resolve())
+        recorder = self.spawn(
+            "recorder",
+            "record",
+            ["nodes.simtime", "record", "--config", config, "--rrd", rrd, *stamp],
+        )
+        fusion = self.spawn("fusion node", "fusion",
+                            ["nodes.simtime", "fusion", "--config", config, *stamp])  # fmt: skip
+        self.progress.say(
+            f"room {room.room}: {len(room.cameras)} cameras, {len(room.robots)} robots, router "
+            f"on {room.router.listen[0]}; starting the nodes"
+        )
+        self.wait_ready([recorder, fusion], "recorder and fusion node")
+        assert self.conductor is not None
+        self.conductor.start()
+        for cam in room.cameras:
+            self.cameras[cam.id] = self.spawn(
+                f"camera {cam.id}", cam.id,
+                ["nodes.simtime", "camera", "--config", config, "--camera", cam.id, *stamp],
+            )  # fmt: skip
+        self.watch(room, listener, start_ns, wall0)
+        self.progress.clear()
+
+
+def run_demo(opts: DemoOptions, *, stream: TextIO | None = None, quiet: bool = False) -> Summary:
+    """Run the demo; progress on ``stream`` (stderr by default); the summary it ends with."""
+    if not (opts.seconds > 0 and math.isfinite(opts.seconds)):
+        raise DemoError(f"--seconds must be a positive number, got {opts.seconds}")
+    progress = Progress(stream or sys.stderr, quiet)
+    with tempfile.TemporaryDirectory(prefix="space-demo-") as tmp:
+        return DemoRun(opts, progress, Path(tmp)).run()
+
+
+# ----------------------------------------------------------------------------- command line
+
+
+def _prefixes(items: list[str]) -> dict[str, tuple[str, ...]]:
+    out = {}
+    for item in items:
+        role, sep, command = item.partition("=")
+        if not sep or not role or not command.strip():
+            raise DemoError(f"--exec-prefix {item!r}: expected ROLE=COMMAND")
+        out[role] = tuple(shlex.split(command))
+    return out
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``space demo``."""
+    parser.add_argument("--seconds", type=float, default=30.0,
+                        help="simulated time to run the room for (default 30)")  # fmt: skip
+    parser.add_argument("--cameras", type=int, default=None, help="use the first N cameras")
+    parser.add_argument("--robots", type=int, default=None, help="use the first M robots")
+    parser.add_argument("--seed", type=int, default=0, help="moves the cameras' noise seeds")
+    parser.add_argument("--rrd", type=Path, default=Path("space-demo.rrd"),
+                        help="the recording to write (default space-demo.rrd)")  # fmt: skip
+    parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    parser.add_argument("--config", type=Path, default=EXAMPLE_ROOM,
+                        help="the simulated room (default deploy/room.example.toml)")  # fmt: skip
+    parser.add_argument(
+        "--calibration-dir",
+        type=Path,
+        default=None,
+        help="use these calibration files (<camera>.toml) instead of calibrating",
+    )
+    parser.add_argument(
+        "--cache-dir",
+        type=Path,
+        default=None,
+        help="where calibrations are cached (default ~/.cache/space)",
+    )
+    parser.add_argument(
+        "--router-listen",
+        default=None,
+        metavar="ENDPOINT",
+        help="where the router listens (default a free port on 127.0.0.1)",
+    )
+    parser.add_argument("--exec-prefix", action="append", default=[], metavar="ROLE=COMMAND",
+                        help="run a node (router, fusion, record or a camera id) through a "
+                        "launcher, e.g. cam0='ip netns exec host0'")  # fmt: skip
+    parser.add_argument(
+        "--positions-out",
+        type=Path,
+        default=None,
+        help="also write every position heard here (JSON lines)",
+    )
+    parser.add_argument(
+        "--max-speed",
+        type=float,
+        default=1.0,
+        help="simulated seconds per wall second at most (default 1: real time)",
+    )
+    parser.add_argument(
+        "--log-dir",
+        type=Path,
+        default=None,
+        help="keep each node's output here (default: discarded)",
+    )
+
+
+def options_from_args(args: argparse.Namespace) -> DemoOptions:
+    return DemoOptions(
+        seconds=args.seconds,
+        cameras=args.cameras,
+        robots=args.robots,
+        seed=args.seed,
+        rrd=args.rrd,
+        config=args.config,
+        calibration_dir=args.calibration_dir,
+        cache_dir=args.cache_dir,
+        router_listen=args.router_listen,
+        exec_prefix=_prefixes(args.exec_prefix),
+        positions_out=args.positions_out,
+        max_speed=args.max_speed,
+        log_dir=args.log_dir,
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """``space demo``: run, then print the summary (a table, or JSON with ``--json``)."""
+    opts = options_from_args(args)
+    summary = run_demo(opts)
+    if args.json:
+        print(json.dumps(summary.to_json()))
+    else:
+        print(format_summary(summary))
+    return 130 if any(n.startswith("interrupted") for n in summary.notes) else 0
+
+
+def _cli(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="space demo", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except SpaceError as exc:
+        print(f"space demo: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(_cli())

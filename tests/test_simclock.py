@@ -1,0 +1,160 @@
+"""The shared simulated clock: the conductor's rule, lockstep between participants, the cap at
+real time, stalled and leaving participants, stopping."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from space.simclock import (
+    ClockConductor,
+    ClockError,
+    ClockStopped,
+    SharedClock,
+    decode_grant,
+    decode_wait,
+    encode_grant,
+    encode_wait,
+    next_grant,
+)
+from space.transport import LocalBus
+
+START = 1_000_000_000
+
+
+@given(
+    granted=st.integers(0, 10**6),
+    waits=st.dictionaries(
+        st.sampled_from("abcd"), st.one_of(st.none(), st.integers(0, 2 * 10**6)), min_size=1
+    ),
+    cap=st.integers(0, 3 * 10**6),
+)
+def test_a_grant_is_the_earliest_wish_when_everyone_waits_and_never_passes_the_cap(
+    granted: int, waits: dict, cap: int
+) -> None:
+    grant = next_grant(granted, waits, waits.keys(), cap)
+    everyone_waits = all(w is not None and w > granted for w in waits.values())
+    if not everyone_waits:
+        assert grant is None
+        return
+    earliest = min(min(waits.values()), cap)
+    assert grant == (earliest if earliest > granted else None)
+
+
+def test_nobody_to_wait_for_grants_nothing() -> None:
+    assert next_grant(5, {"a": 10}, [], 100) is None
+
+
+def test_messages_round_trip_and_bad_ones_are_named() -> None:
+    assert decode_grant(encode_grant(42)) == 42
+    assert decode_wait(encode_wait("cam0", 7)) == ("cam0", 7)
+    assert decode_wait(encode_wait("cam0", None)) == ("cam0", None)
+    for payload in (b"nope", b'{"schema": "space.sim_grant/1", "granted_ns": -1}', b"[]"):
+        with pytest.raises(ClockError):
+            decode_grant(payload)
+    with pytest.raises(ClockError, match="participant"):
+        decode_wait(b'{"schema": "space.sim_wait/1", "participant": "", "waiting_ns": 1}')
+
+
+def _run_participant(bus, name: str, targets: list[int], log: list, conductor) -> threading.Thread:
+    clock = SharedClock(bus, "r", START, name)
+
+    def body() -> None:
+        for target in targets:
+            assert clock.sleep_until(START + target)
+            # Lockstep: no participant is ever past time the conductor has granted.
+            log.append((name, target, conductor.granted_ns - START))
+        clock.close()
+
+    thread = threading.Thread(target=body, daemon=True)
+    thread.start()
+    return thread
+
+
+def test_participants_move_in_lockstep_through_every_time_asked_for() -> None:
+    bus = LocalBus()
+    grants: list[int] = []
+    conductor = ClockConductor(
+        bus, "r", ["a", "b"], START, max_speed=math.inf, on_grant=lambda g: grants.append(g)
+    )
+    follower = SharedClock(bus, "r", START)
+    conductor.start()
+    log: list = []
+    threads = [
+        _run_participant(bus, "a", [10, 20, 30], log, conductor),
+        _run_participant(bus, "b", [15, 30], log, conductor),
+    ]
+    for thread in threads:
+        thread.join(5)
+    conductor.stop()
+    assert not any(t.is_alive() for t in threads)
+    assert [g - START for g in grants] == [10, 15, 20, 30]
+    assert all(target <= granted for _, target, granted in log)
+    assert follower.now_ns() == START + 30
+
+
+def test_time_never_runs_ahead_of_real_time_at_max_speed_one() -> None:
+    bus = LocalBus()
+    conductor = ClockConductor(bus, "r", ["a"], START, max_speed=1.0)
+    clock = SharedClock(bus, "r", START, "a")
+    conductor.start()
+    wall0 = time.monotonic()
+    done = threading.Event()
+    threading.Thread(
+        target=lambda: (clock.sleep_until(START + 10**12), done.set()), daemon=True
+    ).start()
+    time.sleep(0.3)
+    elapsed_ns = (time.monotonic() - wall0) * 1e9
+    granted = conductor.granted_ns - START
+    clock.stop.set()
+    conductor.stop()
+    assert 0 < granted <= elapsed_ns
+    assert not done.is_set()
+
+
+def test_the_limit_is_never_passed() -> None:
+    bus = LocalBus()
+    conductor = ClockConductor(bus, "r", ["a"], START, max_speed=math.inf, limit_ns=START + 50)
+    clock = SharedClock(bus, "r", START, "a")
+    conductor.start()
+    assert clock.sleep_until(START + 50)
+    stop = threading.Event()
+    threading.Timer(0.2, stop.set).start()
+    assert not clock.sleep_until(START + 51, stop)
+    conductor.stop()
+    assert conductor.granted_ns == START + 50
+
+
+def test_a_participant_that_never_asks_is_left_out_and_one_that_leaves_is_forgotten() -> None:
+    bus = LocalBus()
+    conductor = ClockConductor(
+        bus, "r", ["a", "silent", "leaver"], START, max_speed=math.inf, startup_s=0.3
+    )
+    conductor.start()
+    leaver = SharedClock(bus, "r", START, "leaver")
+    stop = threading.Event()
+    threading.Thread(target=lambda: leaver.sleep_until(START + 5, stop), daemon=True).start()
+    time.sleep(0.05)
+    stop.set()
+    leaver.close()
+    clock = SharedClock(bus, "r", START, "a")
+    assert clock.sleep_until(START + 100)
+    conductor.stop()
+    assert conductor.stalled == {"silent"}
+    assert "leaver" in conductor.left
+
+
+def test_a_stopped_clock_lets_a_frame_finish_only_while_time_is_granted() -> None:
+    bus = LocalBus()
+    stop = threading.Event()
+    clock = SharedClock(bus, "r", START, "a", stop=stop, give_up_s=0.2)
+    stop.set()
+    with pytest.raises(ClockStopped, match="stopped"):
+        clock.sleep_until(START + 10)  # a frame's wait: no one grants it
+    assert not clock.sleep_until(START + 10, stop)  # the node's wait: told at once
+    assert clock.sleep_until(START)  # the present needs no grant
