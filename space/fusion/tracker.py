@@ -216,9 +216,13 @@ _Q_PV = _noise_block(_POS, _VEL) + _noise_block(_VEL, _POS)
 _Q_VV = _noise_block(_VEL, _VEL)
 
 
+_Q_BLOCKS = np.stack([_Q_PP, _Q_PV, _Q_VV]).reshape(3, 36)
+
+
 def _process_noise(dt_s: float, q: float) -> np.ndarray:
-    """(6, 6) white-noise-acceleration process noise over ``dt_s`` with spectral density q."""
-    return (q * dt_s**3 / 3) * _Q_PP + (q * dt_s * dt_s / 2) * _Q_PV + (q * dt_s) * _Q_VV
+    """(6, 6) white-noise-acceleration process noise over ``dt_s`` with spectral density q:
+    q·[[dt³/3·I, dt²/2·I], [dt²/2·I, dt·I]]."""
+    return np.dot((q * dt_s**3 / 3, q * dt_s * dt_s / 2, q * dt_s), _Q_BLOCKS).reshape(6, 6)
 
 
 def _transition(dt_s: float) -> np.ndarray:
@@ -306,7 +310,10 @@ class Tracker:
                 visible[rows] = False
             expected = tuple(tracks.ids[visible].tolist())
         seen = tracks.ids[rows].tolist()
-        result = self._estimates(self.time_ns, rows[tracks.confirmed[rows]]) if rows.size else []
+        if rows.size == tracks.ids.size and tracks.confirmed.all():
+            result = self._estimates(self.time_ns, slice(None))
+        else:
+            result = self._estimates(self.time_ns, rows[tracks.confirmed[rows]])
         born = self._births(bracket)
         if born or not tracks.confirmed.all():
             died += self._prune_duplicates()
@@ -371,12 +378,9 @@ class Tracker:
         tracks = self._tracks
         if not tracks.ids.size or dt_s == 0:
             return
-        # F P Fᵀ for F = [[I, dt·I], [0, I]], as row then column operations.
-        x, P = tracks.x, tracks.P
-        x[:, :3] += dt_s * x[:, 3:]
-        P[:, :3, :] += dt_s * P[:, 3:, :]
-        P[:, :, :3] += dt_s * P[:, :, 3:]
-        P += _process_noise(dt_s, self._q)
+        F = _transition(dt_s)
+        tracks.x = tracks.x @ F.T
+        tracks.P = F @ tracks.P @ F.T + _process_noise(dt_s, self._q)
 
     def _predict_measurements(self, camera: CameraView, retro_s: float):
         """Predicted measurements h (T, 3), Jacobians H (T, 3, 6), innovation covariances
@@ -442,8 +446,10 @@ class Tracker:
         if not picked.size:
             return _NO_ROWS
         picked = rows[picked]
+        # Every track updated (the usual bracket): plain slicing instead of gathering.
+        index = slice(None) if picked.size == self._tracks.ids.size else picked
         self._correct(
-            picked, bracket.H[picked], S_inv, nu, bracket.camera.model.id, bracket.timestamp_ns
+            index, bracket.H[index], S_inv, nu, bracket.camera.model.id, bracket.timestamp_ns
         )
         bracket.unassigned[cols[spots]] = False
         return picked
@@ -478,8 +484,9 @@ class Tracker:
             allowed &= ~off[:, None]
         if not allowed.any():
             return _NO_ROWS, _NO_ROWS, None, None
-        if allowed.sum(axis=0).max() == 1 and allowed.sum(axis=1).max() == 1:
-            rows, cols = np.nonzero(allowed)  # disjoint gates: nothing to choose
+        rows, cols = np.nonzero(allowed)
+        if len(set(rows.tolist())) == rows.size == len(set(cols.tolist())):
+            pass  # disjoint gates: nothing to choose
         else:
             rows, cols = self._best_pairs(S_all, d2, allowed, ranged)
         return rows, cols, S_inv[rows, cols], nu[rows, cols]
@@ -500,8 +507,8 @@ class Tracker:
         return rows[keep], cols[keep]
 
     def _correct(self, rows, H, S_inv, nu, camera_id: str, timestamp_ns: int) -> None:
-        """Kalman update of tracks ``rows`` with innovations ``nu`` (k, 3) whose inverse
-        covariances are ``S_inv`` (k, 3, 3)."""
+        """Kalman update of tracks ``rows`` (index array, or a slice of all in order) with
+        innovations ``nu`` (k, 3) whose inverse covariances are ``S_inv`` (k, 3, 3)."""
         tracks = self._tracks
         P = tracks.P[rows]
         HP = H @ P
@@ -509,11 +516,13 @@ class Tracker:
         tracks.x[rows] += (gain @ nu[:, :, None])[:, :, 0]
         P = P - gain @ HP
         tracks.P[rows] = 0.5 * (P + P.transpose(0, 2, 1))
-        hits = tracks.hits[rows] + 1
-        tracks.hits[rows] = hits
-        tracks.confirmed[rows] |= hits >= self.config.confirm_hits
-        last = tracks.last_ns[rows]
-        tracks.last_ns[rows] = np.where(last > timestamp_ns, last, timestamp_ns)
+        tracks.hits[rows] += 1
+        if not tracks.confirmed.all():
+            tracks.confirmed[rows] |= tracks.hits[rows] >= self.config.confirm_hits
+        if timestamp_ns >= self.time_ns:
+            tracks.last_ns[rows] = timestamp_ns
+        else:  # a late bracket: never move the last update back
+            tracks.last_ns[rows] = np.maximum(tracks.last_ns[rows], timestamp_ns)
         for track_id in tracks.ids[rows].tolist():
             self._track_cameras.setdefault(track_id, {})[camera_id] = timestamp_ns
 
@@ -638,11 +647,11 @@ class Tracker:
             self._track_cameras.pop(track_id, None)
         return died
 
-    def _estimates(self, now_ns: int, rows: np.ndarray) -> list[TrackEstimate]:
-        """Estimates of track ``rows`` predicted to ``now_ns``."""
-        if not rows.size:
-            return []
+    def _estimates(self, now_ns: int, rows: np.ndarray | slice) -> list[TrackEstimate]:
+        """Estimates of track ``rows`` (index array or slice) predicted to ``now_ns``."""
         tracks = self._tracks
+        if not tracks.ids[rows].size:
+            return []
         dt_s = (now_ns - self.time_ns) * 1e-9
         x, P = tracks.x[rows], tracks.P[rows]
         if dt_s != 0:
