@@ -411,8 +411,13 @@ def add_room_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--method", choices=("survey", "wand"), default="survey")
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--work", type=Path, default=None, help="keep the rendered captures here")
-    p.add_argument("--out", type=Path, default=None,
-                   help="folder for the files (default: the paths the config names)")  # fmt: skip
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="folder for the files (default: the paths the config names)",
+    )
+    p.add_argument("--report", type=Path, default=None, help="folder for PNG reports")  # fmt: skip
 
 
 def run_room(args: argparse.Namespace) -> int:
@@ -421,7 +426,8 @@ def run_room(args: argparse.Namespace) -> int:
 
     room = load_room(args.config)
     written = calibrate_room_sim(room, args.out, seed=args.seed, work_dir=args.work,
-                                 extrinsics=args.method, progress=_progress)  # fmt: skip
+                                 extrinsics=args.method, report_dir=args.report,
+                                 progress=_progress)  # fmt: skip
     for camera, path in written.items():
         _say(f"{camera}: {path}")
     return 0

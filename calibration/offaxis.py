@@ -25,7 +25,7 @@ from space.errors import CalibrationError
 from space.geometry import Intrinsics
 from space.offaxis import EmitterPattern, Falloff
 
-FALLOFF_ORDER = 4
+FALLOFF_ORDER = 6
 MIN_FALLOFF_SPOTS = 8
 UNUSABLE_FLAGS = ("border", "clipped", "no_estimate", "inconsistent", "low_signal", "saturated")
 

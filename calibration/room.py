@@ -31,6 +31,7 @@ from calibration.intrinsics import Chessboard, IntrinsicsResult, calibrate_intri
 from calibration.observe import observe_folder
 from calibration.offaxis import FalloffFit, falloff_from_observations
 from calibration.radiometric import RadiometricCalibration, calibrate_radiometric
+from calibration.report import camera_residuals_png, falloff_png, figure2_png, reprojection_png
 from calibration.response import ResponseFit, estimate_from_folder
 from calibration.sim_sessions import (
     SURVEY_CSV,
@@ -191,6 +192,7 @@ def calibrate_room_sim(
     board_views: int = 14,
     extrinsics: str = "survey",
     wand_positions: int = 160,
+    report_dir: Path | None = None,
     progress: Progress = _quiet,
 ) -> dict[str, Path]:
     """Calibrate every camera of ``room`` (all ``sim`` sources) from simulated captures and
@@ -203,7 +205,8 @@ def calibrate_room_sim(
 
     Files go to ``out_dir / <name of each camera's calibration file>`` (``out_dir`` None: the
     paths the room config names). Captures are rendered into ``work_dir`` (kept) or kept in
-    memory. Returns ``{camera id: file written}``.
+    memory. ``report_dir``: PNG reports of every procedure go there. Returns
+    ``{camera id: file written}``.
     """
     if extrinsics not in EXTRINSICS_METHODS:
         raise CalibrationError(
@@ -241,6 +244,28 @@ def calibrate_room_sim(
         fit = poses[cam.id]
         calib = calibs[cam.id].with_(extrinsics=fit.pose, extrinsics_info=fit.info())
         written[cam.id] = write_calibration(paths[cam.id], calib)
+    if report_dir is not None:
+        write_reports(Path(report_dir), results, poses)
+    return written
+
+
+def write_reports(
+    report_dir: Path, results: dict[str, CameraResults], poses: dict[str, PoseFit]
+) -> list[Path]:
+    """PNG reports: per camera Figure 2 at the bench's second distance, board residuals
+    across the image and the falloff fit; the extrinsics' residuals of all cameras."""
+    written = []
+    for camera, r in results.items():
+        k = r.intrinsics.intrinsics
+        written += [
+            figure2_png(report_dir / f"{camera}_figure2.png", r.radiometric, BENCH_DISTANCES_M[1]),
+            reprojection_png(report_dir / f"{camera}_intrinsics.png", r.intrinsics.points_px,
+                             r.intrinsics.residuals_px, k.width, k.height,
+                             f"{camera} board residuals"),
+            falloff_png(report_dir / f"{camera}_falloff.png", r.falloff),
+        ]  # fmt: skip
+    residuals = {c: f.residuals_px for c, f in poses.items()}
+    written.append(camera_residuals_png(report_dir / "extrinsics.png", residuals))
     return written
 
 

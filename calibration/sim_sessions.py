@@ -501,15 +501,24 @@ def render_falloff_sweep(
     settings: SweepSettings = SweepSettings(),
 ) -> FrameFolder:
     """Frame folder (``out_dir``, or memory if None): the camera on a pan-tilt head turned
-    so the IRED's spot lands on a grid of ``grid`` (columns, rows) image positions (and the
-    centre, three times), one bracket each; the IRED stays at ``distance_m`` pointing at the
-    camera (``distance_m`` column)."""
+    so the IRED's spot lands on a grid of ``grid`` (columns, rows) image positions, along the
+    diagonals towards the corners and on the centre (three times), one bracket each; the
+    IRED stays at ``distance_m`` pointing at the camera (``distance_m`` column)."""
     probe = SimCamera(profile, seed, camera_id=camera_id)
     k = probe.true_intrinsics
     rays = _pixel_rays(profile)
     cols = np.linspace(0.06, 0.94, grid[0]) * (k.width - 1)
     rows = np.linspace(0.06, 0.94, grid[1]) * (k.height - 1)
     targets = [(k.cx, k.cy)] + [(c, r) for r in rows for c in cols]
+    # Along the diagonals towards the corners, where the falloff bends fastest.
+    for cu, cv in (
+        (0.0, 0.0),
+        (k.width - 1.0, 0.0),
+        (0.0, k.height - 1.0),
+        (k.width - 1.0, k.height - 1.0),
+    ):
+        for f in (0.75, 0.85):
+            targets.append((k.cx + f * (cu - k.cx), k.cy + f * (cv - k.cy)))
     targets.insert(len(targets) // 2, (k.cx, k.cy))
     targets.append((k.cx, k.cy))
     emitter = Emitter((settings.distance_m, 0.0, 0.0), (-1.0, 0.0, 0.0), settings.current_ma)

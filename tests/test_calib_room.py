@@ -21,7 +21,7 @@ def test_every_camera_has_a_complete_file(room_calibration):
         assert calib.camera == cam_id
         assert calib.response is not None and calib.response.bits == 8
         assert calib.radiometric is not None and calib.radiometric.k[0] > 0
-        assert calib.falloff is not None and calib.falloff.coefficients.size == 4
+        assert calib.falloff is not None and calib.falloff.coefficients.size == 6
         assert calib.intrinsics is not None and calib.extrinsics is not None
         assert calib.intrinsics_info["rms_px"] < 0.2
         assert calib.extrinsics_info["rms_px"] < 0.3
@@ -33,7 +33,7 @@ def test_intrinsics_close_to_the_lens(room_calibration):
         k = calib.intrinsics
         assert k.fx == pytest.approx(truth.fx, rel=0.005)
         assert k.fy == pytest.approx(truth.fy, rel=0.005)
-        assert abs(k.cx - truth.cx) < 2.0 and abs(k.cy - truth.cy) < 2.0
+        assert abs(k.cx - truth.cx) < 0.5 and abs(k.cy - truth.cy) < 0.5
         # The distortion as it acts on the image, where the room's IREDs appear (θc ≤ 40°):
         # the true lens's rays land within 1 px of where the calibration puts them.
         grid = np.stack(np.meshgrid(np.linspace(0, 1279, 17), np.linspace(0, 1023, 13)), -1)
@@ -47,14 +47,14 @@ def test_survey_poses_close_to_truth(room_calibration):
     for cam in room_calibration.cameras:
         calib = read_calibration(cam.calibration)
         centre_m, angle_deg = pose_errors(calib.extrinsics, true_pose(cam))
-        assert centre_m < 0.005, cam.id
-        assert angle_deg < 0.1, cam.id
+        assert centre_m < 0.003, cam.id
+        assert angle_deg < 0.03, cam.id
 
 
 def test_falloff_matches_the_simulated_lens(room_calibration):
     sim = SimCamera("room", 5)
     for calib in _calibrations(room_calibration).values():
-        for theta_deg in (10.0, 20.0, 30.0, 40.0):
+        for theta_deg in (10.0, 20.0, 30.0, 40.0, 45.0):
             a = math.radians(theta_deg)
             emitter = Emitter(
                 (3 * math.sin(a), 0.0, 3 * math.cos(a)), (-math.sin(a), 0, -math.cos(a))
