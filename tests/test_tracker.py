@@ -75,6 +75,21 @@ def test_asynchronous_cameras_track_a_moving_robot():
     assert np.mean(velocity_errors) < 0.08  # of 0.63 m/s
 
 
+def test_estimates_do_not_change_afterwards():
+    trajectories = {"r1": circle((3.0, 2.5), 1.2, 12.0, 0.3)}
+    stream = brackets(CAMERAS, trajectories, duration_s=1.0, rng=np.random.default_rng(9))
+    stream = [stream[i ^ 1] for i in range(len(stream) - 1)]  # every other one arrives late
+    tracker = Tracker(CAMERAS)
+    kept = []
+    for bracket in stream:
+        for estimate in tracker.update(bracket.camera_id, bracket.timestamp_ns, bracket.spots):
+            kept.append((estimate, estimate.position_m.copy(), estimate.covariance_m2.copy()))
+    assert len(kept) > 50
+    for estimate, position, covariance in kept:
+        np.testing.assert_array_equal(estimate.position_m, position)
+        np.testing.assert_array_equal(estimate.covariance_m2, covariance)
+
+
 def test_late_brackets_are_retrodicted_and_too_late_ones_dropped():
     trajectories = {"r1": circle((3.0, 2.5), 1.2, 12.0, 0.3)}
     stream = brackets(CAMERAS, trajectories, duration_s=6.0, rng=np.random.default_rng(2))

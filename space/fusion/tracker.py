@@ -31,10 +31,11 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.stats import chi2
 
+from space.fusion.births import Births
 from space.fusion.errors import FusionError
 from space.fusion.measurement import CameraView, measure
-from space.fusion.range_model import default_pattern, distance_from_range
-from space.fusion.solver import PointObservation, solve_point
+from space.fusion.motion import TrackStates, process_noise, transition
+from space.fusion.range_model import default_pattern
 from space.geometry import CameraModel
 
 _UNRANGED_VARIANCE = 1e12  # a range "measurement" this loose carries no information
@@ -96,6 +97,8 @@ class TrackerConfig:
     def __post_init__(self) -> None:
         for name in (
             "accel_noise_m_s2",
+            "manoeuvre_accel_m_s2",
+            "manoeuvre_window_s",
             "birth_velocity_sigma_m_s",
             "birth_inflation",
             "timeout_s",
@@ -168,69 +171,6 @@ class _Bracket:
         self.unassigned = np.ones(self.z.shape[0], dtype=bool)
 
 
-@dataclass
-class _Pending:
-    """An unassigned rangeless spot waiting for a second camera's ray to meet."""
-
-    camera_id: str
-    timestamp_ns: int
-    pixel_px: np.ndarray
-    sigma_px: float
-    centre_m: np.ndarray
-    ray: np.ndarray
-
-
-@dataclass
-class _Tracks:
-    """All tracks' states as stacked arrays (one row per track)."""
-
-    ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    x: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))
-    P: np.ndarray = field(default_factory=lambda: np.zeros((0, 6, 6)))
-    hits: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    last_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    confirmed: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
-
-    def keep(self, mask: np.ndarray) -> None:
-        for name in ("ids", "x", "P", "hits", "last_ns", "confirmed"):
-            setattr(self, name, getattr(self, name)[mask])
-
-    def add(self, track_id: int, x: np.ndarray, P: np.ndarray, time_ns: int) -> None:
-        self.ids = np.append(self.ids, track_id)
-        self.x = np.concatenate([self.x, x[None]])
-        self.P = np.concatenate([self.P, P[None]])
-        self.hits = np.append(self.hits, 1)
-        self.last_ns = np.append(self.last_ns, time_ns)
-        self.confirmed = np.append(self.confirmed, False)
-
-
-def _noise_block(rows: slice, cols: slice) -> np.ndarray:
-    block = np.zeros((6, 6))
-    block[rows, cols] = np.eye(3)
-    return block
-
-
-_POS, _VEL = slice(0, 3), slice(3, 6)
-_Q_PP = _noise_block(_POS, _POS)
-_Q_PV = _noise_block(_POS, _VEL) + _noise_block(_VEL, _POS)
-_Q_VV = _noise_block(_VEL, _VEL)
-
-
-_Q_BLOCKS = np.stack([_Q_PP, _Q_PV, _Q_VV]).reshape(3, 36)
-
-
-def _process_noise(dt_s: float, q: float) -> np.ndarray:
-    """(6, 6) white-noise-acceleration process noise over ``dt_s`` with spectral density q:
-    q·[[dt³/3·I, dt²/2·I], [dt²/2·I, dt·I]]."""
-    return np.dot((q * dt_s**3 / 3, q * dt_s * dt_s / 2, q * dt_s), _Q_BLOCKS).reshape(6, 6)
-
-
-def _transition(dt_s: float) -> np.ndarray:
-    F = np.eye(6)
-    F[0, 3] = F[1, 4] = F[2, 5] = dt_s
-    return F
-
-
 class Tracker:
     """Tracks IREDs from asynchronous camera brackets.
 
@@ -257,7 +197,7 @@ class Tracker:
         self._q = config.accel_noise_m_s2**2
         self._pattern = config.emitter_pattern or default_pattern()
         self._timeout_ns = int(config.timeout_s * 1e9)
-        self._manoeuvre_noise = _process_noise(
+        self._manoeuvre_noise = process_noise(
             config.manoeuvre_window_s, config.manoeuvre_accel_m_s2**2
         )
         self._gate = {
@@ -265,9 +205,11 @@ class Tracker:
             3: chi2.ppf(config.gate_probability, 3),
         }
         self._duplicate = chi2.ppf(config.duplicate_probability, 3)
-        self._tracks = _Tracks()
+        self._tracks = TrackStates()
         self._track_cameras: dict[int, dict[str, int]] = {}
-        self._pending: list[_Pending] = []
+        self._birth = Births(
+            self._cameras, self._axis, self._pattern, config.pair_window_s, config.pair_gap_m
+        )
         self._next_id = 1
         self.time_ns: int | None = None
         self.dropped: dict[str, int] = {"late": 0}
@@ -298,7 +240,7 @@ class Tracker:
         died = self._expire(max(timestamp_ns, self.time_ns))
         retro_s = max(lag_s, 0.0)
         if lag_s < 0:
-            self._predict(-lag_s)
+            self._tracks.predict(-lag_s, self._q)
             self.time_ns = timestamp_ns
         tracks = self._tracks
         bracket = _Bracket(camera, timestamp_ns, retro_s, z, variance, ranged)
@@ -374,14 +316,6 @@ class Tracker:
             self._track_cameras.pop(track_id, None)
         return died
 
-    def _predict(self, dt_s: float) -> None:
-        tracks = self._tracks
-        if not tracks.ids.size or dt_s == 0:
-            return
-        F = _transition(dt_s)
-        tracks.x = tracks.x @ F.T
-        tracks.P = F @ tracks.P @ F.T + _process_noise(dt_s, self._q)
-
     def _predict_measurements(self, camera: CameraView, retro_s: float):
         """Predicted measurements h (T, 3), Jacobians H (T, 3, 6), innovation covariances
         without measurement noise S (T, 3, 3) and visibility (T,) of every track in ``camera``."""
@@ -394,7 +328,7 @@ class Tracker:
         H[:, :, :3] = J
         if retro_s > 0:
             H[:, :, 3:] = -retro_s * J
-            S = H @ (tracks.P + _process_noise(retro_s, self._q)) @ H.transpose(0, 2, 1)
+            S = H @ (tracks.P + process_noise(retro_s, self._q)) @ H.transpose(0, 2, 1)
         else:
             S = J @ tracks.P[:, :3, :3] @ J.transpose(0, 2, 1)
         return h, H, S, visible
@@ -461,7 +395,7 @@ class Tracker:
         P = saved + self._manoeuvre_noise
         H = bracket.H[rows]
         if bracket.retro_s > 0:
-            S = H @ (P + _process_noise(bracket.retro_s, self._q)) @ H.transpose(0, 2, 1)
+            S = H @ (P + process_noise(bracket.retro_s, self._q)) @ H.transpose(0, 2, 1)
         else:
             S = H @ P @ H.transpose(0, 2, 1)
         tracks.P[rows] = P
@@ -530,84 +464,20 @@ class Tracker:
         """New tentative tracks from the unassigned spots; returns their ids."""
         if not bracket.unassigned.any():
             return []
-        camera, z = bracket.camera, bracket.z
-        idx = np.nonzero(bracket.unassigned)[0]
-        rays = camera.model.rays_world(z[idx, :2])
-        cutoff = bracket.timestamp_ns - int(self.config.pair_window_s * 1e9)
-        self._pending = [p for p in self._pending if p.timestamp_ns >= cutoff]
-        born = []
-        for i, ray in zip(idx, rays, strict=True):
-            if bracket.ranged[i]:
-                born.append(self._birth_from_range(bracket, i, ray))
-                continue
-            sigma_px = math.sqrt(bracket.variance[i, 0])
-            pending = _Pending(
-                camera.model.id,
-                bracket.timestamp_ns,
-                z[i, :2].copy(),
-                sigma_px,
-                camera.centre_m,
-                ray,
+        idx = bracket.unassigned
+        starts = self._birth.from_spots(
+            bracket.camera,
+            bracket.timestamp_ns,
+            bracket.z[idx],
+            bracket.variance[idx],
+            bracket.ranged[idx],
+        )
+        return [
+            self._spawn(
+                position, cov, bracket.camera.model.id, bracket.timestamp_ns, bracket.retro_s
             )
-            track_id = self._birth_from_rays(bracket, pending)
-            if track_id is not None:
-                born.append(track_id)
-        return born
-
-    def _birth_from_range(self, bracket: _Bracket, i: int, ray: np.ndarray) -> int:
-        """A track at bearing × range; σ across the ray from the pixel σ, along it from the
-        range σ (both scaled to the true distance)."""
-        camera = bracket.camera
-        range_m = bracket.z[i, 2]
-        distance = distance_from_range(np.array([range_m]), ray[None], self._axis, self._pattern)[0]
-        lateral = math.sqrt(bracket.variance[i, 0]) / camera.focal_px * distance
-        radial = math.sqrt(bracket.variance[i, 2]) * distance / range_m
-        along = np.outer(ray, ray)
-        cov = lateral**2 * (_EYE3 - along) + radial**2 * along
-        return self._spawn(
-            camera.centre_m + ray * distance,
-            cov,
-            camera.model.id,
-            bracket.timestamp_ns,
-            bracket.retro_s,
-        )
-
-    def _birth_from_rays(self, bracket: _Bracket, pending: _Pending) -> int | None:
-        """A track where this rangeless spot's ray meets another camera's recent one; else
-        the spot waits (``pair_window_s``) for a partner."""
-        partner = self._meeting_ray(pending)
-        if partner is None:
-            self._pending.append(pending)
-            return None
-        self._pending.remove(partner)
-        solution = solve_point(
-            [
-                PointObservation(self._cameras[p.camera_id].model, p.pixel_px, p.sigma_px)
-                for p in (partner, pending)
-            ],
-            emitter_axis=self._axis,
-            emitter_pattern=self._pattern,
-            initial_m=_closest_approach(partner, pending)[0],
-        )
-        if not solution.ok:
-            return None
-        return self._spawn(
-            solution.position_m,
-            solution.covariance_m2,
-            pending.camera_id,
-            bracket.timestamp_ns,
-            bracket.retro_s,
-        )
-
-    def _meeting_ray(self, pending: _Pending) -> _Pending | None:
-        best, best_gap = None, self.config.pair_gap_m
-        for other in self._pending:
-            if other.camera_id == pending.camera_id:
-                continue
-            approach = _closest_approach(other, pending)
-            if approach is not None and approach[1] < best_gap:
-                best, best_gap = other, approach[1]
-        return best
+            for position, cov in starts
+        ]
 
     def _spawn(self, position, cov, camera_id, timestamp_ns, retro_s) -> int:
         inflation = self.config.birth_inflation**2
@@ -618,10 +488,8 @@ class Tracker:
         x = np.concatenate([position, np.zeros(3)])
         track_id = self._next_id
         self._next_id += 1
-        self._tracks.add(track_id, x, P, timestamp_ns)
+        self._tracks.add(track_id, x, P, timestamp_ns, self.config.confirm_hits <= 1)
         self._track_cameras[track_id] = {camera_id: timestamp_ns}
-        if self.config.confirm_hits <= 1:
-            self._tracks.confirmed[-1] = True
         return track_id
 
     def _prune_duplicates(self) -> list[int]:
@@ -654,10 +522,12 @@ class Tracker:
             return []
         dt_s = (now_ns - self.time_ns) * 1e-9
         x, P = tracks.x[rows], tracks.P[rows]
+        if isinstance(rows, slice):  # views: the estimates must not change with the tracks
+            x, P = x.copy(), P.copy()
         if dt_s != 0:
-            F = _transition(dt_s)
+            F = transition(dt_s)
             x = x @ F.T
-            P = F @ P @ F.T + (_process_noise(dt_s, self._q) if dt_s > 0 else 0.0)
+            P = F @ P @ F.T + (process_noise(dt_s, self._q) if dt_s > 0 else 0.0)
         horizon = int(self.config.timeout_s * 1e9)
         out = []
         columns = zip(
@@ -684,20 +554,3 @@ class Tracker:
                 )
             )
         return out
-
-
-def _closest_approach(a: _Pending, b: _Pending) -> tuple[np.ndarray, float] | None:
-    """Midpoint of two rays' closest approach and the gap there (m); None if the rays are
-    parallel or meet behind either camera."""
-    w = a.centre_m - b.centre_m
-    ab = float(a.ray @ b.ray)
-    denominator = 1.0 - ab * ab
-    if denominator < 1e-9:
-        return None
-    aw, bw = float(a.ray @ w), float(b.ray @ w)
-    sa = (ab * bw - aw) / denominator
-    sb = (bw - ab * aw) / denominator
-    if sa <= 0 or sb <= 0:
-        return None
-    on_a, on_b = a.centre_m + sa * a.ray, b.centre_m + sb * b.ray
-    return 0.5 * (on_a + on_b), float(np.linalg.norm(on_a - on_b))
