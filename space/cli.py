@@ -107,7 +107,11 @@ def _bench_paper(args: argparse.Namespace) -> int:
 # Subcommands whose module defines add_arguments(parser) and run(args); the module is imported
 # only when its subcommand runs, so one command does not pay for the others' imports.
 MODULE_COMMANDS = {
+    "demo": ("space.demo", "the simulated room end to end: every node as its own process"),
+    "router": ("nodes.router", "a Zenoh router for a room"),
     "camera": ("nodes.camera", "run one camera node"),
+    "fusion": ("nodes.fusion", "run the fusion node: observations in, robot positions out"),
+    "watch": ("space.watch", "print robot positions as JSON lines"),
     "record": ("nodes.recorder", "log the room to Rerun (file, viewer or web viewer)"),
     "replay": ("space.replay", "re-run fusion from a recording, or publish it again"),
 }
@@ -216,6 +220,14 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--repeats", type=int, default=300, help="timed rounds (medians reported)")
     p.set_defaults(run=_bench_camera)
+
+    p = bench.add_parser("fusion", help="fusion accuracy, identity, throughput and latency")
+    words = [a for a in (sys.argv[1:] if argv is None else argv) if not a.startswith("-")]
+    if words[:2] == ["bench", "fusion"]:
+        from space.bench import fusion as fusion_bench
+
+        fusion_bench.add_arguments(p)
+        p.set_defaults(run=fusion_bench.run)
     return parser
 
 
