@@ -273,3 +273,13 @@ def test_a_router_port_in_use_is_named_and_nothing_is_left_running(
     assert lines[-1].startswith("space demo: the router did not start")
     assert "Address already in use" in lines[-1] and "Traceback" not in done.stderr
     assert not leftovers(marker)
+
+
+def test_a_camera_id_the_room_does_not_have_is_one_line() -> None:
+    done = subprocess.run(
+        [sys.executable, "-m", "nodes.simtime", "camera", "--config", str(EXAMPLE_ROOM),
+         "--camera", "cam9", "--start-ns", "0"],
+        cwd=ROOT, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
+    assert "no camera 'cam9' (known: cam0, cam1, cam2, cam3)" in done.stderr
