@@ -1,4 +1,4 @@
-"""Wand-free extrinsics on a simulated session of the example room: the issue's targets
+"""Wand-free extrinsics on a simulated session of the example room: the accuracy targets
 (focal length within 0.5 %, camera centres within 5 mm, orientations within 0.05° of the
 simulator's truth), the radiometric scale, and sessions that cannot work."""
 
