@@ -165,6 +165,7 @@ class FusionNode:
             try:
                 positions = self.step(obs)
             except Exception as exc:  # the node never ends on one observation
+                log.debug("fusion step failed on %s", key, exc_info=exc)
                 self.drop("fusion_error", key, f"{type(exc).__name__}: {exc}")
                 return
             if self.step.engine.tracker.dropped.get("late", 0) > late:
@@ -209,6 +210,7 @@ class FusionNode:
             live = {e.name for e in self.step.engine.estimates(self._now_ns())}
             for name in [n for n in self._latest if n not in live]:
                 del self._latest[name]
+                del self._position_keys[name]
             return dict(self._latest)
 
     def answer(self, selector: str) -> list[tuple[str, bytes]]:
@@ -225,6 +227,7 @@ class FusionNode:
             wall_s = time.monotonic()
             self._rate_mark = (wall_s, self.stats.observations, self.stats.positions)
             period_s = max(wall_s - mark_s, 1e-9)
+            self.latest()  # forgets the positions of tracks that ended
             tracks = len(self.step.engine.estimates(self._now_ns()))
             heard = dict(self._last_heard_ns)
             captured = dict(self._last_capture_ns)

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import io
 import json
-import socket
 import threading
 import time
 from pathlib import Path
@@ -14,6 +13,7 @@ from pathlib import Path
 import jsonschema
 import pytest
 
+from space.bench.fusion import free_port
 from space.client import (
     DEFAULT_ZENOH,
     PositionStream,
@@ -157,12 +157,6 @@ def test_watch_writes_schema_valid_json_lines() -> None:
     assert json.loads(lines[0])["robot"] == "track-2" and json.loads(lines[1])["robot"] == "alpha"
     assert position_line(position("track-2", 2, track=2)) == lines[2]
     stream.close()
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def test_over_zenoh_the_client_opens_and_closes_its_own_session() -> None:

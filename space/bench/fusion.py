@@ -807,8 +807,8 @@ def format_fusion_bench(result: dict[str, Any]) -> str:
         )
         lines.append(
             f"  3D RMS, every bound    {_fmt(r['rmse_all_bound_m'], 1e3)} mm   (p99 "
-            f"{_fmt(r['p99_all_bound_m'], 1e3)} mm; also positions right after an IRED's off "
-            "slot, which one camera sees first)"
+            f"{_fmt(r['p99_all_bound_m'], 1e3)} mm; with those one camera saw, e.g. first "
+            "after an IRED's off slot)"
         )
         lines.append(
             f"  1 camera               {_fmt(r['rel_err_single_pct'])} % of the distance"
