@@ -15,7 +15,7 @@ $(BIN)/space: pyproject.toml
 install: $(BIN)/space
 
 demo: install
-	$(BIN)/space bench paper
+	$(BIN)/space demo
 
 lint: install
 	$(BIN)/ruff format --check .

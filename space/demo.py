@@ -342,6 +342,7 @@ class DemoRun:
         self.conductor: ClockConductor | None = None
         self._last_truth_ns = -(10**18)
         self._stopped = False
+        self.ended_wall_s = time.monotonic()
 
     # --- setup ---------------------------------------------------------------------------
 
@@ -400,7 +401,7 @@ class DemoRun:
 
     # --- the loop ------------------------------------------------------------------------
 
-    def watch(self, room: RoomConfig, listener: Listener, start_ns: int, wall0: float) -> None:
+    def watch(self, listener: Listener, start_ns: int) -> None:
         conductor = self.conductor
         assert conductor is not None and conductor.limit_ns is not None
         end_ns = conductor.limit_ns
@@ -428,7 +429,9 @@ class DemoRun:
             elif now - last_move > NO_PROGRESS_S:
                 self.note(f"simulated time has not moved for {NO_PROGRESS_S:.0f} s; ending")
                 return
-            self.progress.status(self.status_line(listener, granted - start_ns, now - wall0))
+            began = conductor.started_wall_s
+            wall_s = 0.0 if began is None else now - began
+            self.progress.status(self.status_line(listener, granted - start_ns, wall_s))
             time.sleep(0.2)
         self.note("interrupted: stopping every node")
 
@@ -438,10 +441,15 @@ class DemoRun:
             brackets = " ".join(f"{c} {n}" for c, n in listener.observations.items())
             positions = len(listener.positions)
             bound = ", ".join(sorted(listener.bound)) or "none yet"
-        speed = f"{sim_s / wall_s:.2f}×" if wall_s > 0 and sim_s > 0 else "starting"
+        if wall_s > 1.0 and sim_s > 0:
+            speed = sim_s / wall_s
+            left_s = max(0.0, self.opts.seconds - sim_s) / speed
+            pace = f"{speed:.2f}× real time, ~{left_s:.0f} s to go"
+        else:
+            pace = "starting"
         return (
-            f"room time {sim_s:5.1f}/{self.opts.seconds:g} s ({speed} real time) | brackets "
-            f"{brackets} | positions {positions} | identified: {bound}"
+            f"room time {sim_s:5.1f}/{self.opts.seconds:g} s ({pace}) | brackets {brackets} | "
+            f"positions {positions} | identified: {bound}"
         )
 
     def note(self, text: str) -> None:
@@ -456,6 +464,7 @@ class DemoRun:
         if self._stopped:
             return
         self._stopped = True
+        self.ended_wall_s = time.monotonic()
         for child in self.cameras.values():
             child.stop()
         for cam_id, child in list(self.cameras.items()):
@@ -478,9 +487,8 @@ class DemoRun:
 
     def run(self) -> Summary:
         opts = self.opts
-        wall0 = time.monotonic()
+        room = self.prepare_room()  # Ctrl-C while calibrating simply ends the command
         with self.interrupt.installed():
-            room = self.prepare_room()
             config = str(room.path)
             router = self.spawn("router", "router", ["nodes.router", "--config", config],
                                 ROUTER_READY)  # fmt: skip
@@ -498,7 +506,7 @@ class DemoRun:
                         on_grant=lambda g: self.on_grant(room, transport, g),
                     )  # fmt: skip
                     try:
-                        self.run_nodes(room, config, start_ns, listener, wall0)
+                        self.run_nodes(room, config, start_ns, listener)
                     finally:
                         self.stop_all()
                         for handle in handles:
@@ -509,18 +517,18 @@ class DemoRun:
                 if out is not None:
                     out.close()
         end_ns = self.conductor.granted_ns if self.conductor else start_ns
+        began = self.conductor.started_wall_s if self.conductor else None
+        room_wall_s = 0.0 if began is None else self.ended_wall_s - began
         with listener.lock:
             positions = list(listener.positions)
             arrivals = dict(listener.observation_arrivals_ns)
             observations = dict(listener.observations)
         return summarise(
             room.robots, positions, arrivals, observations, start_ns, end_ns,
-            wall_s=time.monotonic() - wall0, rrd=str(opts.rrd), notes=self.notes,
+            wall_s=room_wall_s, rrd=str(opts.rrd), notes=self.notes,
         )  # fmt: skip
 
-    def run_nodes(
-        self, room: RoomConfig, config: str, start_ns: int, listener: Listener, wall0: float
-    ) -> None:
+    def run_nodes(self, room: RoomConfig, config: str, start_ns: int, listener: Listener) -> None:
         stamp = ["--start-ns", str(start_ns)]
         rrd = str(Path(self.opts.rrd).resolve())
         recorder = self.spawn(
@@ -542,7 +550,7 @@ class DemoRun:
                 f"camera {cam.id}", cam.id,
                 ["nodes.simtime", "camera", "--config", config, "--camera", cam.id, *stamp],
             )  # fmt: skip
-        self.watch(room, listener, start_ns, wall0)
+        self.watch(listener, start_ns)
         self.progress.clear()
 
 

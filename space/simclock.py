@@ -269,6 +269,11 @@ class ClockConductor:
         return self._granted_ns
 
     @property
+    def started_wall_s(self) -> float | None:
+        """``time.monotonic()`` when every participant had asked and time began to move."""
+        return self._wall_start
+
+    @property
     def active(self) -> set[str]:
         """Participants the next grant waits for."""
         return self.expected - self.stalled - self.left

@@ -152,3 +152,84 @@ def test_a_router_that_never_comes_is_named_in_one_line() -> None:
         client(endpoint, timeout_s=1.0)
     message = str(caught.value)
     assert "\n" not in message and f"connecting to {endpoint}" in message
+
+
+def test_a_program_without_space_reads_positions_with_the_plain_zenoh_api(tmp_path: Path) -> None:
+    """The README's "from anything else" recipe: zenoh alone, client of the room's router."""
+    import json
+
+    import zenoh
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = Router(room_file(tmp_path, endpoint))
+    position = {"schema": "space.position/1", "robot": "alpha", "position_m": [1.0, 2.0, 0.3]}
+    payload = json.dumps(position).encode()
+    heard: list[dict] = []
+    try:
+        with client(endpoint) as fusion:
+            answer = [("space/demo/robots/alpha/position", payload)]
+            fusion.declare_queryable("space/demo/robots/*/position", lambda selector: answer)
+            conf = zenoh.Config()
+            conf.insert_json5("mode", '"client"')
+            conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+            conf.insert_json5("scouting/multicast/enabled", "false")
+            with zenoh.open(conf) as session:
+                session.declare_subscriber(
+                    "space/demo/robots/*/position",
+                    lambda sample: heard.append(json.loads(sample.payload.to_bytes())),
+                )
+                latest = [
+                    json.loads(reply.ok.payload.to_bytes())["robot"]
+                    for reply in session.get("space/demo/robots/*/position")
+                    if reply.ok is not None
+                ]
+                assert wait_for(
+                    lambda: (fusion.publish("space/demo/robots/alpha/position", payload), heard)[1]
+                )
+    finally:
+        router.stop()
+    assert latest == ["alpha"] and heard[0]["position_m"] == [1.0, 2.0, 0.3]
+
+
+DEPLOY = ROOT / "deploy"
+
+
+def test_the_router_config_for_zenohd_loads_and_keeps_scouting_off() -> None:
+    import json
+
+    import zenoh
+
+    conf = zenoh.Config.from_file(str(DEPLOY / "zenoh-router.json5"))
+    assert json.loads(conf.get_json("mode")) == "router"
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(conf.get_json("scouting/gossip/enabled")) is False
+    # space router can start from it too; the room config's endpoints win.
+    from space.transport import zenoh_config
+
+    settings = ZenohSettings(mode="router", listen=("tcp/127.0.0.1:7999",),
+                             config_file=DEPLOY / "zenoh-router.json5")  # fmt: skip
+    assert json.loads(zenoh_config(settings).get_json("listen/endpoints")) == ["tcp/127.0.0.1:7999"]
+
+
+@pytest.mark.parametrize(
+    "unit", sorted((DEPLOY / "systemd").glob("*.service")), ids=lambda p: p.name
+)
+def test_each_unit_runs_a_space_command_with_options_it_has(unit: Path) -> None:
+    import shlex
+
+    from space.cli import build_parser
+
+    exec_start = next(
+        line.split("=", 1)[1] for line in unit.read_text().splitlines()
+        if line.startswith("ExecStart=")
+    )  # fmt: skip
+    command = exec_start[exec_start.index("/bin/space ") + len("/bin/space ") :].rstrip("'")
+    argv = [("x.rrd" if "$" in a else a.replace("%i", "cam0")) for a in shlex.split(command)]
+    args = build_parser(argv).parse_args(argv)
+    assert args.command == unit.stem.split("@")[0].removeprefix("space-").replace(
+        "recorder", "record"
+    )
+    assert str(args.config) == "/etc/space/room.toml"
+    assert "After=network-online.target" in unit.read_text()
+    if args.command in ("camera", "fusion"):  # they stamp and compare capture times
+        assert "time-sync.target" in unit.read_text()
