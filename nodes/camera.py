@@ -233,7 +233,9 @@ class _Node:
                     continue
                 self.failures = 0
                 self.backoff_s = self.options.backoff_initial_s
-                self.stats.state = "ok"
+                if self.stats.state != "ok":
+                    self.stats.state = "ok"
+                    self.publish_status()  # a recovery is news: say it now, not at the next tick
         finally:
             self.close_source()
             self.stats.state = "stopped"
