@@ -47,11 +47,15 @@ def bench_solver(count: int = 300, *, seed: int = 0, sigma_px: float = 0.2) -> d
     }
 
 
-def bench_throughput(duration_s: float = 20.0, *, seed: int = 0, repeats: int = 3) -> float:
+def bench_throughput(
+    duration_s: float = 20.0, *, seed: int = 0, repeats: int = 3, cpu_time: bool = True
+) -> float:
     """Camera observations (one camera's spot of one IRED) per second through the tracker's
     association and update, on one core: four unsynchronised cameras at 25 brackets/s, three
     robots, each bracket carrying every visible spot. Best of ``repeats`` runs over the same
-    pre-generated brackets (generation is not timed)."""
+    pre-generated brackets (generation is not timed). ``cpu_time``: per second of this
+    process's CPU time (other work on a shared machine does not count against it), else per
+    second of wall time."""
     cameras = room_cameras()
     trajectories = {
         "r1": circle((3.0, 2.5), 1.5, 20.0, 0.30),
@@ -63,8 +67,9 @@ def bench_throughput(duration_s: float = 20.0, *, seed: int = 0, repeats: int = 
     best = np.inf
     for _ in range(repeats):
         tracker = Tracker(cameras)
-        start = time.perf_counter()
+        clock = time.process_time if cpu_time else time.perf_counter
+        start = clock()
         for bracket in stream:
             tracker.update(bracket.camera_id, bracket.timestamp_ns, bracket.spots)
-        best = min(best, time.perf_counter() - start)
+        best = min(best, clock() - start)
     return spots / best

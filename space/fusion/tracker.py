@@ -154,8 +154,9 @@ class Association(NamedTuple):
 @dataclass
 class _Bracket:
     """One bracket being applied: its camera, capture time, how far it lags the tracker
-    (s, for retrodiction), the spots as arrays and which are still unassigned; ``h``/``H``
-    the tracks' predicted measurements and Jacobians in this camera."""
+    (s, for retrodiction), the spots as arrays and which are still unassigned; ``h``, ``J``
+    and ``HP`` the tracks' predicted measurements, their Jacobians w.r.t. position and the
+    measurement Jacobian times the state covariance, in this camera."""
 
     camera: CameraView
     timestamp_ns: int
@@ -165,7 +166,8 @@ class _Bracket:
     ranged: np.ndarray
     unassigned: np.ndarray = field(init=False)
     h: np.ndarray | None = None
-    H: np.ndarray | None = None
+    J: np.ndarray | None = None
+    HP: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.unassigned = np.ones(self.z.shape[0], dtype=bool)
@@ -246,7 +248,7 @@ class Tracker:
         bracket = _Bracket(camera, timestamp_ns, retro_s, z, variance, ranged)
         rows, expected = _NO_ROWS, ()
         if tracks.ids.size:
-            bracket.h, bracket.H, S, visible = self._predict_measurements(camera, retro_s)
+            S, visible = self._predict_measurements(bracket)
             if z.shape[0]:
                 rows = self._assign_all(bracket, S)
                 visible[rows] = False
@@ -316,22 +318,24 @@ class Tracker:
             self._track_cameras.pop(track_id, None)
         return died
 
-    def _predict_measurements(self, camera: CameraView, retro_s: float):
-        """Predicted measurements h (T, 3), Jacobians H (T, 3, 6), innovation covariances
-        without measurement noise S (T, 3, 3) and visibility (T,) of every track in ``camera``."""
-        tracks = self._tracks
+    def _predict_measurements(self, bracket: _Bracket) -> tuple[np.ndarray, np.ndarray]:
+        """Fill the bracket's predictions (``h``, ``J``, ``HP``) for every track; returns
+        the innovation covariances without measurement noise S (T, 3, 3) and visibility (T,).
+
+        A late bracket measures the retrodicted position p − Δ·v, so H = [J, −Δ·J], and the
+        process noise over Δ adds to S."""
+        tracks, retro_s = self._tracks, bracket.retro_s
         position = tracks.x[:, :3]
         if retro_s > 0:
             position = position - retro_s * tracks.x[:, 3:]
-        h, J, visible = measure(camera, position, self._axis, self._pattern)
-        H = np.zeros((position.shape[0], 3, 6))
-        H[:, :, :3] = J
+        bracket.h, J, visible = measure(bracket.camera, position, self._axis, self._pattern)
+        bracket.J = J
+        bracket.HP = _times_covariance(J, tracks.P, retro_s)
+        S = _innovation(bracket.HP, J, retro_s)
         if retro_s > 0:
-            H[:, :, 3:] = -retro_s * J
-            S = H @ (tracks.P + process_noise(retro_s, self._q)) @ H.transpose(0, 2, 1)
-        else:
-            S = J @ tracks.P[:, :3, :3] @ J.transpose(0, 2, 1)
-        return h, H, S, visible
+            noise = process_noise(retro_s, self._q)[None]
+            S = S + _innovation(_times_covariance(J, noise, retro_s), J, retro_s)
+        return S, visible
 
     def _assign_all(self, bracket: _Bracket, S: np.ndarray) -> np.ndarray:
         """Associate the bracket's spots and update the tracks that take one, in up to three
@@ -357,10 +361,18 @@ class Tracker:
                 updated = np.concatenate([updated, self._assign_manoeuvring(bracket, rest)])
         return updated
 
-    def _assign(self, bracket: _Bracket, rows: np.ndarray, S: np.ndarray, with_range: bool):
+    def _assign(
+        self,
+        bracket: _Bracket,
+        rows: np.ndarray,
+        S: np.ndarray,
+        with_range: bool,
+        HP: np.ndarray | None = None,
+    ) -> np.ndarray:
         """Associate the still unassigned spots to tracks ``rows`` (whose innovation
-        covariances without measurement noise are ``S``) and update the tracks that take one;
-        marks those spots and returns the updated rows."""
+        covariances without measurement noise are ``S`` and, if not the bracket's, H·P
+        ``HP``) and update the tracks that take one; marks those spots and returns the
+        updated rows."""
         first = with_range and rows.size == self._tracks.ids.size
         if first:  # every spot and every track: no subsets to gather
             cols = np.arange(bracket.z.shape[0])
@@ -379,27 +391,27 @@ class Tracker:
         )
         if not picked.size:
             return _NO_ROWS
-        picked = rows[picked]
+        picked_local, picked = picked, rows[picked]
         # Every track updated (the usual bracket): plain slicing instead of gathering.
         index = slice(None) if picked.size == self._tracks.ids.size else picked
-        self._correct(
-            index, bracket.H[index], S_inv, nu, bracket.camera.model.id, bracket.timestamp_ns
-        )
+        HP = bracket.HP[index] if HP is None else HP[picked_local]
+        self._correct(index, HP, S_inv, nu, bracket.camera.model.id, bracket.timestamp_ns)
         bracket.unassigned[cols[spots]] = False
         return picked
 
     def _assign_manoeuvring(self, bracket: _Bracket, rows: np.ndarray) -> np.ndarray:
         """Pass 3 of ``_assign_all``: tracks that take a spot keep the inflated covariance."""
-        tracks = self._tracks
+        tracks, retro_s = self._tracks, bracket.retro_s
         saved = tracks.P[rows].copy()
         P = saved + self._manoeuvre_noise
-        H = bracket.H[rows]
-        if bracket.retro_s > 0:
-            S = H @ (P + process_noise(bracket.retro_s, self._q)) @ H.transpose(0, 2, 1)
-        else:
-            S = H @ P @ H.transpose(0, 2, 1)
+        J = bracket.J[rows]
+        HP = _times_covariance(J, P, retro_s)
+        S = _innovation(HP, J, retro_s)
+        if retro_s > 0:
+            noise = process_noise(retro_s, self._q)[None]
+            S = S + _innovation(_times_covariance(J, noise, retro_s), J, retro_s)
         tracks.P[rows] = P
-        picked = self._assign(bracket, rows, S, with_range=False)
+        picked = self._assign(bracket, rows, S, with_range=False, HP=HP)
         untouched = ~np.isin(rows, picked)
         tracks.P[rows[untouched]] = saved[untouched]
         return picked
@@ -440,12 +452,12 @@ class Tracker:
         keep = allowed[rows, cols]
         return rows[keep], cols[keep]
 
-    def _correct(self, rows, H, S_inv, nu, camera_id: str, timestamp_ns: int) -> None:
+    def _correct(self, rows, HP, S_inv, nu, camera_id: str, timestamp_ns: int) -> None:
         """Kalman update of tracks ``rows`` (index array, or a slice of all in order) with
-        innovations ``nu`` (k, 3) whose inverse covariances are ``S_inv`` (k, 3, 3)."""
+        innovations ``nu`` (k, 3) whose inverse covariances are ``S_inv`` (k, 3, 3); ``HP``
+        (k, 3, 6) is the measurement Jacobian times the tracks' covariance."""
         tracks = self._tracks
         P = tracks.P[rows]
-        HP = H @ P
         gain = HP.transpose(0, 2, 1) @ S_inv
         tracks.x[rows] += (gain @ nu[:, :, None])[:, :, 0]
         P = P - gain @ HP
@@ -554,3 +566,18 @@ class Tracker:
                 )
             )
         return out
+
+
+def _times_covariance(J: np.ndarray, P: np.ndarray, retro_s: float) -> np.ndarray:
+    """H·P (k, 3, 6) for H = [J, −retro_s·J] (J (k, 3, 3) w.r.t. position), P (k, 6, 6)."""
+    if retro_s > 0:
+        return J @ (P[:, :3, :] - retro_s * P[:, 3:, :])
+    return J @ P[:, :3, :]
+
+
+def _innovation(HP: np.ndarray, J: np.ndarray, retro_s: float) -> np.ndarray:
+    """H·P·Hᵀ (k, 3, 3) from H·P, for H = [J, −retro_s·J]."""
+    JT = J.transpose(0, 2, 1)
+    if retro_s > 0:
+        return (HP[:, :, :3] - retro_s * HP[:, :, 3:]) @ JT
+    return HP[:, :, :3] @ JT
