@@ -183,12 +183,6 @@ def _out_paths(room: RoomConfig, out_dir: Path | None) -> dict[str, Path]:
     return paths
 
 
-# Room cameras see IRED spots 2–3 px across: a 40 px ROI holds their light with a wide margin
-# and, with the background annulus beyond 10 px, carries far less background noise than the
-# paper's 100 px (example room, 2–6 m: per-bracket distance RMS 0.39 % against 0.60 %).
-ROOM_SETTINGS = MeasureSettings(roi_px=40)
-
-
 def calibrate_room_sim(
     room: RoomConfig,
     out_dir: Path | None,
@@ -200,7 +194,6 @@ def calibrate_room_sim(
     wand_positions: int = 160,
     report_dir: Path | None = None,
     progress: Progress = _quiet,
-    settings: MeasureSettings | None = None,
 ) -> dict[str, Path]:
     """Calibrate every camera of ``room`` (all ``sim`` sources) from simulated captures and
     write one complete calibration file per camera (response, radiometric, falloff,
@@ -213,15 +206,14 @@ def calibrate_room_sim(
     Files go to ``out_dir / <name of each camera's calibration file>`` (``out_dir`` None: the
     paths the room config names). Captures are rendered into ``work_dir`` (kept) or kept in
     memory. ``report_dir``: PNG reports of every procedure go there. Returns
-    ``{camera id: file written}``. ``settings``: how E_r is measured (ROI size, background),
-    recorded in every file for the nodes to use; by default :data:`ROOM_SETTINGS`.
+    ``{camera id: file written}``.
     """
     if extrinsics not in EXTRINSICS_METHODS:
         raise CalibrationError(
             f"extrinsics must be one of {', '.join(EXTRINSICS_METHODS)}, got {extrinsics!r}"
         )
     paths = _out_paths(room, out_dir)
-    settings = settings or ROOM_SETTINGS
+    settings = MeasureSettings()
     keep = work_dir is not None
     with tempfile.TemporaryDirectory(prefix="space-calib-") as tmp:
         work = Path(work_dir) if keep else Path(tmp)
