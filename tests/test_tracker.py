@@ -241,3 +241,21 @@ def test_scalar_and_vector_measurement_models_agree(camera_index, exponent, seed
     front = CAMERAS[camera_index].pose.to_cam(positions)[:, 2] > 0.1
     np.testing.assert_allclose(h1[front], h2[front], rtol=1e-10, atol=1e-8)
     np.testing.assert_allclose(J1[front], J2[front], rtol=1e-8, atol=1e-8)
+
+
+def test_rangeless_births_of_two_robots_at_once():
+    """Several rays waiting for a partner: pairing one must not compare the others' arrays."""
+    trajectories = {
+        "r1": line((3.0, 2.0, 0.3), (3.3, 2.2, 0.3), 4.0),
+        "r2": line((1.5, 3.5, 0.3), (1.8, 3.2, 0.3), 4.0),
+    }
+    stream = brackets(CAMERAS, trajectories, duration_s=2.0, rng=np.random.default_rng(7))
+    tracker = Tracker(CAMERAS)
+    for b in stream:
+        rangeless = [Spot(s.pixel_px, s.sigma_px, None, None, ("saturated",)) for s in b.spots]
+        tracker.update(b.camera_id, b.timestamp_ns, rangeless)
+    truth = truth_at(trajectories, tracker.time_ns)
+    estimates = tracker.estimates()
+    assert len(estimates) == 2
+    for robot in truth.values():
+        assert min(np.linalg.norm(e.position_m - robot) for e in estimates) < 0.01

@@ -19,7 +19,7 @@ from space.fusion.range_model import distance_from_range
 from space.fusion.solver import PointObservation, solve_point
 
 
-@dataclass
+@dataclass(eq=False)  # removed from a list by identity: its arrays do not compare
 class _Pending:
     """An unassigned rangeless spot waiting for a second camera's ray to meet."""
 
