@@ -104,17 +104,20 @@ def test_time_never_runs_ahead_of_real_time_at_max_speed_one() -> None:
     clock = SharedClock(bus, "r", START, "a")
     conductor.start()
     wall0 = time.monotonic()
-    done = threading.Event()
-    threading.Thread(
-        target=lambda: (clock.sleep_until(START + 10**12), done.set()), daemon=True
-    ).start()
+    stop = threading.Event()
+    result: list[bool] = []
+    sleeper = threading.Thread(
+        target=lambda: result.append(clock.sleep_until(START + 10**12, stop)), daemon=True
+    )
+    sleeper.start()
     time.sleep(0.3)
     elapsed_ns = (time.monotonic() - wall0) * 1e9
     granted = conductor.granted_ns - START
-    clock.stop.set()
+    stop.set()
+    sleeper.join(2)
     conductor.stop()
     assert 0 < granted <= elapsed_ns
-    assert not done.is_set()
+    assert result == [False]  # still far from the time it asked for when told to stop
 
 
 def test_the_limit_is_never_passed() -> None:
