@@ -163,7 +163,7 @@ def test_off_axis_corrected_distances_across_the_field_are_unbiased_and_honest(f
 
 
 def test_distance_error_target_across_the_field(field):
-    """The issue's target: every place's distance within 1.5 % (mean of its brackets), and
+    """The field target: every place's distance within 1.5 % (mean of its brackets), and
     every single bracket within 3 %."""
     brackets, means = field
     assert np.abs(means).max() <= 0.015

@@ -1,4 +1,4 @@
-"""The issue's commands end to end on small simulated data, through frame folders."""
+"""The calibrate and measure commands end to end on small simulated data, through frame folders."""
 
 import json
 import subprocess
