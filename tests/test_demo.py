@@ -139,7 +139,7 @@ def test_the_demo_room_takes_the_first_cameras_and_robots_and_moves_the_noise_se
 
 def test_the_run_ends_just_before_a_bracket_starts(example) -> None:
     end = end_of_run_ns(example, T0, 3.5)
-    assert end == T0 + 44 * 80_000_000 - 1  # 12.5 brackets/s: 80 ms each
+    assert end == T0 + 35 * 100_000_000 - 1  # 10 brackets/s: 100 ms each
 
 
 # ----------------------------------------------------------------------------- processes
@@ -157,9 +157,9 @@ def test_demo_runs_the_room_to_its_summary_and_recording(
     # Far below what a timing or calibration fault gives (centimetres to metres).
     assert alpha["rmse_m"] < 0.03 and alpha["p95_m"] < 0.06
     assert alpha["misidentified"] == 0 and alpha["seen_multi_share"] > 0.4
-    assert summary["simulated_s"] == pytest.approx(3.52, abs=1e-6)
+    assert summary["simulated_s"] == pytest.approx(3.5, abs=1e-6)
     assert 0 < summary["latency_p99_ms"] < 1000
-    assert summary["observations"]["cam0"] >= 40 and summary["notes"] == []
+    assert summary["observations"]["cam0"] >= 30 and summary["notes"] == []
     assert "room time" in run.stderr  # the progress display
     done = subprocess.run([*rerun_cli(), "rrd", "verify", str(run.rrd)], capture_output=True)
     assert done.returncode == 0, done.stderr
