@@ -49,9 +49,11 @@ from typing import TextIO
 from space.config import RoomConfig, load_room
 from space.demo_room import (
     EXAMPLE_ROOM,
+    calibration_folder,
     default_cache_dir,
     demo_room,
     ensure_calibration,
+    is_calibrated,
     write_room,
 )
 from space.demo_summary import Summary, format_summary, summarise
@@ -234,14 +236,17 @@ class DemoRun:
             probe = demo_room(base, endpoint=endpoint, calibration_dir=self.run_dir,
                               cameras=opts.cameras, robots=opts.robots, seed=opts.seed)  # fmt: skip
             cache = opts.cache_dir or default_cache_dir()
-            self.progress.say(
-                f"calibration of {len(probe.cameras)} simulated cameras (cached in {cache})"
-            )
+            fresh = not is_calibrated(probe, calibration_folder(probe, cache))
+            if fresh:
+                self.progress.say(
+                    f"calibrating the {len(probe.cameras)} simulated cameras from simulated "
+                    f"captures (once; kept in {cache})"
+                )
             started = time.monotonic()
             calibration = ensure_calibration(
                 probe, cache, progress=lambda step: self.progress.status(f"calibrating: {step}")
             )
-            if time.monotonic() - started > 1.0:
+            if fresh:
                 self.progress.say(f"calibrated in {time.monotonic() - started:.0f} s")
         room = demo_room(base, endpoint=endpoint, calibration_dir=Path(calibration),
                          cameras=opts.cameras, robots=opts.robots, seed=opts.seed)  # fmt: skip
@@ -398,6 +403,8 @@ class DemoRun:
         end_ns = self.conductor.granted_ns if self.conductor else start_ns
         began = self.conductor.started_wall_s if self.conductor else None
         room_wall_s = 0.0 if began is None else self.ended_wall_s - began
+        if listener.bad:
+            self.notes.append(f"{listener.bad} messages heard that did not decode")
         with listener.lock:
             positions = list(listener.positions)
             arrivals = dict(listener.observation_arrivals_ns)

@@ -119,6 +119,16 @@ def calibration_key(room: RoomConfig, seed: int = CALIBRATION_SEED) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+def calibration_folder(room: RoomConfig, cache_dir: Path, seed: int = CALIBRATION_SEED) -> Path:
+    """Where ``room``'s calibration is cached under ``cache_dir``."""
+    return Path(cache_dir) / "demo-calibration" / calibration_key(room, seed)
+
+
+def is_calibrated(room: RoomConfig, folder: Path) -> bool:
+    """Whether ``folder`` holds a calibration file for every camera of ``room``."""
+    return all((Path(folder) / f"{cam.id}.toml").is_file() for cam in room.cameras)
+
+
 def ensure_calibration(
     room: RoomConfig,
     cache_dir: Path,
@@ -128,8 +138,8 @@ def ensure_calibration(
 ) -> Path:
     """The folder of ``room``'s calibration files (``<camera id>.toml``), calibrating from
     simulated captures into ``cache_dir`` the first time."""
-    folder = Path(cache_dir) / "demo-calibration" / calibration_key(room, seed)
-    if all((folder / f"{cam.id}.toml").is_file() for cam in room.cameras):
+    folder = calibration_folder(room, cache_dir, seed)
+    if is_calibrated(room, folder):
         return folder
     shutil.rmtree(folder, ignore_errors=True)  # an incomplete one
     from calibration.room import calibrate_room_sim

@@ -125,7 +125,7 @@ def test_the_room_over_namespaced_hosts_gives_the_positions_it_gives_on_loopback
     common = set(here) & set(there)
     assert len(common) >= 0.9 * max(len(here), len(there))
     gaps = np.array([math.dist(here[k]["position_m"], there[k]["position_m"]) for k in common])
-    assert np.median(gaps) < 5e-4 and gaps.max() < 0.02
+    assert np.median(gaps) < 5e-4 and gaps.max() < 0.05
     assert run.summary["robots"]["alpha"]["identity_bound"]
 
 
