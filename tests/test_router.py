@@ -233,3 +233,21 @@ def test_each_unit_runs_a_space_command_with_options_it_has(unit: Path) -> None:
     assert "After=network-online.target" in unit.read_text()
     if args.command in ("camera", "fusion"):  # they stamp and compare capture times
         assert "time-sync.target" in unit.read_text()
+
+
+def test_clients_carry_on_when_their_router_restarts(tmp_path: Path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    config = room_file(tmp_path, endpoint)
+    router = Router(config)
+    heard: list[bytes] = []
+    try:
+        with client(endpoint) as camera, client(endpoint) as fusion:
+            fusion.subscribe("space/demo/cameras/*/observations", lambda k, p: heard.append(p))
+            key = "space/demo/cameras/cam0/observations"
+            assert wait_for(lambda: (camera.publish(key, b"before"), heard)[1])
+            router.proc.kill()
+            router.proc.wait(5)
+            router = Router(config)
+            assert wait_for(lambda: (camera.publish(key, b"after"), b"after" in heard)[1], 20)
+    finally:
+        router.stop()
