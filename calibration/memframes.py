@@ -14,7 +14,7 @@ from types import MappingProxyType
 import numpy as np
 
 from space.errors import FrameFolderError
-from space.frames import KNOWN_COLUMNS, FrameFolder, FrameRecord
+from space.frames import KNOWN_COLUMNS, FrameFolder, FrameRecord, check_new_frame
 
 
 class MemoryFrameFolder(FrameFolder):
@@ -55,15 +55,7 @@ class MemoryFolderWriter:
         distance_m: float | None = None,
         **extra: object,
     ) -> str:
-        if image.ndim != 2 or image.dtype not in (np.uint8, np.uint16):
-            raise FrameFolderError(
-                f"{self.name}: frames must be 2D uint8 or uint16, got {image.dtype} {image.shape}"
-            )
-        unknown = set(extra) - set(self.columns)
-        if unknown:
-            raise FrameFolderError(
-                f"{self.name}: undeclared column(s) {', '.join(sorted(unknown))}"
-            )
+        check_new_frame(self.name, image, extra, self.columns)
         name = f"{camera}_{bracket:06d}_{len(self._records):06d}.png"
         self._images[name] = image
         self._records.append(

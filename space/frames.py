@@ -189,6 +189,19 @@ def read_frame_folder(path: str | Path) -> FrameFolder:
     return FrameFolder(folder, tuple(records))
 
 
+def check_new_frame(
+    where: str, image: np.ndarray, extra: Mapping[str, object], columns: tuple[str, ...]
+) -> None:
+    """Refuse a frame a folder cannot hold: not 2D uint8/uint16, or an undeclared column."""
+    if image.ndim != 2 or image.dtype not in (np.uint8, np.uint16):
+        raise FrameFolderError(
+            f"{where}: frames must be 2D uint8 or uint16, got {image.dtype} {image.shape}"
+        )
+    unknown = set(extra) - set(columns)
+    if unknown:
+        raise FrameFolderError(f"{where}: undeclared column(s) {', '.join(sorted(unknown))}")
+
+
 class FrameFolderWriter:
     """Write a frame folder: ``add()`` each image, ``close()`` (or leave the ``with``) to finish.
 
@@ -225,10 +238,7 @@ class FrameFolderWriter:
         **extra: object,
     ) -> str:
         """Write ``image`` (2D uint8 or uint16) as PNG and record it; returns the file name."""
-        if image.ndim != 2 or image.dtype not in (np.uint8, np.uint16):
-            raise FrameFolderError(
-                f"{self.path}: frames must be 2D uint8 or uint16, got {image.dtype} {image.shape}"
-            )
+        check_new_frame(str(self.path), image, extra, self.columns)
         name = f"{camera}_{bracket:06d}_{self._count:06d}.png"
         if not cv2.imwrite(str(self.path / name), image):
             raise FrameFolderError(f"{self.path / name}: cannot be written")
@@ -241,10 +251,6 @@ class FrameFolderWriter:
             "current_ma": repr(float(current_ma)),
             "distance_m": "" if distance_m is None else repr(float(distance_m)),
         }
-        unknown = set(extra) - set(self.columns)
-        if unknown:
-            names = ", ".join(sorted(unknown))
-            raise FrameFolderError(f"{self.path}: undeclared column(s) {names}")
         row.update({k: str(v) for k, v in extra.items()})
         self._writer.writerow(row)
         self._handle.flush()
