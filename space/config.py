@@ -67,10 +67,16 @@ class FusionParams:
     """Parameters of the fusion node (solver, tracker, identity decoder, health reporting).
 
     ``gate_chi2``: Mahalanobis gate on a spot's pixel innovation (χ², 2 degrees of freedom).
-    ``robust_loss``/``robust_loss_scale``: scipy ``least_squares`` loss and ``f_scale`` in units of
-    normalised residuals. ``identity_cycle_ns``: duration of one bit of the robots' identity codes;
-    bit k of a code of length L is active during [k·T, (k+1)·T) modulo L·T on the room's clock.
-    ``identity_bind_cycles``: bits of evidence needed before a track is bound to a robot.
+    ``process_noise_m_s2``/``vertical_process_noise_m_s2``: σ of the constant-velocity filter's
+    white acceleration, horizontally and vertically (m/s²).
+    ``robust_loss``/``robust_loss_scale``: the loss that weights down measurements beyond
+    ``robust_loss_scale`` normalised residuals (the filter's update and the births' solver).
+    ``use_height_prior``/``height_prior_sigma_m``: a track bound to a robot is held near that
+    robot's ``ired_height_m`` within this σ. ``identity_cycle_ns``: duration of one bit of the
+    robots' identity codes; bit k of a code of length L is active during [k·T, (k+1)·T) modulo
+    L·T on the room's clock.
+    ``identity_bind_cycles``: bits of evidence needed before a track is bound to a robot (at
+    least one period of the codes is always needed).
     ``max_timestamp_skew_s``: observations further than this from the node's clock are dropped.
     ``camera_timeout_s``: a camera silent for longer is reported missing.
     """
@@ -79,13 +85,14 @@ class FusionParams:
     track_timeout_s: float = 1.0
     confirm_updates: int = 3
     birth_gate_m: float = 0.1
-    process_noise_m_s2: float = 2.0
+    process_noise_m_s2: float = 0.2
+    vertical_process_noise_m_s2: float = 0.05
     robust_loss: str = "huber"
     robust_loss_scale: float = 2.5
     use_height_prior: bool = True
     height_prior_sigma_m: float = 0.01
     identity_cycle_ns: int = 200_000_000
-    identity_bind_cycles: int = 16
+    identity_bind_cycles: int = 8
     max_timestamp_skew_s: float = 2.0
     camera_timeout_s: float = 2.0
     status_period_s: float = 1.0
@@ -550,6 +557,9 @@ def _read_fusion(t: _Table) -> FusionParams:
         confirm_updates=t.get("confirm_updates", pos_i, d.confirm_updates),
         birth_gate_m=t.get("birth_gate_m", pos_f, d.birth_gate_m),
         process_noise_m_s2=t.get("process_noise_m_s2", pos_f, d.process_noise_m_s2),
+        vertical_process_noise_m_s2=t.get(
+            "vertical_process_noise_m_s2", pos_f, d.vertical_process_noise_m_s2
+        ),
         robust_loss=t.get("robust_loss", _one_of(ROBUST_LOSSES), d.robust_loss),
         robust_loss_scale=t.get("robust_loss_scale", pos_f, d.robust_loss_scale),
         use_height_prior=t.get("use_height_prior", _bool, d.use_height_prior),

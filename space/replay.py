@@ -62,20 +62,28 @@ def fusion_configs(
     params: FusionParams, robots: Sequence[RobotConfig]
 ) -> tuple[TrackerConfig, IdentityConfig]:
     """The engine's tracker and identity-decoder settings from the room's fusion parameters:
-    track timeout, confirmation count, acceleration noise, the association gate (χ², 2 dof,
-    as a probability), the birth gate, the identity cycle and the IREDs' common axis."""
+    track timeout, confirmation count, acceleration noise (horizontal and vertical), the
+    association gate (χ², 2 dof, as a probability), the birth gate, the robust loss, the
+    height prior's σ, the identity cycle and evidence needed to bind, and the IREDs' common
+    axis."""
     axes = {tuple(r.ired_axis) for r in robots}
     if len(axes) > 1:
         raise ReplayError(f"fusion: the robots' IREDs point different ways {sorted(axes)}")
     tracker = TrackerConfig(
         accel_noise_m_s2=params.process_noise_m_s2,
+        vertical_accel_noise_m_s2=params.vertical_process_noise_m_s2,
         gate_probability=float(chi2.cdf(params.gate_chi2, 2)),
         confirm_hits=params.confirm_updates,
         timeout_s=params.track_timeout_s,
         pair_gap_m=params.birth_gate_m,
         emitter_axis=axes.pop() if axes else (0.0, 0.0, 1.0),
+        loss=params.robust_loss,
+        loss_scale=params.robust_loss_scale,
+        height_sigma_m=params.height_prior_sigma_m,
     )
-    identity = IdentityConfig(cycle_s=params.identity_cycle_ns / 1e9)
+    identity = IdentityConfig(
+        cycle_s=params.identity_cycle_ns / 1e9, min_slots=params.identity_bind_cycles
+    )
     return tracker, identity
 
 
@@ -111,6 +119,9 @@ class FusionStep:
             {r.id: r.identity_code for r in room.robots},
             tracker=tracker or default_tracker,
             identity=identity or default_identity,
+            heights_m={r.id: r.ired_height_m for r in room.robots}
+            if room.fusion.use_height_prior
+            else None,
         )
 
     def __call__(self, obs: Observation) -> list[Position]:

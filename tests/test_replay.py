@@ -89,7 +89,7 @@ def test_replay_with_other_parameters_gives_other_positions(
 ) -> None:
     room = session["room"]
     slower = dataclasses.replace(
-        room, fusion=dataclasses.replace(room.fusion, confirm_updates=12, process_noise_m_s2=0.2)
+        room, fusion=dataclasses.replace(room.fusion, confirm_updates=12, process_noise_m_s2=2.0)
     )
     config = dump_room(slower, session["folder"] / "slower.toml")
     result = replay_json(capsys, str(session["rrd"]), "--json", "--config", str(config))

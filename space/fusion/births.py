@@ -41,6 +41,8 @@ class Births:
         pattern: Callable[[np.ndarray], np.ndarray],
         pair_window_s: float,
         pair_gap_m: float,
+        loss: str = "linear",
+        loss_scale: float = 2.5,
     ) -> None:
         self._cameras = cameras
         self._axis = emitter_axis
@@ -48,6 +50,7 @@ class Births:
         self._window_ns = int(pair_window_s * 1e9)
         self._gap_m = pair_gap_m
         self._pending: list[_Pending] = []
+        self._loss, self._loss_scale = loss, loss_scale
 
     def from_spots(
         self,
@@ -112,6 +115,8 @@ class Births:
             emitter_axis=self._axis,
             emitter_pattern=self._pattern,
             initial_m=_closest_approach(partner, pending)[0],
+            loss=self._loss,
+            loss_scale=self._loss_scale,
         )
         return (solution.position_m, solution.covariance_m2) if solution.ok else None
 

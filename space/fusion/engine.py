@@ -8,6 +8,7 @@ association to the decoder, and names tracks: a bound track by its robot id, oth
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from typing import NamedTuple
 
@@ -42,7 +43,9 @@ class Fusion:
     """Tracks and identifies robots from asynchronous camera brackets.
 
     ``codes``: robot id -> identity code. The tracker's timeout must outlast every code's
-    longest off stretch, or tracks would die while their IRED is dark.
+    longest off stretch, or tracks would die while their IRED is dark. ``heights_m``: robot
+    id -> IRED height (m), held as a prior on the tracks bound to those robots (see
+    ``TrackerConfig.height_sigma_m``); None: no height prior.
     """
 
     def __init__(
@@ -52,6 +55,7 @@ class Fusion:
         *,
         tracker: TrackerConfig | None = None,
         identity: IdentityConfig | None = None,
+        heights_m: Mapping[str, float] | None = None,
     ) -> None:
         tracker = tracker or TrackerConfig()
         identity = identity or IdentityConfig()
@@ -63,7 +67,13 @@ class Fusion:
                     f"track timeout {tracker.timeout_s} s must exceed that plus one cycle"
                 )
         self.identity = IdentityDecoder(codes, identity)
-        self.tracker = Tracker(cameras, tracker, known_off=self.identity.known_off)
+        self._heights = dict(heights_m or {})
+        self.tracker = Tracker(
+            cameras,
+            tracker,
+            known_off=self.identity.known_off,
+            height_prior=self._height_prior if self._heights else None,
+        )
 
     def update(
         self, camera_id: str, timestamp_ns: int, spots: Sequence[Spot]
@@ -76,6 +86,14 @@ class Fusion:
     def estimates(self, now_ns: int | None = None) -> list[RobotEstimate]:
         """Every live confirmed track predicted to ``now_ns``, named."""
         return [self._named(e) for e in self.tracker.estimates(now_ns)]
+
+    def _height_prior(self, track_ids: np.ndarray) -> np.ndarray:
+        """(T,) the IRED height of each track's bound robot, NaN where unbound."""
+        robot_of = self.identity.robot_of
+        heights = self._heights
+        return np.array(
+            [heights.get(robot_of(t), math.nan) for t in track_ids.tolist()], dtype=np.float64
+        )
 
     def _named(self, estimate: TrackEstimate) -> RobotEstimate:
         robot = self.identity.robot_of(estimate.track_id)

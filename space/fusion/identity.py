@@ -30,7 +30,8 @@ from space.fusion.tracker import Association
 @dataclass(frozen=True)
 class IdentityConfig:
     """Decoder parameters: ``cycle_s`` code slot length T; ``guard_s`` ignored margin at slot
-    boundaries; ``min_slots`` read slots before binding (None: one code period);
+    boundaries; ``min_slots`` read slots before binding (never fewer than one code period,
+    the default);
     ``max_mismatch_fraction`` tolerated misreads; ``min_margin_slots`` lead over the
     second-best code; ``min_seen_fraction`` of a slot's brackets that must see a track for a 1;
     ``history_slots`` slots of evidence kept per track."""
@@ -88,7 +89,7 @@ class IdentityDecoder:
             dtype=bool,
         ).reshape(len(self._robots), self._period)
         self._check_distinct()
-        self._min_slots = config.min_slots if config.min_slots is not None else self._period
+        self._min_slots = max(config.min_slots or 0, self._period)
         self._cycle_ns = config.cycle_s * 1e9
         self._guard = config.guard_s / config.cycle_s
         # per track: slot -> [seen brackets, expected-but-unseen brackets]

@@ -2,7 +2,8 @@
 
 State per track: [x y z vx vy vz] (m, m/s). Over dt the state moves by F = [[I, dt·I], [0, I]]
 and gains the process noise q·[[dt³/3·I, dt²/2·I], [dt²/2·I, dt·I]] of a white acceleration
-with spectral density q (m²/s³).
+with spectral density q (m²/s³); q may differ per axis (robots on a floor hardly accelerate
+vertically), q = diag(q_x, q_y, q_z) then.
 """
 
 from __future__ import annotations
@@ -12,21 +13,34 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
-def _block(rows: slice, cols: slice) -> np.ndarray:
+def _block(rows: slice, cols: slice, axis: int) -> np.ndarray:
     block = np.zeros((6, 6))
-    block[rows, cols] = np.eye(3)
+    block[rows, cols] = np.diag(np.eye(3)[axis])
     return block
 
 
 _POS, _VEL = slice(0, 3), slice(3, 6)
+# (3 axes, 3 powers of dt, 36): the unit process noise of each axis and term.
 _Q_BLOCKS = np.stack(
-    [_block(_POS, _POS), _block(_POS, _VEL) + _block(_VEL, _POS), _block(_VEL, _VEL)]
-).reshape(3, 36)
+    [
+        np.stack(
+            [
+                _block(_POS, _POS, a),
+                _block(_POS, _VEL, a) + _block(_VEL, _POS, a),
+                _block(_VEL, _VEL, a),
+            ]
+        ).reshape(3, 36)
+        for a in range(3)
+    ]
+)
 
 
-def process_noise(dt_s: float, q: float) -> np.ndarray:
-    """(6, 6) process noise over ``dt_s`` s with spectral density ``q`` m²/s³."""
-    return np.dot((q * dt_s**3 / 3, q * dt_s * dt_s / 2, q * dt_s), _Q_BLOCKS).reshape(6, 6)
+def process_noise(dt_s: float, q: float | np.ndarray) -> np.ndarray:
+    """(6, 6) process noise over ``dt_s`` s with spectral density ``q`` m²/s³: a scalar, or
+    (3,) per axis x, y, z."""
+    q3 = np.broadcast_to(np.asarray(q, dtype=np.float64), (3,))
+    powers = np.array((dt_s**3 / 3, dt_s * dt_s / 2, dt_s))
+    return (q3 @ (powers @ _Q_BLOCKS)).reshape(6, 6)
 
 
 def transition(dt_s: float) -> np.ndarray:
@@ -63,7 +77,7 @@ class TrackStates:
         self.last_ns = np.append(self.last_ns, time_ns)
         self.confirmed = np.append(self.confirmed, confirmed)
 
-    def predict(self, dt_s: float, q: float) -> None:
+    def predict(self, dt_s: float, q: float | np.ndarray) -> None:
         """Move every track ``dt_s`` s forward."""
         if not self.ids.size or dt_s == 0:
             return

@@ -192,6 +192,7 @@ def brackets(
     bracket_s: float = 0.032,
     start_s: float = 1000.0,
     merge_px: float = 4.0,
+    blend_px: float = 0.0,
 ) -> list[Bracket]:
     """Every camera's brackets over ``duration_s``, in capture-time order.
 
@@ -199,7 +200,9 @@ def brackets(
     synchronised). Trajectories take time from ``start_s`` (the shared clock, s). An IRED is on
     per its code at mid-bracket; brackets within ``bracket_s / 2`` of a code-slot boundary see
     it on or off at random (the frames straddle the switch). Spots of two robots closer than
-    ``merge_px`` in a camera are both dropped (they would blend into one blob).
+    ``merge_px`` in a camera are both dropped (they would blend into one blob); those closer
+    than ``blend_px`` (if larger) are reported as one spot midway, as a blob of two IREDs
+    measures.
     """
     out = []
     for camera in cameras:
@@ -218,10 +221,15 @@ def brackets(
                 if to_edge < bracket_s / 2:
                     on &= rng.random(len(names)) < 0.5
             keep = visible & on & (rng.random(len(names)) >= noise.miss_probability)
+            pixels = pixels.copy()
             for i, j in np.argwhere(np.triu(np.ones((len(names),) * 2, dtype=bool), 1)):
                 if visible[i] and visible[j]:
-                    if np.linalg.norm(pixels[i] - pixels[j]) < merge_px:
+                    gap = np.linalg.norm(pixels[i] - pixels[j])
+                    if gap < merge_px:
                         keep[i] = keep[j] = False
+                    elif gap < blend_px and keep[i] and keep[j]:
+                        pixels[i] = 0.5 * (pixels[i] + pixels[j])
+                        keep[j] = False
             order = rng.permutation(np.nonzero(keep)[0])
             spots = tuple(
                 Spot(

@@ -14,8 +14,12 @@ given, the on-axis-equivalent range (1D, through the emitter pattern P(θe)). Sp
 associated to tracks by a χ² gate on the Mahalanobis distance in innovation space and, where
 gates overlap, optimal assignment (``scipy.optimize.linear_sum_assignment``) on d² + ln|S|.
 Spots left over get a second chance without their range (a range outlier) and then against
-confirmed tracks with a manoeuvre's process noise (hard braking). Still unassigned spots give
-births: from one camera's bearing × range, or, without range, from two cameras' rays that meet.
+confirmed tracks with a manoeuvre's process noise (hard braking). Two tracks whose IREDs this
+camera sees closer than ``resolve_px`` are unresolved there: their spots blend, so a spot they
+take updates them only loosely (pixel σ ``resolve_px``/2, no range) and says nothing about
+their identity codes; the cameras that see them apart carry them through a crossing. Still
+unassigned spots give births: from one camera's bearing × range, or, without range, from two
+cameras' rays that meet.
 Tracks are tentative until ``confirm_hits`` updates and die ``timeout_s`` after their last;
 a tentative track indistinguishable from an older one is removed.
 """
@@ -43,6 +47,15 @@ _NO_ROWS = np.zeros(0, dtype=np.int64)
 _EYE3 = np.eye(3)
 _LOG_UNRANGED = math.log(_UNRANGED_VARIANCE)
 
+# IRLS weights ρ'(z) of scipy's least_squares losses, z = (residual / scale)².
+LOSSES: dict[str, Callable[[np.ndarray], np.ndarray]] = {
+    "linear": lambda z: np.ones_like(z),
+    "huber": lambda z: np.where(z <= 1.0, 1.0, 1.0 / np.sqrt(np.maximum(z, 1.0))),
+    "soft_l1": lambda z: 1.0 / np.sqrt(1.0 + z),
+    "cauchy": lambda z: 1.0 / (1.0 + z),
+    "arctan": lambda z: 1.0 / (1.0 + z * z),
+}
+
 
 @dataclass(frozen=True, eq=False)
 class Spot:
@@ -65,7 +78,9 @@ class TrackerConfig:
     """Tracker parameters.
 
     ``accel_noise_m_s2``: σ of the white acceleration noise (its spectral density is the
-    square, m²/s³). ``gate_probability``: χ² quantile of the association gate.
+    square, m²/s³), horizontally; ``vertical_accel_noise_m_s2`` the same along z (None: as
+    horizontally; small for robots on a floor, whose IREDs keep their height).
+    ``gate_probability``: χ² quantile of the association gate.
     ``birth_velocity_sigma_m_s``: initial velocity σ; ``birth_inflation``: factor on the
     initial position σ. ``confirm_hits``: updates before a track is confirmed.
     ``manoeuvre_accel_m_s2``/``manoeuvre_window_s``: the process noise added when a confirmed
@@ -76,9 +91,17 @@ class TrackerConfig:
     cameras' rays this close in time and space. ``duplicate_probability``: χ² quantile under
     which a tentative track coincides with an older one and is removed. ``emitter_axis`` and
     ``emitter_pattern``: the IREDs' axis and P(θe) (None: cos^m, 60° half-angle).
+    ``resolve_px``: IREDs closer than this in one camera's image are unresolved there.
+    ``loss``/``loss_scale``: robust weighting of an update (one of :data:`LOSSES`): a spot
+    whose innovation's Mahalanobis distance exceeds ``loss_scale`` (σ) has its measurement
+    variance inflated by the inverse of the loss's weight (iteratively
+    reweighted least squares in one step), so one bad pixel or range moves a track less.
+    ``height_sigma_m``: with a ``height_prior`` hook, a track whose height σ grows past this
+    is pulled back to its prior height within it.
     """
 
     accel_noise_m_s2: float = 0.5
+    vertical_accel_noise_m_s2: float | None = None
     gate_probability: float = 0.9999
     birth_velocity_sigma_m_s: float = 0.5
     birth_inflation: float = 2.0
@@ -93,6 +116,10 @@ class TrackerConfig:
     duplicate_probability: float = 0.99
     emitter_axis: tuple[float, float, float] = (0.0, 0.0, 1.0)
     emitter_pattern: Callable[[np.ndarray], np.ndarray] | None = None
+    resolve_px: float = 15.0
+    loss: str = "linear"
+    loss_scale: float = 2.5
+    height_sigma_m: float = 0.01
 
     def __post_init__(self) -> None:
         for name in (
@@ -104,15 +131,27 @@ class TrackerConfig:
             "timeout_s",
             "pair_window_s",
             "pair_gap_m",
+            "loss_scale",
+            "height_sigma_m",
+            "resolve_px",
         ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise FusionError(f"tracker config: {name} must be > 0, got {value}")
+        vertical = self.vertical_accel_noise_m_s2
+        if vertical is not None and not (math.isfinite(vertical) and vertical > 0):
+            raise FusionError(
+                f"tracker config: vertical_accel_noise_m_s2 must be > 0, got {vertical}"
+            )
         if not (math.isfinite(self.max_lag_s) and self.max_lag_s >= 0):
             raise FusionError(f"tracker config: max_lag_s must be >= 0, got {self.max_lag_s}")
         for name in ("gate_probability", "duplicate_probability"):
             if not 0 < getattr(self, name) < 1:
                 raise FusionError(f"tracker config: {name} must be in (0, 1)")
+        if self.loss not in LOSSES:
+            raise FusionError(
+                f"tracker config: loss must be one of {sorted(LOSSES)}, got {self.loss!r}"
+            )
         object.__setattr__(self, "range_ignored_flags", frozenset(self.range_ignored_flags))
         if self.confirm_hits < 1:
             raise FusionError(f"tracker config: confirm_hits must be >= 1, got {self.confirm_hits}")
@@ -156,7 +195,8 @@ class _Bracket:
     """One bracket being applied: its camera, capture time, how far it lags the tracker
     (s, for retrodiction), the spots as arrays and which are still unassigned; ``h``, ``J``
     and ``HP`` the tracks' predicted measurements, their Jacobians w.r.t. position and the
-    measurement Jacobian times the state covariance, in this camera."""
+    measurement Jacobian times the state covariance, in this camera; ``unresolved`` (T,)
+    the tracks another track's IRED blends with in this camera."""
 
     camera: CameraView
     timestamp_ns: int
@@ -168,6 +208,7 @@ class _Bracket:
     h: np.ndarray | None = None
     J: np.ndarray | None = None
     HP: np.ndarray | None = None
+    unresolved: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.unassigned = np.ones(self.z.shape[0], dtype=bool)
@@ -179,6 +220,8 @@ class Tracker:
     ``cameras``: the room's calibrated cameras. ``known_off``: optional callable
     (track_ids (T,), timestamp_ns) -> (T,) bool, True where a track's IRED is known to be off
     then (from its identity code); such tracks are not associated and coast.
+    ``height_prior``: optional callable track_ids (T,) -> (T,) prior IRED heights (m), NaN
+    where none (a track bound to a robot gets that robot's IRED height).
     """
 
     def __init__(
@@ -187,6 +230,7 @@ class Tracker:
         config: TrackerConfig = TrackerConfig(),
         *,
         known_off: Callable[[np.ndarray, int], np.ndarray] | None = None,
+        height_prior: Callable[[np.ndarray], np.ndarray] | None = None,
     ) -> None:
         models = list(cameras.values()) if isinstance(cameras, Mapping) else list(cameras)
         self._cameras = {c.id: CameraView.of(c) for c in models}
@@ -194,9 +238,14 @@ class Tracker:
             raise FusionError("tracker: camera ids are not unique")
         self.config = config
         self._known_off = known_off
+        self._height_prior = height_prior
+        self._weight = LOSSES[config.loss] if config.loss != "linear" else None
+        self._loss_scale2 = config.loss_scale**2
         self._axis = np.asarray(config.emitter_axis, dtype=np.float64)
         self._axis = self._axis / np.linalg.norm(self._axis)
-        self._q = config.accel_noise_m_s2**2
+        vertical = config.vertical_accel_noise_m_s2
+        vertical = config.accel_noise_m_s2 if vertical is None else vertical
+        self._q = np.array([config.accel_noise_m_s2**2] * 2 + [vertical**2])
         self._pattern = config.emitter_pattern or default_pattern()
         self._timeout_ns = int(config.timeout_s * 1e9)
         self._manoeuvre_noise = process_noise(
@@ -210,7 +259,13 @@ class Tracker:
         self._tracks = TrackStates()
         self._track_cameras: dict[int, dict[str, int]] = {}
         self._birth = Births(
-            self._cameras, self._axis, self._pattern, config.pair_window_s, config.pair_gap_m
+            self._cameras,
+            self._axis,
+            self._pattern,
+            config.pair_window_s,
+            config.pair_gap_m,
+            config.loss,
+            config.loss_scale,
         )
         self._next_id = 1
         self.time_ns: int | None = None
@@ -252,8 +307,12 @@ class Tracker:
             if z.shape[0]:
                 rows = self._assign_all(bracket, S)
                 visible[rows] = False
+                if rows.size and self._height_prior is not None:
+                    self._hold_height(rows)
+            visible &= ~bracket.unresolved
             expected = tuple(tracks.ids[visible].tolist())
-        seen = tracks.ids[rows].tolist()
+        clear = rows if bracket.unresolved is None else rows[~bracket.unresolved[rows]]
+        seen = tracks.ids[clear].tolist()
         if rows.size == tracks.ids.size and tracks.confirmed.all():
             result = self._estimates(self.time_ns, slice(None))
         else:
@@ -329,6 +388,7 @@ class Tracker:
         if retro_s > 0:
             position = position - retro_s * tracks.x[:, 3:]
         bracket.h, J, visible = measure(bracket.camera, position, self._axis, self._pattern)
+        bracket.unresolved = _blended(bracket.h[:, :2], visible, self.config.resolve_px)
         bracket.J = J
         bracket.HP = _times_covariance(J, tracks.P, retro_s)
         S = _innovation(bracket.HP, J, retro_s)
@@ -387,7 +447,7 @@ class Tracker:
             variance[:, 2] = _UNRANGED_VARIANCE
             ranged = np.zeros_like(ranged)
         picked, spots, S_inv, nu = self._associate(
-            ids, bracket.timestamp_ns, h, S, z, variance, ranged
+            ids, bracket.timestamp_ns, h, S, z, variance, ranged, bracket.unresolved[rows]
         )
         if not picked.size:
             return _NO_ROWS
@@ -416,15 +476,24 @@ class Tracker:
         tracks.P[rows[untouched]] = saved[untouched]
         return picked
 
-    def _associate(self, track_ids, timestamp_ns, h, S, z, variance, ranged):
+    def _associate(self, track_ids, timestamp_ns, h, S, z, variance, ranged, unresolved):
         """Gate and assign spots to tracks. Returns track rows, spot columns and, per pair,
-        the inverse innovation covariance (k, 3, 3) and the innovation (k, 3)."""
+        the inverse innovation covariance (k, 3, 3) and the innovation (k, 3). Pairs with an
+        ``unresolved`` track (T,) take the blended spot's loose pixel and no range."""
         nu = z[None, :, :] - h[:, None, :]
         nu[..., 2] *= ranged
-        S_all = S[:, None] + (variance[:, :, None] * _EYE3)[None]
+        R = np.broadcast_to(variance[None], (h.shape[0], *variance.shape))
+        if unresolved.any():
+            R = R.copy()
+            loose = (0.5 * self.config.resolve_px) ** 2
+            R[unresolved, :, :2] = np.maximum(R[unresolved, :, :2], loose)
+            R[unresolved, :, 2] = _UNRANGED_VARIANCE
+            nu[unresolved, :, 2] = 0.0
+        S_all = S[:, None] + R[..., None] * _EYE3
         S_inv = np.linalg.inv(S_all)
         d2 = np.einsum("tsi,tsij,tsj->ts", nu, S_inv, nu)
-        allowed = d2 < np.where(ranged, self._gate[3], self._gate[2])
+        pair_ranged = ranged[None, :] & ~unresolved[:, None]
+        allowed = d2 < np.where(pair_ranged, self._gate[3], self._gate[2])
         if self._known_off is not None:
             off = np.asarray(self._known_off(track_ids, timestamp_ns), dtype=bool)
             allowed &= ~off[:, None]
@@ -434,15 +503,26 @@ class Tracker:
         if len(set(rows.tolist())) == rows.size == len(set(cols.tolist())):
             pass  # disjoint gates: nothing to choose
         else:
-            rows, cols = self._best_pairs(S_all, d2, allowed, ranged)
-        return rows, cols, S_inv[rows, cols], nu[rows, cols]
+            rows, cols = self._best_pairs(S_all, d2, allowed, pair_ranged)
+        S_inv = S_inv[rows, cols]
+        if self._weight is not None:
+            z = d2[rows, cols] / self._loss_scale2
+            weight = self._weight(z)
+            loose = weight < 1.0
+            if loose.any():
+                k, c = rows[loose], cols[loose]
+                inflate = (1.0 / weight[loose] - 1.0)[:, None] * R[k, c]
+                S_inv = S_inv.copy()
+                S_inv[loose] = np.linalg.inv(S_all[k, c] + inflate[:, :, None] * _EYE3)
+        return rows, cols, S_inv, nu[rows, cols]
 
     @staticmethod
     def _best_pairs(S_all, d2, allowed, ranged) -> tuple[np.ndarray, np.ndarray]:
         """Optimal one-to-one assignment within the gates, cost d² + ln|S|: the log-determinant
         penalises loose tracks (tentative, long coasting) against tight ones. Rangeless spots
-        carry the loose range variance in S, whose logarithm is taken back out."""
-        logdet = np.linalg.slogdet(S_all)[1] - np.where(ranged, 0.0, _LOG_UNRANGED)
+        carry the loose range variance in S, whose logarithm is taken back out; ``ranged``
+        (T, S) per pair."""
+        logdet = np.linalg.slogdet(S_all)[1] - np.where(ranged, 0.0, _LOG_UNRANGED)  # (T, S)
         cost = np.where(allowed, d2 + logdet, 1e9)
         if cost.shape[0] == 1 or cost.shape[1] == 1:
             flat = int(cost.argmin())
@@ -471,6 +551,26 @@ class Tracker:
             tracks.last_ns[rows] = np.maximum(tracks.last_ns[rows], timestamp_ns)
         for track_id in tracks.ids[rows].tolist():
             self._track_cameras.setdefault(track_id, {})[camera_id] = timestamp_ns
+
+    def _hold_height(self, rows: np.ndarray) -> None:
+        """Pull tracks ``rows`` whose height σ exceeds ``height_sigma_m`` back to their prior
+        height: a scalar update on z whose variance leaves exactly that σ. The prior is not
+        applied again and again as if new each bracket, so it never makes a track surer of its
+        height than the prior itself is."""
+        tracks = self._tracks
+        prior = np.asarray(self._height_prior(tracks.ids[rows]), dtype=np.float64)
+        sigma2 = self.config.height_sigma_m**2
+        Pzz = tracks.P[rows, 2, 2]
+        apply = np.isfinite(prior) & (Pzz > sigma2 * 1.0001)
+        if not apply.any():
+            return
+        rows, prior, Pzz = rows[apply], prior[apply], Pzz[apply]
+        r = Pzz * sigma2 / (Pzz - sigma2)
+        column = tracks.P[rows, :, 2]  # (k, 6): P·Hᵀ for H = e_z
+        gain = column / (Pzz + r)[:, None]
+        tracks.x[rows] += gain * (prior - tracks.x[rows, 2])[:, None]
+        P = tracks.P[rows] - gain[:, :, None] * column[:, None, :]
+        tracks.P[rows] = 0.5 * (P + P.transpose(0, 2, 1))
 
     def _births(self, bracket: _Bracket) -> list[int]:
         """New tentative tracks from the unassigned spots; returns their ids."""
@@ -581,3 +681,16 @@ def _innovation(HP: np.ndarray, J: np.ndarray, retro_s: float) -> np.ndarray:
     if retro_s > 0:
         return (HP[:, :, :3] - retro_s * HP[:, :, 3:]) @ JT
     return HP[:, :, :3] @ JT
+
+
+def _blended(pixels_px: np.ndarray, visible: np.ndarray, resolve_px: float) -> np.ndarray:
+    """(T,) bool: visible tracks whose predicted pixel ``pixels_px`` (T, 2) lies within
+    ``resolve_px`` of another visible track's."""
+    out = np.zeros(pixels_px.shape[0], dtype=bool)
+    if pixels_px.shape[0] < 2 or np.count_nonzero(visible) < 2:
+        return out
+    delta = pixels_px[:, None, :] - pixels_px[None, :, :]
+    near = np.einsum("ijk,ijk->ij", delta, delta) < resolve_px * resolve_px
+    near &= visible[:, None] & visible[None, :]
+    np.fill_diagonal(near, False)
+    return near.any(axis=1)

@@ -1,0 +1,100 @@
+"""Tracker refinements: per-axis process noise, robust updates, the height prior of bound
+tracks, and IREDs that blend into one spot in one camera."""
+
+import numpy as np
+
+from space.fusion.motion import process_noise
+from space.fusion.synthetic import NoiseModel, brackets, circle, line, room_cameras
+from space.fusion.tracker import Spot, Tracker, TrackerConfig
+
+CAMERAS = room_cameras()
+START_S = 1000.0
+
+
+def truth(trajectories, name, timestamp_ns):
+    return trajectories[name](np.array([timestamp_ns * 1e-9 - START_S]))[0]
+
+
+def test_process_noise_per_axis():
+    scalar = process_noise(0.1, 4.0)
+    per_axis = process_noise(0.1, np.array([4.0, 4.0, 0.01]))
+    np.testing.assert_allclose(per_axis[:2, :2], scalar[:2, :2])
+    assert per_axis[2, 2] == scalar[2, 2] * 0.01 / 4.0
+    assert per_axis[2, 5] == scalar[2, 5] * 0.01 / 4.0
+    np.testing.assert_allclose(per_axis, per_axis.T)
+
+
+def _settled_tracker(config, trajectories, seconds=3.0, cameras=CAMERAS, **kwargs):
+    tracker = Tracker(cameras, config, **kwargs)
+    stream = brackets(cameras, trajectories, duration_s=seconds, rng=np.random.default_rng(3))
+    for b in stream:
+        tracker.update(b.camera_id, b.timestamp_ns, b.spots)
+    return tracker, stream
+
+
+def test_a_robust_loss_moves_a_track_less_for_an_outlying_range():
+    trajectories = {"r1": line((3.0, 2.5, 0.3), (3.0, 2.5, 0.3), 1.0)}  # standing still
+    pull = {}
+    for loss in ("linear", "huber", "cauchy"):
+        after = []
+        for factor in (1.0, 1.05):  # as measured, and ~4σ long: an outlier inside the gate
+            tracker, stream = _settled_tracker(TrackerConfig(loss=loss), trajectories)
+            last = stream[-1]
+            spot = last.spots[0]
+            changed = Spot(spot.pixel_px, spot.sigma_px, spot.range_m * factor, spot.sigma_range_m)
+            tracker.update(last.camera_id, last.timestamp_ns + 40_000_000, [changed])
+            after.append(tracker.estimates()[0].position_m)
+        pull[loss] = np.linalg.norm(after[1] - after[0])
+    assert pull["linear"] > 0
+    assert pull["huber"] < 0.8 * pull["linear"]
+    assert pull["cauchy"] < pull["huber"]
+
+
+def test_the_height_prior_holds_a_single_camera_track_near_its_height():
+    trajectories = {"r1": circle((3.0, 2.5), 1.0, 12.0, 0.3)}
+    one = CAMERAS[:1]
+    errors = {}
+    for prior in (None, lambda ids: np.full(len(ids), 0.3)):
+        config = TrackerConfig(height_sigma_m=0.005)
+        tracker, _ = _settled_tracker(config, trajectories, 6.0, one, height_prior=prior)
+        estimate = tracker.estimates()[0]
+        errors[prior is None] = np.linalg.norm(
+            estimate.position_m - truth(trajectories, "r1", estimate.timestamp_ns)
+        )
+        if prior is not None:
+            assert np.sqrt(estimate.covariance_m2[2, 2]) <= 0.0051
+            assert abs(estimate.position_m[2] - 0.3) < 0.01
+    assert errors[False] < 0.5 * errors[True]
+
+
+def test_ireds_blending_in_one_camera_do_not_drag_their_tracks():
+    # r1 and r2 pass 6 cm apart; where they blend in a camera it reports one spot midway.
+    trajectories = {
+        "r1": line((1.5, 2.53, 0.3), (4.5, 2.53, 0.3), 6.0, depart_s=1.0),
+        "r2": line((4.5, 2.47, 0.3), (1.5, 2.47, 0.3), 6.0, depart_s=1.0),
+    }
+    stream = brackets(
+        CAMERAS,
+        trajectories,
+        duration_s=8.0,
+        rng=np.random.default_rng(11),
+        noise=NoiseModel(sigma_px=0.1),
+        blend_px=12.0,
+    )
+    worst = {}
+    for resolve_px in (1e-3, 15.0):
+        tracker = Tracker(CAMERAS, TrackerConfig(resolve_px=resolve_px))
+        errors = []
+        for b in stream:
+            for e in tracker.update(b.camera_id, b.timestamp_ns, b.spots):
+                if e.timestamp_ns * 1e-9 - START_S < 1.0:
+                    continue
+                errors.append(
+                    min(
+                        np.linalg.norm(e.position_m - truth(trajectories, r, e.timestamp_ns))
+                        for r in trajectories
+                    )
+                )
+        worst[resolve_px] = max(errors)
+    assert worst[1e-3] > 0.01  # the blended spots drag the tracks where nothing guards them
+    assert worst[15.0] < 0.5 * worst[1e-3]
