@@ -6,11 +6,15 @@ server on 127.0.0.1 (``--bind`` to open it wider). Zenoh's callbacks only queue 
 hear; one worker thread draws it, so a slow sink never blocks the network. The queue is
 bounded: if logging falls behind, messages are dropped and counted rather than memory grown.
 
-Flushing: data is written out every ``--flush-s`` seconds (1 s by default: the batcher's tick
-plus an explicit flush), so a recorder killed with SIGKILL loses at most the last period; its
-file has no RRD footer (``rerun rrd verify --check-footers=false`` accepts it, and ``rerun rrd
-optimize`` or :func:`space.viz.finalise_rrd` adds one). On SIGINT/SIGTERM the recorder drains
-its queue and finalises the file with a footer.
+Flushing: every ``--flush-s`` seconds (1 s by default) what was logged is appended to the file
+with one write and an fsync. The file is valid at every moment: a recorder killed with SIGKILL
+(or a machine that loses power) leaves a file that passes ``rerun rrd verify`` and holds every
+message received up to the last flush, so at most the last period and a tenth of a second (the
+drawing thread's batch) are lost. While recording, the file is its head (blueprint and static
+scene, a complete RRD stream with its footer) continued without a footer
+(:class:`space.viz.RrdAppender`), so memory stays flat however long it records. On
+SIGINT/SIGTERM the recorder drains its queue and rewrites the file as one stream whose footer
+indexes every chunk; ``rerun rrd optimize`` does the same for a file left by a killed recorder.
 
 The recording also keeps the room configuration and the cameras' calibration files (static,
 under ``raw/config``), so ``space replay FILE.rrd`` can re-run fusion without them.
@@ -96,8 +100,11 @@ class Recorder:
                     print(f"space record: {item[0]}: {exc}", file=sys.stderr)
 
     def start(self, transport: Transport) -> None:
+        """Log the static scene and configuration, write them out (a file starts here), then
+        subscribe."""
         self.logger.log_scene()
         self.logger.log_config(self.room)
+        self.recording.flush()
         self._worker.start()
         self._handle = transport.subscribe(room_key(self.room.room), self._on_sample)
 
@@ -161,7 +168,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--server-memory-limit", default="1GiB", help="what --serve buffers for late viewers"
     )
-    parser.add_argument("--flush-s", type=float, default=1.0, help="flush period (s)")
+    parser.add_argument(
+        "--flush-s",
+        type=float,
+        default=1.0,
+        help="write to the file every this many seconds (default 1); killed, even with "
+        "SIGKILL, the recorder leaves a valid file holding all up to the last write",
+    )
     parser.add_argument("--duration-s", type=float, default=None, help="stop after this long (s)")
 
 

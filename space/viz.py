@@ -23,8 +23,18 @@ What a recording holds (entity paths; ids escaped as Rerun path parts):
 
 Timelines: ``capture_time`` (the message's ``timestamp_ns``; a timestamp on an epoch clock, a
 duration on a simulated clock that starts near zero) and ``sequence`` (order of arrival at the
-recorder). The recorder writes files without an RRD footer while it runs (a footer's manifest
-grows with every chunk) and adds one when it stops cleanly (:func:`finalise_rrd`).
+recorder).
+
+Files (:class:`RrdAppender`): a recording's file is valid whenever its writer dies, SIGKILL
+included, and holds everything up to the last flush. It starts with a complete RRD stream, with
+its footer: the blueprint and the static scene as logged before the first flush. The rest of
+the recording continues it as a second stream of the same recording without a footer; each
+flush appends the complete messages logged since the last one with one write and an fsync.
+Memory stays flat (an RRD footer indexes every chunk, so a writer that kept one up to date would
+grow with the recording). ``rerun rrd verify`` accepts such a file, readers take in both streams
+(the viewer and ``rerun.chunk.RrdReader``, which reads a file without a footer at its end by a
+scan), and a clean stop rewrites it as one stream with a footer indexing every chunk
+(:func:`finalise_rrd`).
 """
 
 from __future__ import annotations
@@ -307,9 +317,13 @@ class Recording:
         self.stream.set_log_time_enabled(False)
         self.stream.set_log_tick_enabled(False)
         targets: list[Any] = []
+        self.file: RrdAppender | None = None
+        self._file_stream: rr.BinaryStream | None = None
+        self._sink_failures = 0
         if sinks.rrd is not None:
-            Path(sinks.rrd).parent.mkdir(parents=True, exist_ok=True)
-            targets.append(rr.FileSink(str(sinks.rrd), write_footer=False))
+            self.file = RrdAppender(sinks.rrd)
+            self._file_stream = rr.binary_stream(self.stream)
+            targets.append(self._file_stream)
         if sinks.connect is not None:
             targets.append(rr.GrpcSink(sinks.connect))
         if sinks.serve:
@@ -353,7 +367,18 @@ class Recording:
         self.web_url = f"http://{host}:{s.web_port}/?url={quote(self.grpc_url, safe='')}"
 
     def flush(self) -> None:
-        self.stream.flush()
+        """Send what was logged to every sink; the file gets it with one write and an fsync
+        (the first flush creates the file)."""
+        try:
+            self.stream.flush(timeout_sec=max(self.sinks.flush_s, 1.0))
+        except RuntimeError as exc:  # a viewer that went away must not stop the file
+            self._sink_failures += 1
+            if self._sink_failures in (1, 10, 100) or self._sink_failures % 1000 == 0:
+                log.warning("recording: a viewer sink failed to flush: %s", exc)
+        if self.file is not None and self._file_stream is not None:
+            data = self._file_stream.read(flush=False)
+            if data:
+                self.file.write(data)
 
     def _stop_server(self) -> None:
         if self.server is not None and self.server.poll() is None:
@@ -365,12 +390,105 @@ class Recording:
                 self.server.wait()
 
     def close(self, *, finalise: bool = True) -> None:
-        """Flush and close every sink; ``finalise``: give the file its RRD footer."""
-        self.stream.flush()
-        self.stream.disconnect()
-        self._stop_server()
+        """Flush and close every sink; ``finalise``: rewrite the file as one stream with an RRD
+        footer indexing every chunk."""
+        try:
+            self.flush()
+        finally:
+            self.stream.disconnect()
+            self._stop_server()
+            if self.file is not None:
+                self.file.close()
         if finalise and self.sinks.rrd is not None and Path(self.sinks.rrd).exists():
             finalise_rrd(self.sinks.rrd)
+
+
+_RRD_MAGIC = b"RRF2"
+_STREAM_HEADER_BYTES = 12
+_MESSAGE_HEADER = struct.Struct("<QQ")  # kind, payload length
+_END_MESSAGE = 0  # then the stream footer
+_CONTINUED_MESSAGES = (1, 2, 3)  # store info, chunk, blueprint activation
+
+
+def stream_messages(data: bytes) -> list[memoryview]:
+    """The messages of one complete RRD stream (header, messages, end message and footer),
+    each with its message header, without the stream's header, end and footer: what continues
+    a stream already open in a file. VizError if ``data`` is not such a stream."""
+    view = memoryview(data)
+    if bytes(view[:4]) != _RRD_MAGIC:
+        raise VizError("recording: the SDK's output is not an RRD stream")
+    out = []
+    pos = _STREAM_HEADER_BYTES
+    while pos + _MESSAGE_HEADER.size <= len(view):
+        kind, size = _MESSAGE_HEADER.unpack_from(view, pos)
+        if kind == _END_MESSAGE:
+            return out
+        end = pos + _MESSAGE_HEADER.size + size
+        if kind not in _CONTINUED_MESSAGES or end > len(view):
+            raise VizError(f"recording: unexpected RRD message (kind {kind}, {size} bytes)")
+        out.append(view[pos:end])
+        pos = end
+    raise VizError("recording: an RRD stream from the SDK has no end message")
+
+
+class RrdAppender:
+    """An .rrd file that is valid whenever its writer dies (see the module notes).
+
+    ``write(stream)`` takes one complete RRD stream as the SDK encodes it (a
+    :class:`rerun.BinaryStream` read). The first becomes the file's head, kept whole with its
+    footer and put in place atomically (written beside it, then renamed); the stream header that
+    follows it opens the continuation. Each later one adds only its messages, with one write and
+    an fsync, so the file always ends with whole messages, or with part of the last one if the
+    writer was killed inside a write, which readers and ``rerun rrd verify`` take as the end.
+    """
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = Path(path)
+        self.bytes_written = 0
+        self._fd: int | None = None
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise VizError(f"{self.path}: cannot create its folder: {exc.strerror}") from None
+
+    def write(self, stream: bytes) -> None:
+        if self._fd is None:
+            self._start(stream)
+            return
+        data = b"".join(stream_messages(stream))
+        if data:
+            self._write_all(self._fd, data)
+            os.fsync(self._fd)
+
+    def _start(self, head: bytes) -> None:
+        stream_messages(head)  # a whole stream, or refuse it
+        tmp = self.path.with_name(f".{self.path.name}.part")
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+            try:
+                self._write_all(fd, head + head[:_STREAM_HEADER_BYTES])
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+            os.replace(tmp, self.path)
+            self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND)
+        except OSError as exc:
+            raise VizError(f"{self.path}: cannot write the recording: {exc.strerror}") from None
+
+    def _write_all(self, fd: int, data: bytes) -> None:
+        view = memoryview(data)
+        while view:
+            try:
+                done = os.write(fd, view)
+            except OSError as exc:
+                raise VizError(f"{self.path}: cannot write the recording: {exc.strerror}") from None
+            view = view[done:]
+            self.bytes_written += done
+
+    def close(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
 
 
 def finalise_rrd(path: str | os.PathLike[str]) -> None:

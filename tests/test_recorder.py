@@ -130,7 +130,7 @@ def test_capture_times_of_raw_messages_are_their_timestamps(recorded: dict) -> N
 # ----------------------------------------------------------------------------- SIGKILL
 
 
-def test_a_recorder_killed_with_sigkill_leaves_a_file_holding_all_before_the_last_flush(
+def test_a_recorder_killed_with_sigkill_leaves_a_valid_file_holding_all_it_had_flushed(
     tmp_path: Path,
 ) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -141,26 +141,34 @@ def test_a_recorder_killed_with_sigkill_leaves_a_file_holding_all_before_the_las
     proc = subprocess.Popen(
         [*cmd, "--flush-s", "0.3"], stdout=subprocess.PIPE, text=True, env=ENV, cwd=ROOT
     )
+
+    def position(i: int) -> bytes:
+        msg = Position(
+            "demo", "alpha", 1, 10**9 + i * 40_000_000, (1.0, 2.0, 0.3 + i * 1e-3),
+            np.eye(3) * 1e-6, (0.0, 0.0, 0.0), ("cam0",), True,
+        )  # fmt: skip
+        return encode(msg)
+
+    def recorded() -> list[float]:
+        return [decode(m.payload, Position).position_m[2] for m in read_raw(rrd)]
+
     try:
         assert proc.stdout is not None and "recording room demo" in proc.stdout.readline()
+        # Started, nothing heard yet: the file is already valid.
+        started = rrd_verify(rrd)
+        assert started.returncode == 0, started.stderr
         with open_transport(ZenohSettings(connect=(endpoint,))) as transport:
             key = position_key("demo", "alpha")
             publisher = transport.session.declare_publisher(key)
             assert wait_for(lambda: publisher.matching_status.matching)
-
-            def position(i: int) -> bytes:
-                msg = Position(
-                    "demo", "alpha", 1, 10**9 + i * 40_000_000, (1.0, 2.0, 0.3 + i * 1e-3),
-                    np.eye(3) * 1e-6, (0.0, 0.0, 0.0), ("cam0",), True,
-                )  # fmt: skip
-                return encode(msg)
-
             for i in range(200):
                 publisher.put(position(i))
-            time.sleep(1.5)  # several flush periods
-            for i in range(200, 400):
+            # The recorder flushes while it runs: all 200 reach the file.
+            assert wait_for(lambda: len(recorded()) == 200, 20)
+            for i in range(200, 400):  # killed while these arrive and are being written
                 publisher.put(position(i))
-            proc.send_signal(signal.SIGKILL)
+                if i == 300:
+                    proc.send_signal(signal.SIGKILL)
             proc.wait(10)
             publisher.undeclare()
     finally:
@@ -168,15 +176,14 @@ def test_a_recorder_killed_with_sigkill_leaves_a_file_holding_all_before_the_las
             proc.kill()
             proc.wait()
     assert proc.returncode == -signal.SIGKILL
-    assert rrd_verify(rrd).returncode != 0  # no footer: the process had no chance to write it
-    done = rrd_verify(rrd, "--check-footers=false")
+    done = rrd_verify(rrd)  # plain: stream and footer checks
     assert done.returncode == 0, done.stderr
-    got = [decode(m.payload, Position).position_m[2] for m in read_raw(rrd)]
-    assert len(got) >= 200
-    np.testing.assert_allclose(got, 0.3 + np.arange(len(got)) * 1e-3)
-    finalise_rrd(rrd)  # what `rerun rrd optimize` does: the footer added afterwards
+    got = recorded()
+    assert 200 <= len(got) <= 301
+    np.testing.assert_allclose(got, 0.3 + np.arange(len(got)) * 1e-3)  # in order, none missing
+    finalise_rrd(rrd)  # what a clean stop does: one stream, a footer indexing every chunk
     assert rrd_verify(rrd).returncode == 0
-    assert len(read_raw(rrd)) == len(got)
+    assert recorded() == got
 
 
 # ----------------------------------------------------------------------------- serving

@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import struct
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +16,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from rerun.chunk import RrdReader
+from rerun_bindings import check_for_rrd_footer
 from scipy.spatial.transform import Rotation
 
 from space.bench.recorder import truth_message, write_synthetic_room
@@ -25,13 +29,18 @@ from space.viz import (
     POSE_FROM_SIM,
     Recording,
     RoomLogger,
+    RrdAppender,
     Sinks,
+    VizError,
     _covariance_ellipsoid,
     _History,
+    finalise_rrd,
     parse_truth,
     read_config,
     read_raw,
+    rerun_cli,
     scene_from_room,
+    stream_messages,
     truth_key,
 )
 
@@ -270,3 +279,79 @@ def test_a_truncated_recording_is_read_up_to_its_last_complete_message(logged: d
     part = read_raw(cut)
     assert 0 < len(part) <= len(whole)
     assert set(part) <= set(whole)
+
+
+def rrd_verify(path: Path) -> subprocess.CompletedProcess:
+    cmd = [*rerun_cli(), "rrd", "verify", str(path)]
+    env = {**os.environ, "RERUN_TELEMETRY_ENABLED": "false"}
+    return subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=60)
+
+
+@pytest.fixture(scope="module")
+def flushed(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """A recording flushed after every ten positions, left as a killed recorder leaves it."""
+    folder = tmp_path_factory.mktemp("flushed")
+    room = load_room(EXAMPLE)
+    rrd = folder / "flushed.rrd"
+    recording = Recording(scene_from_room(room), Sinks(rrd=rrd))
+    logger = RoomLogger(recording.stream, scene_from_room(room))
+    logger.log_scene()
+    logger.log_config(room)
+    recording.flush()
+    head_bytes = rrd.stat().st_size
+    payloads = []
+    for i in range(60):
+        pos = position("demo", "alpha", 10**9 + i * 40_000_000, (1.0, 2.0, 0.01 * i), ("cam0",))
+        payloads.append(encode(pos))
+        logger.handle("space/demo/robots/alpha/position", payloads[-1], i)
+        if i % 10 == 9:
+            logger.flush()
+            recording.flush()
+    recording.close(finalise=False)
+    return {"rrd": rrd, "head_bytes": head_bytes, "payloads": payloads}
+
+
+def test_a_file_cut_anywhere_after_its_head_verifies_and_reads_up_to_the_cut(
+    flushed: dict, tmp_path: Path
+) -> None:
+    data = flushed["rrd"].read_bytes()
+    head = flushed["head_bytes"]
+    # Where a writer killed inside a write leaves the file: anywhere after the head.
+    for cut in (head, head + 7, head + (len(data) - head) // 3 + 5, len(data) - 1, len(data)):
+        part = tmp_path / f"cut-{cut}.rrd"
+        part.write_bytes(data[:cut])
+        done = rrd_verify(part)
+        assert done.returncode == 0, (cut, done.stderr)
+        got = [m.payload for m in read_raw(part)]
+        assert got == flushed["payloads"][: len(got)]
+        if cut == len(data):
+            assert len(got) == 60
+    assert RrdReader(flushed["rrd"]).blueprints(), "the default blueprint is in the head"
+
+
+def test_a_finalised_file_is_one_stream_whose_footer_indexes_every_chunk(
+    flushed: dict, tmp_path: Path
+) -> None:
+    final = tmp_path / "final.rrd"
+    final.write_bytes(flushed["rrd"].read_bytes())
+    assert not check_for_rrd_footer(str(final))  # the continuation has none while recording
+    finalise_rrd(final)
+    assert check_for_rrd_footer(str(final))
+    assert rrd_verify(final).returncode == 0
+    reader = RrdReader(final)
+    assert reader.blueprints() and len(reader.recordings()) == 1
+    assert [m.payload for m in read_raw(final)] == flushed["payloads"]
+
+
+def test_only_complete_rrd_streams_are_appended(tmp_path: Path) -> None:
+    with pytest.raises(VizError, match="not an RRD stream"):
+        stream_messages(b"PNG\x00" * 8)
+    path = tmp_path / "x.rrd"
+    appender = RrdAppender(path)
+    header = b"RRF2" + bytes(8)
+    cut_in_a_message = header + struct.pack("<QQ", 2, 100) + bytes(10)
+    without_end = header + struct.pack("<QQ", 2, 4) + bytes(4)
+    for stream in (cut_in_a_message, without_end):
+        with pytest.raises(VizError, match="RRD"):
+            appender.write(stream)
+    assert not path.exists()

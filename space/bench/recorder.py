@@ -197,9 +197,9 @@ def bench_memory(
 ) -> dict[str, Any]:
     """Record ``duration_s`` of the demo room's traffic at its full rate (four cameras at
     25 brackets/s, the positions fused from them, truth) in real time into an .rrd file,
-    sampling this process's resident memory every ``sample_s``. Not a test: it takes minutes.
-    Returns the samples (s, MB), the messages recorded and dropped, the file size and the
-    recorder's share of one core."""
+    flushed every second as ``space record`` does, sampling this process's resident memory
+    every ``sample_s``. Not a test: it takes minutes. Returns the samples (s, MB), the
+    messages recorded and dropped, the file size and the recorder's share of one core."""
     from nodes.recorder import Recorder
     from space.viz import Recording, scene_from_room
 
@@ -208,17 +208,21 @@ def bench_memory(
         synthetic = write_synthetic_room(room, folder)
         rrd = folder / "bench.rrd"
         bus = LocalBus()
-        recording = Recording(scene_from_room(synthetic), Sinks(rrd=rrd))
+        sinks = Sinks(rrd=rrd)
+        recording = Recording(scene_from_room(synthetic), sinks)
         recorder = Recorder(synthetic, recording)
         recorder.start(bus)
         samples: list[tuple[float, float]] = []
         done = threading.Event()
         start = time.monotonic()
 
-        def sample() -> None:
-            while not done.wait(sample_s):
-                samples.append((round(time.monotonic() - start, 1), round(_rss_mb(), 1)))
+        def sample() -> None:  # flushing as the recorder does, sampling every sample_s
+            next_sample = sample_s
+            while not done.wait(sinks.flush_s):
                 recording.flush()
+                if time.monotonic() - start >= next_sample:
+                    next_sample += sample_s
+                    samples.append((round(time.monotonic() - start, 1), round(_rss_mb(), 1)))
 
         sampler = threading.Thread(target=sample, daemon=True)
         samples.append((0.0, round(_rss_mb(), 1)))
