@@ -8,6 +8,7 @@ vertically), q = diag(q_x, q_y, q_z) then.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -20,6 +21,7 @@ def _block(rows: slice, cols: slice, axis: int) -> np.ndarray:
 
 
 _POS, _VEL = slice(0, 3), slice(3, 6)
+_EYE6 = np.eye(6)
 # (3 axes, 3 powers of dt, 36): the unit process noise of each axis and term.
 _Q_BLOCKS = np.stack(
     [
@@ -38,14 +40,29 @@ _Q_BLOCKS = np.stack(
 def process_noise(dt_s: float, q: float | np.ndarray) -> np.ndarray:
     """(6, 6) process noise over ``dt_s`` s with spectral density ``q`` m²/s³: a scalar, or
     (3,) per axis x, y, z."""
-    q3 = np.broadcast_to(np.asarray(q, dtype=np.float64), (3,))
-    powers = np.array((dt_s**3 / 3, dt_s * dt_s / 2, dt_s))
-    return (q3 @ (powers @ _Q_BLOCKS)).reshape(6, 6)
+    if np.ndim(q) == 0:
+        blocks = _scalar_blocks(float(q))
+    else:
+        blocks = _axis_blocks(tuple(float(v) for v in q))
+    return np.dot((dt_s**3 / 3, dt_s * dt_s / 2, dt_s), blocks).reshape(6, 6)
+
+
+@functools.lru_cache(maxsize=64)
+def _scalar_blocks(q: float) -> np.ndarray:
+    return _axis_blocks((q, q, q))
+
+
+@functools.lru_cache(maxsize=64)
+def _axis_blocks(q3: tuple[float, float, float]) -> np.ndarray:
+    """(3 powers of dt, 36): the process noise's blocks weighted by each axis's density."""
+    blocks = np.tensordot(np.asarray(q3), _Q_BLOCKS, axes=1)
+    blocks.setflags(write=False)
+    return blocks
 
 
 def transition(dt_s: float) -> np.ndarray:
     """(6, 6) state transition over ``dt_s`` s."""
-    F = np.eye(6)
+    F = _EYE6.copy()
     F[0, 3] = F[1, 4] = F[2, 5] = dt_s
     return F
 

@@ -482,17 +482,20 @@ class Tracker:
         ``unresolved`` track (T,) take the blended spot's loose pixel and no range."""
         nu = z[None, :, :] - h[:, None, :]
         nu[..., 2] *= ranged
-        R = np.broadcast_to(variance[None], (h.shape[0], *variance.shape))
         if unresolved.any():
-            R = R.copy()
+            R = np.repeat(variance[None], h.shape[0], axis=0)  # (T, S, 3)
             loose = (0.5 * self.config.resolve_px) ** 2
             R[unresolved, :, :2] = np.maximum(R[unresolved, :, :2], loose)
             R[unresolved, :, 2] = _UNRANGED_VARIANCE
             nu[unresolved, :, 2] = 0.0
-        S_all = S[:, None] + R[..., None] * _EYE3
+            S_all = S[:, None] + R[..., None] * _EYE3
+            pair_ranged = ranged[None, :] & ~unresolved[:, None]
+        else:
+            R = None
+            S_all = S[:, None] + (variance[:, :, None] * _EYE3)[None]
+            pair_ranged = ranged[None, :]
         S_inv = np.linalg.inv(S_all)
         d2 = np.einsum("tsi,tsij,tsj->ts", nu, S_inv, nu)
-        pair_ranged = ranged[None, :] & ~unresolved[:, None]
         allowed = d2 < np.where(pair_ranged, self._gate[3], self._gate[2])
         if self._known_off is not None:
             off = np.asarray(self._known_off(track_ids, timestamp_ns), dtype=bool)
@@ -511,7 +514,8 @@ class Tracker:
             loose = weight < 1.0
             if loose.any():
                 k, c = rows[loose], cols[loose]
-                inflate = (1.0 / weight[loose] - 1.0)[:, None] * R[k, c]
+                measured = variance[c] if R is None else R[k, c]
+                inflate = (1.0 / weight[loose] - 1.0)[:, None] * measured
                 S_inv = S_inv.copy()
                 S_inv[loose] = np.linalg.inv(S_all[k, c] + inflate[:, :, None] * _EYE3)
         return rows, cols, S_inv, nu[rows, cols]
@@ -521,7 +525,7 @@ class Tracker:
         """Optimal one-to-one assignment within the gates, cost d² + ln|S|: the log-determinant
         penalises loose tracks (tentative, long coasting) against tight ones. Rangeless spots
         carry the loose range variance in S, whose logarithm is taken back out; ``ranged``
-        (T, S) per pair."""
+        per pair, (T, S) or (1, S)."""
         logdet = np.linalg.slogdet(S_all)[1] - np.where(ranged, 0.0, _LOG_UNRANGED)  # (T, S)
         cost = np.where(allowed, d2 + logdet, 1e9)
         if cost.shape[0] == 1 or cost.shape[1] == 1:
@@ -686,11 +690,20 @@ def _innovation(HP: np.ndarray, J: np.ndarray, retro_s: float) -> np.ndarray:
 def _blended(pixels_px: np.ndarray, visible: np.ndarray, resolve_px: float) -> np.ndarray:
     """(T,) bool: visible tracks whose predicted pixel ``pixels_px`` (T, 2) lies within
     ``resolve_px`` of another visible track's."""
-    out = np.zeros(pixels_px.shape[0], dtype=bool)
-    if pixels_px.shape[0] < 2 or np.count_nonzero(visible) < 2:
+    n = pixels_px.shape[0]
+    out = np.zeros(n, dtype=bool)
+    if n < 2:
         return out
-    delta = pixels_px[:, None, :] - pixels_px[None, :, :]
-    near = np.einsum("ijk,ijk->ij", delta, delta) < resolve_px * resolve_px
-    near &= visible[:, None] & visible[None, :]
-    np.fill_diagonal(near, False)
-    return near.any(axis=1)
+    limit = resolve_px * resolve_px
+    seen = visible.tolist()
+    points = pixels_px.tolist()
+    for i in range(n):  # a room's handful of tracks: plain floats beat array set-up
+        if not seen[i]:
+            continue
+        ui, vi = points[i]
+        for j in range(i + 1, n):
+            if seen[j]:
+                du, dv = points[j][0] - ui, points[j][1] - vi
+                if du * du + dv * dv < limit:
+                    out[i] = out[j] = True
+    return out
