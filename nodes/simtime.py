@@ -9,7 +9,9 @@ their clock is a :class:`~space.simclock.SharedClock` granted by the room's
 :class:`~space.simclock.ClockConductor` (``space demo`` runs one), so separate processes that
 cannot render in real time still share one room time. A camera is a participant (simulated
 time waits for its frames); the fusion node and the recorder follow the granted time (the
-recorder's receive times, and so its latency plot and replay timing, are in room time).
+recorder's receive times, and so its latency plot and replay timing, are in room time). The
+clock speaks the registry's ``space.sim_grant/1`` and ``space.sim_wait/1`` messages
+(:mod:`space.messages`) on ``space-sim/<room>/clock/...``.
 
 Each prints ``ready`` on stdout once it is subscribed and publishing; SIGINT and SIGTERM stop
 it. A user's mistake (a config typo, an unknown camera, no router) prints one line, exit 2.

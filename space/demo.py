@@ -62,9 +62,13 @@ from space.messages import (
     MessageError,
     Observation,
     Position,
+    TruePosition,
+    Truth,
     all_observations_key,
     all_positions_key,
     decode,
+    encode,
+    truth_key,
 )
 from space.processes import Child, Progress, free_port
 from space.simclock import ClockConductor
@@ -172,9 +176,8 @@ def end_of_run_ns(room: RoomConfig, start_ns: int, seconds: float) -> int:
 def truth_payload(room: RoomConfig, timestamp_ns: int) -> bytes:
     """A ``space.truth/1`` message: every robot's true IRED position at ``timestamp_ns``."""
     t_s = timestamp_ns * 1e-9
-    robots = [{"robot": r.id, "position_m": r.position_m(t_s).tolist()} for r in room.robots]
-    body = {"schema": "space.truth/1", "room": room.room, "timestamp_ns": timestamp_ns}
-    return json.dumps({**body, "robots": robots}).encode()
+    robots = tuple(TruePosition(r.id, r.position_m(t_s)) for r in room.robots)
+    return encode(Truth(room.room, timestamp_ns, robots))
 
 
 # ----------------------------------------------------------------------------- the run
@@ -278,8 +281,6 @@ class DemoRun:
         if granted_ns - self._last_truth_ns < TRUTH_PERIOD_NS:
             return
         self._last_truth_ns = granted_ns
-        from space.viz import truth_key
-
         with contextlib.suppress(Exception):
             transport.publish(truth_key(room.room), truth_payload(room, granted_ns))
 

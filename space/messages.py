@@ -7,6 +7,12 @@ Keys (``<room>`` and ids come from the room config)::
     space/<room>/cameras/<camera>/preview        low-rate preview image (PNG bytes, not JSON)
     space/<room>/robots/<robot>/position         space.position/1 (also answered by a queryable)
     space/<room>/fusion/status                   space.fusion_status/1
+    space/<room>/sim/truth                       space.truth/1, simulated rooms only
+    space-sim/<room>/clock/grant                 space.sim_grant/1, a simulated room's clock
+    space-sim/<room>/clock/wait/<participant>    space.sim_wait/1, a simulated camera's request
+
+The simulated clock's keys lie outside ``space/<room>/**`` on purpose: they coordinate the
+processes of a simulated room and are not part of what it publishes (nor of its recordings).
 
 Messages are frozen dataclasses, sent as UTF-8 JSON (``application/json``) with a ``schema``
 field ``space.<type>/<version>``. SI units are in the field names, timestamps are integer
@@ -113,9 +119,30 @@ def room_key(room: str) -> str:
     return f"space/{_chunk('room', room)}/**"
 
 
+def truth_key(room: str) -> str:
+    """``space/<room>/sim/truth``: a simulated room's true robot positions."""
+    return f"space/{_chunk('room', room)}/sim/truth"
+
+
+def clock_grant_key(room: str) -> str:
+    """``space-sim/<room>/clock/grant``: the time a simulated room's clock has granted."""
+    return f"space-sim/{_chunk('room', room)}/clock/grant"
+
+
+def clock_wait_key(room: str, participant: str) -> str:
+    """``space-sim/<room>/clock/wait/<participant>``: the time a participant waits for."""
+    return f"space-sim/{_chunk('room', room)}/clock/wait/{_chunk('participant', participant)}"
+
+
+def all_clock_waits_key(room: str) -> str:
+    """Every participant's wait requests: ``space-sim/<room>/clock/wait/*``."""
+    return f"space-sim/{_chunk('room', room)}/clock/wait/*"
+
+
 class KeyInfo(NamedTuple):
     """What a concrete key names: ``kind`` (observations, camera_status, preview, position,
-    fusion_status), the room, and the camera or robot id (None for fusion_status)."""
+    fusion_status, truth, clock_grant, clock_wait), the room, and the camera, robot or clock
+    participant id (None for fusion_status, truth and clock_grant)."""
 
     kind: str
     room: str
@@ -128,16 +155,26 @@ _KEY_FORMS = {
     ("cameras", "preview"): "preview",
     ("robots", "position"): "position",
 }
+_ROOM_KEY_FORMS = {  # keys naming a room only: (prefix, the parts after the room) -> kind
+    ("space", "fusion/status"): "fusion_status",
+    ("space", "sim/truth"): "truth",
+    ("space-sim", "clock/grant"): "clock_grant",
+}
 
 
 def parse_key(key: str) -> KeyInfo:
     """Split a concrete key of this registry; MessageError(invalid_field) for any other key."""
     parts = key.split("/")
-    if len(parts) == 4 and parts[0] == "space" and parts[2:] == ["fusion", "status"]:
-        return KeyInfo("fusion_status", parts[1], None)
-    if len(parts) == 5 and parts[0] == "space" and (parts[2], parts[4]) in _KEY_FORMS:
-        if _ID.fullmatch(parts[1]) and _ID.fullmatch(parts[3]):
-            return KeyInfo(_KEY_FORMS[parts[2], parts[4]], parts[1], parts[3])
+    if len(parts) >= 2 and _ID.fullmatch(parts[1]):
+        kind = _ROOM_KEY_FORMS.get((parts[0], "/".join(parts[2:])))
+        if kind is not None:
+            return KeyInfo(kind, parts[1], None)
+        if len(parts) == 5 and parts[0] == "space" and (parts[2], parts[4]) in _KEY_FORMS:
+            if _ID.fullmatch(parts[3]):
+                return KeyInfo(_KEY_FORMS[parts[2], parts[4]], parts[1], parts[3])
+        if len(parts) == 5 and parts[0] == "space-sim" and parts[2:4] == ["clock", "wait"]:
+            if _ID.fullmatch(parts[4]):
+                return KeyInfo("clock_wait", parts[1], parts[4])
     raise MessageError("invalid_field", f"{key!r} is not a key of the space registry", "key")
 
 
@@ -328,17 +365,22 @@ class Spot(_Validated):
             )
 
 
-def _spots(value: Any, path: str) -> tuple[Spot, ...]:
-    value = _plain(value)
-    if not isinstance(value, list | tuple):
-        raise _bad(path, "an array of spots", value)
-    out = []
-    for index, item in enumerate(value):
-        try:
-            out.append(item if isinstance(item, Spot) else _build(Spot, item))
-        except MessageError as error:
-            raise _prefixed(f"{path}[{index}]", error) from None
-    return tuple(out)
+def _objects(cls: type, what: str) -> _Check:
+    """Check of an array of nested ``cls`` objects (given as such or as JSON objects)."""
+
+    def check(value: Any, path: str) -> tuple:
+        value = _plain(value)
+        if not isinstance(value, list | tuple):
+            raise _bad(path, what, value)
+        out = []
+        for index, item in enumerate(value):
+            try:
+                out.append(item if isinstance(item, cls) else _build(cls, item))
+            except MessageError as error:
+                raise _prefixed(f"{path}[{index}]", error) from None
+        return tuple(out)
+
+    return check
 
 
 @dataclass(frozen=True)
@@ -365,7 +407,7 @@ class Observation(_Validated):
         "reference_exposure_s": _positive_float,
         "exposures_s": _exposures,
         "adapted": _bool,
-        "spots": _spots,
+        "spots": _objects(Spot, "an array of spots"),
     }
 
 
@@ -464,19 +506,96 @@ class FusionStatus(_Validated):
     }
 
 
-Message = Observation | CameraStatus | Position | FusionStatus
-M = TypeVar("M", Observation, CameraStatus, Position, FusionStatus)
+@dataclass(frozen=True)
+class TruePosition(_Validated):
+    """One simulated robot's true IRED position, room frame (m)."""
+
+    robot: str
+    position_m: tuple[float, float, float]
+
+    _checks: ClassVar[dict[str, _Check]] = {"robot": _id, "position_m": _vec3}
+
+
+@dataclass(frozen=True)
+class Truth(_Validated):
+    """A simulated room's ground truth at ``timestamp_ns`` (the room's clock): every robot's
+    true IRED position. Only simulators publish it; viewers draw it beside the fused positions
+    and score them against it, the estimator never reads it."""
+
+    room: str
+    timestamp_ns: int
+    robots: tuple[TruePosition, ...]
+    schema: str = field(default="space.truth/1", init=False)
+
+    _checks: ClassVar[dict[str, _Check]] = {
+        "room": _id,
+        "timestamp_ns": _uint,
+        "robots": _objects(TruePosition, "an array of robots"),
+    }
+
+    def _check_consistency(self) -> None:
+        names = [r.robot for r in self.robots]
+        if len(set(names)) != len(names):
+            raise MessageError("invalid_field", "names each robot once", "robots")
+
+    def positions_m(self) -> dict[str, tuple[float, float, float]]:
+        """Robot id -> true position (m)."""
+        return {r.robot: r.position_m for r in self.robots}
+
+
+@dataclass(frozen=True)
+class ClockGrant(_Validated):
+    """A simulated room's clock: simulated time may run up to ``granted_ns``."""
+
+    granted_ns: int
+    schema: str = field(default="space.sim_grant/1", init=False)
+
+    _checks: ClassVar[dict[str, _Check]] = {"granted_ns": _uint}
+
+
+@dataclass(frozen=True)
+class ClockWait(_Validated):
+    """A participant of a simulated room's clock (a simulated camera) blocked until the clock
+    grants ``waiting_ns``; None: it is leaving and no longer to be waited for."""
+
+    participant: str
+    waiting_ns: int | None
+    schema: str = field(default="space.sim_wait/1", init=False)
+
+    _checks: ClassVar[dict[str, _Check]] = {
+        "participant": _id,
+        "waiting_ns": _optional(_uint),
+    }
+
+
+Message = Observation | CameraStatus | Position | FusionStatus | Truth | ClockGrant | ClockWait
+M = TypeVar("M", Observation, CameraStatus, Position, FusionStatus, Truth, ClockGrant, ClockWait)
 MESSAGE_TYPES: dict[str, type] = {
     "space.observation": Observation,
     "space.camera_status": CameraStatus,
     "space.position": Position,
     "space.fusion_status": FusionStatus,
+    "space.truth": Truth,
+    "space.sim_grant": ClockGrant,
+    "space.sim_wait": ClockWait,
 }
 SCHEMA_FILES = {
     "space.observation": "observation.json",
     "space.camera_status": "camera_status.json",
     "space.position": "position.json",
     "space.fusion_status": "fusion_status.json",
+    "space.truth": "truth.json",
+    "space.sim_grant": "sim_grant.json",
+    "space.sim_wait": "sim_wait.json",
+}
+KEY_MESSAGE_TYPES: dict[str, type] = {  # what is published on each kind of key (parse_key)
+    "observations": Observation,
+    "camera_status": CameraStatus,
+    "position": Position,
+    "fusion_status": FusionStatus,
+    "truth": Truth,
+    "clock_grant": ClockGrant,
+    "clock_wait": ClockWait,
 }
 SUPPORTED_MAJOR = 1
 

@@ -18,15 +18,14 @@ sees the same frames. A participant that stops asking (hung, backing off after e
 ``stall_s`` of wall time is left out until it asks again, so one stuck camera cannot stop the
 room; one whose process ends says so on leaving (``close``) or is removed by whoever started it.
 
-Wire format (JSON, outside the room's ``space/<room>/**`` keys, so recordings do not carry it):
-``space-sim/<room>/clock/grant`` ``{"schema": "space.sim_grant/1", "granted_ns": int}``;
-``space-sim/<room>/clock/wait/<participant>`` ``{"schema": "space.sim_wait/1",
-"participant": id, "waiting_ns": int | null}`` (null: leaving).
+Messages (in the registry, :mod:`space.messages`, outside the room's ``space/<room>/**`` keys
+so recordings do not carry them): :class:`~space.messages.ClockGrant` (``space.sim_grant/1``) on
+``space-sim/<room>/clock/grant``; :class:`~space.messages.ClockWait` (``space.sim_wait/1``,
+``waiting_ns`` null: leaving) on ``space-sim/<room>/clock/wait/<participant>``.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import threading
@@ -34,71 +33,23 @@ import time
 from collections.abc import Callable, Iterable, Mapping
 
 from space.errors import SpaceError
+from space.messages import (
+    ClockGrant,
+    ClockWait,
+    all_clock_waits_key,
+    clock_grant_key,
+    clock_wait_key,
+    decode,
+    encode,
+)
 from space.transport import Closeable, Transport
 
 log = logging.getLogger("space.simclock")
-
-GRANT_SCHEMA = "space.sim_grant/1"
-WAIT_SCHEMA = "space.sim_wait/1"
-
-
-class ClockError(SpaceError):
-    """A clock message cannot be read."""
 
 
 class ClockStopped(SpaceError):
     """The clock was stopped while a sleep that cannot be told so (no ``stop`` of its own,
     such as a simulated source's wait for its frame to end) was still not granted."""
-
-
-def grant_key(room: str) -> str:
-    """``space-sim/<room>/clock/grant``: the conductor's granted time."""
-    return f"space-sim/{room}/clock/grant"
-
-
-def wait_key(room: str, participant: str = "*") -> str:
-    """``space-sim/<room>/clock/wait/<participant>`` (``*``: every participant's)."""
-    return f"space-sim/{room}/clock/wait/{participant}"
-
-
-def encode_grant(granted_ns: int) -> bytes:
-    return json.dumps({"schema": GRANT_SCHEMA, "granted_ns": int(granted_ns)}).encode()
-
-
-def encode_wait(participant: str, waiting_ns: int | None) -> bytes:
-    body = {"schema": WAIT_SCHEMA, "participant": participant, "waiting_ns": waiting_ns}
-    return json.dumps(body).encode()
-
-
-def _load(payload: bytes, schema: str) -> dict:
-    try:
-        data = json.loads(payload)
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise ClockError(f"{schema}: not JSON: {exc}") from None
-    if not isinstance(data, dict) or data.get("schema") != schema:
-        raise ClockError(f"expected a {schema} message, got {str(payload)[:60]}")
-    return data
-
-
-def _stamp(value: object, name: str) -> int:
-    if type(value) is not int or value < 0:
-        raise ClockError(f"{name}: expected an integer >= 0, got {value!r}")
-    return value
-
-
-def decode_grant(payload: bytes) -> int:
-    """The granted time (ns) of a grant message; ClockError if it is not one."""
-    return _stamp(_load(payload, GRANT_SCHEMA).get("granted_ns"), "granted_ns")
-
-
-def decode_wait(payload: bytes) -> tuple[str, int | None]:
-    """(participant, waiting_ns or None when leaving) of a wait message; ClockError if not."""
-    data = _load(payload, WAIT_SCHEMA)
-    participant = data.get("participant")
-    if not isinstance(participant, str) or not participant:
-        raise ClockError(f"participant: expected a name, got {participant!r}")
-    waiting = data.get("waiting_ns")
-    return participant, None if waiting is None else _stamp(waiting, "waiting_ns")
 
 
 def next_grant(
@@ -155,15 +106,15 @@ class SharedClock:
         self._now_ns = int(start_ns)
         self._granted_ns = int(start_ns)
         self._cond = threading.Condition()
-        self._wait_key = None if participant is None else wait_key(room, participant)
-        self._handle: Closeable | None = transport.subscribe(grant_key(room), self._on_grant)
+        self._wait_key = None if participant is None else clock_wait_key(room, participant)
+        self._handle: Closeable | None = transport.subscribe(clock_grant_key(room), self._on_grant)
 
     @property
     def granted_ns(self) -> int:
         return self._granted_ns
 
     def _on_grant(self, key: str, payload: bytes) -> None:
-        granted = decode_grant(payload)
+        granted = decode(payload, ClockGrant).granted_ns
         with self._cond:
             if granted > self._granted_ns:
                 self._granted_ns = granted
@@ -173,9 +124,10 @@ class SharedClock:
         return self._now_ns if self.participant is not None else self._granted_ns
 
     def _ask(self, timestamp_ns: int | None) -> None:
-        if self._wait_key is not None:
+        if self._wait_key is not None and self.participant is not None:
+            wait = encode(ClockWait(self.participant, timestamp_ns))
             try:
-                self.transport.publish(self._wait_key, encode_wait(self.participant, timestamp_ns))
+                self.transport.publish(self._wait_key, wait)
             except Exception as exc:  # the network may be down; asking again later
                 log.warning("clock: wait not published: %s", exc)
 
@@ -279,11 +231,12 @@ class ClockConductor:
         return self.expected - self.stalled - self.left
 
     def start(self) -> None:
-        self._handle = self.transport.subscribe(wait_key(self.room), self._on_wait)
+        self._handle = self.transport.subscribe(all_clock_waits_key(self.room), self._on_wait)
         self._thread.start()
 
     def _on_wait(self, key: str, payload: bytes) -> None:
-        participant, waiting = decode_wait(payload)
+        wait = decode(payload, ClockWait)
+        participant, waiting = wait.participant, wait.waiting_ns
         with self._cond:
             if participant not in self.expected:
                 return
@@ -350,7 +303,7 @@ class ClockConductor:
                     self.grants += 1
                 granted = self._granted_ns
             next_announce = time.monotonic() + self.announce_s
-            self.transport.publish(grant_key(self.room), encode_grant(granted))
+            self.transport.publish(clock_grant_key(self.room), encode(ClockGrant(granted)))
             if grant is not None and self.on_grant is not None:
                 self.on_grant(granted)
             if grant is not None and grant == cap_ns and grant != self.limit_ns:

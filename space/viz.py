@@ -39,11 +39,9 @@ scan), and a clean stop rewrites it as one stream with a footer indexing every c
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import os
-import re
 import socket
 import struct
 import subprocess
@@ -69,11 +67,13 @@ from space.config import RoomConfig, SimSource, room_to_dict
 from space.errors import CalibrationError, SpaceError
 from space.geometry import CameraModel, Intrinsics, Pose
 from space.messages import (
+    KEY_MESSAGE_TYPES,
     CameraStatus,
     FusionStatus,
     MessageError,
     Observation,
     Position,
+    Truth,
     decode,
     parse_key,
 )
@@ -86,8 +86,6 @@ SEQUENCE_TIMELINE = "sequence"
 RAW_ROOT = "raw"
 CONFIG_ROOT = "config"
 CONFIG_ROOM_FILE = "room.toml"
-TRUTH_SCHEMA = "space.truth/1"
-_TRUTH_SCHEMA = re.compile(r"space\.truth/1(\.\d+)?")
 POSE_FROM_CALIBRATION = "calibration"
 POSE_FROM_SIM = "sim truth"
 
@@ -623,34 +621,6 @@ class _Robot:
     position_m: np.ndarray | None = None
 
 
-def parse_truth(payload: bytes | str) -> tuple[int, dict[str, np.ndarray]]:
-    """A ``space.truth/1`` message (proposed for the registry; key ``space/<room>/sim/truth``):
-    ``{"schema": "space.truth/1", "room": ..., "timestamp_ns": int, "robots": [{"robot": id,
-    "position_m": [x, y, z]}, ...]}`` -> (timestamp_ns, robot -> (3,) m). MessageError if not."""
-    try:
-        data = json.loads(payload)
-        schema = data.get("schema") if isinstance(data, dict) else None
-        if not isinstance(schema, str) or not _TRUTH_SCHEMA.fullmatch(schema):
-            raise MessageError("unknown_schema", f"expected {TRUTH_SCHEMA}, got {schema!r}")
-        stamp = data["timestamp_ns"]
-        if type(stamp) is not int or stamp < 0:
-            raise MessageError("invalid_field", "expected an integer >= 0", "timestamp_ns")
-        robots = {}
-        for item in data["robots"]:
-            position = np.asarray(item["position_m"], dtype=np.float64)
-            if position.shape != (3,) or not np.all(np.isfinite(position)):
-                raise MessageError("invalid_field", "expected 3 finite numbers", "position_m")
-            robots[str(item["robot"])] = position
-        return stamp, robots
-    except (ValueError, TypeError, KeyError, AttributeError) as exc:
-        raise MessageError("invalid_field", f"malformed truth message: {exc}") from None
-
-
-def truth_key(room: str) -> str:
-    """``space/<room>/sim/truth`` (proposed): simulated robots' true positions."""
-    return f"space/{room}/sim/truth"
-
-
 class _Rows:
     """One entity's temporal rows of one archetype, waiting to be sent as columns."""
 
@@ -761,7 +731,6 @@ class RoomLogger:
         self.latest_ns = 0
         self.columns = _Columns(stream)
         self._sent_at = time.monotonic()
-        self._truth_key = truth_key(scene.room)
 
     # --- time and batching
 
@@ -883,18 +852,15 @@ class RoomLogger:
         return kind
 
     def _dispatch(self, key: str, payload: bytes, received_ns: int) -> str:
-        if key == self._truth_key:
-            stamp, robots = parse_truth(payload)
-            self._raw(key, payload, received_ns, stamp)
-            self.log_truth(stamp, robots)
-            return "truth"
         info = parse_key(key)
         if info.kind == "preview":
             self.log_preview(info.id or "", payload)
             return "preview"
-        msg = decode(payload)
-        self._raw(key, payload, received_ns, msg.timestamp_ns)
-        self.latest_ns = max(self.latest_ns, msg.timestamp_ns)
+        msg = decode(payload, KEY_MESSAGE_TYPES.get(info.kind))
+        stamp = getattr(msg, "timestamp_ns", None)
+        self._raw(key, payload, received_ns, stamp)
+        if stamp is not None:
+            self.latest_ns = max(self.latest_ns, stamp)
         if isinstance(msg, Observation):
             self.log_observation(msg)
         elif isinstance(msg, Position):
@@ -903,6 +869,8 @@ class RoomLogger:
             self.log_camera_status(msg)
         elif isinstance(msg, FusionStatus):
             self.log_fusion_status(msg)
+        elif isinstance(msg, Truth):
+            self.log_truth(msg.timestamp_ns, msg.positions_m())
         return info.kind
 
     def _raw(self, key: str, payload: bytes, received_ns: int, t_ns: int | None) -> None:
@@ -1054,7 +1022,7 @@ class RoomLogger:
                         return float(np.min(np.linalg.norm(pixels - projected[0], axis=1)))
         return None
 
-    def log_truth(self, timestamp_ns: int, robots: Mapping[str, np.ndarray]) -> None:
+    def log_truth(self, timestamp_ns: int, robots: Mapping[str, Sequence[float]]) -> None:
         """Simulated ground truth: a magenta wire sphere (8 cm) round each true position,
         so it shows beside the estimate's 5 cm ball, with a magenta trail."""
         t = timestamp_ns

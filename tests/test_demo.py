@@ -39,8 +39,8 @@ from space.demo_room import (
 )
 from space.demo_summary import coverage, format_summary, latency_ms, summarise
 from space.errors import ConfigError
-from space.messages import Position
-from space.viz import parse_truth, read_config, rerun_cli
+from space.messages import Position, Truth, decode
+from space.viz import read_config, rerun_cli
 
 T0 = 1_800_000_000 * 10**9
 
@@ -111,8 +111,10 @@ def test_coverage_counts_each_slice_by_its_best_position() -> None:
 
 
 def test_truth_messages_carry_every_robot_where_its_trajectory_says(example) -> None:
-    stamp, robots = parse_truth(truth_payload(example, T0 + 123))
-    assert stamp == T0 + 123 and set(robots) == set(example.robot_ids)
+    stamp = T0 + 123
+    truth = decode(truth_payload(example, stamp), Truth)
+    robots = truth.positions_m()
+    assert truth.timestamp_ns == stamp and set(robots) == set(example.robot_ids)
     np.testing.assert_allclose(robots["bravo"], example.robot("bravo").position_m(stamp * 1e-9))
 
 

@@ -14,16 +14,24 @@ from hypothesis import strategies as st
 
 from space.messages import (
     DECODE_REASONS,
+    KEY_MESSAGE_TYPES,
     CameraStatus,
+    ClockGrant,
+    ClockWait,
     FusionStatus,
     MessageError,
     Observation,
     Position,
     Spot,
+    TruePosition,
+    Truth,
     all_camera_status_key,
+    all_clock_waits_key,
     all_observations_key,
     all_positions_key,
     camera_status_key,
+    clock_grant_key,
+    clock_wait_key,
     decode,
     encode,
     fusion_status_key,
@@ -34,6 +42,7 @@ from space.messages import (
     room_key,
     schema_document,
     to_json_object,
+    truth_key,
 )
 
 # ----------------------------------------------------------------------------- builders
@@ -127,7 +136,25 @@ fusion_statuses = st.builds(
     cameras=st.dictionaries(ids, uints, max_size=4),
     missing_cameras=st.lists(ids, max_size=3).map(tuple),
 )
-any_message = observations | camera_statuses | positions() | fusion_statuses
+truths = st.builds(
+    Truth,
+    room=ids,
+    timestamp_ns=uints,
+    robots=st.lists(st.builds(TruePosition, robot=ids, position_m=vec3), max_size=4)
+    .filter(lambda robots: len({r.robot for r in robots}) == len(robots))
+    .map(tuple),
+)
+clock_grants = st.builds(ClockGrant, granted_ns=uints)
+clock_waits = st.builds(ClockWait, participant=ids, waiting_ns=st.none() | uints)
+any_message = (
+    observations
+    | camera_statuses
+    | positions()
+    | fusion_statuses
+    | truths
+    | clock_grants
+    | clock_waits
+)
 
 
 def spot(**changes: object) -> Spot:
@@ -200,6 +227,10 @@ def test_keys_follow_the_registry() -> None:
     assert all_camera_status_key("demo") == "space/demo/cameras/*/status"
     assert all_positions_key("demo") == "space/demo/robots/*/position"
     assert room_key("demo") == "space/demo/**"
+    assert truth_key("demo") == "space/demo/sim/truth"
+    assert clock_grant_key("demo") == "space-sim/demo/clock/grant"
+    assert clock_wait_key("demo", "cam0") == "space-sim/demo/clock/wait/cam0"
+    assert all_clock_waits_key("demo") == "space-sim/demo/clock/wait/*"
 
 
 def test_keys_refuse_ids_that_would_break_the_key() -> None:
@@ -214,10 +245,16 @@ def test_parse_key_inverts_the_key_functions() -> None:
     assert parse_key(preview_key("r", "c")).kind == "preview"
     assert parse_key(position_key("r", "bravo")) == ("position", "r", "bravo")
     assert parse_key(fusion_status_key("r")) == ("fusion_status", "r", None)
+    assert parse_key(truth_key("r")) == ("truth", "r", None)
+    assert parse_key(clock_grant_key("r")) == ("clock_grant", "r", None)
+    assert parse_key(clock_wait_key("r", "cam3")) == ("clock_wait", "r", "cam3")
     for bad in (
         "space/demo/cameras/cam0",
         "space/demo/robots/*/position",
         "other/demo/fusion/status",
+        "space-sim/demo/sim/truth",
+        "space/demo/clock/grant",
+        "space-sim/demo/clock/wait/*",
     ):
         with pytest.raises(MessageError):
             parse_key(bad)
@@ -361,7 +398,7 @@ def test_optional_flags_default_to_none_set() -> None:
 # ----------------------------------------------------------------------------- schema files
 
 
-@pytest.mark.parametrize("cls", [Observation, CameraStatus, Position, FusionStatus])
+@pytest.mark.parametrize("cls", sorted(set(KEY_MESSAGE_TYPES.values()), key=lambda c: c.__name__))
 def test_schema_files_and_dataclasses_agree_on_fields(cls: type) -> None:
     schema = schema_document(cls)
     jsonschema.Draft202012Validator.check_schema(schema)
@@ -370,12 +407,14 @@ def test_schema_files_and_dataclasses_agree_on_fields(cls: type) -> None:
     required = {f.name for f in dataclasses.fields(cls) if f.default is dataclasses.MISSING}
     assert set(schema["required"]) == required | {"schema"}
     assert schema["title"] == dataclasses.fields(cls)[-1].default
-    if cls is Observation:
-        spot_schema = schema["$defs"]["spot"]
-        spot_fields = dataclasses.fields(Spot)
-        assert set(spot_schema["properties"]) == {f.name for f in spot_fields}
-        assert set(spot_schema["required"]) == {
-            f.name for f in spot_fields if f.default is dataclasses.MISSING
+    nested = {Observation: ("spot", Spot), Truth: ("true_position", TruePosition)}
+    if cls in nested:
+        name, item = nested[cls]
+        item_schema = schema["$defs"][name]
+        item_fields = dataclasses.fields(item)
+        assert set(item_schema["properties"]) == {f.name for f in item_fields}
+        assert set(item_schema["required"]) == {
+            f.name for f in item_fields if f.default is dataclasses.MISSING
         }
 
 
@@ -388,3 +427,41 @@ def test_schema_files_reject_what_decode_rejects() -> None:
         assert reason_of(json.dumps({**obj, field_name: bad})) == "invalid_field"
     with pytest.raises(jsonschema.ValidationError):
         jsonschema.validate({**obj, "schema": "space.position/2"}, schema)
+
+
+# ----------------------------------------------------------------------------- simulated rooms
+
+
+def test_truth_and_clock_messages_read_as_the_demo_has_always_written_them() -> None:
+    truth = decode(
+        b'{"schema": "space.truth/1", "room": "demo", "timestamp_ns": 123, "robots": '
+        b'[{"robot": "alpha", "position_m": [1.0, 2.0, 0.3]}]}'
+    )
+    assert truth == Truth("demo", 123, (TruePosition("alpha", (1.0, 2.0, 0.3)),))
+    assert truth.positions_m() == {"alpha": (1.0, 2.0, 0.3)}
+    assert wire(ClockGrant(42)) == {"schema": "space.sim_grant/1", "granted_ns": 42}
+    leaving = {"schema": "space.sim_wait/1", "participant": "cam0", "waiting_ns": None}
+    assert wire(ClockWait("cam0", None)) == leaving
+
+
+def test_malformed_truth_and_clock_messages_are_refused_in_one_line() -> None:
+    good = wire(Truth("demo", 1, (TruePosition("a", (1.0, 2.0, 0.3)),)))
+    twice = {**good, "robots": good["robots"] * 2}
+    short = {**good, "robots": [{"robot": "a", "position_m": [1, 2]}]}
+    nameless = {**good, "robots": [{"position_m": [1, 2, 3]}]}
+    for obj, where in (
+        ({**good, "timestamp_ns": -1}, "timestamp_ns"),
+        (twice, "robots"),
+        (short, r"robots\[0\]\.position_m"),
+        (nameless, r"robots\[0\]\.robot"),
+        ({"schema": "space.sim_grant/1", "granted_ns": 1.5}, "granted_ns"),
+        ({"schema": "space.sim_wait/1", "participant": "", "waiting_ns": 1}, "participant"),
+        ({"schema": "space.sim_wait/1", "participant": "cam0"}, "waiting_ns"),
+    ):
+        with pytest.raises(MessageError, match=where) as info:
+            decode(json.dumps(obj).encode())
+        assert "\n" not in str(info.value) and info.value.reason == "invalid_field"
+        if obj is not twice:  # "each robot once" is beyond what a JSON Schema says
+            with pytest.raises(jsonschema.ValidationError):
+                jsonschema.validate(obj, schema_document(obj["schema"].split("/")[0]))
+    assert reason_of(encode(ClockGrant(1)), expected=Truth) == "unknown_schema"

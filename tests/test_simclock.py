@@ -11,17 +11,15 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from space.simclock import (
-    ClockConductor,
-    ClockError,
-    ClockStopped,
-    SharedClock,
-    decode_grant,
-    decode_wait,
-    encode_grant,
-    encode_wait,
-    next_grant,
+from space.messages import (
+    ClockGrant,
+    ClockWait,
+    MessageError,
+    clock_grant_key,
+    clock_wait_key,
+    decode,
 )
+from space.simclock import ClockConductor, ClockStopped, SharedClock, next_grant
 from space.transport import LocalBus
 
 START = 1_000_000_000
@@ -50,15 +48,36 @@ def test_nobody_to_wait_for_grants_nothing() -> None:
     assert next_grant(5, {"a": 10}, [], 100) is None
 
 
-def test_messages_round_trip_and_bad_ones_are_named() -> None:
-    assert decode_grant(encode_grant(42)) == 42
-    assert decode_wait(encode_wait("cam0", 7)) == ("cam0", 7)
-    assert decode_wait(encode_wait("cam0", None)) == ("cam0", None)
-    for payload in (b"nope", b'{"schema": "space.sim_grant/1", "granted_ns": -1}', b"[]"):
-        with pytest.raises(ClockError):
-            decode_grant(payload)
-    with pytest.raises(ClockError, match="participant"):
-        decode_wait(b'{"schema": "space.sim_wait/1", "participant": "", "waiting_ns": 1}')
+def test_the_clock_speaks_the_registry_messages_the_demo_has_always_sent() -> None:
+    bus = LocalBus()
+    heard: list[tuple[str, bytes]] = []
+    bus.subscribe("space-sim/r/clock/**", lambda key, payload: heard.append((key, payload)))
+    conductor = ClockConductor(bus, "r", ["cam0"], START, max_speed=math.inf)
+    clock = SharedClock(bus, "r", START, "cam0")
+    conductor.start()
+    assert clock.sleep_until(START + 40)
+    clock.close()
+    conductor.stop()
+    waits = [decode(p, ClockWait) for k, p in heard if k == clock_wait_key("r", "cam0")]
+    grants = [decode(p, ClockGrant) for k, p in heard if k == clock_grant_key("r")]
+    assert ClockWait("cam0", START + 40) in waits and waits[-1] == ClockWait("cam0", None)
+    assert max(g.granted_ns for g in grants) == START + 40
+    # The payloads as the room's processes sent them before the registry held them.
+    assert decode(b'{"schema": "space.sim_grant/1", "granted_ns": 42}') == ClockGrant(42)
+    old_wait = b'{"schema": "space.sim_wait/1", "participant": "cam0", "waiting_ns": null}'
+    assert decode(old_wait) == ClockWait("cam0", None)
+
+
+def test_a_malformed_clock_message_is_refused_in_one_line_and_moves_no_clock() -> None:
+    bad = b'{"schema": "space.sim_grant/1", "granted_ns": -1}'
+    with pytest.raises(MessageError, match=r"granted_ns: expected an integer >= 0") as info:
+        decode(bad, ClockGrant)
+    assert "\n" not in str(info.value)
+    bus = LocalBus()
+    clock = SharedClock(bus, "r", START)
+    for payload in (bad, b"not json", b'{"schema": "space.sim_wait/1"}'):
+        bus.publish(clock_grant_key("r"), payload)
+    assert clock.now_ns() == START
 
 
 def _run_participant(bus, name: str, targets: list[int], log: list, conductor) -> threading.Thread:

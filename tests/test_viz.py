@@ -1,10 +1,9 @@
-"""The visualisation module: what the room, cameras and robots look like in a recording, the
-timelines, the truth message, and reading recordings back (also after a crash)."""
+"""The visualisation module: what the room, cameras, robots and truth look like in a recording,
+the timelines, files valid wherever their writer stopped, and reading recordings back."""
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import struct
 import subprocess
@@ -21,7 +20,7 @@ from scipy.spatial.transform import Rotation
 
 from space.bench.recorder import truth_message, write_synthetic_room
 from space.config import load_room
-from space.messages import MessageError, Observation, Position, encode, observations_key
+from space.messages import Observation, Position, encode, observations_key, truth_key
 from space.messages import Spot as MessageSpot
 from space.viz import (
     CAPTURE_TIMELINE,
@@ -35,13 +34,11 @@ from space.viz import (
     _covariance_ellipsoid,
     _History,
     finalise_rrd,
-    parse_truth,
     read_config,
     read_raw,
     rerun_cli,
     scene_from_room,
     stream_messages,
-    truth_key,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -79,32 +76,6 @@ def test_history_thins_keeps_a_window_and_interpolates() -> None:
     middle = history.at(1_825_000_000, 200_000_000)
     assert middle is not None and middle[0] == pytest.approx(1.825)
     assert history.at(5_000_000_000, 200_000_000) is None
-
-
-def test_truth_message_round_trip_and_refusals() -> None:
-    payload = truth_message("demo", 123, {"alpha": np.array([1.0, 2.0, 0.3])})
-    stamp, robots = parse_truth(payload)
-    assert stamp == 123 and list(robots) == ["alpha"]
-    np.testing.assert_allclose(robots["alpha"], [1.0, 2.0, 0.3])
-    assert truth_key("demo") == "space/demo/sim/truth"
-    bad = [
-        b"not json",
-        b'{"schema": "space.position/1"}',
-        json.dumps({"schema": "space.truth/1", "timestamp_ns": -1, "robots": []}).encode(),
-        json.dumps(
-            {"schema": "space.truth/1", "timestamp_ns": 1, "robots": [{"robot": "a"}]}
-        ).encode(),
-        json.dumps(
-            {
-                "schema": "space.truth/1",
-                "timestamp_ns": 1,
-                "robots": [{"robot": "a", "position_m": [1, 2]}],
-            }
-        ).encode(),
-    ]
-    for payload in bad:
-        with pytest.raises(MessageError):
-            parse_truth(payload)
 
 
 # ----------------------------------------------------------------------------- the scene

@@ -12,7 +12,6 @@ samples the recorder process's resident memory.
 from __future__ import annotations
 
 import dataclasses
-import json
 import tempfile
 import threading
 import time
@@ -26,11 +25,19 @@ from space.calibfile import CameraCalibration, write_calibration
 from space.config import RoomConfig, dump_room, load_room
 from space.fusion.synthetic import brackets, room_cameras
 from space.geometry import CameraModel
-from space.messages import Observation, encode, observations_key, position_key
+from space.messages import (
+    Observation,
+    TruePosition,
+    Truth,
+    encode,
+    observations_key,
+    position_key,
+    truth_key,
+)
 from space.messages import Spot as MessageSpot
 from space.replay import FusionStep, camera_models
 from space.transport import LocalBus, Transport
-from space.viz import TRUTH_SCHEMA, Sinks, truth_key
+from space.viz import Sinks
 
 # ----------------------------------------------------------------------------- synthetic load
 
@@ -127,15 +134,9 @@ def write_synthetic_room(room: RoomConfig, folder: str | Path) -> RoomConfig:
 
 
 def truth_message(room: str, timestamp_ns: int, truth: dict[str, np.ndarray]) -> bytes:
-    """A ``space.truth/1`` message (see ``space.viz.parse_truth``)."""
-    robots = [{"robot": name, "position_m": [float(v) for v in p]} for name, p in truth.items()]
-    document = {
-        "schema": TRUTH_SCHEMA,
-        "room": room,
-        "timestamp_ns": timestamp_ns,
-        "robots": robots,
-    }
-    return json.dumps(document, separators=(",", ":")).encode("utf-8")
+    """A ``space.truth/1`` message: ``truth`` maps robot ids to their (3,) positions (m)."""
+    robots = tuple(TruePosition(name, p) for name, p in truth.items())
+    return encode(Truth(room, timestamp_ns, robots))
 
 
 def publish_session(
