@@ -8,7 +8,6 @@ vertically), q = diag(q_x, q_y, q_z) then.
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -37,27 +36,23 @@ _Q_BLOCKS = np.stack(
 )
 
 
+class ProcessNoise:
+    """Process noise of spectral density ``q`` m²/s³ (a scalar, or (3,) per axis x, y, z):
+    called with ``dt_s``, the (6, 6) covariance gained over that time."""
+
+    def __init__(self, q: float | np.ndarray) -> None:
+        q3 = np.broadcast_to(np.asarray(q, dtype=np.float64), (3,))
+        self.q = q3.copy()
+        self._blocks = np.tensordot(self.q, _Q_BLOCKS, axes=1)  # (3 powers of dt, 36)
+
+    def __call__(self, dt_s: float) -> np.ndarray:
+        return np.dot((dt_s**3 / 3, dt_s * dt_s / 2, dt_s), self._blocks).reshape(6, 6)
+
+
 def process_noise(dt_s: float, q: float | np.ndarray) -> np.ndarray:
     """(6, 6) process noise over ``dt_s`` s with spectral density ``q`` m²/s³: a scalar, or
     (3,) per axis x, y, z."""
-    if np.ndim(q) == 0:
-        blocks = _scalar_blocks(float(q))
-    else:
-        blocks = _axis_blocks(tuple(float(v) for v in q))
-    return np.dot((dt_s**3 / 3, dt_s * dt_s / 2, dt_s), blocks).reshape(6, 6)
-
-
-@functools.lru_cache(maxsize=64)
-def _scalar_blocks(q: float) -> np.ndarray:
-    return _axis_blocks((q, q, q))
-
-
-@functools.lru_cache(maxsize=64)
-def _axis_blocks(q3: tuple[float, float, float]) -> np.ndarray:
-    """(3 powers of dt, 36): the process noise's blocks weighted by each axis's density."""
-    blocks = np.tensordot(np.asarray(q3), _Q_BLOCKS, axes=1)
-    blocks.setflags(write=False)
-    return blocks
+    return ProcessNoise(q)(dt_s)
 
 
 def transition(dt_s: float) -> np.ndarray:
@@ -94,10 +89,10 @@ class TrackStates:
         self.last_ns = np.append(self.last_ns, time_ns)
         self.confirmed = np.append(self.confirmed, confirmed)
 
-    def predict(self, dt_s: float, q: float | np.ndarray) -> None:
-        """Move every track ``dt_s`` s forward."""
+    def predict(self, dt_s: float, noise: ProcessNoise) -> None:
+        """Move every track ``dt_s`` s forward, gaining ``noise``."""
         if not self.ids.size or dt_s == 0:
             return
         F = transition(dt_s)
         self.x = self.x @ F.T
-        self.P = F @ self.P @ F.T + process_noise(dt_s, q)
+        self.P = F @ self.P @ F.T + noise(dt_s)

@@ -38,7 +38,7 @@ from scipy.stats import chi2
 from space.fusion.births import Births
 from space.fusion.errors import FusionError
 from space.fusion.measurement import CameraView, measure
-from space.fusion.motion import TrackStates, process_noise, transition
+from space.fusion.motion import ProcessNoise, TrackStates, process_noise, transition
 from space.fusion.range_model import default_pattern
 from space.geometry import CameraModel
 
@@ -245,7 +245,7 @@ class Tracker:
         self._axis = self._axis / np.linalg.norm(self._axis)
         vertical = config.vertical_accel_noise_m_s2
         vertical = config.accel_noise_m_s2 if vertical is None else vertical
-        self._q = np.array([config.accel_noise_m_s2**2] * 2 + [vertical**2])
+        self._q = ProcessNoise(np.array([config.accel_noise_m_s2**2] * 2 + [vertical**2]))
         self._pattern = config.emitter_pattern or default_pattern()
         self._timeout_ns = int(config.timeout_s * 1e9)
         self._manoeuvre_noise = process_noise(
@@ -393,7 +393,7 @@ class Tracker:
         bracket.HP = _times_covariance(J, tracks.P, retro_s)
         S = _innovation(bracket.HP, J, retro_s)
         if retro_s > 0:
-            noise = process_noise(retro_s, self._q)[None]
+            noise = self._q(retro_s)[None]
             S = S + _innovation(_times_covariance(J, noise, retro_s), J, retro_s)
         return S, visible
 
@@ -468,7 +468,7 @@ class Tracker:
         HP = _times_covariance(J, P, retro_s)
         S = _innovation(HP, J, retro_s)
         if retro_s > 0:
-            noise = process_noise(retro_s, self._q)[None]
+            noise = self._q(retro_s)[None]
             S = S + _innovation(_times_covariance(J, noise, retro_s), J, retro_s)
         tracks.P[rows] = P
         picked = self._assign(bracket, rows, S, with_range=False, HP=HP)
@@ -508,7 +508,7 @@ class Tracker:
         else:
             rows, cols = self._best_pairs(S_all, d2, allowed, pair_ranged)
         S_inv = S_inv[rows, cols]
-        if self._weight is not None:
+        if self._weight is not None and float(d2[rows, cols].max()) > self._loss_scale2:
             z = d2[rows, cols] / self._loss_scale2
             weight = self._weight(z)
             loose = weight < 1.0
@@ -643,7 +643,7 @@ class Tracker:
         if dt_s != 0:
             F = transition(dt_s)
             x = x @ F.T
-            P = F @ P @ F.T + (process_noise(dt_s, self._q) if dt_s > 0 else 0.0)
+            P = F @ P @ F.T + (self._q(dt_s) if dt_s > 0 else 0.0)
         horizon = int(self.config.timeout_s * 1e9)
         out = []
         columns = zip(
