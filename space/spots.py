@@ -14,6 +14,7 @@ ROI pixels are ever linearised, which is where the speed comes from.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -26,8 +27,8 @@ from space.errors import ConfigError, SpaceError
 from space.radiometry import (
     DifferentialModel,
     DistanceEstimate,
+    RoiStack,
     roi_box,
-    roi_stack_irradiance,
     slope_shared_reference,
     slope_through_origin,
 )
@@ -49,6 +50,7 @@ NO_DISTANCE_FLAGS = ("no_estimate", "inconsistent", "border")
 # How far a frame's exposure may be from the reference exposure and still be the reference.
 REFERENCE_TOLERANCE = 0.1
 _KERNEL_3X3 = np.ones((3, 3), np.uint8)
+_MAX_CHANNELS = 512  # OpenCV's limit (CV_CN_MAX)
 
 
 class BracketError(SpaceError):
@@ -280,9 +282,9 @@ def _max_rows(image: np.ndarray, factor: int) -> np.ndarray:
     n = h // factor
     parts = []
     if n:
-        out = image[0 : n * factor : factor]
-        for k in range(1, factor):
-            out = cv2.max(out, image[k : n * factor : factor])
+        out = cv2.max(image[0 : n * factor : factor], image[1 : n * factor : factor])
+        for k in range(2, factor):  # in place: fresh large arrays cost page faults
+            cv2.max(out, image[k : n * factor : factor], dst=out)
         parts.append(out)
     if n * factor < h:
         parts.append(image[n * factor :].max(axis=0, keepdims=True))
@@ -396,43 +398,6 @@ def _window(shape: tuple[int, int], u: int, v: int, radius: int) -> tuple[int, i
     return max(v - radius, 0), min(v + radius + 1, h), max(u - radius, 0), min(u + radius + 1, w)
 
 
-def _inside(box: Sequence[int], region: Sequence[int]) -> bool:
-    return (
-        region[0] <= box[0] and box[1] <= region[1] and region[2] <= box[2] and box[3] <= region[3]
-    )
-
-
-@dataclass(frozen=True, eq=False)
-class _Patch:
-    """A spot's region of every frame of the bracket, linearised once.
-
-    ``region``: (row0, row1, col0, col1) in the frame; ``linear``: (M, h, w) float32;
-    ``saturated``: (M, h, w) bool.
-    """
-
-    region: tuple[int, int, int, int]
-    linear: np.ndarray
-    saturated: np.ndarray
-
-    @classmethod
-    def cut(
-        cls,
-        frames: Sequence[np.ndarray],
-        response: InverseResponse,
-        region: tuple[int, int, int, int],
-    ) -> _Patch:
-        r0, r1, c0, c1 = region
-        raw = np.stack([f[r0:r1, c0:c1] for f in frames])
-        return cls(region, response.linearise(raw), response.saturated(raw))
-
-    def view(self, box: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
-        """Linear and saturated (M, ·, ·) views of ``box`` (frame coordinates, inside)."""
-        r0, c0 = self.region[0], self.region[2]
-        rows = slice(box[0] - r0, box[1] - r0)
-        cols = slice(box[2] - c0, box[3] - c0)
-        return self.linear[:, rows, cols], self.saturated[:, rows, cols]
-
-
 @dataclass(frozen=True)
 class _Centroid:
     u_px: float
@@ -453,52 +418,121 @@ def _radius(raw: np.ndarray, table: np.ndarray, bg_linear: float, settings: Spot
     return int(min(max(math.ceil(2.5 * r_half) + 2, 3), settings.max_centroid_radius_px))
 
 
-def _centroid_in(
-    lin: np.ndarray, sat: np.ndarray, box: Sequence[int], threshold_sigmas: float
-) -> tuple[float, float, float, np.ndarray, np.ndarray]:
-    """Weighted centroid over the frames of a linear window stack ``lin`` (M, h, w) at ``box``.
+@functools.lru_cache(maxsize=256)
+def _ring(shape: tuple[int, int]) -> np.ndarray:
+    """(h, w) uint8 mask of a window's outermost pixels."""
+    mask = np.ones(shape, np.uint8)
+    mask[1:-1, 1:-1] = 0
+    mask.setflags(write=False)
+    return mask
 
-    Each frame's window border gives its background and noise; pixels count by how far they
-    rise above background + ``threshold_sigmas`` noise. Frames with saturated window pixels
-    are left out unless every frame has some (then those with the fewest count). ``sigma_px``
-    is the larger of the background-limited estimate and the scatter of the frames' own
-    centroids (which carries the shot noise a border cannot show). Returns (u, v, sigma_px,
-    peak linear value per frame (M,), saturated pixels per frame (M,)); sigma is NaN when no
-    pixel rises above the threshold.
+
+@functools.lru_cache(maxsize=256)
+def _grid(shape: tuple[int, int]) -> np.ndarray:
+    """(5, h·w): 1, column, row, column², row² of each pixel of an (h, w) window, row-major,
+    so that one product with per-pixel weights gives their sum and moments."""
+    h, w = shape
+    rows, cols = np.divmod(np.arange(h * w, dtype=np.float64), w)
+    grid = np.stack([np.ones(h * w), cols, rows, cols**2, rows**2])
+    grid.setflags(write=False)
+    return grid
+
+
+def _centroid_in(
+    raw: np.ndarray,
+    response: InverseResponse,
+    box: Sequence[int],
+    threshold_sigmas: float,
+) -> tuple[float, float, float, np.ndarray, np.ndarray]:
+    """Weighted centroid over the frames of a raw window stack ``raw`` (h, w, M) at ``box``.
+
+    Each frame's window border gives its background and noise; pixels count by how far their
+    linearised level rises above background + ``threshold_sigmas`` noise. Frames with
+    saturated window pixels are left out unless every frame has some (then those with the
+    fewest count). ``sigma_px`` is the larger of the background-limited estimate and the
+    scatter of the frames' own centroids (which carries the shot noise a border cannot show).
+    Returns (u, v, sigma_px, peak linear value per frame (M,), saturated pixels per frame
+    (M,)); sigma is NaN when no pixel rises above the threshold.
     """
-    r0, r1, c0, c1 = box
-    m = lin.shape[0]
-    nsat = np.count_nonzero(sat.reshape(m, -1), axis=1)
-    peak = lin.reshape(m, -1).max(axis=1)
-    counts = nsat.tolist()
-    low = min(counts)
-    x = lin if max(counts) == low else lin[nsat == low]
-    ring = np.concatenate([x[:, 0], x[:, -1], x[:, 1:-1, 0], x[:, 1:-1, -1]], axis=1)
-    n = ring.shape[1]
-    bg = ring.sum(axis=1, dtype=np.float64) / n
-    sd2 = np.maximum(np.einsum("ij,ij->i", ring, ring, dtype=np.float64) / n - bg**2, 0.0)
-    wts = x - (bg + threshold_sigmas * np.sqrt(sd2)).astype(np.float32)[:, None, None]
+    r0, c0 = box[0], box[2]
+    h, w, m = raw.shape
+    flat = raw.reshape(h * w, m)
+    top = cv2.reduce(flat, 0, cv2.REDUCE_MAX).ravel()
+    peak = response.inverse[top]
+    if int(top.max()) >= response.saturation_level:
+        nsat = np.count_nonzero(flat >= response.saturation_level, axis=0)
+        low = int(nsat.min())
+        if int(nsat.max()) != low:
+            flat = flat[:, nsat == low]
+    else:
+        nsat = np.zeros(m, dtype=np.intp)
+    lin = _linearise(flat, response)  # (h·w, k)
+    k = lin.shape[1]
+    bg, sd = cv2.meanStdDev(lin.reshape(h, w, k), mask=_ring((h, w)))  # (k, 1), float64
+    wts = lin - (bg + threshold_sigmas * sd).astype(np.float32).ravel()
     np.maximum(wts, 0.0, out=wts)
-    wy = wts.sum(axis=2, dtype=np.float64)  # (k, h)
-    wx = wts.sum(axis=1, dtype=np.float64)  # (k, w)
-    rows = np.arange(r0, r1, dtype=np.float64)
-    cols = np.arange(c0, c1, dtype=np.float64)
-    # Per-frame weight and first moments; k <= M is a handful, so plain floats from here.
-    totals = wy.sum(axis=1).tolist()
-    ufs, vfs = (wx @ cols).tolist(), (wy @ rows).tolist()
+    grid = _grid((h, w))
+    # Per-frame weight and first moments (window coordinates); k <= M is a handful, so plain
+    # floats from here.
+    totals, ufs, vfs = (grid[:3] @ wts).tolist()
     big = sum(totals)
     if big <= 0:
-        return 0.5 * (c0 + c1 - 1), 0.5 * (r0 + r1 - 1), math.nan, peak, nsat
+        return c0 + 0.5 * (w - 1), r0 + 0.5 * (h - 1), math.nan, peak, nsat
     u, v = sum(ufs) / big, sum(vfs) / big
-    on = wts > 0
-    spread = on.sum(axis=(0, 2)) @ (rows - v) ** 2 + on.sum(axis=(0, 1)) @ (cols - u) ** 2
-    var = float(sd2.mean()) * float(spread) / (2 * big**2)
+    # Σ over pixels above threshold (counted per frame) of the squared distance to (u, v).
+    n1, sc, sr, scc, srr = (grid @ (wts > 0)).sum(axis=1).tolist()
+    spread = (srr - 2 * v * sr + v * v * n1) + (scc - 2 * u * sc + u * u * n1)
+    var = sum(x * x for x in sd.ravel().tolist()) / k * spread / (2 * big**2)
     frames = [(w, uf / w, vf / w) for w, uf, vf in zip(totals, ufs, vfs, strict=True) if w > 0]
-    k = len(frames)
-    if k >= 2:
+    if len(frames) >= 2:
+        n = len(frames)
         scatter = sum((w / big) ** 2 * ((uc - u) ** 2 + (vc - v) ** 2) for w, uc, vc in frames)
-        var = max(var, scatter / 2 * k / (k - 1))
-    return u, v, math.sqrt(var), peak, nsat
+        var = max(var, scatter / 2 * n / (n - 1))
+    return c0 + u, r0 + v, math.sqrt(var), peak, nsat
+
+
+@functools.lru_cache(maxsize=8)
+def _lut(response: InverseResponse) -> np.ndarray | None:
+    """The inverse response as a float32 ``cv2.LUT`` table (8-bit responses only)."""
+    if response.inverse.size != 256:
+        return None
+    table = response.inverse.astype(np.float32)
+    table.setflags(write=False)
+    return table
+
+
+def _linearise(raw: np.ndarray, response: InverseResponse) -> np.ndarray:
+    """Grey levels ``raw`` (h, w) or (h, w, M) -> float32 relative irradiance, contiguous; one
+    ``cv2.LUT`` for 8-bit frames (a few times faster than a numpy gather), else the
+    response's own."""
+    lut = _lut(response)
+    if raw.dtype != np.uint8 or lut is None or (raw.ndim == 3 and raw.shape[2] > _MAX_CHANNELS):
+        return response.linearise(raw)
+    return cv2.LUT(raw, lut).reshape(raw.shape)
+
+
+@dataclass(frozen=True, eq=False)
+class _Patch:
+    """One region of every frame of the bracket, read from the frames once: ``raw`` (h, w, M)
+    grey levels at ``region`` (row0, row1, col0, col1) of the frame, the frames as channels
+    of one image so that one OpenCV call serves them all."""
+
+    region: tuple[int, int, int, int]
+    raw: np.ndarray
+
+    @classmethod
+    def cut(cls, frames: Sequence[np.ndarray], region: tuple[int, int, int, int]) -> _Patch:
+        r0, r1, c0, c1 = region
+        return cls(region, np.stack([f[r0:r1, c0:c1] for f in frames], axis=-1))
+
+    def holds(self, box: Sequence[int]) -> bool:
+        r = self.region
+        return r[0] <= box[0] and box[1] <= r[1] and r[2] <= box[2] and box[3] <= r[3]
+
+    def view(self, box: Sequence[int]) -> np.ndarray:
+        """(h, w, M) view of ``box`` (frame coordinates, inside the region)."""
+        r0, c0 = self.region[0], self.region[2]
+        return self.raw[box[0] - r0 : box[1] - r0, box[2] - c0 : box[3] - c0]
 
 
 def _measure_centroid(
@@ -511,30 +545,116 @@ def _measure_centroid(
     settings: SpotSettings,
 ) -> tuple[_Centroid, _Patch]:
     """Centroid of the spot whose brightest pixel in frame ``detect`` is ``peak`` (u, v), and
-    the spot's linearised patch, which holds its ROI centred on the centroid window's centre.
+    a patch of the frames that usually holds the spot's ROI as well.
 
     The window is centred on the peak pixel, one pixel wider than the spot needs so that the
     true centre's offset from that pixel cannot cut it; it is moved once if the centroid lands
-    more than a pixel away (a saturated plateau's first pixel is not its centre).
+    more than a pixel away (a saturated plateau's first pixel is not its centre). Only the
+    window's pixels are linearised.
     """
     shape = frames[0].shape
     u0, v0 = peak
-    reach = settings.max_centroid_radius_px + 1
-    r0, r1, c0, c1 = _window(shape, u0, v0, reach - 1)
+    reach = settings.max_centroid_radius_px
+    half = max(roi_px // 2 + 1, reach + 1)  # the ROI centred a pixel away fits too
+    patch = _Patch.cut(frames, _window(shape, u0, v0, half))
+    r0, r1, c0, c1 = _window(shape, u0, v0, reach)
     radius = _radius(frames[detect][r0:r1, c0:c1], response.inverse, bg_linear, settings) + 1
-    half = max(roi_px // 2, reach)
-    patch = _Patch.cut(frames, response, _window(shape, u0, v0, half))
     cu, cv = u0, v0
     for _ in range(2):
         box = _window(shape, cu, cv, radius)
+        if not patch.holds(box):
+            patch = _Patch.cut(frames, _window(shape, cu, cv, half))
         u, v, sigma, peak_linear, nsat = _centroid_in(
-            *patch.view(box), box, settings.centroid_threshold_sigmas
+            patch.view(box), response, box, settings.centroid_threshold_sigmas
         )
         if not math.isfinite(sigma) or (abs(round(u) - cu) <= 1 and abs(round(v) - cv) <= 1):
             break
         cu, cv = round(u), round(v)
-        patch = _Patch.cut(frames, response, _window(shape, cu, cv, half))
     return _Centroid(u, v, sigma, radius, (cu, cv), peak_linear, nsat), patch
+
+
+# --- E_r over the ROI -----------------------------------------------------------------------
+
+
+def _disc(
+    box: Sequence[int], centre_px: tuple[float, float], radius_px: float
+) -> tuple[tuple[int, int, int, int], np.ndarray] | None:
+    """The pixels of ``box`` (row0, row1, col0, col1) within ``radius_px`` of ``centre_px``
+    (u, v): their bounding box, relative to ``box``, and (h, w) uint8 mask; None when the box
+    holds no whole row or column of it."""
+    u, v = centre_px
+    r0 = max(box[0], math.ceil(v - radius_px))
+    r1 = min(box[1], math.floor(v + radius_px) + 1)
+    c0 = max(box[2], math.ceil(u - radius_px))
+    c1 = min(box[3], math.floor(u + radius_px) + 1)
+    if r1 <= r0 or c1 <= c0:
+        return None
+    rows = np.arange(r1 - r0) + (r0 - v)
+    cols = np.arange(c1 - c0) + (c0 - u)
+    mask = np.less_equal.outer(rows * rows, radius_px * radius_px - cols * cols).view(np.uint8)
+    return (r0 - box[0], r1 - box[0], c0 - box[2], c1 - box[2]), mask
+
+
+def roi_irradiance(
+    raw: np.ndarray,
+    response: InverseResponse,
+    *,
+    area_px: int,
+    centre_px: tuple[float, float],
+    exclude_radius_px: float,
+    subtract_background: bool = True,
+) -> RoiStack:
+    """Eq. 1 over one ROI of M frames: ``raw`` (h, w, M) grey levels, frames as channels.
+
+    The same quantities as :func:`space.radiometry.roi_stack_irradiance` with the spot at
+    ``centre_px`` (u, v, ROI coordinates), from per-frame sums (OpenCV, in float64): the
+    background per pixel is the mean of the ROI pixels beyond ``exclude_radius_px`` of the
+    spot (the sky annulus), removed from the disc inside it when ``subtract_background``;
+    ``area_px`` is the A of eq. 1.
+    """
+    lin = _linearise(raw, response)
+    h, w, m = raw.shape
+    n = h * w
+    disc = _disc((0, h, 0, w), centre_px, exclude_radius_px)
+    # Per frame: mean and standard deviation over the ROI, then over the disc around the spot.
+    roi = np.hstack(cv2.meanStdDev(lin)).tolist()
+    if disc is None:
+        n_inner, inner = 0, [(0.0, 0.0)] * m
+    else:
+        (q0, q1, p0, p1), mask = disc
+        n_inner = cv2.countNonZero(mask)
+        inner = np.hstack(cv2.meanStdDev(lin[q0:q1, p0:p1], mask=mask)).tolist()
+    n_ring = n - n_inner
+    subtract = subtract_background and n_ring > 0
+    out = []  # per frame: e_r, its variance, ring level, ring spread
+    for (mean, sd), (mean_in, sd_in) in zip(roi, inner, strict=True):
+        level = spread = 0.0
+        if n_ring:
+            level = (n * mean - n_inner * mean_in) / n_ring
+            ring_sq = n * (sd * sd + mean * mean) - n_inner * (sd_in * sd_in + mean_in * mean_in)
+            spread = max(ring_sq / n_ring - level * level, 0.0)
+        if subtract:
+            # A·e_r = Σ_inner − n_inner · level; the level's noise counts n_inner times over.
+            e_r = n_inner * (mean_in - level) / area_px
+            variance = spread * (n_inner + n_inner**2 / n_ring) / area_px**2
+        else:
+            e_r = n * mean / area_px
+            variance = spread * n / area_px**2
+        out.append((e_r, variance, level, spread))
+    e_r, variance, level, spread = np.array(out).T
+    if int(raw.max()) >= response.saturation_level:
+        saturated = np.count_nonzero(raw >= response.saturation_level, axis=(0, 1))
+    else:
+        saturated = np.zeros(m, dtype=np.intp)
+    return RoiStack(
+        e_r=e_r,
+        background=level if subtract else np.zeros(m),
+        border_level=level,
+        border_variance=spread / max(n_ring, 1),
+        variance=variance,
+        pixels=n,
+        saturated=saturated,
+    )
 
 
 # --- ROIs -----------------------------------------------------------------------------------
@@ -579,33 +699,41 @@ def _slope(
     ref: int,
     settings: SpotSettings,
 ) -> tuple[float, float, float, np.ndarray, list[str]]:
-    """Slope of ΔE_r against Δt over the unsaturated t_n; (slope, sigma, rms, used, flags)."""
+    """Slope of ΔE_r against Δt over the unsaturated t_n; (slope, sigma, rms, used, flags).
+
+    ``e_r``, ``var``, ``sat``, ``t``: (M,); a bracket has a handful of frames, so this works
+    on plain floats."""
     flags: list[str] = []
-    longer = t > t[ref]
-    used = longer & ~sat
-    if np.any(longer & sat):
+    times, levels, variances = t.tolist(), e_r.tolist(), var.tolist()
+    saturated = sat.tolist()
+    t_r, e_ref, var_r = times[ref], levels[ref], variances[ref]
+    longer = [x > t_r for x in times]
+    used = [a and not b for a, b in zip(longer, saturated, strict=True)]
+    if any(a and b for a, b in zip(longer, saturated, strict=True)):
         flags.append("saturated")
     nan = float("nan")
-    if sat[ref]:
+    if saturated[ref]:
         flags += ["reference_saturated", "no_estimate"]
-        return nan, nan, nan, np.zeros_like(used), flags
-    if not used.any():
+        return nan, nan, nan, np.zeros(len(times), dtype=bool), flags
+    if not any(used):
         flags.append("no_estimate")
-        return nan, nan, nan, used, flags
-    dt = t[used] - t[ref]
-    de = e_r[used] - e_r[ref]
+        return nan, nan, nan, np.array(used), flags
+    index = [i for i, u in enumerate(used) if u]
+    dt = [times[i] - t_r for i in index]
+    de = [levels[i] - e_ref for i in index]
     # The t_n share the reference frame, so their ΔE_r noise is correlated through it.
-    var_n, var_r = var[used], float(var[ref])
+    var_n = [variances[i] for i in index]
     slope, sigma, rms = slope_shared_reference(dt, de, var_n, var_r)
     if slope <= 0 or slope < settings.low_signal_snr * sigma:
         flags.append("low_signal")
-    n = dt.size
+    n = len(dt)
     if n >= 2:
-        fitted_rms = abs(slope) * math.sqrt(float(np.mean(dt**2)))
-        chi2 = _chi2_shared(de - slope * dt, var_n, var_r) / (n - 1)
+        fitted_rms = abs(slope) * math.sqrt(sum(x * x for x in dt) / n)
+        residuals = [y - slope * x for x, y in zip(dt, de, strict=True)]
+        chi2 = _chi2_shared(residuals, var_n, var_r) / (n - 1)
         if rms > settings.inconsistent_rel * fitted_rms and chi2 > settings.inconsistent_chi2:
             flags.append("inconsistent")
-    return slope, sigma, rms, used, flags
+    return slope, sigma, rms, np.array(used), flags
 
 
 def _quantisation_variance(
@@ -627,9 +755,9 @@ def _quantisation_variance(
     return floor, spread / background
 
 
-def _chi2_shared(res: np.ndarray, var_n: np.ndarray, var_r: float) -> float:
+def _chi2_shared(res: Sequence[float], var_n: Sequence[float], var_r: float) -> float:
     """``r' C⁻¹ r`` for ``C = diag(var_n) + var_r`` (Sherman–Morrison), inf without noise."""
-    pairs = list(zip(res.tolist(), var_n.tolist(), strict=True))
+    pairs = list(zip(res, var_n, strict=True))
     if any(v <= 0 for _, v in pairs):
         return math.inf
     a = sum(r / v for r, v in pairs)
@@ -740,21 +868,20 @@ def measure_bracket(
     for (peak, c, patch), box, (_, clipped), shrunk in zip(
         found, boxes, placed, crowded, strict=True
     ):
-        if not _inside(box, patch.region):
-            patch = _Patch.cut(frames, response, box)
-        lin, sat = patch.view(box)
-        centre = (c.u_px - box[2], c.v_px - box[0])
-        rois = roi_stack_irradiance(
-            lin,
-            sat,
-            subtract_background=subtract_background,
+        if not patch.holds(box):
+            patch = _Patch.cut(frames, box)
+        rois = roi_irradiance(
+            patch.view(box),
+            response,
             area_px=area,
-            centre_px=centre,
+            centre_px=(c.u_px - box[2], c.v_px - box[0]),
             exclude_radius_px=exclude,
+            subtract_background=subtract_background,
         )
         e_r = rois.e_r
+        shape_roi = (box[1] - box[0], box[3] - box[2])
         floor, border_floor = _quantisation_variance(
-            lin.shape, area, step, exclude, subtract_background
+            shape_roi, area, step, exclude, subtract_background
         )
         var = np.maximum(rois.variance, floor)
         nsat = rois.saturated
