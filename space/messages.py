@@ -25,6 +25,7 @@ exists is a valid one; :func:`decode` raises :class:`MessageError` whose ``reaso
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import re
@@ -196,6 +197,8 @@ def _plain(value: Any) -> Any:
 
 
 def _float(value: Any, path: str) -> float:
+    if type(value) is float and value - value == 0.0:  # finite (inf - inf and NaN are NaN)
+        return value
     value = _plain(value)
     if type(value) is float:
         if math.isfinite(value):
@@ -272,12 +275,33 @@ def _list(item: _Check, length: int | None = None, what: str = "") -> _Check:
         value = _plain(value)
         if not isinstance(value, list | tuple) or (length is not None and len(value) != length):
             raise _bad(path, what or "an array", value)
-        return tuple(item(v, f"{path}[{i}]") for i, v in enumerate(value))
+        try:  # items' paths are only spelt out for the error
+            return tuple([item(v, path) for v in value])
+        except MessageError:
+            return tuple(item(v, f"{path}[{i}]") for i, v in enumerate(value))
 
     return check
 
 
-_vec3 = _list(_float, 3, "3 numbers")
+def _floats(length: int, what: str) -> _Check:
+    """``length`` finite numbers; a fast path for a tuple or list of Python floats."""
+    slow = _list(_float, length, what)
+
+    def check(value: Any, path: str) -> tuple:
+        if type(value) is not tuple and type(value) is not list:
+            value = _plain(value)
+        if (
+            type(value) in (tuple, list)
+            and len(value) == length
+            and all(type(v) is float and v - v == 0.0 for v in value)
+        ):
+            return tuple(value)
+        return slow(value, path)
+
+    return check
+
+
+_vec3 = _floats(3, "3 numbers")
 _mat3 = _list(_vec3, 3, "3 rows of 3 numbers")
 
 
@@ -607,28 +631,42 @@ def _type_name(cls: type) -> str:
 # ----------------------------------------------------------------------------- wire format
 
 
+@functools.cache
+def _init_fields(cls: type) -> tuple[tuple[str, Any], ...]:
+    """(name, default or MISSING) of each constructor field of a message class."""
+    return tuple((f.name, f.default) for f in fields(cls) if f.init)
+
+
+@functools.cache
+def _field_names(cls: type) -> tuple[str, ...]:
+    return tuple(f.name for f in fields(cls))
+
+
 def _build(cls: type, data: Any) -> Any:
     if not isinstance(data, dict):
         raise _bad("", "a JSON object", data)
     kwargs = {}
-    for f in fields(cls):
-        if not f.init:
-            continue
-        if f.name in data:
-            kwargs[f.name] = data[f.name]
-        elif f.default is not MISSING:  # an optional field added in a minor version
-            kwargs[f.name] = f.default
+    for name, default in _init_fields(cls):
+        if name in data:
+            kwargs[name] = data[name]
+        elif default is not MISSING:  # an optional field added in a minor version
+            kwargs[name] = default
         else:
-            raise MessageError("invalid_field", "missing required field", f.name)
+            raise MessageError("invalid_field", "missing required field", name)
     return cls(**kwargs)
+
+
+_SCALARS = (float, int, str, bool)
 
 
 def _to_json(value: Any) -> Any:
     if isinstance(value, _Validated):
-        return {f.name: _to_json(getattr(value, f.name)) for f in fields(value)}
+        return {name: _to_json(getattr(value, name)) for name in _field_names(type(value))}
     if isinstance(value, Mapping):
         return dict(value)
     if isinstance(value, tuple):
+        if all(type(v) in _SCALARS for v in value):
+            return list(value)
         return [_to_json(v) for v in value]
     return value
 
