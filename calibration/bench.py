@@ -5,35 +5,62 @@ from nothing (:func:`calibration.room.calibrate_room_sim`, captures rendered wit
 seeds), then compares every file with the truth that only this bench reads: focal length and
 principal point, camera centres and orientations, the falloff V(θc) at several angles, and
 the room check's agreement figures. CPU seconds are reported for the calibration.
+
+``python -m calibration.bench --fused [--real-s S] [--json]``: the fused 3D error of the room
+with calibrated parameters against its error with the true ones. The same rendered frames
+(every camera for ``real_s``, then each alone for ``single_s``) go through two camera steps
+per camera, one with the calibrated files and one with truth files
+(:mod:`calibration.truthfiles`), then through the fusion and the per-bracket point solver
+(:func:`space.bench.fusion.score_frames`). The calibrated step picks the exposures, as the
+node would. Figures of both and their ratios: ``rmse_multi_m`` (the fusion's published
+positions, two or more cameras), ``rmse_multi_snapshot_m`` (the point solver on each
+bracket's spots grouped with the other cameras' nearest in time: calibration alone, no
+tracking), ``rmse_multi_dlt_m`` and ``rel_err_single_pct``.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
+import multiprocessing
 import tempfile
 import time
+from collections import Counter
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from calibration import truthfiles
 from calibration.check import check_room
 from calibration.room import calibrate_room_sim, pose_errors
 from calibration.sim_sessions import true_pose
+from space.bench.fusion import Frame, calibrated_room, score_frames, single_windows
 from space.calibfile import read_calibration
-from space.config import dump_room, load_room
-from space.sim import Emitter, SimCamera
+from space.config import LineTrajectory, RoomConfig, dump_room, load_room
+from space.replay import camera_models
+from space.sim import SimCamera
 
 EXAMPLE_ROOM = Path(__file__).resolve().parents[1] / "deploy" / "room.example.toml"
 FALLOFF_ANGLES_DEG = (10.0, 20.0, 30.0, 40.0, 45.0)
+RATIO_KEYS = ("rmse_multi_m", "rmse_multi_snapshot_m", "rmse_multi_dlt_m", "rel_err_single_pct")
+FUSED_START_NS = 2_000 * 10**9
+CAMERA_PHASE_S = 0.0071  # cameras' brackets start this much apart
+PARKED_PERIOD_S = 1.0
+POOL_COUNTS = {
+    "rmse_multi_m": "multi_positions",
+    "rmse_multi_snapshot_m": "dlt_points",
+    "rmse_multi_dlt_m": "dlt_points",
+    "rel_err_single_pct": "single_positions",
+}
 
 
 def true_falloff(theta_rad: float) -> float:
     """The room profile's true off-axis transmission at ``theta_rad``."""
-    a = theta_rad
-    emitter = Emitter((3 * math.sin(a), 0.0, 3 * math.cos(a)), (-math.sin(a), 0.0, -math.cos(a)))
-    return SimCamera("room", 5).capture([emitter], 0.002, full_frame=False).truth[0].falloff
+    return float(truthfiles.true_falloff(SimCamera("room", 5), np.array([theta_rad]))[0])
 
 
 def _falloff_err_pct(falloff, theta_deg: float) -> float:
@@ -95,12 +122,316 @@ def format_bench(result: dict) -> str:
     return "\n".join(lines)
 
 
+# ----------------------------------------------------------------------------- fused
+
+
+def render_two_ways(
+    args: tuple[str, str, str, int, float, float, float],
+) -> tuple[list[Frame], list[Frame]]:
+    """Worker: one camera's rendered brackets, each through the camera step of the first
+    room config (which picks the exposures) and through that of the second; ``args``:
+    (config, other config, camera id, start_ns, real_s, single_s, phase_s). The camera
+    renders only while live (:func:`space.bench.fusion.single_windows`)."""
+    from nodes.camera import make_step
+    from space.sources.clock import SimulatedClock
+    from space.sources.sim import SimFrameSource
+
+    config, other_config, camera_id, start_ns, real_s, single_s, phase_s = args
+    room, other = load_room(config), load_room(other_config)
+    live = single_windows(room.camera_ids, real_s, single_s)
+    clock = SimulatedClock(start_ns + round(phase_s * 1e9))
+    source = SimFrameSource(room, camera_id, clock=clock)
+    source.open()
+    steps = (make_step(room, camera_id), make_step(other, camera_id))
+    period_ns = round(1e9 / (room.camera(camera_id).bracket.rate_hz or 25.0))
+    end_ns = start_ns + round((real_s + single_s) * 1e9)
+    next_ns = clock.now_ns()
+    out: tuple[list[Frame], list[Frame]] = ([], [])
+    while next_ns < end_ns:
+        clock.sleep_until(next_ns)
+        next_ns += period_ns
+        if not live(camera_id, (clock.now_ns() - start_ns) / 1e9):
+            continue
+        captures = source.capture_bracket(steps[0].exposures_s)
+        next_ns = max(next_ns, clock.now_ns())
+        images = [c.image for c in captures]
+        exposures = [c.exposure_s for c in captures]
+        stamps = [c.timestamp_ns for c in captures]
+        for step, frames in zip(steps, out, strict=True):
+            obs = step.process(images, exposures, stamps).observation
+            middle = min(captures, key=lambda c: abs(c.timestamp_ns - obs.timestamp_ns)).truth
+            truth_px = {
+                r: (px if seen else np.full(2, np.nan))
+                for r, px, seen in zip(
+                    middle.robot_ids, middle.pixel_px, middle.in_image, strict=True
+                )
+            }
+            frames.append(Frame(obs, truth_px))
+    source.close()
+    return out
+
+
+def _robot_truth(room: RoomConfig):
+    robots = [r for r in room.robots if r.trajectory is not None]
+    return lambda timestamp_ns: {r.id: r.position_m(timestamp_ns / 1e9) for r in robots}
+
+
+def _score(room: RoomConfig, frames: list[Frame], duration_s: float) -> dict[str, Any]:
+    frames = sorted(frames, key=lambda f: f.obs.timestamp_ns)
+    centres = {c.id: np.asarray(c.source.position_m, dtype=np.float64) for c in room.cameras}
+    result = score_frames(room, camera_models(room), centres, _robot_truth(room), frames)
+    flags = Counter(flag for f in frames for spot in f.obs.spots for flag in spot.flags)
+    return {
+        **result,
+        "spot_flags": dict(sorted(flags.items())),
+        "brackets_per_s": len(frames) / duration_s,
+    }
+
+
+def ratios(calibrated: dict[str, Any], truth: dict[str, Any]) -> dict[str, float | None]:
+    """``calibrated[key] / truth[key]`` for each of RATIO_KEYS (None where either is missing
+    or the truth's is 0)."""
+    out: dict[str, float | None] = {}
+    for key in RATIO_KEYS:
+        c, t = calibrated.get(key), truth.get(key)
+        out[key] = None if c is None or not t else float(c) / float(t)
+    return out
+
+
+def _render_all(
+    calibrated: RoomConfig,
+    truth: RoomConfig,
+    *,
+    real_s: float,
+    single_s: float,
+    synchronised: bool,
+    workers: int,
+    start_ns: int = FUSED_START_NS,
+) -> tuple[list[Frame], list[Frame]]:
+    phase_s = 0.0 if synchronised else CAMERA_PHASE_S
+    jobs = [
+        (str(calibrated.path), str(truth.path), c.id, start_ns, real_s, single_s, phase_s * i)
+        for i, c in enumerate(calibrated.cameras)
+    ]
+    if workers <= 1:
+        per_camera = [render_two_ways(job) for job in jobs]
+    else:
+        spawn = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(workers, mp_context=spawn) as pool:
+            per_camera = list(pool.map(render_two_ways, jobs))
+    return [f for c, _ in per_camera for f in c], [f for _, t in per_camera for f in t]
+
+
+def run_fused(
+    calibrated: RoomConfig,
+    truth: RoomConfig,
+    *,
+    real_s: float,
+    single_s: float = 0.0,
+    synchronised: bool = False,
+    workers: int = 1,
+) -> dict[str, Any]:
+    """Render ``real_s`` + ``single_s`` of the room once, run it through both rooms' camera
+    steps and fusion (see the module notes); ``calibrated`` and ``truth``: the same room with
+    calibrated and with truth files. ``synchronised``: every camera starts its brackets at
+    the same instants (otherwise ``CAMERA_PHASE_S`` apart, as unsynchronised cameras do).
+    Returns both scores, their ratios and the settings."""
+    frames = _render_all(
+        calibrated, truth, real_s=real_s, single_s=single_s, synchronised=synchronised,
+        workers=workers,
+    )  # fmt: skip
+    duration_s = real_s + single_s
+    scores = {
+        "calibrated": _score(calibrated, frames[0], duration_s),
+        "truth": _score(truth, frames[1], duration_s),
+    }
+    return {
+        **scores,
+        "ratio": ratios(scores["calibrated"], scores["truth"]),
+        "settings": {
+            "real_s": real_s,
+            "single_s": single_s,
+            "synchronised": synchronised,
+            "cameras": len(calibrated.cameras),
+        },
+    }
+
+
+def parked(room: RoomConfig, time_s: float, path: Path) -> RoomConfig:
+    """``room`` with every robot standing still where its path has it at ``time_s``, written
+    to ``path`` (beside ``room``'s file, so its calibration paths still hold)."""
+    robots = []
+    for robot in room.robots:
+        xy = tuple(float(x) for x in robot.position_m(time_s)[:2])
+        robots.append(
+            dataclasses.replace(robot, trajectory=LineTrajectory(xy, xy, PARKED_PERIOD_S))
+        )
+    return load_room(dump_room(dataclasses.replace(room, robots=tuple(robots)), path))
+
+
+def _pool(scores: list[dict[str, Any]]) -> dict[str, Any]:
+    """RMS figures of several runs pooled by their counts."""
+    out: dict[str, Any] = {}
+    for key, count in POOL_COUNTS.items():
+        n = sum(s[count] for s in scores if s[key] is not None)
+        sq = sum(s[count] * s[key] ** 2 for s in scores if s[key] is not None)
+        out[key] = math.sqrt(sq / n) if n else None
+        out[count] = n
+    flags = sum((Counter(s["spot_flags"]) for s in scores), Counter())
+    out["spot_flags"] = dict(sorted(flags.items()))
+    return out
+
+
+def run_parked(
+    calibrated: RoomConfig,
+    truth: RoomConfig,
+    *,
+    stops: int = 5,
+    each_s: float = 2.0,
+    workers: int = 1,
+) -> dict[str, Any]:
+    """Calibration's own share of the error: the robots parked at ``stops`` places along
+    their paths (evenly over the longest path's period), ``each_s`` of synchronised brackets
+    at each, the same frames through both calibrations as in :func:`run_fused`. A moving
+    IRED's spot is smeared over a bracket's frames, which costs millimetres that no
+    calibration removes; parked, what remains is the centroids' noise and the calibration."""
+    period_s = max((r.trajectory.period_s for r in calibrated.robots if r.trajectory), default=1)
+    runs: dict[str, list[dict[str, Any]]] = {"calibrated": [], "truth": []}
+    for k in range(stops):
+        time_s = (k + 0.5) / stops * period_s
+        rooms = {
+            name: parked(room, time_s, room.path.with_name(f"parked-{k}.toml"))
+            for name, room in (("calibrated", calibrated), ("truth", truth))
+        }
+        frames = _render_all(
+            rooms["calibrated"], rooms["truth"], real_s=each_s, single_s=0.0,
+            synchronised=True, workers=workers,
+        )  # fmt: skip
+        for (name, room), got in zip(rooms.items(), frames, strict=True):
+            runs[name].append(_score(room, got, each_s))
+    pooled = {name: _pool(scores) for name, scores in runs.items()}
+    return {
+        **pooled,
+        "ratio": ratios(pooled["calibrated"], pooled["truth"]),
+        "settings": {
+            "stops": stops,
+            "each_s": each_s,
+            "cameras": len(calibrated.cameras),
+            "bind_s": calibrated.fusion.identity_bind_cycles
+            * calibrated.fusion.identity_cycle_ns
+            / 1e9,
+        },
+    }
+
+
+def run_fused_bench(
+    config: str | Path = EXAMPLE_ROOM,
+    *,
+    real_s: float = 10.0,
+    single_s: float = 0.0,
+    synchronised: bool = False,
+    stops: int = 5,
+    each_s: float = 2.0,
+    workers: int = 1,
+    workdir: str | Path | None = None,
+) -> dict[str, Any]:
+    """:func:`run_fused` (``"moving"``) and :func:`run_parked` (``"parked"``, skipped when
+    ``stops`` is 0) on the room of ``config``: calibrated files from simulated sessions
+    (:func:`space.bench.fusion.calibrated_room`) and truth files, both made in ``workdir``
+    (kept and reused there; a temporary folder if None)."""
+    room = load_room(config)
+    with tempfile.TemporaryDirectory(prefix="space-calib-fused-") as tmp:
+        work = Path(workdir) if workdir is not None else Path(tmp)
+        calibrated = calibrated_room(room, work / "calibrated")
+        truth = truthfiles.truth_room(room, work / "truth")
+        moving = run_fused(
+            calibrated, truth, real_s=real_s, single_s=single_s, synchronised=synchronised,
+            workers=workers,
+        )  # fmt: skip
+        still = (
+            run_parked(calibrated, truth, stops=stops, each_s=each_s, workers=workers)
+            if stops > 0
+            else None
+        )
+    return {"moving": moving, "parked": still}
+
+
+def _mm(value: float | None) -> str:
+    return "-" if value is None else f"{1e3 * value:.2f} mm"
+
+
+def _pct(value: float | None) -> str:
+    return "-" if value is None else f"{value:.2f} %"
+
+
+def _table(result: dict[str, Any]) -> list[str]:
+    c, t, r = result["calibrated"], result["truth"], result["ratio"]
+    lines = [f"  {'':34s} {'calibrated':>12s} {'true':>12s} {'ratio':>7s}"]
+    rows = (
+        ("rmse_multi_m", "fusion, >= 2 cameras", _mm),
+        ("rmse_multi_snapshot_m", "point solver per bracket", _mm),
+        ("rmse_multi_dlt_m", "DLT per bracket", _mm),
+        ("rel_err_single_pct", "fusion, 1 camera (of range)", _pct),
+    )
+    for key, title, fmt in rows:
+        ratio = "-" if r[key] is None else f"{r[key]:.2f}"
+        lines.append(f"  {title:34s} {fmt(c[key]):>12s} {fmt(t[key]):>12s} {ratio:>7s}")
+    lines.append(f"  spot flags: calibrated {c['spot_flags']}, true {t['spot_flags']}")
+    return lines
+
+
+def format_fused(result: dict[str, Any]) -> str:
+    """A human-readable report of :func:`run_fused_bench`."""
+    m = result["moving"]
+    s = m["settings"]
+    lines = [
+        f"fused 3D error, calibrated vs true parameters, the same frames through both "
+        f"({s['cameras']} cameras)",
+        f"robots moving: {s['real_s']:g} s all cameras + {s['single_s']:g} s one at a time, "
+        f"{'synchronised' if s['synchronised'] else 'unsynchronised'} cameras",
+        *_table(m),
+    ]
+    p = result["parked"]
+    if p is not None:
+        ps = p["settings"]
+        lines += [
+            f"robots parked at {ps['stops']} places, {ps['each_s']:g} s each, synchronised "
+            "(calibration's own share):",
+            *_table(p),
+        ]
+        if p["calibrated"]["rmse_multi_m"] is None:
+            lines.append(
+                f"  (the fusion names a robot after {ps['bind_s']:g} s of its code; park longer "
+                "for a fused figure)"
+            )
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--method", choices=("survey", "wand"), default="survey")
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--fused", action="store_true", help="calibrated vs true, fused")
+    parser.add_argument("--config", type=Path, default=EXAMPLE_ROOM, help="room TOML (--fused)")
+    parser.add_argument("--real-s", type=float, default=10.0, help="all cameras (--fused)")
+    parser.add_argument("--single-s", type=float, default=0.0, help="one at a time (--fused)")
+    parser.add_argument(
+        "--synchronised", action="store_true", help="cameras bracket at the same instants"
+    )
+    parser.add_argument("--stops", type=int, default=5, help="parked scenes; 0 skips (--fused)")
+    parser.add_argument("--each-s", type=float, default=2.0, help="per parked scene (--fused)")
+    parser.add_argument("--workers", type=int, default=1, help="rendering processes (--fused)")
+    parser.add_argument("--workdir", type=Path, default=None, help="keep files here (--fused)")
     args = parser.parse_args(argv)
+    if args.fused:
+        result = run_fused_bench(
+            args.config, real_s=args.real_s, single_s=args.single_s,
+            synchronised=args.synchronised, stops=args.stops, each_s=args.each_s,
+            workers=args.workers, workdir=args.workdir,
+        )  # fmt: skip
+        print(json.dumps(result, default=float) if args.json else format_fused(result))
+        return
     result = run_bench(args.method, args.seed)
     print(json.dumps(result, default=float) if args.json else format_bench(result))
 

@@ -7,7 +7,8 @@ calibration step can write what it produced and later steps add to the same file
   grey level, relative irradiance);
 - ``[radiometric]``: the differential model (k1, k3, k5, k6, covariance, residuals) and the
   measurement settings it was calibrated with (ROI size, background handling, combination);
-- ``[falloff]``: the camera's off-axis falloff V(θc) (``coefficients`` of θ², θ⁴, …);
+- ``[falloff]``: the camera's off-axis falloff V(θc) (``coefficients`` of θ², θ⁴, …, and
+  optionally a table ``table_theta_rad``, ``table_value`` that then is the falloff);
 - ``[intrinsics]``: ``fx, fy, cx, cy, distortion`` (OpenCV k1, k2, p1, p2, k3), ``width``,
   ``height`` and the calibration's ``rms_px``;
 - ``[extrinsics]``: ``R_world_from_cam`` (3×3) and ``t_world_from_cam`` (3, metres: the
@@ -32,6 +33,7 @@ import tomli_w
 
 from space.errors import CalibrationError, SpaceError
 from space.geometry import CameraModel, Intrinsics, Pose
+from space.offaxis import FILE_KEYS as FALLOFF_KEYS
 from space.offaxis import Falloff
 from space.radiometry import DifferentialModel
 from space.response import InverseResponse
@@ -172,15 +174,12 @@ def read_calibration(path: str | Path) -> CameraCalibration:
         calib = calib.with_(radiometric=model, radiometric_info=info, settings=settings)
     if "falloff" in data:
         sec, where = data["falloff"], f"{p} [falloff]"
-        coefficients = _get(sec, "coefficients", list, where)
+        _get(sec, "coefficients", list, where)
         try:
-            falloff = Falloff(
-                np.asarray(coefficients, dtype=np.float64),
-                float(sec.get("max_theta_rad", np.pi / 2)),
-            )
+            falloff = Falloff.from_file_keys(sec)
         except (ValueError, TypeError, SpaceError) as exc:
             raise CalibrationError(f"{where}: {exc}") from None
-        info = {k: v for k, v in sec.items() if k not in ("coefficients", "max_theta_rad")}
+        info = {k: v for k, v in sec.items() if k not in FALLOFF_KEYS}
         calib = calib.with_(falloff=falloff, falloff_info=info)
     if "intrinsics" in data:
         sec, where = data["intrinsics"], f"{p} [intrinsics]"
@@ -250,10 +249,9 @@ def calibration_to_toml(calib: CameraCalibration) -> str:
         }
     if calib.falloff is not None:
         doc["falloff"] = {
-            "model": "1 + sum a_i theta^(2i)",
-            **_defined(calib.falloff_info),
-            "coefficients": [float(x) for x in calib.falloff.coefficients],
-            "max_theta_rad": float(calib.falloff.max_theta_rad),
+            "model": calib.falloff.model,
+            **{k: v for k, v in _defined(calib.falloff_info).items() if k != "model"},
+            **calib.falloff.file_keys(),
         }
     if calib.intrinsics is not None:
         i = calib.intrinsics

@@ -1,0 +1,100 @@
+"""Truth calibration files (made from the simulator's truth, for benches) and the bench that
+runs the same rendered frames through calibrated and truth files."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from calibration.bench import RATIO_KEYS, parked, ratios, render_two_ways, run_fused
+from calibration.truthfiles import image_max_theta_rad, true_falloff, truth_room
+from space.calibfile import read_calibration
+from space.config import dump_room, load_room
+from space.sim import SimCamera
+
+START_NS = 2_000 * 10**9
+
+
+@pytest.fixture(scope="module")
+def rooms(room_calibration, tmp_path_factory):
+    """Two cameras of the calibrated example room, and the same two with truth files."""
+    root = tmp_path_factory.mktemp("calcompare")
+    (root / "calibrated").mkdir()
+    two = dataclasses.replace(room_calibration, cameras=room_calibration.cameras[:2])
+    calibrated = load_room(dump_room(two, root / "calibrated" / "room.toml"))
+    return calibrated, truth_room(calibrated, root / "truth", repeats=1)
+
+
+def test_truth_files_hold_the_lens_pose_response_and_falloff(rooms):
+    _, truth = rooms
+    cam = truth.cameras[0]
+    calib = read_calibration(cam.calibration)
+    sim = SimCamera(cam.source.profile, camera_id=cam.id)
+    assert calib.intrinsics.fx == sim.true_intrinsics.fx
+    np.testing.assert_allclose(calib.extrinsics.t_world_from_cam, cam.source.position_m)
+    np.testing.assert_allclose(calib.response.inverse, sim.true_inverse_response().inverse)
+    # Between the table's angles, out to the image's corner, the falloff is the simulator's.
+    corner = image_max_theta_rad(sim.true_intrinsics)
+    assert calib.falloff.max_theta_rad > corner
+    between = np.radians(np.arange(0.125, math.degrees(corner), 1.0))
+    np.testing.assert_allclose(calib.falloff(between), true_falloff(sim, between), rtol=2e-3)
+
+
+def _labelled_spots(frames):
+    """(spot, robot) pairs whose spot lies within 1 px of that robot's true pixel."""
+    for frame in frames:
+        for spot in frame.obs.spots:
+            for robot, px in frame.truth_px.items():
+                if np.all(np.isfinite(px)) and math.dist((spot.u_px, spot.v_px), px) < 1.0:
+                    yield frame, spot, robot
+
+
+def test_truth_files_give_rays_on_the_ireds(rooms):
+    calibrated, truth = rooms
+    still = {
+        name: parked(room, 7.0, room.path.with_name("parked-test.toml"))
+        for name, room in (("calibrated", calibrated), ("truth", truth))
+    }
+    cam = truth.cameras[0]
+    _, frames = render_two_ways(
+        (str(still["calibrated"].path), str(still["truth"].path), cam.id, START_NS, 0.4, 0, 0)
+    )
+    centre = np.asarray(cam.source.position_m)
+    angles_deg, ranges = [], []
+    for frame, spot, robot in _labelled_spots(frames):
+        ired = still["truth"].robot(robot).position_m(frame.obs.timestamp_ns / 1e9)
+        towards = (ired - centre) / np.linalg.norm(ired - centre)
+        angles_deg.append(math.degrees(math.acos(min(1.0, float(towards @ spot.ray_world)))))
+        if spot.distance_m is not None:
+            # The step's range is on-axis equivalent: d / sqrt(P(θe)), P = cos θe here.
+            cos_e = (centre - ired)[2] / np.linalg.norm(centre - ired)
+            ranges.append(spot.distance_m * math.sqrt(cos_e) / np.linalg.norm(ired - centre) - 1)
+    assert len(angles_deg) >= 8
+    assert math.sqrt(np.mean(np.square(angles_deg))) < 0.002  # ~0.03 px
+    assert len(ranges) >= 8 and math.sqrt(np.mean(np.square(ranges))) < 0.05
+
+
+def test_fused_comparison_on_a_small_run(rooms):
+    calibrated, truth = rooms
+    result = run_fused(calibrated, truth, real_s=0.6, synchronised=True)
+    c, t = result["calibrated"], result["truth"]
+    assert c["observations"] == t["observations"] > 0  # the same brackets through both
+    for key in RATIO_KEYS:
+        if c[key] is not None and t[key] is not None:
+            assert result["ratio"][key] == pytest.approx(c[key] / t[key])
+    assert t["rmse_multi_snapshot_m"] < 0.01
+    assert result["ratio"]["rmse_multi_snapshot_m"] < 1.5
+
+
+def test_ratios_leave_out_what_is_missing():
+    got = ratios(
+        {"rmse_multi_m": 0.003, "rmse_multi_snapshot_m": 0.002, "rmse_multi_dlt_m": None},
+        {"rmse_multi_m": 0.002, "rmse_multi_snapshot_m": 0.0, "rmse_multi_dlt_m": 0.001},
+    )
+    assert got == {
+        "rmse_multi_m": pytest.approx(1.5),
+        "rmse_multi_snapshot_m": None,
+        "rmse_multi_dlt_m": None,
+        "rel_err_single_pct": None,
+    }
