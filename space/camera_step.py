@@ -250,6 +250,9 @@ class CameraStep:
                 f"camera {self.camera_id}: {len(timestamps_ns)} timestamps for {len(frames)} frames"
             )
         t = np.asarray(exposures_s, dtype=np.float64)
+        start = min(ts - round(e * 5e8) for ts, e in zip(timestamps_ns, t, strict=True))
+        end = max(ts + round(e * 5e8) for ts, e in zip(timestamps_ns, t, strict=True))
+        timestamp_ns = max((start + end) // 2, 0)
         found = measure_bracket(
             frames,
             t,
@@ -260,6 +263,7 @@ class CameraStep:
             min_signal=self.settings.min_signal,
             subtract_background=self.subtract_background,
             settings=self.settings.spots,
+            frame_times_s=[(ts - timestamp_ns) * 1e-9 for ts in timestamps_ns],
         )
         used_tn = tuple(float(x) for x in np.delete(t, found.reference_index))
         adapted = self.adapted
@@ -272,13 +276,11 @@ class CameraStep:
                 self._spot(s, ray, float(th))
                 for s, ray, th in zip(found.spots, rays, thetas, strict=True)
             )
-        start = min(ts - round(e * 5e8) for ts, e in zip(timestamps_ns, t, strict=True))
-        end = max(ts + round(e * 5e8) for ts, e in zip(timestamps_ns, t, strict=True))
         observation = Observation(
             room=self.room_id,
             camera=self.camera_id,
             sequence=self.sequence,
-            timestamp_ns=max((start + end) // 2, 0),
+            timestamp_ns=timestamp_ns,
             reference_exposure_s=float(t[found.reference_index]),
             exposures_s=used_tn,
             adapted=adapted,

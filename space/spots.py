@@ -443,14 +443,24 @@ def _centroid_in(
     response: InverseResponse,
     box: Sequence[int],
     threshold_sigmas: float,
+    times_s: np.ndarray | None = None,
 ) -> tuple[float, float, float, np.ndarray, np.ndarray]:
     """Weighted centroid over the frames of a raw window stack ``raw`` (h, w, M) at ``box``.
 
     Each frame's window border gives its background and noise; pixels count by how far their
     linearised level rises above background + ``threshold_sigmas`` noise. Frames with
-    saturated window pixels are left out unless every frame has some (then those with the
-    fewest count). ``sigma_px`` is the larger of the background-limited estimate and the
-    scatter of the frames' own centroids (which carries the shot noise a border cannot show).
+    saturated window pixels are left out of the position unless every frame has some (then
+    those with the fewest count). ``sigma_px`` is the larger of the background-limited
+    estimate and the scatter of the frames' own centroids (which carries the shot noise a
+    border cannot show).
+
+    ``times_s`` (M,): each frame's mid-exposure time relative to the instant the centroid is
+    for (the bracket's timestamp). A moving IRED is in another place in each frame, so the
+    frames' centroids are then fitted with a straight line in time — its slope from every
+    frame, saturated ones too (a clipped plateau still marks where the spot is) — and the
+    centroid is that line at time 0, its σ grown by the extrapolation; otherwise it is the
+    weighted mean of the frames, which lies at their weighted mean time.
+
     Returns (u, v, sigma_px, peak linear value per frame (M,), saturated pixels per frame
     (M,)); sigma is NaN when no pixel rises above the threshold.
     """
@@ -459,13 +469,16 @@ def _centroid_in(
     flat = raw.reshape(h * w, m)
     top = cv2.reduce(flat, 0, cv2.REDUCE_MAX).ravel()
     peak = response.inverse[top]
+    chosen = None
     if int(top.max()) >= response.saturation_level:
         nsat = np.count_nonzero(flat >= response.saturation_level, axis=0)
         low = int(nsat.min())
         if int(nsat.max()) != low:
-            flat = flat[:, nsat == low]
+            chosen = nsat == low
     else:
         nsat = np.zeros(m, dtype=np.intp)
+    if chosen is not None and times_s is None:
+        flat = flat[:, chosen]
     lin = _linearise(flat, response)  # (h·w, k)
     k = lin.shape[1]
     bg, sd = cv2.meanStdDev(lin.reshape(h, w, k), mask=_ring((h, w)))  # (k, 1), float64
@@ -475,20 +488,44 @@ def _centroid_in(
     # Per-frame weight and first moments (window coordinates); k <= M is a handful, so plain
     # floats from here.
     totals, ufs, vfs = (grid[:3] @ wts).tolist()
-    big = sum(totals)
+    counts = (grid @ (wts > 0)).tolist()  # per frame: n, Σc, Σr, Σc², Σr² above threshold
+    noise2 = [x * x for x in sd.ravel().tolist()]
+    use = list(range(k)) if chosen is None or times_s is None else np.flatnonzero(chosen).tolist()
+    big = sum(totals[i] for i in use)
     if big <= 0:
         return c0 + 0.5 * (w - 1), r0 + 0.5 * (h - 1), math.nan, peak, nsat
-    u, v = sum(ufs) / big, sum(vfs) / big
+    u, v = sum(ufs[i] for i in use) / big, sum(vfs[i] for i in use) / big
     # Σ over pixels above threshold (counted per frame) of the squared distance to (u, v).
-    n1, sc, sr, scc, srr = (grid @ (wts > 0)).sum(axis=1).tolist()
+    n1, sc, sr, scc, srr = (sum(counts[j][i] for i in use) for j in range(5))
     spread = (srr - 2 * v * sr + v * v * n1) + (scc - 2 * u * sc + u * u * n1)
-    var = sum(x * x for x in sd.ravel().tolist()) / k * spread / (2 * big**2)
-    frames = [(w, uf / w, vf / w) for w, uf, vf in zip(totals, ufs, vfs, strict=True) if w > 0]
-    if len(frames) >= 2:
-        n = len(frames)
-        scatter = sum((w / big) ** 2 * ((uc - u) ** 2 + (vc - v) ** 2) for w, uc, vc in frames)
+    var = sum(noise2[i] for i in use) / len(use) * spread / (2 * big**2)
+    frames = [
+        (i, totals[i], ufs[i] / totals[i], vfs[i] / totals[i]) for i in range(k) if totals[i] > 0
+    ]
+    du = dv = 0.0  # image velocity (px/s) times the mean time of the frames used
+    if times_s is not None:
+        t = times_s.tolist()
+        all_w = sum(f[1] for f in frames)
+        t_all = sum(f[1] * t[f[0]] for f in frames) / all_w
+        stt = sum(f[1] * (t[f[0]] - t_all) ** 2 for f in frames) / all_w
+        if stt > 0:
+            u_all = sum(f[1] * f[2] for f in frames) / all_w
+            v_all = sum(f[1] * f[3] for f in frames) / all_w
+            bu = sum(f[1] * (t[f[0]] - t_all) * (f[2] - u_all) for f in frames) / all_w / stt
+            bv = sum(f[1] * (t[f[0]] - t_all) * (f[3] - v_all) for f in frames) / all_w / stt
+            t_use = sum(totals[i] * t[i] for i in use) / big
+            du, dv = bu * t_use, bv * t_use
+            var *= 1.0 + t_use * t_use / stt  # the intercept of a line fitted at t_all
+            frames = [(i, fw, uc - bu * t[i], vc - bv * t[i]) for i, fw, uc, vc in frames]
+    chosen_frames = [f for f in frames if f[0] in use]
+    if len(chosen_frames) >= 2:
+        n = len(chosen_frames)
+        uc0, vc0 = u - du, v - dv
+        scatter = sum(
+            (fw / big) ** 2 * ((uc - uc0) ** 2 + (vc - vc0) ** 2) for _, fw, uc, vc in chosen_frames
+        )
         var = max(var, scatter / 2 * n / (n - 1))
-    return c0 + u, r0 + v, math.sqrt(var), peak, nsat
+    return c0 + u - du, r0 + v - dv, math.sqrt(var), peak, nsat
 
 
 @functools.lru_cache(maxsize=8)
@@ -543,9 +580,11 @@ def _measure_centroid(
     bg_linear: float,
     roi_px: int,
     settings: SpotSettings,
+    times_s: np.ndarray | None = None,
 ) -> tuple[_Centroid, _Patch]:
     """Centroid of the spot whose brightest pixel in frame ``detect`` is ``peak`` (u, v), and
-    a patch of the frames that usually holds the spot's ROI as well.
+    a patch of the frames that usually holds the spot's ROI as well (``times_s``: see
+    :func:`_centroid_in`).
 
     The window is centred on the peak pixel, one pixel wider than the spot needs so that the
     true centre's offset from that pixel cannot cut it; it is moved once if the centroid lands
@@ -565,7 +604,7 @@ def _measure_centroid(
         if not patch.holds(box):
             patch = _Patch.cut(frames, _window(shape, cu, cv, half))
         u, v, sigma, peak_linear, nsat = _centroid_in(
-            patch.view(box), response, box, settings.centroid_threshold_sigmas
+            patch.view(box), response, box, settings.centroid_threshold_sigmas, times_s
         )
         if not math.isfinite(sigma) or (abs(round(u) - cu) <= 1 and abs(round(v) - cv) <= 1):
             break
@@ -806,6 +845,7 @@ def measure_bracket(
     min_signal: float = 0.03,
     subtract_background: bool = True,
     settings: SpotSettings | None = None,
+    frame_times_s: Sequence[float] | np.ndarray | None = None,
 ) -> BracketSpots:
     """Find and measure every IRED spot in one exposure bracket.
 
@@ -819,7 +859,10 @@ def measure_bracket(
     centroid; as the calibration did (``MeasureSettings.subtract_background``), since the k's
     hold the background when it was not removed. Either way each spot reports that
     background's level, whose slope against Δt (``border_slope``) shows ambient light that
-    changed.
+    changed. ``frame_times_s``: (M,) each frame's mid-exposure time (s) relative to the
+    instant the spots' positions are for (the bracket's timestamp); a moving IRED's
+    centroid is then that instant's, from a straight line through the frames' centroids
+    (None: the frames' weighted mean, which lies nearer the longer exposures).
 
     Spots are detected on the longest exposure (an IRED dark in that frame is not found).
     Outcomes: no spot gives an empty tuple; a spot whose ROI crosses the image edge is
@@ -832,6 +875,13 @@ def measure_bracket(
     """
     s = settings or SpotSettings()
     t, ref = _check_bracket(frames, exposures_s, response, reference_exposure_s)
+    times = None
+    if frame_times_s is not None:
+        times = np.asarray(frame_times_s, dtype=np.float64)
+        if times.shape != t.shape or not np.all(np.isfinite(times)):
+            raise BracketError(
+                f"bracket: frame_times_s must be {t.size} finite times, got {frame_times_s!r}"
+            )
     if roi_px < 4:
         raise BracketError(f"bracket: roi_px must be at least 4, got {roi_px}")
     detect = int(np.argmax(t))
@@ -845,7 +895,7 @@ def measure_bracket(
 
     found: list[tuple[tuple[int, int], _Centroid, _Patch]] = []
     for peak in peaks:
-        c, patch = _measure_centroid(frames, response, peak, detect, bg_linear, roi_px, s)
+        c, patch = _measure_centroid(frames, response, peak, detect, bg_linear, roi_px, s, times)
         if not math.isfinite(c.sigma_px):
             continue  # nothing in the window rises above its border's noise: not a spot
         if all(
