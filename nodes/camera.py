@@ -3,8 +3,10 @@
 ``main`` wires a :class:`~space.sources.base.FrameSource`, a
 :class:`~space.camera_step.CameraStep` built from the camera's calibration file and a
 :class:`~space.transport.Transport`: one ``space.observation/1`` per bracket on
-``space/<room>/cameras/<camera>/observations`` and a ``space.camera_status/1`` about once a
-second (wall time) on ``.../status``.
+``space/<room>/cameras/<camera>/observations``, a ``space.camera_status/1`` about once a
+second (wall time) on ``.../status`` and, about once a second of capture time, a preview of
+the bracket's longest exposure (PNG, at most 320 px wide: :mod:`space.preview`) on
+``.../preview`` for viewers.
 
 Faults never end the node: a source that cannot open, fails or disappears is retried with
 exponential backoff (state ``retrying``; after ``reopen_after`` failed captures in a row it is
@@ -20,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import signal
 import sys
 import threading
@@ -32,8 +35,15 @@ from pathlib import Path
 from space.calibfile import read_calibration
 from space.camera_step import CameraStep, StepResult, StepSettings, assumed_current_ma
 from space.config import RoomConfig, load_room
-from space.errors import SpaceError
-from space.messages import CameraStatus, camera_status_key, encode, observations_key
+from space.errors import ConfigError, SpaceError
+from space.messages import (
+    CameraStatus,
+    camera_status_key,
+    encode,
+    observations_key,
+    preview_key,
+)
+from space.preview import preview_png
 from space.sources import Capture, FrameSource, SourceExhausted, make_source
 from space.sources.base import check_image
 from space.sources.clock import Clock, SimulatedClock, WallClock
@@ -45,14 +55,22 @@ log = logging.getLogger("space.camera")
 @dataclass(frozen=True)
 class NodeOptions:
     """Status period (s, wall time), retry backoff (initial and largest wait, s, doubling),
-    failed captures in a row before the source is reopened, and an optional number of
-    brackets after which the node ends (None: run until stopped)."""
+    failed captures in a row before the source is reopened, an optional number of brackets
+    after which the node ends (None: run until stopped), and previews per second of capture
+    time (0: none; a bracket's preview goes out when a period has passed since the last)."""
 
     status_period_s: float = 1.0
     backoff_initial_s: float = 0.1
     backoff_max_s: float = 5.0
     reopen_after: int = 3
     max_brackets: int | None = None
+    preview_hz: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.preview_hz) and self.preview_hz >= 0):
+            raise ConfigError(
+                f"preview rate {self.preview_hz!r} Hz: must be >= 0 (0 sends no previews)"
+            )
 
 
 @dataclass
@@ -101,6 +119,8 @@ class _Node:
         self.stats = NodeStats()
         self.obs_key = observations_key(room.room, camera_id)
         self.status_key = camera_status_key(room.room, camera_id)
+        self.preview_key = preview_key(room.room, camera_id)
+        self.next_preview_ns: int | None = None
         self.next_status = time.monotonic()
         self.backoff_s = options.backoff_initial_s
         self.failures = 0
@@ -191,8 +211,29 @@ class _Node:
             raise _BadFrames(exc) from exc
         self.transport.publish(self.obs_key, encode(result.observation))
         self.stats.brackets += 1
+        self.preview(captures)
         if self.on_bracket is not None:
             self.on_bracket(captures, result)
+
+    def preview(self, captures: list[Capture]) -> None:
+        """Publish the longest exposure as a preview when one is due (capture time)."""
+        rate = self.options.preview_hz
+        if not rate or not captures:
+            return
+        longest = max(captures, key=lambda c: c.exposure_s)
+        now_ns = longest.timestamp_ns
+        period_ns = round(1e9 / rate)
+        due = self.next_preview_ns
+        if due is not None and due - period_ns <= now_ns < due:
+            return
+        # On the period's grid; after a gap, or a clock that went back, the grid starts here.
+        on_grid = due is not None and due <= now_ns < due + period_ns
+        self.next_preview_ns = (due if on_grid else now_ns) + period_ns
+        try:
+            png = preview_png(longest.image, self.step.response.bits)
+            self.transport.publish(self.preview_key, png)
+        except Exception as exc:  # a viewer's nicety: never the bracket path's problem
+            log.warning("preview not published: %s", _one_line(exc))
 
     def run(self) -> NodeStats:
         rate = self.camera.bracket.rate_hz
@@ -324,6 +365,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--max-brackets", type=int, default=None, help="stop after this many brackets"
     )
+    parser.add_argument(
+        "--preview-hz",
+        type=float,
+        default=NodeOptions.preview_hz,
+        help="preview images per second of capture time for viewers (default %(default)g; 0: none)",
+    )
     parser.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
 
 
@@ -352,7 +399,7 @@ def run(args: argparse.Namespace) -> int:
     source = make_source(room, args.camera, clock=clock)
     step = make_step(room, args.camera, adapt=source.controls_exposure)
     stop = threading.Event()
-    options = NodeOptions(max_brackets=args.max_brackets)
+    options = NodeOptions(max_brackets=args.max_brackets, preview_hz=args.preview_hz)
     with stop_on_signals(stop), open_transport(room.zenoh) as transport:
         log.info("camera %s: %s, publishing on %s", args.camera, source.describe(), room.room)
         stats = main(

@@ -14,11 +14,14 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import cv2
 import jsonschema
 import numpy as np
+import pytest
 
 from nodes.camera import NodeOptions, main, make_step, stop_on_signals
 from space.config import ZenohSettings, dump_room
+from space.errors import ConfigError
 from space.frames import FrameFolderWriter
 from space.messages import (
     CameraStatus,
@@ -26,6 +29,7 @@ from space.messages import (
     camera_status_key,
     decode,
     observations_key,
+    preview_key,
     schema_document,
 )
 from space.sources import Capture, FrameSource, SimulatedClock, SourceError
@@ -116,6 +120,52 @@ def test_node_publishes_one_observation_per_bracket_and_status(room_calibration)
     assert got.statuses[-1].state == "stopped"
     assert got.statuses[-1].brackets == 5 and got.statuses[-1].frames == 20
     assert got.statuses[-1].source.startswith("sim camera cam0")
+
+
+def test_previews_are_downscaled_longest_exposures_at_the_configured_rate(room_calibration):
+    """Two previews a second of capture time at ten brackets a second: the first bracket's,
+    then one on each half-second after it; each decodes to the longest exposure reduced to
+    320 x 256 by blocks, every block its brightest pixel (the spots stay visible)."""
+    room = room_calibration
+    bus = LocalBus()
+    got = Recorder(bus, room.room, "cam0")
+    previews: list[tuple[int, np.ndarray]] = []  # (bracket sequence, decoded image)
+    bus.subscribe(preview_key(room.room, "cam0"), lambda k, p: previews.append(
+        (got.observations[-1].sequence, cv2.imdecode(np.frombuffer(p, np.uint8), -1))))  # fmt: skip
+    brackets: list[list] = []
+    source, clock = sim_source(room)
+    main(
+        room, "cam0", source=source, transport=bus, clock=clock,
+        options=replace(FAST, max_brackets=16, preview_hz=2.0),
+        on_bracket=lambda c, r: brackets.append(c),
+    )  # fmt: skip
+    longest = [max(c, key=lambda x: x.exposure_s) for c in brackets]
+    start = longest[0].timestamp_ns
+    assert longest[-1].timestamp_ns - start > 1_000_000_000  # 1.5 s: 0, 0.5, 1.0 s (and 1.5)
+    expected = [0]
+    for seq, capture in enumerate(longest):
+        if capture.timestamp_ns >= start + 500_000_000 * len(expected):
+            expected.append(seq)
+    assert [seq for seq, _ in previews] == expected and len(expected) >= 3
+    for seq, image in previews:
+        frame = longest[seq].image
+        assert image.shape == (256, 320) and image.dtype == np.uint8
+        assert np.array_equal(image, frame.reshape(256, 4, 320, 4).max(axis=(1, 3)))
+    background = int(np.median(longest[0].image))
+    assert max(int(image.max()) for _, image in previews) > 4 * background
+
+
+def test_no_previews_at_rate_zero(room_calibration):
+    room = room_calibration
+    bus = LocalBus()
+    sent = []
+    bus.subscribe(preview_key(room.room, "cam1"), lambda k, p: sent.append(p))
+    source, clock = sim_source(room, "cam1")
+    stats = main(room, "cam1", source=source, transport=bus, clock=clock,
+                 options=replace(FAST, max_brackets=3, preview_hz=0.0))  # fmt: skip
+    assert stats.brackets == 3 and sent == []
+    with pytest.raises(ConfigError, match=r"preview rate -1\.0 Hz: must be >= 0"):
+        NodeOptions(preview_hz=-1.0)
 
 
 def test_failing_source_is_retried_with_backoff_and_the_status_says_so(room_calibration):
