@@ -7,9 +7,9 @@ What a recording holds (entity paths; ids escaped as Rerun path parts):
   centres saying where each pose came from;
 - ``world/cameras/<id>``: each camera's pose (``Transform3D``, camera -> room) and ``Pinhole``
   (OpenCV camera frame, x right, y down, z forward); beneath it, in the camera's pixels,
-  ``spots`` (the observation's spots; their radiometric distance is the label shown on
-  hover), ``robots`` (the robots' latest fused positions projected into the image, labelled)
-  and ``preview``;
+  ``image`` (the image's outline, static), ``spots`` (a square round each spot the camera
+  saw, red if saturated; its radiometric distance is the label shown on hover), ``robots``
+  (the robots' latest fused positions projected into the image, labelled) and ``preview``;
 - ``world/robots/<name>``: ``position`` (labelled point), ``trail`` (recent positions),
   ``covariance`` (3σ ellipsoid), ``rays`` (from the cameras used to the fused point); cleared
   when the robot has not been updated for a while;
@@ -86,8 +86,8 @@ SEQUENCE_TIMELINE = "sequence"
 RAW_ROOT = "raw"
 CONFIG_ROOT = "config"
 CONFIG_ROOM_FILE = "room.toml"
-POSE_FROM_CALIBRATION = "calibration"
-POSE_FROM_SIM = "sim truth"
+POSE_FROM_CALIBRATION = "calibrated"
+POSE_FROM_SIM = "simulator's true pose"
 
 _EPOCH_CLOCK_NS = 10**18  # timestamps after 2001-09-09 are on an epoch clock
 _MAX_LATENCY_NS = 60 * 10**9  # beyond this the recorder's and the cameras' clocks differ
@@ -105,7 +105,9 @@ _PALETTE = (
 _TRACK_COLOUR = (150, 150, 150)
 _TRUTH_COLOUR = (220, 0, 220)  # magenta: on light and dark backgrounds, unlike the robots
 _CAMERA_COLOUR = (120, 170, 255)
-_SPOT_COLOUR = (255, 230, 60)
+_SPOT_COLOUR = (255, 190, 0)
+_SPOT_HALF_SIZE_PX = 28.0  # spots are 2-3 px: a square round each shows where it is
+_IMAGE_FRAME_COLOUR = (140, 140, 140)
 _SATURATED_COLOUR = (255, 60, 60)
 
 
@@ -328,7 +330,10 @@ class Recording:
             self._serve()
             targets.append(rr.GrpcSink(self.grpc_url))
         try:
-            self.stream.set_sinks(*targets, default_blueprint=blueprint(scene))
+            self.stream.set_sinks(*targets)
+            # Active, not only default: a viewer that shows the recording before its blueprint
+            # arrives makes up a layout of its own, which a default blueprint would not replace.
+            rr.send_blueprint(blueprint(scene), make_active=True, recording=self.stream)
         except (ValueError, RuntimeError) as exc:
             self._stop_server()
             raise VizError(f"recording: {exc}") from None
@@ -807,6 +812,17 @@ class RoomLogger:
                 ),
                 static=True,
             )
+            rec.log(
+                f"{path}/image",
+                rr.Boxes2D(
+                    mins=[(0.0, 0.0)],
+                    sizes=[(float(k.width), float(k.height))],
+                    colors=_IMAGE_FRAME_COLOUR,
+                    radii=rr.Radius.ui_points(1.0),
+                    draw_order=0.0,
+                ),
+                static=True,
+            )
             labels.append(f"{m.id} ({cam.pose_source})")
             centres.append(m.centre_m)
         if centres:
@@ -895,14 +911,17 @@ class RoomLogger:
         base = f"world/cameras/{_part(obs.camera)}"
         self._style(
             f"{base}/spots",
-            lambda: rr.Points2D.from_fields(radii=6.0, draw_order=20.0, show_labels=False),
+            lambda: rr.Boxes2D.from_fields(
+                radii=rr.Radius.ui_points(1.5), draw_order=20.0, show_labels=False
+            ),
         )
         self._add(
             f"{base}/spots",
-            rr.Points2D,
+            rr.Boxes2D,
             t,
             len(obs.spots),
-            positions=pixels + 0.5,
+            half_sizes=np.full((len(obs.spots), 2), _SPOT_HALF_SIZE_PX),  # one per box drawn
+            centers=pixels + 0.5,
             colors=[
                 _SATURATED_COLOUR if "saturated" in s.flags else _SPOT_COLOUR for s in obs.spots
             ],
@@ -919,7 +938,9 @@ class RoomLogger:
         shown = np.nonzero(visible)[0]
         self._style(
             f"{base}/robots",
-            lambda: rr.Points2D.from_fields(radii=14.0, show_labels=True, draw_order=10.0),
+            lambda: rr.Points2D.from_fields(
+                radii=rr.Radius.ui_points(2.5), show_labels=True, draw_order=30.0
+            ),
         )
         self._add(
             f"{base}/robots",

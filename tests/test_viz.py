@@ -84,10 +84,11 @@ def test_history_thins_keeps_a_window_and_interpolates() -> None:
 def test_scene_takes_calibrated_poses_and_labels_sim_truth_poses(tmp_path: Path) -> None:
     example = load_room(EXAMPLE)
     calibrated = write_synthetic_room(example, tmp_path)
-    only_cam0 = dataclasses.replace(
-        example,
-        cameras=(calibrated.cameras[0], *example.cameras[1:]),
-    )
+    uncalibrated = [  # whatever calibration files lie beside the example config
+        dataclasses.replace(c, calibration=tmp_path / "none" / f"{c.id}.toml")
+        for c in example.cameras[1:]
+    ]
+    only_cam0 = dataclasses.replace(example, cameras=(calibrated.cameras[0], *uncalibrated))
     scene = scene_from_room(only_cam0)
     sources = {c.model.id: c.pose_source for c in scene.cameras}
     assert sources == {
@@ -180,6 +181,8 @@ def test_cameras_are_posed_pinholes_looking_where_the_calibration_says(logged: d
         assert axis @ to_centre / np.linalg.norm(to_centre) > 0.9
         k = cam.model.intrinsics
         assert got["Pinhole:resolution"][0] == [[k.width, k.height]]
+        outline = columns(logged["rrd"], f"/world/cameras/{cam.model.id}/image")
+        assert outline["Boxes2D:half_sizes"][0] == [[k.width / 2, k.height / 2]]
 
 
 def test_positions_spots_truth_and_plots_are_drawn_on_the_capture_timeline(logged: dict) -> None:
@@ -188,7 +191,8 @@ def test_positions_spots_truth_and_plots_are_drawn_on_the_capture_timeline(logge
     assert points[CAPTURE_TIMELINE] == [t0, t0 + 40_000_000]  # a duration: simulated clock
     np.testing.assert_allclose(points["Points3D:positions"][0], [[3.0, 2.5, 0.3]])
     spots = columns(rrd, "/world/cameras/cam0/spots")
-    assert spots["Points2D:labels"][0] == ["3.00 m"]
+    assert spots["Boxes2D:labels"][0] == ["3.00 m"]
+    assert len(spots["Boxes2D:half_sizes"][0]) == len(spots["Boxes2D:centers"][0])  # all drawn
     rays = columns(rrd, "/world/robots/alpha/rays")
     assert len(rays["LineStrips3D:strips"][0]) == 2  # from cam0 and cam1
     error = columns(rrd, "/plots/error_mm/alpha")
