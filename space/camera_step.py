@@ -2,7 +2,9 @@
 
 :class:`CameraStep` holds what a camera node knows from its calibration file (response, the
 differential model, off-axis falloff, intrinsics and extrinsics) and its bracket. Per bracket
-it calls :func:`space.spots.measure_bracket`, then for every spot: the unit ray in the room
+it calls :func:`space.spots.measure_bracket` (centroids for the bracket's timestamp), then
+for every spot: the pixel σ (the centroid's combined with the calibration's reprojection
+RMS, since a pixel is only as good as the model that makes it a ray), the unit ray in the room
 frame and θc from the calibrated camera model, V(θc) from the calibrated falloff, and the
 distance of eq. 5 with ``gain = V(θc)``. The emitter angle θe is unknown here (it needs the
 IRED's position), so the distance is the on-axis-equivalent range ``d / sqrt(P(θe))`` that
@@ -104,6 +106,12 @@ class StepResult:
     next_exposures_s: tuple[float, ...]
 
 
+def _rms(info: dict) -> float:
+    """A calibration section's ``rms_px`` (0 where it has none or it is not a number)."""
+    value = info.get("rms_px", 0.0)
+    return float(value) if isinstance(value, int | float) and math.isfinite(value) else 0.0
+
+
 def _finite(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
@@ -144,6 +152,11 @@ class CameraStep:
             )
         if not (math.isfinite(current_ma) and current_ma > 0):
             raise CalibrationError(f"camera {camera_id}: assumed current {current_ma!r} mA")
+        # A pixel is only as good as the model that turns it into a ray: the calibration's
+        # reprojection RMS joins each centroid's own σ.
+        self.model_sigma_px = math.hypot(
+            _rms(calibration.intrinsics_info), _rms(calibration.extrinsics_info)
+        )
         self.roi_px = calibration.settings.roi_px
         self.subtract_background = calibration.settings.subtract_background
         self.configured = bracket
@@ -203,7 +216,7 @@ class CameraStep:
         flags = list(spot.flags)
         if self._background_changed(spot):
             flags.append(BACKGROUND_CHANGED)
-        sigma_px = spot.sigma_px
+        sigma_px = math.hypot(spot.sigma_px, self.model_sigma_px)
         if not math.isfinite(sigma_px):
             r0, r1, c0, c1 = spot.box
             sigma_px = 0.5 * max(r1 - r0, c1 - c0)

@@ -237,3 +237,34 @@ def test_range_model_inverts_and_differentiates(exponent, dx, dy, dz):
 
 def test_default_pattern_halves_at_60_degrees():
     assert default_pattern()(np.array(math.radians(60.0))) == pytest.approx(0.5)
+
+
+def test_an_outlying_range_is_left_out_and_its_pixel_kept():
+    for truth, observations in draws(12, 10, minimum=2):
+        o = observations[0]
+        observations[0] = PointObservation(
+            o.camera, o.pixel_px, o.sigma_px, o.range_m * 1.3, o.sigma_range_m
+        )
+        solution = solve_point(observations)
+        assert solution.ok
+        assert solution.inliers.all()  # the pixel is still used
+        assert not solution.ranges_used[0]
+        assert solution.ranges_used[1:].all()
+        assert chi2_of(solution, truth) < 16.3
+
+
+def test_two_cameras_whose_rays_miss_keep_both():
+    """With two cameras, rays that miss by more than their σ say neither is wrong: both stay
+    in and the solution is their triangulation, not one camera's bearing × range."""
+    rng = np.random.default_rng(13)
+    for _, observations in draws(13, 10, cameras=CAMERAS[:2], minimum=2):
+        shifted = [
+            PointObservation(
+                o.camera, o.pixel_px + rng.normal(0, 0.3, 2), 0.01, o.range_m, o.sigma_range_m
+            )
+            for o in observations
+        ]
+        solution = solve_point(shifted)
+        assert solution.inliers.all()
+        dlt = triangulate_dlt([o.camera for o in shifted], np.array([o.pixel_px for o in shifted]))
+        assert np.linalg.norm(solution.position_m - dlt) < 0.005

@@ -428,3 +428,50 @@ def test_camera_bench_reports_its_figures():
     )
     text = format_camera_bench(result)
     assert "measure_bracket" in text and "baseline" in text and "speedup" in text
+
+
+def _moving_bracket(rng, peak_fraction: float, velocity_px_s: tuple[float, float]):
+    """A spot moving at ``velocity_px_s``, each frame rendered where it is at that frame's
+    mid-exposure (the paper's bracket with a 10 ms readout after each frame); returns the
+    frames, their times relative to the bracket's mid-time and the spot at that mid-time."""
+    starts, t = [], 0.0
+    for exposure in BRACKET_S:
+        starts.append(t)
+        t += exposure + 0.010
+    end = starts[-1] + BRACKET_S[-1]
+    mid = 0.5 * end
+    times = [s + 0.5 * e - mid for s, e in zip(starts, BRACKET_S, strict=True)]
+    at = (150.3, 120.6)
+    flux = flux_for(peak_fraction, 1.5)
+    frames = [
+        CAMERA.capture(
+            [SyntheticSpot(at[0] + velocity_px_s[0] * dt, at[1] + velocity_px_s[1] * dt, flux)],
+            exposure,
+            rng,
+        )
+        for exposure, dt in zip(BRACKET_S, times, strict=True)
+    ]
+    return frames, times, at
+
+
+@pytest.mark.parametrize("peak_fraction", [0.5, 3.0])  # unsaturated; t_n saturated
+def test_a_moving_spot_is_measured_at_the_bracket_time(response, peak_fraction):
+    rng = np.random.default_rng(21)
+    velocity = (100.0, -60.0)  # px/s: ~6 px across the bracket
+    frames, times, at = _moving_bracket(rng, peak_fraction, velocity)
+    timed = measure(frames, response, frame_times_s=times).spots
+    plain = measure(frames, response).spots
+    assert len(timed) == 1 and len(plain) == 1
+    error = math.hypot(timed[0].u_px - at[0], timed[0].v_px - at[1])
+    late = math.hypot(plain[0].u_px - at[0], plain[0].v_px - at[1])
+    assert error < 0.1
+    assert late > 0.3  # without the frame times the centroid is the frames' weighted mean
+    assert timed[0].sigma_px < 0.1  # the motion is not taken for noise
+
+
+def test_frame_times_must_match_the_frames(response):
+    frames, times, _ = _moving_bracket(np.random.default_rng(3), 0.5, (0.0, 0.0))
+    with pytest.raises(BracketError, match="frame_times_s"):
+        measure(frames, response, frame_times_s=times[:-1])
+    with pytest.raises(BracketError, match="frame_times_s"):
+        measure(frames, response, frame_times_s=[*times[:-1], math.nan])

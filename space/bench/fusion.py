@@ -3,14 +3,16 @@
 The room of ``deploy/room.example.toml`` (four corner cameras, three robots; alpha and bravo
 cross twice per 20 s lap with their IREDs about 5 cm apart) is run two ways:
 
-- **synthetic** (the headline figures): ``space.fusion.synthetic`` observations (projected
-  IREDs with 0.1 px and 1 % range noise, identity codes blinking, unsynchronised cameras at
-  25 brackets/s) for ``duration_s`` with every camera, then ``single_s`` in which one camera
-  at a time is left (the others silent); the fusion knows exactly the cameras the traffic is
-  made with. Rendering four cameras for a minute costs many minutes here, hence this.
-- **real chain** (shorter): simulated frames of the room's cameras -> the camera step with the
-  calibration files :func:`calibration.room.calibrate_room_sim` produced (from other simulated
-  sessions) -> observations; every camera for ``real_s``, then each alone in turn.
+- **rendered** (the headline figures): simulated frames of the room's cameras (the physical
+  simulator, every camera on its own clock phase, identity codes blinking) -> the camera step
+  with the calibration files :func:`calibration.room.calibrate_room_sim` produced from other
+  simulated sessions -> observations -> the fusion node's step; every camera for ``real_s``
+  (60 s by default), then each alone in turn for ``real_single_s`` in all.
+- **synthetic**: ``space.fusion.synthetic`` observations (projected IREDs with 0.1 px and 1 %
+  range noise, identity codes blinking, unsynchronised cameras at 25 brackets/s) for
+  ``duration_s`` with every camera, then ``single_s`` with one camera at a time; the fusion
+  knows exactly the cameras the traffic is made with. It isolates the fusion from the camera
+  chain, and its traffic feeds the throughput and latency parts.
 
 Figures, each beside its baseline from the same run:
 
@@ -19,7 +21,11 @@ Figures, each beside its baseline from the same run:
   ``rmse_multi_dlt_m``: linear (DLT) triangulation of the same observations: each
   bracket's spot of a robot with, from every other camera, that robot's spot nearest in time
   (within ``dlt_window_s``; the truth says which spot is whose, a favour to the baseline),
-  scored at the bracket's time; ``rmse_multi_snapshot_m``: the point solver on the same groups;
+  scored at the bracket's time; ``rmse_multi_dlt_interpolated_m`` and ``rmse_multi_snapshot_m``:
+  DLT and the point solver (pixels only: the weighted, robust triangulation) with every other
+  camera's spot interpolated to the bracket's time
+  from that camera's spots before and after it (stronger baselines than the observations as
+  they are, since the cameras are not synchronised);
 - ``rel_err_single_pct``: RMS of error / camera distance of the positions of a robot that only
   one camera saw in that window;
 - ``identity_swaps``: times a bound name went to a position that is clearly another robot's;
@@ -72,6 +78,7 @@ SYNTHETIC_START_S = 1000.0
 LABEL_PX = 3.0
 UNAMBIGUOUS_RATIO = 2.0
 SWAP_MIN_ERROR_M = 0.05
+INTERPOLATION_SPAN_NS = 250_000_000  # the baselines interpolate a camera's spots this far apart
 RELAY_HELLO = b"{}"
 TARGETS = {
     "rmse_multi_m": 0.005,
@@ -117,6 +124,7 @@ class Score:
     single_rel: list[float] = field(default_factory=list)
     dlt_sq_m2: list[float] = field(default_factory=list)
     snapshot_sq_m2: list[float] = field(default_factory=list)
+    dlt_interp_sq_m2: list[float] = field(default_factory=list)
     dlt_gap_s: list[float] = field(default_factory=list)
     positions: int = 0
     bound: int = 0
@@ -136,6 +144,7 @@ class Score:
             "rmse_multi_m": rms(self.multi_sq_m2),
             "rmse_multi_dlt_m": rms(self.dlt_sq_m2),
             "rmse_multi_snapshot_m": rms(self.snapshot_sq_m2),
+            "rmse_multi_dlt_interpolated_m": rms(self.dlt_interp_sq_m2),
             "rmse_all_bound_m": rms(self.all_sq_m2),
             "p99_all_bound_m": float(np.sqrt(np.percentile(self.all_sq_m2, 99)))
             if self.all_sq_m2
@@ -250,7 +259,10 @@ class Scorer:
 
     def baseline(self) -> None:
         """DLT and the point solver on every labelled spot grouped with other cameras' spots
-        of the same robot nearest in time."""
+        of the same robot: DLT with each other camera's spot nearest in time (the
+        observations as they are); DLT and the point solver again with each other camera's
+        pixel and range interpolated to the spot's time between that camera's spots before
+        and after it (the cameras are not synchronised, and a robot moves ~4 mm in 9 ms)."""
         by_robot: dict[str, dict[str, list[_Labelled]]] = {}
         for (robot, camera), spots in self._labelled.items():
             by_robot.setdefault(robot, {})[camera] = spots
@@ -258,7 +270,7 @@ class Scorer:
             times = {c: [s.timestamp_ns for s in spots] for c, spots in per_camera.items()}
             for camera, spots in per_camera.items():
                 for ref in spots:
-                    group, gaps = [(camera, ref)], []
+                    group, gaps, paired = [(camera, ref)], [], [(camera, ref)]
                     for other, other_spots in per_camera.items():
                         if other == camera:
                             continue
@@ -268,26 +280,57 @@ class Scorer:
                             if gap <= self.window_ns:
                                 group.append((other, other_spots[match]))
                                 gaps.append(gap / 1e9)
+                        between = _interpolated(times[other], other_spots, ref.timestamp_ns)
+                        if between is not None:
+                            paired.append((other, between))
                     if len(group) >= 2:
                         self._baseline_point(robot, ref.timestamp_ns, group, gaps)
+                    if len(paired) >= 2:
+                        self._interpolated_point(robot, ref.timestamp_ns, paired)
 
     def _baseline_point(self, robot: str, timestamp_ns: int, group, gaps) -> None:
         truth = self.truth_at(timestamp_ns)[robot]
         models = [self.cameras[c] for c, _ in group]
         try:
             dlt = triangulate_dlt(models, np.array([s.pixel_px for _, s in group]))
-            solution = solve_point(
-                [
-                    PointObservation(self.cameras[c], s.pixel_px, max(s.sigma_px, 1e-3),
-                                     s.range_m, s.sigma_range_m)
-                    for c, s in group
-                ]
-            )  # fmt: skip
         except FusionError:
             return
         self.score.dlt_sq_m2.append(float(np.sum((dlt - truth) ** 2)))
-        self.score.snapshot_sq_m2.append(float(np.sum((solution.position_m - truth) ** 2)))
         self.score.dlt_gap_s.extend(gaps)
+
+    def _interpolated_point(self, robot: str, timestamp_ns: int, group) -> None:
+        truth = self.truth_at(timestamp_ns)[robot]
+        models = [self.cameras[c] for c, _ in group]
+        try:
+            dlt = triangulate_dlt(models, np.array([s.pixel_px for _, s in group]))
+            solution = solve_point(
+                [PointObservation(self.cameras[c], s.pixel_px, max(s.sigma_px, 1e-3))
+                 for c, s in group]
+            )  # fmt: skip
+        except FusionError:
+            return
+        self.score.dlt_interp_sq_m2.append(float(np.sum((dlt - truth) ** 2)))
+        self.score.snapshot_sq_m2.append(float(np.sum((solution.position_m - truth) ** 2)))
+
+
+def _interpolated(times: list[int], spots: list[_Labelled], t: int) -> _Labelled | None:
+    """The spot at ``t`` interpolated linearly between the labelled spots just before and
+    after it, if both exist within ``INTERPOLATION_SPAN_NS`` of each other."""
+    i = bisect.bisect_left(times, t)
+    if i < len(times) and times[i] == t:
+        return spots[i]
+    if i == 0 or i == len(times) or times[i] - times[i - 1] > INTERPOLATION_SPAN_NS:
+        return None
+    a, b = spots[i - 1], spots[i]
+    f = (t - times[i - 1]) / (times[i] - times[i - 1])
+    ranged = a.range_m is not None and b.range_m is not None
+    return _Labelled(
+        t,
+        a.pixel_px + f * (b.pixel_px - a.pixel_px),
+        max(a.sigma_px, b.sigma_px),
+        a.range_m + f * (b.range_m - a.range_m) if ranged else None,
+        max(a.sigma_range_m, b.sigma_range_m) if ranged else None,
+    )
 
 
 def _nearest(times: list[int], t: int) -> int | None:
@@ -732,8 +775,8 @@ def run_fusion_bench(
     duration_s: float = 60.0,
     single_s: float = 20.0,
     latency_s: float = 20.0,
-    real_s: float = 10.0,
-    real_single_s: float = 12.0,
+    real_s: float = 60.0,
+    real_single_s: float = 20.0,
     workers: int = 2,
     seed: int = 2024,
     repeats: int = 3,
@@ -763,15 +806,16 @@ def run_fusion_bench(
             else None
         )
     node = (latency or {}).get("node", {})
+    headline = real if real is not None else synthetic
     return {
-        "rmse_multi_m": synthetic["rmse_multi_m"],
-        "rmse_multi_dlt_m": synthetic["rmse_multi_dlt_m"],
-        "rel_err_single_pct": synthetic["rel_err_single_pct"],
-        "identity_swaps": synthetic["identity_swaps"],
+        "rmse_multi_m": headline["rmse_multi_m"],
+        "rmse_multi_dlt_m": headline["rmse_multi_dlt_m"],
+        "rel_err_single_pct": headline["rel_err_single_pct"],
+        "identity_swaps": headline["identity_swaps"],
         "observations_per_s": throughput["tracker_per_cpu_s"],
         "latency_p50_ms": node.get("p50_ms"),
         "latency_p99_ms": node.get("p99_ms"),
-        "accuracy_source": "synthetic",
+        "accuracy_source": "rendered" if real is not None else "synthetic",
         "settings": {
             "duration_s": duration_s,
             "single_s": single_s,
@@ -802,8 +846,12 @@ def format_fusion_bench(result: dict[str, Any]) -> str:
         lines.append(
             f"  3D RMS, >= 2 cameras   {_fmt(r['rmse_multi_m'], 1e3)} mm"
             f"   (DLT of the same observations {_fmt(r['rmse_multi_dlt_m'], 1e3)} mm, "
-            f"point solver on them {_fmt(r['rmse_multi_snapshot_m'], 1e3)} mm, "
             f"mean time gap {_fmt(r['dlt_mean_gap_ms'])} ms)   target <= 5 mm"
+        )
+        lines.append(
+            "                         other cameras' spots interpolated to each spot's time: "
+            f"DLT {_fmt(r['rmse_multi_dlt_interpolated_m'], 1e3)} mm, point solver "
+            f"{_fmt(r['rmse_multi_snapshot_m'], 1e3)} mm"
         )
         lines.append(
             f"  3D RMS, every bound    {_fmt(r['rmse_all_bound_m'], 1e3)} mm   (p99 "
@@ -820,20 +868,20 @@ def format_fusion_bench(result: dict[str, Any]) -> str:
             f"bound; first bound at {r['first_bound_s']} s)   target 0"
         )
 
-    accuracy(
-        f"synthetic observations ({s['duration_s']:g} s all cameras + {s['single_s']:g} s one "
-        "camera at a time; rendering 4 cameras for that long is too slow here):",
-        result["synthetic"],
-    )
     if result["real_chain"] is not None:
         real = result["real_chain"]
         accuracy(
-            f"real chain (rendered frames -> calibrated camera steps -> fusion; "
-            f"{s['real_s']:g} s + {s['real_single_s']:g} s one camera at a time, "
+            f"rendered frames -> calibrated camera steps -> fusion (the headline figures; "
+            f"{s['real_s']:g} s every camera + {s['real_single_s']:g} s one camera at a time, "
             f"{real['brackets_per_s']:.1f} brackets/s in all):",
             real,
         )
         lines.append(f"  spot flags             {real['spot_flags']}")
+    accuracy(
+        f"synthetic observations (projected IREDs with 0.1 px and 1 % range noise; "
+        f"{s['duration_s']:g} s all cameras + {s['single_s']:g} s one camera at a time):",
+        result["synthetic"],
+    )
     t = result["throughput"]
     lines.append("throughput, one core (spots per CPU second; wall in brackets):")
     for name, title in (
@@ -871,8 +919,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration-s", type=float, default=60.0, help="synthetic, all cameras")
     parser.add_argument("--single-s", type=float, default=20.0, help="synthetic, one at a time")
     parser.add_argument("--latency-s", type=float, default=20.0, help="Zenoh part; 0 skips it")
-    parser.add_argument("--real-s", type=float, default=10.0, help="real chain; 0 skips it")
-    parser.add_argument("--real-single-s", type=float, default=12.0)
+    parser.add_argument(
+        "--real-s", type=float, default=60.0, help="rendered frames, every camera; 0 skips them"
+    )
+    parser.add_argument(
+        "--real-single-s", type=float, default=20.0, help="rendered, one camera at a time"
+    )
     parser.add_argument("--workers", type=int, default=2, help="processes rendering frames")
     parser.add_argument("--seed", type=int, default=2024)
     parser.add_argument("--workdir", type=Path, default=None, help="keep (and reuse) files here")

@@ -8,9 +8,13 @@ Residuals, each normalised by its standard deviation:
 
 They are minimised with a robust loss (Huber by default) from a DLT start (two or more
 cameras; the best of all camera pairs, so one wrong spot does not spoil it) or from bearing ×
-range (one camera). Observations whose χ² at the solution exceeds a gate are marked outliers
-and the fit is repeated without them. The covariance is (JᵀJ)⁻¹ of the normalised residuals at
-the solution, with the Jacobian rows scaled by the robust loss.
+range (one camera). Observations whose pixel χ² at the solution exceeds a gate are marked
+outliers (unless that would leave a single camera of several: two rays that miss each other
+do not say which is wrong), ranges whose χ² exceeds it are left out (a range can be off while
+its pixel is right: a reflection, a partly hidden IRED), and the fit is repeated without
+them. The
+covariance is (JᵀJ)⁻¹ of the normalised residuals at the solution, with the Jacobian rows
+scaled by the robust loss.
 """
 
 from __future__ import annotations
@@ -31,6 +35,9 @@ from space.geometry import CameraModel, project_cam_points
 __all__ = ["PointObservation", "PointSolution", "solve_point", "triangulate_dlt"]
 
 _LOSSES = ("linear", "huber", "soft_l1", "cauchy", "arctan")
+# A start is judged with a gate this many times looser: the most cameras' pixels it explains
+# roughly, then the fit and the strict gate decide.
+_START_GATE_FACTOR = 9.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -72,7 +79,8 @@ class PointSolution:
 
     ``position_m`` (3,); ``covariance_m2`` (3, 3); ``residuals`` (N, 3) normalised
     [u, v, range] per observation at the solution (range NaN where none was given);
-    ``cameras`` the observations' camera ids, ``inliers`` (N,) bool which were used; ``cost``
+    ``cameras`` the observations' camera ids, ``inliers`` (N,) bool which were used,
+    ``ranges_used`` (N,) bool whose ranges were; ``cost``
     the final robust cost ½Σρ; ``ok`` whether the solution is trustworthy (converged,
     finite covariance, in front of every camera used), ``message`` why not.
     """
@@ -85,6 +93,7 @@ class PointSolution:
     cost: float
     ok: bool
     message: str = ""
+    ranges_used: np.ndarray | None = None
 
     @property
     def cameras_used(self) -> tuple[str, ...]:
@@ -118,6 +127,7 @@ class _Problem:
         self.sigma_range = np.array(
             [o.sigma_range_m if o.sigma_range_m is not None else np.nan for o in observations]
         )
+        self.use_range = self.has_range.copy()  # ranges not (yet) found to be outliers
         self.axis = emitter_axis
         self.pattern = emitter_pattern
         self.height = height_prior_m
@@ -145,7 +155,7 @@ class _Problem:
     def stacked(self, point: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """All residuals of observations ``idx`` (plus the height prior) and their Jacobian."""
         res_px, res_range, jac_px, jac_range = self.per_observation(point, idx, jacobian=True)
-        ranged = self.has_range[idx]
+        ranged = self.use_range[idx]
         parts = [res_px.reshape(-1), res_range[ranged]]
         jacs = [jac_px.reshape(-1, 3), jac_range[ranged]]
         if self.height is not None:
@@ -154,11 +164,11 @@ class _Problem:
         return np.concatenate(parts), np.concatenate(jacs)
 
     def chi2(self, point: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Per-observation χ² at ``point`` (N,) and its degrees of freedom (N,)."""
+        """Per-observation χ² at ``point`` of the pixel (N,) (2 degrees of freedom) and of the
+        range (N,) (1 degree of freedom; 0 where none was given)."""
         idx = np.arange(self.pixel.shape[0])
         res_px, res_range, _, _ = self.per_observation(point, idx, jacobian=False)
-        value = np.sum(res_px**2, axis=1) + np.where(self.has_range, res_range**2, 0.0)
-        return value, 2 + self.has_range.astype(int)
+        return np.sum(res_px**2, axis=1), np.where(self.has_range, res_range**2, 0.0)
 
     def residual_table(self, point: np.ndarray) -> np.ndarray:
         idx = np.arange(self.pixel.shape[0])
@@ -166,13 +176,17 @@ class _Problem:
         return np.column_stack([res_px, np.where(self.has_range, res_range, np.nan)])
 
 
+def _cameras_in(cameras: Sequence[str], mask: np.ndarray) -> int:
+    return len({c for c, used in zip(cameras, mask, strict=True) if used})
+
+
 def _constrained(problem: _Problem, cameras: Sequence[str], mask: np.ndarray) -> bool:
     """Whether the observations in ``mask`` (with the height prior) fix a 3D point."""
-    distinct = len({c for c, used in zip(cameras, mask, strict=True) if used})
+    distinct = _cameras_in(cameras, mask)
     if distinct >= 2:
         return True
     if distinct == 1:
-        return bool(np.any(problem.has_range[mask])) or problem.height is not None
+        return bool(np.any(problem.use_range[mask])) or problem.height is not None
     return False
 
 
@@ -193,12 +207,29 @@ def _single_camera_start(problem: _Problem, obs: Sequence[PointObservation], i: 
     )
 
 
+def _refine(problem: _Problem, point: np.ndarray, robust: bool = False) -> np.ndarray:
+    """A few Gauss-Newton steps on every observation from ``point`` (with a Cauchy loss if
+    ``robust``, so that outliers pull little)."""
+    idx = np.arange(problem.pixel.shape[0])
+    result = least_squares(
+        lambda x: problem.stacked(x, idx)[0],
+        point,
+        jac=lambda x: problem.stacked(x, idx)[1],
+        loss="cauchy" if robust else "linear",
+        method="trf",
+        max_nfev=10,
+    )
+    return result.x if np.all(np.isfinite(result.x)) else point
+
+
 def _initial(
-    problem: _Problem, obs: Sequence[PointObservation], gate: Callable[[np.ndarray], np.ndarray]
+    problem: _Problem, obs: Sequence[PointObservation], limits: dict[int, float]
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Starting point and inlier mask: DLT of all observations if every one agrees with it,
-    else the best-supported of all pairwise DLT points and single-camera bearing × range
-    points."""
+    """Starting point and inlier mask: DLT of all observations, refined, if every pixel
+    agrees with it or there are only two cameras, else the best-supported (most cameras'
+    pixels roughly explained, then most pixels and ranges inside their gates) of all
+    pairwise DLT points and single-camera bearing × range points, each refined robustly on
+    every observation."""
     n = len(obs)
     ids = [o.camera.id for o in obs]
     normalised = np.concatenate([o.camera.intrinsics.normalise(o.pixel_px) for o in obs])
@@ -209,8 +240,10 @@ def _initial(
         except FusionError:
             point = None
         if point is not None:
-            value, dof = problem.chi2(point)
-            if np.all(value < gate(dof)):
+            point = _refine(problem, point)  # DLT minimises an algebraic error, not pixels
+            pixel_chi2, _ = problem.chi2(point)
+            if np.all(pixel_chi2 < limits[2]) or len(set(ids)) == 2:
+                # Two cameras' rays that miss each other do not say which one is wrong.
                 return point, np.ones(n, dtype=bool)
     candidates = []
     for i, j in itertools.combinations(range(n), 2):
@@ -231,11 +264,18 @@ def _initial(
     if not candidates:
         raise FusionError("observations do not fix a 3D point (no usable pair or range)")
     best, best_key = None, None
-    for point in candidates:
-        value, dof = problem.chi2(point)
-        limit = gate(dof)
-        inside = value < limit
-        key = (int(inside.sum()), -float(np.minimum(value, limit).sum()))
+    for start in candidates:
+        point = _refine(problem, start, robust=True)
+        pixel_chi2, range_chi2 = problem.chi2(point)
+        inside = pixel_chi2 < limits[2] * _START_GATE_FACTOR
+        ranges_inside = problem.has_range & (range_chi2 < limits[1])
+        key = (
+            _cameras_in(ids, inside),
+            int(inside.sum() + ranges_inside.sum()),
+            -float(
+                np.minimum(pixel_chi2, limits[2]).sum() + np.minimum(range_chi2, limits[1]).sum()
+            ),
+        )
         if best_key is None or key > best_key:
             best, best_key = (point, inside), key
     point, inside = best
@@ -264,7 +304,8 @@ def solve_point(
     to take ranges as distances. ``height_prior_m``/``sigma_height_m``: optional prior on the
     IRED's height z. ``loss``/``loss_scale``: scipy robust loss and its scale in standard
     deviations. ``initial_m`` (3,): a starting point instead of DLT / bearing × range.
-    ``gate_probability``: χ² quantile above which an observation is an outlier.
+    ``gate_probability``: χ² quantile above which an observation's pixel (and then the
+    whole observation), or its range alone, is an outlier.
 
     One camera needs a range or a height prior. Raises FusionError on unusable input.
     """
@@ -292,10 +333,7 @@ def solve_point(
             f"camera {ids[0]!r}: one camera without range_m or a height prior does not fix a "
             "3D point"
         )
-    limits = {dof: chi2.ppf(gate_probability, dof) for dof in (2, 3)}
-
-    def gate(dof: np.ndarray) -> np.ndarray:
-        return np.where(dof == 3, limits[3], limits[2])
+    limits = {dof: chi2.ppf(gate_probability, dof) for dof in (1, 2)}
 
     if initial_m is not None:
         point = np.asarray(initial_m, dtype=np.float64).reshape(3)
@@ -303,7 +341,7 @@ def solve_point(
             raise FusionError(f"solve_point: initial_m is not finite: {initial_m}")
         inliers = np.ones(len(obs), dtype=bool)
     else:
-        point, inliers = _initial(problem, obs, gate)
+        point, inliers = _initial(problem, obs, limits)
 
     result = None
     for _ in range(4):
@@ -333,9 +371,16 @@ def solve_point(
             max_nfev=200,
         )
         point = result.x
-        value, dof = problem.chi2(point)
-        updated = value < gate(dof)
-        if not _constrained(problem, ids, updated) or np.array_equal(updated, inliers):
+        pixel_chi2, range_chi2 = problem.chi2(point)
+        updated = pixel_chi2 < limits[2]
+        if _cameras_in(ids, updated) < 2 <= _cameras_in(ids, inliers):
+            updated = inliers  # two rays that miss a little: neither is the outlier
+        ranges = problem.use_range.copy()
+        problem.use_range = problem.has_range & (range_chi2 < limits[1])
+        if not _constrained(problem, ids, updated):
+            problem.use_range = ranges
+            break
+        if np.array_equal(updated, inliers) and np.array_equal(ranges, problem.use_range):
             break
         inliers = updated
     return _solution(problem, obs, ids, point, inliers, result)
@@ -376,4 +421,5 @@ def _solution(
         cost=float(result.cost),
         ok=not messages,
         message="; ".join(messages),
+        ranges_used=problem.use_range & inliers,
     )
