@@ -36,6 +36,7 @@ import numpy as np
 
 from calibration import truthfiles
 from calibration.check import check_room
+from calibration.offaxis import image_max_theta_rad
 from calibration.room import calibrate_room_sim, pose_errors
 from calibration.sim_sessions import true_pose
 from space.bench.fusion import Frame, calibrated_room, score_frames, single_windows
@@ -45,7 +46,7 @@ from space.replay import camera_models
 from space.sim import SimCamera
 
 EXAMPLE_ROOM = Path(__file__).resolve().parents[1] / "deploy" / "room.example.toml"
-FALLOFF_ANGLES_DEG = (10.0, 20.0, 30.0, 40.0, 45.0)
+FALLOFF_ANGLES_DEG = (10.0, 20.0, 30.0, 40.0, 45.0, 47.0)
 RATIO_KEYS = ("rmse_multi_m", "rmse_multi_snapshot_m", "rmse_multi_dlt_m", "rel_err_single_pct")
 FUSED_START_NS = 2_000 * 10**9
 CAMERA_PHASE_S = 0.0071  # cameras' brackets start this much apart
@@ -66,6 +67,25 @@ def true_falloff(theta_rad: float) -> float:
 def _falloff_err_pct(falloff, theta_deg: float) -> float:
     theta = math.radians(theta_deg)
     return 100 * (float(falloff(theta)) / true_falloff(theta) - 1)
+
+
+def falloff_errors(calib) -> dict[str, float]:
+    """A calibration's falloff against the truth: % error at FALLOFF_ANGLES_DEG, at the
+    last calibrated angle (``max``) and at the image's largest θc (``corner``, beyond the
+    calibrated range: the model carried on), with the corner's angle and true V."""
+    errors = {f"{a:g}": _falloff_err_pct(calib.falloff, a) for a in FALLOFF_ANGLES_DEG}
+    last_deg = math.degrees(calib.falloff.max_theta_rad)
+    corner_deg = math.degrees(image_max_theta_rad(calib.intrinsics))
+    true_corner = true_falloff(math.radians(corner_deg))
+    return {
+        **errors,
+        "max": _falloff_err_pct(calib.falloff, last_deg),
+        "corner": _falloff_err_pct(calib.falloff, corner_deg),
+        "max_deg": last_deg,
+        "corner_deg": corner_deg,
+        "corner_true": true_corner,
+        "corner_abs": float(calib.falloff(math.radians(corner_deg))) - true_corner,
+    }
 
 
 def run_bench(method: str = "survey", seed: int = 7) -> dict:
@@ -90,8 +110,8 @@ def run_bench(method: str = "survey", seed: int = 7) -> dict:
                 "centre_err_mm": 1e3 * centre_m,
                 "orientation_err_deg": angle_deg,
                 "extrinsics_rms_px": calib.extrinsics_info.get("rms_px"),
-                "falloff_err_pct": {f"{a:g}": _falloff_err_pct(calib.falloff, a)
-                                    for a in FALLOFF_ANGLES_DEG},
+                "falloff_model": calib.falloff_info.get("fit", "polynomial"),
+                "falloff_err_pct": falloff_errors(calib),
             }  # fmt: skip
         report = check_room(room)
         return {
@@ -106,12 +126,17 @@ def run_bench(method: str = "survey", seed: int = 7) -> dict:
 def format_bench(result: dict) -> str:
     lines = [f"room calibration ({result['method']}), {result['cpu_s']:.1f} s CPU"]
     for camera, r in result["cameras"].items():
-        fall = " ".join(f"{a}°:{v:+.2f}%" for a, v in r["falloff_err_pct"].items())
+        f = r["falloff_err_pct"]
+        fall = " ".join(f"{a:g}°:{f[f'{a:g}']:+.2f}%" for a in FALLOFF_ANGLES_DEG)
+        fall += (
+            f" last spot {f['max_deg']:.1f}°:{f['max']:+.2f}% corner {f['corner_deg']:.1f}°: "
+            f"{f['corner']:+.0f}% (V {f['corner_true']:.3f}{f['corner_abs']:+.3f})"
+        )
         lines.append(
             f"  {camera}: fx {r['fx_err_pct']:+.3f} % fy {r['fy_err_pct']:+.3f} % "
             f"cx {r['cx_err_px']:+.2f} cy {r['cy_err_px']:+.2f} px | centre "
             f"{r['centre_err_mm']:.2f} mm, orientation {r['orientation_err_deg']:.4f}° | "
-            f"falloff {fall}"
+            f"falloff ({r['falloff_model']}) {fall}"
         )
     a = result["agreement"]
     lines.append(
@@ -259,7 +284,7 @@ def run_fused(
 
 def parked(room: RoomConfig, time_s: float, path: Path) -> RoomConfig:
     """``room`` with every robot standing still where its path has it at ``time_s``, written
-    to ``path`` (beside ``room``'s file, so its calibration paths still hold)."""
+    to ``path`` (its calibration files stay where they are)."""
     robots = []
     for robot in room.robots:
         xy = tuple(float(x) for x in robot.position_m(time_s)[:2])
@@ -299,14 +324,15 @@ def run_parked(
     runs: dict[str, list[dict[str, Any]]] = {"calibrated": [], "truth": []}
     for k in range(stops):
         time_s = (k + 0.5) / stops * period_s
-        rooms = {
-            name: parked(room, time_s, room.path.with_name(f"parked-{k}.toml"))
-            for name, room in (("calibrated", calibrated), ("truth", truth))
-        }
-        frames = _render_all(
-            rooms["calibrated"], rooms["truth"], real_s=each_s, single_s=0.0,
-            synchronised=True, workers=workers,
-        )  # fmt: skip
+        with tempfile.TemporaryDirectory(prefix="space-parked-") as tmp:
+            rooms = {
+                name: parked(room, time_s, Path(tmp) / f"{name}.toml")
+                for name, room in (("calibrated", calibrated), ("truth", truth))
+            }
+            frames = _render_all(
+                rooms["calibrated"], rooms["truth"], real_s=each_s, single_s=0.0,
+                synchronised=True, workers=workers,
+            )  # fmt: skip
         for (name, room), got in zip(rooms.items(), frames, strict=True):
             runs[name].append(_score(room, got, each_s))
     pooled = {name: _pool(scores) for name, scores in runs.items()}
@@ -337,12 +363,20 @@ def run_fused_bench(
 ) -> dict[str, Any]:
     """:func:`run_fused` (``"moving"``) and :func:`run_parked` (``"parked"``, skipped when
     ``stops`` is 0) on the room of ``config``: calibrated files from simulated sessions
-    (:func:`space.bench.fusion.calibrated_room`) and truth files, both made in ``workdir``
-    (kept and reused there; a temporary folder if None)."""
+    (:func:`space.bench.fusion.calibrated_room`, never the files beside ``config``, which
+    may be older than the calibration code) and truth files, both made in ``workdir`` (kept
+    and reused there; a temporary folder if None)."""
     room = load_room(config)
     with tempfile.TemporaryDirectory(prefix="space-calib-fused-") as tmp:
         work = Path(workdir) if workdir is not None else Path(tmp)
-        calibrated = calibrated_room(room, work / "calibrated")
+        folder = work / "calibrated"
+        folder.mkdir(parents=True, exist_ok=True)
+        fresh = tuple(
+            dataclasses.replace(c, calibration=folder / "calibration" / f"{c.id}.toml")
+            for c in room.cameras
+        )
+        redirected = dump_room(dataclasses.replace(room, cameras=fresh), folder / "room.toml")
+        calibrated = calibrated_room(load_room(redirected), folder)
         truth = truthfiles.truth_room(room, work / "truth")
         moving = run_fused(
             calibrated, truth, real_s=real_s, single_s=single_s, synchronised=synchronised,

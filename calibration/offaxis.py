@@ -2,9 +2,23 @@
 
 - **Camera falloff.** The camera turns on a pan-tilt head about its own centre while one IRED,
   pointing at it, stays put: distance and emitter angle are constant, so the spot's ΔE_r slope
-  changes only with the off-axis angle θc of its pixel (from the calibrated intrinsics).
-  ``slope = s0 · V(θc)`` with ``V = 1 + Σ a_i θ^(2i)`` is linear in (s0, s0·a_i): weighted
-  least squares, s0 eliminated, so no distance or k's are needed.
+  changes only with the off-axis angle θc of its pixel (from the calibrated intrinsics):
+  ``slope = s0 · V(θc)``, s0 eliminated, so no distance or k's are needed. Two models:
+
+  - an even polynomial ``V = 1 + Σ a_i θ^(2i)``, linear in (s0, s0·a_i): weighted least
+    squares. It follows natural vignetting (cos θc, a pupil growing off axis, the filter) but
+    not the sharp bend where a stop in front of the pupil starts to clip the beam;
+  - **stop clipping** (mechanical vignetting): the share of the pupil (radius 1) that a stop
+    of radius ρ at a distance δ in front of it lets through, the overlap of two circles
+    ``C(δ tan θ; ρ)``, times ``1 + a1 θ² + a2 θ⁴``; nonlinear least squares from several
+    starts.
+
+  The stop model is kept when its BIC is lower and at least ``MIN_CLIPPED_SPOTS`` spots lie
+  past the angle where it starts to clip; otherwise the polynomial. A stop fit is stored as
+  a table of V every ``TABLE_STEP_DEG`` (:class:`space.offaxis.Falloff`), from the axis to
+  the image's corner when the intrinsics are known (the stop's shape carried on past the
+  last spot, for reports: distances are given only up to the last spot's θc,
+  ``max_theta_rad``), with the polynomial beside it for readers that know only polynomials.
 - **Emitter pattern.** The IRED turns about itself on the camera's optical axis:
   ``slope = s0 · cos^m θe``, fitted as a line in log space. The datasheet half-angle gives
   the same pattern when no captures exist (:meth:`EmitterPattern.from_half_angle`).
@@ -14,11 +28,13 @@ Spots cut by the image border or without a slope are left out, with the reason.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.optimize import least_squares
 
 from calibration.observe import SpotObservation
 from space.errors import CalibrationError
@@ -26,7 +42,12 @@ from space.geometry import Intrinsics
 from space.offaxis import EmitterPattern, Falloff
 
 FALLOFF_ORDER = 6
+FALLOFF_MODELS = ("auto", "polynomial", "stop")
 MIN_FALLOFF_SPOTS = 8
+MIN_CLIPPED_SPOTS = 3  # a stop fit is kept only if this many spots lie past its onset
+TABLE_STEP_DEG = 0.25
+STOP_ONSETS_DEG = (30.0, 40.0, 46.0, 52.0)  # starts of the stop fit
+STOP_RADII = (2.0, 6.0)
 UNUSABLE_FLAGS = ("border", "clipped", "no_estimate", "inconsistent", "low_signal", "saturated")
 
 
@@ -34,7 +55,8 @@ UNUSABLE_FLAGS = ("border", "clipped", "no_estimate", "inconsistent", "low_signa
 class FalloffFit:
     """``falloff`` V(θc) fitted to ``theta_rad`` (N,) and the relative transmissions
     ``relative`` (N,) = slope / s0; ``rms_rel``: RMS relative residual; ``left_out``: why
-    brackets were not used."""
+    brackets were not used; ``model``: ``"polynomial"`` or ``"stop"``; ``stop``: the stop's
+    ``radius`` ρ and ``distance`` δ (pupil radii) and where it starts to clip, ``onset_deg``."""
 
     falloff: Falloff
     theta_rad: np.ndarray = field(repr=False)
@@ -42,14 +64,63 @@ class FalloffFit:
     sigma_relative: np.ndarray = field(repr=False)
     rms_rel: float
     left_out: tuple[str, ...] = ()
+    model: str = "polynomial"
+    stop: dict[str, float] = field(default_factory=dict)
 
     def info(self) -> dict[str, object]:
         return {
             "method": "pan-tilt sweep",
+            "fit": self.model,
             "spots": int(self.theta_rad.size),
             "rms_rel": self.rms_rel,
             "theta_max_deg": float(np.degrees(self.theta_rad.max())),
+            **{f"stop_{k}": v for k, v in self.stop.items()},
         }
+
+
+def circle_overlap(radius: float, offset: np.ndarray) -> np.ndarray:
+    """Share of a unit circle inside a circle of ``radius`` ≥ 1 whose centre is ``offset``
+    (any shape, same unit) away: 1 while it lies inside, 0 once they part."""
+    o = np.abs(np.asarray(offset, dtype=np.float64))
+    r = float(radius)
+    out = np.where(o >= 1.0 + r, 0.0, 1.0)
+    part = (o > r - 1.0) & (o < 1.0 + r)
+    if np.any(part):
+        x = o[part]
+        a = np.arccos(np.clip((x * x + 1.0 - r * r) / (2.0 * x), -1.0, 1.0))
+        b = np.arccos(np.clip((x * x + r * r - 1.0) / (2.0 * x * r), -1.0, 1.0))
+        kite = np.sqrt(np.maximum((-x + 1 + r) * (x + 1 - r) * (x - 1 + r) * (x + 1 + r), 0.0))
+        out[part] = (a + r * r * b - 0.5 * kite) / math.pi
+    return out
+
+
+def stop_falloff(params: np.ndarray, theta_rad: np.ndarray) -> np.ndarray:
+    """The stop model's V at ``theta_rad`` (any shape); ``params`` (a1, a2, ρ, δ)."""
+    a1, a2, radius, distance = params
+    t2 = np.square(theta_rad)
+    return (1.0 + a1 * t2 + a2 * t2 * t2) * circle_overlap(radius, distance * np.tan(theta_rad))
+
+
+def _fit_stop(theta: np.ndarray, y: np.ndarray, weight: np.ndarray) -> tuple[np.ndarray, float]:
+    """(s0, a1, a2, ρ, δ) and the weighted residual sum of squares of the best start."""
+    s0 = float(np.max(y))
+    best = None
+    for onset in np.radians(STOP_ONSETS_DEG):
+        for radius in STOP_RADII:
+            start = [s0, -0.3, 0.0, radius, (radius - 1.0) / math.tan(onset)]
+            fit = least_squares(
+                lambda p: (p[0] * stop_falloff(p[1:], theta) - y) * weight,
+                start,
+                bounds=([0.0, -10.0, -10.0, 1.0 + 1e-6, 1e-3], [np.inf, 10.0, 10.0, 1e3, 1e3]),
+                x_scale="jac",
+            )
+            if best is None or fit.cost < best.cost:
+                best = fit
+    return best.x, 2.0 * float(best.cost)
+
+
+def _bic(rss: float, n: int, parameters: int) -> float:
+    return n * math.log(max(rss, 1e-300) / n) + parameters * math.log(n)
 
 
 def fit_falloff(
@@ -58,9 +129,15 @@ def fit_falloff(
     sigma_slope: np.ndarray | None = None,
     *,
     order: int = FALLOFF_ORDER,
+    model: str = "auto",
+    table_to_rad: float | None = None,
 ) -> FalloffFit:
     """V(θ) from slopes (N,) measured at off-axis angles ``theta_rad`` (N,) of one IRED at a
-    fixed distance and emitter angle."""
+    fixed distance and emitter angle. ``model``: ``"polynomial"`` (of ``order`` in θ²),
+    ``"stop"`` or ``"auto"`` (the lower BIC); ``table_to_rad``: a stop fit's table reaches
+    this far (the image's largest θc; default the last spot's)."""
+    if model not in FALLOFF_MODELS:
+        raise CalibrationError(f"falloff: model must be one of {FALLOFF_MODELS}, got {model!r}")
     theta = np.asarray(theta_rad, dtype=np.float64).reshape(-1)
     y = np.asarray(slope, dtype=np.float64).reshape(-1)
     if theta.size != y.size:
@@ -85,16 +162,49 @@ def fit_falloff(
     s0 = float(coef[0])
     if not s0 > 0:
         raise CalibrationError("falloff: the on-axis slope came out non-positive")
+    top = float(theta.max())
+    polynomial = Falloff(coef[1:] / s0, top)
+    chosen, stop = polynomial, {}
+    if model != "polynomial":
+        params, rss_stop = _fit_stop(theta, y, weight)
+        rss_poly = float(np.sum(((A @ coef - y) * weight) ** 2))
+        n = theta.size
+        radius, distance = float(params[3]), float(params[4])
+        onset = math.atan((radius - 1.0) / distance)
+        clipped = int(np.sum(theta > onset))  # spots that see the stop
+        better = rss_stop < rss_poly and _bic(rss_stop, n, 5) < _bic(rss_poly, n, order + 1)
+        if model == "stop" or (better and clipped >= MIN_CLIPPED_SPOTS):
+            s0 = float(params[0])
+            end = max(top, table_to_rad or top)
+            grid = np.radians(np.arange(0.0, np.degrees(end), TABLE_STEP_DEG))
+            grid = np.unique(np.r_[grid, top, end])
+            value = np.maximum(stop_falloff(params[1:], grid), 0.0)
+            chosen = Falloff(polynomial.coefficients, top, grid, value / value[0])
+            stop = {"radius": radius, "distance": distance, "onset_deg": math.degrees(onset)}
     relative = y / s0
-    falloff = Falloff(coef[1:] / s0, float(theta.max()))
-    rms = float(np.sqrt(np.mean((relative - falloff(theta)) ** 2)))
-    return FalloffFit(falloff, theta, relative, sigma / s0, rms)
+    rms = float(np.sqrt(np.mean((relative - chosen(theta)) ** 2)))
+    name = "stop" if stop else "polynomial"
+    return FalloffFit(chosen, theta, relative, sigma / s0, rms, model=name, stop=stop)
+
+
+def image_max_theta_rad(intrinsics: Intrinsics) -> float:
+    """The largest off-axis angle θc (rad) of any pixel on the image's border."""
+    w, h = intrinsics.width, intrinsics.height
+    u = np.arange(w, dtype=np.float64)
+    v = np.arange(h, dtype=np.float64)
+    border = np.concatenate([
+        np.column_stack([u, np.zeros(w)]), np.column_stack([u, np.full(w, h - 1.0)]),
+        np.column_stack([np.zeros(h), v]), np.column_stack([np.full(h, w - 1.0), v]),
+    ])  # fmt: skip
+    xy = intrinsics.normalise(border)
+    return float(np.arctan(np.hypot(xy[:, 0], xy[:, 1])).max())
 
 
 def falloff_from_observations(
-    observations: Sequence[SpotObservation], intrinsics: Intrinsics
+    observations: Sequence[SpotObservation], intrinsics: Intrinsics, *, model: str = "auto"
 ) -> FalloffFit:
-    """Fit V(θc) to a pan-tilt sweep's observations (θc from ``intrinsics``)."""
+    """Fit V(θc) to a pan-tilt sweep's observations (θc from ``intrinsics``; ``model`` as in
+    :func:`fit_falloff`, a stop fit's table out to the image's corner)."""
     used: list[SpotObservation] = []
     left_out: list[str] = []
     for obs in observations:
@@ -109,12 +219,13 @@ def falloff_from_observations(
     xy = intrinsics.normalise(pixels)
     theta = np.arctan(np.hypot(xy[:, 0], xy[:, 1]))
     fit = fit_falloff(
-        theta, np.array([o.slope for o in used]), np.array([o.sigma_slope for o in used])
+        theta,
+        np.array([o.slope for o in used]),
+        np.array([o.sigma_slope for o in used]),
+        model=model,
+        table_to_rad=image_max_theta_rad(intrinsics),
     )
-    return FalloffFit(
-        fit.falloff, fit.theta_rad, fit.relative, fit.sigma_relative, fit.rms_rel,
-        tuple(left_out),
-    )  # fmt: skip
+    return dataclasses.replace(fit, left_out=tuple(left_out))
 
 
 @dataclass(frozen=True, eq=False)

@@ -29,10 +29,9 @@ import dataclasses
 import tempfile
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from calibration.offaxis import fit_falloff
+from calibration.offaxis import fit_falloff, image_max_theta_rad
 from calibration.radiometric import calibrate_radiometric
 from calibration.room import BENCH_CURRENTS_MA, BENCH_DISTANCES_M, BENCH_EXPOSURES_S
 from calibration.sim_sessions import session_seed, sim_source, true_pose
@@ -40,7 +39,6 @@ from space.calibfile import CameraCalibration, MeasureSettings, write_calibratio
 from space.config import CameraConfig, RoomConfig, dump_room, load_room
 from space.errors import ConfigError
 from space.frames import read_frame_folder
-from space.geometry import Intrinsics
 from space.offaxis import Falloff
 from space.radiometry import DifferentialModel
 from space.sim.camera import SimCamera
@@ -52,22 +50,6 @@ FALLOFF_MARGIN_DEG = 0.5  # the table goes this far past the image's largest θc
 BENCH_REPEATS = 3
 TRUTH_PROCEDURE = 90  # session_seed procedure number of the truth bench
 SOURCE = "simulator truth (bench only)"
-
-
-def image_max_theta_rad(intrinsics: Intrinsics) -> float:
-    """The largest off-axis angle θc (rad) of any pixel on the image's border."""
-    w, h = intrinsics.width, intrinsics.height
-    u = np.arange(w, dtype=np.float64)
-    v = np.arange(h, dtype=np.float64)
-    border = np.concatenate([
-        np.column_stack([u, np.zeros(w)]), np.column_stack([u, np.full(w, h - 1.0)]),
-        np.column_stack([np.zeros(h), v]), np.column_stack([np.full(h, w - 1.0), v]),
-    ])  # fmt: skip
-    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
-    xy = cv2.undistortPoints(
-        border.reshape(-1, 1, 2), intrinsics.K, intrinsics.distortion, criteria=criteria
-    ).reshape(-1, 2)
-    return float(np.arctan(np.hypot(xy[:, 0], xy[:, 1])).max())
 
 
 def true_falloff(
@@ -93,7 +75,7 @@ def true_falloff_table(
     theta = np.radians(np.arange(0.0, np.degrees(top) + step_deg, step_deg))
     value = true_falloff(cam, theta, current_ma)
     value = value / value[0]
-    polynomial = fit_falloff(theta, value).falloff.coefficients
+    polynomial = fit_falloff(theta, value, model="polynomial").falloff.coefficients
     return Falloff(polynomial, float(theta[-1]), theta, value)
 
 

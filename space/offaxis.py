@@ -96,7 +96,7 @@ class Falloff:
         t = np.abs(theta)
         last_theta, last_value = float(self.table_theta_rad[-1]), float(self.table_value[-1])
         beyond = np.clip(last_value + end_slope * (t - last_theta), 0.0, last_value)
-        inside = curve(np.minimum(t, last_theta))
+        inside = np.maximum(curve(np.minimum(t, last_theta)), 0.0)  # rounding below 0
         return np.where(t > last_theta, beyond, inside)
 
     def file_keys(self) -> dict[str, Any]:

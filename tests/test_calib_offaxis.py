@@ -1,5 +1,5 @@
-"""Off-axis radiometry fits (camera falloff, emitter pattern), emitter files, and the emitter
-sweep procedure on rendered captures."""
+"""Off-axis radiometry fits (camera falloff, emitter pattern), emitter files, and the falloff
+and emitter sweep procedures on rendered captures."""
 
 import math
 
@@ -16,14 +16,19 @@ from calibration.emitter import (
 )
 from calibration.observe import observe_folder
 from calibration.offaxis import (
+    circle_overlap,
     emitter_from_observations,
+    falloff_from_observations,
     fit_emitter_pattern,
     fit_falloff,
+    image_max_theta_rad,
 )
-from calibration.sim_sessions import render_emitter_sweep
+from calibration.sim_sessions import render_emitter_sweep, render_falloff_sweep
+from calibration.truthfiles import true_falloff
 from space.calibfile import read_calibration
 from space.errors import CalibrationError
 from space.offaxis import EmitterPattern
+from space.sim import SimCamera
 
 THETA = np.radians(np.linspace(0.0, 45.0, 24))
 
@@ -88,3 +93,63 @@ def test_emitter_sweep_recovers_the_datasheet_lobe(room_calibration):
     fit = emitter_from_observations(observations)
     assert fit.half_angle_deg == pytest.approx(60.0, abs=2.5)
     assert fit.rms_rel < 0.05
+
+
+def _overlap_by_counting(radius, offset, n=1201):
+    """Share of the unit disc inside a disc of ``radius`` at ``offset``, by counting grid
+    points (independent of the closed form)."""
+    u = np.linspace(-1, 1, n)
+    x, y = np.meshgrid(u, u)
+    disc = x**2 + y**2 <= 1
+    return float(np.mean(((x - offset) ** 2 + y**2 <= radius**2)[disc]))
+
+
+@settings(max_examples=20, deadline=None)
+@given(radius=st.floats(1.05, 8.0), offset=st.floats(0.0, 10.0))
+def test_circle_overlap_is_the_shared_area(radius, offset):
+    assert float(circle_overlap(radius, np.array(offset))) == pytest.approx(
+        _overlap_by_counting(radius, offset), abs=4e-3
+    )
+
+
+def _clipped_lens(theta):
+    """A lens whose stop (radius 4 pupils, 3.5 pupils ahead) clips from 40.6°, beside cos θ and
+    a pupil growing off axis; the clipping by counting grid points."""
+    clip = [_overlap_by_counting(4.0, 3.5 * np.tan(t), 601) for t in theta]
+    return np.cos(theta) * (1 + 0.2 * np.sin(theta) ** 2) * np.array(clip)
+
+
+def test_stop_fit_follows_a_clipped_lens_the_polynomial_cannot():
+    theta = np.radians(np.linspace(0.0, 50.0, 41))
+    rng = np.random.default_rng(3)
+    slope = 2.5 * _clipped_lens(theta) * (1 + 0.003 * rng.standard_normal(theta.size))
+    fit = fit_falloff(theta, slope, 0.003 * slope, table_to_rad=np.radians(53.0))
+    assert fit.model == "stop" and fit.stop["onset_deg"] == pytest.approx(40.6, abs=1.0)
+    grid = np.radians(np.linspace(0.0, 50.0, 101))
+    truth = _clipped_lens(grid)
+    assert np.max(np.abs(fit.falloff(grid) / truth - 1)) < 0.01
+    polynomial = fit_falloff(theta, slope, 0.003 * slope, model="polynomial").falloff
+    assert np.max(np.abs(polynomial(grid) / truth - 1)) > 0.02
+    # Stored as a table out to where it was asked, the polynomial beside it.
+    assert fit.falloff.has_table and fit.falloff.table_theta_rad[-1] == pytest.approx(
+        np.radians(53.0)
+    )
+    np.testing.assert_array_equal(fit.falloff.coefficients, polynomial.coefficients)
+    assert fit.falloff.max_theta_rad == pytest.approx(theta.max())
+
+
+def test_falloff_sweep_follows_the_lens_out_to_the_corner(room_calibration):
+    """The room lens's stop starts clipping at 44.6°; the sweep reaches 48°, the image's
+    corner is at 54° (where the lens passes 2 % of the light)."""
+    cam = room_calibration.cameras[0]
+    calib = read_calibration(cam.calibration)
+    folder = render_falloff_sweep(None, seed=71, camera_id=cam.id)
+    observations, _ = observe_folder(folder, calib.response, roi_px=32)
+    fit = falloff_from_observations(observations, calib.intrinsics)
+    assert fit.model == "stop"
+    corner = image_max_theta_rad(calib.intrinsics)
+    angles = np.array([np.radians(30.0), np.radians(45.0), fit.falloff.max_theta_rad, corner])
+    truth = true_falloff(SimCamera("room", camera_id=cam.id), angles)
+    error = fit.falloff(angles) / truth - 1
+    assert abs(error[0]) < 0.01 and abs(error[1]) < 0.012 and abs(error[2]) < 0.025
+    assert abs(float(fit.falloff(corner)) - truth[3]) < 0.03

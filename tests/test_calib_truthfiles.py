@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from calibration.bench import RATIO_KEYS, parked, ratios, render_two_ways, run_fused
-from calibration.truthfiles import image_max_theta_rad, true_falloff, truth_room
+from calibration.offaxis import image_max_theta_rad
+from calibration.truthfiles import true_falloff, truth_room
 from space.calibfile import read_calibration
 from space.config import dump_room, load_room
 from space.sim import SimCamera
