@@ -25,6 +25,7 @@ SIGTERM stop it cleanly within a second.
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import sys
 import threading
@@ -318,7 +319,7 @@ def run(args: argparse.Namespace) -> int:
     with stop_on_signals(stop), open_transport(room.zenoh) as transport:
         log.info("fusion of room %s: %d cameras, %d robots", room.room, len(cameras),
                  len(room.robots))  # fmt: skip
-        stats = main(room, transport=transport, cameras=cameras, stop_event=stop)
+        stats = main(room, transport=transport, cameras=cameras, stop_event=stop, on_ready=_settle)
     dropped = ", ".join(f"{k} {v}" for k, v in sorted(stats.dropped.items())) or "none"
     log.info(
         "fusion stopped: %d observations, %d positions, dropped: %s",
@@ -327,6 +328,14 @@ def run(args: argparse.Namespace) -> int:
         dropped,
     )
     return 0
+
+
+def _settle(_node: FusionNode) -> None:
+    """Leave what start-up made (modules, the room, the cameras) out of garbage collection:
+    a full collection scanning it all pauses the callback thread for milliseconds, which
+    would be the tail of the observation -> position latency."""
+    gc.collect()
+    gc.freeze()
 
 
 def _cli(argv: list[str] | None = None) -> int:
