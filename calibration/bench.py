@@ -9,13 +9,16 @@ the room check's agreement figures. CPU seconds are reported for the calibration
 ``python -m calibration.bench --fused [--real-s S] [--json]``: the fused 3D error of the room
 with calibrated parameters against its error with the true ones. The same rendered frames
 (every camera for ``real_s``, then each alone for ``single_s``) go through two camera steps
-per camera, one with the calibrated files and one with truth files
-(:mod:`calibration.truthfiles`), then through the fusion and the per-bracket point solver
+per camera, one with the calibrated files and one with truth files measuring E_r alike
+(:mod:`calibration.truthfiles`), then through the fusion and the per-bracket solvers
 (:func:`space.bench.fusion.score_frames`). The calibrated step picks the exposures, as the
 node would. Figures of both and their ratios: ``rmse_multi_m`` (the fusion's published
 positions, two or more cameras), ``rmse_multi_snapshot_m`` (the point solver on each
-bracket's spots grouped with the other cameras' nearest in time: calibration alone, no
-tracking), ``rmse_multi_dlt_m`` and ``rel_err_single_pct``.
+bracket's spots grouped with the other cameras' nearest in time: no tracking),
+``rmse_multi_dlt_m`` and ``rel_err_single_pct``. Then the same with the robots parked at a
+few places and the cameras synchronised (``--stops``, ``--each-s``): a moving IRED's spot
+and unsynchronised cameras cost the per-bracket solvers millimetres no calibration removes;
+parked, what remains is the centroids' noise and the calibration.
 """
 
 from __future__ import annotations
@@ -364,8 +367,8 @@ def run_fused_bench(
     """:func:`run_fused` (``"moving"``) and :func:`run_parked` (``"parked"``, skipped when
     ``stops`` is 0) on the room of ``config``: calibrated files from simulated sessions
     (:func:`space.bench.fusion.calibrated_room`, never the files beside ``config``, which
-    may be older than the calibration code) and truth files, both made in ``workdir`` (kept
-    and reused there; a temporary folder if None)."""
+    may be older than the calibration code) and truth files measuring E_r as the calibrated
+    ones do, both made in ``workdir`` (kept and reused there; a temporary folder if None)."""
     room = load_room(config)
     with tempfile.TemporaryDirectory(prefix="space-calib-fused-") as tmp:
         work = Path(workdir) if workdir is not None else Path(tmp)
@@ -377,7 +380,8 @@ def run_fused_bench(
         )
         redirected = dump_room(dataclasses.replace(room, cameras=fresh), folder / "room.toml")
         calibrated = calibrated_room(load_room(redirected), folder)
-        truth = truthfiles.truth_room(room, work / "truth")
+        settings = {c.id: read_calibration(c.calibration).settings for c in calibrated.cameras}
+        truth = truthfiles.truth_room(room, work / "truth", settings=settings)
         moving = run_fused(
             calibrated, truth, real_s=real_s, single_s=single_s, synchronised=synchronised,
             workers=workers,
@@ -429,7 +433,8 @@ def format_fused(result: dict[str, Any]) -> str:
     if p is not None:
         ps = p["settings"]
         lines += [
-            f"robots parked at {ps['stops']} places, {ps['each_s']:g} s each, synchronised "
+            f"robots parked at {ps['stops']} place{'s' * (ps['stops'] != 1)}, "
+            f"{ps['each_s']:g} s each, synchronised "
             "(calibration's own share):",
             *_table(p),
         ]

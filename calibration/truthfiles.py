@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import tempfile
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -35,7 +36,12 @@ from calibration.offaxis import fit_falloff, image_max_theta_rad
 from calibration.radiometric import calibrate_radiometric
 from calibration.room import BENCH_CURRENTS_MA, BENCH_DISTANCES_M, BENCH_EXPOSURES_S
 from calibration.sim_sessions import session_seed, sim_source, true_pose
-from space.calibfile import CameraCalibration, MeasureSettings, write_calibration
+from space.calibfile import (
+    CameraCalibration,
+    MeasureSettings,
+    read_calibration,
+    write_calibration,
+)
 from space.config import CameraConfig, RoomConfig, dump_room, load_room
 from space.errors import ConfigError
 from space.frames import read_frame_folder
@@ -145,11 +151,18 @@ def truth_calibration(
 
 
 def truth_room(
-    room: RoomConfig, folder: Path, *, seed: int = 7, repeats: int = BENCH_REPEATS
+    room: RoomConfig,
+    folder: Path,
+    *,
+    seed: int = 7,
+    repeats: int = BENCH_REPEATS,
+    settings: Mapping[str, MeasureSettings] | None = None,
 ) -> RoomConfig:
     """``room`` copied to ``folder / "room.toml"`` with truth calibration files in
-    ``folder / "calibration"`` (files already there are reused); ``repeats``: of the bench
-    the k's are fitted on."""
+    ``folder / "calibration"``; ``repeats``: of the bench the k's are fitted on;
+    ``settings``: camera id -> how E_r is measured (so that truth and calibrated files
+    measure alike; default :class:`MeasureSettings`). Files already there with the same
+    settings are reused."""
     folder.mkdir(parents=True, exist_ok=True)
     cameras = tuple(
         dataclasses.replace(c, calibration=folder / "calibration" / f"{c.id}.toml")
@@ -159,9 +172,13 @@ def truth_room(
     current_ma = float(np.median([r.current_ma for r in room.robots])) if room.robots else 5.0
     with tempfile.TemporaryDirectory(prefix="space-truth-") as tmp:
         for index, cam in enumerate(out.cameras):
-            if not cam.calibration.is_file():
-                calib = truth_calibration(
-                    cam, index, Path(tmp), current_ma=current_ma, seed=seed, repeats=repeats
-                )
-                write_calibration(cam.calibration, calib)
+            wanted = (settings or {}).get(cam.id, MeasureSettings())
+            path = cam.calibration
+            if path.is_file() and read_calibration(path).settings == wanted:
+                continue
+            calib = truth_calibration(
+                cam, index, Path(tmp), current_ma=current_ma, seed=seed, settings=wanted,
+                repeats=repeats,
+            )  # fmt: skip
+            write_calibration(path, calib)
     return out

@@ -24,13 +24,15 @@ def rooms(room_calibration, tmp_path_factory):
     (root / "calibrated").mkdir()
     two = dataclasses.replace(room_calibration, cameras=room_calibration.cameras[:2])
     calibrated = load_room(dump_room(two, root / "calibrated" / "room.toml"))
-    return calibrated, truth_room(calibrated, root / "truth", repeats=1)
+    settings = {c.id: read_calibration(c.calibration).settings for c in calibrated.cameras}
+    return calibrated, truth_room(calibrated, root / "truth", repeats=1, settings=settings)
 
 
 def test_truth_files_hold_the_lens_pose_response_and_falloff(rooms):
-    _, truth = rooms
+    calibrated, truth = rooms
     cam = truth.cameras[0]
     calib = read_calibration(cam.calibration)
+    assert calib.settings == read_calibration(calibrated.cameras[0].calibration).settings
     sim = SimCamera(cam.source.profile, camera_id=cam.id)
     assert calib.intrinsics.fx == sim.true_intrinsics.fx
     np.testing.assert_allclose(calib.extrinsics.t_world_from_cam, cam.source.position_m)
