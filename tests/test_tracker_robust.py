@@ -98,3 +98,32 @@ def test_ireds_blending_in_one_camera_do_not_drag_their_tracks():
         worst[resolve_px] = max(errors)
     assert worst[1e-3] > 0.01  # the blended spots drag the tracks where nothing guards them
     assert worst[15.0] < 0.5 * worst[1e-3]
+
+
+def test_scalar_and_array_association_agree(monkeypatch):
+    """Few tracks and spots are associated in plain floats, many with arrays: the same."""
+    import space.fusion.tracker as tracker_module
+
+    trajectories = {
+        "r1": line((1.5, 2.53, 0.3), (4.5, 2.53, 0.3), 4.0, depart_s=0.5),
+        "r2": line((4.5, 2.47, 0.3), (1.5, 2.47, 0.3), 4.0, depart_s=0.5),
+        "r3": circle((3.0, 2.5), 1.5, 9.0, 0.35),
+    }
+    stream = brackets(
+        CAMERAS, trajectories, duration_s=5.0, rng=np.random.default_rng(17), blend_px=12.0
+    )
+    outputs = []
+    for limit in (0, 10_000):
+        monkeypatch.setattr(tracker_module, "_SCALAR_MAX_PAIRS", limit)
+        tracker = Tracker(CAMERAS, TrackerConfig(loss="huber", loss_scale=1.0))
+        outputs.append(
+            [
+                (e.track_id, e.timestamp_ns, e.position_m)
+                for b in stream
+                for e in tracker.update(b.camera_id, b.timestamp_ns, b.spots)
+            ]
+        )
+    array, scalar = outputs
+    assert len(array) == len(scalar) > 100
+    assert [a[:2] for a in array] == [s[:2] for s in scalar]
+    np.testing.assert_allclose([a[2] for a in array], [s[2] for s in scalar], atol=1e-9)

@@ -46,6 +46,7 @@ _UNRANGED_VARIANCE = 1e12  # a range "measurement" this loose carries no informa
 _NO_ROWS = np.zeros(0, dtype=np.int64)
 _EYE3 = np.eye(3)
 _LOG_UNRANGED = math.log(_UNRANGED_VARIANCE)
+_SCALAR_MAX_PAIRS = 48  # up to this many track-spot pairs, association runs in plain floats
 
 # IRLS weights ρ'(z) of scipy's least_squares losses, z = (residual / scale)².
 LOSSES: dict[str, Callable[[np.ndarray], np.ndarray]] = {
@@ -313,12 +314,13 @@ class Tracker:
             expected = tuple(tracks.ids[visible].tolist())
         clear = rows if bracket.unresolved is None else rows[~bracket.unresolved[rows]]
         seen = tracks.ids[clear].tolist()
-        if rows.size == tracks.ids.size and tracks.confirmed.all():
+        all_confirmed = bool(tracks.confirmed.all())
+        if all_confirmed and rows.size == tracks.ids.size:
             result = self._estimates(self.time_ns, slice(None))
         else:
             result = self._estimates(self.time_ns, rows[tracks.confirmed[rows]])
-        born = self._births(bracket)
-        if born or not tracks.confirmed.all():
+        born = self._births(bracket) if bracket.unassigned.any() else []
+        if born or not all_confirmed:
             died += self._prune_duplicates()
         self.last_association = Association(
             camera_id, timestamp_ns, tuple(seen), expected, tuple(born), tuple(died)
@@ -479,7 +481,14 @@ class Tracker:
     def _associate(self, track_ids, timestamp_ns, h, S, z, variance, ranged, unresolved):
         """Gate and assign spots to tracks. Returns track rows, spot columns and, per pair,
         the inverse innovation covariance (k, 3, 3) and the innovation (k, 3). Pairs with an
-        ``unresolved`` track (T,) take the blended spot's loose pixel and no range."""
+        ``unresolved`` track (T,) take the blended spot's loose pixel and no range.
+
+        A room's few tracks and spots go through :meth:`_associate_scalar`, the same in
+        plain floats (numpy's per-call cost dominates arrays this small)."""
+        if h.shape[0] * z.shape[0] <= _SCALAR_MAX_PAIRS:
+            return self._associate_scalar(
+                track_ids, timestamp_ns, h, S, z, variance, ranged, unresolved
+            )
         nu = z[None, :, :] - h[:, None, :]
         nu[..., 2] *= ranged
         if unresolved.any():
@@ -520,6 +529,80 @@ class Tracker:
                 S_inv[loose] = np.linalg.inv(S_all[k, c] + inflate[:, :, None] * _EYE3)
         return rows, cols, S_inv, nu[rows, cols]
 
+    def _associate_scalar(self, track_ids, timestamp_ns, h, S, z, variance, ranged, unresolved):
+        """:meth:`_associate` for a few pairs, in plain floats: the innovation covariance of
+        each pair is S + diag(R), inverted in closed form (it is symmetric 3 × 3)."""
+        n_tracks, n_spots = h.shape[0], z.shape[0]
+        loose = (0.5 * self.config.resolve_px) ** 2
+        S_rows = S.reshape(n_tracks, 9).tolist()
+        h_rows, z_rows, v_rows = h.tolist(), z.tolist(), variance.tolist()
+        ranged_spots, blended = ranged.tolist(), unresolved.tolist()
+        off = (
+            np.asarray(self._known_off(track_ids, timestamp_ns), dtype=bool).tolist()
+            if self._known_off is not None
+            else [False] * n_tracks
+        )
+        gate2, gate3 = self._gate[2], self._gate[3]
+        pairs = {}  # (t, s) -> (d2, inverse entries a..f, det, innovation, R, ranged)
+        for t in range(n_tracks):
+            if off[t]:
+                continue
+            s00, s01, s02, _, s11, s12, _, _, s22 = S_rows[t]
+            hu, hv, hr = h_rows[t]
+            for k in range(n_spots):
+                ru, rv, rr = v_rows[k]
+                pair_ranged = ranged_spots[k]
+                if blended[t]:
+                    ru, rv, rr, pair_ranged = (
+                        max(ru, loose),
+                        max(rv, loose),
+                        _UNRANGED_VARIANCE,
+                        False,
+                    )
+                zu, zv, zr = z_rows[k]
+                x, y = zu - hu, zv - hv
+                w = zr - hr if pair_ranged else 0.0
+                a, d, f = s00 + ru, s11 + rv, s22 + rr
+                ia, ib, ic = d * f - s12 * s12, s02 * s12 - s01 * f, s01 * s12 - s02 * d
+                det = a * ia + s01 * ib + s02 * ic
+                if not det > 0:
+                    continue
+                idd, ie, iff = a * f - s02 * s02, s01 * s02 - a * s12, a * d - s01 * s01
+                q = ia * x * x + idd * y * y + iff * w * w
+                q = (q + 2.0 * (ib * x * y + ic * x * w + ie * y * w)) / det
+                if q < (gate3 if pair_ranged else gate2):
+                    pairs[t, k] = (q, (ia, ib, ic, idd, ie, iff), det, (x, y, w), (ru, rv, rr),
+                                   pair_ranged)  # fmt: skip
+        if not pairs:
+            return _NO_ROWS, _NO_ROWS, None, None
+        keys = list(pairs)
+        track_rows = [t for t, _ in keys]
+        spot_cols = [k for _, k in keys]
+        if len(set(track_rows)) != len(keys) or len(set(spot_cols)) != len(keys):
+            cost = np.full((n_tracks, n_spots), 1e9)
+            for (t, k), (q, _, det, _, _, pair_ranged) in pairs.items():
+                cost[t, k] = q + math.log(det) - (0.0 if pair_ranged else _LOG_UNRANGED)
+            picked_rows, picked_cols = linear_sum_assignment(cost)
+            keys = [(t, k) for t, k in zip(picked_rows.tolist(), picked_cols.tolist(), strict=True)
+                    if (t, k) in pairs]  # fmt: skip
+        inverses, innovations = [], []
+        for key in keys:
+            q, (ia, ib, ic, idd, ie, iff), det, nu, R, _ = pairs[key]
+            if self._weight is not None and q > self._loss_scale2:
+                grow = 1.0 / float(self._weight(np.array(q / self._loss_scale2))) - 1.0
+                t, k = key
+                s00, s01, s02, _, s11, s12, _, _, s22 = S_rows[t]
+                a, d, f = s00 + R[0] * (1 + grow), s11 + R[1] * (1 + grow), s22 + R[2] * (1 + grow)
+                ia, ib, ic = d * f - s12 * s12, s02 * s12 - s01 * f, s01 * s12 - s02 * d
+                det = a * ia + s01 * ib + s02 * ic
+                idd, ie, iff = a * f - s02 * s02, s01 * s02 - a * s12, a * d - s01 * s01
+            inverses.append((ia / det, ib / det, ic / det, ib / det, idd / det, ie / det,
+                             ic / det, ie / det, iff / det))  # fmt: skip
+            innovations.append(nu)
+        rows = np.array([t for t, _ in keys], dtype=np.int64)
+        cols = np.array([k for _, k in keys], dtype=np.int64)
+        return rows, cols, np.array(inverses).reshape(-1, 3, 3), np.array(innovations)
+
     @staticmethod
     def _best_pairs(S_all, d2, allowed, ranged) -> tuple[np.ndarray, np.ndarray]:
         """Optimal one-to-one assignment within the gates, cost d² + ln|S|: the log-determinant
@@ -546,9 +629,10 @@ class Tracker:
         tracks.x[rows] += (gain @ nu[:, :, None])[:, :, 0]
         P = P - gain @ HP
         tracks.P[rows] = 0.5 * (P + P.transpose(0, 2, 1))
-        tracks.hits[rows] += 1
+        hits = tracks.hits[rows] + 1
+        tracks.hits[rows] = hits
         if not tracks.confirmed.all():
-            tracks.confirmed[rows] |= tracks.hits[rows] >= self.config.confirm_hits
+            tracks.confirmed[rows] |= hits >= self.config.confirm_hits
         if timestamp_ns >= self.time_ns:
             tracks.last_ns[rows] = timestamp_ns
         else:  # a late bracket: never move the last update back
