@@ -93,9 +93,6 @@ class TrackStates:
         """Move every track ``dt_s`` s forward, gaining ``noise``."""
         if not self.ids.size or dt_s == 0:
             return
-        x, P = self.x, self.P
-        x[:, :3] += dt_s * x[:, 3:]
-        # F·P·Fᵀ for F = [[I, dt·I], [0, I]], block by block.
-        P[:, :3, :] += dt_s * P[:, 3:, :]
-        P[:, :, :3] += dt_s * P[:, :, 3:]
-        P += noise(dt_s)
+        F = transition(dt_s)
+        self.x = self.x @ F.T
+        self.P = F @ self.P @ F.T + noise(dt_s)

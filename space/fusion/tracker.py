@@ -351,8 +351,8 @@ class Tracker:
         rows = []
         isfinite = math.isfinite
         for spot in spots:
-            u, v = spot.pixel_px
-            sigma, r, sigma_r = spot.sigma_px, spot.range_m, spot.sigma_range_m
+            u, v = spot.pixel_px.tolist()  # Python floats: numpy scalars are slow one by one
+            sigma, r, sigma_r = float(spot.sigma_px), spot.range_m, spot.sigma_range_m
             ok = isfinite(u) and isfinite(v) and isfinite(sigma) and sigma > 0
             if r is None or sigma_r is None or (spot.flags and not ignored.isdisjoint(spot.flags)):
                 rows.append((u, v, 0.0, sigma * sigma, sigma * sigma, _UNRANGED_VARIANCE, 0.0))
