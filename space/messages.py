@@ -290,19 +290,36 @@ def _floats(length: int, what: str) -> _Check:
     def check(value: Any, path: str) -> tuple:
         if type(value) is not tuple and type(value) is not list:
             value = _plain(value)
-        if (
-            type(value) in (tuple, list)
-            and len(value) == length
-            and all(type(v) is float and v - v == 0.0 for v in value)
-        ):
-            return tuple(value)
+        if (type(value) is tuple or type(value) is list) and len(value) == length:
+            if length == 3:  # the common case, unrolled
+                a, b, c = value
+                if type(a) is float and type(b) is float and type(c) is float:
+                    total = a + b + c  # finite unless an item is not (or it overflows)
+                    if total - total == 0.0:
+                        return (a, b, c)
+            elif all(type(v) is float for v in value):
+                total = sum(value)
+                if total - total == 0.0:
+                    return tuple(value)
         return slow(value, path)
 
     return check
 
 
+def _mat3(value: Any, path: str) -> tuple:
+    """3 rows of 3 finite numbers; numpy (3, 3) arrays come in as nested lists."""
+    if type(value) is not tuple and type(value) is not list:
+        value = _plain(value)
+    if (type(value) is tuple or type(value) is list) and len(value) == 3:
+        try:
+            return (_vec3(value[0], path), _vec3(value[1], path), _vec3(value[2], path))
+        except MessageError:
+            pass
+    return _mat3_slow(value, path)
+
+
 _vec3 = _floats(3, "3 numbers")
-_mat3 = _list(_vec3, 3, "3 rows of 3 numbers")
+_mat3_slow = _list(_vec3, 3, "3 rows of 3 numbers")
 
 
 def _unit3(value: Any, path: str) -> tuple[float, ...]:
@@ -682,7 +699,7 @@ def encode(msg: Message) -> bytes:
     if not isinstance(msg, _Validated) or not hasattr(msg, "schema"):
         raise MessageError("unknown_schema", f"{type(msg).__name__} is not a message type")
     try:
-        text = json.dumps(to_json_object(msg), allow_nan=False, separators=(",", ":"))
+        text = _ENCODER.encode(to_json_object(msg))
     except ValueError as exc:
         raise MessageError("non_finite", str(exc), context=msg.schema) from None
     return text.encode("utf-8")
@@ -690,6 +707,11 @@ def encode(msg: Message) -> bytes:
 
 def _refuse_constant(name: str) -> Any:
     raise MessageError("non_finite", f"{name} is not a finite number")
+
+
+# One encoder and decoder for every message (json.dumps/loads with options build new ones).
+_ENCODER = json.JSONEncoder(allow_nan=False, separators=(",", ":"))
+_DECODER = json.JSONDecoder(parse_constant=_refuse_constant)
 
 
 def decode(payload: bytes | bytearray | memoryview | str, expected: type[M] | None = None) -> Any:
@@ -701,7 +723,7 @@ def decode(payload: bytes | bytearray | memoryview | str, expected: type[M] | No
     """
     try:
         text = payload if isinstance(payload, str) else bytes(payload).decode("utf-8")
-        data = json.loads(text, parse_constant=_refuse_constant)
+        data = _DECODER.decode(text)
     except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
         raise MessageError("malformed_json", f"not UTF-8 JSON: {exc}") from None
     if not isinstance(data, dict):
