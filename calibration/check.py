@@ -5,11 +5,12 @@ nodes need is there (response, radiometric, falloff, intrinsics, extrinsics); it
 than the config (stale); and it is consistent with the config (camera id, image size, the
 bracket's reference exposure, a pose inside the room, fit residuals in a sane range).
 
-Then agreement: an IRED at a few points, each camera measuring its spot with its own files;
-the rays are triangulated and each camera's ray miss (mm), reprojection error (px) and
-radiometric range error (%) against the triangulated point are reported, and for simulated
-points the 3D error against where the point really was. Points come from the simulator (for
-``sim`` cameras) or from a recorded frame folder with one bracket per point for every camera.
+Then agreement: an IRED at a few points, each camera measuring its spot with its own files
+(its response and its calibration's ROI); the rays are triangulated and each camera's ray
+miss (mm), reprojection error (px) and radiometric range error (%) against the triangulated
+point are reported, and for simulated points the 3D error against where the point really was.
+Points come from the simulator (for ``sim`` cameras) or from a recorded frame folder with one
+bracket per point for every camera.
 """
 
 from __future__ import annotations
@@ -17,12 +18,12 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
-from calibration.observe import SpotObservation, observe_folder
+from calibration.observe import SpotObservation
 from calibration.sim_sessions import render_survey_session, session_seed
+from calibration.wand import observe_cameras
 from space.calibfile import CameraCalibration, read_calibration
 from space.config import RoomConfig, SimSource
 from space.errors import SpaceError
@@ -308,16 +309,8 @@ def check_room(
     if not wanted:
         notes.append("agreement: the frames show none of the calibrated cameras")
         return CheckReport(tuple(findings), (), tuple(notes))
-    observations, missing = observe_folder(_only(frames, responses), responses)
+    observations, missing = observe_cameras(frames, usable)
     for camera, bracket in missing:
         notes.append(f"agreement: camera {camera} saw no spot in bracket {bracket}")
     points = agreement(observations, usable, emitter=emitter, truth=truth, names=names)
     return CheckReport(tuple(findings), tuple(points), tuple(notes))
-
-
-def _only(frames: FrameFolder, cameras: Mapping[str, object]) -> FrameFolder:
-    if all(r.camera in cameras for r in frames.records):
-        return frames
-    subset = FrameFolder(Path(frames.path), tuple(r for r in frames.records if r.camera in cameras))
-    subset.load = frames.load  # type: ignore[method-assign]
-    return subset

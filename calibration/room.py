@@ -45,7 +45,7 @@ from calibration.sim_sessions import (
     survey_points,
     wand_path,
 )
-from calibration.wand import WandCamera, WandResult, calibrate_wand
+from calibration.wand import WandCamera, WandResult, calibrate_wand, observe_cameras
 from space.calibfile import CameraCalibration, MeasureSettings, write_calibration
 from space.config import CameraConfig, RoomConfig
 from space.errors import CalibrationError
@@ -183,6 +183,13 @@ def _out_paths(room: RoomConfig, out_dir: Path | None) -> dict[str, Path]:
     return paths
 
 
+# Room cameras see IRED spots 2–3 px across: a 40 px ROI holds their light with a wide margin
+# and, with the background annulus beyond 10 px, carries far less background noise than the
+# paper's 100 px (example room, 2–6 m, per bracket: distance RMS 0.40 % against 0.54 %, max
+# 1.09 % against 1.19 %). Every file records it; the nodes and the check measure with it.
+ROOM_SETTINGS = MeasureSettings(roi_px=40)
+
+
 def calibrate_room_sim(
     room: RoomConfig,
     out_dir: Path | None,
@@ -206,14 +213,14 @@ def calibrate_room_sim(
     Files go to ``out_dir / <name of each camera's calibration file>`` (``out_dir`` None: the
     paths the room config names). Captures are rendered into ``work_dir`` (kept) or kept in
     memory. ``report_dir``: PNG reports of every procedure go there. Returns
-    ``{camera id: file written}``.
+    ``{camera id: file written}``. E_r is measured as :data:`ROOM_SETTINGS` say.
     """
     if extrinsics not in EXTRINSICS_METHODS:
         raise CalibrationError(
             f"extrinsics must be one of {', '.join(EXTRINSICS_METHODS)}, got {extrinsics!r}"
         )
     paths = _out_paths(room, out_dir)
-    settings = MeasureSettings()
+    settings = ROOM_SETTINGS
     keep = work_dir is not None
     with tempfile.TemporaryDirectory(prefix="space-calib-") as tmp:
         work = Path(work_dir) if keep else Path(tmp)
@@ -285,9 +292,7 @@ def wand_extrinsics(
         room, None if work is None else work / "wand", wand_path(room, positions, rng),
         marks=marks, seed=seed,
     )  # fmt: skip
-    responses = {c: k.require_response(c) for c, k in calibs.items()}
-    roi = next(iter(calibs.values())).settings.roi_px
-    observations, _ = observe_folder(folder, responses, roi_px=roi)
+    observations, _ = observe_cameras(folder, calibs)
     cameras = {
         c: WandCamera.from_info(
             k.intrinsics, k.require_radiometric(c), k.falloff, k.intrinsics_info

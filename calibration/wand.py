@@ -25,12 +25,16 @@ few floor marks the IRED is set on during the session (brackets naming the mark 
 Per camera: reprojection RMS, range RMS and the pose uncertainty from the adjustment's
 covariance. Bad sessions say what to capture next: a camera that never sees the IRED, too few
 shared sightings, sightings all on one line, too few floor marks.
+
+A range is only right when the spot's slope is measured as the camera's k's were fitted (the
+ROI of eq. 1 sets E_r's scale): :func:`observe_cameras` measures each camera's spots with its
+own calibration's response and ROI (``settings.roi_px``).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
 import cv2
@@ -39,11 +43,14 @@ from scipy.optimize import least_squares
 from scipy.sparse import lil_matrix
 
 from calibration.extrinsics import LINE_TOLERANCE_M, PoseFit, centre_uncertainty
-from calibration.observe import SpotObservation
+from calibration.observe import SpotObservation, observe_folder
+from space.calibfile import CameraCalibration
 from space.errors import CalibrationError
+from space.frames import FrameFolder
 from space.geometry import Intrinsics, Pose, project_cam_points
 from space.offaxis import NO_FALLOFF, EmitterPattern, Falloff
 from space.radiometry import DifferentialModel
+from space.response import InverseResponse
 
 MIN_SHARED = 12  # sightings a camera must share with the others
 MIN_FLOOR_MARKS = 3
@@ -84,6 +91,42 @@ class WandCamera:
             for n, d in zip(INTRINSIC_NAMES, DEFAULT_INTRINSIC_SIGMA, strict=True)
         )
         return cls(intrinsics, radiometric, falloff or NO_FALLOFF, sigma)
+
+
+def _cameras_only(folder: FrameFolder, cameras: Sequence[str]) -> FrameFolder:
+    """``folder`` restricted to the frames of ``cameras`` (loading them as ``folder`` does)."""
+    if all(r.camera in cameras for r in folder.records):
+        return folder
+    subset = FrameFolder(folder.path, tuple(r for r in folder.records if r.camera in cameras))
+    subset.load = folder.load  # type: ignore[method-assign]
+    return subset
+
+
+def observe_cameras(
+    folder: FrameFolder,
+    calibrations: Mapping[str, CameraCalibration],
+    *,
+    progress: Callable[[], None] | None = None,
+) -> tuple[list[SpotObservation], list[tuple[str, int]]]:
+    """The spot in every bracket of ``folder`` of the cameras in ``calibrations``, each
+    measured with its calibration's response and ROI (``settings.roi_px``), so that its slopes
+    give the ranges its k's were fitted for; frames of other cameras are left out. Returns
+    the observations and the ``(camera, bracket)`` pairs without a spot, as
+    :func:`~calibration.observe.observe_folder` does (CalibrationError for a calibration
+    without a response)."""
+    by_roi: dict[int, dict[str, InverseResponse]] = {}
+    for camera, calib in calibrations.items():
+        by_roi.setdefault(calib.settings.roi_px, {})[camera] = calib.require_response(camera)
+    observations: list[SpotObservation] = []
+    missing: list[tuple[str, int]] = []
+    for roi_px, responses in by_roi.items():
+        subset = _cameras_only(folder, list(responses))
+        if not subset.records:
+            continue
+        seen, unseen = observe_folder(subset, responses, roi_px=roi_px, progress=progress)
+        observations += seen
+        missing += unseen
+    return observations, missing
 
 
 @dataclass(frozen=True, eq=False)

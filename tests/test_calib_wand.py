@@ -5,10 +5,9 @@ simulator's truth), the radiometric scale, and sessions that cannot work."""
 import numpy as np
 import pytest
 
-from calibration.observe import observe_folder
 from calibration.room import SIM_EMITTER, pose_errors
 from calibration.sim_sessions import floor_marks, render_wand_session, true_pose, wand_path
-from calibration.wand import WandCamera, calibrate_wand
+from calibration.wand import WandCamera, calibrate_wand, observe_cameras
 from space.calibfile import read_calibration
 from space.errors import CalibrationError
 from space.sim import SimCamera
@@ -24,8 +23,8 @@ def _cameras(room):
 
 
 def _observe(room, folder):
-    responses = {c.id: read_calibration(c.calibration).response for c in room.cameras}
-    return observe_folder(folder, responses)[0]
+    calibrations = {c.id: read_calibration(c.calibration) for c in room.cameras}
+    return observe_cameras(folder, calibrations)[0]
 
 
 @pytest.fixture(scope="module")
