@@ -270,6 +270,9 @@ class _Node:
                     self.failed(bad.cause, "failed")
                     continue
                 except Exception as exc:
+                    if self.stop.is_set():  # the source gave up its wait: a stop, not a fault
+                        log.debug("bracket dropped on stop: %s", _one_line(exc))
+                        break
                     self.failed(exc, "retrying")
                     continue
                 self.failures = 0
@@ -327,7 +330,9 @@ def main(
     recording ends or ``options.max_brackets`` brackets are published; returns the counters.
 
     ``clock`` paces brackets (the camera's ``bracket.rate_hz``) and stamps status messages
-    (wall time by default; pass the simulated source's clock to run in simulated time).
+    (wall time by default; pass the simulated source's clock to run in simulated time). A
+    capture that fails once ``stop_event`` is set (a source whose wait for a frame the stop
+    cut short) ends the node without counting an error.
     ``step`` defaults to one built from the camera's calibration file (exposure adaptation
     on when the source controls its exposure). ``on_bracket(captures, result)`` is called
     after each published observation (benches, viewers, tests).
@@ -335,13 +340,14 @@ def main(
     step = step or make_step(config, camera_id, adapt=source.controls_exposure)
     if not source.controls_exposure and step.settings.adapt:
         step.settings = replace(step.settings, adapt=False)
+    stop = stop_event or threading.Event()
     node = _Node(
         config,
         camera_id,
         source,
         transport,
-        clock or WallClock(),
-        stop_event or threading.Event(),
+        clock or WallClock(stop=stop),
+        stop,
         options or NodeOptions(),
         step,
         on_bracket,
@@ -395,10 +401,11 @@ def run(args: argparse.Namespace) -> int:
     )
     room = load_room(args.config)
     room.camera(args.camera)
-    clock: Clock = SimulatedClock() if args.simulated_time else WallClock()
+    stop = threading.Event()
+    # A wall clock that knows the stop event ends a simulated source's wait for a frame too.
+    clock: Clock = SimulatedClock() if args.simulated_time else WallClock(stop=stop)
     source = make_source(room, args.camera, clock=clock)
     step = make_step(room, args.camera, adapt=source.controls_exposure)
-    stop = threading.Event()
     options = NodeOptions(max_brackets=args.max_brackets, preview_hz=args.preview_hz)
     with stop_on_signals(stop), open_transport(room.zenoh) as transport:
         log.info("camera %s: %s, publishing on %s", args.camera, source.describe(), room.room)

@@ -609,7 +609,25 @@ def _read_source(t: _Table, base: Path, size_m: tuple[float, float, float]) -> S
     return source
 
 
-def _read_bracket(t: _Table) -> BracketConfig:
+def _readout_s(source: object) -> float:
+    """Time each frame of ``source`` takes beyond its exposure, where the config knows it: a
+    simulated camera's sensor readout (its profile's); 0 for real cameras and recordings."""
+    if not isinstance(source, SimSource):
+        return 0.0
+    from space.sim.alt_profiles import get_alt_profile
+    from space.sim.profiles import get_profile
+
+    try:
+        if source.renderer == "alt":
+            return get_alt_profile(source.profile).frame_overhead_s
+        return get_profile(source.profile).sensor.readout_s
+    except ConfigError:  # an unknown profile is the source's error, named when it opens
+        return 0.0
+
+
+def _read_bracket(t: _Table, readout_s: float = 0.0) -> BracketConfig:
+    """The bracket table; ``readout_s``: each frame's time beyond its exposure, which a
+    ``rate_hz`` must leave room for."""
     d = BracketConfig()
     ref = t.get("reference_exposure_s", _positive(_float), d.reference_exposure_s)
     exposures = t.get("exposures_s", _array(_positive(_float), min_length=1), d.exposures_s)
@@ -621,11 +639,20 @@ def _read_bracket(t: _Table) -> BracketConfig:
                 f"exposures_s[{index}]",
                 f"{exposure:g} s must be longer than reference_exposure_s ({ref:g} s)",
             )
-    if rate is not None and ref + sum(exposures) > 1.0 / rate:
+    frames = 1 + len(exposures)
+    bracket_s = ref + sum(exposures) + frames * readout_s
+    if rate is not None and bracket_s > 1.0 / rate:
+        takes = f"its exposures take {1e3 * (ref + sum(exposures)):.1f} ms"
+        if readout_s > 0:
+            takes = (
+                f"its {frames} frames take {1e3 * bracket_s:.1f} ms (exposures "
+                f"{1e3 * (ref + sum(exposures)):.1f} ms + {frames} readouts of "
+                f"{1e3 * readout_s:.1f} ms)"
+            )
         t.fail(
             "rate_hz",
-            f"{rate:g} Hz leaves {1e3 / rate:.1f} ms per bracket but its exposures take "
-            f"{1e3 * (ref + sum(exposures)):.1f} ms",
+            f"{rate:g} Hz leaves {1e3 / rate:.1f} ms per bracket but {takes}; at most "
+            f"{math.floor(10 / bracket_s) / 10:g} Hz",
         )
     return BracketConfig(reference_exposure_s=ref, exposures_s=exposures, rate_hz=rate)
 
@@ -636,7 +663,7 @@ def _read_camera(t: _Table, base: Path, size_m: tuple[float, float, float]) -> C
     calibration = t.get(
         "calibration", lambda v: _resolve(base, v), (base / "calibration" / f"{camera_id}.toml")
     )
-    bracket = _read_bracket(t.table("bracket"))
+    bracket = _read_bracket(t.table("bracket"), _readout_s(source))
     resolution = t.get("resolution_px", _array(_positive(_int), 2), (1280, 1024))
     t.done()
     return CameraConfig(camera_id, source, Path(calibration), bracket, resolution)

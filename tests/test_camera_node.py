@@ -18,6 +18,7 @@ import cv2
 import jsonschema
 import numpy as np
 import pytest
+from clock_support import HeldClock
 
 from nodes.camera import NodeOptions, main, make_step, stop_on_signals
 from space.config import ZenohSettings, dump_room
@@ -224,6 +225,26 @@ def test_stop_event_ends_a_node_that_never_gets_a_camera(room_calibration):
     assert never.opens >= 4
     assert got.observations == []
     assert got.statuses[-1].state == "stopped" and got.statuses[-1].errors == never.opens
+
+
+def test_stop_during_a_frame_ends_the_node_at_once_without_an_error(room_calibration):
+    """A simulated camera waiting on a room clock that does not move: the stop request ends
+    the wait, the half-made bracket is dropped and the node stops cleanly."""
+    room = room_calibration
+    bus = LocalBus()
+    got = Recorder(bus, room.room, "cam0")
+    stop = threading.Event()
+    clock = HeldClock(10**9, hold_s=30.0)
+    source = SimFrameSource(room, "cam0", clock=clock, stop=stop)
+    timer = threading.Timer(0.5, stop.set)
+    timer.start()
+    start = time.monotonic()
+    stats = main(room, "cam0", source=source, transport=bus, clock=clock, stop_event=stop,
+                 options=FAST)  # fmt: skip
+    timer.join()
+    assert time.monotonic() - start < 5.0
+    assert stats.errors == 0 and stats.brackets == 0 and got.observations == []
+    assert got.statuses[-1].state == "stopped" and got.statuses[-1].errors == 0
 
 
 def test_folder_replay_gives_the_observations_of_the_live_run(room_calibration, tmp_path):

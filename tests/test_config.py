@@ -196,6 +196,11 @@ MISTAKES = {
         _set("cameras.0.bracket.rate_hz", 40.0),
         "cameras[0].bracket.rate_hz: 40 Hz leaves 25.0 ms per bracket",
     ),
+    "bracket rate without room for the readouts": (
+        _set("cameras.1.bracket.rate_hz", 20.0),
+        "cameras[1].bracket.rate_hz: 20 Hz leaves 50.0 ms per bracket but its 4 frames take "
+        "72.0 ms (exposures 32.0 ms + 4 readouts of 10.0 ms); at most 13.8 Hz",
+    ),
     "sim camera outside the room": (
         _set("cameras.1.source.position_m", [6.5, 0.2, 2.8]),
         "cameras[1].source.position_m: x = 6.5 m is outside the room",
@@ -316,6 +321,25 @@ def test_every_source_kind_and_relative_paths(tmp_path: Path) -> None:
     assert room.cameras[3].source == PylonSource(serial=None, emulation=True)
     assert room.cameras[2].calibration == base / "calibration" / "cam2.toml"
     assert room.cameras[3].calibration == tmp_path.resolve() / "shared" / "cam3.toml"
+
+
+def test_bracket_rates_count_the_readouts_a_source_is_known_to_take(tmp_path: Path) -> None:
+    """The simulated room cameras read out in 10 ms a frame: 13.8 brackets/s of the paper's
+    cycle at most; a real camera's readout is not in the config, so only its exposures count."""
+    data = example_data()
+    data["cameras"][0]["bracket"]["rate_hz"] = 13.8
+    data["cameras"][1]["bracket"]["rate_hz"] = 25.0
+    data["cameras"][1]["source"] = {"kind": "opencv", "device": 2}
+    room = load_room(write(tmp_path, data))
+    assert [c.bracket.rate_hz for c in room.cameras[:2]] == [13.8, 25.0]
+    data["cameras"][0]["bracket"]["rate_hz"] = 14.0
+    assert "at most 13.8 Hz" in load_error(tmp_path, data)
+    data["cameras"][0]["bracket"]["rate_hz"] = 13.8
+    data["cameras"][1]["bracket"]["rate_hz"] = 32.0
+    assert load_error(tmp_path, data).endswith(
+        "cameras[1].bracket.rate_hz: 32 Hz leaves 31.2 ms per bracket but its exposures take "
+        "32.0 ms; at most 31.2 Hz"
+    )
 
 
 def test_dump_then_load_gives_the_same_room(tmp_path: Path) -> None:

@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -14,6 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from clock_support import HeldClock
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -102,6 +104,31 @@ def test_sim_paced_to_wall_time_stamps_frames_now(room):
         capture = source.capture(0.002)
     after = time.time_ns()
     assert before < capture.timestamp_ns < after
+
+
+def test_sim_source_stop_ends_the_wait_for_a_frame(room):
+    stop = threading.Event()
+    with SimFrameSource(room, "cam0", clock=HeldClock(10**9, hold_s=10.0), stop=stop) as source:
+        timer = threading.Timer(0.3, stop.set)
+        timer.start()
+        start = time.monotonic()
+        with pytest.raises(SourceError, match=r"sim camera cam0 .*: stopped while a frame was"):
+            source.capture(0.011)
+        timer.join()
+    assert time.monotonic() - start < 3.0  # the stop, not the clock's 10 s
+
+
+def test_wall_clock_sleeps_end_when_its_own_stop_is_set():
+    stop = threading.Event()
+    clock = WallClock(stop=stop)
+    assert clock.sleep_until(time.time_ns() + 20_000_000)  # 20 ms, not stopped
+    timer = threading.Timer(0.1, stop.set)
+    timer.start()
+    start = time.monotonic()
+    assert not clock.sleep_until(time.time_ns() + 10 * 10**9)
+    assert time.monotonic() - start < 2.0
+    timer.join()
+    assert not WallClock().sleep_until(time.time_ns() + 10**9, stop)  # the sleep's own stop
 
 
 def test_sim_source_configuration_errors(room):

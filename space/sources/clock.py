@@ -25,21 +25,26 @@ class Clock(Protocol):
 
 
 class WallClock:
-    """Real time: ns since the Unix epoch; sleeping wakes early when ``stop`` is set."""
+    """Real time: ns since the Unix epoch; sleeping wakes early when the sleep's ``stop`` or
+    the clock's own ``stop`` (a node's stop event, for sleeps that are not given one) is set."""
+
+    def __init__(self, stop: threading.Event | None = None) -> None:
+        self.stop = stop
 
     def now_ns(self) -> int:
         return time.time_ns()
 
     def sleep_until(self, timestamp_ns: int, stop: threading.Event | None = None) -> bool:
+        events = [e for e in (stop, self.stop) if e is not None]
         while True:
             remaining_s = (timestamp_ns - time.time_ns()) * 1e-9
-            if stop is not None and stop.is_set():
+            if any(e.is_set() for e in events):
                 return False
             if remaining_s <= 0:
                 return True
-            if stop is None:
+            if not events:
                 time.sleep(remaining_s)
-            elif stop.wait(remaining_s):
+            elif events[0].wait(remaining_s if len(events) == 1 else min(remaining_s, 0.02)):
                 return False
 
 

@@ -7,7 +7,9 @@ its identity code at the frame's time (``RobotConfig.ired_on`` with the room's i
 cycle) and pointing along its configured axis.
 
 Time: each frame starts at the clock's present, is stamped at mid-exposure, and the source
-then waits on the clock for the frame's duration (exposure plus readout). On a
+then waits on the clock for the frame's duration (exposure plus readout); a ``stop`` event
+set meanwhile ends that wait at once and the capture fails (the bracket is dropped rather than
+delivered with frames at wrong times). On a
 :class:`~space.sources.clock.WallClock` that paces the simulation to real time (when rendering
 cannot keep up, frames simply come later); on a
 :class:`~space.sources.clock.SimulatedClock` it runs in simulated time, as fast as the machine
@@ -20,6 +22,7 @@ their spots at the capture time) for tests, benches and viewers.
 
 from __future__ import annotations
 
+import threading
 import zlib
 from dataclasses import dataclass
 
@@ -57,9 +60,10 @@ class SimTruth:
 class SimFrameSource(FrameSource):
     """Camera ``camera_id`` of ``room`` (its source must be ``kind = "sim"``), rendered.
 
-    ``clock``: wall time by default (see the module notes). ``ambient_scale`` scales the
-    room's ambient IR. ``full_frame``: render every pixel through the full noise model (tens
-    of ms per frame) instead of the fast path.
+    ``clock``: wall time by default (see the module notes). ``stop``: the node's stop event,
+    which ends a wait for a frame. ``ambient_scale`` scales the room's ambient IR.
+    ``full_frame``: render every pixel through the full noise model (tens of ms per frame)
+    instead of the fast path.
     """
 
     def __init__(
@@ -68,6 +72,7 @@ class SimFrameSource(FrameSource):
         camera_id: str,
         *,
         clock: Clock | None = None,
+        stop: threading.Event | None = None,
         ambient_scale: float = 1.0,
         full_frame: bool = False,
     ) -> None:
@@ -79,6 +84,7 @@ class SimFrameSource(FrameSource):
         self.room = room
         self.camera = camera
         self.clock = clock or WallClock()
+        self.stop = stop
         self.ambient_scale = float(ambient_scale)
         self.full_frame = full_frame
         self._cycle_ns = room.fusion.identity_cycle_ns
@@ -157,7 +163,10 @@ class SimFrameSource(FrameSource):
             )
         except ConfigError as exc:
             raise SourceError(f"{self.describe()}: {exc}") from None
-        self.clock.sleep_until(start_ns + round(sim.frame_time_s(exposure) * 1e9))
+        if not self.clock.sleep_until(
+            start_ns + round(sim.frame_time_s(exposure) * 1e9), self.stop
+        ):
+            raise SourceError(f"{self.describe()}: stopped while a frame was exposed")
         truth = SimTruth(
             robot_ids=self.room.robot_ids,
             position_m=np.array([e.position_m for e in emitters]).reshape(-1, 3),
