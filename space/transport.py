@@ -271,8 +271,10 @@ class ZenohTransport(_Base):
             publisher = self._publishers.get(key)
             if publisher is None:
                 ke = as_key_expr(key)
+                # Express: sent at once, never held back to fill a batch (latency over
+                # throughput; the messages are small and few hundred a second).
                 publisher = self.session.declare_publisher(
-                    ke, encoding=zenoh.Encoding.APPLICATION_JSON
+                    ke, encoding=zenoh.Encoding.APPLICATION_JSON, express=True
                 )
                 self._publishers[key] = publisher
             return publisher
