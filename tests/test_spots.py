@@ -475,3 +475,24 @@ def test_frame_times_must_match_the_frames(response):
         measure(frames, response, frame_times_s=times[:-1])
     with pytest.raises(BracketError, match="frame_times_s"):
         measure(frames, response, frame_times_s=[*times[:-1], math.nan])
+
+
+@given(
+    dt=st.lists(st.floats(1e-4, 0.02), min_size=1, max_size=6),
+    slope=st.floats(-10.0, 1e3),
+    noise=st.lists(st.floats(-1.0, 1.0), min_size=6, max_size=6),
+    var_n=st.lists(st.floats(1e-10, 1e-8), min_size=6, max_size=6),
+    var_r=st.floats(0.0, 1e-8),
+)
+def test_the_brackets_slope_on_floats_is_the_radiometry_modules(dt, slope, noise, var_n, var_r):
+    """The shared-reference GLS slope the hot path computes on plain floats equals
+    space.radiometry.slope_shared_reference's (E_r variances of one bracket's frames lie
+    within a few orders of magnitude of each other)."""
+    from space.radiometry import slope_shared_reference
+    from space.spots import _slope_shared_reference
+
+    n = len(dt)
+    de = [slope * x + 1e-3 * e for x, e in zip(dt, noise[:n], strict=True)]
+    got = _slope_shared_reference(dt, de, var_n[:n], var_r)
+    want = slope_shared_reference(np.array(dt), np.array(de), np.array(var_n[:n]), var_r)
+    assert got == pytest.approx(want, rel=1e-9, abs=1e-12)
