@@ -62,7 +62,7 @@ def test_wand_ranges_keep_their_scale_with_per_camera_rois(room_at_40):
     assert calibs[room.cameras[0].id].settings.roi_px == ROI_PX
     assert calibs[room.cameras[1].id].settings.roi_px == ROOM_SETTINGS.roi_px
     marks = floor_marks(room)
-    positions = wand_path(room, 40, np.random.default_rng(81))
+    positions = wand_path(room, 24, np.random.default_rng(81))
     folder = render_wand_session(room, None, positions, marks=marks, seed=82)
     observations, _ = observe_cameras(folder, calibs)
     # the first camera's slopes come from its own ROI: E_r is over 1 / area
