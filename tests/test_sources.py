@@ -4,6 +4,7 @@ pylon's own camera emulation)."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -369,12 +370,19 @@ def test_pylon_emulated_camera_delivers_rendered_frames_through_the_sdk(room_cal
     assert before < stamps[0] < stamps[1] < stamps[2] < stamps[3] < out["again"] < after
     step = make_step(room, "cam0", adapt=False)
     expected = step.process(
-        [c.image for c in rendered], [c.exposure_s for c in rendered], [0, 1, 2, 3]
+        [c.image for c in rendered], [c.exposure_s for c in rendered], stamps
     ).observation
     assert out["errors"] == 0 and len(out["observations"]) == 2, out["statuses"][-1]["last_error"]
     for published in out["observations"]:
         assert before < published["timestamp_ns"] < after
-        assert [Spot(**spot) for spot in published["spots"]] == list(expected.spots)
+        # The same frames as the step above; each bracket's own frame times place the
+        # centroids (a line through the frames' centroids), so those agree to noise only.
+        spots = [Spot(**spot) for spot in published["spots"]]
+        assert len(spots) == len(expected.spots)
+        for got, want in zip(spots, expected.spots, strict=True):
+            assert math.hypot(got.u_px - want.u_px, got.v_px - want.v_px) < 0.2
+            assert got.distance_m == pytest.approx(want.distance_m, rel=0.005)
+            assert got.flags == want.flags
     assert expected.spots
 
 
