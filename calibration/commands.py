@@ -171,7 +171,6 @@ def _emitter_pattern(args: argparse.Namespace):
 
 def run_extrinsics(args: argparse.Namespace) -> int:
     from calibration.extrinsics import calibrate_survey, read_survey
-    from calibration.observe import observe_folder
     from calibration.report import camera_residuals_png
     from calibration.sim_sessions import (
         SURVEY_CSV,
@@ -182,7 +181,7 @@ def run_extrinsics(args: argparse.Namespace) -> int:
         wand_path,
         write_survey,
     )  # fmt: skip
-    from calibration.wand import WandCamera, calibrate_wand
+    from calibration.wand import WandCamera, calibrate_wand, observe_cameras
     from space.config import load_room
     from space.frames import read_frame_folder
 
@@ -207,14 +206,12 @@ def run_extrinsics(args: argparse.Namespace) -> int:
             )
     survey = read_survey(survey_path)
     folder = read_frame_folder(args.frames)
-    responses = {c: k.response for c, k in calibs.items()}
-    roi = next(iter(calibs.values())).settings.roi_px
     meter = bar(len(folder.brackets()), "measuring spots")
-    observations, missing = observe_folder(folder, responses, roi_px=roi, progress=meter.update)
+    observations, missing = observe_cameras(folder, calibs, progress=meter.update)
     meter.close()
     if args.method == "survey":
         fits = calibrate_survey(observations, survey, {c: k.intrinsics for c, k in calibs.items()})
-        refined = {}
+        refined, range_rms = {}, {}
     else:
         cams = {
             c: WandCamera.from_info(k.intrinsics, k.require_radiometric(c), k.falloff,
@@ -224,7 +221,7 @@ def run_extrinsics(args: argparse.Namespace) -> int:
         _progress(f"bundle adjustment over {len(observations)} sightings")
         result = calibrate_wand(observations, cams, survey, emitter=_emitter_pattern(args),
                                 scale=args.scale)  # fmt: skip
-        fits, refined = result.poses, result.intrinsics
+        fits, refined, range_rms = result.poses, result.intrinsics, result.range_rms_rel
         _say(
             f"wand: {len(result.points_m)} IRED positions; floor marks' scale / radiometric "
             f"scale = {result.scale_ratio:.5f}, floor marks rms {1e3 * result.floor_rms_m:.1f} mm"
@@ -237,11 +234,12 @@ def run_extrinsics(args: argparse.Namespace) -> int:
             calib = calib.with_(intrinsics=refined[cam.id], intrinsics_info=info)
         write_calibration(cam.calibration, calib)
         c = fit.pose.t_world_from_cam
+        ranges = f", range rms {100 * range_rms[cam.id]:.2f} %" if cam.id in range_rms else ""
         _say(
             f"{cam.id}: centre {np.round(c, 4).tolist()} m ± "
             f"{np.round(1e3 * fit.sigma_centre_m, 2).tolist()} mm, rotation ± "
-            f"{fit.sigma_rotation_deg:.4f}°, {fit.points} sightings, rms {fit.rms_px:.3f} px "
-            f"-> {cam.calibration}"
+            f"{fit.sigma_rotation_deg:.4f}°, {fit.points} sightings, rms {fit.rms_px:.3f} px"
+            f"{ranges} -> {cam.calibration}"
         )
     if missing:
         _say(f"  {len(missing)} camera-brackets without a spot (IRED out of view)")

@@ -1,13 +1,17 @@
-"""Cameras calibrated with different ROIs: the room check and the wand-free extrinsics
-measure each camera's spots with its own calibration's ROI, so its ranges keep their scale
-(E_r, and so the slope, scale with 1 / ROI area)."""
+"""Cameras calibrated with different ROIs: the room check and the wand-free extrinsics (in
+code and through ``space calibrate extrinsics``) measure each camera's spots with its own
+calibration's ROI, so its ranges keep their scale (E_r, and so the slope, scale with 1 / ROI
+area)."""
 
+import argparse
+import re
 import shutil
 
 import numpy as np
 import pytest
 
 from calibration.check import check_room
+from calibration.commands import add_extrinsics_arguments, run_extrinsics
 from calibration.radiometric import calibrate_radiometric
 from calibration.room import (
     BENCH_CURRENTS_MA,
@@ -15,8 +19,15 @@ from calibration.room import (
     BENCH_EXPOSURES_S,
     ROOM_SETTINGS,
     SIM_EMITTER,
+    pose_errors,
 )
-from calibration.sim_sessions import floor_marks, profile_of, render_wand_session, wand_path
+from calibration.sim_sessions import (
+    floor_marks,
+    profile_of,
+    render_wand_session,
+    true_pose,
+    wand_path,
+)
 from calibration.wand import WandCamera, calibrate_wand, observe_cameras
 from space.calibfile import MeasureSettings, read_calibration, write_calibration
 from space.config import load_room
@@ -80,3 +91,30 @@ def test_wand_ranges_keep_their_scale_with_per_camera_rois(room_at_40):
     result = calibrate_wand(observations, cameras, marks, emitter=SIM_EMITTER)
     assert result.scale_ratio == pytest.approx(1.0, abs=0.005)
     assert all(0 < r < 0.06 for r in result.range_rms_rel.values()), result.range_rms_rel
+
+
+def test_extrinsics_command_keeps_each_cameras_roi(room_at_40, tmp_path, capsys):
+    """``space calibrate extrinsics --method wand`` measures through the same per-camera path."""
+    root = tmp_path / "room"
+    shutil.copytree(room_at_40.path.parent, root)
+    room = load_room(root / room_at_40.path.name)
+    parser = argparse.ArgumentParser()
+    add_extrinsics_arguments(parser)
+    args = parser.parse_args([
+        "--config", str(room.path), "--frames", str(tmp_path / "wand"), "--method", "wand",
+        "--sim", "--positions", "24", "--seed", "83",
+    ])  # fmt: skip
+    assert run_extrinsics(args) == 0
+    out = capsys.readouterr().out
+    ratio = float(re.search(r"radiometric scale = ([0-9.]+)", out).group(1))
+    assert ratio == pytest.approx(1.0, abs=0.005), out
+    range_pct = {
+        m[0]: float(m[1]) for m in re.findall(r"^(\w+): centre .* range rms ([0-9.]+) %", out, re.M)
+    }
+    assert set(range_pct) == {c.id for c in room.cameras}, out
+    assert all(r < 6 for r in range_pct.values()), range_pct  # each camera's E_r at its ROI
+    for cam in room.cameras:
+        calib = read_calibration(cam.calibration)
+        assert calib.settings.roi_px == (ROI_PX if cam is room.cameras[0] else ROOM_SETTINGS.roi_px)
+        centre_m, angle_deg = pose_errors(calib.extrinsics, true_pose(cam))
+        assert centre_m < 0.02 and angle_deg < 0.05, (cam.id, centre_m, angle_deg)
