@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from space.calibfile import MeasureSettings
 from space.errors import CalibrationError
 from space.frames import FrameFolder
 from space.response import InverseResponse
@@ -47,17 +48,26 @@ def observe_folder(
     folder: FrameFolder,
     responses: Mapping[str, InverseResponse] | InverseResponse,
     *,
-    roi_px: int = 100,
+    roi_px: int | None = None,
+    settings: MeasureSettings | None = None,
     reference_exposure_s: float | None = None,
     progress: Callable[[], None] | None = None,
 ) -> tuple[list[SpotObservation], list[tuple[str, int]]]:
     """Measure the spot of every ``(camera, bracket)``.
 
-    ``responses``: one inverse response per camera id, or one for all. The reference exposure
-    is each bracket's shortest unless given. Returns the observations and the
-    ``(camera, bracket)`` pairs where no spot was found. ``progress`` is called once per
-    bracket.
+    ``responses``: one inverse response per camera id, or one for all. ``settings``: the
+    calibration's measurement settings (its ROI side and whether the background is removed),
+    so that slopes are measured as its k's were fitted; or ``roi_px`` alone (px, default 100)
+    with the background removed. The reference exposure is each bracket's shortest unless
+    given. Returns the observations and the ``(camera, bracket)`` pairs where no spot was
+    found. ``progress`` is called once per bracket.
     """
+    if settings is not None and roi_px is not None:
+        raise CalibrationError(
+            f"{folder.path}: give the ROI in the measurement settings or as roi_px, not both"
+        )
+    if settings is None:
+        settings = MeasureSettings() if roi_px is None else MeasureSettings(roi_px=roi_px)
     observations: list[SpotObservation] = []
     missing: list[tuple[str, int]] = []
     for (camera, bracket), records in folder.brackets().items():
@@ -78,7 +88,10 @@ def observe_folder(
             )
         t_r = float(t.min()) if reference_exposure_s is None else reference_exposure_s
         frames = [folder.load(r) for r in records]
-        result = measure_bracket(frames, t, response, reference_exposure_s=t_r, roi_px=roi_px)
+        result = measure_bracket(
+            frames, t, response, reference_exposure_s=t_r, roi_px=settings.roi_px,
+            subtract_background=settings.subtract_background,
+        )  # fmt: skip
         if progress is not None:
             progress()
         if not result.spots:

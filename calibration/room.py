@@ -317,7 +317,7 @@ def survey_extrinsics(
     if out is not None:
         survey = read_survey(out / SURVEY_CSV)
     responses = {c: r.response.response for c, r in results.items()}
-    observations, _ = observe_folder(folder, responses, roi_px=settings.roi_px)
+    observations, _ = observe_folder(folder, responses, settings=settings)
     intrinsics = {c: r.intrinsics.intrinsics for c, r in results.items()}
     return calibrate_survey(observations, survey, intrinsics)
 

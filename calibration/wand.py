@@ -27,8 +27,9 @@ covariance. Bad sessions say what to capture next: a camera that never sees the 
 shared sightings, sightings all on one line, too few floor marks.
 
 A range is only right when the spot's slope is measured as the camera's k's were fitted (the
-ROI of eq. 1 sets E_r's scale): :func:`observe_cameras` measures each camera's spots with its
-own calibration's response and ROI (``settings.roi_px``).
+ROI of eq. 1 sets E_r's scale, and a background left in is part of the k's):
+:func:`observe_cameras` measures each camera's spots with its own calibration's response and
+measurement settings (``settings.roi_px``, ``settings.subtract_background``).
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ from scipy.sparse import lil_matrix
 
 from calibration.extrinsics import LINE_TOLERANCE_M, PoseFit, centre_uncertainty
 from calibration.observe import SpotObservation, observe_folder
-from space.calibfile import CameraCalibration
+from space.calibfile import CameraCalibration, MeasureSettings
 from space.errors import CalibrationError
 from space.frames import FrameFolder
 from space.geometry import Intrinsics, Pose, project_cam_points
@@ -109,21 +110,21 @@ def observe_cameras(
     progress: Callable[[], None] | None = None,
 ) -> tuple[list[SpotObservation], list[tuple[str, int]]]:
     """The spot in every bracket of ``folder`` of the cameras in ``calibrations``, each
-    measured with its calibration's response and ROI (``settings.roi_px``), so that its slopes
-    give the ranges its k's were fitted for; frames of other cameras are left out. Returns
-    the observations and the ``(camera, bracket)`` pairs without a spot, as
-    :func:`~calibration.observe.observe_folder` does (CalibrationError for a calibration
-    without a response)."""
-    by_roi: dict[int, dict[str, InverseResponse]] = {}
+    measured with its calibration's response and measurement settings (the ROI side and
+    whether the background is removed), so that its slopes give the ranges its k's were
+    fitted for; frames of other cameras are left out. Returns the observations and the
+    ``(camera, bracket)`` pairs without a spot, as :func:`~calibration.observe.observe_folder`
+    does (CalibrationError for a calibration without a response)."""
+    by_settings: dict[MeasureSettings, dict[str, InverseResponse]] = {}
     for camera, calib in calibrations.items():
-        by_roi.setdefault(calib.settings.roi_px, {})[camera] = calib.require_response(camera)
+        by_settings.setdefault(calib.settings, {})[camera] = calib.require_response(camera)
     observations: list[SpotObservation] = []
     missing: list[tuple[str, int]] = []
-    for roi_px, responses in by_roi.items():
+    for settings, responses in by_settings.items():
         subset = _cameras_only(folder, list(responses))
         if not subset.records:
             continue
-        seen, unseen = observe_folder(subset, responses, roi_px=roi_px, progress=progress)
+        seen, unseen = observe_folder(subset, responses, settings=settings, progress=progress)
         observations += seen
         missing += unseen
     return observations, missing
