@@ -402,9 +402,8 @@ def run(args: argparse.Namespace) -> int:
     room = load_room(args.config)
     room.camera(args.camera)
     stop = threading.Event()
-    # A wall clock that knows the stop event ends a simulated source's wait for a frame too.
-    clock: Clock = SimulatedClock() if args.simulated_time else WallClock(stop=stop)
-    source = make_source(room, args.camera, clock=clock)
+    clock: Clock = SimulatedClock() if args.simulated_time else WallClock()
+    source = make_source(room, args.camera, clock=clock, stop=stop)
     step = make_step(room, args.camera, adapt=source.controls_exposure)
     options = NodeOptions(max_brackets=args.max_brackets, preview_hz=args.preview_hz)
     with stop_on_signals(stop), open_transport(room.zenoh) as transport:

@@ -39,7 +39,7 @@ def _camera(args: argparse.Namespace, room: RoomConfig, transport: Transport, st
 
     clock = SharedClock(transport, room.room, args.start_ns, args.camera, stop=stop)
     try:
-        source = make_source(room, args.camera, clock=clock)
+        source = make_source(room, args.camera, clock=clock, stop=stop)
         step = make_step(room, args.camera, adapt=source.controls_exposure)
         print("ready", flush=True)
         stats = main(room, args.camera, source=source, transport=transport, clock=clock,

@@ -3,6 +3,7 @@ real process on a loopback Zenoh network (router + client sessions) with a schem
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import signal
@@ -21,13 +22,16 @@ import pytest
 from clock_support import HeldClock
 
 from nodes.camera import NodeOptions, main, make_step, stop_on_signals
+from nodes.simtime import _camera as simtime_camera
 from space.config import ZenohSettings, dump_room
 from space.errors import ConfigError
 from space.frames import FrameFolderWriter
 from space.messages import (
     CameraStatus,
+    ClockWait,
     Observation,
     camera_status_key,
+    clock_wait_key,
     decode,
     observations_key,
     preview_key,
@@ -245,6 +249,37 @@ def test_stop_during_a_frame_ends_the_node_at_once_without_an_error(room_calibra
     assert time.monotonic() - start < 5.0
     assert stats.errors == 0 and stats.brackets == 0 and got.observations == []
     assert got.statuses[-1].state == "stopped" and got.statuses[-1].errors == 0
+
+
+def test_a_node_on_the_shared_clock_stops_within_a_second(room_calibration, capsys):
+    """``nodes.simtime camera``: a frame waits for a room time no one grants (the room's
+    conductor gone); the stop request ends that wait instead of the clock's grace of 2 s."""
+    room = room_calibration
+    bus = LocalBus()
+    got = Recorder(bus, room.room, "cam0")
+    waits: list[ClockWait] = []
+    asked = threading.Event()
+
+    def on_wait(key: str, payload: bytes) -> None:
+        waits.append(decode(payload, ClockWait))
+        asked.set()
+
+    bus.subscribe(clock_wait_key(room.room, "cam0"), on_wait)
+    stop = threading.Event()
+    args = argparse.Namespace(camera="cam0", start_ns=10**9)
+    node = threading.Thread(target=simtime_camera, args=(args, room, bus, stop), daemon=True)
+    node.start()
+    assert asked.wait(60)  # the first frame is rendered and waits for its time
+    assert waits[0].waiting_ns > args.start_ns
+    stop.set()
+    stopping = time.monotonic()
+    node.join(10)
+    assert not node.is_alive()
+    assert time.monotonic() - stopping < 1.0
+    assert capsys.readouterr().out.splitlines()[0] == "ready"
+    assert got.observations == []
+    assert got.statuses[-1].state == "stopped" and got.statuses[-1].errors == 0
+    assert waits[-1].waiting_ns is None  # the clock said it was leaving
 
 
 def test_folder_replay_gives_the_observations_of_the_live_run(room_calibration, tmp_path):

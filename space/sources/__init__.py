@@ -7,6 +7,8 @@ the one a camera's configuration names; the pylon module is only imported when u
 
 from __future__ import annotations
 
+import threading
+
 from space.config import FolderSource, OpenCVSource, PylonSource, RoomConfig, SimSource
 from space.sources.base import Capture, FrameSource, SourceError, SourceExhausted
 from space.sources.clock import Clock, SimulatedClock, WallClock
@@ -23,16 +25,25 @@ __all__ = [
 ]
 
 
-def make_source(room: RoomConfig, camera_id: str, *, clock: Clock | None = None) -> FrameSource:
+def make_source(
+    room: RoomConfig,
+    camera_id: str,
+    *,
+    clock: Clock | None = None,
+    stop: threading.Event | None = None,
+) -> FrameSource:
     """The (unopened) frame source of camera ``camera_id`` in ``room``. ``clock`` paces and
-    stamps simulated sources (wall time by default); other sources stamp their own frames."""
+    stamps simulated sources (wall time by default); other sources stamp their own frames.
+    ``stop``: the node's stop event, which ends a simulated source's wait on the clock for a
+    frame at once (a shared clock would otherwise let a stopping node wait out its grace);
+    other sources do not wait on the clock."""
     camera = room.camera(camera_id)
     source = camera.source
     resolution = tuple(camera.resolution_px)
     if isinstance(source, SimSource):
         from space.sources.sim import SimFrameSource
 
-        return SimFrameSource(room, camera_id, clock=clock)
+        return SimFrameSource(room, camera_id, clock=clock, stop=stop)
     if isinstance(source, FolderSource):
         from space.sources.folder import FolderFrameSource
 
