@@ -182,7 +182,7 @@ def test_demo_runs_the_room_to_its_summary_and_recording(
     assert alpha["identity_bound"] and alpha["samples"] >= 10
     # Far below what a timing or calibration fault gives (decimetres to metres). The fusion
     # publishes after each camera's bracket; which camera of an instant comes first varies
-    # from run to run, and so do the figures (RMS 8-26 mm here), hence the median as well.
+    # from run to run, and so do the figures, hence the median as well.
     truth = load_room(EXAMPLE_ROOM).robot("alpha")
     errors = [
         math.dist(p["position_m"], truth.position_m(p["timestamp_ns"] * 1e-9))
@@ -201,8 +201,15 @@ def test_demo_runs_the_room_to_its_summary_and_recording(
     for entity in ("/world/room", "/world/cameras/cam1", "/world/robots/alpha/trail",
                    "/world/truth/alpha/position", "/plots/error_mm/alpha"):  # fmt: skip
         assert entity in entities
+    # What the demo heard is in the recording, but for the brackets in flight when the nodes
+    # stopped: a camera's last one may reach the demo's listener and not the recorder, or
+    # the other way round.
     observations = observations_of(run.rrd)
-    assert len(observations) == sum(summary["observations"].values())
+    heard = sum(summary["observations"].values())
+    assert abs(len(observations) - heard) <= len(summary["observations"]), (
+        len(observations),
+        heard,
+    )
     assert len(run.position_messages()) == summary["positions"]
 
 
