@@ -429,14 +429,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _cli(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="space camera", description="Run one camera node.")
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    try:
-        return run(args)
-    except SpaceError as exc:
-        print(f"space camera: {exc}", file=sys.stderr)
-        return 2
+    from space.cli import run_module
+
+    return run_module("space camera", "Run one camera node.", add_arguments, run, argv)
 
 
 if __name__ == "__main__":

@@ -35,7 +35,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from space.config import RoomConfig, load_room
-from space.errors import SpaceError
 from space.geometry import CameraModel
 from space.messages import (
     FusionStatus,
@@ -339,14 +338,9 @@ def _settle(_node: FusionNode) -> None:
 
 
 def _cli(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="space fusion", description="Run the fusion node.")
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    try:
-        return run(args)
-    except SpaceError as exc:
-        print(f"space fusion: {exc}", file=sys.stderr)
-        return 2
+    from space.cli import run_module
+
+    return run_module("space fusion", "Run the fusion node.", add_arguments, run, argv)
 
 
 if __name__ == "__main__":

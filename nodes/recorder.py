@@ -227,12 +227,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 if __name__ == "__main__":
-    from space.errors import SpaceError
+    from space.cli import run_module
 
-    cli = argparse.ArgumentParser(prog="space record", description=__doc__.splitlines()[0])
-    add_arguments(cli)
-    try:
-        sys.exit(run(cli.parse_args()))
-    except SpaceError as exc:
-        print(f"space record: {exc}", file=sys.stderr)
-        sys.exit(2)
+    sys.exit(run_module("space record", __doc__.splitlines()[0], add_arguments, run))

@@ -26,7 +26,6 @@ from dataclasses import replace
 from pathlib import Path
 
 from space.config import load_room
-from space.errors import SpaceError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -63,14 +62,9 @@ def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
 
 
 def _cli(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="space router", description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    try:
-        return run(args)
-    except SpaceError as exc:
-        print(f"space router: {exc}", file=sys.stderr, flush=True)
-        return 2
+    from space.cli import run_module
+
+    return run_module("space router", __doc__.splitlines()[0], add_arguments, run, argv)
 
 
 if __name__ == "__main__":

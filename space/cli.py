@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from space.errors import SpaceError
@@ -229,6 +230,26 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
         fusion_bench.add_arguments(p)
         p.set_defaults(run=fusion_bench.run)
     return parser
+
+
+def run_module(
+    prog: str,
+    description: str,
+    add_arguments: Callable[[argparse.ArgumentParser], None],
+    run: Callable[[argparse.Namespace], int | None],
+    argv: list[str] | None = None,
+) -> int:
+    """A module's own ``python -m`` entry (the nodes, record, replay, bench fusion): parse its
+    options, run it, and make a user's mistake (SpaceError) one line on stderr and exit
+    status 2, as ``space`` does."""
+    parser = argparse.ArgumentParser(prog=prog, description=description)
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return int(run(args) or 0)
+    except SpaceError as exc:
+        print(f"{prog}: {exc}", file=sys.stderr, flush=True)
+        return 2
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -546,14 +546,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _cli(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="space demo", description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    args = parser.parse_args(argv)
+    from space.cli import run_module
+
     try:
-        return run(args)
-    except SpaceError as exc:
-        print(f"space demo: {exc}", file=sys.stderr)
-        return 2
+        return run_module("space demo", __doc__.splitlines()[0], add_arguments, run, argv)
     except KeyboardInterrupt:
         return 130
 

@@ -445,10 +445,6 @@ def run(args: argparse.Namespace) -> int:
 if __name__ == "__main__":
     import sys
 
-    cli = argparse.ArgumentParser(prog="space replay", description=__doc__.splitlines()[0])
-    add_arguments(cli)
-    try:
-        sys.exit(run(cli.parse_args()))
-    except SpaceError as exc:
-        print(f"space replay: {exc}", file=sys.stderr)
-        sys.exit(2)
+    from space.cli import run_module
+
+    sys.exit(run_module("space replay", __doc__.splitlines()[0], add_arguments, run))

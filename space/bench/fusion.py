@@ -951,10 +951,6 @@ if __name__ == "__main__":
     if len(sys.argv) == 4 and sys.argv[1] == "--relay":
         relay_main(sys.argv[2], sys.argv[3])
         sys.exit(0)
-    cli = argparse.ArgumentParser(prog="space bench fusion", description=__doc__.splitlines()[0])
-    add_arguments(cli)
-    try:
-        sys.exit(run(cli.parse_args()))
-    except SpaceError as exc:
-        print(f"space bench fusion: {exc}", file=sys.stderr)
-        sys.exit(2)
+    from space.cli import run_module
+
+    sys.exit(run_module("space bench fusion", __doc__.splitlines()[0], add_arguments, run))
