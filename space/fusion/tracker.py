@@ -319,7 +319,7 @@ class Tracker:
             result = self._estimates(self.time_ns, slice(None))
         else:
             result = self._estimates(self.time_ns, rows[tracks.confirmed[rows]])
-        born = self._births(bracket) if bracket.unassigned.any() else []
+        born = self._births(bracket)
         if born or not all_confirmed:
             died += self._prune_duplicates()
         self.last_association = Association(
