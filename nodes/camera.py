@@ -8,6 +8,11 @@ second (wall time) on ``.../status`` and, about once a second of capture time, a
 the bracket's longest exposure (PNG, at most 320 px wide: :mod:`space.preview`) on
 ``.../preview`` for viewers.
 
+Before its first bracket the node waits, up to ``NodeOptions.subscriber_wait_s`` (wall time),
+until its transport reports a subscriber of its observations: a Zenoh session that has not yet
+learnt of the room's subscribers drops what it publishes, and the first observation would be
+lost. With nobody listening it warns once and runs all the same.
+
 Faults never end the node: a source that cannot open, fails or disappears is retried with
 exponential backoff (state ``retrying``; after ``reopen_after`` failed captures in a row it is
 closed and opened again); frames the step cannot use (wrong size or type) count as errors with
@@ -56,8 +61,10 @@ log = logging.getLogger("space.camera")
 class NodeOptions:
     """Status period (s, wall time), retry backoff (initial and largest wait, s, doubling),
     failed captures in a row before the source is reopened, an optional number of brackets
-    after which the node ends (None: run until stopped), and previews per second of capture
-    time (0: none; a bracket's preview goes out when a period has passed since the last)."""
+    after which the node ends (None: run until stopped), previews per second of capture
+    time (0: none; a bracket's preview goes out when a period has passed since the last),
+    and how long to wait for a subscriber of the observations before the first bracket (s,
+    wall time; 0: only look)."""
 
     status_period_s: float = 1.0
     backoff_initial_s: float = 0.1
@@ -65,12 +72,15 @@ class NodeOptions:
     reopen_after: int = 3
     max_brackets: int | None = None
     preview_hz: float = 1.0
+    subscriber_wait_s: float = 3.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.preview_hz) and self.preview_hz >= 0):
             raise ConfigError(
                 f"preview rate {self.preview_hz!r} Hz: must be >= 0 (0 sends no previews)"
             )
+        if not (math.isfinite(self.subscriber_wait_s) and self.subscriber_wait_s >= 0):
+            raise ConfigError(f"subscriber wait {self.subscriber_wait_s!r} s: must be >= 0")
 
 
 @dataclass
@@ -190,6 +200,23 @@ class _Node:
         except Exception as exc:
             self.error(exc, self.stats.state)
 
+    def await_subscriber(self) -> None:
+        """Wait (bounded, or until stopped) for a subscriber of the observations; one warning
+        line if none comes, and the node goes on."""
+        wait_s = self.options.subscriber_wait_s
+        try:
+            found = self.transport.wait_for_subscribers(self.obs_key, wait_s, stop=self.stop)
+        except Exception as exc:  # the network may be down; the node goes on
+            log.warning("camera %s: no subscriber check: %s", self.camera.id, _one_line(exc))
+            return
+        if not found and not self.stop.is_set():
+            log.warning(
+                "camera %s: no subscriber of %s within %g s; publishing anyway",
+                self.camera.id,
+                self.obs_key,
+                wait_s,
+            )
+
     # --- the loop ----------------------------------------------------------------------------
 
     def bracket(self) -> None:
@@ -240,6 +267,7 @@ class _Node:
         period_ns = round(1e9 / rate) if rate else 0
         next_start_ns: int | None = None
         try:
+            self.await_subscriber()
             while not self.stop.is_set():
                 limit = self.options.max_brackets
                 if limit is not None and self.stats.brackets >= limit:

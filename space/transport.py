@@ -14,6 +14,11 @@ both ``robots/*/position`` and ``robots/alpha/position``). A callback or handler
 logged (the first, 10th, 100th, ... time per subscription) and counted in ``callback_errors``;
 the subscription lives on. Publishers are declared once per key and cached, so publishing
 costs microseconds (Zenoh batches only while its queue is busy, so latency stays low).
+
+``wait_for_subscribers(key, timeout_s)`` tells whether anyone subscribes to ``key``: a Zenoh
+session learns of remote subscribers some time after it opens (the router tells it), so a node
+whose first message matters waits on it before that message. The local bus knows its
+subscribers at once and answers without waiting.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ import json
 import logging
 import re
 import threading
+import time
 from collections.abc import Callable
 from typing import Protocol, Self
 
@@ -56,6 +62,10 @@ class Transport(Protocol):
     def declare_queryable(self, key_expr: str, handler: Handler) -> Closeable: ...
 
     def get(self, selector: str, timeout_s: float = 1.0) -> list[tuple[str, bytes]]: ...
+
+    def wait_for_subscribers(
+        self, key: str, timeout_s: float, *, stop: threading.Event | None = None
+    ) -> bool: ...
 
     def close(self) -> None: ...
 
@@ -160,6 +170,16 @@ class LocalBus(_Base):
                     callback(key, bytes(payload))
                 except Exception as exc:
                     guard.failed(exc)
+
+    def wait_for_subscribers(
+        self, key: str, timeout_s: float, *, stop: threading.Event | None = None
+    ) -> bool:
+        """Whether a subscriber's key expression intersects ``key`` now. Never waits:
+        delivery is synchronous and in-process, so a subscriber not here yet is not one
+        that is known elsewhere and on its way (``timeout_s`` and ``stop`` are ignored)."""
+        self._check_open()
+        ke = self._key(key)
+        return any(sub_ke.intersects(ke) for sub_ke, _, _ in list(self._subscribers))
 
     def _add(self, table: list, entry: tuple) -> _Handle:
         with self._lock:
@@ -282,6 +302,38 @@ class ZenohTransport(_Base):
     def publish(self, key: str, payload: bytes) -> None:
         publisher = self._publishers.get(key) or self._publisher(key)
         publisher.put(payload)
+
+    def wait_for_subscribers(
+        self, key: str, timeout_s: float, *, stop: threading.Event | None = None
+    ) -> bool:
+        """Declare (and cache) the publisher for ``key`` and wait up to ``timeout_s`` seconds
+        until Zenoh reports a subscriber matching it; True once one does, False at the
+        timeout or, within a tenth of a second, once ``stop`` is set. A message published
+        after True is routed to that subscriber."""
+        publisher = self._publishers.get(key) or self._publisher(key)
+        if publisher.matching_status.matching:
+            return True
+        matched = threading.Event()
+
+        def on_status(status: zenoh.MatchingStatus) -> None:
+            if status.matching:
+                matched.set()
+
+        listener = publisher.declare_matching_listener(on_status)
+        try:
+            # A change between the first look and the listener's declaration is not notified.
+            if publisher.matching_status.matching:
+                return True
+            deadline = time.monotonic() + timeout_s
+            while not (stop is not None and stop.is_set()):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                if matched.wait(left if stop is None else min(left, 0.1)):
+                    return True
+            return matched.is_set()
+        finally:
+            listener.undeclare()
 
     def _keep(self, entity: zenoh.Subscriber | zenoh.Queryable) -> _Handle:
         def undeclare() -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import signal
 import socket
@@ -318,6 +319,33 @@ def test_folder_replay_gives_the_observations_of_the_live_run(room_calibration, 
     assert replay.statuses[-1].state == "stopped"
 
 
+def test_a_node_nobody_listens_to_warns_once_and_runs(room_calibration, caplog):
+    room = room_calibration
+    bus = LocalBus()
+    statuses: list[bytes] = []
+    bus.subscribe(camera_status_key(room.room, "cam1"), lambda k, p: statuses.append(p))
+    source, clock = sim_source(room, "cam1")
+    with caplog.at_level(logging.WARNING, logger="space.camera"):
+        stats = main(room, "cam1", source=source, transport=bus, clock=clock,
+                     options=replace(FAST, max_brackets=2))  # fmt: skip
+    warned = [r.getMessage() for r in caplog.records if "no subscriber" in r.getMessage()]
+    assert warned == [
+        f"camera cam1: no subscriber of {observations_key(room.room, 'cam1')} within 3 s; "
+        "publishing anyway"
+    ]
+    assert stats.brackets == 2 and stats.errors == 0 and statuses
+    caplog.clear()
+    got = Recorder(bus, room.room, "cam1")
+    source, clock = sim_source(room, "cam1")
+    with caplog.at_level(logging.WARNING, logger="space.camera"):
+        main(room, "cam1", source=source, transport=bus, clock=clock,
+             options=replace(FAST, max_brackets=1))  # fmt: skip
+    assert not [r for r in caplog.records if "no subscriber" in r.getMessage()]
+    assert [o.sequence for o in got.observations] == [0]
+    with pytest.raises(ConfigError, match=r"subscriber wait -1\.0 s: must be >= 0"):
+        NodeOptions(subscriber_wait_s=-1.0)
+
+
 # ----------------------------------------------------------------------------- end to end
 
 
@@ -334,6 +362,60 @@ def test_sigint_and_sigterm_set_the_stop_event_instead_of_raising():
             os.kill(os.getpid(), sig)
             assert stop.wait(1)
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_the_first_observation_waits_for_a_subscriber_on_zenoh(room_calibration):
+    """A subscriber that comes while the node waits gets its first observation, sequence 0
+    (without the wait it is published, to nobody, as soon as its frames are rendered)."""
+    room = room_calibration
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    client = ZenohSettings(mode="client", connect=(endpoint,))
+    sequences: list[int] = []
+
+    def on_observation(key: str, payload: bytes) -> None:
+        sequences.append(decode(payload, Observation).sequence)
+
+    with (
+        open_transport(ZenohSettings(mode="router", listen=(endpoint,))),
+        open_transport(client) as listener,
+        open_transport(client) as bus,
+    ):
+        source, clock = sim_source(room, "cam2")
+        node = threading.Thread(target=main, args=(room, "cam2"), kwargs=dict(
+            source=source, transport=bus, clock=clock,
+            options=replace(FAST, max_brackets=2, subscriber_wait_s=30.0)))  # fmt: skip
+        node.start()
+        time.sleep(0.5)
+        listener.subscribe(observations_key(room.room, "cam2"), on_observation)
+        node.join(60)
+        assert not node.is_alive()
+        deadline = time.monotonic() + 5
+        while len(sequences) < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+    assert sequences == [0, 1]
+
+
+def test_a_stop_ends_the_wait_for_a_subscriber(room_calibration, caplog):
+    room = room_calibration
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    stop = threading.Event()
+    with (
+        open_transport(ZenohSettings(mode="router", listen=(endpoint,))),
+        open_transport(ZenohSettings(mode="client", connect=(endpoint,))) as bus,
+        caplog.at_level(logging.WARNING, logger="space.camera"),
+    ):
+        source, clock = sim_source(room, "cam3")
+        result: list = []
+        node = threading.Thread(target=lambda: result.append(main(
+            room, "cam3", source=source, transport=bus, clock=clock, stop_event=stop,
+            options=replace(FAST, subscriber_wait_s=600.0))))  # fmt: skip
+        node.start()
+        time.sleep(0.3)
+        stop.set()
+        node.join(10)
+        assert not node.is_alive()
+    assert result[0].brackets == 0 and result[0].errors == 0 and result[0].state == "stopped"
+    assert not [r for r in caplog.records if "no subscriber" in r.getMessage()]
 
 
 def test_node_process_on_loopback_zenoh_publishes_schema_valid_messages(room_calibration, tmp_path):

@@ -8,6 +8,7 @@ import selectors
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 
@@ -22,7 +23,7 @@ from space.messages import (
     observations_key,
     position_key,
 )
-from space.transport import LocalBus, TransportError, open_transport
+from space.transport import LocalBus, TransportError, ZenohTransport, open_transport
 
 # ----------------------------------------------------------------------------- LocalBus
 
@@ -142,6 +143,18 @@ def test_a_raising_handler_is_counted_and_other_queryables_still_answer() -> Non
     assert bus.callback_errors == 1
 
 
+def test_local_bus_knows_its_subscribers_at_once() -> None:
+    bus = LocalBus()
+    key = observations_key("t", "cam0")
+    assert bus.wait_for_subscribers(key, 5.0) is False
+    bus.subscribe(observations_key("t2", "cam0"), lambda k, p: None)
+    assert bus.wait_for_subscribers(key, 5.0) is False
+    handle = bus.subscribe(all_observations_key("t"), lambda k, p: None)
+    assert bus.wait_for_subscribers(key, 5.0) is True
+    handle.close()
+    assert bus.wait_for_subscribers(key, 5.0) is False
+
+
 def test_invalid_key_expressions_are_one_line_errors() -> None:
     bus = LocalBus()
     for bad in ("a//b", "a/**/**", "", "a/b/", "a?b"):
@@ -198,6 +211,57 @@ def test_zenoh_peers_on_loopback_deliver_count_callback_errors_and_answer_querie
         assert numbers == list(range(numbers[0], numbers[0] + len(numbers)))
         assert {k for k, _ in got} == {"space/t/a"}
         assert b.callback_errors >= 3
+
+
+def client(endpoint: str) -> ZenohTransport:
+    return open_transport(ZenohSettings(mode="client", connect=(endpoint,)))
+
+
+def test_waiting_for_subscribers_through_a_router() -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    key = observations_key("t", "cam0")
+    with (
+        open_transport(ZenohSettings(mode="router", listen=(endpoint,))),
+        client(endpoint) as pub,
+        client(endpoint) as sub,
+    ):
+        sub.subscribe(all_observations_key("t2"), lambda k, p: None)
+        assert pub.wait_for_subscribers(key, 0.3) is False, "another room's subscriber"
+        stopped = threading.Event()
+        stopped.set()
+        assert pub.wait_for_subscribers(key, 600.0, stop=stopped) is False
+        # A subscriber that comes while the publisher waits ends the wait.
+        late = threading.Timer(0.2, sub.subscribe, (all_observations_key("t"), lambda k, p: None))
+        late.start()
+        try:
+            assert pub.wait_for_subscribers(key, 10.0) is True
+        finally:
+            late.join()
+        assert pub.wait_for_subscribers(key, 0.0) is True
+        assert pub.wait_for_subscribers(observations_key("t", "cam1"), 10.0) is True
+        assert pub.wait_for_subscribers(key + "/extra", 0.1) is False
+
+
+def test_a_message_published_once_subscribers_are_reported_arrives() -> None:
+    """A session that has found no subscriber for its publisher drops puts until the router
+    tells it of one: a put right after a new subscription is lost (nearly every time on
+    loopback) unless the publisher first waits for the subscriber to be reported."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    key = observations_key("t", "cam0")
+
+    def first_message(pub: ZenohTransport, sub: ZenohTransport) -> list[bytes]:
+        assert pub.wait_for_subscribers(key, 0.1) is False
+        got: list[bytes] = []
+        sub.subscribe(all_observations_key("t"), lambda k, p: got.append(p))
+        assert pub.wait_for_subscribers(key, 10.0) is True
+        pub.publish(key, b"first")
+        wait_for(lambda: got, 5.0)
+        return got
+
+    with open_transport(ZenohSettings(mode="router", listen=(endpoint,))):
+        for attempt in range(5):
+            with client(endpoint) as pub, client(endpoint) as sub:
+                assert first_message(pub, sub) == [b"first"], f"attempt {attempt}"
 
 
 def test_client_without_a_router_fails_with_one_line() -> None:
