@@ -35,6 +35,8 @@ from importlib import resources
 from types import MappingProxyType
 from typing import Any, ClassVar, NamedTuple, TypeVar
 
+import orjson
+
 from space.errors import SpaceError
 
 ENCODING = "application/json"
@@ -660,17 +662,32 @@ def _field_names(cls: type) -> tuple[str, ...]:
 
 
 def _build(cls: type, data: Any) -> Any:
+    """A ``cls`` from its JSON object: each field checked once, straight from ``data`` (the
+    dataclass constructor would set every field and then ``__post_init__`` set it again)."""
     if not isinstance(data, dict):
         raise _bad("", "a JSON object", data)
-    kwargs = {}
+    checks = cls._checks
+    values = {}
     for name, default in _init_fields(cls):
         if name in data:
-            kwargs[name] = data[name]
+            value = data[name]
         elif default is not MISSING:  # an optional field added in a minor version
-            kwargs[name] = default
+            value = default
         else:
             raise MessageError("invalid_field", "missing required field", name)
-    return cls(**kwargs)
+        check = checks.get(name)
+        values[name] = value if check is None else check(value, name)
+    msg = object.__new__(cls)
+    msg.__dict__.update(values)
+    msg.__dict__.update(_fixed_fields(cls))
+    msg._check_consistency()
+    return msg
+
+
+@functools.cache
+def _fixed_fields(cls: type) -> tuple[tuple[str, Any], ...]:
+    """(name, value) of the fields a message sets itself (its ``schema``)."""
+    return tuple((f.name, f.default) for f in fields(cls) if not f.init)
 
 
 _SCALARS = (float, int, str, bool)
@@ -694,24 +711,58 @@ def to_json_object(msg: Message) -> dict[str, Any]:
     return {"schema": obj.pop("schema"), **obj}
 
 
+def _wire_object(msg: _Validated) -> dict[str, Any]:
+    """``msg`` as orjson serialises it: ``schema`` first, mappings as dicts; tuples and nested
+    messages (dataclasses of finite numbers, strings and tuples) are left to orjson."""
+    obj = {"schema": msg.schema}
+    for name in _wire_fields(type(msg)):
+        value = getattr(msg, name)
+        obj[name] = dict(value) if isinstance(value, Mapping) else value
+    return obj
+
+
+@functools.cache
+def _wire_fields(cls: type) -> tuple[str, ...]:
+    return tuple(name for name in _field_names(cls) if name != "schema")
+
+
 def encode(msg: Message) -> bytes:
-    """``msg`` as compact UTF-8 JSON; MessageError(non_finite) if a number is NaN or infinite."""
+    """``msg`` as compact UTF-8 JSON; MessageError(non_finite) if a number is NaN or infinite.
+
+    orjson takes a tenth of the standard library's time (which was most of the fusion node's
+    cost per position) but writes NaN as null: output with a null is checked again by the
+    standard library's encoder, which refuses NaN (validated messages never hold one)."""
     if not isinstance(msg, _Validated) or not hasattr(msg, "schema"):
         raise MessageError("unknown_schema", f"{type(msg).__name__} is not a message type")
-    try:
-        text = _ENCODER.encode(to_json_object(msg))
-    except ValueError as exc:
-        raise MessageError("non_finite", str(exc), context=msg.schema) from None
-    return text.encode("utf-8")
+    payload = orjson.dumps(_wire_object(msg))
+    if b"null" in payload:
+        try:
+            _STRICT_ENCODER.encode(to_json_object(msg))
+        except ValueError as exc:
+            raise MessageError("non_finite", str(exc), context=msg.schema) from None
+    return payload
 
 
 def _refuse_constant(name: str) -> Any:
     raise MessageError("non_finite", f"{name} is not a finite number")
 
 
-# One encoder and decoder for every message (json.dumps/loads with options build new ones).
-_ENCODER = json.JSONEncoder(allow_nan=False, separators=(",", ":"))
+# The standard library's decoder reads what orjson refuses (NaN and Infinity, integers beyond
+# 64 bits, lone surrogates), so that such input gets its exact reason.
 _DECODER = json.JSONDecoder(parse_constant=_refuse_constant)
+_STRICT_ENCODER = json.JSONEncoder(allow_nan=False)
+
+
+def _parse(payload: bytes | bytearray | memoryview | str) -> Any:
+    try:
+        return orjson.loads(payload)
+    except orjson.JSONDecodeError:
+        pass
+    try:
+        text = payload if isinstance(payload, str) else bytes(payload).decode("utf-8")
+        return _DECODER.decode(text)
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise MessageError("malformed_json", f"not UTF-8 JSON: {exc}") from None
 
 
 def decode(payload: bytes | bytearray | memoryview | str, expected: type[M] | None = None) -> Any:
@@ -721,11 +772,7 @@ def decode(payload: bytes | bytearray | memoryview | str, expected: type[M] | No
     Raises MessageError with ``reason`` malformed_json, unknown_schema, unsupported_version,
     invalid_field or non_finite.
     """
-    try:
-        text = payload if isinstance(payload, str) else bytes(payload).decode("utf-8")
-        data = _DECODER.decode(text)
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
-        raise MessageError("malformed_json", f"not UTF-8 JSON: {exc}") from None
+    data = _parse(payload)
     if not isinstance(data, dict):
         raise MessageError("malformed_json", f"expected a JSON object, got {type(data).__name__}")
     schema = data.get("schema")

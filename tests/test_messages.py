@@ -356,6 +356,20 @@ def test_decode_reasons() -> None:
     )
 
 
+def test_what_the_fast_parser_refuses_is_read_as_the_standard_library_reads_it() -> None:
+    good = wire(observation())
+    huge = decode(json.dumps({**good, "sequence": 2**70}))  # beyond 64-bit integers
+    assert huge.sequence == 2**70 and huge == dataclasses.replace(observation(), sequence=2**70)
+    assert reason_of(json.dumps({**good, "camera": "cam\ud800"})) == "invalid_field"
+    assert decode(json.dumps(good, indent=2)) == observation()  # spaces and newlines
+
+
+def test_nested_messages_are_written_with_exactly_their_fields() -> None:
+    obj = json.loads(encode(observation()))
+    assert obj == to_json_object(observation())
+    assert list(obj["spots"][0]) == [f.name for f in dataclasses.fields(Spot)]
+
+
 def test_invalid_fields_are_named_with_their_path() -> None:
     obj = wire(observation())
     obj["spots"][1]["ray_world"] = [0.0, 1.0]
