@@ -77,6 +77,23 @@ def measure(
     return _measure_vector(view, positions_m, emitter_axis, pattern)
 
 
+def measure_rows(
+    view: CameraView,
+    positions_m: np.ndarray,
+    emitter_axis: np.ndarray,
+    pattern: Callable[[np.ndarray], np.ndarray] | None,
+) -> tuple[list[tuple[float, float, float]], np.ndarray, list[bool]]:
+    """:func:`measure` with the predictions and visibilities as Python lists (T rows of
+    (u px, v px, range m), T bools) and the Jacobian (T, 3, 3) as an array, for callers
+    that go on in plain floats."""
+    pattern = default_pattern() if pattern is None else pattern
+    if isinstance(pattern, EmitterPattern) and positions_m.shape[0] <= _SCALAR_MAX_TRACKS:
+        h, J, visible = _measure_lists(view, positions_m, emitter_axis, pattern.m)
+        return h, np.array(J).reshape(len(h), 3, 3), visible
+    h, J, visible = _measure_vector(view, positions_m, emitter_axis, pattern)
+    return [tuple(row) for row in h.tolist()], J, visible.tolist()
+
+
 def _measure_vector(view, positions_m, emitter_axis, pattern):
     rel = positions_m - view.centre_m
     cam = rel @ view.R_cam_from_world.T
@@ -108,6 +125,14 @@ def _measure_vector(view, positions_m, emitter_axis, pattern):
 
 def _measure_scalar(view, positions_m, emitter_axis, exponent):
     """The same model in Python floats, one track at a time (see module docstring)."""
+    h, J, visible = _measure_lists(view, positions_m, emitter_axis, exponent)
+    n = len(h)
+    return np.array(h).reshape(n, 3), np.array(J).reshape(n, 3, 3), np.array(visible, dtype=bool)
+
+
+def _measure_lists(view, positions_m, emitter_axis, exponent):
+    """:func:`_measure_scalar` before its arrays: rows (u, v, range), the Jacobians' entries
+    flat (9 per track) and visibilities."""
     (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = view.rows
     ox, oy, oz = view.centre
     ex, ey, ez = emitter_axis.tolist()
@@ -146,7 +171,7 @@ def _measure_scalar(view, positions_m, emitter_axis, exponent):
             gz = (rz * inv_d) * (inv_d * rng) + rng * g * (ez + cos * rz * inv_d)
         else:
             gx, gy, gz = rx * inv_d * factor, ry * inv_d * factor, rz * inv_d * factor
-        h += (u, v, rng)
+        h.append((u, v, rng))
         J += (
             ja * a0 + jb * b0 + je * c0,
             ja * a1 + jb * b1 + je * c1,
@@ -161,5 +186,4 @@ def _measure_scalar(view, positions_m, emitter_axis, exponent):
         visible.append(
             zc > 1e-6 and r2 <= max_r2 and -0.5 <= u < u_max and -0.5 <= v < v_max and cos > 0.0
         )
-    n = len(visible)
-    return np.array(h).reshape(n, 3), np.array(J).reshape(n, 3, 3), np.array(visible, dtype=bool)
+    return h, J, visible

@@ -37,7 +37,7 @@ from scipy.stats import chi2
 
 from space.fusion.births import Births
 from space.fusion.errors import FusionError
-from space.fusion.measurement import CameraView, measure
+from space.fusion.measurement import CameraView, measure_rows
 from space.fusion.motion import ProcessNoise, TrackStates, process_noise, transition
 from space.fusion.range_model import default_pattern
 from space.geometry import CameraModel
@@ -194,25 +194,40 @@ class Association(NamedTuple):
 @dataclass
 class _Bracket:
     """One bracket being applied: its camera, capture time, how far it lags the tracker
-    (s, for retrodiction), the spots as arrays and which are still unassigned; ``h``, ``J``
-    and ``HP`` the tracks' predicted measurements, their Jacobians w.r.t. position and the
+    (s, for retrodiction), the spots as rows (u, v, range, their three variances, ranged)
+    and which are still unassigned (``left`` of them); ``h``, ``J`` and ``HP`` the tracks'
+    predicted measurements (rows (u, v, range)), their Jacobians w.r.t. position and the
     measurement Jacobian times the state covariance, in this camera; ``unresolved`` (T,)
-    the tracks another track's IRED blends with in this camera."""
+    the tracks another track's IRED blends with in this camera. The few tracks and spots
+    of a room go through plain Python lists; :meth:`arrays` and :meth:`h_array` give the
+    same as arrays where many are handled at once."""
 
     camera: CameraView
     timestamp_ns: int
     retro_s: float
-    z: np.ndarray
-    variance: np.ndarray
-    ranged: np.ndarray
-    unassigned: np.ndarray = field(init=False)
-    h: np.ndarray | None = None
+    spots: list[tuple[float, float, float, float, float, float, bool]]
+    unassigned: list[bool] = field(init=False)
+    left: int = field(init=False)
+    h: list[tuple[float, float, float]] | None = None
     J: np.ndarray | None = None
     HP: np.ndarray | None = None
-    unresolved: np.ndarray | None = None
+    unresolved: list[bool] | None = None
+    _arrays: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def __post_init__(self) -> None:
-        self.unassigned = np.ones(self.z.shape[0], dtype=bool)
+        self.left = len(self.spots)
+        self.unassigned = [True] * self.left
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The spots' measurements z (S, 3) [u, v, range], variances (S, 3), ranged (S,)."""
+        if self._arrays is None:
+            table = np.array(self.spots, dtype=np.float64).reshape(-1, 7)
+            self._arrays = table[:, :3], table[:, 3:6], table[:, 6] > 0
+        return self._arrays
+
+    def h_array(self) -> np.ndarray:
+        """The tracks' predicted measurements (T, 3)."""
+        return np.array(self.h, dtype=np.float64).reshape(-1, 3)
 
 
 class Tracker:
@@ -249,6 +264,8 @@ class Tracker:
         self._q = ProcessNoise(np.array([config.accel_noise_m_s2**2] * 2 + [vertical**2]))
         self._pattern = config.emitter_pattern or default_pattern()
         self._timeout_ns = int(config.timeout_s * 1e9)
+        self._oldest_ns = 2**62  # at most the oldest last update of a live track
+        self._all_confirmed = True  # every live track confirmed
         self._manoeuvre_noise = process_noise(
             config.manoeuvre_window_s, config.manoeuvre_accel_m_s2**2
         )
@@ -287,7 +304,7 @@ class Tracker:
         if camera is None:
             raise FusionError(f"tracker: unknown camera {camera_id!r}")
         timestamp_ns = int(timestamp_ns)
-        z, variance, ranged = self._measurements(camera_id, spots)
+        measured = self._measurements(camera_id, spots)
         if self.time_ns is None:
             self.time_ns = timestamp_ns
         lag_s = (self.time_ns - timestamp_ns) * 1e-9
@@ -301,24 +318,31 @@ class Tracker:
             self._tracks.predict(-lag_s, self._q)
             self.time_ns = timestamp_ns
         tracks = self._tracks
-        bracket = _Bracket(camera, timestamp_ns, retro_s, z, variance, ranged)
-        rows, expected = _NO_ROWS, ()
-        if tracks.ids.size:
+        bracket = _Bracket(camera, timestamp_ns, retro_s, measured)
+        rows: list[int] = []
+        expected: tuple[int, ...] = ()
+        seen: list[int] = []
+        n_tracks = tracks.ids.size
+        if n_tracks:
             S, visible = self._predict_measurements(bracket)
-            if z.shape[0]:
+            if measured:
                 rows = self._assign_all(bracket, S)
-                visible[rows] = False
-                if rows.size and self._height_prior is not None:
-                    self._hold_height(rows)
-            visible &= ~bracket.unresolved
-            expected = tuple(tracks.ids[visible].tolist())
-        clear = rows if bracket.unresolved is None else rows[~bracket.unresolved[rows]]
-        seen = tracks.ids[clear].tolist()
-        all_confirmed = bool(tracks.confirmed.all())
-        if all_confirmed and rows.size == tracks.ids.size:
+                if rows and self._height_prior is not None:
+                    self._hold_height(np.array(rows, dtype=np.int64))
+            ids, unresolved = tracks.ids.tolist(), bracket.unresolved
+            taken = set(rows)
+            expected = tuple(
+                ids[t]
+                for t in range(n_tracks)
+                if visible[t] and not unresolved[t] and t not in taken
+            )
+            seen = [ids[t] for t in rows if not unresolved[t]]
+        all_confirmed = self._all_confirmed
+        if all_confirmed and len(rows) == n_tracks:
             result = self._estimates(self.time_ns, slice(None))
         else:
-            result = self._estimates(self.time_ns, rows[tracks.confirmed[rows]])
+            confirmed = tracks.confirmed.tolist()
+            result = self._estimates(self.time_ns, [t for t in rows if confirmed[t]])
         born = self._births(bracket)
         if born or not all_confirmed:
             died += self._prune_duplicates()
@@ -339,14 +363,14 @@ class Tracker:
         alive = (now_ns - tracks.last_ns) * 1e-9 <= self.config.timeout_s
         if not include_tentative:
             alive &= tracks.confirmed
-        return self._estimates(now_ns, np.nonzero(alive)[0])
+        return self._estimates(now_ns, np.nonzero(alive)[0].tolist())
 
     # -- steps -----------------------------------------------------------------------------
 
     def _measurements(
         self, camera_id: str, spots: Sequence[Spot]
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Spots -> measurements z (S, 3) [u, v, range], variances (S, 3), ranged (S,)."""
+    ) -> list[tuple[float, float, float, float, float, float, bool]]:
+        """Spots -> rows (u px, v px, range m, the three variances, whether ranged)."""
         ignored = self.config.range_ignored_flags
         rows = []
         isfinite = math.isfinite
@@ -355,33 +379,36 @@ class Tracker:
             sigma, r, sigma_r = float(spot.sigma_px), spot.range_m, spot.sigma_range_m
             ok = isfinite(u) and isfinite(v) and isfinite(sigma) and sigma > 0
             if r is None or sigma_r is None or (spot.flags and not ignored.isdisjoint(spot.flags)):
-                rows.append((u, v, 0.0, sigma * sigma, sigma * sigma, _UNRANGED_VARIANCE, 0.0))
+                rows.append((u, v, 0.0, sigma * sigma, sigma * sigma, _UNRANGED_VARIANCE, False))
             else:
                 ok = ok and isfinite(r) and isfinite(sigma_r) and r > 0 and sigma_r > 0
-                rows.append((u, v, r, sigma * sigma, sigma * sigma, sigma_r * sigma_r, 1.0))
+                r, sigma_r = float(r), float(sigma_r)
+                rows.append((u, v, r, sigma * sigma, sigma * sigma, sigma_r * sigma_r, True))
             if not ok:
                 raise FusionError(
                     f"tracker: camera {camera_id!r} spot {len(rows) - 1} has a non-finite or "
                     "non-positive pixel, sigma or range"
                 )
-        table = np.array(rows, dtype=np.float64).reshape(-1, 7)
-        z, variance, ranged = table[:, :3], table[:, 3:6], table[:, 6] > 0
-        return z, variance, ranged
+        return rows
 
     def _expire(self, now_ns: int) -> list[int]:
         tracks = self._tracks
-        if not tracks.ids.size or now_ns - int(tracks.last_ns.min()) <= self._timeout_ns:
+        if now_ns - self._oldest_ns <= self._timeout_ns or not tracks.ids.size:
+            return []
+        self._oldest_ns = int(tracks.last_ns.min())  # last updates only grow: a lower bound
+        if now_ns - self._oldest_ns <= self._timeout_ns:
             return []
         dead = now_ns - tracks.last_ns > self._timeout_ns
         died = tracks.ids[dead].tolist()
         tracks.keep(~dead)
+        self._all_confirmed = bool(tracks.confirmed.all())
         for track_id in died:
             self._track_cameras.pop(track_id, None)
         return died
 
-    def _predict_measurements(self, bracket: _Bracket) -> tuple[np.ndarray, np.ndarray]:
+    def _predict_measurements(self, bracket: _Bracket) -> tuple[np.ndarray, list[bool]]:
         """Fill the bracket's predictions (``h``, ``J``, ``HP``) for every track; returns
-        the innovation covariances without measurement noise S (T, 3, 3) and visibility (T,).
+        the innovation covariances without measurement noise S (T, 3, 3) and visibility (T).
 
         A late bracket measures the retrodicted position p − Δ·v, so H = [J, −Δ·J], and the
         process noise over Δ adds to S."""
@@ -389,8 +416,8 @@ class Tracker:
         position = tracks.x[:, :3]
         if retro_s > 0:
             position = position - retro_s * tracks.x[:, 3:]
-        bracket.h, J, visible = measure(bracket.camera, position, self._axis, self._pattern)
-        bracket.unresolved = _blended(bracket.h[:, :2], visible, self.config.resolve_px)
+        bracket.h, J, visible = measure_rows(bracket.camera, position, self._axis, self._pattern)
+        bracket.unresolved = _blended(bracket.h, visible, self.config.resolve_px)
         bracket.J = J
         bracket.HP = _times_covariance(J, tracks.P, retro_s)
         S = _innovation(bracket.HP, J, retro_s)
@@ -399,7 +426,7 @@ class Tracker:
             S = S + _innovation(_times_covariance(J, noise, retro_s), J, retro_s)
         return S, visible
 
-    def _assign_all(self, bracket: _Bracket, S: np.ndarray) -> np.ndarray:
+    def _assign_all(self, bracket: _Bracket, S: np.ndarray) -> list[int]:
         """Associate the bracket's spots and update the tracks that take one, in up to three
         passes; returns the updated rows. The later passes run only for spots left over:
         1. pixel and range together, every track;
@@ -410,58 +437,77 @@ class Tracker:
            brakes or turns hard keeps its track instead of spawning a new one.
         """
         tracks = self._tracks
-        everyone = np.arange(tracks.ids.size)
+        everyone = list(range(tracks.ids.size))
         updated = self._assign(bracket, everyone, S, with_range=True)
-        if bracket.unassigned.any():
-            rest = np.setdiff1d(everyone, updated)
-            if rest.size:
-                more = self._assign(bracket, rest, S[rest], with_range=False)
-                updated = np.concatenate([updated, more])
-        if bracket.unassigned.any():
-            rest = np.setdiff1d(np.nonzero(tracks.confirmed)[0], updated)
-            if rest.size:
-                updated = np.concatenate([updated, self._assign_manoeuvring(bracket, rest)])
+        if bracket.left:
+            done = set(updated)
+            rest = [t for t in everyone if t not in done]
+            if rest:
+                updated = updated + self._assign(bracket, rest, S[rest], with_range=False)
+        if bracket.left:
+            done = set(updated)
+            confirmed = tracks.confirmed.tolist()
+            rest = [t for t in everyone if confirmed[t] and t not in done]
+            if rest:
+                updated = updated + self._assign_manoeuvring(bracket, rest)
         return updated
 
     def _assign(
         self,
         bracket: _Bracket,
-        rows: np.ndarray,
+        rows: list[int],
         S: np.ndarray,
         with_range: bool,
         HP: np.ndarray | None = None,
-    ) -> np.ndarray:
+    ) -> list[int]:
         """Associate the still unassigned spots to tracks ``rows`` (whose innovation
         covariances without measurement noise are ``S`` and, if not the bracket's, H·P
         ``HP``) and update the tracks that take one; marks those spots and returns the
         updated rows."""
-        first = with_range and rows.size == self._tracks.ids.size
-        if first:  # every spot and every track: no subsets to gather
-            cols = np.arange(bracket.z.shape[0])
-            ids, h, z = self._tracks.ids, bracket.h, bracket.z
-            variance, ranged = bracket.variance, bracket.ranged
+        tracks = self._tracks
+        n_tracks = tracks.ids.size
+        first = with_range and len(rows) == n_tracks
+        if first:  # every spot and every track
+            cols = list(range(len(bracket.spots)))
         else:
-            cols = np.nonzero(bracket.unassigned)[0]
-            ids, h, z = self._tracks.ids[rows], bracket.h[rows], bracket.z[cols]
-            variance, ranged = bracket.variance[cols], bracket.ranged[cols]
+            cols = [k for k, free in enumerate(bracket.unassigned) if free]
+        if len(rows) * len(cols) <= _SCALAR_MAX_PAIRS:
+            picked_local, spots, S_inv, nu = self._associate_scalar(
+                bracket, rows, S, cols, with_range, tracks.ids if first else tracks.ids[rows]
+            )
+        else:
+            picked_local, spots, S_inv, nu = self._associate_arrays(
+                bracket, rows, S, cols, with_range
+            )
+        if not picked_local:
+            return []
+        picked = [rows[t] for t in picked_local]
+        # Every track updated (the usual bracket): plain slicing instead of gathering.
+        index = slice(None) if len(picked) == n_tracks else np.array(picked, dtype=np.int64)
+        HP = bracket.HP[index] if HP is None else HP[picked_local]
+        self._correct(index, HP, S_inv, nu, bracket.camera.model.id, bracket.timestamp_ns)
+        for k in spots:
+            bracket.unassigned[cols[k]] = False
+        bracket.left -= len(spots)
+        return picked
+
+    def _associate_arrays(self, bracket, rows, S, cols, with_range):
+        """:meth:`_associate` on the bracket's spots ``cols`` and tracks ``rows`` (lists);
+        returns the picked pairs' local track and spot indices as lists."""
+        z, variance, ranged = bracket.arrays()
+        ids, h = self._tracks.ids[rows], bracket.h_array()[rows]
+        z, variance, ranged = z[cols], variance[cols], ranged[cols]
         if not with_range:
             variance = variance.copy()
             variance[:, 2] = _UNRANGED_VARIANCE
             ranged = np.zeros_like(ranged)
+        unresolved = np.array(bracket.unresolved, dtype=bool)[rows]
         picked, spots, S_inv, nu = self._associate(
-            ids, bracket.timestamp_ns, h, S, z, variance, ranged, bracket.unresolved[rows]
+            ids, bracket.timestamp_ns, h, S, z, variance, ranged, unresolved
         )
-        if not picked.size:
-            return _NO_ROWS
-        picked_local, picked = picked, rows[picked]
-        # Every track updated (the usual bracket): plain slicing instead of gathering.
-        index = slice(None) if picked.size == self._tracks.ids.size else picked
-        HP = bracket.HP[index] if HP is None else HP[picked_local]
-        self._correct(index, HP, S_inv, nu, bracket.camera.model.id, bracket.timestamp_ns)
-        bracket.unassigned[cols[spots]] = False
-        return picked
+        return picked.tolist(), spots.tolist(), S_inv, nu
 
-    def _assign_manoeuvring(self, bracket: _Bracket, rows: np.ndarray) -> np.ndarray:
+    def _assign_manoeuvring(self, bracket: _Bracket, rows: list[int]) -> list[int]:
         """Pass 3 of ``_assign_all``: tracks that take a spot keep the inflated covariance."""
         tracks, retro_s = self._tracks, bracket.retro_s
         saved = tracks.P[rows].copy()
@@ -474,8 +520,10 @@ class Tracker:
             S = S + _innovation(_times_covariance(J, noise, retro_s), J, retro_s)
         tracks.P[rows] = P
         picked = self._assign(bracket, rows, S, with_range=False, HP=HP)
-        untouched = ~np.isin(rows, picked)
-        tracks.P[rows[untouched]] = saved[untouched]
+        taken = set(picked)
+        untouched = [k for k, t in enumerate(rows) if t not in taken]
+        if untouched:
+            tracks.P[[rows[k] for k in untouched]] = saved[untouched]
         return picked
 
     def _associate(self, track_ids, timestamp_ns, h, S, z, variance, ranged, unresolved):
@@ -483,12 +531,8 @@ class Tracker:
         the inverse innovation covariance (k, 3, 3) and the innovation (k, 3). Pairs with an
         ``unresolved`` track (T,) take the blended spot's loose pixel and no range.
 
-        A room's few tracks and spots go through :meth:`_associate_scalar`, the same in
-        plain floats (numpy's per-call cost dominates arrays this small)."""
-        if h.shape[0] * z.shape[0] <= _SCALAR_MAX_PAIRS:
-            return self._associate_scalar(
-                track_ids, timestamp_ns, h, S, z, variance, ranged, unresolved
-            )
+        A room's few tracks and spots go through :meth:`_associate_scalar` instead, the same
+        in plain floats (numpy's per-call cost dominates arrays this small)."""
         nu = z[None, :, :] - h[:, None, :]
         nu[..., 2] *= ranged
         if unresolved.any():
@@ -529,16 +573,19 @@ class Tracker:
                 S_inv[loose] = np.linalg.inv(S_all[k, c] + inflate[:, :, None] * _EYE3)
         return rows, cols, S_inv, nu[rows, cols]
 
-    def _associate_scalar(self, track_ids, timestamp_ns, h, S, z, variance, ranged, unresolved):
-        """:meth:`_associate` for a few pairs, in plain floats: the innovation covariance of
-        each pair is S + diag(R), inverted in closed form (it is symmetric 3 × 3)."""
-        n_tracks, n_spots = h.shape[0], z.shape[0]
+    def _associate_scalar(self, bracket, rows, S, cols, with_range, track_ids):
+        """:meth:`_associate` for a few pairs, in plain floats: the bracket's spots ``cols``
+        and tracks ``rows`` (lists, ``track_ids`` their ids), without the spots' ranges
+        unless ``with_range``. The innovation covariance of each pair is S + diag(R),
+        inverted in closed form (it is symmetric 3 × 3). Returns the picked pairs' local
+        track and spot indices as lists."""
+        n_tracks, n_spots = len(rows), len(cols)
         loose = (0.5 * self.config.resolve_px) ** 2
         S_rows = S.reshape(n_tracks, 9).tolist()
-        h_rows, z_rows, v_rows = h.tolist(), z.tolist(), variance.tolist()
-        ranged_spots, blended = ranged.tolist(), unresolved.tolist()
+        predicted, unresolved = bracket.h, bracket.unresolved
+        spot_rows = [bracket.spots[k] for k in cols]
         off = (
-            np.asarray(self._known_off(track_ids, timestamp_ns), dtype=bool).tolist()
+            np.asarray(self._known_off(track_ids, bracket.timestamp_ns), dtype=bool).tolist()
             if self._known_off is not None
             else [False] * n_tracks
         )
@@ -548,18 +595,19 @@ class Tracker:
             if off[t]:
                 continue
             s00, s01, s02, _, s11, s12, _, _, s22 = S_rows[t]
-            hu, hv, hr = h_rows[t]
+            hu, hv, hr = predicted[rows[t]]
+            blended = unresolved[rows[t]]
             for k in range(n_spots):
-                ru, rv, rr = v_rows[k]
-                pair_ranged = ranged_spots[k]
-                if blended[t]:
+                zu, zv, zr, ru, rv, rr, pair_ranged = spot_rows[k]
+                if not with_range:
+                    rr, pair_ranged = _UNRANGED_VARIANCE, False
+                if blended:
                     ru, rv, rr, pair_ranged = (
                         max(ru, loose),
                         max(rv, loose),
                         _UNRANGED_VARIANCE,
                         False,
                     )
-                zu, zv, zr = z_rows[k]
                 x, y = zu - hu, zv - hv
                 w = zr - hr if pair_ranged else 0.0
                 a, d, f = s00 + ru, s11 + rv, s22 + rr
@@ -574,7 +622,7 @@ class Tracker:
                     pairs[t, k] = (q, (ia, ib, ic, idd, ie, iff), det, (x, y, w), (ru, rv, rr),
                                    pair_ranged)  # fmt: skip
         if not pairs:
-            return _NO_ROWS, _NO_ROWS, None, None
+            return [], [], None, None
         keys = list(pairs)
         track_rows = [t for t, _ in keys]
         spot_cols = [k for _, k in keys]
@@ -599,9 +647,9 @@ class Tracker:
             inverses.append((ia / det, ib / det, ic / det, ib / det, idd / det, ie / det,
                              ic / det, ie / det, iff / det))  # fmt: skip
             innovations.append(nu)
-        rows = np.array([t for t, _ in keys], dtype=np.int64)
-        cols = np.array([k for _, k in keys], dtype=np.int64)
-        return rows, cols, np.array(inverses).reshape(-1, 3, 3), np.array(innovations)
+        picked = [t for t, _ in keys]
+        spots = [k for _, k in keys]
+        return picked, spots, np.array(inverses).reshape(-1, 3, 3), np.array(innovations)
 
     @staticmethod
     def _best_pairs(S_all, d2, allowed, ranged) -> tuple[np.ndarray, np.ndarray]:
@@ -624,21 +672,27 @@ class Tracker:
         innovations ``nu`` (k, 3) whose inverse covariances are ``S_inv`` (k, 3, 3); ``HP``
         (k, 3, 6) is the measurement Jacobian times the tracks' covariance."""
         tracks = self._tracks
-        P = tracks.P[rows]
         gain = HP.transpose(0, 2, 1) @ S_inv
         tracks.x[rows] += (gain @ nu[:, :, None])[:, :, 0]
-        P = P - gain @ HP
-        tracks.P[rows] = 0.5 * (P + P.transpose(0, 2, 1))
-        hits = tracks.hits[rows] + 1
-        tracks.hits[rows] = hits
-        if not tracks.confirmed.all():
-            tracks.confirmed[rows] |= hits >= self.config.confirm_hits
+        P = tracks.P[rows] - gain @ HP
+        P += P.transpose(0, 2, 1)
+        P *= 0.5
+        tracks.P[rows] = P
+        tracks.hits[rows] += 1
+        if not self._all_confirmed:
+            tracks.confirmed[rows] |= tracks.hits[rows] >= self.config.confirm_hits
+            self._all_confirmed = bool(tracks.confirmed.all())
         if timestamp_ns >= self.time_ns:
             tracks.last_ns[rows] = timestamp_ns
         else:  # a late bracket: never move the last update back
             tracks.last_ns[rows] = np.maximum(tracks.last_ns[rows], timestamp_ns)
+        track_cameras = self._track_cameras
         for track_id in tracks.ids[rows].tolist():
-            self._track_cameras.setdefault(track_id, {})[camera_id] = timestamp_ns
+            cameras = track_cameras[track_id]
+            new = camera_id not in cameras
+            cameras[camera_id] = timestamp_ns
+            if new:  # kept in camera order, as estimates name them
+                track_cameras[track_id] = dict(sorted(cameras.items()))
 
     def _hold_height(self, rows: np.ndarray) -> None:
         """Pull tracks ``rows`` whose height σ exceeds ``height_sigma_m`` back to their prior
@@ -662,15 +716,12 @@ class Tracker:
 
     def _births(self, bracket: _Bracket) -> list[int]:
         """New tentative tracks from the unassigned spots; returns their ids."""
-        if not bracket.unassigned.any():
+        if not bracket.left:
             return []
-        idx = bracket.unassigned
+        idx = [k for k, free in enumerate(bracket.unassigned) if free]
+        z, variance, ranged = bracket.arrays()
         starts = self._birth.from_spots(
-            bracket.camera,
-            bracket.timestamp_ns,
-            bracket.z[idx],
-            bracket.variance[idx],
-            bracket.ranged[idx],
+            bracket.camera, bracket.timestamp_ns, z[idx], variance[idx], ranged[idx]
         )
         return [
             self._spawn(
@@ -689,6 +740,8 @@ class Tracker:
         track_id = self._next_id
         self._next_id += 1
         self._tracks.add(track_id, x, P, timestamp_ns, self.config.confirm_hits <= 1)
+        self._oldest_ns = min(self._oldest_ns, timestamp_ns)
+        self._all_confirmed = self._all_confirmed and self.config.confirm_hits <= 1
         self._track_cameras[track_id] = {camera_id: timestamp_ns}
         return track_id
 
@@ -711,14 +764,15 @@ class Tracker:
             return []
         died = tracks.ids[drop].tolist()
         tracks.keep(~drop)
+        self._all_confirmed = bool(tracks.confirmed.all())
         for track_id in died:
             self._track_cameras.pop(track_id, None)
         return died
 
-    def _estimates(self, now_ns: int, rows: np.ndarray | slice) -> list[TrackEstimate]:
-        """Estimates of track ``rows`` (index array or slice) predicted to ``now_ns``."""
+    def _estimates(self, now_ns: int, rows: list[int] | slice) -> list[TrackEstimate]:
+        """Estimates of track ``rows`` (index list or slice) predicted to ``now_ns``."""
         tracks = self._tracks
-        if not tracks.ids[rows].size:
+        if not (tracks.ids.size if isinstance(rows, slice) else rows):
             return []
         dt_s = (now_ns - self.time_ns) * 1e-9
         x, P = tracks.x[rows], tracks.P[rows]
@@ -728,7 +782,7 @@ class Tracker:
             F = transition(dt_s)
             x = x @ F.T
             P = F @ P @ F.T + (self._q(dt_s) if dt_s > 0 else 0.0)
-        horizon = int(self.config.timeout_s * 1e9)
+        horizon = self._timeout_ns
         out = []
         columns = zip(
             tracks.ids[rows].tolist(),
@@ -738,7 +792,11 @@ class Tracker:
             strict=True,
         )
         for k, (track_id, confirmed, hits, last_ns) in enumerate(columns):
-            cams = self._track_cameras.get(track_id, {})
+            cams = self._track_cameras[track_id]  # in camera order
+            if now_ns - min(cams.values()) <= horizon:
+                cameras = tuple(cams)
+            else:
+                cameras = tuple(c for c, t in cams.items() if now_ns - t <= horizon)
             out.append(
                 TrackEstimate(
                     track_id,
@@ -750,7 +808,7 @@ class Tracker:
                     confirmed,
                     hits,
                     last_ns,
-                    tuple(sorted(c for c, t in cams.items() if now_ns - t <= horizon)),
+                    cameras,
                 )
             )
         return out
@@ -771,23 +829,23 @@ def _innovation(HP: np.ndarray, J: np.ndarray, retro_s: float) -> np.ndarray:
     return HP[:, :, :3] @ JT
 
 
-def _blended(pixels_px: np.ndarray, visible: np.ndarray, resolve_px: float) -> np.ndarray:
-    """(T,) bool: visible tracks whose predicted pixel ``pixels_px`` (T, 2) lies within
-    ``resolve_px`` of another visible track's."""
-    n = pixels_px.shape[0]
-    out = np.zeros(n, dtype=bool)
+def _blended(
+    predicted: Sequence[Sequence[float]], visible: Sequence[bool], resolve_px: float
+) -> list[bool]:
+    """(T) bools: visible tracks whose predicted pixel (the first two of each of the T rows
+    ``predicted``) lies within ``resolve_px`` of another visible track's."""
+    n = len(predicted)
+    out = [False] * n
     if n < 2:
         return out
     limit = resolve_px * resolve_px
-    seen = visible.tolist()
-    points = pixels_px.tolist()
     for i in range(n):  # a room's handful of tracks: plain floats beat array set-up
-        if not seen[i]:
+        if not visible[i]:
             continue
-        ui, vi = points[i]
+        ui, vi = predicted[i][0], predicted[i][1]
         for j in range(i + 1, n):
-            if seen[j]:
-                du, dv = points[j][0] - ui, points[j][1] - vi
+            if visible[j]:
+                du, dv = predicted[j][0] - ui, predicted[j][1] - vi
                 if du * du + dv * dv < limit:
                     out[i] = out[j] = True
     return out
