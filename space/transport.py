@@ -19,6 +19,12 @@ costs microseconds (Zenoh batches only while its queue is busy, so latency stays
 session learns of remote subscribers some time after it opens (the router tells it), so a node
 whose first message matters waits on it before that message. The local bus knows its
 subscribers at once and answers without waiting.
+
+Every Zenoh session stamps what it publishes (Zenoh's hybrid logical clock: the publishing
+machine's wall clock, ns since the UNIX epoch, made unique per session), and
+``subscribe_timed`` hands each message's publication time to its callback (None for a sample
+that carries none); the local bus gives the wall time of ``publish``. Subscribers use it for
+latency and ordering without a field in the message.
 """
 
 from __future__ import annotations
@@ -39,6 +45,8 @@ from space.errors import SpaceError
 log = logging.getLogger(__name__)
 
 Callback = Callable[[str, bytes], None]
+TimedCallback = Callable[[str, bytes, int | None], None]
+"""(key, payload, publication time in ns since the UNIX epoch, or None)."""
 Handler = Callable[[str], list[tuple[str, bytes]]]
 _RUST_LOCATION = re.compile(r"\s+at\s+\S+\.rs:\d+\.?")
 _log_initialised = False
@@ -58,6 +66,8 @@ class Transport(Protocol):
     def publish(self, key: str, payload: bytes) -> None: ...
 
     def subscribe(self, key_expr: str, callback: Callback) -> Closeable: ...
+
+    def subscribe_timed(self, key_expr: str, callback: TimedCallback) -> Closeable: ...
 
     def declare_queryable(self, key_expr: str, handler: Handler) -> Closeable: ...
 
@@ -145,7 +155,7 @@ class LocalBus(_Base):
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._subscribers: list[tuple[zenoh.KeyExpr, Callback, _Guard]] = []
+        self._subscribers: list[tuple[zenoh.KeyExpr, TimedCallback, _Guard]] = []
         self._queryables: list[tuple[zenoh.KeyExpr, Handler, _Guard]] = []
         self._keys: dict[str, zenoh.KeyExpr] = {}
         self.callback_errors = 0
@@ -164,10 +174,11 @@ class LocalBus(_Base):
     def publish(self, key: str, payload: bytes) -> None:
         self._check_open()
         ke = self._key(key)
+        published_ns = time.time_ns()
         for sub_ke, callback, guard in list(self._subscribers):
             if sub_ke.intersects(ke):
                 try:
-                    callback(key, bytes(payload))
+                    callback(key, bytes(payload), published_ns)
                 except Exception as exc:
                     guard.failed(exc)
 
@@ -193,6 +204,9 @@ class LocalBus(_Base):
         return _Handle(remove)
 
     def subscribe(self, key_expr: str, callback: Callback) -> _Handle:
+        return self.subscribe_timed(key_expr, lambda key, payload, _: callback(key, payload))
+
+    def subscribe_timed(self, key_expr: str, callback: TimedCallback) -> _Handle:
         self._check_open()
         guard = _Guard(self, f"subscriber callback on {key_expr}")
         return self._add(self._subscribers, (self._key(key_expr), callback, guard))
@@ -241,6 +255,7 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
         conf.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
         conf.insert_json5("scouting/gossip/enabled", json.dumps(settings.gossip))
+        conf.insert_json5("timestamping/enabled", "true")
         if settings.connect_timeout_s is not None:
             timeout_ms = round(settings.connect_timeout_s * 1000)
             conf.insert_json5("connect/timeout_ms", json.dumps(timeout_ms))
@@ -350,6 +365,20 @@ class ZenohTransport(_Base):
         def on_sample(sample: zenoh.Sample) -> None:
             try:
                 callback(str(sample.key_expr), sample.payload.to_bytes())
+            except Exception as exc:
+                guard.failed(exc)
+
+        ke = as_key_expr(key_expr)
+        return self._keep(self.session.declare_subscriber(ke, on_sample))
+
+    def subscribe_timed(self, key_expr: str, callback: TimedCallback) -> _Handle:
+        guard = _Guard(self, f"subscriber callback on {key_expr}")
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                stamp = sample.timestamp
+                published_ns = None if stamp is None else stamp.get_time_as_ntp64().as_nanos()
+                callback(str(sample.key_expr), sample.payload.to_bytes(), published_ns)
             except Exception as exc:
                 guard.failed(exc)
 

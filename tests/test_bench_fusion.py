@@ -100,6 +100,11 @@ def test_a_short_run_gives_every_figure_beside_its_baseline(tmp_path: Path) -> N
     for leg in ("node", "relay"):
         assert latency[leg]["samples"] > 50 and latency[leg]["exit_code"] == 0
         assert 0 < latency[leg]["p50_ms"] <= latency[leg]["p99_ms"] <= latency[leg]["max_ms"]
+    for leg in ("node", "relay"):
+        received = latency[leg]["received"]
+        assert latency[leg]["unstamped"] == 0 and received["samples"] == latency[leg]["samples"]
+        # A position is published before it is received one hop further.
+        assert latency[leg]["p50_ms"] < received["p50_ms"]
     assert latency["node"]["dropped"] == {}
     assert (result["latency_p50_ms"], result["latency_p99_ms"]) == (
         latency["node"]["p50_ms"],

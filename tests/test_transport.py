@@ -264,6 +264,38 @@ def test_a_message_published_once_subscribers_are_reported_arrives() -> None:
                 assert first_message(pub, sub) == [b"first"], f"attempt {attempt}"
 
 
+def test_timed_subscribers_get_each_message_s_publication_time() -> None:
+    """The publishing session stamps each message as it puts it (through a router, which
+    would otherwise stamp it itself on the way); the local bus gives the time of publish."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    key = observations_key("t", "cam0")
+    with (
+        open_transport(ZenohSettings(mode="router", listen=(endpoint,))),
+        client(endpoint) as pub,
+        client(endpoint) as sub,
+    ):
+        got: list[tuple[str, bytes, int | None]] = []
+        sub.subscribe_timed(all_observations_key("t"), lambda k, p, t: got.append((k, p, t)))
+        assert pub.wait_for_subscribers(key, 10.0)
+        windows = []
+        for n in range(5):
+            before = time.time_ns()
+            pub.publish(key, b"%d" % n)
+            windows.append((before, time.time_ns()))
+            time.sleep(0.02)
+        assert wait_for(lambda: len(got) == 5)
+    assert [(k, p) for k, p, _ in got] == [(key, b"%d" % n) for n in range(5)]
+    for (_, _, published_ns), (before, after) in zip(got, windows, strict=True):
+        assert published_ns is not None and before - 1000 <= published_ns <= after + 1000
+
+    bus = LocalBus()
+    heard: list[tuple[bytes, int | None]] = []
+    bus.subscribe_timed("space/**", lambda k, p, t: heard.append((p, t)))
+    before = time.time_ns()
+    bus.publish(key, b"x")
+    assert heard[0][0] == b"x" and before <= heard[0][1] <= time.time_ns()
+
+
 def test_client_without_a_router_fails_with_one_line() -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with pytest.raises(TransportError) as info:

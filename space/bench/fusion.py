@@ -34,9 +34,11 @@ Figures, each beside its baseline from the same run:
   path (decode, fuse, name, encode) and JSON decode+encode alone;
 - ``latency_p50_ms``/``latency_p99_ms``: over Zenoh on loopback (a router; the fusion node as a
   separate client process; this process a client publishing observations in real time and
-  subscribing to positions): observation published -> position received, which bounds
-  "position published" from above; beside it a relay process that republishes each
-  observation unchanged (the transport's floor).
+  subscribing to positions): observation published -> position published, the latter the
+  Zenoh timestamp the node's session gives the position's sample as it puts it (the same
+  machine's clock as the observation's send time); ``latency_received_p50_ms``/``_p99_ms``:
+  to the position's arrival at this process, one hop through the router further. Beside both
+  a relay process that republishes each observation unchanged (the transport's floor).
 """
 
 from __future__ import annotations
@@ -645,13 +647,13 @@ def _publish_paced(
     transport,
     traffic: Sequence[tuple[str, Observation]],
     period_ns: int,
-    sent: dict[int, int],
+    sent: dict[int, tuple[int, int]],
     *,
     lead_s: float = 0.005,
 ) -> None:
     """Publish observations restamped onto the wall clock (shifted by whole identity code
     periods), each ``lead_s`` after its capture time; ``sent``: timestamp_ns -> send time
-    (perf_counter_ns)."""
+    (perf_counter_ns, time_ns)."""
     first = traffic[0][1].timestamp_ns
     shift = math.ceil((time.time_ns() - first) / period_ns) * period_ns
     for key, obs in traffic:
@@ -660,7 +662,7 @@ def _publish_paced(
         wait_s = (stamped.timestamp_ns - time.time_ns()) / 1e9 + lead_s
         if wait_s > 0:
             time.sleep(wait_s)
-        sent[stamped.timestamp_ns] = time.perf_counter_ns()
+        sent[stamped.timestamp_ns] = (time.perf_counter_ns(), time.time_ns())
         transport.publish(key, payload)
 
 
@@ -682,8 +684,8 @@ def _measure_leg(
     period_ns: int,
     warm_ns: int,
 ) -> dict[str, Any]:
-    sent: dict[int, int] = {}
-    got: list[tuple[bytes, int]] = []
+    sent: dict[int, tuple[int, int]] = {}
+    got: list[tuple[bytes, int, int | None]] = []
     statuses: list[bytes] = []
     ready = threading.Event()
 
@@ -691,7 +693,10 @@ def _measure_leg(
         statuses.append(payload)
         ready.set()
 
-    handles = [bus.subscribe(leg.output_key, lambda k, p: got.append((p, time.perf_counter_ns())))]
+    def on_output(key: str, payload: bytes, published_ns: int | None) -> None:
+        got.append((payload, time.perf_counter_ns(), published_ns))
+
+    handles = [bus.subscribe_timed(leg.output_key, on_output)]
     if leg.status_key is not None:
         handles.append(bus.subscribe(leg.status_key, on_status))
     proc = _spawn(list(leg.argv))
@@ -709,16 +714,27 @@ def _measure_leg(
         for handle in handles:
             handle.close()
     shift = next(iter(sent)) - traffic[0][1].timestamp_ns if sent else 0
-    samples, seen = [], set()
-    for payload, t in got:
+    published, received, seen, unstamped = [], [], set(), 0
+    for payload, t, published_ns in got:
         if payload == RELAY_HELLO:
             continue
         timestamp_ns = decode(payload, leg.output_type).timestamp_ns
         if timestamp_ns in sent and timestamp_ns not in seen:
             seen.add(timestamp_ns)
             if timestamp_ns - shift >= warm_ns:
-                samples.append((t - sent[timestamp_ns]) / 1e9)
-    out = {**_percentiles_ms(samples), "exit_code": code, "published": len(sent)}
+                sent_perf_ns, sent_wall_ns = sent[timestamp_ns]
+                received.append((t - sent_perf_ns) / 1e9)
+                if published_ns is None:
+                    unstamped += 1
+                else:
+                    published.append((published_ns - sent_wall_ns) / 1e9)
+    out = {
+        **_percentiles_ms(published),
+        "received": _percentiles_ms(received),
+        "unstamped": unstamped,
+        "exit_code": code,
+        "published": len(sent),
+    }
     if statuses:
         out["dropped"] = dict(decode(statuses[-1]).dropped)
     return out
@@ -815,6 +831,8 @@ def run_fusion_bench(
         "observations_per_s": throughput["tracker_per_cpu_s"],
         "latency_p50_ms": node.get("p50_ms"),
         "latency_p99_ms": node.get("p99_ms"),
+        "latency_received_p50_ms": node.get("received", {}).get("p50_ms"),
+        "latency_received_p99_ms": node.get("received", {}).get("p99_ms"),
         "accuracy_source": "rendered" if real is not None else "synthetic",
         "settings": {
             "duration_s": duration_s,
@@ -895,17 +913,22 @@ def format_fusion_bench(result: dict[str, Any]) -> str:
     lines.append("    target: association + update >= 20000/s")
     latency = result["latency"]
     if latency is not None:
-        lines.append(f"latency over Zenoh ({latency['endpoint']}), published -> received:")
-        for name, title in (("node", "through the fusion node"), ("relay", "baseline: relay")):
-            r = latency[name]
-            lines.append(
-                f"  {title:24s} p50 {_fmt(r['p50_ms'], digits=3)} ms  p99 "
-                f"{_fmt(r['p99_ms'], digits=3)} ms  max {_fmt(r['max_ms'], digits=3)} ms  "
-                f"({r['samples']} samples)"
-            )
+        lines.append(f"latency over Zenoh ({latency['endpoint']}):")
+        for part, title in (
+            (None, "observation published -> position published (Zenoh timestamp at the put)"),
+            ("received", "observation published -> position received here (one hop further)"),
+        ):
+            lines.append(f"  {title}")
+            for name, who in (("node", "through the fusion node"), ("relay", "baseline: relay")):
+                r = latency[name] if part is None else latency[name][part]
+                lines.append(
+                    f"    {who:24s} p50 {_fmt(r['p50_ms'], digits=3)} ms  p99 "
+                    f"{_fmt(r['p99_ms'], digits=3)} ms  max {_fmt(r['max_ms'], digits=3)} ms  "
+                    f"({r['samples']} samples)"
+                )
         if "dropped" in latency["node"]:
             lines.append(f"  node dropped           {latency['node']['dropped'] or 'nothing'}")
-        lines.append("    target: p99 <= 2 ms")
+        lines.append("    target: observation published -> position published p99 <= 2 ms")
     return "\n".join(lines)
 
 
