@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import selectors
 import socket
@@ -217,14 +218,20 @@ def client(endpoint: str) -> ZenohTransport:
     return open_transport(ZenohSettings(mode="client", connect=(endpoint,)))
 
 
-def test_waiting_for_subscribers_through_a_router() -> None:
+@contextlib.contextmanager
+def router_and_two_clients() -> Iterator[tuple[ZenohTransport, ZenohTransport]]:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    key = observations_key("t", "cam0")
     with (
         open_transport(ZenohSettings(mode="router", listen=(endpoint,))),
-        client(endpoint) as pub,
-        client(endpoint) as sub,
+        client(endpoint) as first,
+        client(endpoint) as second,
     ):
+        yield first, second
+
+
+def test_waiting_for_subscribers_through_a_router() -> None:
+    key = observations_key("t", "cam0")
+    with router_and_two_clients() as (pub, sub):
         sub.subscribe(all_observations_key("t2"), lambda k, p: None)
         assert pub.wait_for_subscribers(key, 0.3) is False, "another room's subscriber"
         stopped = threading.Event()
@@ -267,13 +274,8 @@ def test_a_message_published_once_subscribers_are_reported_arrives() -> None:
 def test_timed_subscribers_get_each_message_s_publication_time() -> None:
     """The publishing session stamps each message as it puts it (through a router, which
     would otherwise stamp it itself on the way); the local bus gives the time of publish."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
     key = observations_key("t", "cam0")
-    with (
-        open_transport(ZenohSettings(mode="router", listen=(endpoint,))),
-        client(endpoint) as pub,
-        client(endpoint) as sub,
-    ):
+    with router_and_two_clients() as (pub, sub):
         got: list[tuple[str, bytes, int | None]] = []
         sub.subscribe_timed(all_observations_key("t"), lambda k, p, t: got.append((k, p, t)))
         assert pub.wait_for_subscribers(key, 10.0)
