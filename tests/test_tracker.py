@@ -8,7 +8,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from space.fusion.errors import FusionError
-from space.fusion.measurement import CameraView, _measure_scalar, _measure_vector
+from space.fusion.measurement import (
+    CameraView,
+    _measure_scalar,
+    _measure_vector,
+    measure,
+    measure_rows,
+)
 from space.fusion.synthetic import NoiseModel, brackets, circle, line, room_cameras
 from space.fusion.tracker import Spot, Tracker, TrackerConfig
 from space.offaxis import EmitterPattern
@@ -241,6 +247,26 @@ def test_scalar_and_vector_measurement_models_agree(camera_index, exponent, seed
     front = CAMERAS[camera_index].pose.to_cam(positions)[:, 2] > 0.1
     np.testing.assert_allclose(h1[front], h2[front], rtol=1e-10, atol=1e-8)
     np.testing.assert_allclose(J1[front], J2[front], rtol=1e-8, atol=1e-8)
+
+
+@pytest.mark.parametrize("count", [3, 30])
+def test_measurement_rows_are_the_measurement_arrays(count):
+    """The tracker's list form of the model, on the plain-float path (few IREDs, cos^m) and
+    on the array path (many IREDs, or another emitter pattern), is the array form."""
+    view = CameraView.of(CAMERAS[1])
+    positions = np.random.default_rng(count).uniform([0.5, 0.5, 0.0], [5.5, 4.5, 1.0], (count, 3))
+    positions[0] = view.centre_m - 0.5 * view.R_cam_from_world[2]  # behind the camera
+    axis = np.array([0.0, 0.0, 1.0])
+    cos_m = EmitterPattern(1.7)
+    for pattern in (cos_m, lambda cos: cos_m(cos)):
+        h, J, visible = measure(view, positions, axis, pattern)
+        rows, J_rows, visible_rows = measure_rows(view, positions, axis, pattern)
+        assert len(rows) == count and all(len(row) == 3 for row in rows)
+        assert np.array(rows).tolist() == h.tolist()
+        assert J_rows.tolist() == J.tolist()
+        assert visible_rows == visible.tolist()
+        assert all(type(v) is bool for v in visible_rows)
+        assert 0 < sum(visible_rows) < count  # both kinds are compared
 
 
 def test_rangeless_births_of_two_robots_at_once():

@@ -137,38 +137,42 @@ def _measure_lists(view, positions_m, emitter_axis, exponent):
     ox, oy, oz = view.centre
     ex, ey, ez = emitter_axis.tolist()
     fx, fy, cx, cy, k1, k2, p1, p2, k3, max_r2, u_max, v_max = view.lens
+    # Products of constants, hoisted (as evaluated left to right: the same floats).
+    p1_2, p2_2, p1_6, p2_6, k2_2, k3_3 = 2.0 * p1, 2.0 * p2, 6.0 * p1, 6.0 * p2, 2.0 * k2, 3.0 * k3
+    power, half_m = -0.5 * exponent, 0.5 * exponent
+    floor_factor = _MIN_COS**power
     h, J, visible = [], [], []
     for X, Y, Z in positions_m.tolist():
         rx, ry, rz = X - ox, Y - oy, Z - oz
         xc = a0 * rx + a1 * ry + a2 * rz
         yc = b0 * rx + b1 * ry + b2 * rz
         zc = c0 * rx + c1 * ry + c2 * rz
-        iz = 1.0 / max(zc, 1e-6)
+        iz = 1.0 / (1e-6 if 1e-6 > zc else zc)
         x, y = xc * iz, yc * iz
         xx, yy, xy = x * x, y * y, x * y
         r2 = xx + yy
         radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        u = fx * (x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx)) + cx
-        v = fy * (y * radial + p1 * (r2 + 2.0 * yy) + 2.0 * p2 * xy) + cy
-        g2 = 2.0 * (k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2))
-        cross = g2 * xy + 2.0 * p1 * x + 2.0 * p2 * y
-        ja = fx * (radial + g2 * xx + 2.0 * p1 * y + 6.0 * p2 * x) * iz
+        u = fx * (x * radial + p1_2 * xy + p2 * (r2 + 2.0 * xx)) + cx
+        v = fy * (y * radial + p1 * (r2 + 2.0 * yy) + p2_2 * xy) + cy
+        g2 = 2.0 * (k1 + r2 * (k2_2 + k3_3 * r2))
+        cross = g2 * xy + p1_2 * x + p2_2 * y
+        ja = fx * (radial + g2 * xx + p1_2 * y + p2_6 * x) * iz
         jb = fx * cross * iz
         jc = fy * cross * iz
-        jd = fy * (radial + g2 * yy + 6.0 * p1 * y + 2.0 * p2 * x) * iz
+        jd = fy * (radial + g2 * yy + p1_6 * y + p2_2 * x) * iz
         je, jf = -(ja * x + jb * y), -(jc * x + jd * y)
         # Range: d / sqrt(P), P = cos^m θe, cos θe = axis · (C − X) / d.
         d = math.sqrt(rx * rx + ry * ry + rz * rz)
-        inv_d = 1.0 / max(d, 1e-9)
+        inv_d = 1.0 / (1e-9 if 1e-9 > d else d)
         cos = -(ex * rx + ey * ry + ez * rz) * inv_d
-        factor = cos ** (-0.5 * exponent) if cos >= _MIN_COS else _MIN_COS ** (-0.5 * exponent)
+        factor = cos**power if cos >= _MIN_COS else floor_factor
         rng = d * factor
         # d(range)/dX = range · (r̂ / d − (m / 2) · d(cos θe)/dX / cos θe), r̂ = (X − C) / d.
         if cos >= _MIN_COS:
-            g = 0.5 * exponent / cos * inv_d
-            gx = (rx * inv_d) * (inv_d * rng) + rng * g * (ex + cos * rx * inv_d)
-            gy = (ry * inv_d) * (inv_d * rng) + rng * g * (ey + cos * ry * inv_d)
-            gz = (rz * inv_d) * (inv_d * rng) + rng * g * (ez + cos * rz * inv_d)
+            rg, along = rng * (half_m / cos * inv_d), inv_d * rng
+            gx = (rx * inv_d) * along + rg * (ex + cos * rx * inv_d)
+            gy = (ry * inv_d) * along + rg * (ey + cos * ry * inv_d)
+            gz = (rz * inv_d) * along + rg * (ez + cos * rz * inv_d)
         else:
             gx, gy, gz = rx * inv_d * factor, ry * inv_d * factor, rz * inv_d * factor
         h.append((u, v, rng))

@@ -95,4 +95,6 @@ class TrackStates:
             return
         F = transition(dt_s)
         self.x = self.x @ F.T
-        self.P = F @ self.P @ F.T + noise(dt_s)
+        P = F @ self.P @ F.T
+        P += noise(dt_s)
+        self.P = P

@@ -328,7 +328,7 @@ class Tracker:
             if measured:
                 rows = self._assign_all(bracket, S)
                 if rows and self._height_prior is not None:
-                    self._hold_height(np.array(rows, dtype=np.int64))
+                    self._hold_height(rows)
             ids, unresolved = tracks.ids.tolist(), bracket.unresolved
             taken = set(rows)
             expected = tuple(
@@ -644,8 +644,8 @@ class Tracker:
                 ia, ib, ic = d * f - s12 * s12, s02 * s12 - s01 * f, s01 * s12 - s02 * d
                 det = a * ia + s01 * ib + s02 * ic
                 idd, ie, iff = a * f - s02 * s02, s01 * s02 - a * s12, a * d - s01 * s01
-            inverses.append((ia / det, ib / det, ic / det, ib / det, idd / det, ie / det,
-                             ic / det, ie / det, iff / det))  # fmt: skip
+            ia, ib, ic, idd, ie, iff = ia / det, ib / det, ic / det, idd / det, ie / det, iff / det
+            inverses.append((ia, ib, ic, ib, idd, ie, ic, ie, iff))
             innovations.append(nu)
         picked = [t for t, _ in keys]
         spots = [k for _, k in keys]
@@ -694,19 +694,26 @@ class Tracker:
             if new:  # kept in camera order, as estimates name them
                 track_cameras[track_id] = dict(sorted(cameras.items()))
 
-    def _hold_height(self, rows: np.ndarray) -> None:
+    def _hold_height(self, rows: list[int]) -> None:
         """Pull tracks ``rows`` whose height σ exceeds ``height_sigma_m`` back to their prior
         height: a scalar update on z whose variance leaves exactly that σ. The prior is not
         applied again and again as if new each bracket, so it never makes a track surer of its
-        height than the prior itself is."""
+        height than the prior itself is. Tracks already within that σ (most, most of the
+        time) are passed over before their priors are looked up."""
         tracks = self._tracks
-        prior = np.asarray(self._height_prior(tracks.ids[rows]), dtype=np.float64)
         sigma2 = self.config.height_sigma_m**2
-        Pzz = tracks.P[rows, 2, 2]
-        apply = np.isfinite(prior) & (Pzz > sigma2 * 1.0001)
+        limit = sigma2 * 1.0001
+        Pzz = tracks.P[rows, 2, 2].tolist()
+        loose = [t for t, pzz in zip(rows, Pzz, strict=True) if pzz > limit]
+        if not loose:
+            return
+        rows = np.array(loose, dtype=np.int64)
+        prior = np.asarray(self._height_prior(tracks.ids[rows]), dtype=np.float64)
+        apply = np.isfinite(prior)
         if not apply.any():
             return
-        rows, prior, Pzz = rows[apply], prior[apply], Pzz[apply]
+        rows, prior = rows[apply], prior[apply]
+        Pzz = tracks.P[rows, 2, 2]
         r = Pzz * sigma2 / (Pzz - sigma2)
         column = tracks.P[rows, :, 2]  # (k, 6): P·Hᵀ for H = e_z
         gain = column / (Pzz + r)[:, None]
