@@ -19,7 +19,10 @@ for the tracker (``late``), or that the step refuses (``fusion_error``) is dropp
 and logged the 1st, 10th, 100th, then every 1000th time per reason.
 
 ``space fusion --config ROOM.toml`` runs it (:func:`add_arguments`, :func:`run`); SIGINT and
-SIGTERM stop it cleanly within a second.
+SIGTERM stop it cleanly within a second. With ``fusion.realtime_priority`` (or
+``--realtime-priority``) above 0 its threads run under ``SCHED_FIFO`` (:mod:`space.realtime`),
+asked for before the Zenoh session opens so that the session's callback threads have it; where
+that is not permitted the node says so in one line and runs at normal priority.
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from space.config import RoomConfig, load_room
+from space.errors import ConfigError
 from space.geometry import CameraModel
 from space.messages import (
     FusionStatus,
@@ -49,6 +53,7 @@ from space.messages import (
     observations_key,
     position_key,
 )
+from space.realtime import MAX_PRIORITY, current_scheduling, use_realtime_priority
 from space.replay import FusionStep, camera_models
 from space.sources.clock import Clock, WallClock
 from space.transport import Closeable, Transport
@@ -301,6 +306,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``space fusion``."""
     parser.add_argument("--config", type=Path, required=True, help="room configuration TOML")
     parser.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
+    parser.add_argument(
+        "--realtime-priority",
+        type=int,
+        default=None,
+        help="SCHED_FIFO priority 1-99 for the node's threads, 0 normal scheduling "
+        "(default: the room's fusion.realtime_priority)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -312,12 +324,20 @@ def run(args: argparse.Namespace) -> int:
         level=getattr(logging, str(args.log_level).upper(), logging.INFO),
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
     )
+    priority = getattr(args, "realtime_priority", None)
+    if priority is not None and not 0 <= priority <= MAX_PRIORITY:
+        raise ConfigError(f"--realtime-priority must be 0 to {MAX_PRIORITY}, got {priority}")
     room = load_room(args.config)
     cameras = camera_models(room)
+    priority = room.fusion.realtime_priority if priority is None else priority
+    if priority > 0:
+        problem = use_realtime_priority(priority)
+        if problem is not None:
+            log.warning("running at normal priority: %s", problem)
     stop = threading.Event()
     with stop_on_signals(stop), open_transport(room.zenoh) as transport:
-        log.info("fusion of room %s: %d cameras, %d robots", room.room, len(cameras),
-                 len(room.robots))  # fmt: skip
+        log.info("fusion of room %s: %d cameras, %d robots, %s scheduling", room.room,
+                 len(cameras), len(room.robots), current_scheduling())  # fmt: skip
         stats = main(room, transport=transport, cameras=cameras, stop_event=stop, on_ready=_settle)
     dropped = ", ".join(f"{k} {v}" for k, v in sorted(stats.dropped.items())) or "none"
     log.info(

@@ -79,6 +79,8 @@ class FusionParams:
     least one period of the codes is always needed).
     ``max_timestamp_skew_s``: observations further than this from the node's clock are dropped.
     ``camera_timeout_s``: a camera silent for longer is reported missing.
+    ``realtime_priority``: the node's threads run under Linux ``SCHED_FIFO`` at this priority
+    (1-99), ahead of every normal process on the machine; 0: normal scheduling.
     """
 
     gate_chi2: float = 16.0
@@ -96,6 +98,7 @@ class FusionParams:
     max_timestamp_skew_s: float = 2.0
     camera_timeout_s: float = 2.0
     status_period_s: float = 1.0
+    realtime_priority: int = 0
 
 
 @dataclass(frozen=True)
@@ -404,6 +407,13 @@ def _non_negative(convert: Callable[[Any], Any]) -> Callable[[Any], Any]:
     return check
 
 
+def _priority(value: Any) -> int:
+    number = _int(value)
+    if not 0 <= number <= 99:
+        raise _Bad(f"must be 0 (normal scheduling) to 99, got {number}")
+    return number
+
+
 def _one_of(choices: Sequence[str]) -> Callable[[Any], str]:
     def check(value: Any) -> str:
         text = _str(value)
@@ -569,6 +579,7 @@ def _read_fusion(t: _Table) -> FusionParams:
         max_timestamp_skew_s=t.get("max_timestamp_skew_s", pos_f, d.max_timestamp_skew_s),
         camera_timeout_s=t.get("camera_timeout_s", pos_f, d.camera_timeout_s),
         status_period_s=t.get("status_period_s", pos_f, d.status_period_s),
+        realtime_priority=t.get("realtime_priority", _priority, d.realtime_priority),
     )
     t.done()
     return params

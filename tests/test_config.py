@@ -217,6 +217,10 @@ MISTAKES = {
         _set("robots.0.current_ma", -1.0),
         "robots[0].current_ma: must be positive",
     ),
+    "real-time priority out of range": (
+        _set("fusion.realtime_priority", 120),
+        "fusion.realtime_priority: must be 0 (normal scheduling) to 99, got 120",
+    ),
     "unknown source kind": (
         _set("cameras.0.source.kind", "webcam"),
         "cameras[0].source.kind: 'webcam' is not one of sim, folder, opencv, pylon",

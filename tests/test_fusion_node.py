@@ -342,7 +342,9 @@ def test_fusion_node_on_loopback_zenoh_fed_by_camera_nodes_serves_valid_position
         bus.subscribe(fusion_status_key("demo"), lambda k, p: statuses.append(decode(p)))
         try:
             quiet = ("--config", str(config), "--log-level", "WARNING")
-            procs["fusion"] = spawn(tmp_path / "fusion.log", "nodes.fusion", *quiet)
+            procs["fusion"] = spawn(
+                tmp_path / "fusion.log", "nodes.fusion", *quiet, "--realtime-priority", "5"
+            )
             for camera in ("cam0", "cam2"):
                 log = tmp_path / f"{camera}.log"
                 procs[camera] = spawn(log, "nodes.camera", *quiet, "--camera", camera)
@@ -381,3 +383,13 @@ def test_fusion_node_on_loopback_zenoh_fed_by_camera_nodes_serves_valid_position
     assert statuses, "no fusion status heard"
     assert set(statuses[-1].missing_cameras) == {"cam1", "cam3"}
     assert {"cam0", "cam2"} <= set(statuses[-1].cameras)
+
+
+def test_a_real_time_priority_outside_0_to_99_is_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    from nodes.fusion import _cli
+
+    assert _cli(["--config", str(tmp_path / "room.toml"), "--realtime-priority", "120"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["space fusion: --realtime-priority must be 0 to 99, got 120"]

@@ -73,6 +73,7 @@ from space.fusion.solver import PointObservation, solve_point
 from space.fusion.tracker import Tracker
 from space.geometry import CameraModel
 from space.messages import Observation, Position, decode, encode, fusion_status_key
+from space.realtime import current_scheduling, use_realtime_priority
 from space.replay import FusionStep, camera_models, code_period_ns, spots_of
 
 EXAMPLE_ROOM = Path(__file__).resolve().parents[2] / "deploy" / "room.example.toml"
@@ -82,6 +83,7 @@ UNAMBIGUOUS_RATIO = 2.0
 SWAP_MIN_ERROR_M = 0.05
 INTERPOLATION_SPAN_NS = 250_000_000  # the baselines interpolate a camera's spots this far apart
 RELAY_HELLO = b"{}"
+LATENCY_PRIORITY = 10  # SCHED_FIFO priority of the latency part's processes and sessions
 TARGETS = {
     "rmse_multi_m": 0.005,
     "rel_err_single_pct": 1.5,
@@ -598,12 +600,14 @@ def relay_key(room: str) -> str:
     return f"space/{room}/bench/relay"
 
 
-def relay_main(endpoint: str, room: str) -> None:
+def relay_main(endpoint: str, room: str, priority: int = 0) -> None:
     """The baseline process: republish every observation of ``room`` unchanged, until
-    SIGTERM."""
+    SIGTERM; under ``SCHED_FIFO`` at ``priority`` as the fusion node is (0: normal)."""
     from space.messages import all_observations_key
     from space.transport import open_transport
 
+    if priority > 0:
+        use_realtime_priority(priority)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     with open_transport(ZenohSettings(mode="client", connect=(endpoint,))) as transport:
@@ -747,14 +751,29 @@ def run_latency(
     *,
     duration_s: float,
     warmup_s: float = 1.0,
+    priority: int = LATENCY_PRIORITY,
 ) -> dict[str, Any]:
     """End-to-end latency over Zenoh on loopback with the fusion node in its own process, and
-    the relay baseline the same way; ``traffic`` of the synthetic room, ``duration_s`` of it."""
+    the relay baseline the same way; ``traffic`` of the synthetic room, ``duration_s`` of it.
+
+    Both processes, and this one's Zenoh sessions (the router, the publisher of observations
+    and the subscriber), run under ``SCHED_FIFO`` at ``priority`` as a deployment would run
+    its latency-critical nodes (0, or where that is not permitted: normal scheduling; the
+    result says which)."""
     from space.transport import open_transport
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     client = ZenohSettings(mode="client", connect=(endpoint,), connect_timeout_s=10.0)
-    config = dump_room(dataclasses.replace(room, zenoh=client), workdir / "latency-room.toml")
+    before = current_scheduling()
+    problem = use_realtime_priority(priority) if priority > 0 else None
+    scheduling = current_scheduling()
+    if problem is not None:
+        scheduling += f" ({problem})"
+    priority = priority if problem is None else 0
+    fusion = dataclasses.replace(room.fusion, realtime_priority=priority)
+    config = dump_room(
+        dataclasses.replace(room, zenoh=client, fusion=fusion), workdir / "latency-room.toml"
+    )
     first = traffic[0][1].timestamp_ns
     chosen = [(k, o) for k, o in traffic if o.timestamp_ns - first <= duration_s * 1e9]
     warm_ns = first + round(warmup_s * 1e9)
@@ -766,19 +785,28 @@ def run_latency(
             fusion_status_key(room.room),
         ),
         "relay": _Leg(
-            ("-m", "space.bench.fusion", "--relay", endpoint, room.room),
+            ("-m", "space.bench.fusion", "--relay", endpoint, room.room, str(priority)),
             relay_key(room.room),
             Observation,
             None,
         ),
     }
-    out: dict[str, Any] = {"endpoint": "loopback tcp, router + clients, no multicast scouting"}
-    with (
-        open_transport(ZenohSettings(mode="router", listen=(endpoint,))),
-        open_transport(ZenohSettings(mode="client", connect=(endpoint,))) as bus,
-    ):
-        for name, leg in legs.items():
-            out[name] = _measure_leg(bus, leg, chosen, code_period_ns(room), warm_ns)
+    out: dict[str, Any] = {
+        "endpoint": "loopback tcp, router + clients, no multicast scouting",
+        "scheduling": scheduling,
+    }
+    try:
+        with (
+            open_transport(ZenohSettings(mode="router", listen=(endpoint,))),
+            open_transport(ZenohSettings(mode="client", connect=(endpoint,))) as bus,
+        ):
+            if before == "normal" and priority > 0:
+                use_realtime_priority(0)  # the sessions' threads keep it; this one goes back
+            for name, leg in legs.items():
+                out[name] = _measure_leg(bus, leg, chosen, code_period_ns(room), warm_ns)
+    finally:
+        if before == "normal" and current_scheduling() != "normal":
+            use_realtime_priority(0)
     return out
 
 
@@ -913,7 +941,9 @@ def format_fusion_bench(result: dict[str, Any]) -> str:
     lines.append("    target: association + update >= 20000/s")
     latency = result["latency"]
     if latency is not None:
-        lines.append(f"latency over Zenoh ({latency['endpoint']}):")
+        lines.append(
+            f"latency over Zenoh ({latency['endpoint']}; {latency['scheduling']} scheduling):"
+        )
         for part, title in (
             (None, "observation published -> position published (Zenoh timestamp at the put)"),
             ("received", "observation published -> position received here (one hop further)"),
@@ -971,8 +1001,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) == 4 and sys.argv[1] == "--relay":
-        relay_main(sys.argv[2], sys.argv[3])
+    if len(sys.argv) == 5 and sys.argv[1] == "--relay":
+        relay_main(sys.argv[2], sys.argv[3], int(sys.argv[4]))
         sys.exit(0)
     from space.cli import run_module
 

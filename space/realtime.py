@@ -1,0 +1,43 @@
+"""Real-time scheduling for a latency-critical node (Linux ``SCHED_FIFO``).
+
+A node that turns each message into another within a millisecond or two shares its machine
+with camera nodes, viewers and whatever else runs there; at normal priority a woken thread may
+wait for a core behind them for milliseconds. Under ``SCHED_FIFO`` it runs as soon as it is
+woken, ahead of every normal thread (the kernel still keeps 5 % of each second for those, so a
+runaway real-time thread cannot lock the machine up). Threads inherit the policy of the thread
+that starts them, so a node asks for it before it opens its Zenoh session: the session's
+threads, which run the subscriber callbacks, then have it too.
+"""
+
+from __future__ import annotations
+
+import os
+
+MAX_PRIORITY = 99
+
+
+def use_realtime_priority(priority: int) -> str | None:
+    """Run the calling thread, and the threads it starts from now on, under ``SCHED_FIFO`` at
+    ``priority`` (1-99; 0 puts it back under normal scheduling). Returns None when done, or
+    one line saying why it could not be (not permitted, not Linux); nothing changes then."""
+    if not 0 <= priority <= MAX_PRIORITY:
+        raise ValueError(f"real-time priority must be 0 to {MAX_PRIORITY}, got {priority}")
+    if not hasattr(os, "sched_setscheduler"):
+        return "real-time scheduling is not available on this platform"
+    policy = os.SCHED_FIFO if priority > 0 else os.SCHED_OTHER
+    try:
+        os.sched_setscheduler(0, policy, os.sched_param(priority))
+    except OSError as exc:
+        what = f"SCHED_FIFO priority {priority}" if priority else "normal scheduling"
+        return f"cannot use {what}: {exc.strerror} (needs root or CAP_SYS_NICE)"
+    return None
+
+
+def current_scheduling() -> str:
+    """The calling thread's scheduling as one word and priority, e.g. ``SCHED_FIFO 10``."""
+    if not hasattr(os, "sched_getscheduler"):
+        return "normal"
+    policy = os.sched_getscheduler(0)
+    if policy == os.SCHED_FIFO:
+        return f"SCHED_FIFO {os.sched_getparam(0).sched_priority}"
+    return "normal"
