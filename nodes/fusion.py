@@ -329,11 +329,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--realtime-priority must be 0 to {MAX_PRIORITY}, got {priority}")
     room = load_room(args.config)
     cameras = camera_models(room)
-    priority = room.fusion.realtime_priority if priority is None else priority
-    if priority > 0:
-        problem = use_realtime_priority(priority)
-        if problem is not None:
-            log.warning("running at normal priority: %s", problem)
+    use_priority(room.fusion.realtime_priority if priority is None else priority)
     stop = threading.Event()
     with stop_on_signals(stop), open_transport(room.zenoh) as transport:
         log.info("fusion of room %s: %d cameras, %d robots, %s scheduling", room.room,
@@ -347,6 +343,16 @@ def run(args: argparse.Namespace) -> int:
         dropped,
     )
     return 0
+
+
+def use_priority(priority: int) -> None:
+    """Run this thread and those it starts from now on (call before opening the Zenoh session)
+    under ``SCHED_FIFO`` at ``priority`` (0: leave the scheduling alone); a warning if not
+    permitted."""
+    if priority > 0:
+        problem = use_realtime_priority(priority)
+        if problem is not None:
+            log.warning("running at normal priority: %s", problem)
 
 
 def _settle(_node: FusionNode) -> None:

@@ -114,6 +114,10 @@ def run(args: argparse.Namespace) -> int:
         room.camera(args.camera)
     if args.role == "record" and args.rrd is None:
         raise SpaceError("record: --rrd FILE is needed")
+    if args.role == "fusion":
+        from nodes.fusion import use_priority
+
+        use_priority(room.fusion.realtime_priority)
     stop = threading.Event()
     with stop_on_signals(stop), open_transport(room.zenoh) as transport:
         ROLES[args.role](args, room, transport, stop)

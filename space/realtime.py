@@ -29,7 +29,10 @@ def use_realtime_priority(priority: int) -> str | None:
         os.sched_setscheduler(0, policy, os.sched_param(priority))
     except OSError as exc:
         what = f"SCHED_FIFO priority {priority}" if priority else "normal scheduling"
-        return f"cannot use {what}: {exc.strerror} (needs root or CAP_SYS_NICE)"
+        return (
+            f"cannot use {what}: {exc.strerror} (needs root, CAP_SYS_NICE or an RTPRIO "
+            "limit that high)"
+        )
     return None
 
 
