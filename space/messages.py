@@ -233,6 +233,8 @@ def _optional(check: _Check) -> _Check:
 
 
 def _uint(value: Any, path: str) -> int:
+    if type(value) is int and value >= 0:
+        return value
     value = _plain(value)
     if type(value) is float and value.is_integer():
         value = int(value)
@@ -242,6 +244,8 @@ def _uint(value: Any, path: str) -> int:
 
 
 def _bool(value: Any, path: str) -> bool:
+    if value is True or value is False:
+        return value
     value = _plain(value)
     if type(value) is not bool:
         raise _bad(path, "true or false", value)
@@ -255,9 +259,19 @@ def _str(value: Any, path: str) -> str:
 
 
 def _id(value: Any, path: str) -> str:
+    if type(value) is str and value in _KNOWN_IDS:
+        return value
     if type(value) is not str or not _ID.fullmatch(value):
         raise _bad(path, "an id (letters, digits, '_', '.', '-')", value)
+    if len(_KNOWN_IDS) < _KNOWN_IDS_MAX:
+        _KNOWN_IDS.add(value)
     return value
+
+
+# A room has a few ids (room, cameras, robots, tracks) repeated in every message: each is
+# matched against _ID once.
+_KNOWN_IDS: set[str] = set()
+_KNOWN_IDS_MAX = 4096
 
 
 def _state(value: Any, path: str) -> str:
@@ -326,7 +340,8 @@ _mat3_slow = _list(_vec3, 3, "3 rows of 3 numbers")
 
 def _unit3(value: Any, path: str) -> tuple[float, ...]:
     vector = _vec3(value, path)
-    norm = math.sqrt(sum(v * v for v in vector))
+    a, b, c = vector
+    norm = math.sqrt(a * a + b * b + c * c)
     if abs(norm - 1.0) > _UNIT_TOLERANCE:
         raise MessageError("invalid_field", f"expected a unit vector, its norm is {norm:.9g}", path)
     return vector
@@ -352,8 +367,9 @@ class _Validated:
     _checks: ClassVar[dict[str, _Check]]
 
     def __post_init__(self) -> None:
+        values = self.__dict__  # frozen: only attribute assignment is refused
         for name, check in self._checks.items():
-            object.__setattr__(self, name, check(getattr(self, name), name))
+            values[name] = check(values[name], name)
         self._check_consistency()
 
     def _check_consistency(self) -> None:
