@@ -18,10 +18,11 @@ Calibration: the nodes only know what calibration files say. Unless ``--calibrat
 given, the room's cameras are calibrated from simulated captures with seeds of their own, once,
 and cached (:mod:`space.demo_room`; about a minute for four cameras here).
 
-Stopping: Ctrl-C (or SIGTERM) ends the run early; the cameras finish their bracket, the fusion
-node and recorder drain, the recording gets its footer and the summary is printed. A second
-Ctrl-C kills what is left. A node that fails (its one-line error is shown) is left out and the
-others go on; if the router, fusion node or recorder fails the run ends cleanly.
+Stopping: Ctrl-C (or SIGTERM) ends the run early; the cameras stop at once (a bracket they were
+taking is dropped, its observation never published), the fusion node and recorder drain, the
+recording gets its footer and the summary is printed. A second Ctrl-C kills what is left. A
+node that fails (its one-line error is shown) is left out and the others go on; if the router,
+fusion node or recorder fails the run ends cleanly.
 
 ``--exec-prefix ROLE=COMMAND`` runs a node through a launcher (``ip netns exec NS``, ``ssh
 HOST`` with the same installation there), ROLE being ``router``, ``fusion``, ``record`` or a
@@ -344,8 +345,8 @@ class DemoRun:
     # --- shutdown ------------------------------------------------------------------------
 
     def stop_all(self) -> None:
-        """Cameras first (they finish their bracket while the clock still runs), then the
-        clock, the fusion node, the recorder (it finalises the file) and the router."""
+        """Cameras first (a bracket they were taking is dropped), then the clock, the fusion
+        node, the recorder (it finalises the file) and the router."""
         if self._stopped:
             return
         self._stopped = True
