@@ -251,6 +251,14 @@ class ClockConductor:
                     log.warning("clock: %s is back", participant)
             self._cond.notify_all()
 
+    def done(self) -> bool:
+        """Whether every active participant is blocked waiting for a time past the granted
+        one: all it had to do up to the granted time is done (its messages sent, since it
+        asks for more time only after them). At ``limit_ns`` this is the run's end."""
+        with self._cond:
+            granted = self._granted_ns
+            return all((self._waiting.get(n) or granted) > granted for n in self.active)
+
     def remove(self, participant: str) -> None:
         """Stop waiting for ``participant`` (its process has ended)."""
         with self._cond:

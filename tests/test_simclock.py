@@ -152,6 +152,35 @@ def test_the_limit_is_never_passed() -> None:
     assert conductor.granted_ns == START + 50
 
 
+def test_the_room_is_done_once_every_participant_waits_past_the_limit() -> None:
+    bus = LocalBus()
+    conductor = ClockConductor(bus, "r", ["a", "b"], START, max_speed=math.inf, limit_ns=START + 50)
+    clocks = {name: SharedClock(bus, "r", START, name) for name in ("a", "b")}
+    conductor.start()
+    assert not conductor.done()  # nobody has asked yet
+    stop = threading.Event()
+    at_limit = threading.Event()
+
+    def a_body() -> None:
+        clocks["a"].sleep_until(START + 50)
+        at_limit.set()
+        clocks["a"].sleep_until(START + 70, stop)  # its next frame: past the limit
+
+    threading.Thread(target=a_body, daemon=True).start()
+    b_done = threading.Event()
+    threading.Thread(
+        target=lambda: (clocks["b"].sleep_until(START + 60, stop), b_done.set()), daemon=True
+    ).start()
+    assert at_limit.wait(5)
+    deadline = time.monotonic() + 5
+    while not conductor.done() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert conductor.done() and conductor.granted_ns == START + 50
+    stop.set()
+    assert b_done.wait(5)
+    conductor.stop()
+
+
 def test_a_participant_that_never_asks_is_left_out_and_one_that_leaves_is_forgotten() -> None:
     bus = LocalBus()
     conductor = ClockConductor(
