@@ -759,7 +759,9 @@ def run_latency(
     Both processes, and this one's Zenoh sessions (the router, the publisher of observations
     and the subscriber), run under ``SCHED_FIFO`` at ``priority`` as a deployment would run
     its latency-critical nodes (0, or where that is not permitted: normal scheduling; the
-    result says which)."""
+    result says which). This thread, which publishes, keeps it too while the legs run: at
+    normal priority it could be preempted holding the interpreter's lock, which the
+    subscriber's callbacks wait for."""
     from space.transport import open_transport
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -800,8 +802,6 @@ def run_latency(
             open_transport(ZenohSettings(mode="router", listen=(endpoint,))),
             open_transport(ZenohSettings(mode="client", connect=(endpoint,))) as bus,
         ):
-            if before == "normal" and priority > 0:
-                use_realtime_priority(0)  # the sessions' threads keep it; this one goes back
             for name, leg in legs.items():
                 out[name] = _measure_leg(bus, leg, chosen, code_period_ns(room), warm_ns)
     finally:
