@@ -15,6 +15,13 @@ off, so the router only uses the links written in the config.
 This is the Zenoh router of the Python binding, in this process. For production, the official
 ``zenohd`` router does the same job from a JSON5 configuration (``deploy/zenoh-router.json5``)
 and adds its admin space, plugins and storage; nodes cannot tell the difference.
+
+Every message between two nodes passes through the router, so on a host it shares with camera
+nodes it adds their wait for a core to each hop. With ``--realtime-priority N`` (1-99) its
+threads run under Linux ``SCHED_FIFO`` (:mod:`space.realtime`), asked for before its Zenoh
+session opens so that the session's threads have it; where that is not permitted it says so in
+one line and runs at normal priority. The line saying where it listens also says its
+scheduling.
 """
 
 from __future__ import annotations
@@ -26,6 +33,8 @@ from dataclasses import replace
 from pathlib import Path
 
 from space.config import load_room
+from space.errors import ConfigError
+from space.realtime import MAX_PRIORITY, current_scheduling, use_realtime_priority
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -38,6 +47,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="ENDPOINT",
         help="listen here instead of [zenoh.router] listen (repeatable), e.g. tcp/0.0.0.0:7447",
     )
+    parser.add_argument(
+        "--realtime-priority",
+        type=int,
+        default=0,
+        metavar="N",
+        help="SCHED_FIFO priority 1-99 for the router's threads (default 0: normal scheduling)",
+    )
 
 
 def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
@@ -46,15 +62,24 @@ def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
     from nodes.camera import stop_on_signals
     from space.transport import open_transport
 
+    priority = getattr(args, "realtime_priority", 0)
+    if not 0 <= priority <= MAX_PRIORITY:
+        raise ConfigError(f"--realtime-priority must be 0 to {MAX_PRIORITY}, got {priority}")
     room = load_room(args.config)
     settings = room.router
     if args.listen:
         settings = replace(settings, listen=tuple(args.listen))
     stop = stop or threading.Event()
+    if priority > 0:
+        problem = use_realtime_priority(priority)
+        if problem is not None:
+            print(f"router of room {room.room}: running at normal priority: {problem}",
+                  file=sys.stderr, flush=True)  # fmt: skip
     with stop_on_signals(stop), open_transport(settings):
         links = ", ".join(settings.listen)
         peers = f"; federated with {', '.join(settings.connect)}" if settings.connect else ""
-        print(f"router of room {room.room} listening on {links}{peers}", flush=True)
+        print(f"router of room {room.room} listening on {links}{peers}; "
+              f"{current_scheduling()} scheduling", flush=True)  # fmt: skip
         while not stop.wait(0.5):
             pass
     print(f"router of room {room.room} stopped", flush=True)

@@ -13,8 +13,10 @@ recorder's receive times, and so its latency plot and replay timing, are in room
 clock speaks the registry's ``space.sim_grant/1`` and ``space.sim_wait/1`` messages
 (:mod:`space.messages`) on ``space-sim/<room>/clock/...``.
 
-Each prints ``ready`` on stdout once it is subscribed and publishing; SIGINT and SIGTERM stop
-it. A user's mistake (a config typo, an unknown camera, no router) prints one line, exit 2.
+Each prints its scheduling first (``fusion of room demo: SCHED_FIFO 10 scheduling``: the fusion
+node honours the room's ``fusion.realtime_priority``, the others run at normal priority), then
+``ready`` on stdout once it is subscribed and publishing; SIGINT and SIGTERM stop it. A user's
+mistake (a config typo, an unknown camera, no router) prints one line, exit 2.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from pathlib import Path
 
 from space.config import RoomConfig, load_room
 from space.errors import SpaceError
+from space.realtime import current_scheduling
 from space.simclock import SharedClock
 from space.transport import Transport, open_transport
 
@@ -118,6 +121,8 @@ def run(args: argparse.Namespace) -> int:
         from nodes.fusion import use_priority
 
         use_priority(room.fusion.realtime_priority)
+    node = args.role + (f" {args.camera}" if args.camera else "")
+    print(f"{node} of room {room.room}: {current_scheduling()} scheduling", flush=True)
     stop = threading.Event()
     with stop_on_signals(stop), open_transport(room.zenoh) as transport:
         ROLES[args.role](args, room, transport, stop)

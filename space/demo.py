@@ -14,6 +14,15 @@ on when every camera has rendered its frame, never faster than real time. ``--se
 simulated time; the summary says how long it took. Latency is wall time: how long the fusion
 node took to turn an observation into positions, as one subscriber hears both.
 
+Scheduling: the cameras render on every core there is, and whatever else runs on the machine
+runs too; the parts an observation passes through on its way to a position (the router, the
+fusion node and this process's own Zenoh session, which hears both) run under Linux
+``SCHED_FIFO`` at ``--realtime-priority`` (default 10; :mod:`space.realtime`) so they do not
+wait behind the renderers. The cameras and the recorder stay at normal priority. Where
+``SCHED_FIFO`` is not permitted (it needs root, ``CAP_SYS_NICE`` or an RTPRIO limit) the demo
+says so in one line and runs everything at normal priority; ``--no-realtime`` does that on
+purpose, to compare. The summary says each node's scheduling as the node reported it.
+
 Calibration: the nodes only know what calibration files say. Unless ``--calibration-dir`` is
 given, the room's cameras are calibrated from simulated captures with seeds of their own, once,
 and cached (:mod:`space.demo_room`; about a minute for four cameras here).
@@ -36,6 +45,7 @@ import argparse
 import contextlib
 import json
 import math
+import re
 import shlex
 import signal
 import sys
@@ -72,6 +82,7 @@ from space.messages import (
     truth_key,
 )
 from space.processes import Child, Progress, free_port
+from space.realtime import MAX_PRIORITY, current_scheduling, use_realtime_priority
 from space.simclock import ClockConductor
 from space.transport import Transport, open_transport
 
@@ -84,6 +95,8 @@ TRUTH_PERIOD_NS = 40_000_000  # simulated truth is published at most every 40 ms
 # the room's life, so runs with the same options see the same frames.
 ROOM_START_NS = 1_800_000_000 * 10**9
 ROUTER_READY = "router of room"
+REALTIME_PRIORITY = 10  # SCHED_FIFO priority of the router, the fusion node and the listener
+_SCHEDULING = re.compile(r"\b(SCHED_FIFO \d+|normal) scheduling$")
 
 
 class DemoError(SpaceError):
@@ -107,6 +120,7 @@ class DemoOptions:
     positions_out: Path | None = None
     max_speed: float = 1.0
     log_dir: Path | None = None
+    realtime_priority: int = REALTIME_PRIORITY
 
 
 def _node_argv(opts: DemoOptions, role: str, *args: str) -> list[str]:
@@ -129,6 +143,7 @@ class Listener:
         self.positions: list[tuple[int, Position]] = []
         self.bound: set[str] = set()
         self.bad = 0
+        self.scheduling: str | None = None  # of the thread its position callback runs on
         self._out = positions_out
 
     def on_observation(self, key: str, payload: bytes) -> None:
@@ -149,6 +164,8 @@ class Listener:
         except MessageError:
             self.bad += 1
             return
+        if self.scheduling is None:
+            self.scheduling = current_scheduling()
         with self.lock:
             self.positions.append((arrived, pos))
             if pos.identity_bound:
@@ -228,6 +245,59 @@ class DemoRun:
         self._last_truth_ns = -(10**18)
         self._stopped = False
         self.ended_wall_s = time.monotonic()
+        self.priority = 0  # what the router, the fusion node and the listener run at
+
+    # --- scheduling ----------------------------------------------------------------------
+
+    def choose_priority(self) -> int:
+        """The option's real-time priority if this process may use it, else 0 (one line says
+        so). The main thread stays at normal priority, so the processes it starts do too."""
+        wanted = self.opts.realtime_priority
+        if wanted <= 0:
+            return 0
+        problem = use_realtime_priority(wanted)
+        if problem is not None:
+            self.progress.say(f"{problem}; the router, fusion node and listener run at normal "
+                              "priority")  # fmt: skip
+            return 0
+        use_realtime_priority(0)
+        return wanted
+
+    def listen(self, room: RoomConfig, listener: Listener) -> tuple[Transport, list]:
+        """The listener's Zenoh session and subscriptions (their handles), with their threads
+        (Zenoh's, and the one each subscription's callbacks run on) under ``SCHED_FIFO`` at
+        ``self.priority``: they inherit it from this thread, which then goes back to normal."""
+        if self.priority > 0:
+            use_realtime_priority(self.priority)
+        try:
+            transport = open_transport(room.zenoh)
+            try:
+                return transport, listener.start(transport)
+            except BaseException:
+                transport.close()
+                raise
+        finally:
+            if self.priority > 0:
+                use_realtime_priority(0)
+
+    def node_scheduling(self, listener: Listener) -> dict[str, str]:
+        """Each node's scheduling as its log says (cameras as one entry when they agree) and
+        the listener's."""
+        found = {}
+        for child in self.children:
+            with contextlib.suppress(OSError):
+                for line in (self.log_dir / f"{child.name}.log").read_text().splitlines():
+                    if match := _SCHEDULING.search(line.strip()):
+                        found[child.name] = match.group(1)
+                        break
+        if listener.scheduling is not None:
+            found["listener"] = listener.scheduling
+        cameras = {name: found.pop(name) for name in list(found) if name.startswith("camera ")}
+        if len(set(cameras.values())) == 1:
+            cameras = {"cameras": next(iter(cameras.values()))}
+        order = ["router", "fusion node", "listener", *cameras, "recorder"]
+        found.update(cameras)
+        return {name: found[name] for name in order if name in found}
 
     # --- setup ---------------------------------------------------------------------------
 
@@ -253,7 +323,8 @@ class DemoRun:
             if fresh:
                 self.progress.say(f"calibrated in {time.monotonic() - started:.0f} s")
         room = demo_room(base, endpoint=endpoint, calibration_dir=Path(calibration),
-                         cameras=opts.cameras, robots=opts.robots, seed=opts.seed)  # fmt: skip
+                         cameras=opts.cameras, robots=opts.robots, seed=opts.seed,
+                         realtime_priority=self.priority)  # fmt: skip
         for cam in room.cameras:
             if not cam.calibration.is_file():
                 self.notes.append(f"{cam.id}: no calibration file {cam.calibration}")
@@ -373,18 +444,22 @@ class DemoRun:
 
     def run(self) -> Summary:
         opts = self.opts
+        self.priority = self.choose_priority()
         room = self.prepare_room()  # Ctrl-C while calibrating simply ends the command
         with self.interrupt.installed():
             config = str(room.path)
-            router = self.spawn("router", "router", ["nodes.router", "--config", config],
-                                ROUTER_READY)  # fmt: skip
+            router = self.spawn(
+                "router", "router",
+                ["nodes.router", "--config", config, "--realtime-priority", str(self.priority)],
+                ROUTER_READY,
+            )  # fmt: skip
             out = open(opts.positions_out, "w", encoding="utf-8") if opts.positions_out else None
             start_ns = ROOM_START_NS
             listener = Listener(room, out)
             try:
                 self.wait_ready([router], "router")
-                with open_transport(room.zenoh) as transport:
-                    handles = listener.start(transport)
+                transport, handles = self.listen(room, listener)
+                with transport:
                     self.conductor = ClockConductor(
                         transport, room.room, room.camera_ids, start_ns,
                         max_speed=opts.max_speed, startup_s=STARTUP_S,
@@ -414,6 +489,7 @@ class DemoRun:
         return summarise(
             room.robots, positions, arrivals, observations, start_ns, end_ns,
             wall_s=room_wall_s, rrd=str(opts.rrd), notes=self.notes,
+            scheduling=self.node_scheduling(listener),
         )  # fmt: skip
 
     def run_nodes(self, room: RoomConfig, config: str, start_ns: int, listener: Listener) -> None:
@@ -446,6 +522,10 @@ def run_demo(opts: DemoOptions, *, stream: TextIO | None = None, quiet: bool = F
     """Run the demo; progress on ``stream`` (stderr by default); the summary it ends with."""
     if not (opts.seconds > 0 and math.isfinite(opts.seconds)):
         raise DemoError(f"--seconds must be a positive number, got {opts.seconds}")
+    if not 0 <= opts.realtime_priority <= MAX_PRIORITY:
+        raise DemoError(
+            f"--realtime-priority must be 0 to {MAX_PRIORITY}, got {opts.realtime_priority}"
+        )
     progress = Progress(stream or sys.stderr, quiet)
     with tempfile.TemporaryDirectory(prefix="space-demo-") as tmp:
         return DemoRun(opts, progress, Path(tmp)).run()
@@ -510,6 +590,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="simulated seconds per wall second at most (default 1: real time)",
     )
     parser.add_argument(
+        "--realtime-priority",
+        type=int,
+        default=REALTIME_PRIORITY,
+        metavar="N",
+        help="SCHED_FIFO priority 1-99 of the router, the fusion node and the listener "
+        f"(default {REALTIME_PRIORITY})",
+    )
+    parser.add_argument(
+        "--no-realtime",
+        action="store_true",
+        help="run every node at normal priority (as --realtime-priority 0)",
+    )
+    parser.add_argument(
         "--log-dir",
         type=Path,
         default=None,
@@ -532,6 +625,7 @@ def options_from_args(args: argparse.Namespace) -> DemoOptions:
         positions_out=args.positions_out,
         max_speed=args.max_speed,
         log_dir=args.log_dir,
+        realtime_priority=0 if args.no_realtime else args.realtime_priority,
     )
 
 

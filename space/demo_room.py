@@ -3,7 +3,8 @@
 :func:`demo_room` derives the room the demo runs from a room configuration (by default
 ``deploy/room.example.toml``): its first ``cameras`` cameras and first ``robots`` robots, the
 cameras' noise seeds moved by ``seed`` (seed 0 keeps the file's), every node a Zenoh client
-of one router at ``endpoint``, and calibration files taken from ``calibration_dir``.
+of one router at ``endpoint``, calibration files taken from ``calibration_dir``, and the
+fusion node's ``realtime_priority`` set to ``realtime_priority`` (None keeps the file's).
 
 :func:`ensure_calibration` gives that folder: the room's cameras calibrated from simulated
 captures by :func:`calibration.room.calibrate_room_sim` (seeds of its own, never the cameras'),
@@ -49,6 +50,7 @@ def demo_room(
     cameras: int | None = None,
     robots: int | None = None,
     seed: int = 0,
+    realtime_priority: int | None = None,
 ) -> RoomConfig:
     """The room the demo runs (see the module notes); ConfigError naming what is wrong."""
     n_cams = len(base.cameras) if cameras is None else cameras
@@ -88,6 +90,9 @@ def demo_room(
         base,
         zenoh=zenoh,
         router=router,
+        fusion=base.fusion
+        if realtime_priority is None
+        else dataclasses.replace(base.fusion, realtime_priority=realtime_priority),
         cameras=tuple(chosen),
         robots=base.robots[:n_robots],
     )

@@ -13,7 +13,7 @@ track keeps its number when bound) had a position fused from ≥ 2 cameras, and 
 time is cut into ``bin_s`` slices, each counted by the most cameras of any position in it (an
 IRED switched off by its identity code is not seen). Latency: from the arrival of the
 observation stamped with a position's time to the arrival of that position, both heard by
-one subscriber.
+one subscriber; beside it, the scheduling each node reported (``SCHED_FIFO 10``, ``normal``).
 """
 
 from __future__ import annotations
@@ -80,7 +80,8 @@ class RobotSummary:
 @dataclass(frozen=True)
 class Summary:
     """The whole run: per-robot figures, latency percentiles (ms; NaN when unmeasured), the
-    simulated time covered and the wall time it took (s), counts heard, and the recording."""
+    simulated time covered and the wall time it took (s), counts heard, the recording, and
+    the scheduling of each node that reported it (node -> ``SCHED_FIFO 10`` or ``normal``)."""
 
     robots: dict[str, RobotSummary]
     latency_p50_ms: float
@@ -93,6 +94,7 @@ class Summary:
     unbound_positions: int
     rrd: str
     notes: tuple[str, ...] = field(default=())
+    scheduling: dict[str, str] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         def num(x: float) -> float | None:
@@ -110,6 +112,7 @@ class Summary:
             "unbound_positions": self.unbound_positions,
             "rrd": self.rrd,
             "notes": list(self.notes),
+            "scheduling": dict(self.scheduling),
         }
 
 
@@ -162,6 +165,7 @@ def summarise(
     bin_s: float = 0.1,
     swap_m: float = 0.1,
     notes: Sequence[str] = (),
+    scheduling: Mapping[str, str] | None = None,
 ) -> Summary:
     """Score ``positions`` ((arrival_ns, Position), as heard) against ``robots``' trajectories
     over the run's simulated time [start_ns, end_ns)."""
@@ -209,6 +213,7 @@ def summarise(
         unbound_positions=sum(1 for _, p in positions if not p.identity_bound),
         rrd=rrd,
         notes=tuple(notes),
+        scheduling=dict(scheduling or {}),
     )
 
 
@@ -253,6 +258,9 @@ def format_summary(summary: Summary) -> str:
         )
     else:
         lines.append("latency observation -> position: no positions to measure")
+    if summary.scheduling:
+        nodes = ", ".join(f"{name} {how}" for name, how in summary.scheduling.items())
+        lines.append(f"scheduling: {nodes}")
     lines += [f"note: {n}" for n in summary.notes]
     lines.append(f"recording: {summary.rrd}  (open it with: rerun {summary.rrd})")
     return "\n".join(lines)

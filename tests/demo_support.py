@@ -2,26 +2,91 @@
 
 ``demo_command`` builds the command line; ``reference_run`` runs the small loopback demo that
 several tests look at, once per test session; ``leftovers`` finds processes still carrying a
-run's environment marker (every node inherits the demo's environment).
+run's environment marker (every node inherits the demo's environment). While a demo runs, the
+scheduling of every thread of its processes is read from ``/proc`` every half second
+(``DemoRun.threads``); ``thread_scheduling`` reads one process's.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import resource
+import shutil
 import subprocess
 import sys
+import threading
+import time
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
+
+from space.realtime import use_realtime_priority
 
 ROOT = Path(__file__).resolve().parents[1]
 MARKER = "SPACE_DEMO_TEST_RUN"
 # The small room the process tests run: two cameras, one robot, long enough for its identity
 # to be bound (about 1.7 s of room time) and a few seconds of identified positions after.
 SMALL = ("--cameras", "2", "--robots", "1", "--seconds", "3.5")
+
+
+@dataclass
+class ProcessThreads:
+    """A process's command line and its threads' scheduling as last seen: tid -> (name,
+    policy, priority), the policy an ``os.SCHED_*`` constant."""
+
+    cmdline: str
+    threads: dict[int, tuple[str, int, int]]
+
+
+def realtime_permitted(priority: int = 10) -> bool:
+    """Whether this process may run a thread under SCHED_FIFO at ``priority`` (asked on a
+    thread of its own, which then ends)."""
+    answer: list[str | None] = []
+    thread = threading.Thread(target=lambda: answer.append(use_realtime_priority(priority)))
+    thread.start()
+    thread.join()
+    return answer == [None]
+
+
+def without_realtime() -> tuple[str, ...] | None:
+    """A launcher under which SCHED_FIFO is not permitted: () where it is not anyway,
+    ``setpriv`` taking CAP_SYS_NICE away where the RTPRIO limit is 0; None if neither."""
+    if not realtime_permitted():
+        return ()
+    if shutil.which("setpriv") and resource.getrlimit(resource.RLIMIT_RTPRIO)[0] == 0:
+        return ("setpriv", "--inh-caps=-sys_nice", "--bounding-set=-sys_nice")
+    return None
+
+
+def thread_scheduling(pid: int) -> dict[int, tuple[str, int, int]]:
+    """Every thread of process ``pid``: tid -> (name, policy, priority); {} once it is gone."""
+    out = {}
+    try:
+        tasks = list(Path(f"/proc/{pid}/task").iterdir())
+    except OSError:
+        return out
+    for task in tasks:
+        try:
+            tid = int(task.name)
+            name = (task / "comm").read_text().strip()
+            out[tid] = (name, os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority)
+        except OSError:
+            continue
+    return out
+
+
+def _watch_threads(marker: str, proc: subprocess.Popen, seen: dict[int, ProcessThreads]) -> None:
+    while proc.poll() is None:
+        for pid, cmdline in marked(marker):
+            threads = thread_scheduling(pid)
+            if threads:
+                entry = seen.setdefault(pid, ProcessThreads(cmdline, {}))
+                entry.cmdline = cmdline  # a launcher's becomes the node's once it execs
+                entry.threads.update(threads)
+        time.sleep(0.5)
 
 
 @dataclass
@@ -32,6 +97,7 @@ class DemoRun:
     rrd: Path
     positions: Path
     marker: str
+    threads: dict[int, ProcessThreads] = field(default_factory=dict)  # by pid
 
     @property
     def summary(self) -> dict:
@@ -59,12 +125,22 @@ def run_demo_process(
 ) -> DemoRun:
     out.mkdir(parents=True, exist_ok=True)
     env, marker = marked_env()
-    done = subprocess.run(
-        [*prefix, *demo_command(calibration_dir, out, *extra)],
-        cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout_s,
+    proc = subprocess.Popen(
+        [*prefix, *demo_command(calibration_dir, out, *extra)], cwd=ROOT, env=env,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
-    return DemoRun(done.returncode, done.stdout, done.stderr, out / "demo.rrd",
-                   out / "positions.jsonl", marker)  # fmt: skip
+    seen: dict[int, ProcessThreads] = {}
+    watcher = threading.Thread(target=_watch_threads, args=(marker, proc, seen), daemon=True)
+    watcher.start()
+    try:
+        stdout, stderr = proc.communicate(timeout=timeout_s)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        watcher.join()
+    return DemoRun(proc.returncode, stdout, stderr, out / "demo.rrd", out / "positions.jsonl",
+                   marker, seen)  # fmt: skip
 
 
 _REFERENCE: dict[str, DemoRun] = {}
@@ -78,8 +154,8 @@ def reference_run(tmp_path_factory: pytest.TempPathFactory, calibration_dir: Pat
     return _REFERENCE["run"]
 
 
-def leftovers(marker: str) -> list[str]:
-    """Command lines of live processes whose environment carries ``marker``."""
+def marked(marker: str) -> list[tuple[int, str]]:
+    """(pid, command line) of live processes whose environment carries ``marker``."""
     found = []
     needle = f"{MARKER}={marker}".encode()
     for proc in Path("/proc").iterdir():
@@ -87,10 +163,16 @@ def leftovers(marker: str) -> list[str]:
             continue
         try:
             if needle in (proc / "environ").read_bytes().split(b"\0"):
-                found.append((proc / "cmdline").read_bytes().replace(b"\0", b" ").decode())
+                cmdline = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+                found.append((int(proc.name), cmdline))
         except OSError:
             continue
     return found
+
+
+def leftovers(marker: str) -> list[str]:
+    """Command lines of live processes whose environment carries ``marker``."""
+    return [cmdline for _, cmdline in marked(marker)]
 
 
 def observations_of(rrd: Path) -> dict[tuple[str, int], dict]:

@@ -8,6 +8,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -24,7 +25,9 @@ from demo_support import (
     leftovers,
     marked_env,
     observations_of,
+    realtime_permitted,
     reference_run,
+    without_realtime,
 )
 
 from space.config import load_room
@@ -81,7 +84,7 @@ def test_errors_coverage_identity_and_latency_are_measured_against_the_trajector
     positions.append((0, _position("alpha", T0 + 1_950_000_000, far, ("cam0",))))
     summary = summarise(
         [alpha, bravo], positions, arrivals, {"cam0": 20, "cam1": 14}, T0, T0 + 2 * 10**9,
-        wall_s=4.0, rrd="x.rrd",
+        wall_s=4.0, rrd="x.rrd", scheduling={"router": "SCHED_FIFO 10", "cameras": "normal"},
     )  # fmt: skip
     a, b = summary.robots["alpha"], summary.robots["bravo"]
     assert a.multi.samples == 9 and a.multi.rmse_m == pytest.approx(0.005)
@@ -101,6 +104,8 @@ def test_errors_coverage_identity_and_latency_are_measured_against_the_trajector
     json.dumps(data, allow_nan=False)
     table = format_summary(summary)
     assert "alpha" in table and "5.0" in table and "never bound" in table and "rerun x.rrd" in table
+    assert "\nscheduling: router SCHED_FIFO 10, cameras normal\n" in table
+    assert data["scheduling"] == {"router": "SCHED_FIFO 10", "cameras": "normal"}
 
 
 def test_coverage_counts_each_slice_by_its_best_position() -> None:
@@ -213,6 +218,43 @@ def test_demo_runs_the_room_to_its_summary_and_recording(
     assert len(run.position_messages()) == summary["positions"]
 
 
+ZENOH_THREAD = re.compile(r"(app|net|acc|rx|tx)-\d+")
+
+
+def test_the_router_fusion_node_and_listener_run_under_sched_fifo_and_the_cameras_do_not(
+    room_calibration, tmp_path_factory: pytest.TempPathFactory
+) -> None:
+    if not realtime_permitted():
+        pytest.skip("SCHED_FIFO is not permitted here")
+    run = reference_run(tmp_path_factory, room_calibration.path.parent / "calibration")
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert run.summary["scheduling"] == {
+        "router": "SCHED_FIFO 10", "fusion node": "SCHED_FIFO 10", "listener": "SCHED_FIFO 10",
+        "cameras": "normal", "recorder": "normal",
+    }  # fmt: skip
+    fifo = (os.SCHED_FIFO, 10)
+    roles = {"nodes.router": "router", "simtime fusion": "fusion", "simtime camera": "camera",
+             "simtime record": "recorder", "space.demo": "demo"}  # fmt: skip
+    seen: dict[str, int] = {}
+    for pid, proc in run.threads.items():
+        role = next((r for text, r in roles.items() if text in proc.cmdline), None)
+        if role is None:
+            continue
+        seen[role] = seen.get(role, 0) + 1
+        zenoh = [t for t in proc.threads.values() if ZENOH_THREAD.fullmatch(t[0])]
+        main = proc.threads[pid][1:]
+        if role in ("router", "fusion", "demo"):
+            # The Zenoh session's threads (which run the callbacks) inherited SCHED_FIFO.
+            assert len(zenoh) >= 4 and {t[1:] for t in zenoh} == {fifo}, (role, proc)
+            # The demo asks for it only while it opens its session: its main thread, and so
+            # the cameras and the recorder it starts, stay at normal priority.
+            assert main == ((os.SCHED_OTHER, 0) if role == "demo" else fifo), (role, proc)
+        else:  # (the recorder's Rerun SDK runs a watchdog thread of its own at FIFO 1)
+            assert main == (os.SCHED_OTHER, 0), (role, proc)
+            assert fifo not in {t[1:] for t in proc.threads.values()}, (role, proc)
+    assert seen == {"router": 1, "fusion": 1, "camera": 2, "recorder": 1, "demo": 1}, seen
+
+
 def _entities(rrd: Path) -> set[str]:
     from rerun.chunk import RrdReader
 
@@ -245,7 +287,9 @@ def test_a_camera_that_dies_is_left_out_and_ctrl_c_stops_every_node_with_summary
 ) -> None:
     env, marker = marked_env()
     calibration = room_calibration.path.parent / "calibration"
-    cmd = demo_command(calibration, tmp_path, "--seconds", "600")
+    # Run where SCHED_FIFO is not permitted: the demo says so once and runs all the same.
+    launcher = without_realtime()
+    cmd = [*(launcher or ()), *demo_command(calibration, tmp_path, "--seconds", "600")]
     demo = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)  # fmt: skip
     positions = tmp_path / "positions.jsonl"
@@ -265,6 +309,10 @@ def test_a_camera_that_dies_is_left_out_and_ctrl_c_stops_every_node_with_summary
     failed = [n for n in summary["notes"] if n.startswith("camera cam1 stopped")]
     assert len(failed) == 1 and "exit status -9" in failed[0], summary["notes"]
     assert any(n.startswith("interrupted") for n in summary["notes"])
+    if launcher is not None:
+        warned = [line for line in err.splitlines() if "SCHED_FIFO" in line]
+        assert len(warned) == 1 and "cannot use SCHED_FIFO priority 10" in warned[0], err
+        assert set(summary["scheduling"].values()) == {"normal"}, summary["scheduling"]
     assert summary["observations"]["cam0"] > summary["observations"]["cam1"] > 0
     assert summary["positions"] == len(positions.read_text().splitlines())
     logs = "".join(p.read_text() for p in (tmp_path / "logs").iterdir())

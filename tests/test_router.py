@@ -5,6 +5,7 @@ router that is not up yet or never comes."""
 from __future__ import annotations
 
 import dataclasses
+import os
 import signal
 import socket
 import subprocess
@@ -41,9 +42,9 @@ def room_file(tmp_path: Path, endpoint: str, *, connect: tuple[str, ...] = (), n
 class Router:
     """``space router`` in its own process, up once it says where it listens."""
 
-    def __init__(self, config: Path, *extra: str) -> None:
+    def __init__(self, config: Path, *extra: str, prefix: tuple[str, ...] = ()) -> None:
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "nodes.router", "--config", str(config), *extra],
+            [*prefix, sys.executable, "-m", "nodes.router", "--config", str(config), *extra],
             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )  # fmt: skip
         self.first_line = self.proc.stdout.readline()
@@ -121,6 +122,42 @@ def test_a_port_in_use_and_a_config_typo_are_one_line_each(tmp_path: Path) -> No
     code, _, err = Router(bad).stop()
     assert code == 2 and err.count("\n") == 1
     assert "zenoh.multicast_scoutin: unknown key; did you mean 'multicast_scouting'?" in err
+
+
+def test_the_router_runs_under_sched_fifo_when_asked_and_at_normal_priority_where_it_may_not(
+    tmp_path: Path,
+) -> None:
+    from demo_support import realtime_permitted, thread_scheduling, without_realtime
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    config = room_file(tmp_path, endpoint)
+    if realtime_permitted():
+        router = Router(config, "--realtime-priority", "10")
+        try:
+            assert router.first_line.rstrip().endswith(f"{endpoint}; SCHED_FIFO 10 scheduling")
+            with client(endpoint):  # the router's session threads: all under SCHED_FIFO 10
+                zenoh = [t for t in thread_scheduling(router.proc.pid).values()
+                         if t[0].split("-")[0] in ("app", "net", "acc", "rx", "tx")]  # fmt: skip
+            assert len(zenoh) >= 4 and {t[1:] for t in zenoh} == {(os.SCHED_FIFO, 10)}, zenoh
+        finally:
+            code, _, err = router.stop()
+        assert code == 0 and err == ""
+    launcher = without_realtime()
+    if launcher is not None:
+        router = Router(config, "--realtime-priority", "10", prefix=launcher)
+        try:
+            assert router.first_line.rstrip().endswith("; normal scheduling")
+            heard: list[str] = []
+            with client(endpoint) as a, client(endpoint) as b:
+                b.subscribe("space/demo/**", lambda k, p: heard.append(k))
+                assert wait_for(lambda: (a.publish("space/demo/fusion/status", b"{}"), heard)[1])
+        finally:
+            code, _, err = router.stop()
+        assert code == 0 and err.count("\n") == 1, err
+        assert err.startswith("router of room demo: running at normal priority: cannot use ")
+    code, out, err = Router(config, "--realtime-priority", "100").stop()
+    assert code == 2 and out == "" and err.count("\n") == 1
+    assert "--realtime-priority must be 0 to 99, got 100" in err
 
 
 def test_a_node_started_before_its_router_joins_when_the_router_comes(tmp_path: Path) -> None:
