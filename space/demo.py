@@ -378,12 +378,20 @@ class DemoRun:
                 self.note("no camera is running; ending the run")
                 return
             granted = conductor.granted_ns
-            if granted >= end_ns:
-                return
             now = time.monotonic()
             if granted != last_grant:
                 last_grant, last_move = granted, now
-            elif now - last_move > NO_PROGRESS_S:
+            if granted >= end_ns:
+                # Every camera has the time; the run ends once each has published its brackets
+                # up to it and asks for more (it may still be rendering one or two).
+                if conductor.done():
+                    return
+                if now - last_move > NO_PROGRESS_S:
+                    self.note(f"a camera did not finish its last bracket in {NO_PROGRESS_S:.0f} s")
+                    return
+                time.sleep(0.05)
+                continue
+            if now - last_move > NO_PROGRESS_S:
                 self.note(f"simulated time has not moved for {NO_PROGRESS_S:.0f} s; ending")
                 return
             began = conductor.started_wall_s

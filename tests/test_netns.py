@@ -114,17 +114,10 @@ def test_the_room_over_namespaced_hosts_gives_the_positions_it_gives_on_loopback
     for ns in hosts.ns.values():
         shown = _ip("-n", ns, "-o", "addr").stdout
         assert "127.0.0.1" not in shown and shown.count("inet ") == 1
-    # The camera nodes did the same work frame for frame (the bracket each camera had in
-    # flight when the nodes stopped may be in one recording and not the other)...
-    observations, expected = observations_of(run.rrd), observations_of(reference.rrd)
-    assert observations and all(
-        observations[k] == expected[k] for k in observations.keys() & expected.keys()
-    )
-    last = {}
-    for camera, sequence in observations.keys() | expected.keys():
-        last[camera] = max(last.get(camera, -1), sequence)
-    assert {k for k in observations.keys() ^ expected.keys() if k[1] != last[k[0]]} == set()
-    assert all((camera, 0) in observations and (camera, 0) in expected for camera in last)
+    # The camera nodes did the same work frame for frame (the run ends once every camera has
+    # published its brackets up to the end)...
+    observations = observations_of(run.rrd)
+    assert observations and observations == observations_of(reference.rrd)
     # ... and the fusion node gave the same positions (the last one per robot and capture
     # time: the order in which two cameras' brackets of one instant arrive may differ).
     here = {(p["robot"], p["timestamp_ns"]): p for p in run.position_messages()}
