@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import os
+import resource
 import subprocess
 import sys
 import threading
@@ -49,13 +50,17 @@ def test_threads_started_after_the_request_inherit_it_and_it_can_be_given_back()
 
 @linux_only
 def test_without_permission_it_says_why_in_one_line_and_changes_nothing() -> None:
+    # Imported first: the unprivileged user need not be able to read the checkout.
     code = (
-        "import os; os.setuid(65534)\n"
+        "import os\n"
         "from space.realtime import current_scheduling, use_realtime_priority\n"
+        "os.setuid(65534)\n"
         "print(use_realtime_priority(5)); print(current_scheduling())\n"
     )
     if os.geteuid() != 0:
-        code = code.replace("import os; os.setuid(65534)\n", "")
+        if resource.getrlimit(resource.RLIMIT_RTPRIO)[0] >= 5:
+            pytest.skip("this user may use SCHED_FIFO 5 (its RTPRIO limit)")
+        code = code.replace("os.setuid(65534)\n", "")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     problem, scheduling = done.stdout.strip().splitlines()
