@@ -38,7 +38,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from space.config import RoomConfig, load_room
-from space.errors import ConfigError
 from space.geometry import CameraModel
 from space.messages import (
     FusionStatus,
@@ -53,7 +52,7 @@ from space.messages import (
     observations_key,
     position_key,
 )
-from space.realtime import MAX_PRIORITY, current_scheduling, use_realtime_priority
+from space.realtime import check_priority, current_scheduling, use_realtime_priority
 from space.replay import FusionStep, camera_models
 from space.sources.clock import Clock, WallClock
 from space.transport import Closeable, Transport
@@ -325,8 +324,8 @@ def run(args: argparse.Namespace) -> int:
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
     )
     priority = getattr(args, "realtime_priority", None)
-    if priority is not None and not 0 <= priority <= MAX_PRIORITY:
-        raise ConfigError(f"--realtime-priority must be 0 to {MAX_PRIORITY}, got {priority}")
+    if priority is not None:
+        check_priority(priority)
     room = load_room(args.config)
     cameras = camera_models(room)
     use_priority(room.fusion.realtime_priority if priority is None else priority)

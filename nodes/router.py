@@ -33,8 +33,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from space.config import load_room
-from space.errors import ConfigError
-from space.realtime import MAX_PRIORITY, current_scheduling, use_realtime_priority
+from space.realtime import check_priority, current_scheduling, use_realtime_priority
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -62,9 +61,7 @@ def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
     from nodes.camera import stop_on_signals
     from space.transport import open_transport
 
-    priority = getattr(args, "realtime_priority", 0)
-    if not 0 <= priority <= MAX_PRIORITY:
-        raise ConfigError(f"--realtime-priority must be 0 to {MAX_PRIORITY}, got {priority}")
+    priority = check_priority(getattr(args, "realtime_priority", 0))
     room = load_room(args.config)
     settings = room.router
     if args.listen:

@@ -82,7 +82,7 @@ from space.messages import (
     truth_key,
 )
 from space.processes import Child, Progress, free_port
-from space.realtime import MAX_PRIORITY, current_scheduling, use_realtime_priority
+from space.realtime import check_priority, current_scheduling, realtime_priority
 from space.simclock import ClockConductor
 from space.transport import Transport, open_transport
 
@@ -253,32 +253,24 @@ class DemoRun:
         """The option's real-time priority if this process may use it, else 0 (one line says
         so). The main thread stays at normal priority, so the processes it starts do too."""
         wanted = self.opts.realtime_priority
-        if wanted <= 0:
-            return 0
-        problem = use_realtime_priority(wanted)
-        if problem is not None:
-            self.progress.say(f"{problem}; the router, fusion node and listener run at normal "
-                              "priority")  # fmt: skip
-            return 0
-        use_realtime_priority(0)
-        return wanted
+        with realtime_priority(wanted) as problem:
+            if problem is None:
+                return wanted
+        self.progress.say(f"{problem}; the router, fusion node and listener run at normal "
+                          "priority")  # fmt: skip
+        return 0
 
     def listen(self, room: RoomConfig, listener: Listener) -> tuple[Transport, list]:
         """The listener's Zenoh session and subscriptions (their handles), with their threads
         (Zenoh's, and the one each subscription's callbacks run on) under ``SCHED_FIFO`` at
         ``self.priority``: they inherit it from this thread, which then goes back to normal."""
-        if self.priority > 0:
-            use_realtime_priority(self.priority)
-        try:
+        with realtime_priority(self.priority):
             transport = open_transport(room.zenoh)
             try:
                 return transport, listener.start(transport)
             except BaseException:
                 transport.close()
                 raise
-        finally:
-            if self.priority > 0:
-                use_realtime_priority(0)
 
     def node_scheduling(self, listener: Listener) -> dict[str, str]:
         """Each node's scheduling as its log says (cameras as one entry when they agree) and
@@ -530,10 +522,7 @@ def run_demo(opts: DemoOptions, *, stream: TextIO | None = None, quiet: bool = F
     """Run the demo; progress on ``stream`` (stderr by default); the summary it ends with."""
     if not (opts.seconds > 0 and math.isfinite(opts.seconds)):
         raise DemoError(f"--seconds must be a positive number, got {opts.seconds}")
-    if not 0 <= opts.realtime_priority <= MAX_PRIORITY:
-        raise DemoError(
-            f"--realtime-priority must be 0 to {MAX_PRIORITY}, got {opts.realtime_priority}"
-        )
+    check_priority(opts.realtime_priority)
     progress = Progress(stream or sys.stderr, quiet)
     with tempfile.TemporaryDirectory(prefix="space-demo-") as tmp:
         return DemoRun(opts, progress, Path(tmp)).run()

@@ -11,9 +11,20 @@ threads, which run the subscriber callbacks, then have it too.
 
 from __future__ import annotations
 
+import contextlib
 import os
+from collections.abc import Iterator
+
+from space.errors import ConfigError
 
 MAX_PRIORITY = 99
+
+
+def check_priority(priority: int, name: str = "--realtime-priority") -> int:
+    """``priority`` when it is one (0 to 99); ConfigError naming ``name`` otherwise."""
+    if not 0 <= priority <= MAX_PRIORITY:
+        raise ConfigError(f"{name} must be 0 to {MAX_PRIORITY}, got {priority}")
+    return priority
 
 
 def use_realtime_priority(priority: int) -> str | None:
@@ -34,6 +45,26 @@ def use_realtime_priority(priority: int) -> str | None:
             "limit that high)"
         )
     return None
+
+
+@contextlib.contextmanager
+def realtime_priority(priority: int) -> Iterator[str | None]:
+    """Inside, the calling thread runs under ``SCHED_FIFO`` at ``priority`` (0: as it was), and
+    so do the threads it starts there, which keep it; on leaving, the calling thread goes back
+    to the scheduling it had. Yields None, or why ``priority`` could not be had (see
+    :func:`use_realtime_priority`; nothing changes then)."""
+    if priority <= 0:
+        yield None
+        return
+    before = (
+        (os.sched_getscheduler(0), os.sched_getparam(0)) if hasattr(os, "sched_getparam") else None
+    )
+    problem = use_realtime_priority(priority)
+    try:
+        yield problem
+    finally:
+        if problem is None and before is not None:
+            os.sched_setscheduler(0, *before)
 
 
 def current_scheduling() -> str:

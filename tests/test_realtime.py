@@ -11,7 +11,7 @@ import threading
 
 import pytest
 
-from space.realtime import current_scheduling, use_realtime_priority
+from space.realtime import current_scheduling, realtime_priority, use_realtime_priority
 
 linux_only = pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="Linux only")
 
@@ -53,7 +53,7 @@ def test_without_permission_it_says_why_in_one_line_and_changes_nothing() -> Non
     # Imported first: the unprivileged user need not be able to read the checkout.
     code = (
         "import os\n"
-        "from space.realtime import current_scheduling, use_realtime_priority\n"
+        "from space.realtime import current_scheduling, realtime_priority, use_realtime_priority\n"
         "os.setuid(65534)\n"
         "print(use_realtime_priority(5)); print(current_scheduling())\n"
     )
@@ -72,3 +72,28 @@ def test_priorities_outside_1_to_99_are_refused() -> None:
     for bad in (-1, 100):
         with pytest.raises(ValueError, match="0 to 99"):
             use_realtime_priority(bad)
+
+
+@linux_only
+def test_inside_the_block_it_is_real_time_and_after_it_what_it_was_before() -> None:
+    def work():
+        problem = use_realtime_priority(3)
+        if problem is not None:
+            return problem, None
+        seen = []
+        with realtime_priority(7) as inside:
+            seen.append(inside)
+            seen.append(current_scheduling())
+            child = threading.Thread(target=lambda: seen.append(current_scheduling()))
+            child.start()
+            child.join(5)
+        seen.append(current_scheduling())
+        with realtime_priority(0) as nothing:
+            seen.append((nothing, current_scheduling()))
+        use_realtime_priority(0)
+        return None, seen
+
+    problem, seen = _in_a_thread(work)
+    if problem is not None:
+        pytest.skip(problem)
+    assert seen == [None, "SCHED_FIFO 7", "SCHED_FIFO 7", "SCHED_FIFO 3", (None, "SCHED_FIFO 3")]

@@ -73,7 +73,7 @@ from space.fusion.solver import PointObservation, solve_point
 from space.fusion.tracker import Tracker
 from space.geometry import CameraModel
 from space.messages import Observation, Position, decode, encode, fusion_status_key
-from space.realtime import current_scheduling, use_realtime_priority
+from space.realtime import current_scheduling, realtime_priority, use_realtime_priority
 from space.replay import FusionStep, camera_models, code_period_ns, spots_of
 
 EXAMPLE_ROOM = Path(__file__).resolve().parents[2] / "deploy" / "room.example.toml"
@@ -766,47 +766,40 @@ def run_latency(
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     client = ZenohSettings(mode="client", connect=(endpoint,), connect_timeout_s=10.0)
-    before = current_scheduling()
-    problem = use_realtime_priority(priority) if priority > 0 else None
-    scheduling = current_scheduling()
-    if problem is not None:
-        scheduling += f" ({problem})"
-    priority = priority if problem is None else 0
-    fusion = dataclasses.replace(room.fusion, realtime_priority=priority)
-    config = dump_room(
-        dataclasses.replace(room, zenoh=client, fusion=fusion), workdir / "latency-room.toml"
-    )
-    first = traffic[0][1].timestamp_ns
-    chosen = [(k, o) for k, o in traffic if o.timestamp_ns - first <= duration_s * 1e9]
-    warm_ns = first + round(warmup_s * 1e9)
-    legs = {
-        "node": _Leg(
-            ("-m", "nodes.fusion", "--config", str(config), "--log-level", "WARNING"),
-            f"space/{room.room}/robots/*/position",
-            Position,
-            fusion_status_key(room.room),
-        ),
-        "relay": _Leg(
-            ("-m", "space.bench.fusion", "--relay", endpoint, room.room, str(priority)),
-            relay_key(room.room),
-            Observation,
-            None,
-        ),
-    }
-    out: dict[str, Any] = {
-        "endpoint": "loopback tcp, router + clients, no multicast scouting",
-        "scheduling": scheduling,
-    }
-    try:
+    with realtime_priority(priority) as problem:
+        scheduling = current_scheduling() + ("" if problem is None else f" ({problem})")
+        priority = priority if problem is None else 0
+        fusion = dataclasses.replace(room.fusion, realtime_priority=priority)
+        config = dump_room(
+            dataclasses.replace(room, zenoh=client, fusion=fusion), workdir / "latency-room.toml"
+        )
+        first = traffic[0][1].timestamp_ns
+        chosen = [(k, o) for k, o in traffic if o.timestamp_ns - first <= duration_s * 1e9]
+        warm_ns = first + round(warmup_s * 1e9)
+        legs = {
+            "node": _Leg(
+                ("-m", "nodes.fusion", "--config", str(config), "--log-level", "WARNING"),
+                f"space/{room.room}/robots/*/position",
+                Position,
+                fusion_status_key(room.room),
+            ),
+            "relay": _Leg(
+                ("-m", "space.bench.fusion", "--relay", endpoint, room.room, str(priority)),
+                relay_key(room.room),
+                Observation,
+                None,
+            ),
+        }
+        out: dict[str, Any] = {
+            "endpoint": "loopback tcp, router + clients, no multicast scouting",
+            "scheduling": scheduling,
+        }
         with (
             open_transport(ZenohSettings(mode="router", listen=(endpoint,))),
             open_transport(ZenohSettings(mode="client", connect=(endpoint,))) as bus,
         ):
             for name, leg in legs.items():
                 out[name] = _measure_leg(bus, leg, chosen, code_period_ns(room), warm_ns)
-    finally:
-        if before == "normal" and current_scheduling() != "normal":
-            use_realtime_priority(0)
     return out
 
 
