@@ -360,25 +360,25 @@ class ZenohTransport(_Base):
         return handle
 
     def subscribe(self, key_expr: str, callback: Callback) -> _Handle:
-        guard = _Guard(self, f"subscriber callback on {key_expr}")
+        def deliver(sample: zenoh.Sample) -> None:
+            callback(str(sample.key_expr), sample.payload.to_bytes())
 
-        def on_sample(sample: zenoh.Sample) -> None:
-            try:
-                callback(str(sample.key_expr), sample.payload.to_bytes())
-            except Exception as exc:
-                guard.failed(exc)
-
-        ke = as_key_expr(key_expr)
-        return self._keep(self.session.declare_subscriber(ke, on_sample))
+        return self._subscribe(key_expr, deliver)
 
     def subscribe_timed(self, key_expr: str, callback: TimedCallback) -> _Handle:
+        def deliver(sample: zenoh.Sample) -> None:
+            stamp = sample.timestamp
+            published_ns = None if stamp is None else stamp.get_time_as_ntp64().as_nanos()
+            callback(str(sample.key_expr), sample.payload.to_bytes(), published_ns)
+
+        return self._subscribe(key_expr, deliver)
+
+    def _subscribe(self, key_expr: str, deliver: Callable[[zenoh.Sample], None]) -> _Handle:
         guard = _Guard(self, f"subscriber callback on {key_expr}")
 
         def on_sample(sample: zenoh.Sample) -> None:
             try:
-                stamp = sample.timestamp
-                published_ns = None if stamp is None else stamp.get_time_as_ntp64().as_nanos()
-                callback(str(sample.key_expr), sample.payload.to_bytes(), published_ns)
+                deliver(sample)
             except Exception as exc:
                 guard.failed(exc)
 
