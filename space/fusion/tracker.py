@@ -399,8 +399,13 @@ class Tracker:
         if now_ns - self._oldest_ns <= self._timeout_ns:
             return []
         dead = now_ns - tracks.last_ns > self._timeout_ns
-        died = tracks.ids[dead].tolist()
-        tracks.keep(~dead)
+        return self._remove(dead)
+
+    def _remove(self, gone: np.ndarray) -> list[int]:
+        """Remove the tracks where ``gone`` (T,) is True; returns their ids."""
+        tracks = self._tracks
+        died = tracks.ids[gone].tolist()
+        tracks.keep(~gone)
         self._all_confirmed = bool(tracks.confirmed.all())
         for track_id in died:
             self._track_cameras.pop(track_id, None)
@@ -610,12 +615,11 @@ class Tracker:
                     )
                 x, y = zu - hu, zv - hv
                 w = zr - hr if pair_ranged else 0.0
-                a, d, f = s00 + ru, s11 + rv, s22 + rr
-                ia, ib, ic = d * f - s12 * s12, s02 * s12 - s01 * f, s01 * s12 - s02 * d
-                det = a * ia + s01 * ib + s02 * ic
+                ia, ib, ic, idd, ie, iff, det = _adjugate3(
+                    s00 + ru, s01, s02, s11 + rv, s12, s22 + rr
+                )
                 if not det > 0:
                     continue
-                idd, ie, iff = a * f - s02 * s02, s01 * s02 - a * s12, a * d - s01 * s01
                 q = ia * x * x + idd * y * y + iff * w * w
                 q = (q + 2.0 * (ib * x * y + ic * x * w + ie * y * w)) / det
                 if q < (gate3 if pair_ranged else gate2):
@@ -640,10 +644,10 @@ class Tracker:
                 grow = 1.0 / float(self._weight(np.array(q / self._loss_scale2))) - 1.0
                 t, k = key
                 s00, s01, s02, _, s11, s12, _, _, s22 = S_rows[t]
-                a, d, f = s00 + R[0] * (1 + grow), s11 + R[1] * (1 + grow), s22 + R[2] * (1 + grow)
-                ia, ib, ic = d * f - s12 * s12, s02 * s12 - s01 * f, s01 * s12 - s02 * d
-                det = a * ia + s01 * ib + s02 * ic
-                idd, ie, iff = a * f - s02 * s02, s01 * s02 - a * s12, a * d - s01 * s01
+                ia, ib, ic, idd, ie, iff, det = _adjugate3(
+                    s00 + R[0] * (1 + grow), s01, s02, s11 + R[1] * (1 + grow), s12,
+                    s22 + R[2] * (1 + grow),
+                )  # fmt: skip
             ia, ib, ic, idd, ie, iff = ia / det, ib / det, ic / det, idd / det, ie / det, iff / det
             inverses.append((ia, ib, ic, ib, idd, ie, ic, ie, iff))
             innovations.append(nu)
@@ -769,12 +773,7 @@ class Tracker:
             drop[i] = bool(np.any(d2 < self._duplicate))
         if not np.any(drop):
             return []
-        died = tracks.ids[drop].tolist()
-        tracks.keep(~drop)
-        self._all_confirmed = bool(tracks.confirmed.all())
-        for track_id in died:
-            self._track_cameras.pop(track_id, None)
-        return died
+        return self._remove(drop)
 
     def _estimates(self, now_ns: int, rows: list[int] | slice) -> list[TrackEstimate]:
         """Estimates of track ``rows`` (index list or slice) predicted to ``now_ns``."""
@@ -819,6 +818,14 @@ class Tracker:
                 )
             )
         return out
+
+
+def _adjugate3(a: float, b: float, c: float, d: float, e: float, f: float) -> tuple:
+    """The symmetric 3 × 3 matrix [[a, b, c], [b, d, e], [c, e, f]]'s adjugate, as its six
+    distinct entries (rows 00, 01, 02, 11, 12, 22), and its determinant: the inverse is the
+    adjugate over the determinant."""
+    i00, i01, i02 = d * f - e * e, c * e - b * f, b * e - c * d
+    return i00, i01, i02, a * f - c * c, b * c - a * e, a * d - b * b, a * i00 + b * i01 + c * i02
 
 
 def _times_covariance(J: np.ndarray, P: np.ndarray, retro_s: float) -> np.ndarray:
