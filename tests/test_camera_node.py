@@ -8,7 +8,6 @@ import json
 import logging
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -38,6 +37,7 @@ from space.messages import (
     preview_key,
     schema_document,
 )
+from space.processes import free_port
 from space.sources import Capture, FrameSource, SimulatedClock, SourceError
 from space.sources.folder import FolderFrameSource
 from space.sources.sim import SimFrameSource
@@ -347,12 +347,6 @@ def test_a_node_nobody_listens_to_warns_once_and_runs(room_calibration, caplog):
 
 
 # ----------------------------------------------------------------------------- end to end
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def test_sigint_and_sigterm_set_the_stop_event_instead_of_raising():

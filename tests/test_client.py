@@ -13,7 +13,6 @@ from pathlib import Path
 import jsonschema
 import pytest
 
-from space.bench.fusion import free_port
 from space.client import (
     DEFAULT_ZENOH,
     PositionStream,
@@ -24,6 +23,7 @@ from space.client import (
 from space.config import ZenohSettings, load_room
 from space.errors import ConfigError
 from space.messages import MessageError, Position, encode, position_key, schema_document
+from space.processes import free_port
 from space.transport import LocalBus, open_transport
 from space.watch import position_line, watch
 

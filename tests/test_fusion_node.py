@@ -23,7 +23,6 @@ import pytest
 
 from nodes.fusion import FusionNode, main
 from space import watch
-from space.bench.fusion import free_port
 from space.bench.recorder import synthetic_traffic, write_synthetic_room
 from space.client import latest_positions, subscribe_positions
 from space.config import ZenohSettings, dump_room, load_room
@@ -38,6 +37,7 @@ from space.messages import (
     position_key,
     schema_document,
 )
+from space.processes import free_port
 from space.replay import FusionStep, camera_models
 from space.sources.clock import SimulatedClock
 from space.transport import LocalBus, open_transport

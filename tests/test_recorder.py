@@ -7,7 +7,6 @@ import argparse
 import dataclasses
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -24,18 +23,13 @@ from nodes.recorder import main as recorder_main
 from space.bench.recorder import publish_session, write_synthetic_room
 from space.config import ZenohSettings, dump_room, load_room
 from space.messages import CameraStatus, Position, decode, encode, position_key
+from space.processes import free_port
 from space.transport import LocalBus, open_transport
 from space.viz import Recording, Scene, Sinks, finalise_rrd, read_points3d, read_raw, rerun_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "deploy" / "room.example.toml"
 ENV = {**os.environ, "RERUN_TELEMETRY_ENABLED": "false"}
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def wait_for(predicate: Callable[[], object], timeout_s: float = 10.0) -> bool:

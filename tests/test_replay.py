@@ -7,7 +7,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import socket
 import threading
 import time
 from pathlib import Path
@@ -20,6 +19,7 @@ from space.bench.recorder import publish_session, write_synthetic_room
 from space.config import ZenohSettings, dump_room, load_room
 from space.messages import Observation, Position, decode, encode, observations_key
 from space.messages import Spot as MessageSpot
+from space.processes import free_port
 from space.replay import (
     FusionStep,
     ReplayError,
@@ -107,12 +107,6 @@ def test_replay_needs_observations(session: dict) -> None:
 
 
 # ----------------------------------------------------------------------------- onto Zenoh
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def timed_recording(room, path: Path, gaps_s: list[float]) -> list:

@@ -18,15 +18,10 @@ import pytest
 
 from space.config import ZenohSettings, dump_room, load_room
 from space.demo_room import EXAMPLE_ROOM
+from space.processes import free_port
 from space.transport import TransportError, open_transport
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def room_file(tmp_path: Path, endpoint: str, *, connect: tuple[str, ...] = (), name="room.toml"):

@@ -6,7 +6,6 @@ from __future__ import annotations
 import contextlib
 import os
 import selectors
-import socket
 import subprocess
 import sys
 import threading
@@ -24,6 +23,7 @@ from space.messages import (
     observations_key,
     position_key,
 )
+from space.processes import free_port
 from space.transport import LocalBus, TransportError, ZenohTransport, open_transport
 
 # ----------------------------------------------------------------------------- LocalBus
@@ -165,12 +165,6 @@ def test_invalid_key_expressions_are_one_line_errors() -> None:
 
 
 # ----------------------------------------------------------------------------- Zenoh, in process
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def wait_for(predicate: Callable[[], object], timeout_s: float = 5.0) -> bool:

@@ -51,7 +51,6 @@ import math
 import multiprocessing
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -73,6 +72,7 @@ from space.fusion.solver import PointObservation, solve_point
 from space.fusion.tracker import Tracker
 from space.geometry import CameraModel
 from space.messages import Observation, Position, decode, encode, fusion_status_key
+from space.processes import free_port
 from space.realtime import current_scheduling, realtime_priority, use_realtime_priority
 from space.replay import FusionStep, camera_models, code_period_ns, spots_of
 
@@ -586,13 +586,6 @@ def run_throughput(
 
 
 # ----------------------------------------------------------------------------- latency
-
-
-def free_port() -> int:
-    """A free TCP port on 127.0.0.1."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def relay_key(room: str) -> str:
