@@ -15,6 +15,8 @@ calibration says otherwise), ``d`` camera–IRED distance. SI units: seconds and
 from __future__ import annotations
 
 import functools
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -516,13 +518,40 @@ def slope_through_origin(
 
 
 def slope_shared_reference(
-    dt_s: np.ndarray, delta_e: np.ndarray, var_n: np.ndarray, var_r: float
+    dt_s: Sequence[float] | np.ndarray,
+    delta_e: Sequence[float] | np.ndarray,
+    var_n: Sequence[float] | np.ndarray,
+    var_r: float,
 ) -> tuple[float, float, float]:
     """:func:`slope_through_origin` for ``covariance = diag(var_n) + var_r`` (every ΔE_r
     shares the reference frame's noise ``var_r``), in closed form by Sherman–Morrison.
 
-    ``var_n``: (N,) positive variances of the t_n frames' E_r.
+    ``var_n``: (N,) positive variances of the t_n frames' E_r. A bracket has a handful of
+    t_n, where numpy's cost per call would be most of the work, so the sums are taken on
+    plain floats (:func:`_slope_shared_reference_arrays` where a variance is not positive).
     """
+    dt = dt_s.tolist() if isinstance(dt_s, np.ndarray) else list(dt_s)
+    de = delta_e.tolist() if isinstance(delta_e, np.ndarray) else list(delta_e)
+    var = var_n.tolist() if isinstance(var_n, np.ndarray) else list(var_n)
+    if not all(v > 0 for v in var):
+        return _slope_shared_reference_arrays(dt, de, var, var_r)
+    var_r = float(var_r)
+    w = [1.0 / v for v in var]
+    sx = sum(a * x for a, x in zip(w, dt, strict=True))
+    sy = sum(a * y for a, y in zip(w, de, strict=True))
+    shrink = var_r / (1.0 + var_r * sum(w))
+    sxx = sum(a * x * x for a, x in zip(w, dt, strict=True)) - shrink * sx * sx
+    sxy = sum(a * x * y for a, x, y in zip(w, dt, de, strict=True)) - shrink * sx * sy
+    slope = sxy / sxx
+    rms = math.sqrt(sum((y - slope * x) ** 2 for x, y in zip(dt, de, strict=True)) / len(dt))
+    return slope, math.sqrt(1.0 / sxx), rms
+
+
+def _slope_shared_reference_arrays(
+    dt_s: Sequence[float], delta_e: Sequence[float], var_n: Sequence[float], var_r: float
+) -> tuple[float, float, float]:
+    """:func:`slope_shared_reference` in numpy (any variances: a zero one gives an infinite
+    weight, as numpy makes it)."""
     dt = np.asarray(dt_s, dtype=np.float64)
     y = np.asarray(delta_e, dtype=np.float64)
     w = 1.0 / np.asarray(var_n, dtype=np.float64)

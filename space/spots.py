@@ -762,10 +762,7 @@ def _slope(
     de = [levels[i] - e_ref for i in index]
     # The t_n share the reference frame, so their ΔE_r noise is correlated through it.
     var_n = [variances[i] for i in index]
-    if all(v > 0 for v in var_n):
-        slope, sigma, rms = _slope_shared_reference(dt, de, var_n, var_r)
-    else:
-        slope, sigma, rms = slope_shared_reference(dt, de, var_n, var_r)
+    slope, sigma, rms = slope_shared_reference(dt, de, var_n, var_r)
     if slope <= 0 or slope < settings.low_signal_snr * sigma:
         flags.append("low_signal")
     n = len(dt)
@@ -795,22 +792,6 @@ def _quantisation_variance(
     else:
         floor = spread * n / area**2
     return floor, spread / background
-
-
-def _slope_shared_reference(
-    dt: list[float], de: list[float], var_n: list[float], var_r: float
-) -> tuple[float, float, float]:
-    """:func:`space.radiometry.slope_shared_reference` on plain floats (positive ``var_n``):
-    a bracket has a handful of t_n, where numpy's cost per call is most of the work."""
-    w = [1.0 / v for v in var_n]
-    sx = sum(a * x for a, x in zip(w, dt, strict=True))
-    sy = sum(a * y for a, y in zip(w, de, strict=True))
-    shrink = var_r / (1.0 + var_r * sum(w))
-    sxx = sum(a * x * x for a, x in zip(w, dt, strict=True)) - shrink * sx * sx
-    sxy = sum(a * x * y for a, x, y in zip(w, dt, de, strict=True)) - shrink * sx * sy
-    slope = sxy / sxx
-    rms = math.sqrt(sum((y - slope * x) ** 2 for x, y in zip(dt, de, strict=True)) / len(dt))
-    return slope, math.sqrt(1.0 / sxx), rms
 
 
 def _chi2_shared(res: Sequence[float], var_n: Sequence[float], var_r: float) -> float:

@@ -485,14 +485,13 @@ def test_frame_times_must_match_the_frames(response):
     var_r=st.floats(0.0, 1e-8),
 )
 def test_the_brackets_slope_on_floats_is_the_radiometry_modules(dt, slope, noise, var_n, var_r):
-    """The shared-reference GLS slope the hot path computes on plain floats equals
-    space.radiometry.slope_shared_reference's (E_r variances of one bracket's frames lie
-    within a few orders of magnitude of each other)."""
-    from space.radiometry import slope_shared_reference
-    from space.spots import _slope_shared_reference
+    """The shared-reference GLS slope the hot path computes on plain floats equals the same
+    in numpy (E_r variances of one bracket's frames lie within a few orders of magnitude of
+    each other)."""
+    from space.radiometry import _slope_shared_reference_arrays, slope_shared_reference
 
     n = len(dt)
     de = [slope * x + 1e-3 * e for x, e in zip(dt, noise[:n], strict=True)]
-    got = _slope_shared_reference(dt, de, var_n[:n], var_r)
-    want = slope_shared_reference(np.array(dt), np.array(de), np.array(var_n[:n]), var_r)
+    got = slope_shared_reference(dt, de, var_n[:n], var_r)
+    want = _slope_shared_reference_arrays(np.array(dt), np.array(de), np.array(var_n[:n]), var_r)
     assert got == pytest.approx(want, rel=1e-9, abs=1e-12)
