@@ -42,10 +42,9 @@ from calibration.check import check_room
 from calibration.offaxis import image_max_theta_rad
 from calibration.room import calibrate_room_sim, pose_errors
 from calibration.sim_sessions import true_pose
-from space.bench.fusion import Frame, calibrated_room, score_frames, single_windows
+from space.bench.fusion import Frame, calibrated_room, score_rendered, single_windows
 from space.calibfile import read_calibration
 from space.config import LineTrajectory, RoomConfig, dump_room, load_room
-from space.replay import camera_models
 from space.sim import SimCamera
 
 EXAMPLE_ROOM = Path(__file__).resolve().parents[1] / "deploy" / "room.example.toml"
@@ -199,23 +198,6 @@ def render_two_ways(
     return out
 
 
-def _robot_truth(room: RoomConfig):
-    robots = [r for r in room.robots if r.trajectory is not None]
-    return lambda timestamp_ns: {r.id: r.position_m(timestamp_ns / 1e9) for r in robots}
-
-
-def _score(room: RoomConfig, frames: list[Frame], duration_s: float) -> dict[str, Any]:
-    frames = sorted(frames, key=lambda f: f.obs.timestamp_ns)
-    centres = {c.id: np.asarray(c.source.position_m, dtype=np.float64) for c in room.cameras}
-    result = score_frames(room, camera_models(room), centres, _robot_truth(room), frames)
-    flags = Counter(flag for f in frames for spot in f.obs.spots for flag in spot.flags)
-    return {
-        **result,
-        "spot_flags": dict(sorted(flags.items())),
-        "brackets_per_s": len(frames) / duration_s,
-    }
-
-
 def ratios(calibrated: dict[str, Any], truth: dict[str, Any]) -> dict[str, float | None]:
     """``calibrated[key] / truth[key]`` for each of RATIO_KEYS (None where either is missing
     or the truth's is 0)."""
@@ -270,8 +252,8 @@ def run_fused(
     )  # fmt: skip
     duration_s = real_s + single_s
     scores = {
-        "calibrated": _score(calibrated, frames[0], duration_s),
-        "truth": _score(truth, frames[1], duration_s),
+        "calibrated": score_rendered(calibrated, frames[0], duration_s),
+        "truth": score_rendered(truth, frames[1], duration_s),
     }
     return {
         **scores,
@@ -337,7 +319,7 @@ def run_parked(
                 synchronised=True, workers=workers,
             )  # fmt: skip
         for (name, room), got in zip(rooms.items(), frames, strict=True):
-            runs[name].append(_score(room, got, each_s))
+            runs[name].append(score_rendered(room, got, each_s))
     pooled = {name: _pool(scores) for name, scores in runs.items()}
     return {
         **pooled,

@@ -56,6 +56,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -506,17 +507,19 @@ def run_real_chain(
     spawn = multiprocessing.get_context("spawn")  # no forking of a process with Zenoh threads
     with ProcessPoolExecutor(max(1, workers), mp_context=spawn) as pool:
         per_camera = list(pool.map(_render_camera, jobs))
-    frames = sorted((f for fs in per_camera for f in fs), key=lambda f: f.obs.timestamp_ns)
-    cameras = camera_models(calibrated)
-    centres = {c.id: np.asarray(c.source.position_m, dtype=np.float64) for c in calibrated.cameras}
-    result = score_frames(calibrated, cameras, centres, _robot_truth(calibrated, 0.0), frames)
-    flags: dict[str, int] = {}
-    for f in frames:
-        for s in f.obs.spots:
-            for flag in s.flags:
-                flags[flag] = flags.get(flag, 0) + 1
+    return score_rendered(calibrated, [f for fs in per_camera for f in fs], real_s + single_s)
+
+
+def score_rendered(room: RoomConfig, frames: Iterable[Frame], duration_s: float) -> dict[str, Any]:
+    """:func:`score_frames` of frames rendered in ``room`` (any order; its robots'
+    trajectories are the truth, its cameras' sources the camera centres) over ``duration_s``,
+    with the spot flags seen and the brackets per second."""
+    frames = sorted(frames, key=lambda f: f.obs.timestamp_ns)
+    centres = {c.id: np.asarray(c.source.position_m, dtype=np.float64) for c in room.cameras}
+    result = score_frames(room, camera_models(room), centres, _robot_truth(room, 0.0), frames)
+    flags = Counter(flag for f in frames for spot in f.obs.spots for flag in spot.flags)
     result["spot_flags"] = dict(sorted(flags.items()))
-    result["brackets_per_s"] = len(frames) / (real_s + single_s)
+    result["brackets_per_s"] = len(frames) / duration_s
     return result
 
 
