@@ -293,6 +293,22 @@ class RobotConfig:
 
 
 @dataclass(frozen=True)
+class SecuritySettings:
+    """``[security]``: mutual TLS for every link and access control on the router (off by
+    default). ``enabled``: every node and the router use ``tls/`` endpoints only, each with its
+    own key and certificate signed by the room's CA, and the router lets each identity do only
+    its job (:mod:`space.acl`). ``credentials``: the folder holding ``ca.pem`` and each node's
+    ``<identity>.key``/``.pem`` (:mod:`space.credentials`; default ``keys`` beside the room
+    file; a node's ``--credentials DIR`` overrides it). ``clients``: names of the programs
+    allowed to subscribe and query as ``client:<name>`` (never to publish).
+    """
+
+    enabled: bool = False
+    credentials: Path | None = None
+    clients: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
 class RoomConfig:
     """A whole room configuration, as loaded from ``path``."""
 
@@ -304,6 +320,7 @@ class RoomConfig:
     fusion: FusionParams
     cameras: tuple[CameraConfig, ...]
     robots: tuple[RobotConfig, ...]
+    security: SecuritySettings = SecuritySettings()
 
     @property
     def camera_ids(self) -> tuple[str, ...]:
@@ -822,6 +839,9 @@ def room_from_dict(data: dict[str, Any], path: Path) -> RoomConfig:
         for other in robots[:index]:
             if other.identity_code == code:
                 table.fail("identity_code", f"{code!r} is already the code of robot {other.id!r}")
+    security = _read_security(top.table("security"), base)
+    if security.enabled:
+        _check_tls_only(zenoh_t, router_t, zenoh, router)
     top.done()
     return RoomConfig(
         path=path,
@@ -832,7 +852,33 @@ def room_from_dict(data: dict[str, Any], path: Path) -> RoomConfig:
         fusion=fusion,
         cameras=tuple(cameras),
         robots=tuple(robots),
+        security=security,
     )
+
+
+def _read_security(t: _Table, base: Path) -> SecuritySettings:
+    settings = SecuritySettings(
+        enabled=t.get("enabled", _bool, False),
+        credentials=t.get("credentials", lambda v: _resolve(base, v), None),
+        clients=t.get("clients", _array(_id), ()),
+    )
+    t.done()
+    for index, name in enumerate(settings.clients):
+        if name in settings.clients[:index]:
+            t.fail(f"clients[{index}]", f"duplicate client {name!r}")
+    return settings
+
+
+def _check_tls_only(zenoh_t: _Table, router_t: _Table, *settings: ZenohSettings) -> None:
+    """With security on, every endpoint is ``tls/``: the router listens on TLS only."""
+    for table, each in zip((zenoh_t, router_t), settings, strict=True):
+        for field in ("listen", "connect"):
+            for index, endpoint in enumerate(getattr(each, field)):
+                if not endpoint.startswith("tls/"):
+                    table.fail(
+                        f"{field}[{index}]",
+                        f"{endpoint!r} is not a tls/ endpoint (security.enabled is true)",
+                    )
 
 
 def load_room(path: str | os.PathLike[str]) -> RoomConfig:
@@ -891,6 +937,7 @@ def room_to_dict(room: RoomConfig, path: Path) -> dict[str, Any]:
         "fusion": _plain(room.fusion, base),
         "cameras": [_plain(c, base) for c in room.cameras],
         "robots": [_plain(r, base) for r in room.robots],
+        **({"security": _plain(room.security, base)} if room.security != SecuritySettings() else {}),
     }
 
 

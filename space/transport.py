@@ -41,6 +41,7 @@ import zenoh
 
 from space.config import ZenohSettings
 from space.errors import SpaceError
+from space.security import SessionSecurity
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +51,7 @@ TimedCallback = Callable[[str, bytes, int | None], None]
 Handler = Callable[[str], list[tuple[str, bytes]]]
 _RUST_LOCATION = re.compile(r"\s+at\s+\S+\.rs:\d+\.?")
 _log_initialised = False
+REFUSALS_LOG = "error,zenoh_link_tls=warn"  # a secure session logs the TLS links it refuses
 
 
 class TransportError(SpaceError):
@@ -266,6 +268,31 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
     return conf
 
 
+def secure_config(conf: zenoh.Config, security: SessionSecurity) -> zenoh.Config:
+    """``conf`` with mutual TLS on (and, for a router, its access control): the session
+    accepts and opens ``tls/`` links only, proves itself with its own key and certificate
+    both ways, and trusts only certificates signed by the room's CA."""
+    files = security.files
+    tls = {
+        "root_ca_certificate": str(files.ca),
+        "enable_mtls": True,
+        "listen_private_key": str(files.key),
+        "listen_certificate": str(files.certificate),
+        "connect_private_key": str(files.key),
+        "connect_certificate": str(files.certificate),
+        "verify_name_on_connect": True,
+        "close_link_on_expiration": True,
+    }
+    try:
+        conf.insert_json5("transport/link/tls", json.dumps(tls))
+        conf.insert_json5("transport/link/protocols", json.dumps(["tls"]))
+        if security.acl is not None:
+            conf.insert_json5("access_control", json.dumps(security.acl))
+    except zenoh.ZError as exc:
+        raise TransportError(f"zenoh TLS configuration: {_clean(exc)}") from None
+    return conf
+
+
 def _describe(settings: ZenohSettings) -> str:
     parts = [f"zenoh {settings.mode}"]
     if settings.listen:
@@ -275,14 +302,21 @@ def _describe(settings: ZenohSettings) -> str:
     return " ".join(parts)
 
 
-def open_transport(settings: ZenohSettings) -> ZenohTransport:
+def open_transport(
+    settings: ZenohSettings, security: SessionSecurity | None = None
+) -> ZenohTransport:
     """Open a Zenoh session; TransportError with one line (e.g. no router at the connect
-    endpoints, a listen port already in use) if it cannot be opened."""
+    endpoints, a listen port already in use) if it cannot be opened. With ``security``
+    (:func:`space.security.session_security`), the session uses mutual TLS only
+    (:func:`secure_config`); a router's log then also shows each link it refuses (a TLS
+    handshake without a valid certificate of the room's CA), one warning line each."""
     global _log_initialised
     if not _log_initialised:
-        zenoh.init_log_from_env_or("error")
+        zenoh.init_log_from_env_or("error" if security is None else REFUSALS_LOG)
         _log_initialised = True
     conf = zenoh_config(settings)
+    if security is not None:
+        conf = secure_config(conf, security)
     try:
         session = zenoh.open(conf)
     except zenoh.ZError as exc:

@@ -1,0 +1,52 @@
+"""What a node of a secure room brings to its Zenoh session: its checked credentials and, for
+the router, the access control.
+
+:func:`session_security` is called by every node before it opens its session: with the room's
+``[security]`` off it returns None (plain sessions, as before); on, it finds the node's files
+(``--credentials DIR``, else ``security.credentials``, else ``keys`` beside the room file),
+checks them (:func:`space.credentials.load_node_credentials`: one line naming the file, before
+any network traffic) and, for the router, adds the access control generated from the room
+(:func:`space.acl.room_acl`). :mod:`space.transport` turns it into Zenoh's TLS settings.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from space.acl import room_acl
+from space.config import RoomConfig
+from space.credentials import NodeFiles, load_node_credentials, node_files
+from space.errors import ConfigError
+
+DEFAULT_FOLDER = "keys"
+
+
+@dataclass(frozen=True)
+class SessionSecurity:
+    """Mutual TLS for one session: the node's files; ``acl``: the router's access control
+    (Zenoh's ``access_control`` object), None for every other node."""
+
+    files: NodeFiles
+    acl: dict[str, Any] | None = None
+
+
+def credentials_folder(room: RoomConfig, override: Path | None = None) -> Path:
+    """Where a node of ``room`` finds its credentials (see the module notes)."""
+    if override is not None:
+        return Path(override)
+    return room.security.credentials or room.path.parent / DEFAULT_FOLDER
+
+
+def session_security(
+    room: RoomConfig, ident: str, credentials: Path | None = None
+) -> SessionSecurity | None:
+    """The checked security of identity ``ident``'s session, None when the room's security is
+    off; CredentialsError (one line naming the file) when its files are not right."""
+    if not room.security.enabled:
+        if credentials is not None:
+            raise ConfigError(f"{room.path}: --credentials given but security.enabled is false")
+        return None
+    files = load_node_credentials(node_files(credentials_folder(room, credentials), ident))
+    return SessionSecurity(files, room_acl(room) if ident == "router" else None)
