@@ -40,6 +40,7 @@ from pathlib import Path
 from space.calibfile import read_calibration
 from space.camera_step import CameraStep, StepResult, StepSettings, assumed_current_ma
 from space.config import RoomConfig, load_room
+from space.credentials import identity
 from space.errors import ConfigError, SpaceError
 from space.messages import (
     CameraStatus,
@@ -49,6 +50,7 @@ from space.messages import (
     preview_key,
 )
 from space.preview import preview_png
+from space.security import add_credentials_argument, session_security
 from space.sources import Capture, FrameSource, SourceExhausted, make_source
 from space.sources.base import check_image
 from space.sources.clock import Clock, SimulatedClock, WallClock
@@ -406,6 +408,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="preview images per second of capture time for viewers (default %(default)g; 0: none)",
     )
     parser.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
+    add_credentials_argument(parser)
 
 
 @contextmanager
@@ -429,12 +432,13 @@ def run(args: argparse.Namespace) -> int:
     )
     room = load_room(args.config)
     room.camera(args.camera)
+    security = session_security(room, identity("camera", args.camera), args.credentials)
     stop = threading.Event()
     clock: Clock = SimulatedClock() if args.simulated_time else WallClock()
     source = make_source(room, args.camera, clock=clock, stop=stop)
     step = make_step(room, args.camera, adapt=source.controls_exposure)
     options = NodeOptions(max_brackets=args.max_brackets, preview_hz=args.preview_hz)
-    with stop_on_signals(stop), open_transport(room.zenoh) as transport:
+    with stop_on_signals(stop), open_transport(room.zenoh, security) as transport:
         log.info("camera %s: %s, publishing on %s", args.camera, source.describe(), room.room)
         stats = main(
             room,

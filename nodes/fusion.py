@@ -54,6 +54,7 @@ from space.messages import (
 )
 from space.realtime import check_priority, current_scheduling, use_realtime_priority
 from space.replay import FusionStep, camera_models
+from space.security import add_credentials_argument, session_security
 from space.sources.clock import Clock, WallClock
 from space.transport import Closeable, Transport
 
@@ -312,6 +313,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="SCHED_FIFO priority 1-99 for the node's threads, 0 normal scheduling "
         "(default: the room's fusion.realtime_priority)",
     )
+    add_credentials_argument(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -327,10 +329,11 @@ def run(args: argparse.Namespace) -> int:
     if priority is not None:
         check_priority(priority)
     room = load_room(args.config)
+    security = session_security(room, "fusion", getattr(args, "credentials", None))
     cameras = camera_models(room)
     use_priority(room.fusion.realtime_priority if priority is None else priority)
     stop = threading.Event()
-    with stop_on_signals(stop), open_transport(room.zenoh) as transport:
+    with stop_on_signals(stop), open_transport(room.zenoh, security) as transport:
         log.info("fusion of room %s: %d cameras, %d robots, %s scheduling", room.room,
                  len(cameras), len(room.robots), current_scheduling())  # fmt: skip
         stats = main(room, transport=transport, cameras=cameras, stop_event=stop, on_ready=_settle)

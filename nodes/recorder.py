@@ -35,6 +35,7 @@ from typing import Any
 
 from space.config import RoomConfig, load_room
 from space.messages import room_key
+from space.security import add_credentials_argument, session_security
 from space.transport import Transport
 from space.viz import Recording, RoomLogger, Scene, Sinks, scene_from_room
 
@@ -176,6 +177,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "SIGKILL, the recorder leaves a valid file holding all up to the last write",
     )
     parser.add_argument("--duration-s", type=float, default=None, help="stop after this long (s)")
+    add_credentials_argument(parser)
 
 
 def _describe(sinks: Sinks, recording: Recording) -> str:
@@ -194,6 +196,7 @@ def run(args: argparse.Namespace) -> int:
     from space.transport import open_transport
 
     room = load_room(args.config)
+    security = session_security(room, "recorder", getattr(args, "credentials", None))
     sinks = Sinks(
         rrd=args.rrd,
         connect=args.connect,
@@ -219,7 +222,7 @@ def run(args: argparse.Namespace) -> int:
             flush=True,
         )
 
-    with open_transport(room.zenoh) as transport:
+    with open_transport(room.zenoh, security) as transport:
         stats = main(room, transport, sinks, stop_event=stop_event, on_ready=ready)
     kinds = ", ".join(f"{k} {v}" for k, v in sorted(stats.kinds.items())) or "nothing"
     print(f"recorded {stats.received} messages ({kinds}); dropped {stats.dropped}", flush=True)

@@ -34,6 +34,7 @@ from pathlib import Path
 
 from space.config import load_room
 from space.realtime import check_priority, current_scheduling, use_realtime_priority
+from space.security import add_credentials_argument, check_tls_only, session_security
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -53,6 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="N",
         help="SCHED_FIFO priority 1-99 for the router's threads (default 0: normal scheduling)",
     )
+    add_credentials_argument(parser)
 
 
 def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
@@ -63,19 +65,26 @@ def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
 
     priority = check_priority(getattr(args, "realtime_priority", 0))
     room = load_room(args.config)
+    security = session_security(room, "router", getattr(args, "credentials", None))
     settings = room.router
     if args.listen:
         settings = replace(settings, listen=tuple(args.listen))
+        if security is not None:
+            check_tls_only(settings.listen, "--listen")
     stop = stop or threading.Event()
     if priority > 0:
         problem = use_realtime_priority(priority)
         if problem is not None:
             print(f"router of room {room.room}: running at normal priority: {problem}",
                   file=sys.stderr, flush=True)  # fmt: skip
-    with stop_on_signals(stop), open_transport(settings):
+    with stop_on_signals(stop), open_transport(settings, security):
         links = ", ".join(settings.listen)
         peers = f"; federated with {', '.join(settings.connect)}" if settings.connect else ""
-        print(f"router of room {room.room} listening on {links}{peers}; "
+        secure = ""
+        if security is not None and security.acl is not None:
+            secure = (f"; mutual TLS only, access control for {len(security.acl['subjects'])} "
+                      "identities (all else denied)")  # fmt: skip
+        print(f"router of room {room.room} listening on {links}{peers}{secure}; "
               f"{current_scheduling()} scheduling", flush=True)  # fmt: skip
         while not stop.wait(0.5):
             pass

@@ -28,8 +28,10 @@ import threading
 from pathlib import Path
 
 from space.config import RoomConfig, load_room
+from space.credentials import identity
 from space.errors import SpaceError
 from space.realtime import current_scheduling
+from space.security import add_credentials_argument, session_security
 from space.simclock import SharedClock
 from space.transport import Transport, open_transport
 
@@ -87,6 +89,7 @@ def _record(args: argparse.Namespace, room: RoomConfig, transport: Transport, st
 
 
 ROLES = {"camera": _camera, "fusion": _fusion, "record": _record}
+IDENTITIES = {"fusion": "fusion", "record": "recorder"}  # in a secure room (space.credentials)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -100,6 +103,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--rrd", type=Path, default=None, help="record: the file to write")
     parser.add_argument("--flush-s", type=float, default=1.0, help="record: flush period (s)")
     parser.add_argument("--log-level", default="WARNING", help="DEBUG, INFO, WARNING, ERROR")
+    add_credentials_argument(parser)
     return parser
 
 
@@ -121,10 +125,12 @@ def run(args: argparse.Namespace) -> int:
         from nodes.fusion import use_priority
 
         use_priority(room.fusion.realtime_priority)
+    ident = identity("camera", args.camera) if args.role == "camera" else IDENTITIES[args.role]
+    security = session_security(room, ident, args.credentials)
     node = args.role + (f" {args.camera}" if args.camera else "")
     print(f"{node} of room {room.room}: {current_scheduling()} scheduling", flush=True)
     stop = threading.Event()
-    with stop_on_signals(stop), open_transport(room.zenoh) as transport:
+    with stop_on_signals(stop), open_transport(room.zenoh, security) as transport:
         ROLES[args.role](args, room, transport, stop)
     return 0
 

@@ -19,9 +19,9 @@ exactly what its job needs:
 Flows are seen from the router: *ingress* is what a node sends to the router, *egress* what the
 router sends on to it, so a subscriber needs its ``declare_subscriber`` in and the ``put``\\ s
 out, and a publisher its ``put`` in and the subscribers' declarations out (a Zenoh client puts
-only while it knows of a matching subscriber). :func:`room_acl` returns the JSON object that goes under
-``access_control`` in the router's Zenoh configuration (``space keys acl`` prints it for a
-router run by hand, e.g. ``zenohd``).
+only while it knows of a matching subscriber). :func:`room_acl` returns the JSON object that
+goes under ``access_control`` in the router's Zenoh configuration (``space keys acl`` prints it
+for a router run by hand, e.g. ``zenohd``).
 """
 
 from __future__ import annotations

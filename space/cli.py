@@ -115,6 +115,7 @@ MODULE_COMMANDS = {
     "watch": ("space.watch", "print robot positions as JSON lines"),
     "record": ("nodes.recorder", "log the room to Rerun (file, viewer or web viewer)"),
     "replay": ("space.replay", "re-run fusion from a recording, or publish it again"),
+    "keys": ("space.keys", "a secure room's credentials and the router's access control"),
 }
 
 

@@ -37,8 +37,10 @@ from pathlib import Path
 from typing import Self
 
 from space.config import ID_PATTERN, RoomConfig, ZenohSettings, load_room
+from space.credentials import identity
 from space.errors import ConfigError
 from space.messages import MessageError, Position, all_positions_key, decode, position_key
+from space.security import SessionSecurity, session_security
 from space.transport import Transport, open_transport
 
 DEFAULT_ZENOH = ZenohSettings(mode="client", connect=("tcp/127.0.0.1:7447",))
@@ -56,17 +58,29 @@ __all__ = [
 
 
 def _room_and_settings(
-    room_or_config: RoomOrConfig, zenoh: ZenohSettings | None
-) -> tuple[str, ZenohSettings]:
+    room_or_config: RoomOrConfig,
+    zenoh: ZenohSettings | None,
+    client: str | None = None,
+    credentials: Path | None = None,
+) -> tuple[str, ZenohSettings, SessionSecurity | None]:
+    """The room id, how to join, and (a secure room) the checked credentials of
+    ``client:<client>``."""
     if isinstance(room_or_config, RoomConfig):
-        return room_or_config.room, zenoh or room_or_config.zenoh
-    text = os.fspath(room_or_config)
-    if ID_PATTERN.fullmatch(text) and not text.endswith(".toml") and not Path(text).exists():
-        return text, zenoh or DEFAULT_ZENOH
-    if not Path(text).is_file():
-        raise ConfigError(f"{text}: neither a room id nor a room configuration file")
-    room = load_room(text)
-    return room.room, zenoh or room.zenoh
+        room = room_or_config
+    else:
+        text = os.fspath(room_or_config)
+        if ID_PATTERN.fullmatch(text) and not text.endswith(".toml") and not Path(text).exists():
+            return text, zenoh or DEFAULT_ZENOH, None
+        if not Path(text).is_file():
+            raise ConfigError(f"{text}: neither a room id nor a room configuration file")
+        room = load_room(text)
+    if room.security.enabled and not client:
+        raise ConfigError(
+            f"{room.path}: the room's security is on: name the client whose credentials to "
+            "use (client=NAME, --client NAME)"
+        )
+    ident = identity("client", client) if room.security.enabled else ""
+    return room.room, zenoh or room.zenoh, session_security(room, ident, credentials)
 
 
 def positions_key(room: str, robot: str | None = None) -> str:
@@ -180,15 +194,19 @@ def subscribe_positions(
     transport: Transport | None = None,
     zenoh: ZenohSettings | None = None,
     queue_size: int = 1024,
+    client: str | None = None,
+    credentials: Path | None = None,
 ) -> PositionStream:
     """Subscribe to the positions of ``robot`` (a robot id, or ``track-<n>``) or of every robot
     of the room (None). With ``callback``, each :class:`Position` is passed to it on the
     network's thread (keep it short); otherwise iterate the returned stream. Close the stream
-    (or use it as a context manager) to stop."""
-    room, settings = _room_and_settings(room_or_config, zenoh)
+    (or use it as a context manager) to stop. In a secure room, ``client`` names the
+    ``client:<name>`` identity whose credentials the session uses (from ``credentials``, else
+    the room's ``security.credentials``)."""
+    room, settings, security = _room_and_settings(room_or_config, zenoh, client, credentials)
     key_expr = positions_key(room, robot)
     owns = transport is None
-    transport = transport if transport is not None else open_transport(settings)
+    transport = transport if transport is not None else open_transport(settings, security)
     try:
         return PositionStream(
             transport, key_expr, callback=callback, queue_size=queue_size, owns_transport=owns
@@ -206,15 +224,17 @@ def latest_positions(
     transport: Transport | None = None,
     zenoh: ZenohSettings | None = None,
     timeout_s: float = 1.0,
+    client: str | None = None,
+    credentials: Path | None = None,
 ) -> dict[str, Position]:
     """The latest position of ``robot`` or of every live robot and track, asked of the fusion
     node's queryable: robot (or track) name -> :class:`Position`, sorted by name; empty when
     no fusion node answers within ``timeout_s``. Replies that are not valid positions are
     left out; of several replies for one robot the newest is kept."""
-    room, settings = _room_and_settings(room_or_config, zenoh)
+    room, settings, security = _room_and_settings(room_or_config, zenoh, client, credentials)
     selector = positions_key(room, robot)
     if transport is None:
-        with open_transport(settings) as session:
+        with open_transport(settings, security) as session:
             replies = session.get(selector, timeout_s)
     else:
         replies = transport.get(selector, timeout_s)

@@ -937,7 +937,9 @@ def room_to_dict(room: RoomConfig, path: Path) -> dict[str, Any]:
         "fusion": _plain(room.fusion, base),
         "cameras": [_plain(c, base) for c in room.cameras],
         "robots": [_plain(r, base) for r in room.robots],
-        **({"security": _plain(room.security, base)} if room.security != SecuritySettings() else {}),
+        **(
+            {"security": _plain(room.security, base)} if room.security != SecuritySettings() else {}
+        ),
     }
 
 

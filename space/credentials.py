@@ -138,7 +138,9 @@ def _subject_alt_names(hosts: Iterable[str]) -> list[x509.GeneralName]:
     return names
 
 
-def make_ca(room: str, *, days: int = CA_DAYS) -> tuple[ec.EllipticCurvePrivateKey, x509.Certificate]:
+def make_ca(
+    room: str, *, days: int = CA_DAYS
+) -> tuple[ec.EllipticCurvePrivateKey, x509.Certificate]:
     """A new certificate authority for room ``room``: its private key and self-signed
     certificate (CN ``space room <room> CA``, valid ``days`` days)."""
     key = _key()
@@ -155,12 +157,18 @@ def make_ca(room: str, *, days: int = CA_DAYS) -> tuple[ec.EllipticCurvePrivateK
         .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
         .add_extension(
             x509.KeyUsage(
-                digital_signature=False, content_commitment=False, key_encipherment=False,
-                data_encipherment=False, key_agreement=False, key_cert_sign=True,
-                crl_sign=True, encipher_only=False, decipher_only=False,
+                digital_signature=False,
+                content_commitment=False,
+                key_encipherment=False,
+                data_encipherment=False,
+                key_agreement=False,
+                key_cert_sign=True,
+                crl_sign=True,
+                encipher_only=False,
+                decipher_only=False,
             ),
             critical=True,
-        )  # fmt: skip
+        )
         .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
         .sign(key, hashes.SHA256())
     )
@@ -192,7 +200,9 @@ def issue(
         .not_valid_after(start + dt.timedelta(days=days))
         .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
         .add_extension(
-            x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
+            x509.ExtendedKeyUsage(
+                [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]
+            ),
             critical=False,
         )
         .add_extension(
@@ -285,8 +295,10 @@ def _read_private(path: Path) -> ec.EllipticCurvePrivateKey:
     try:
         key = serialization.load_pem_private_key(data, password=None)
     except TypeError:
-        raise CredentialsError(f"{path}: private key is encrypted (a node needs it plain)") from None
-    except (ValueError, TypeError) as exc:
+        raise CredentialsError(
+            f"{path}: private key is encrypted (a node needs it plain)"
+        ) from None
+    except ValueError as exc:
         raise CredentialsError(f"{path}: not a PEM private key ({_first_line(exc)})") from None
     if not isinstance(key, ec.EllipticCurvePrivateKey):
         raise CredentialsError(f"{path}: not an EC private key ({type(key).__name__})")

@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import math
 import re
@@ -57,7 +58,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
 
-from space.config import RoomConfig, load_room
+from space.acl import room_identities
+from space.config import RoomConfig, SecuritySettings, load_room
+from space.credentials import init_folder
 from space.demo_room import (
     EXAMPLE_ROOM,
     calibration_folder,
@@ -69,6 +72,7 @@ from space.demo_room import (
 )
 from space.demo_summary import Summary, format_summary, summarise
 from space.errors import SpaceError
+from space.keys import router_hosts
 from space.messages import (
     MessageError,
     Observation,
@@ -83,6 +87,7 @@ from space.messages import (
 )
 from space.processes import Child, Progress, free_port
 from space.realtime import check_priority, current_scheduling, realtime_priority
+from space.security import session_security
 from space.simclock import ClockConductor
 from space.transport import Transport, open_transport
 
@@ -121,6 +126,7 @@ class DemoOptions:
     max_speed: float = 1.0
     log_dir: Path | None = None
     realtime_priority: int = REALTIME_PRIORITY
+    secure: bool = False
 
 
 def _node_argv(opts: DemoOptions, role: str, *args: str) -> list[str]:
@@ -265,7 +271,7 @@ class DemoRun:
         (Zenoh's, and the one each subscription's callbacks run on) under ``SCHED_FIFO`` at
         ``self.priority``: they inherit it from this thread, which then goes back to normal."""
         with realtime_priority(self.priority):
-            transport = open_transport(room.zenoh)
+            transport = open_transport(room.zenoh, session_security(room, "sim"))
             try:
                 return transport, listener.start(transport)
             except BaseException:
@@ -296,7 +302,8 @@ class DemoRun:
     def prepare_room(self) -> RoomConfig:
         opts = self.opts
         base = load_room(opts.config)
-        endpoint = opts.router_listen or f"tcp/127.0.0.1:{free_port()}"
+        scheme = "tls" if opts.secure else "tcp"
+        endpoint = opts.router_listen or f"{scheme}/127.0.0.1:{free_port()}"
         calibration = opts.calibration_dir
         if calibration is None:
             probe = demo_room(base, endpoint=endpoint, calibration_dir=self.run_dir,
@@ -320,7 +327,24 @@ class DemoRun:
         for cam in room.cameras:
             if not cam.calibration.is_file():
                 self.notes.append(f"{cam.id}: no calibration file {cam.calibration}")
+        if opts.secure:
+            room = self.secure(room)
         return write_room(room, self.run_dir / "room.toml")
+
+    def secure(self, room: RoomConfig) -> RoomConfig:
+        """``room`` with its security on: a CA and every node's key and certificate made in
+        the run's temporary folder (gone with it), mutual TLS and the router's access
+        control."""
+        folder = self.run_dir / "keys"
+        room = dataclasses.replace(room, security=SecuritySettings(True, folder))
+        idents = room_identities(room)
+        init_folder(folder, room.room, [(i, router_hosts(room) if i == "router" else ())
+                                        for i in idents])  # fmt: skip
+        self.notes.append(
+            f"secure: mutual TLS only, the router's access control for {len(idents) - 1} "
+            "identities (keys made for this run only)"
+        )
+        return room
 
     def spawn(self, name: str, role: str, args: list[str], ready_text: str = "ready") -> Child:
         child = Child(name, _node_argv(self.opts, role, *args), self.log_dir / f"{name}.log",
@@ -600,6 +624,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="run every node at normal priority (as --realtime-priority 0)",
     )
     parser.add_argument(
+        "--secure",
+        action="store_true",
+        help="mutual TLS and the router's access control, with keys made for this run",
+    )
+    parser.add_argument(
         "--log-dir",
         type=Path,
         default=None,
@@ -623,6 +652,7 @@ def options_from_args(args: argparse.Namespace) -> DemoOptions:
         max_speed=args.max_speed,
         log_dir=args.log_dir,
         realtime_priority=0 if args.no_realtime else args.realtime_priority,
+        secure=args.secure,
     )
 
 

@@ -11,6 +11,8 @@ any network traffic) and, for the router, adds the access control generated from
 
 from __future__ import annotations
 
+import argparse
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -50,3 +52,23 @@ def session_security(
         return None
     files = load_node_credentials(node_files(credentials_folder(room, credentials), ident))
     return SessionSecurity(files, room_acl(room) if ident == "router" else None)
+
+
+def add_credentials_argument(parser: argparse.ArgumentParser) -> None:
+    """The ``--credentials DIR`` option every node takes."""
+    parser.add_argument(
+        "--credentials",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="this node's credentials folder (ca.pem, <identity>.key/.pem), instead of the "
+        "room's security.credentials; e.g. $CREDENTIALS_DIRECTORY under systemd",
+    )
+
+
+def check_tls_only(endpoints: Sequence[str], what: str) -> None:
+    """ConfigError naming ``what`` unless every endpoint is ``tls/`` (security on)."""
+    for endpoint in endpoints:
+        if not endpoint.startswith("tls/"):
+            raise ConfigError(f"{what} {endpoint!r}: not a tls/ endpoint (the room's security "
+                              "is on: the router listens on TLS only)")  # fmt: skip

@@ -20,6 +20,7 @@ from typing import TextIO
 
 from space.client import PositionStream, latest_positions, subscribe_positions
 from space.messages import Position, to_json_object
+from space.security import add_credentials_argument
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -33,6 +34,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--timeout-s", type=float, default=1.0, help="--latest: how long to wait for answers"
     )
+    parser.add_argument(
+        "--client", default=None, metavar="NAME",
+        help="a secure room: join as client:NAME (its key and certificate)",
+    )  # fmt: skip
+    add_credentials_argument(parser)
 
 
 def position_line(pos: Position) -> str:
@@ -69,12 +75,16 @@ def run(args: argparse.Namespace) -> int:
     """``space watch``: print positions until interrupted (or ``--count``, ``--latest``)."""
     try:
         if args.latest:
-            latest = latest_positions(args.config, args.robot, timeout_s=args.timeout_s)
+            latest = latest_positions(args.config, args.robot, timeout_s=args.timeout_s,
+                                      client=args.client, credentials=args.credentials)  # fmt: skip
             for pos in latest.values():
                 sys.stdout.write(position_line(pos) + "\n")
             sys.stdout.flush()
             return 0
-        with subscribe_positions(args.config, args.robot) as stream, _closed_on_signals(stream):
+        stream = subscribe_positions(
+            args.config, args.robot, client=args.client, credentials=args.credentials
+        )
+        with stream, _closed_on_signals(stream):
             watch(stream, sys.stdout, args.count)
     except BrokenPipeError:  # the reader went away (e.g. `| head`): end quietly
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
