@@ -230,6 +230,13 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
 
         fusion_bench.add_arguments(p)
         p.set_defaults(run=fusion_bench.run)
+
+    p = bench.add_parser("security", help="what a secure room's router refuses; TLS's latency")
+    if words[:2] == ["bench", "security"]:
+        from space.bench import security as security_bench
+
+        security_bench.add_arguments(p)
+        p.set_defaults(run=security_bench.run)
     return parser
 
 

@@ -28,10 +28,13 @@ DEFAULT_FOLDER = "keys"
 @dataclass(frozen=True)
 class SessionSecurity:
     """Mutual TLS for one session: the node's files; ``acl``: the router's access control
-    (Zenoh's ``access_control`` object), None for every other node."""
+    (Zenoh's ``access_control`` object), None for every other node. ``client_certificate``
+    False opens a TLS session that shows no certificate of its own (only to check that a
+    router refuses it: ``space bench security``)."""
 
     files: NodeFiles
     acl: dict[str, Any] | None = None
+    client_certificate: bool = True
 
 
 def credentials_folder(room: RoomConfig, override: Path | None = None) -> Path:

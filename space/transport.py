@@ -273,16 +273,19 @@ def secure_config(conf: zenoh.Config, security: SessionSecurity) -> zenoh.Config
     accepts and opens ``tls/`` links only, proves itself with its own key and certificate
     both ways, and trusts only certificates signed by the room's CA."""
     files = security.files
-    tls = {
+    tls: dict[str, object] = {
         "root_ca_certificate": str(files.ca),
-        "enable_mtls": True,
-        "listen_private_key": str(files.key),
-        "listen_certificate": str(files.certificate),
-        "connect_private_key": str(files.key),
-        "connect_certificate": str(files.certificate),
+        "enable_mtls": security.client_certificate,
         "verify_name_on_connect": True,
         "close_link_on_expiration": True,
     }
+    if security.client_certificate:
+        tls.update({
+            "listen_private_key": str(files.key),
+            "listen_certificate": str(files.certificate),
+            "connect_private_key": str(files.key),
+            "connect_certificate": str(files.certificate),
+        })  # fmt: skip
     try:
         conf.insert_json5("transport/link/tls", json.dumps(tls))
         conf.insert_json5("transport/link/protocols", json.dumps(["tls"]))
