@@ -8,6 +8,7 @@ import dataclasses
 import datetime as dt
 import json
 import os
+import re
 import shutil
 import socket
 import stat
@@ -173,7 +174,9 @@ BREAKAGES = {
     "unreadable key": (
         lambda r: (_cam(r).key.unlink(), _cam(r).key.mkdir(mode=0o700)), "key", "is a folder"
     ),
-    "malformed key": (lambda r: _cam(r).key.write_text("not a key\n"), "key", "not a PEM private key"),
+    "malformed key": (
+        lambda r: _cam(r).key.write_text("not a key\n"), "key", "not a PEM private key"
+    ),
     "malformed certificate": (
         lambda r: _cam(r).certificate.write_text("-----BEGIN CERTIFICATE-----\nAAAA\n"),
         "certificate", "not a PEM certificate",
@@ -218,7 +221,7 @@ def test_a_node_refuses_bad_credentials_in_one_line_before_any_traffic(
     assert err.startswith(f"space camera: {path[which]}: "), err
     assert what in err, err
     assert no_connection(listener)
-    with pytest.raises(CredentialsError, match="^" + str(path[which])):
+    with pytest.raises(CredentialsError, match="^" + re.escape(str(path[which]))):
         load_node_credentials(_cam(room))
 
 
@@ -251,7 +254,7 @@ def test_credentials_dir_overrides_the_rooms_folder(room, tmp_path: Path, capsys
 
 def test_add_node_needs_the_ca_key(room) -> None:
     (keys(room) / "ca.key").unlink()
-    with pytest.raises(CredentialsError, match="ca.key: no such file"):
+    with pytest.raises(CredentialsError, match=r"ca\.key: no such file"):
         add_node(keys(room), identity("client", "late"))
 
 
