@@ -1,0 +1,127 @@
+"""A secure room's router: the access control generated from the room allows each identity its
+own job only (deny by default), and over real processes on loopback (``space bench security``)
+no intruder joins, no forged message gets through, and the room's own flows all arrive."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+from space.acl import permissions, room_acl, room_identities
+from space.config import FolderSource, SecuritySettings, load_room
+from space.demo_room import EXAMPLE_ROOM
+
+
+@pytest.fixture(scope="module")
+def room():
+    base = load_room(EXAMPLE_ROOM)
+    return dataclasses.replace(base, security=SecuritySettings(True, None, ("ros-bridge",)))
+
+
+def _allowed(acl: dict, ident: str, flow: str, message: str) -> set[str]:
+    """The key expressions ``ident`` may ``message`` in ``flow``."""
+    policy = next(p for p in acl["policies"] if ident in p["subjects"])
+    rules = [r for r in acl["rules"] if r["id"] in policy["rules"]]
+    return {
+        key
+        for r in rules
+        if r["permission"] == "allow" and flow in r["flows"] and message in r["messages"]
+        for key in r["key_exprs"]
+    }
+
+
+def test_everything_is_denied_but_each_identitys_own_job(room) -> None:
+    acl = room_acl(room)
+    assert acl["enabled"] is True and acl["default_permission"] == "deny"
+    assert all(rule["permission"] == "allow" for rule in acl["rules"])
+    subjects = {s["id"]: s["cert_common_names"] for s in acl["subjects"]}
+    assert subjects == {i: [i] for i in room_identities(room) if i != "router"}
+    assert len({r["id"] for r in acl["rules"]}) == len(acl["rules"])
+
+
+def test_a_camera_puts_only_on_its_own_keys(room) -> None:
+    acl = room_acl(room)
+    assert _allowed(acl, "camera:cam1", "ingress", "put") == {
+        "space/demo/cameras/cam1/observations",
+        "space/demo/cameras/cam1/status",
+        "space/demo/cameras/cam1/preview",
+        "space-sim/demo/clock/wait/cam1",
+    }
+    assert _allowed(acl, "camera:cam1", "ingress", "declare_subscriber") == {
+        "space-sim/demo/clock/grant"
+    }
+    assert _allowed(acl, "camera:cam1", "ingress", "query") == set()
+    assert _allowed(acl, "camera:cam1", "ingress", "declare_queryable") == set()
+
+
+def test_fusion_reads_cameras_and_writes_positions_and_its_status(room) -> None:
+    acl = room_acl(room)
+    assert _allowed(acl, "fusion", "ingress", "put") == {
+        "space/demo/robots/*/position",
+        "space/demo/fusion/status",
+    }
+    assert _allowed(acl, "fusion", "ingress", "declare_subscriber") == {
+        "space/demo/cameras/*/observations",
+        "space/demo/cameras/*/status",
+        "space-sim/demo/clock/grant",
+    }
+    assert _allowed(acl, "fusion", "ingress", "declare_queryable") == {
+        "space/demo/robots/*/position"
+    }
+    assert _allowed(acl, "fusion", "egress", "query") == {"space/demo/robots/*/position"}
+
+
+@pytest.mark.parametrize("ident", ["recorder", "client:ros-bridge"])
+def test_recorder_and_clients_subscribe_and_query_but_never_put(room, ident: str) -> None:
+    acl = room_acl(room)
+    assert _allowed(acl, ident, "ingress", "put") == set()
+    assert _allowed(acl, ident, "ingress", "declare_queryable") == set()
+    assert "space/demo/**" in _allowed(acl, ident, "ingress", "declare_subscriber")
+    assert _allowed(acl, ident, "ingress", "query") == {"space/demo/**"}
+
+
+def test_the_clock_is_for_its_participants_and_only_in_a_simulated_room(room) -> None:
+    acl = room_acl(room)
+    grant = "space-sim/demo/clock/grant"
+    for ident in room_identities(room)[1:]:
+        puts = _allowed(acl, ident, "ingress", "put")
+        assert (grant in puts) == (ident == "sim")
+        hears = _allowed(acl, ident, "egress", "put")
+        assert (grant in hears) == (ident.startswith("camera:") or ident in ("fusion", "recorder"))
+    real = dataclasses.replace(
+        room,
+        cameras=tuple(
+            dataclasses.replace(c, source=FolderSource(path=room.path)) for c in room.cameras
+        ),
+    )
+    assert "sim" not in room_identities(real)
+    assert not any("space-sim" in k for uses in permissions(real).values() for _, ks in uses
+                   for k in ks)  # fmt: skip
+
+
+@pytest.mark.slow
+def test_bench_security_refuses_every_attack_and_carries_every_flow() -> None:
+    from space.bench.security import format_security_bench, run_security_bench
+
+    result = run_security_bench(attempts=2, latency_s=3.0)
+    assert result["sessions_joined"] == 0
+    assert result["messages_delivered"] == 0
+    assert set(result["sessions"]) == {
+        "plain_tcp",
+        "tls_without_client_certificate",
+        "tls_certificate_of_another_ca",
+        "tls_expired_certificate",
+    }
+    assert all(v["attempts"] == 2 for v in result["messages"].values())
+    assert len(result["messages"]) >= 12
+    assert result["legitimate_all_delivered"], result["legitimate"]
+    assert result["router_refusals_logged"] >= 6  # every refused TLS handshake is logged
+    tcp, tls = result["latency"]["tcp"], result["latency"]["tls"]
+    for leg in (tcp, tls):
+        assert leg["exit_code"] == 0
+        assert leg["p50_ms"] is not None and leg["received"]["samples"] > 50
+        assert leg["rmse_multi_m"] is not None and leg["rmse_multi_m"] < 0.005
+    # The same observations through the same node: security changes no position.
+    assert tls["rmse_multi_m"] == pytest.approx(tcp["rmse_multi_m"], rel=0.2)
+    assert "tls_expired_certificate" in format_security_bench(result)
