@@ -125,3 +125,30 @@ def test_bench_security_refuses_every_attack_and_carries_every_flow() -> None:
     # The same observations through the same node: security changes no position.
     assert tls["rmse_multi_m"] == pytest.approx(tcp["rmse_multi_m"], rel=0.2)
     assert "tls_expired_certificate" in format_security_bench(result)
+
+
+@pytest.mark.slow
+def test_the_secure_demo_gives_the_same_positions_as_the_plain_one(
+    room_calibration, tmp_path_factory: pytest.TempPathFactory
+) -> None:
+    from demo_support import leftovers, reference_run, run_demo_process
+
+    calibration = room_calibration.path.parent / "calibration"
+    plain = reference_run(tmp_path_factory, calibration)
+    out = tmp_path_factory.mktemp("demo-secure")
+    run = run_demo_process(calibration, out, "--secure")
+    assert run.returncode == 0, run.stderr[-3000:]
+    summary, before = run.summary, plain.summary
+    assert summary["notes"] == [
+        "secure: mutual TLS only, the router's access control for 5 identities (keys made "
+        "for this run only)"
+    ]
+    assert summary["observations"] == before["observations"]
+    alpha, alpha_before = summary["robots"]["alpha"], before["robots"]["alpha"]
+    assert alpha["identity_bound"] and alpha["misidentified"] == 0
+    assert alpha["samples"] == pytest.approx(alpha_before["samples"], abs=5)
+    assert alpha["rmse_m"] == pytest.approx(alpha_before["rmse_m"], abs=0.0005)
+    router_log = (out / "logs" / "router.log").read_text()
+    assert "listening on tls/127.0.0.1:" in router_log and "mutual TLS only" in router_log
+    assert "recorded" in (out / "logs" / "recorder.log").read_text()
+    assert not leftovers(run.marker)
