@@ -14,7 +14,9 @@ exactly what its job needs:
   ``space/<room>/**``, and never put;
 - ``sim`` (a simulated room's driver, only when a camera is simulated) grants the clock, puts
   the simulated truth and hears everything (its summary);
-- the simulated clock's grants reach the cameras, the fusion node and the recorder only.
+- the simulated clock's grants reach the cameras, the fusion node and the recorder only;
+- the router of each of ``security.federated_rooms`` brings its own room's keys only and
+  takes what its own clients subscribe to or ask for.
 
 Flows are seen from the router: *ingress* is what a node sends to the router, *egress* what the
 router sends on to it, so a subscriber needs its ``declare_subscriber`` in and the ``put``\\ s
@@ -30,7 +32,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from space.config import RoomConfig, SimSource
-from space.credentials import identity
+from space.credentials import common_name_of, identity
 from space.messages import (
     all_camera_status_key,
     all_clock_waits_key,
@@ -125,16 +127,33 @@ def _rules(ident: str, uses: Sequence[tuple[str, tuple[str, ...]]]) -> list[dict
     return rules
 
 
+def federated_permissions(room: RoomConfig) -> dict[str, list[tuple[str, tuple[str, ...]]]]:
+    """Certificate CN -> uses of each federated room's router: it brings its own room's keys
+    (publishes and answers ``space/<peer>/**``) and takes what its clients subscribe to or
+    ask for (``space/**``); the simulated clock never crosses rooms."""
+    return {
+        common_name_of("router", peer): [
+            ("publish", (f"space/{peer}/**",)),
+            ("answer", (f"space/{peer}/**",)),
+            ("subscribe", ("space/**",)),
+            ("query", ("space/**",)),
+        ]
+        for peer in room.security.federated_rooms
+    }
+
+
 def room_acl(room: RoomConfig) -> dict[str, Any]:
-    """The router's ``access_control`` object for ``room`` (deny by default; see the notes)."""
+    """The router's ``access_control`` object for ``room`` (deny by default; see the notes).
+    Subjects are certificate CNs, ``<identity>@<room>``."""
     rules: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
-    for ident, uses in permissions(room).items():
-        own = _rules(ident, uses)
+    local = {common_name_of(i, room.room): uses for i, uses in permissions(room).items()}
+    for cn, uses in {**local, **federated_permissions(room)}.items():
+        own = _rules(cn, uses)
         rules.extend(own)
-        subjects.append({"id": ident, "cert_common_names": [ident]})
-        policies.append({"id": ident, "rules": [rule["id"] for rule in own], "subjects": [ident]})
+        subjects.append({"id": cn, "cert_common_names": [cn]})
+        policies.append({"id": cn, "rules": [rule["id"] for rule in own], "subjects": [cn]})
     return {
         "enabled": True,
         "default_permission": "deny",

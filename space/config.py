@@ -301,11 +301,14 @@ class SecuritySettings:
     ``<identity>.key``/``.pem`` (:mod:`space.credentials`; default ``keys`` beside the room
     file; a node's ``--credentials DIR`` overrides it). ``clients``: names of the programs
     allowed to subscribe and query as ``client:<name>`` (never to publish).
+    ``federated_rooms``: ids of the rooms whose routers may link to this one (each publishes
+    its own room's keys only).
     """
 
     enabled: bool = False
     credentials: Path | None = None
     clients: tuple[str, ...] = ()
+    federated_rooms: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -861,6 +864,7 @@ def _read_security(t: _Table, base: Path) -> SecuritySettings:
         enabled=t.get("enabled", _bool, False),
         credentials=t.get("credentials", lambda v: _resolve(base, v), None),
         clients=t.get("clients", _array(_id), ()),
+        federated_rooms=t.get("federated_rooms", _array(_id), ()),
     )
     t.done()
     for index, name in enumerate(settings.clients):

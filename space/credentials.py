@@ -2,7 +2,7 @@
 
 Every process of a secure room proves who it is with an X.509 certificate signed by the room's
 own certificate authority (CA), and the router lets each identity do only its job
-(:mod:`space.acl`). The certificate's common name (CN) is the node's *identity*:
+(:mod:`space.acl`). A node's *identity* is one of
 
     router               the room's Zenoh router
     camera:<id>          a camera node (``camera:cam0``)
@@ -10,6 +10,10 @@ own certificate authority (CA), and the router lets each identity do only its jo
     recorder             the recorder
     sim                  a simulated room's driver (its clock and its simulated truth)
     client:<name>        a program that reads positions (a ROS bridge, a user's script)
+
+and its certificate's common name (CN) is the identity at its room, ``<identity>@<room>``
+(``camera:cam0@demo``), so that rooms sharing a CA, or federated routers trusting each other's
+CA, never take one room's node for another's.
 
 Files in a credentials folder follow one naming rule: ``ca.pem`` (the CA's certificate, which
 every node needs), ``ca.key`` (the CA's private key: only ``space keys`` needs it, keep it off
@@ -72,6 +76,11 @@ def identity(role: str, name: str | None = None) -> str:
             )
         return f"{role}:{name}"
     return role
+
+
+def common_name_of(ident: str, room: str) -> str:
+    """The certificate CN of identity ``ident`` in room ``room``: ``fusion@demo``."""
+    return f"{ident}@{room}"
 
 
 def file_stem(ident: str) -> str:
@@ -178,13 +187,13 @@ def make_ca(
 def issue(
     ca_key: ec.EllipticCurvePrivateKey,
     ca_cert: x509.Certificate,
-    ident: str,
+    cn: str,
     *,
     hosts: Sequence[str] = (),
     days: int = NODE_DAYS,
     not_before: dt.datetime | None = None,
 ) -> tuple[ec.EllipticCurvePrivateKey, x509.Certificate]:
-    """A new key and a certificate for identity ``ident`` signed by the CA, usable as TLS
+    """A new key and a certificate with common name ``cn`` signed by the CA, usable as TLS
     server and client; ``hosts``: addresses or DNS names it answers on (subject alternative
     names; ``0.0.0.0`` and ``[::]`` are left out). ``not_before``: the start of its validity
     (default now), ``days`` its length."""
@@ -192,7 +201,7 @@ def issue(
     start = not_before or _now() - dt.timedelta(minutes=5)
     builder = (
         x509.CertificateBuilder()
-        .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, ident)]))
+        .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)]))
         .issuer_name(ca_cert.subject)
         .public_key(key.public_key())
         .serial_number(x509.random_serial_number())
@@ -239,8 +248,10 @@ def init_folder(folder: Path, room: str, identities: Sequence[tuple[str, Sequenc
     ca_key, ca_cert = make_ca(room)
     _write_private(folder / CA_KEY, ca_key)
     _write_cert(folder / CA_CERT, ca_cert)
-    return [write_node(folder, ident, *issue(ca_key, ca_cert, ident, hosts=hosts))
-            for ident, hosts in identities]  # fmt: skip
+    return [
+        write_node(folder, ident, *issue(ca_key, ca_cert, common_name_of(ident, room), hosts=hosts))
+        for ident, hosts in identities
+    ]
 
 
 def load_ca(folder: Path) -> tuple[ec.EllipticCurvePrivateKey, x509.Certificate]:
@@ -252,12 +263,13 @@ def load_ca(folder: Path) -> tuple[ec.EllipticCurvePrivateKey, x509.Certificate]
     return key, cert
 
 
-def add_node(folder: Path, ident: str, hosts: Sequence[str] = ()) -> NodeFiles:
-    """A new key and certificate for ``ident`` signed by the CA in ``folder`` (a new node, or
-    a replacement for a lost or expiring one; the old certificate stays valid until it
-    expires or the CA is replaced)."""
+def add_node(folder: Path, room: str, ident: str, hosts: Sequence[str] = ()) -> NodeFiles:
+    """A new key and certificate for ``ident`` of room ``room`` signed by the CA in ``folder``
+    (a new node, or a replacement for a lost or expiring one; the old certificate stays valid
+    until it expires or the CA is replaced)."""
     ca_key, ca_cert = load_ca(folder)
-    return write_node(folder, ident, *issue(ca_key, ca_cert, ident, hosts=hosts))
+    cn = common_name_of(ident, room)
+    return write_node(folder, ident, *issue(ca_key, ca_cert, cn, hosts=hosts))
 
 
 # ----------------------------------------------------------------------------- checking
@@ -311,11 +323,17 @@ def _first_line(exc: BaseException) -> str:
 
 
 def _read_cert(path: Path) -> x509.Certificate:
+    return _read_certs(path)[0]
+
+
+def _read_certs(path: Path) -> list[x509.Certificate]:
+    """Every certificate of a PEM file (a CA file may hold several: federated rooms')."""
     data = _read(path)
     try:
-        return x509.load_pem_x509_certificate(data)
+        certs = x509.load_pem_x509_certificates(data)
     except ValueError as exc:
         raise CredentialsError(f"{path}: not a PEM certificate ({_first_line(exc)})") from None
+    return certs
 
 
 def common_name(cert: x509.Certificate) -> str | None:
@@ -346,30 +364,36 @@ def _check_dates(path: Path, cert: x509.Certificate, now: dt.datetime) -> None:
         )
 
 
-def _check_signed(path: Path, cert: x509.Certificate, ca: x509.Certificate, ca_path: Path) -> None:
-    try:
-        cert.verify_directly_issued_by(ca)
-    except (ValueError, TypeError, InvalidSignature):
-        raise CredentialsError(
-            f"{path}: certificate not signed by the room CA {ca_path} (issued by "
-            f"{cert.issuer.rfc4514_string() or 'no one'})"
-        ) from None
+def _signed_by_one(cert: x509.Certificate, cas: Sequence[x509.Certificate]) -> bool:
+    for ca in cas:
+        try:
+            cert.verify_directly_issued_by(ca)
+        except (ValueError, TypeError, InvalidSignature):
+            continue
+        return True
+    return False
 
 
-def load_node_credentials(files: NodeFiles, *, now: dt.datetime | None = None) -> NodeFiles:
-    """Check ``files`` for the node whose identity is ``files.identity`` (see the module
-    notes); ``files`` back, or CredentialsError naming the file and what is wrong."""
+def load_node_credentials(
+    files: NodeFiles, room: str, *, now: dt.datetime | None = None
+) -> NodeFiles:
+    """Check ``files`` for the node of room ``room`` whose identity is ``files.identity`` (see
+    the module notes); ``files`` back, or CredentialsError naming the file and what is
+    wrong."""
     now = now or _now()
-    ca = _read_cert(files.ca)
-    _check_dates(files.ca, ca, now)
+    cas = _read_certs(files.ca)
+    for ca in cas:
+        _check_dates(files.ca, ca, now)
     key = _read_private(files.key)
     cert = _read_cert(files.certificate)
     _check_pair(files.key, key, cert)
-    cn = common_name(cert)
-    if cn != files.identity:
-        raise CredentialsError(
-            f"{files.certificate}: certificate is for {cn!r}, not {files.identity!r}"
-        )
+    cn, wanted = common_name(cert), common_name_of(files.identity, room)
+    if cn != wanted:
+        raise CredentialsError(f"{files.certificate}: certificate is for {cn!r}, not {wanted!r}")
     _check_dates(files.certificate, cert, now)
-    _check_signed(files.certificate, cert, ca, files.ca)
+    if not _signed_by_one(cert, cas):
+        raise CredentialsError(
+            f"{files.certificate}: certificate not signed by the room CA {files.ca} (issued "
+            f"by {cert.issuer.rfc4514_string() or 'no one'})"
+        )
     return files

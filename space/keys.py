@@ -4,10 +4,11 @@
 key and certificate for every identity the room names (:mod:`space.credentials`: the router,
 with the addresses nodes reach it at as subject alternative names, each camera, the fusion
 node, the recorder, a simulated room's driver and each of ``security.clients``).
-``space keys add-client NAME --keys DIR`` issues one more client (add NAME to
+``space keys add-client NAME --config ROOM.toml`` issues one more client (add NAME to
 ``security.clients`` and restart the router so that its access control knows it);
-``space keys issue IDENTITY --keys DIR`` issues a new key and certificate for any identity (a
-new camera, or a replacement of a lost or expiring one). ``space keys acl --config ROOM.toml``
+``space keys issue IDENTITY --config ROOM.toml`` issues a new key and certificate for any
+identity (a new camera, or a replacement of a lost or expiring one); both take ``--keys DIR``
+for a credentials folder other than the room's. ``space keys acl --config ROOM.toml``
 prints the access control the router builds from the room (Zenoh's ``access_control`` JSON, for
 a router run by hand such as ``zenohd``). Keys are never printed; each file written is named.
 """
@@ -64,7 +65,10 @@ def _init(args: argparse.Namespace) -> int:
 
 
 def _issue(args: argparse.Namespace, ident: str) -> int:
-    files = add_node(Path(args.keys), ident, args.host)
+    room = load_room(args.config)
+    folder = Path(args.keys) if args.keys else credentials_folder(room)
+    hosts = router_hosts(room, args.host) if ident == "router" else args.host
+    files = add_node(folder, room.room, ident, hosts)
     print(f"{ident}: {files.key} (0600), {files.certificate}")
     return 0
 
@@ -85,6 +89,12 @@ def _acl(args: argparse.Namespace) -> int:
     return 0
 
 
+def _issuing_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, required=True, help="room configuration TOML")
+    p.add_argument("--keys", type=Path, default=None,
+                   help="credentials folder with the CA (default: the room's)")  # fmt: skip
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The subcommands of ``space keys``."""
     sub = parser.add_subparsers(dest="keys_command", required=True, metavar="WHAT")
@@ -99,11 +109,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.set_defaults(keys_run=_init)
     p = sub.add_parser("add-client", help="a key and certificate for client:NAME")
     p.add_argument("name", help="the client's name, e.g. ros-bridge")
-    p.add_argument("--keys", type=Path, required=True, help="credentials folder with the CA")
+    _issuing_arguments(p)
     p.set_defaults(keys_run=_add_client, host=())
     p = sub.add_parser("issue", help="a new key and certificate for one identity")
     p.add_argument("identity", help=f"e.g. camera:cam0, fusion ({', '.join(ROLES)})")
-    p.add_argument("--keys", type=Path, required=True, help="credentials folder with the CA")
+    _issuing_arguments(p)
     p.add_argument("--host", action="append", default=[], metavar="NAME",
                    help="router: an address or DNS name it answers to (repeatable)")  # fmt: skip
     p.set_defaults(keys_run=_issue_any)

@@ -3,7 +3,8 @@ the router, the access control.
 
 :func:`session_security` is called by every node before it opens its session: with the room's
 ``[security]`` off it returns None (plain sessions, as before); on, it finds the node's files
-(``--credentials DIR``, else ``security.credentials``, else ``keys`` beside the room file),
+(``--credentials DIR``, else ``$CREDENTIALS_DIRECTORY`` where systemd has loaded the unit's
+credentials, else ``security.credentials``, else ``keys`` beside the room file),
 checks them (:func:`space.credentials.load_node_credentials`: one line naming the file, before
 any network traffic) and, for the router, adds the access control generated from the room
 (:func:`space.acl.room_acl`). :mod:`space.transport` turns it into Zenoh's TLS settings.
@@ -12,6 +13,7 @@ any network traffic) and, for the router, adds the access control generated from
 from __future__ import annotations
 
 import argparse
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +25,7 @@ from space.credentials import NodeFiles, load_node_credentials, node_files
 from space.errors import ConfigError
 
 DEFAULT_FOLDER = "keys"
+SYSTEMD_CREDENTIALS = "CREDENTIALS_DIRECTORY"  # where systemd's LoadCredential= puts them
 
 
 @dataclass(frozen=True)
@@ -41,6 +44,8 @@ def credentials_folder(room: RoomConfig, override: Path | None = None) -> Path:
     """Where a node of ``room`` finds its credentials (see the module notes)."""
     if override is not None:
         return Path(override)
+    if os.environ.get(SYSTEMD_CREDENTIALS):
+        return Path(os.environ[SYSTEMD_CREDENTIALS])
     return room.security.credentials or room.path.parent / DEFAULT_FOLDER
 
 
@@ -53,7 +58,9 @@ def session_security(
         if credentials is not None:
             raise ConfigError(f"{room.path}: --credentials given but security.enabled is false")
         return None
-    files = load_node_credentials(node_files(credentials_folder(room, credentials), ident))
+    files = load_node_credentials(
+        node_files(credentials_folder(room, credentials), ident), room.room
+    )
     return SessionSecurity(files, room_acl(room) if ident == "router" else None)
 
 

@@ -92,10 +92,10 @@ def test_init_makes_a_ca_and_one_key_and_certificate_per_identity(room, capsys) 
     assert stat.S_IMODE(folder.stat().st_mode) == 0o700
     assert stat.S_IMODE((folder / "ca.key").stat().st_mode) == 0o600
     for ident in idents:
-        files = load_node_credentials(node_files(folder, ident))
+        files = load_node_credentials(node_files(folder, ident), room.room)
         assert stat.S_IMODE(files.key.stat().st_mode) == 0o600
         cert = x509.load_pem_x509_certificate(files.certificate.read_bytes())
-        assert common_name(cert) == ident
+        assert common_name(cert) == f"{ident}@demo"
     router = x509.load_pem_x509_certificate((folder / "router.pem").read_bytes())
     sans = router.extensions.get_extension_for_oid(ExtensionOID.SUBJECT_ALTERNATIVE_NAME).value
     assert [str(ip) for ip in sans.get_values_for_type(x509.IPAddress)] == ["127.0.0.1"]
@@ -114,14 +114,15 @@ def test_init_never_replaces_a_ca_unless_forced(room, capsys) -> None:
 
 def test_add_client_and_issue_sign_with_the_room_ca(room, capsys) -> None:
     folder = keys(room)
-    assert cli.main(["keys", "add-client", "ros-bridge", "--keys", str(folder)]) == 0
+    assert cli.main(["keys", "add-client", "ros-bridge", "--config", str(room.path)]) == 0
     assert "security] clients" in capsys.readouterr().out
-    load_node_credentials(node_files(folder, "client:ros-bridge"))
+    load_node_credentials(node_files(folder, "client:ros-bridge"), "demo")
     old = (folder / "camera-cam0.pem").read_bytes()
-    assert cli.main(["keys", "issue", "camera:cam0", "--keys", str(folder)]) == 0
+    assert cli.main(["keys", "issue", "camera:cam0", "--config", str(room.path),
+                     "--keys", str(folder)]) == 0  # fmt: skip
     assert (folder / "camera-cam0.pem").read_bytes() != old
-    load_node_credentials(node_files(folder, "camera:cam0"))
-    assert cli.main(["keys", "issue", "wizard", "--keys", str(folder)]) == 2
+    load_node_credentials(node_files(folder, "camera:cam0"), "demo")
+    assert cli.main(["keys", "issue", "wizard", "--config", str(room.path)]) == 2
     assert "unknown role 'wizard'" in capsys.readouterr().err
 
 
@@ -129,7 +130,9 @@ def test_keys_acl_prints_the_routers_access_control(room, capsys) -> None:
     assert cli.main(["keys", "acl", "--config", str(room.path)]) == 0
     acl = json.loads(capsys.readouterr().out)
     assert acl["default_permission"] == "deny"
-    assert {s["id"] for s in acl["subjects"]} == set(room_identities(room)) - {"router"}
+    assert {s["id"] for s in acl["subjects"]} == {
+        f"{i}@demo" for i in room_identities(room) if i != "router"
+    }
 
 
 # ----------------------------------------------------------------------------- refusing
@@ -154,8 +157,8 @@ def _other_ca(room) -> None:
 
 def _dated(room, start: dt.datetime, days: int) -> None:
     ca_key, ca_cert = load_ca(keys(room))
-    write_node(keys(room), "camera:cam0",
-               *issue(ca_key, ca_cert, "camera:cam0", not_before=start, days=days))  # fmt: skip
+    key, cert = issue(ca_key, ca_cert, "camera:cam0@demo", not_before=start, days=days)
+    write_node(keys(room), "camera:cam0", key, cert)
 
 
 def _encrypted(room) -> None:
@@ -188,11 +191,11 @@ BREAKAGES = {
     ),
     "another identity's certificate": (
         lambda r: _copy_from(r, "camera:cam1"), "certificate",
-        "certificate is for 'camera:cam1', not 'camera:cam0'",
+        "certificate is for 'camera:cam1@demo', not 'camera:cam0@demo'",
     ),
     "wrong role": (
         lambda r: _copy_from(r, "client:viewer"), "certificate",
-        "certificate is for 'client:viewer', not 'camera:cam0'",
+        "certificate is for 'client:viewer@demo', not 'camera:cam0@demo'",
     ),
     "expired": (lambda r: _dated(r, NOW - dt.timedelta(days=30), 2), "certificate", "expired on"),
     "not yet valid": (
@@ -222,14 +225,17 @@ def test_a_node_refuses_bad_credentials_in_one_line_before_any_traffic(
     assert what in err, err
     assert no_connection(listener)
     with pytest.raises(CredentialsError, match="^" + re.escape(str(path[which]))):
-        load_node_credentials(_cam(room))
+        load_node_credentials(_cam(room), "demo")
 
 
 def test_the_router_and_the_fusion_node_check_their_own_identity(room, capsys) -> None:
     shutil.copyfile(keys(room) / "recorder.pem", keys(room) / "fusion.pem")
     shutil.copyfile(keys(room) / "recorder.key", keys(room) / "fusion.key")
     assert cli.main(["fusion", "--config", str(room.path)]) == 2
-    assert "fusion.pem: certificate is for 'recorder', not 'fusion'" in capsys.readouterr().err
+    assert (
+        "fusion.pem: certificate is for 'recorder@demo', not 'fusion@demo'"
+        in capsys.readouterr().err
+    )
     (keys(room) / "router.key").chmod(0o640)
     assert cli.main(["router", "--config", str(room.path)]) == 2
     assert "router.key: private key readable by others (mode 0640)" in capsys.readouterr().err
@@ -255,7 +261,7 @@ def test_credentials_dir_overrides_the_rooms_folder(room, tmp_path: Path, capsys
 def test_add_node_needs_the_ca_key(room) -> None:
     (keys(room) / "ca.key").unlink()
     with pytest.raises(CredentialsError, match=r"ca\.key: no such file"):
-        add_node(keys(room), identity("client", "late"))
+        add_node(keys(room), "demo", identity("client", "late"))
 
 
 # ----------------------------------------------------------------------------- config
@@ -265,6 +271,7 @@ def test_security_is_off_by_default_and_round_trips(tmp_path: Path, listener) ->
     assert load_room(EXAMPLE_ROOM).security == SecuritySettings()
     room = secure_room(tmp_path, listener.getsockname()[1], clients=("a", "b"))
     assert room.security == SecuritySettings(True, None, ("a", "b"))
+    assert room.security.federated_rooms == ()
     again = load_room(dump_room(room, tmp_path / "again.toml"))
     assert again.security == room.security
 

@@ -21,7 +21,7 @@ def room():
 
 def _allowed(acl: dict, ident: str, flow: str, message: str) -> set[str]:
     """The key expressions ``ident`` may ``message`` in ``flow``."""
-    policy = next(p for p in acl["policies"] if ident in p["subjects"])
+    policy = next(p for p in acl["policies"] if f"{ident}@demo" in p["subjects"])
     rules = [r for r in acl["rules"] if r["id"] in policy["rules"]]
     return {
         key
@@ -36,7 +36,7 @@ def test_everything_is_denied_but_each_identitys_own_job(room) -> None:
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
     assert all(rule["permission"] == "allow" for rule in acl["rules"])
     subjects = {s["id"]: s["cert_common_names"] for s in acl["subjects"]}
-    assert subjects == {i: [i] for i in room_identities(room) if i != "router"}
+    assert subjects == {f"{i}@demo": [f"{i}@demo"] for i in room_identities(room) if i != "router"}
     assert len({r["id"] for r in acl["rules"]}) == len(acl["rules"])
 
 
@@ -152,3 +152,16 @@ def test_the_secure_demo_gives_the_same_positions_as_the_plain_one(
     assert "listening on tls/127.0.0.1:" in router_log and "mutual TLS only" in router_log
     assert "recorded" in (out / "logs" / "recorder.log").read_text()
     assert not leftovers(run.marker)
+
+
+def test_a_federated_rooms_router_brings_its_own_rooms_keys_only(room) -> None:
+    room = dataclasses.replace(
+        room, security=dataclasses.replace(room.security, federated_rooms=("lab2",))
+    )
+    acl = room_acl(room)
+    policy = next(p for p in acl["policies"] if p["subjects"] == ["router@lab2"])
+    rules = [r for r in acl["rules"] if r["id"] in policy["rules"]]
+    puts = {k for r in rules if "ingress" in r["flows"] and "put" in r["messages"]
+            for k in r["key_exprs"]}  # fmt: skip
+    assert puts == {"space/lab2/**"}
+    assert not any("space-sim" in k for r in rules for k in r["key_exprs"])

@@ -53,7 +53,15 @@ from space.bench.fusion import (
     synthetic_room,
 )
 from space.config import RoomConfig, SecuritySettings, ZenohSettings, dump_room, load_room
-from space.credentials import identity, init_folder, issue, load_ca, node_files, write_node
+from space.credentials import (
+    common_name_of,
+    identity,
+    init_folder,
+    issue,
+    load_ca,
+    node_files,
+    write_node,
+)
 from space.demo_room import EXAMPLE_ROOM
 from space.errors import SpaceError
 from space.keys import router_hosts
@@ -151,7 +159,8 @@ def intruder_credentials(room: RoomConfig, folder: Path) -> dict[str, SessionSec
     expired_dir.mkdir()
     ca_key, ca_cert = load_ca(room.security.credentials)
     start = dt.datetime.now(dt.UTC) - dt.timedelta(days=30)
-    write_node(expired_dir, cam, *issue(ca_key, ca_cert, cam, not_before=start, days=1))
+    cn = common_name_of(cam, room.room)
+    write_node(expired_dir, cam, *issue(ca_key, ca_cert, cn, not_before=start, days=1))
     expired = node_files(expired_dir, cam)
     own = node_files(room.security.credentials, cam)
     return {
