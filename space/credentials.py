@@ -234,10 +234,10 @@ def write_node(folder: Path, ident: str, key: ec.EllipticCurvePrivateKey,
 
 
 def init_folder(folder: Path, room: str, identities: Sequence[tuple[str, Sequence[str]]],
-                *, force: bool = False) -> list[NodeFiles]:  # fmt: skip
-    """Make a new CA in ``folder`` (created 0700) and a key and certificate for each
-    ``(identity, hosts)``. An existing CA is never overwritten unless ``force`` (a new CA
-    shuts out every certificate of the old one)."""
+                *, force: bool = False, days: int = NODE_DAYS) -> list[NodeFiles]:  # fmt: skip
+    """Make a new CA in ``folder`` (created 0700) and a key and certificate, valid ``days``
+    days, for each ``(identity, hosts)``. An existing CA is never overwritten unless ``force``
+    (a new CA shuts out every certificate of the old one)."""
     folder = Path(folder)
     if (folder / CA_KEY).exists() and not force:
         raise CredentialsError(
@@ -249,7 +249,11 @@ def init_folder(folder: Path, room: str, identities: Sequence[tuple[str, Sequenc
     _write_private(folder / CA_KEY, ca_key)
     _write_cert(folder / CA_CERT, ca_cert)
     return [
-        write_node(folder, ident, *issue(ca_key, ca_cert, common_name_of(ident, room), hosts=hosts))
+        write_node(
+            folder,
+            ident,
+            *issue(ca_key, ca_cert, common_name_of(ident, room), hosts=hosts, days=days),
+        )
         for ident, hosts in identities
     ]
 
@@ -263,13 +267,14 @@ def load_ca(folder: Path) -> tuple[ec.EllipticCurvePrivateKey, x509.Certificate]
     return key, cert
 
 
-def add_node(folder: Path, room: str, ident: str, hosts: Sequence[str] = ()) -> NodeFiles:
+def add_node(folder: Path, room: str, ident: str, hosts: Sequence[str] = (),
+             days: int = NODE_DAYS) -> NodeFiles:  # fmt: skip
     """A new key and certificate for ``ident`` of room ``room`` signed by the CA in ``folder``
     (a new node, or a replacement for a lost or expiring one; the old certificate stays valid
     until it expires or the CA is replaced)."""
     ca_key, ca_cert = load_ca(folder)
     cn = common_name_of(ident, room)
-    return write_node(folder, ident, *issue(ca_key, ca_cert, cn, hosts=hosts))
+    return write_node(folder, ident, *issue(ca_key, ca_cert, cn, hosts=hosts, days=days))
 
 
 # ----------------------------------------------------------------------------- checking

@@ -23,7 +23,7 @@ from pathlib import Path
 
 from space.acl import room_acl, room_identities
 from space.config import RoomConfig, load_room
-from space.credentials import CA_CERT, ROLES, add_node, identity, init_folder
+from space.credentials import CA_CERT, NODE_DAYS, ROLES, add_node, identity, init_folder
 from space.errors import SpaceError
 from space.security import credentials_folder
 
@@ -56,7 +56,7 @@ def _init(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else credentials_folder(room)
     hosts = router_hosts(room, args.host)
     idents = [(i, hosts if i == "router" else ()) for i in room_identities(room)]
-    written = init_folder(out, room.room, idents, force=args.force)
+    written = init_folder(out, room.room, idents, force=args.force, days=_days(args.days))
     print(f"room {room.room}: CA {out / CA_CERT} (its key ca.key stays with whoever issues keys)")
     for files in written:
         print(f"  {files.identity}: {files.key.name} (0600), {files.certificate.name}")
@@ -68,7 +68,7 @@ def _issue(args: argparse.Namespace, ident: str) -> int:
     room = load_room(args.config)
     folder = Path(args.keys) if args.keys else credentials_folder(room)
     hosts = router_hosts(room, args.host) if ident == "router" else args.host
-    files = add_node(folder, room.room, ident, hosts)
+    files = add_node(folder, room.room, ident, hosts, _days(args.days))
     print(f"{ident}: {files.key} (0600), {files.certificate}")
     return 0
 
@@ -89,10 +89,23 @@ def _acl(args: argparse.Namespace) -> int:
     return 0
 
 
+def _days(days: int) -> int:
+    if days < 1:
+        raise SpaceError(f"--days {days}: at least 1")
+    return days
+
+
+def _days_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--days", type=int, default=NODE_DAYS,
+                   help=f"how long the certificates are valid (default {NODE_DAYS}); a link "
+                   "closes when its certificate expires")  # fmt: skip
+
+
 def _issuing_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, required=True, help="room configuration TOML")
     p.add_argument("--keys", type=Path, default=None,
                    help="credentials folder with the CA (default: the room's)")  # fmt: skip
+    _days_argument(p)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -106,6 +119,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--host", action="append", default=[], metavar="NAME",
                    help="another address or DNS name of the router (repeatable)")  # fmt: skip
     p.add_argument("--force", action="store_true", help="replace an existing CA (and all keys)")
+    _days_argument(p)
     p.set_defaults(keys_run=_init)
     p = sub.add_parser("add-client", help="a key and certificate for client:NAME")
     p.add_argument("name", help="the client's name, e.g. ros-bridge")

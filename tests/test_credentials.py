@@ -319,3 +319,29 @@ def test_keys_are_created_owner_only_even_with_a_permissive_umask(tmp_path: Path
         os.umask(old)
     assert stat.S_IMODE(files.key.stat().st_mode) == 0o600
     assert stat.S_IMODE((tmp_path / "k" / "ca.key").stat().st_mode) == 0o600
+
+
+def test_the_systemd_drop_ins_load_the_files_the_naming_rule_names() -> None:
+    units = Path(__file__).resolve().parents[1] / "deploy" / "systemd" / "secure"
+    expected = {
+        "space-router.service.d": "router",
+        "space-camera@.service.d": "camera-%i",
+        "space-fusion.service.d": "fusion",
+        "space-recorder.service.d": "recorder",
+    }
+    assert {p.name for p in units.iterdir()} == set(expected)
+    for unit, stem in expected.items():
+        lines = (units / unit / "credentials.conf").read_text().splitlines()
+        loaded = sorted(
+            line.split("=", 1)[1] for line in lines if line.startswith("LoadCredential=")
+        )
+        assert loaded == sorted(
+            f"{name}:/etc/space/keys/{name}" for name in ("ca.pem", f"{stem}.key", f"{stem}.pem")
+        )
+    assert node_files(Path("/x"), identity("camera", "cam0")).key.name == "camera-cam0.key"
+
+
+def test_days_sets_how_long_certificates_are_valid(room) -> None:
+    assert cli.main(["keys", "issue", "fusion", "--config", str(room.path), "--days", "2"]) == 0
+    cert = x509.load_pem_x509_certificate((keys(room) / "fusion.pem").read_bytes())
+    assert cert.not_valid_after_utc - cert.not_valid_before_utc == dt.timedelta(days=2)
