@@ -20,9 +20,11 @@ through. Each attempt is repeated ``attempts`` times:
 - **latency**: synthetic observations of the example room's four cameras, each camera's from a
   session of its own, through the real fusion node (``nodes.fusion``) to a client, once over
   plain TCP and once over mutual TLS with the access control, in the same run: observation
-  published -> position published (the position's Zenoh timestamp) and -> received, p50/p99,
-  and the RMS error of the received, identity-bound positions against the true trajectories
-  (the accuracy the room keeps with security on).
+  published -> position published (the position's Zenoh timestamp) and -> received, p50/p99
+  after the first second, and the RMS error of the received, identity-bound positions from
+  two or more cameras against the true trajectories (the accuracy the room keeps with
+  security on). As in ``space bench fusion``, the router, the fusion node and the bench's own
+  sessions run under ``SCHED_FIFO`` where that is permitted (the result says which).
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ import numpy as np
 
 from space.acl import room_identities
 from space.bench.fusion import (
+    LATENCY_PRIORITY,
     SYNTHETIC_START_S,
     _end,
     _percentiles_ms,
@@ -81,6 +84,7 @@ from space.messages import (
     truth_key,
 )
 from space.processes import free_port
+from space.realtime import current_scheduling, realtime_priority
 from space.replay import camera_models, code_period_ns
 from space.security import SessionSecurity, session_security
 from space.transport import Transport, TransportError, open_transport
@@ -88,6 +92,7 @@ from space.transport import Transport, TransportError, open_transport
 CLIENT = "bench"
 MARK = b"bench-security "
 SETTLE_S = 0.5  # declarations reach the router and the sessions that need them
+WARMUP_S = 1.0  # latency counts from this far into a leg's traffic
 
 
 def _room(base: RoomConfig, folder: Path, endpoint: str, secure: bool) -> RoomConfig:
@@ -105,10 +110,12 @@ def _room(base: RoomConfig, folder: Path, endpoint: str, secure: bool) -> RoomCo
 
 
 class Router:
-    """``space router`` for ``room`` in its own process, up once it says where it listens."""
+    """``space router`` for ``room`` in its own process, up once it says where it listens;
+    its threads under ``SCHED_FIFO`` at ``priority`` (0: normal scheduling)."""
 
-    def __init__(self, room: RoomConfig) -> None:
-        self.proc = _spawn(["-m", "nodes.router", "--config", str(room.path)])
+    def __init__(self, room: RoomConfig, priority: int = 0) -> None:
+        self.proc = _spawn(["-m", "nodes.router", "--config", str(room.path),
+                            "--realtime-priority", str(priority)])  # fmt: skip
         line = self.proc.stdout.readline()
         if not line.startswith("router of room"):
             _end(self.proc)
@@ -326,11 +333,15 @@ class _PerCamera:
 
 
 def run_latency_leg(room: RoomConfig, traffic: Sequence[tuple[str, Observation]],
-                    truth_room: RoomConfig) -> dict[str, Any]:  # fmt: skip
+                    truth_room: RoomConfig, priority: int = 0) -> dict[str, Any]:  # fmt: skip
     """The fusion node in its own process between the cameras' sessions and a client's, on
-    ``room``'s router (a process too): latency and accuracy of what the client receives."""
+    ``room``'s router (a process too): latency and accuracy of what the client receives.
+    Router, fusion node and this process's sessions run under ``SCHED_FIFO`` at ``priority``,
+    as in ``space bench fusion`` (0: normal scheduling)."""
     secure = room.security.enabled
-    router = Router(room)
+    fusion = dataclasses.replace(room.fusion, realtime_priority=priority)
+    room = load_room(dump_room(dataclasses.replace(room, fusion=fusion), room.path))
+    router = Router(room, priority)
     bus = _PerCamera(room, identity("client", CLIENT) if secure else "")
     got: list[tuple[bytes, int, int | None]] = []
     ready = threading.Event()
@@ -357,13 +368,15 @@ def run_latency_leg(room: RoomConfig, traffic: Sequence[tuple[str, Observation]]
 
 
 def _score_leg(got, sent, traffic, truth_room: RoomConfig) -> dict[str, Any]:
+    """Latency after the first ``WARMUP_S`` of traffic; the error of every position."""
     shift = next(iter(sent)) - traffic[0][1].timestamp_ns if sent else 0
+    warm_ns = traffic[0][1].timestamp_ns + shift + round(WARMUP_S * 1e9)
     truth_at = _robot_truth(truth_room, SYNTHETIC_START_S)
     published, received, errors, seen = [], [], [], set()
     for payload, t_ns, published_ns in got:
         pos = decode(payload, Position)
         stamp = pos.timestamp_ns
-        if stamp in sent and (stamp, pos.robot) not in seen:
+        if stamp in sent and stamp >= warm_ns and (stamp, pos.robot) not in seen:
             seen.add((stamp, pos.robot))
             sent_perf, sent_wall = sent[stamp]
             received.append((t_ns - sent_perf) / 1e9)
@@ -414,9 +427,15 @@ def run_security_bench(config: str | Path = EXAMPLE_ROOM, *, attempts: int = 20,
         if latency_s > 0:
             traffic = synthetic_observations(synth, camera_models(synth), latency_s, seed)
             plain = _room(synth, work, f"tcp/127.0.0.1:{free_port()}", secure=False)
-            latency = {"tcp": run_latency_leg(plain, traffic, synth)}
             secure_room = _room(synth, work, f"tls/127.0.0.1:{free_port()}", secure=True)
-            latency["tls"] = run_latency_leg(secure_room, traffic, synth)
+            with realtime_priority(LATENCY_PRIORITY) as problem:
+                priority = LATENCY_PRIORITY if problem is None else 0
+                latency = {
+                    "scheduling": current_scheduling()
+                    + ("" if problem is None else f" ({problem})"),
+                    "tcp": run_latency_leg(plain, traffic, synth, priority),
+                    "tls": run_latency_leg(secure_room, traffic, synth, priority),
+                }
     refusals = [line for line in router_log.splitlines() if "WARN" in line]
     return {
         "sessions_joined": sum(v["joined"] for v in refused.values()),
@@ -468,13 +487,15 @@ def format_security_bench(result: dict[str, Any]) -> str:
     if latency:
         lines.append("observation -> position over the fusion node   published p50/p99   "
                      "received p50/p99   RMS (>=2 cams)")  # fmt: skip
-        for name, leg in latency.items():
+        for name in ("tcp", "tls"):
+            leg = latency[name]
             rec = leg["received"]
             rms = "—" if leg["rmse_multi_m"] is None else f"{1e3 * leg['rmse_multi_m']:.2f} mm"
             lines.append(
                 f"  {name:<44} {_ms(leg['p50_ms'])} / {_ms(leg['p99_ms'])} ms      "
                 f"{_ms(rec['p50_ms'])} / {_ms(rec['p99_ms'])} ms      {rms}"
             )
+        lines.append(f"  (router, fusion node and the bench's sessions: {latency['scheduling']})")
     lines.append(f"router: {result['router']}")
     lines.append(f"router log: {result['router_refusals_logged']} refused links, e.g. "
                  f"{result['router_refusal_example']}")  # fmt: skip
