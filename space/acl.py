@@ -11,7 +11,8 @@ exactly what its job needs:
 - ``fusion`` subscribes to every camera's observations and status, puts robot positions and
   its status, and answers its positions queryable;
 - ``recorder`` and every ``client:<name>`` of ``security.clients`` subscribe to and query
-  ``space/<room>/**``, and never put;
+  ``space/**`` (their room, and the rooms federated with it: ``space/*/robots/*/position``
+  hears every room), and never put;
 - ``sim`` (a simulated room's driver, only when a camera is simulated) grants the clock, puts
   the simulated truth and hears everything (its summary);
 - the simulated clock's grants reach the cameras, the fusion node and the recorder only;
@@ -47,6 +48,8 @@ from space.messages import (
     room_key,
     truth_key,
 )
+
+ALL_ROOMS = "space/**"  # what this router carries: its room's keys and its federated rooms'
 
 # What each kind of use needs, as (flow, messages) pairs (see the module notes).
 _USES: dict[str, tuple[tuple[str, tuple[str, ...]], ...]] = {
@@ -91,7 +94,7 @@ def permissions(room: RoomConfig) -> dict[str, list[tuple[str, tuple[str, ...]]]
         ("answer", (positions,)),
         *grant,
     ]
-    reader = [("subscribe", (room_key(r),)), ("query", (room_key(r),))]
+    reader = [("subscribe", (ALL_ROOMS,)), ("query", (ALL_ROOMS,))]
     table["recorder"] = [*reader, *grant]
     if simulated:
         table["sim"] = [

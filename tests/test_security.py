@@ -77,8 +77,8 @@ def test_recorder_and_clients_subscribe_and_query_but_never_put(room, ident: str
     acl = room_acl(room)
     assert _allowed(acl, ident, "ingress", "put") == set()
     assert _allowed(acl, ident, "ingress", "declare_queryable") == set()
-    assert "space/demo/**" in _allowed(acl, ident, "ingress", "declare_subscriber")
-    assert _allowed(acl, ident, "ingress", "query") == {"space/demo/**"}
+    assert _allowed(acl, ident, "ingress", "declare_subscriber") >= {"space/**"}
+    assert _allowed(acl, ident, "ingress", "query") == {"space/**"}
 
 
 def test_the_clock_is_for_its_participants_and_only_in_a_simulated_room(room) -> None:
@@ -165,3 +165,65 @@ def test_a_federated_rooms_router_brings_its_own_rooms_keys_only(room) -> None:
             for k in r["key_exprs"]}  # fmt: skip
     assert puts == {"space/lab2/**"}
     assert not any("space-sim" in k for r in rules for k in r["key_exprs"])
+
+
+def _federated_room(root, room_id: str, port: int, peer: str, peer_port: int | None):
+    from space.config import ZenohSettings, dump_room
+    from space.credentials import init_folder
+    from space.keys import router_hosts
+
+    folder = root / room_id
+    folder.mkdir()
+    endpoint = f"tls/127.0.0.1:{port}"
+    peers = (f"tls/127.0.0.1:{peer_port}",) if peer_port else ()
+    room = dataclasses.replace(
+        load_room(EXAMPLE_ROOM),
+        room=room_id,
+        zenoh=ZenohSettings(mode="client", connect=(endpoint,), connect_timeout_s=5.0),
+        router=ZenohSettings(mode="router", listen=(endpoint,), connect=peers),
+        security=SecuritySettings(True, folder / "keys", ("viewer",), (peer,)),
+    )
+    room = load_room(dump_room(room, folder / "room.toml"))
+    idents = [(i, router_hosts(room) if i == "router" else ()) for i in room_identities(room)]
+    init_folder(folder / "keys", room_id, idents)
+    return room
+
+
+def test_federated_rooms_routers_link_over_tls_and_carry_each_rooms_own_keys(tmp_path) -> None:
+    import time
+
+    from space.processes import free_port
+    from space.security import session_security
+    from space.transport import open_transport
+
+    port_a, port_b = free_port(), free_port()
+    a = _federated_room(tmp_path, "demo", port_a, "lab2", None)
+    b = _federated_room(tmp_path, "lab2", port_b, "demo", port_a)
+    ca_a, ca_b = (r.security.credentials / "ca.pem" for r in (a, b))
+    first, second = ca_a.read_bytes(), ca_b.read_bytes()
+    ca_a.write_bytes(first + second)  # each router trusts the other room's CA too
+    ca_b.write_bytes(second + first)
+
+    def session(room, ident, settings=None):
+        return open_transport(settings or room.zenoh, session_security(room, ident))
+
+    heard_b, heard_a = [], []
+    with session(a, "router", a.router), session(b, "router", b.router):
+        with (
+            session(a, "fusion") as fusion_a,
+            session(b, "camera:cam0") as camera_b,
+            session(b, "client:viewer") as viewer_b,
+            session(a, "client:viewer") as viewer_a,
+        ):
+            viewer_b.subscribe("space/*/robots/*/position", lambda k, p: heard_b.append((k, p)))
+            viewer_a.subscribe("space/**", lambda k, p: heard_a.append((k, p)))
+            deadline = time.monotonic() + 10
+            while not heard_b and time.monotonic() < deadline:
+                fusion_a.publish("space/demo/robots/alpha/position", b"demo")
+                camera_b.publish("space/demo/robots/alpha/position", b"forged")
+                camera_b.publish("space/lab2/cameras/cam0/observations", b"lab2")
+                time.sleep(0.1)
+            time.sleep(0.3)
+    assert ("space/demo/robots/alpha/position", b"demo") in heard_b
+    assert ("space/lab2/cameras/cam0/observations", b"lab2") in heard_a
+    assert all(payload != b"forged" for _, payload in heard_a + heard_b)
