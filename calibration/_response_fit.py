@@ -32,8 +32,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import lsq_linear
 
-from calibration._response_spline import MonotoneBasis, level_of
-from calibration._response_stack import Samples
+from space.calibration._response_spline import MonotoneBasis, level_of
+from space.calibration._response_stack import Samples
 from space.errors import CalibrationError
 
 DEFAULT_FUNCTIONS = 12

@@ -21,10 +21,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from calibration.observe import SpotObservation
-from calibration.sim_sessions import render_survey_session, session_seed
-from calibration.wand import observe_cameras
 from space.calibfile import CameraCalibration, read_calibration
+from space.calibration.observe import SpotObservation
+from space.calibration.sim_sessions import render_survey_session, session_seed
+from space.calibration.wand import observe_cameras
 from space.config import RoomConfig, SimSource
 from space.errors import SpaceError
 from space.frames import FrameFolder, same_exposure

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from calibration.progress import bar
 from space.calibfile import CameraCalibration, read_calibration, write_calibration
+from space.calibration.progress import bar
 from space.errors import CalibrationError
 
 BoardArg = tuple[int, int]
@@ -81,8 +81,8 @@ def add_intrinsics_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_intrinsics(args: argparse.Namespace) -> int:
-    from calibration.intrinsics import CharucoSpec, Chessboard, calibrate_intrinsics
-    from calibration.report import reprojection_png
+    from space.calibration.intrinsics import CharucoSpec, Chessboard, calibrate_intrinsics
+    from space.calibration.report import reprojection_png
     from space.frames import load_grey
 
     cols, rows = args.board
@@ -93,7 +93,7 @@ def run_intrinsics(args: argparse.Namespace) -> int:
         board = Chessboard(cols, rows, args.square_m)
     pattern = args.images
     if args.sim is not None:
-        from calibration.sim_sessions import render_board_views, render_charuco_views
+        from space.calibration.sim_sessions import render_board_views, render_charuco_views
 
         render = render_charuco_views if args.charuco else render_board_views
         render(args.sim, board, profile=args.profile, seed=args.seed, views=args.views,
@@ -161,7 +161,7 @@ def add_extrinsics_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _emitter_pattern(args: argparse.Namespace):
-    from calibration.emitter import read_emitter
+    from space.calibration.emitter import read_emitter
     from space.offaxis import EmitterPattern
 
     if args.emitter is not None:
@@ -170,9 +170,9 @@ def _emitter_pattern(args: argparse.Namespace):
 
 
 def run_extrinsics(args: argparse.Namespace) -> int:
-    from calibration.extrinsics import calibrate_survey, read_survey
-    from calibration.report import camera_residuals_png
-    from calibration.sim_sessions import (
+    from space.calibration.extrinsics import calibrate_survey, read_survey
+    from space.calibration.report import camera_residuals_png
+    from space.calibration.sim_sessions import (
         SURVEY_CSV,
         floor_marks,
         render_survey_session,
@@ -181,7 +181,7 @@ def run_extrinsics(args: argparse.Namespace) -> int:
         wand_path,
         write_survey,
     )  # fmt: skip
-    from calibration.wand import WandCamera, calibrate_wand, observe_cameras
+    from space.calibration.wand import WandCamera, calibrate_wand, observe_cameras
     from space.config import load_room
     from space.frames import read_frame_folder
 
@@ -272,10 +272,10 @@ def add_falloff_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_falloff(args: argparse.Namespace) -> int:
-    from calibration.observe import observe_folder
-    from calibration.offaxis import falloff_from_observations
-    from calibration.report import falloff_png
-    from calibration.sim_sessions import render_falloff_sweep
+    from space.calibration.observe import observe_folder
+    from space.calibration.offaxis import falloff_from_observations
+    from space.calibration.report import falloff_png
+    from space.calibration.sim_sessions import render_falloff_sweep
     from space.frames import read_frame_folder
 
     if args.sim:
@@ -330,10 +330,10 @@ def add_emitter_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_emitter(args: argparse.Namespace) -> int:
-    from calibration.emitter import calibrated_emitter, datasheet_emitter, write_emitter
-    from calibration.observe import observe_folder
-    from calibration.offaxis import emitter_from_observations
-    from calibration.sim_sessions import render_emitter_sweep
+    from space.calibration.emitter import calibrated_emitter, datasheet_emitter, write_emitter
+    from space.calibration.observe import observe_folder
+    from space.calibration.offaxis import emitter_from_observations
+    from space.calibration.sim_sessions import render_emitter_sweep
     from space.frames import read_frame_folder
 
     if args.frames is None:
@@ -374,7 +374,7 @@ def add_check_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_check(args: argparse.Namespace) -> int:
-    from calibration.check import check_room
+    from space.calibration.check import check_room
     from space.config import load_room
     from space.frames import read_frame_folder
 
@@ -419,7 +419,7 @@ def add_room_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_room(args: argparse.Namespace) -> int:
-    from calibration.room import calibrate_room_sim
+    from space.calibration.room import calibrate_room_sim
     from space.config import load_room
 
     room = load_room(args.config)

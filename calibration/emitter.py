@@ -25,7 +25,7 @@ from typing import Any
 
 import tomli_w
 
-from calibration.offaxis import EmitterFit
+from space.calibration.offaxis import EmitterFit
 from space.errors import CalibrationError
 from space.offaxis import EmitterPattern
 

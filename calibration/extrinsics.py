@@ -21,7 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from calibration.observe import SpotObservation
+from space.calibration.observe import SpotObservation
 from space.errors import CalibrationError
 from space.geometry import CameraModel, Intrinsics, Pose
 

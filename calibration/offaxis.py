@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import least_squares
 
-from calibration.observe import SpotObservation
+from space.calibration.observe import SpotObservation
 from space.errors import CalibrationError
 from space.geometry import Intrinsics
 from space.offaxis import EmitterPattern, Falloff

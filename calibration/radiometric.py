@@ -1,4 +1,4 @@
-"""Radiometric calibration: fit the differential model (eq. 4) from calibration captures.
+"""Radiometric calibration: fit the differential model (eq. 4) from space.calibration captures.
 
 Input is a frame folder of brackets of an on-axis IRED at known distances (``distance_m``
 column) and drive currents, each bracket holding the reference exposure ``t_r`` and several

@@ -7,7 +7,7 @@ removed, top level 1.0), by one of two methods:
 
 - ``"spline"``: a smooth monotone model (non-negative combination of integrated cubic
   B-splines) with a black-level pedestal, fitted to the well-exposed samples by least squares
-  in grey levels (:mod:`calibration._response_fit`);
+  in grey levels (:mod:`space.calibration._response_fit`);
 - ``"debevec"``: OpenCV's Debevec–Malik calibration (8-bit only), wrapped to the same output
   so the two can be compared on one stack.
 
@@ -26,8 +26,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from calibration._response_fit import fit_monotone_spline
-from calibration._response_stack import (
+from space.calibration._response_fit import fit_monotone_spline
+from space.calibration._response_stack import (
     DEFAULT_MAX_PIXELS,
     Samples,
     Stack,

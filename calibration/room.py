@@ -13,7 +13,7 @@ then for the room: an IRED set on surveyed points, seen by all cameras -> each c
 (and, with ``extrinsics="wand"``, refined by a wand-free session's bundle adjustment).
 
 The simulator renders the captures into frame folders and image files
-(:mod:`calibration.sim_sessions`, seeds of their own); the procedures read only those files
+(:mod:`space.calibration.sim_sessions`, seeds of their own); the procedures read only those files
 and the positions a person knows (board geometry, surveyed points, bench distances).
 """
 
@@ -26,14 +26,20 @@ from pathlib import Path
 
 import numpy as np
 
-from calibration.extrinsics import PoseFit, calibrate_survey, read_survey
-from calibration.intrinsics import Chessboard, IntrinsicsResult, calibrate_intrinsics
-from calibration.observe import observe_folder
-from calibration.offaxis import FalloffFit, falloff_from_observations
-from calibration.radiometric import RadiometricCalibration, calibrate_radiometric
-from calibration.report import camera_residuals_png, falloff_png, figure2_png, reprojection_png
-from calibration.response import ResponseFit, estimate_from_folder
-from calibration.sim_sessions import (
+from space.calibfile import CameraCalibration, MeasureSettings, write_calibration
+from space.calibration.extrinsics import PoseFit, calibrate_survey, read_survey
+from space.calibration.intrinsics import Chessboard, IntrinsicsResult, calibrate_intrinsics
+from space.calibration.observe import observe_folder
+from space.calibration.offaxis import FalloffFit, falloff_from_observations
+from space.calibration.radiometric import RadiometricCalibration, calibrate_radiometric
+from space.calibration.report import (
+    camera_residuals_png,
+    falloff_png,
+    figure2_png,
+    reprojection_png,
+)
+from space.calibration.response import ResponseFit, estimate_from_folder
+from space.calibration.sim_sessions import (
     SURVEY_CSV,
     floor_marks,
     profile_of,
@@ -45,8 +51,7 @@ from calibration.sim_sessions import (
     survey_points,
     wand_path,
 )
-from calibration.wand import WandCamera, WandResult, calibrate_wand, observe_cameras
-from space.calibfile import CameraCalibration, MeasureSettings, write_calibration
+from space.calibration.wand import WandCamera, WandResult, calibrate_wand, observe_cameras
 from space.config import CameraConfig, RoomConfig
 from space.errors import CalibrationError
 from space.frames import read_frame_folder

@@ -33,8 +33,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from calibration.intrinsics import Board, CharucoSpec, Chessboard
-from calibration.memframes import MemoryFolderWriter
+from space.calibration.intrinsics import Board, CharucoSpec, Chessboard
+from space.calibration.memframes import MemoryFolderWriter
 from space.config import CameraConfig, RoomConfig, SimSource
 from space.errors import ConfigError
 from space.frames import FrameFolder, FrameFolderWriter, read_frame_folder

@@ -32,16 +32,16 @@ from pathlib import Path
 
 import numpy as np
 
-from calibration.offaxis import fit_falloff, image_max_theta_rad
-from calibration.radiometric import calibrate_radiometric
-from calibration.room import BENCH_CURRENTS_MA, BENCH_DISTANCES_M, BENCH_EXPOSURES_S
-from calibration.sim_sessions import session_seed, sim_source, true_pose
 from space.calibfile import (
     CameraCalibration,
     MeasureSettings,
     read_calibration,
     write_calibration,
 )
+from space.calibration.offaxis import fit_falloff, image_max_theta_rad
+from space.calibration.radiometric import calibrate_radiometric
+from space.calibration.room import BENCH_CURRENTS_MA, BENCH_DISTANCES_M, BENCH_EXPOSURES_S
+from space.calibration.sim_sessions import session_seed, sim_source, true_pose
 from space.config import CameraConfig, RoomConfig, dump_room, load_room
 from space.errors import ConfigError
 from space.frames import read_frame_folder

@@ -43,9 +43,9 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.sparse import lil_matrix
 
-from calibration.extrinsics import LINE_TOLERANCE_M, PoseFit, centre_uncertainty
-from calibration.observe import SpotObservation, observe_folder
 from space.calibfile import CameraCalibration, MeasureSettings
+from space.calibration.extrinsics import LINE_TOLERANCE_M, PoseFit, centre_uncertainty
+from space.calibration.observe import SpotObservation, observe_folder
 from space.errors import CalibrationError
 from space.frames import FrameFolder
 from space.geometry import Intrinsics, Pose, project_cam_points

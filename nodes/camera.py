@@ -28,17 +28,14 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from space.calibfile import read_calibration
-from space.camera_step import CameraStep, StepResult, StepSettings, assumed_current_ma
+from space.camera_step import CameraStep, StepResult, make_step
 from space.config import RoomConfig, load_room
 from space.errors import ConfigError, SpaceError
 from space.messages import (
@@ -49,6 +46,7 @@ from space.messages import (
     preview_key,
 )
 from space.preview import preview_png
+from space.runtime import setup_logging, sparse, stop_on_signals
 from space.sources import Capture, FrameSource, SourceExhausted, make_source
 from space.sources.base import check_image
 from space.sources.clock import Clock, SimulatedClock, WallClock
@@ -166,7 +164,7 @@ class _Node:
         s.errors += 1
         s.last_error = _one_line(exc)
         s.state = state
-        if s.errors in (1, 10, 100) or s.errors % 1000 == 0:
+        if sparse(s.errors):
             log.warning("%s (%d errors so far)", s.last_error, s.errors)
         if not isinstance(exc, SpaceError):
             log.debug("unexpected error", exc_info=exc)
@@ -323,25 +321,6 @@ class _BadFrames(Exception):
         self.cause = cause
 
 
-def make_step(room: RoomConfig, camera_id: str, *, adapt: bool = True) -> CameraStep:
-    """The camera's step from its calibration file and the room's robots (CalibrationError
-    naming the file when a section is missing)."""
-    camera = room.camera(camera_id)
-    calibration = read_calibration(camera.calibration)
-    current_ma, note = assumed_current_ma(room.robots)
-    if note:
-        log.warning("camera %s: %s", camera_id, note)
-    return CameraStep(
-        camera_id,
-        room.room,
-        calibration,
-        camera.bracket,
-        current_ma,
-        calibration_path=str(camera.calibration),
-        settings=StepSettings(adapt=adapt),
-    )
-
-
 def main(
     config: RoomConfig,
     camera_id: str,
@@ -408,25 +387,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
 
 
-@contextmanager
-def stop_on_signals(stop: threading.Event) -> Iterator[None]:
-    """SIGINT and SIGTERM set ``stop`` while inside (main thread only)."""
-    previous = {}
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        previous[sig] = signal.signal(sig, lambda *_: stop.set())
-    try:
-        yield
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-
-
 def run(args: argparse.Namespace) -> int:
     """``space camera``: run one camera node until SIGINT/SIGTERM; SpaceError on bad input."""
-    logging.basicConfig(
-        level=getattr(logging, str(args.log_level).upper(), logging.INFO),
-        format="%(asctime)s %(name)s %(levelname)s %(message)s",
-    )
+    setup_logging(args.log_level)
     room = load_room(args.config)
     room.camera(args.camera)
     stop = threading.Event()
@@ -457,7 +420,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _cli(argv: list[str] | None = None) -> int:
-    from space.cli import run_module
+    from space.runtime import run_module
 
     return run_module("space camera", "Run one camera node.", add_arguments, run, argv)
 

@@ -1,7 +1,7 @@
 """The fusion node: every camera's observations -> identified robot positions on Zenoh.
 
 :class:`FusionNode` subscribes to ``space/<room>/cameras/*/observations`` and runs each
-observation, in the subscriber's callback thread, through :class:`~space.replay.FusionStep`
+observation, in the subscriber's callback thread, through :class:`~space.apps.replay.FusionStep`
 (the same step offline replay uses, so a replayed recording reproduces the published
 positions). Every position the step gives is published at once on
 ``space/<room>/robots/<robot>/position`` (``space.position/1``; publishers are declared once
@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from space.config import RoomConfig, load_room
+from space.fusion.step import FusionStep, camera_models
 from space.geometry import CameraModel
 from space.messages import (
     FusionStatus,
@@ -53,7 +54,7 @@ from space.messages import (
     position_key,
 )
 from space.realtime import check_priority, current_scheduling, use_realtime_priority
-from space.replay import FusionStep, camera_models
+from space.runtime import setup_logging, sparse
 from space.sources.clock import Clock, WallClock
 from space.transport import Closeable, Transport
 
@@ -69,11 +70,6 @@ class FusionStats:
     positions: int = 0
     dropped: dict[str, int] = field(default_factory=dict)
     publish_errors: int = 0
-
-
-def _sparse(count: int) -> bool:
-    """Log the 1st, 10th, 100th and every 1000th occurrence."""
-    return count in (1, 10, 100) or count % 1000 == 0
 
 
 class FusionNode:
@@ -135,7 +131,7 @@ class FusionNode:
         with self._lock:
             count = self.stats.dropped.get(reason, 0) + 1
             self.stats.dropped[reason] = count
-        if _sparse(count):
+        if sparse(count):
             log.warning("dropped %s on %s: %s (%d so far)", reason, key, detail, count)
 
     def on_observation(self, key: str, payload: bytes) -> None:
@@ -195,7 +191,7 @@ class FusionNode:
                 transport.publish(key, payload)
             except Exception as exc:  # the network may be down; the node goes on
                 self.stats.publish_errors += 1
-                if _sparse(self.stats.publish_errors):
+                if sparse(self.stats.publish_errors):
                     log.warning("position not published on %s: %s", key, exc)
                 continue
             self.stats.positions += 1
@@ -316,13 +312,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """``space fusion``: run the room's fusion node until SIGINT/SIGTERM."""
-    from nodes.camera import stop_on_signals
+    from space.runtime import stop_on_signals
     from space.transport import open_transport
 
-    logging.basicConfig(
-        level=getattr(logging, str(args.log_level).upper(), logging.INFO),
-        format="%(asctime)s %(name)s %(levelname)s %(message)s",
-    )
+    setup_logging(args.log_level)
     priority = getattr(args, "realtime_priority", None)
     if priority is not None:
         check_priority(priority)
@@ -363,7 +356,7 @@ def _settle(_node: FusionNode) -> None:
 
 
 def _cli(argv: list[str] | None = None) -> int:
-    from space.cli import run_module
+    from space.runtime import run_module
 
     return run_module("space fusion", "Run the fusion node.", add_arguments, run, argv)
 

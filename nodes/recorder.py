@@ -35,6 +35,7 @@ from typing import Any
 
 from space.config import RoomConfig, load_room
 from space.messages import room_key
+from space.runtime import sparse
 from space.transport import Transport
 from space.viz import Recording, RoomLogger, Scene, Sinks, scene_from_room
 
@@ -96,7 +97,7 @@ class Recorder:
                 self.logger.handle(*item)
             except Exception as exc:  # a drawing bug must not stop the recording
                 self.stats.errors += 1
-                if self.stats.errors in (1, 10, 100) or self.stats.errors % 1000 == 0:
+                if sparse(self.stats.errors):
                     print(f"space record: {item[0]}: {exc}", file=sys.stderr)
 
     def start(self, transport: Transport) -> None:
@@ -227,6 +228,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 if __name__ == "__main__":
-    from space.cli import run_module
+    from space.runtime import run_module
 
     sys.exit(run_module("space record", __doc__.splitlines()[0], add_arguments, run))

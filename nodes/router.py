@@ -58,7 +58,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
     """``space router``: run the room's router until SIGINT/SIGTERM (or ``stop`` is set);
     SpaceError (one line) when it cannot start, e.g. its port is in use."""
-    from nodes.camera import stop_on_signals
+    from space.runtime import stop_on_signals
     from space.transport import open_transport
 
     priority = check_priority(getattr(args, "realtime_priority", 0))
@@ -84,7 +84,7 @@ def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
 
 
 def _cli(argv: list[str] | None = None) -> int:
-    from space.cli import run_module
+    from space.runtime import run_module
 
     return run_module("space router", __doc__.splitlines()[0], add_arguments, run, argv)
 

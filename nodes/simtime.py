@@ -30,6 +30,7 @@ from pathlib import Path
 from space.config import RoomConfig, load_room
 from space.errors import SpaceError
 from space.realtime import current_scheduling
+from space.runtime import setup_logging
 from space.simclock import SharedClock
 from space.transport import Transport, open_transport
 
@@ -37,7 +38,8 @@ log = logging.getLogger("space.simtime")
 
 
 def _camera(args: argparse.Namespace, room: RoomConfig, transport: Transport, stop) -> None:
-    from nodes.camera import main, make_step
+    from space.camera_step import make_step
+    from space.nodes.camera import main
     from space.sources import make_source
 
     clock = SharedClock(transport, room.room, args.start_ns, args.camera, stop=stop)
@@ -53,8 +55,8 @@ def _camera(args: argparse.Namespace, room: RoomConfig, transport: Transport, st
 
 
 def _fusion(args: argparse.Namespace, room: RoomConfig, transport: Transport, stop) -> None:
-    from nodes.fusion import main
-    from space.replay import camera_models
+    from space.fusion.step import camera_models
+    from space.nodes.fusion import main
 
     cameras = camera_models(room)
     clock = SharedClock(transport, room.room, args.start_ns)
@@ -67,7 +69,7 @@ def _fusion(args: argparse.Namespace, room: RoomConfig, transport: Transport, st
 
 
 def _record(args: argparse.Namespace, room: RoomConfig, transport: Transport, stop) -> None:
-    from nodes.recorder import Recorder
+    from space.nodes.recorder import Recorder
     from space.viz import Recording, Sinks, scene_from_room
 
     sinks = Sinks(rrd=args.rrd, flush_s=args.flush_s)
@@ -104,12 +106,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from nodes.camera import stop_on_signals
+    from space.runtime import stop_on_signals
 
-    logging.basicConfig(
-        level=getattr(logging, str(args.log_level).upper(), logging.WARNING),
-        format="%(asctime)s %(name)s %(levelname)s %(message)s",
-    )
+    setup_logging(str(args.log_level), default=logging.WARNING)
     room = load_room(args.config)
     if args.role == "camera":
         if not args.camera:
@@ -118,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
     if args.role == "record" and args.rrd is None:
         raise SpaceError("record: --rrd FILE is needed")
     if args.role == "fusion":
-        from nodes.fusion import use_priority
+        from space.nodes.fusion import use_priority
 
         use_priority(room.fusion.realtime_priority)
     node = args.role + (f" {args.camera}" if args.camera else "")

@@ -28,6 +28,7 @@ reports the exposures it used and whether they differ from the configured ones
 
 from __future__ import annotations
 
+import logging
 import math
 from collections import Counter
 from collections.abc import Sequence
@@ -36,8 +37,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from space.bracket import AMBIENT_SIGMAS
-from space.calibfile import CameraCalibration
-from space.config import BracketConfig, RobotConfig
+from space.calibfile import CameraCalibration, read_calibration
+from space.config import BracketConfig, RobotConfig, RoomConfig
 from space.errors import CalibrationError
 from space.frames import same_exposure
 from space.geometry import CameraModel
@@ -308,3 +309,22 @@ class CameraStep:
                 del suggested[found.reference_index]
                 self._exposures_s = self._on_grid(suggested)
         return StepResult(observation, found, self.exposures_s)
+
+
+def make_step(room: RoomConfig, camera_id: str, *, adapt: bool = True) -> CameraStep:
+    """The camera's step from its calibration file and the room's robots (CalibrationError
+    naming the file when a section is missing)."""
+    camera = room.camera(camera_id)
+    calibration = read_calibration(camera.calibration)
+    current_ma, note = assumed_current_ma(room.robots)
+    if note:
+        logging.getLogger("space.camera").warning("camera %s: %s", camera_id, note)
+    return CameraStep(
+        camera_id,
+        room.room,
+        calibration,
+        camera.bracket,
+        current_ma,
+        calibration_path=str(camera.calibration),
+        settings=StepSettings(adapt=adapt),
+    )

@@ -20,6 +20,7 @@ import re
 import tomllib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
 from typing import Any, ClassVar, NoReturn
 
@@ -27,6 +28,10 @@ import numpy as np
 import tomli_w
 
 from space.errors import ConfigError
+
+EXAMPLE_ROOM = Path(str(resources.files("space").joinpath("rooms", "example.toml")))
+"""The example room (6 x 5 x 3 m, four cameras, three robots), shipped with the package; the
+repository shows it as ``deploy/room.example.toml``."""
 
 ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}")
 TRACK_PREFIX = "track-"
@@ -774,7 +779,7 @@ def _unique(tables: list[_Table], ids: list[str], what: str) -> None:
 def room_from_dict(data: dict[str, Any], path: Path) -> RoomConfig:
     """Validate a parsed TOML document as a room configuration read from ``path`` (used to
     name the file in errors and to resolve relative paths)."""
-    path = Path(path).resolve()
+    path = Path(os.path.abspath(path))  # a symlinked config's relative paths start beside it
     base = path.parent
     top = _Table(path, "", data)
     room_t = top.table("room")
@@ -880,7 +885,7 @@ def _plain(obj: Any, base: Path) -> Any:
 def room_to_dict(room: RoomConfig, path: Path) -> dict[str, Any]:
     """The TOML document (as a dict) that ``load_room`` would read back as ``room`` if written
     at ``path`` (relative paths are made relative to ``path``'s folder)."""
-    base = Path(path).resolve().parent
+    base = Path(os.path.abspath(path)).parent
     zenoh = _plain(room.zenoh, base)
     router = _plain(room.router, base)
     router.pop("mode")

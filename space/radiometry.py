@@ -6,7 +6,7 @@ calibration says otherwise), ``d`` camera–IRED distance. SI units: seconds and
 
 - eq. 2: ``E_r = (τ1 t + τ2)(ρ1 Pe + ρ2)(δ1/d² + δ2)``; eq. 3 is its expansion with k1..k8.
 - eq. 4 (differential model): ``E_r(t_n) − E_r(t_r) = Δt (k1 Pe/d² + k3/d² + k5 Pe + k6)``,
-  linear in (k1, k3, k5, k6) and fitted by least squares from calibration captures.
+  linear in (k1, k3, k5, k6) and fitted by least squares from space.calibration captures.
 - eq. 5: ``d² = gain·Δt (k1 Pe + k3) / (ΔE − Δt (k5 Pe + k6))``; ``gain`` is the relative
   transmission of an off-axis geometry (camera falloff × emitter pattern, 1 on axis). A
   non-positive denominator is "no estimate" (NaN with ``valid = False``), never a number.

@@ -41,6 +41,7 @@ import zenoh
 
 from space.config import ZenohSettings
 from space.errors import SpaceError
+from space.runtime import sparse
 
 log = logging.getLogger(__name__)
 
@@ -126,7 +127,7 @@ class _Guard:
     def failed(self, exc: BaseException) -> None:
         self.errors += 1
         self.owner.callback_errors += 1
-        if self.errors in (1, 10, 100) or self.errors % 1000 == 0:
+        if sparse(self.errors):
             name = type(exc).__name__
             log.warning("%s raised %s: %s (%d so far)", self.what, name, exc, self.errors)
 

@@ -77,6 +77,7 @@ from space.messages import (
     decode,
     parse_key,
 )
+from space.runtime import sparse
 
 log = logging.getLogger(__name__)
 
@@ -376,7 +377,7 @@ class Recording:
             self.stream.flush(timeout_sec=max(self.sinks.flush_s, 1.0))
         except RuntimeError as exc:  # a viewer that went away must not stop the file
             self._sink_failures += 1
-            if self._sink_failures in (1, 10, 100) or self._sink_failures % 1000 == 0:
+            if sparse(self._sink_failures):
                 log.warning("recording: a viewer sink failed to flush: %s", exc)
         if self.file is not None and self._file_stream is not None:
             data = self._file_stream.read(flush=False)

@@ -2,7 +2,7 @@
 
 ``room_calibration``: the example room (``deploy/room.example.toml``) copied to a temporary
 folder, with every camera's calibration file written beside it by the simulated calibration
-procedures (:func:`calibration.room.calibrate_room_sim`): the nodes then run on calibrated,
+procedures (:func:`space.calibration.room.calibrate_room_sim`): the nodes then run on calibrated,
 not true, parameters. Computed once per test session.
 """
 
@@ -20,7 +20,7 @@ EXAMPLE_ROOM = Path(__file__).resolve().parents[1] / "deploy" / "room.example.to
 
 @pytest.fixture(scope="session")
 def room_calibration(tmp_path_factory: pytest.TempPathFactory) -> RoomConfig:
-    from calibration.room import calibrate_room_sim
+    from space.calibration.room import calibrate_room_sim
 
     root = tmp_path_factory.mktemp("calibrated-room")
     config = root / "room.toml"

@@ -109,7 +109,7 @@ class DemoRun:
 
 def demo_command(calibration_dir: Path, out: Path, *extra: str) -> list[str]:
     return [
-        sys.executable, "-m", "space.demo", *SMALL, "--json",
+        sys.executable, "-m", "space.apps.demo", *SMALL, "--json",
         "--calibration-dir", str(calibration_dir), "--rrd", str(out / "demo.rrd"),
         "--positions-out", str(out / "positions.jsonl"), "--log-dir", str(out / "logs"), *extra,
     ]  # fmt: skip

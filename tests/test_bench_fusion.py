@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from space.bench import fusion as bench
+from space.apps.bench import fusion as bench
 from space.config import load_room
+from space.fusion.step import FusionStep, camera_models
 from space.messages import Position
-from space.replay import FusionStep, camera_models
 
 KEYS = (
     "rmse_multi_m",

@@ -11,7 +11,7 @@ import sys
 
 import pytest
 
-from space.bench.paper import EXPERIMENT1_M, EXPERIMENT2_M, run_paper_bench
+from space.apps.bench.paper import EXPERIMENT1_M, EXPERIMENT2_M, run_paper_bench
 
 
 @pytest.mark.parametrize(
@@ -36,7 +36,16 @@ def test_paper_protocol_targets(profile, renderer, limit1_pct, limit2_pct):
 
 def test_bench_json_shape(tmp_path):
     proc = subprocess.run(
-        [sys.executable, "-m", "space.cli", "bench", "paper", "--json", "--profile", "noise_free"],
+        [
+            sys.executable,
+            "-m",
+            "space.apps.cli",
+            "bench",
+            "paper",
+            "--json",
+            "--profile",
+            "noise_free",
+        ],
         capture_output=True,
         text=True,
         timeout=600,

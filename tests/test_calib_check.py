@@ -8,9 +8,9 @@ from dataclasses import replace
 
 import pytest
 
-from calibration.check import check_room
-from calibration.commands import add_check_arguments, run_check
 from space.calibfile import read_calibration, write_calibration
+from space.calibration.check import check_room
+from space.calibration.commands import add_check_arguments, run_check
 from space.config import dump_room, load_room
 
 

@@ -8,13 +8,13 @@ import cv2
 import numpy as np
 import pytest
 
-from calibration.commands import COMMANDS
-from calibration.emitter import read_emitter
-from calibration.radiometric import calibrate_radiometric
-from calibration.report import figure2_png
-from calibration.room import pose_errors
-from calibration.sim_sessions import true_pose
 from space.calibfile import read_calibration, write_calibration
+from space.calibration.commands import COMMANDS
+from space.calibration.emitter import read_emitter
+from space.calibration.radiometric import calibrate_radiometric
+from space.calibration.report import figure2_png
+from space.calibration.room import pose_errors
+from space.calibration.sim_sessions import true_pose
 from space.config import load_room
 from space.sim.sessions import render_distance_series
 

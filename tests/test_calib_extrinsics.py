@@ -6,8 +6,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from calibration.extrinsics import pose_from_points, read_survey
-from calibration.room import pose_errors
+from space.calibration.extrinsics import pose_from_points, read_survey
+from space.calibration.room import pose_errors
 from space.errors import CalibrationError
 from space.geometry import CameraModel, Pose
 from space.sim import SimCamera

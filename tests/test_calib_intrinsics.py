@@ -7,16 +7,16 @@ import cv2
 import numpy as np
 import pytest
 
-from calibration.commands import add_intrinsics_arguments, run_intrinsics
-from calibration.intrinsics import (
+from space.calibfile import read_calibration
+from space.calibration.commands import add_intrinsics_arguments, run_intrinsics
+from space.calibration.intrinsics import (
     BoardView,
     CharucoSpec,
     Chessboard,
     calibrate_intrinsics,
     calibrate_views,
 )
-from calibration.sim_sessions import render_board_views, render_charuco_views
-from space.calibfile import read_calibration
+from space.calibration.sim_sessions import render_board_views, render_charuco_views
 from space.errors import CalibrationError
 from space.sim import SimCamera
 
@@ -44,7 +44,7 @@ def test_chessboard_views_recover_the_lens(board_images):
 
 
 def test_an_outlying_view_is_left_out_with_the_reason(board_images):
-    from calibration.intrinsics import find_views
+    from space.calibration.intrinsics import find_views
 
     views, _, size = find_views(board_images, BOARD)
     rng = np.random.default_rng(0)

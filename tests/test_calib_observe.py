@@ -5,11 +5,11 @@ fitted with the background left in E_r has its spots measured with the backgroun
 import numpy as np
 import pytest
 
-from calibration.observe import observe_folder
-from calibration.room import BENCH_EXPOSURES_S
-from calibration.sim_sessions import profile_of
-from calibration.wand import observe_cameras
 from space.calibfile import MeasureSettings, read_calibration
+from space.calibration.observe import observe_folder
+from space.calibration.room import BENCH_EXPOSURES_S
+from space.calibration.sim_sessions import profile_of
+from space.calibration.wand import observe_cameras
 from space.errors import CalibrationError
 from space.frames import read_frame_folder
 from space.sim.sessions import render_distance_series

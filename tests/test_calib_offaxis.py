@@ -8,14 +8,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from calibration.emitter import (
+from space.calibfile import read_calibration
+from space.calibration.emitter import (
     calibrated_emitter,
     datasheet_emitter,
     read_emitter,
     write_emitter,
 )
-from calibration.observe import observe_folder
-from calibration.offaxis import (
+from space.calibration.observe import observe_folder
+from space.calibration.offaxis import (
     circle_overlap,
     emitter_from_observations,
     falloff_from_observations,
@@ -23,9 +24,8 @@ from calibration.offaxis import (
     fit_falloff,
     image_max_theta_rad,
 )
-from calibration.sim_sessions import render_emitter_sweep, render_falloff_sweep
-from calibration.truthfiles import true_falloff
-from space.calibfile import read_calibration
+from space.calibration.sim_sessions import render_emitter_sweep, render_falloff_sweep
+from space.calibration.truthfiles import true_falloff
 from space.errors import CalibrationError
 from space.offaxis import EmitterPattern
 from space.sim import SimCamera

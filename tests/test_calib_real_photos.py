@@ -33,7 +33,7 @@ _VIEW_LINE = re.compile(r"^  (left\d\d\.jpg): (\d+) corners, (?:([\d.]+) px|left
 
 def _cli(*argv: str) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "space.cli", "calibrate", "intrinsics", *argv],
+        [sys.executable, "-m", "space.apps.cli", "calibrate", "intrinsics", *argv],
         capture_output=True,
         text=True,
         timeout=120,

@@ -10,10 +10,11 @@ import shutil
 import numpy as np
 import pytest
 
-from calibration.check import check_room
-from calibration.commands import add_extrinsics_arguments, run_extrinsics
-from calibration.radiometric import calibrate_radiometric
-from calibration.room import (
+from space.calibfile import MeasureSettings, read_calibration, write_calibration
+from space.calibration.check import check_room
+from space.calibration.commands import add_extrinsics_arguments, run_extrinsics
+from space.calibration.radiometric import calibrate_radiometric
+from space.calibration.room import (
     BENCH_CURRENTS_MA,
     BENCH_DISTANCES_M,
     BENCH_EXPOSURES_S,
@@ -21,15 +22,14 @@ from calibration.room import (
     SIM_EMITTER,
     pose_errors,
 )
-from calibration.sim_sessions import (
+from space.calibration.sim_sessions import (
     floor_marks,
     profile_of,
     render_wand_session,
     true_pose,
     wand_path,
 )
-from calibration.wand import WandCamera, calibrate_wand, observe_cameras
-from space.calibfile import MeasureSettings, read_calibration, write_calibration
+from space.calibration.wand import WandCamera, calibrate_wand, observe_cameras
 from space.config import load_room
 from space.frames import read_frame_folder
 from space.sim.sessions import render_distance_series

@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from calibration.room import pose_errors
-from calibration.sim_sessions import true_pose
 from space.calibfile import read_calibration
+from space.calibration.room import pose_errors
+from space.calibration.sim_sessions import true_pose
 from space.sim import Emitter, SimCamera
 
 

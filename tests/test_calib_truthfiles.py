@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from calibration.bench import RATIO_KEYS, parked, ratios, render_two_ways, run_fused
-from calibration.offaxis import image_max_theta_rad
-from calibration.truthfiles import true_falloff, truth_room
+from space.apps.bench.calibration import RATIO_KEYS, parked, ratios, render_two_ways, run_fused
 from space.calibfile import read_calibration
+from space.calibration.offaxis import image_max_theta_rad
+from space.calibration.truthfiles import true_falloff, truth_room
 from space.config import dump_room, load_room
 from space.sim import SimCamera
 

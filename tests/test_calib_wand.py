@@ -5,10 +5,10 @@ simulator's truth), the radiometric scale, and sessions that cannot work."""
 import numpy as np
 import pytest
 
-from calibration.room import SIM_EMITTER, pose_errors
-from calibration.sim_sessions import floor_marks, render_wand_session, true_pose, wand_path
-from calibration.wand import WandCamera, calibrate_wand, observe_cameras
 from space.calibfile import read_calibration
+from space.calibration.room import SIM_EMITTER, pose_errors
+from space.calibration.sim_sessions import floor_marks, render_wand_session, true_pose, wand_path
+from space.calibration.wand import WandCamera, calibrate_wand, observe_cameras
 from space.errors import CalibrationError
 from space.sim import SimCamera
 

@@ -21,8 +21,7 @@ import numpy as np
 import pytest
 from clock_support import HeldClock
 
-from nodes.camera import NodeOptions, main, make_step, stop_on_signals
-from nodes.simtime import _camera as simtime_camera
+from space.camera_step import make_step
 from space.config import ZenohSettings, dump_room
 from space.errors import ConfigError
 from space.frames import FrameFolderWriter
@@ -37,7 +36,10 @@ from space.messages import (
     preview_key,
     schema_document,
 )
+from space.nodes.camera import NodeOptions, main
+from space.nodes.simtime import _camera as simtime_camera
 from space.processes import free_port
+from space.runtime import stop_on_signals
 from space.sources import Capture, FrameSource, SimulatedClock, SourceError
 from space.sources.folder import FolderFrameSource
 from space.sources.sim import SimFrameSource
@@ -253,7 +255,7 @@ def test_stop_during_a_frame_ends_the_node_at_once_without_an_error(room_calibra
 
 
 def test_a_node_on_the_shared_clock_stops_within_a_second(room_calibration, capsys):
-    """``nodes.simtime camera``: a frame waits for a room time no one grants (the room's
+    """``space.nodes.simtime camera``: a frame waits for a room time no one grants (the room's
     conductor gone); the stop request ends that wait instead of the clock's grace of 2 s."""
     room = room_calibration
     bus = LocalBus()
@@ -436,8 +438,8 @@ def test_node_process_on_loopback_zenoh_publishes_schema_valid_messages(room_cal
         bus.subscribe(camera_status_key(room.room, "cam1"),
                       lambda k, p: statuses.append(json.loads(p)))  # fmt: skip
         node = subprocess.Popen(
-            [sys.executable, "-m", "nodes.camera", "--config", str(config), "--camera", "cam1",
-             "--simulated-time", "--log-level", "WARNING"],
+            [sys.executable, "-m", "space.nodes.camera", "--config", str(config),
+             "--camera", "cam1", "--simulated-time", "--log-level", "WARNING"],
             cwd=Path(__file__).resolve().parents[1], stdout=subprocess.PIPE,
             stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
         )  # fmt: skip

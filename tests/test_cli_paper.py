@@ -20,7 +20,7 @@ from space.sim.sessions import (
 
 def _space(*args, check=True):
     proc = subprocess.run(
-        [sys.executable, "-m", "space.cli", *map(str, args)],
+        [sys.executable, "-m", "space.apps.cli", *map(str, args)],
         capture_output=True,
         text=True,
         timeout=300,

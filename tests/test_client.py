@@ -13,6 +13,7 @@ from pathlib import Path
 import jsonschema
 import pytest
 
+from space.apps.watch import position_line, watch
 from space.client import (
     DEFAULT_ZENOH,
     PositionStream,
@@ -25,7 +26,6 @@ from space.errors import ConfigError
 from space.messages import MessageError, Position, encode, position_key, schema_document
 from space.processes import free_port
 from space.transport import LocalBus, open_transport
-from space.watch import position_line, watch
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "deploy" / "room.example.toml"

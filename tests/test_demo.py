@@ -30,17 +30,16 @@ from demo_support import (
     without_realtime,
 )
 
-from space.config import load_room
-from space.demo import end_of_run_ns, truth_payload
-from space.demo_room import (
-    EXAMPLE_ROOM,
+from space.apps.demo import end_of_run_ns, truth_payload
+from space.apps.demo_room import (
     calibration_folder,
     calibration_key,
     demo_room,
     ensure_calibration,
     is_calibrated,
 )
-from space.demo_summary import coverage, format_summary, latency_ms, summarise
+from space.apps.demo_summary import coverage, format_summary, latency_ms, summarise
+from space.config import EXAMPLE_ROOM, load_room
 from space.errors import ConfigError
 from space.messages import Position, Truth, decode
 from space.viz import read_config, rerun_cli
@@ -233,8 +232,8 @@ def test_the_router_fusion_node_and_listener_run_under_sched_fifo_and_the_camera
         "cameras": "normal", "recorder": "normal",
     }  # fmt: skip
     fifo = (os.SCHED_FIFO, 10)
-    roles = {"nodes.router": "router", "simtime fusion": "fusion", "simtime camera": "camera",
-             "simtime record": "recorder", "space.demo": "demo"}  # fmt: skip
+    roles = {"space.nodes.router": "router", "simtime fusion": "fusion", "simtime camera": "camera",
+             "simtime record": "recorder", "space.apps.demo": "demo"}  # fmt: skip
     seen: dict[str, int] = {}
     for pid, proc in run.threads.items():
         role = next((r for text, r in roles.items() if text in proc.cmdline), None)
@@ -324,7 +323,7 @@ def test_a_camera_that_dies_is_left_out_and_ctrl_c_stops_every_node_with_summary
 
 
 def _demo(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "space.demo", *args], cwd=cwd,
+    return subprocess.run([sys.executable, "-m", "space.apps.demo", *args], cwd=cwd,
                           capture_output=True, text=True, timeout=120)  # fmt: skip
 
 
@@ -365,7 +364,7 @@ def test_a_router_port_in_use_is_named_and_nothing_is_left_running(
 
 def test_a_camera_id_the_room_does_not_have_is_one_line() -> None:
     done = subprocess.run(
-        [sys.executable, "-m", "nodes.simtime", "camera", "--config", str(EXAMPLE_ROOM),
+        [sys.executable, "-m", "space.nodes.simtime", "camera", "--config", str(EXAMPLE_ROOM),
          "--camera", "cam9", "--start-ns", "0"],
         cwd=ROOT, capture_output=True, text=True, timeout=60,
     )  # fmt: skip

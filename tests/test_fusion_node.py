@@ -21,11 +21,11 @@ import jsonschema
 import numpy as np
 import pytest
 
-from nodes.fusion import FusionNode, main
-from space import watch
-from space.bench.recorder import synthetic_traffic, write_synthetic_room
+from space.apps import watch
+from space.apps.bench.recorder import synthetic_traffic, write_synthetic_room
 from space.client import latest_positions, subscribe_positions
 from space.config import ZenohSettings, dump_room, load_room
+from space.fusion.step import FusionStep, camera_models
 from space.messages import (
     FusionStatus,
     Observation,
@@ -37,8 +37,8 @@ from space.messages import (
     position_key,
     schema_document,
 )
+from space.nodes.fusion import FusionNode, main
 from space.processes import free_port
-from space.replay import FusionStep, camera_models
 from space.sources.clock import SimulatedClock
 from space.transport import LocalBus, open_transport
 
@@ -343,11 +343,11 @@ def test_fusion_node_on_loopback_zenoh_fed_by_camera_nodes_serves_valid_position
         try:
             quiet = ("--config", str(config), "--log-level", "WARNING")
             procs["fusion"] = spawn(
-                tmp_path / "fusion.log", "nodes.fusion", *quiet, "--realtime-priority", "5"
+                tmp_path / "fusion.log", "space.nodes.fusion", *quiet, "--realtime-priority", "5"
             )
             for camera in ("cam0", "cam2"):
                 log = tmp_path / f"{camera}.log"
-                procs[camera] = spawn(log, "nodes.camera", *quiet, "--camera", camera)
+                procs[camera] = spawn(log, "space.nodes.camera", *quiet, "--camera", camera)
             assert enough.wait(60), logs()
             latest = latest_positions(config, timeout_s=2.0)
             watch.run(watch_args(config, count=2))
@@ -388,7 +388,7 @@ def test_fusion_node_on_loopback_zenoh_fed_by_camera_nodes_serves_valid_position
 def test_a_real_time_priority_outside_0_to_99_is_one_line(
     tmp_path: Path, capsys: pytest.CaptureFixture
 ) -> None:
-    from nodes.fusion import _cli
+    from space.nodes.fusion import _cli
 
     assert _cli(["--config", str(tmp_path / "room.toml"), "--realtime-priority", "120"]) == 2
     err = capsys.readouterr().err.strip().splitlines()

@@ -18,11 +18,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nodes.recorder import add_arguments
-from nodes.recorder import main as recorder_main
-from space.bench.recorder import publish_session, write_synthetic_room
+from space.apps.bench.recorder import publish_session, write_synthetic_room
 from space.config import ZenohSettings, dump_room, load_room
 from space.messages import CameraStatus, Position, decode, encode, position_key
+from space.nodes.recorder import add_arguments
+from space.nodes.recorder import main as recorder_main
 from space.processes import free_port
 from space.transport import LocalBus, open_transport
 from space.viz import Recording, Scene, Sinks, finalise_rrd, read_points3d, read_raw, rerun_cli
@@ -131,7 +131,7 @@ def test_a_recorder_killed_with_sigkill_leaves_a_valid_file_holding_all_it_had_f
     room = dataclasses.replace(load_room(EXAMPLE), zenoh=ZenohSettings(listen=(endpoint,)))
     config = dump_room(room, tmp_path / "room.toml")
     rrd = tmp_path / "killed.rrd"
-    cmd = [sys.executable, "-m", "nodes.recorder", "--config", str(config), "--rrd", str(rrd)]
+    cmd = [sys.executable, "-m", "space.nodes.recorder", "--config", str(config), "--rrd", str(rrd)]
     proc = subprocess.Popen(
         [*cmd, "--flush-s", "0.3"], stdout=subprocess.PIPE, text=True, env=ENV, cwd=ROOT
     )

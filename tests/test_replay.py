@@ -14,22 +14,21 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nodes.recorder import main as recorder_main
-from space.bench.recorder import publish_session, write_synthetic_room
-from space.config import ZenohSettings, dump_room, load_room
-from space.messages import Observation, Position, decode, encode, observations_key
-from space.messages import Spot as MessageSpot
-from space.processes import free_port
-from space.replay import (
-    FusionStep,
+from space.apps.bench.recorder import publish_session, write_synthetic_room
+from space.apps.replay import (
     ReplayError,
     add_arguments,
-    camera_models,
     code_period_ns,
     publish_recording,
     replay_offline,
     run,
 )
+from space.config import ZenohSettings, dump_room, load_room
+from space.fusion.step import FusionStep, camera_models
+from space.messages import Observation, Position, decode, encode, observations_key
+from space.messages import Spot as MessageSpot
+from space.nodes.recorder import main as recorder_main
+from space.processes import free_port
 from space.transport import LocalBus, open_transport
 from space.viz import Recording, RoomLogger, Sinks, read_raw, scene_from_room
 

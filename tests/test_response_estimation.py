@@ -14,8 +14,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from calibration._response_spline import MonotoneBasis, level_of
-from calibration.response import (
+from space.calibration._response_spline import MonotoneBasis, level_of
+from space.calibration.response import (
     estimate_from_folder,
     estimate_inverse_response,
     linearity_error,

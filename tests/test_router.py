@@ -16,8 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from space.config import ZenohSettings, dump_room, load_room
-from space.demo_room import EXAMPLE_ROOM
+from space.config import EXAMPLE_ROOM, ZenohSettings, dump_room, load_room
 from space.processes import free_port
 from space.transport import TransportError, open_transport
 
@@ -39,7 +38,7 @@ class Router:
 
     def __init__(self, config: Path, *extra: str, prefix: tuple[str, ...] = ()) -> None:
         self.proc = subprocess.Popen(
-            [*prefix, sys.executable, "-m", "nodes.router", "--config", str(config), *extra],
+            [*prefix, sys.executable, "-m", "space.nodes.router", "--config", str(config), *extra],
             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )  # fmt: skip
         self.first_line = self.proc.stdout.readline()
@@ -249,7 +248,7 @@ def test_the_router_config_for_zenohd_loads_and_keeps_scouting_off() -> None:
 def test_each_unit_runs_a_space_command_with_options_it_has(unit: Path) -> None:
     import shlex
 
-    from space.cli import build_parser
+    from space.apps.cli import build_parser
 
     exec_start = next(
         line.split("=", 1)[1] for line in unit.read_text().splitlines()

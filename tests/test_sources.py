@@ -20,7 +20,7 @@ from clock_support import HeldClock
 from hypothesis import given
 from hypothesis import strategies as st
 
-from nodes.camera import make_step
+from space.camera_step import make_step
 from space.config import FolderSource, OpenCVSource, PylonSource, ZenohSettings, load_room
 from space.frames import FrameFolderWriter
 from space.messages import Spot
@@ -309,7 +309,8 @@ out["exposures"] = [c.exposure_s for c in captures]
 out["timestamps"] = [c.timestamp_ns for c in captures]
 out["again"] = again.timestamp_ns
 if len(sys.argv) > 5:  # the camera node on the emulated camera, reopened: frames from the first
-    from nodes.camera import NodeOptions, main, make_step
+    from space.camera_step import make_step
+    from space.nodes.camera import NodeOptions, main
     from space.config import load_room
     from space.transport import LocalBus
     room = load_room(sys.argv[5])

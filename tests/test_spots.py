@@ -14,7 +14,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from space.bench.camera import (
+from space.apps.bench.camera import (
     BRACKET_S,
     REFERENCE_S,
     SyntheticCamera,
@@ -415,7 +415,7 @@ def test_separated_boxes_never_overlap_and_keep_their_centres(centres, roi_px):
 
 
 def test_camera_bench_reports_its_figures():
-    from space.bench.camera import format_camera_bench, run_camera_bench
+    from space.apps.bench.camera import format_camera_bench, run_camera_bench
 
     result = run_camera_bench(repeats=3, centroid_brackets=3, response_samples=2000)
     assert result["spots_found"] == result["spots_rendered"] == 3

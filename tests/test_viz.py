@@ -18,7 +18,7 @@ from rerun.chunk import RrdReader
 from rerun_bindings import check_for_rrd_footer
 from scipy.spatial.transform import Rotation
 
-from space.bench.recorder import truth_message, write_synthetic_room
+from space.apps.bench.recorder import truth_message, write_synthetic_room
 from space.config import load_room
 from space.messages import Observation, Position, encode, observations_key, truth_key
 from space.messages import Spot as MessageSpot

@@ -23,6 +23,7 @@ import numpy as np
 
 from space.calibfile import CameraCalibration, write_calibration
 from space.config import RoomConfig, dump_room, load_room
+from space.fusion.step import FusionStep, camera_models
 from space.fusion.synthetic import brackets, room_cameras
 from space.geometry import CameraModel
 from space.messages import (
@@ -35,7 +36,6 @@ from space.messages import (
     truth_key,
 )
 from space.messages import Spot as MessageSpot
-from space.replay import FusionStep, camera_models
 from space.transport import LocalBus, Transport
 from space.viz import Sinks
 
@@ -150,7 +150,7 @@ def publish_session(
     stop: Callable[[], bool] = lambda: False,
 ) -> dict[str, int]:
     """Publish ``duration_s`` of synthetic traffic on ``transport``: observations, the
-    positions a :class:`~space.replay.FusionStep` computes from them, and truth. ``pace``:
+    positions a :class:`~space.apps.replay.FusionStep` computes from them, and truth. ``pace``:
     in real time (capture times mapped to the wall clock), otherwise as fast as possible.
     Returns the count of messages published by kind."""
     cameras = camera_models(room)
@@ -201,7 +201,7 @@ def bench_memory(
     flushed every second as ``space record`` does, sampling this process's resident memory
     every ``sample_s``. Not a test: it takes minutes. Returns the samples (s, MB), the
     messages recorded and dropped, the file size and the recorder's share of one core."""
-    from nodes.recorder import Recorder
+    from space.nodes.recorder import Recorder
     from space.viz import Recording, scene_from_room
 
     with tempfile.TemporaryDirectory() as tmp:

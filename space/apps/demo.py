@@ -6,7 +6,7 @@ router (``space router``), one camera node per camera, the fusion node and the r
 simulated truth for the recording (``space/<room>/sim/truth``), listens to observations and
 positions, shows progress, and at the end prints per robot the error of the fused positions
 against the true trajectories and the observation -> position latency
-(:mod:`space.demo_summary`).
+(:mod:`space.apps.demo_summary`).
 
 Time: four cameras rendering 25 brackets/s each cannot run in real time on a small machine, so
 the room runs in *simulated time*, shared by every process (:mod:`space.simclock`): time moves
@@ -25,7 +25,7 @@ purpose, to compare. The summary says each node's scheduling as the node reporte
 
 Calibration: the nodes only know what calibration files say. Unless ``--calibration-dir`` is
 given, the room's cameras are calibrated from simulated captures with seeds of their own, once,
-and cached (:mod:`space.demo_room`; about a minute for four cameras here).
+and cached (:mod:`space.apps.demo_room`; about a minute for four cameras here).
 
 Stopping: Ctrl-C (or SIGTERM) ends the run early; the cameras stop at once (a bracket they were
 taking is dropped, its observation never published), the fusion node and recorder drain, the
@@ -57,9 +57,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
 
-from space.config import RoomConfig, load_room
-from space.demo_room import (
-    EXAMPLE_ROOM,
+from space.apps.demo_room import (
     calibration_folder,
     default_cache_dir,
     demo_room,
@@ -67,7 +65,8 @@ from space.demo_room import (
     is_calibrated,
     write_room,
 )
-from space.demo_summary import Summary, format_summary, summarise
+from space.apps.demo_summary import Summary, format_summary, summarise
+from space.config import EXAMPLE_ROOM, RoomConfig, load_room
 from space.errors import SpaceError
 from space.messages import (
     MessageError,
@@ -450,7 +449,8 @@ class DemoRun:
             config = str(room.path)
             router = self.spawn(
                 "router", "router",
-                ["nodes.router", "--config", config, "--realtime-priority", str(self.priority)],
+                ["space.nodes.router", "--config", config,
+                 "--realtime-priority", str(self.priority)],
                 ROUTER_READY,
             )  # fmt: skip
             out = open(opts.positions_out, "w", encoding="utf-8") if opts.positions_out else None
@@ -498,10 +498,11 @@ class DemoRun:
         recorder = self.spawn(
             "recorder",
             "record",
-            ["nodes.simtime", "record", "--config", config, "--rrd", rrd, *stamp],
+            ["space.nodes.simtime", "record", "--config", config, "--rrd", rrd, *stamp],
         )
-        fusion = self.spawn("fusion node", "fusion",
-                            ["nodes.simtime", "fusion", "--config", config, *stamp])  # fmt: skip
+        fusion = self.spawn(
+            "fusion node", "fusion", ["space.nodes.simtime", "fusion", "--config", config, *stamp]
+        )
         self.progress.say(
             f"room {room.room}: {len(room.cameras)} cameras, {len(room.robots)} robots, router "
             f"on {room.router.listen[0]}; starting the nodes"
@@ -512,7 +513,7 @@ class DemoRun:
         for cam in room.cameras:
             self.cameras[cam.id] = self.spawn(
                 f"camera {cam.id}", cam.id,
-                ["nodes.simtime", "camera", "--config", config, "--camera", cam.id, *stamp],
+                ["space.nodes.simtime", "camera", "--config", config, "--camera", cam.id, *stamp],
             )  # fmt: skip
         self.watch(listener, start_ns)
         self.progress.clear()
@@ -638,7 +639,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _cli(argv: list[str] | None = None) -> int:
-    from space.cli import run_module
+    from space.runtime import run_module
 
     try:
         return run_module("space demo", __doc__.splitlines()[0], add_arguments, run, argv)

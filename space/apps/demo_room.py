@@ -7,8 +7,8 @@ of one router at ``endpoint``, calibration files taken from ``calibration_dir``,
 fusion node's ``realtime_priority`` set to ``realtime_priority`` (None keeps the file's).
 
 :func:`ensure_calibration` gives that folder: the room's cameras calibrated from simulated
-captures by :func:`calibration.room.calibrate_room_sim` (seeds of its own, never the cameras'),
-written once into a cache folder named by a hash of everything the result depends on (the
+captures by :func:`space.calibration.room.calibrate_room_sim` (seeds of its own, never the
+cameras'), written once into a cache folder named by a hash of everything the result depends on (the
 cameras' sources other than their noise seeds, their image sizes, the calibration seed and
 the source code of the packages that render and calibrate), so a later run with the same
 cameras reuses it and a code change recalibrates.
@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import importlib
 import json
 import os
 import shutil
@@ -28,12 +29,11 @@ from pathlib import Path
 from space.config import RoomConfig, SimSource, ZenohSettings, dump_room, load_room
 from space.errors import ConfigError
 
-EXAMPLE_ROOM = Path(__file__).resolve().parents[1] / "deploy" / "room.example.toml"
 CALIBRATION_SEED = 7
 SEED_STRIDE = 1000  # --seed K moves each camera's noise seed by K * SEED_STRIDE
 MAX_SEED = 999  # keeps the cameras' seeds far below the calibration sessions' (>= 1_000_000)
 CONNECT_TIMEOUT_S = 10.0
-_CODE_ROOTS = ("space", "calibration")
+_CODE_PACKAGES = ("space", "space.calibration", "space.nodes")
 
 
 def default_cache_dir() -> Path:
@@ -105,10 +105,10 @@ def write_room(room: RoomConfig, path: Path) -> RoomConfig:
 
 def _code_hash() -> str:
     digest = hashlib.sha256()
-    top = Path(__file__).resolve().parents[1]
-    for root in _CODE_ROOTS:
-        for path in sorted((top / root).rglob("*.py")):
-            digest.update(str(path.relative_to(top)).encode())
+    for name in _CODE_PACKAGES:
+        top = Path(importlib.import_module(name).__file__).parent
+        for path in sorted(top.rglob("*.py")):
+            digest.update(f"{name}/{path.relative_to(top)}".encode())
             digest.update(path.read_bytes())
     return digest.hexdigest()
 
@@ -147,7 +147,7 @@ def ensure_calibration(
     if is_calibrated(room, folder):
         return folder
     shutil.rmtree(folder, ignore_errors=True)  # an incomplete one
-    from calibration.room import calibrate_room_sim
+    from space.calibration.room import calibrate_room_sim
 
     folder.parent.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix=".calibrating-", dir=folder.parent))

@@ -9,15 +9,14 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Callable
 from pathlib import Path
 
-from space.errors import SpaceError
+from space.runtime import run_guarded
 
 
 def _calibrate_response(args: argparse.Namespace) -> int:
-    from calibration.response import estimate_from_folder
     from space.calibfile import CameraCalibration, write_calibration
+    from space.calibration.response import estimate_from_folder
 
     kwargs = {"method": args.method} if args.method else {}
     fit = estimate_from_folder(args.frames, **kwargs)
@@ -39,8 +38,8 @@ def _calibrate_response(args: argparse.Namespace) -> int:
 
 
 def _calibrate_radiometric(args: argparse.Namespace) -> int:
-    from calibration.radiometric import calibrate_radiometric
     from space.calibfile import MeasureSettings, read_calibration, write_calibration
+    from space.calibration.radiometric import calibrate_radiometric
     from space.frames import read_frame_folder
 
     base = read_calibration(args.response)
@@ -87,7 +86,7 @@ def _measure(args: argparse.Namespace) -> int:
 
 
 def _bench_paper(args: argparse.Namespace) -> int:
-    from space.bench.paper import format_report, run_paper_bench
+    from space.apps.bench.paper import format_report, run_paper_bench
     from space.calibfile import MeasureSettings
 
     settings = MeasureSettings(
@@ -108,13 +107,13 @@ def _bench_paper(args: argparse.Namespace) -> int:
 # Subcommands whose module defines add_arguments(parser) and run(args); the module is imported
 # only when its subcommand runs, so one command does not pay for the others' imports.
 MODULE_COMMANDS = {
-    "demo": ("space.demo", "the simulated room end to end: every node as its own process"),
-    "router": ("nodes.router", "a Zenoh router for a room"),
-    "camera": ("nodes.camera", "run one camera node"),
-    "fusion": ("nodes.fusion", "run the fusion node: observations in, robot positions out"),
-    "watch": ("space.watch", "print robot positions as JSON lines"),
-    "record": ("nodes.recorder", "log the room to Rerun (file, viewer or web viewer)"),
-    "replay": ("space.replay", "re-run fusion from a recording, or publish it again"),
+    "demo": ("space.apps.demo", "the simulated room end to end: every node as its own process"),
+    "router": ("space.nodes.router", "a Zenoh router for a room"),
+    "camera": ("space.nodes.camera", "run one camera node"),
+    "fusion": ("space.nodes.fusion", "run the fusion node: observations in, robot positions out"),
+    "watch": ("space.apps.watch", "print robot positions as JSON lines"),
+    "record": ("space.nodes.recorder", "log the room to Rerun (file, viewer or web viewer)"),
+    "replay": ("space.apps.replay", "re-run fusion from a recording, or publish it again"),
 }
 
 
@@ -131,7 +130,7 @@ def _add_module_commands(sub: argparse._SubParsersAction, argv: list[str]) -> No
 
 
 def _bench_camera(args: argparse.Namespace) -> int:
-    from space.bench.camera import format_camera_bench, run_camera_bench
+    from space.apps.bench.camera import format_camera_bench, run_camera_bench
 
     result = run_camera_bench(seed=args.seed, repeats=args.repeats)
     print(json.dumps(result) if args.json else format_camera_bench(result))
@@ -154,7 +153,7 @@ def _add_room_calibration_commands(cal: argparse._SubParsersAction, argv: list[s
     for name, help_text in ROOM_CALIBRATION_COMMANDS.items():
         p = cal.add_parser(name, help=help_text, description=help_text)
         if name == chosen:
-            from calibration import commands
+            from space.calibration import commands
 
             getattr(commands, f"add_{name}_arguments")(p)
             p.set_defaults(run=getattr(commands, f"run_{name}"))
@@ -177,7 +176,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     p.add_argument("--camera", default="", help="camera id recorded in the file")
     p.set_defaults(run=_calibrate_response)
 
-    p = cal.add_parser("radiometric", help="differential-model k's from calibration captures")
+    p = cal.add_parser("radiometric", help="differential-model k's from space.calibration captures")
     p.add_argument("--frames", type=Path, required=True, help="frame folder with distance_m")
     p.add_argument("--response", type=Path, required=True, help="TOML with a [response]")
     p.add_argument("--out", type=Path, required=True, help="calibration TOML to write")
@@ -225,43 +224,17 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     p = bench.add_parser("fusion", help="fusion accuracy, identity, throughput and latency")
     words = [a for a in (sys.argv[1:] if argv is None else argv) if not a.startswith("-")]
     if words[:2] == ["bench", "fusion"]:
-        from space.bench import fusion as fusion_bench
+        from space.apps.bench import fusion as fusion_bench
 
         fusion_bench.add_arguments(p)
         p.set_defaults(run=fusion_bench.run)
     return parser
 
 
-def run_module(
-    prog: str,
-    description: str,
-    add_arguments: Callable[[argparse.ArgumentParser], None],
-    run: Callable[[argparse.Namespace], int | None],
-    argv: list[str] | None = None,
-) -> int:
-    """A module's own ``python -m`` entry (the nodes, record, replay, bench fusion): parse its
-    options, run it, and make a user's mistake (SpaceError) one line on stderr and exit
-    status 2, as ``space`` does."""
-    parser = argparse.ArgumentParser(prog=prog, description=description)
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    try:
-        return int(run(args) or 0)
-    except SpaceError as exc:
-        print(f"{prog}: {exc}", file=sys.stderr, flush=True)
-        return 2
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser(argv)
     args = parser.parse_args(argv)
-    try:
-        return int(args.run(args) or 0)
-    except SpaceError as exc:
-        print(f"space {args.command}: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        return 130
+    return run_guarded(f"space {args.command}", lambda: args.run(args))
 
 
 if __name__ == "__main__":

@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from calibration.radiometric import RadiometricCalibration, calibrate_radiometric
-from calibration.response import estimate_from_folder
 from space.calibfile import CameraCalibration, MeasureSettings, write_calibration
+from space.calibration.radiometric import RadiometricCalibration, calibrate_radiometric
+from space.calibration.response import estimate_from_folder
 from space.frames import read_frame_folder
 from space.measure import BracketMeasurement, measure_folder
 from space.sim.sessions import render_distance_series, render_response_stack

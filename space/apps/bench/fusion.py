@@ -5,7 +5,7 @@ cross twice per 20 s lap with their IREDs about 5 cm apart) is run two ways:
 
 - **rendered** (the headline figures): simulated frames of the room's cameras (the physical
   simulator, every camera on its own clock phase, identity codes blinking) -> the camera step
-  with the calibration files :func:`calibration.room.calibrate_room_sim` produced from other
+  with the calibration files :func:`space.calibration.room.calibrate_room_sim` produced from other
   simulated sessions -> observations -> the fusion node's step; every camera for ``real_s``
   (60 s by default), then each alone in turn for ``real_single_s`` in all.
 - **synthetic**: ``space.fusion.synthetic`` observations (projected IREDs with 0.1 px and 1 %
@@ -65,19 +65,19 @@ from typing import Any
 
 import numpy as np
 
-from space.config import RoomConfig, ZenohSettings, dump_room, load_room
+from space.apps.replay import code_period_ns
+from space.config import EXAMPLE_ROOM, RoomConfig, ZenohSettings, dump_room, load_room
 from space.errors import SpaceError
 from space.fusion.dlt import triangulate_dlt
 from space.fusion.errors import FusionError
 from space.fusion.solver import PointObservation, solve_point
+from space.fusion.step import FusionStep, camera_models, spots_of
 from space.fusion.tracker import Tracker
 from space.geometry import CameraModel
 from space.messages import Observation, Position, decode, encode, fusion_status_key
 from space.processes import free_port
 from space.realtime import current_scheduling, realtime_priority, use_realtime_priority
-from space.replay import FusionStep, camera_models, code_period_ns, spots_of
 
-EXAMPLE_ROOM = Path(__file__).resolve().parents[2] / "deploy" / "room.example.toml"
 SYNTHETIC_START_S = 1000.0
 LABEL_PX = 3.0
 UNAMBIGUOUS_RATIO = 2.0
@@ -379,8 +379,8 @@ def single_windows(
 
 
 def synthetic_room(room: RoomConfig, folder: Path) -> RoomConfig:
-    """``room`` with the synthetic cameras' calibration files (see space.bench.recorder)."""
-    from space.bench.recorder import write_synthetic_room
+    """``room`` with the synthetic cameras' calibration files (see space.apps.bench.recorder)."""
+    from space.apps.bench.recorder import write_synthetic_room
 
     return write_synthetic_room(room, folder)
 
@@ -389,7 +389,7 @@ def synthetic_observations(
     room: RoomConfig, cameras: Mapping[str, CameraModel], duration_s: float, seed: int
 ) -> list[tuple[str, Observation]]:
     """(key, observation) of ``duration_s`` of synthetic traffic, in capture-time order."""
-    from space.bench.recorder import synthetic_traffic
+    from space.apps.bench.recorder import synthetic_traffic
 
     traffic = synthetic_traffic(
         room, dict(cameras), duration_s=duration_s, seed=seed, start_s=SYNTHETIC_START_S
@@ -437,7 +437,7 @@ def run_synthetic(
 def calibrated_room(room: RoomConfig, folder: Path) -> RoomConfig:
     """``room`` itself when every camera has its calibration file; otherwise ``room`` copied
     to ``folder`` with calibration files from simulated sessions (reused when there)."""
-    from calibration.room import calibrate_room_sim
+    from space.calibration.room import calibrate_room_sim
 
     if all(c.calibration.is_file() for c in room.cameras):
         return room
@@ -456,7 +456,7 @@ def calibrated_room(room: RoomConfig, folder: Path) -> RoomConfig:
 def _render_camera(args: tuple[str, str, int, float, float, float]) -> list[Frame]:
     """Worker: one camera's observations through its camera step, on a simulated clock from
     ``start_ns``, rendering only while the camera is live (see :func:`single_windows`)."""
-    from nodes.camera import make_step
+    from space.camera_step import make_step
     from space.sources.clock import SimulatedClock
     from space.sources.sim import SimFrameSource
 
@@ -617,7 +617,7 @@ def relay_main(endpoint: str, room: str, priority: int = 0) -> None:
 def _spawn(argv: list[str]) -> subprocess.Popen:
     return subprocess.Popen(
         [sys.executable, *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"}, cwd=Path(__file__).resolve().parents[2],
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )  # fmt: skip
 
 
@@ -774,13 +774,13 @@ def run_latency(
         warm_ns = first + round(warmup_s * 1e9)
         legs = {
             "node": _Leg(
-                ("-m", "nodes.fusion", "--config", str(config), "--log-level", "WARNING"),
+                ("-m", "space.nodes.fusion", "--config", str(config), "--log-level", "WARNING"),
                 f"space/{room.room}/robots/*/position",
                 Position,
                 fusion_status_key(room.room),
             ),
             "relay": _Leg(
-                ("-m", "space.bench.fusion", "--relay", endpoint, room.room, str(priority)),
+                ("-m", "space.apps.bench.fusion", "--relay", endpoint, room.room, str(priority)),
                 relay_key(room.room),
                 Observation,
                 None,
@@ -993,6 +993,6 @@ if __name__ == "__main__":
     if len(sys.argv) == 5 and sys.argv[1] == "--relay":
         relay_main(sys.argv[2], sys.argv[3], int(sys.argv[4]))
         sys.exit(0)
-    from space.cli import run_module
+    from space.runtime import run_module
 
     sys.exit(run_module("space bench fusion", __doc__.splitlines()[0], add_arguments, run))

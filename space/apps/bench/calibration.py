@@ -1,24 +1,24 @@
 """How close the simulated room calibration comes to the simulator's truth.
 
-``python -m calibration.bench [--method survey|wand] [--json]`` calibrates the example room
-from nothing (:func:`calibration.room.calibrate_room_sim`, captures rendered with their own
-seeds), then compares every file with the truth that only this bench reads: focal length and
-principal point, camera centres and orientations, the falloff V(θc) at several angles, and
-the room check's agreement figures. CPU seconds are reported for the calibration.
+``python -m space.apps.bench.calibration [--method survey|wand] [--json]`` calibrates the
+example room from nothing (:func:`space.calibration.room.calibrate_room_sim`, captures rendered
+with their own seeds), then compares every file with the truth that only this bench reads: focal
+length and principal point, camera centres and orientations, the falloff V(θc) at several
+angles, and the room check's agreement figures. CPU seconds are reported for the calibration.
 
-``python -m calibration.bench --fused [--real-s S] [--json]``: the fused 3D error of the room
-with calibrated parameters against its error with the true ones. The same rendered frames
-(every camera for ``real_s``, then each alone for ``single_s``) go through two camera steps
-per camera, one with the calibrated files and one with truth files measuring E_r alike
-(:mod:`calibration.truthfiles`), then through the fusion and the per-bracket solvers
-(:func:`space.bench.fusion.score_frames`). The calibrated step picks the exposures, as the
+``python -m space.apps.bench.calibration --fused [--real-s S] [--json]``: the fused 3D error of
+the room with calibrated parameters against its error with the true ones. The same rendered
+frames (every camera for ``real_s``, then each alone for ``single_s``) go through two camera
+steps per camera, one with the calibrated files and one with truth files measuring E_r alike
+(:mod:`space.calibration.truthfiles`), then through the fusion and the per-bracket solvers
+(:func:`space.apps.bench.fusion.score_frames`). The calibrated step picks the exposures, as the
 node would. Figures of both and their ratios: ``rmse_multi_m`` (the fusion's published
-positions, two or more cameras), ``rmse_multi_snapshot_m`` (the point solver on each
-bracket's spots grouped with the other cameras' nearest in time: no tracking),
-``rmse_multi_dlt_m`` and ``rel_err_single_pct``. Then the same with the robots parked at a
-few places and the cameras synchronised (``--stops``, ``--each-s``): a moving IRED's spot
-and unsynchronised cameras cost the per-bracket solvers millimetres no calibration removes;
-parked, what remains is the centroids' noise and the calibration.
+positions, two or more cameras), ``rmse_multi_snapshot_m`` (the point solver on each bracket's
+spots grouped with the other cameras' nearest in time: no tracking), ``rmse_multi_dlt_m`` and
+``rel_err_single_pct``. Then the same with the robots parked at a few places and the cameras
+synchronised (``--stops``, ``--each-s``): a moving IRED's spot and unsynchronised cameras cost
+the per-bracket solvers millimetres no calibration removes; parked, what remains is the
+centroids' noise and the calibration.
 """
 
 from __future__ import annotations
@@ -37,17 +37,16 @@ from typing import Any
 
 import numpy as np
 
-from calibration import truthfiles
-from calibration.check import check_room
-from calibration.offaxis import image_max_theta_rad
-from calibration.room import calibrate_room_sim, pose_errors
-from calibration.sim_sessions import true_pose
-from space.bench.fusion import Frame, calibrated_room, score_rendered, single_windows
+from space.apps.bench.fusion import Frame, calibrated_room, score_rendered, single_windows
 from space.calibfile import read_calibration
-from space.config import LineTrajectory, RoomConfig, dump_room, load_room
+from space.calibration import truthfiles
+from space.calibration.check import check_room
+from space.calibration.offaxis import image_max_theta_rad
+from space.calibration.room import calibrate_room_sim, pose_errors
+from space.calibration.sim_sessions import true_pose
+from space.config import EXAMPLE_ROOM, LineTrajectory, RoomConfig, dump_room, load_room
 from space.sim import SimCamera
 
-EXAMPLE_ROOM = Path(__file__).resolve().parents[1] / "deploy" / "room.example.toml"
 FALLOFF_ANGLES_DEG = (10.0, 20.0, 30.0, 40.0, 45.0, 47.0)
 RATIO_KEYS = ("rmse_multi_m", "rmse_multi_snapshot_m", "rmse_multi_dlt_m", "rel_err_single_pct")
 FUSED_START_NS = 2_000 * 10**9
@@ -158,8 +157,8 @@ def render_two_ways(
     """Worker: one camera's rendered brackets, each through the camera step of the first
     room config (which picks the exposures) and through that of the second; ``args``:
     (config, other config, camera id, start_ns, real_s, single_s, phase_s). The camera
-    renders only while live (:func:`space.bench.fusion.single_windows`)."""
-    from nodes.camera import make_step
+    renders only while live (:func:`space.apps.bench.fusion.single_windows`)."""
+    from space.camera_step import make_step
     from space.sources.clock import SimulatedClock
     from space.sources.sim import SimFrameSource
 
@@ -348,7 +347,7 @@ def run_fused_bench(
 ) -> dict[str, Any]:
     """:func:`run_fused` (``"moving"``) and :func:`run_parked` (``"parked"``, skipped when
     ``stops`` is 0) on the room of ``config``: calibrated files from simulated sessions
-    (:func:`space.bench.fusion.calibrated_room`, never the files beside ``config``, which
+    (:func:`space.apps.bench.fusion.calibrated_room`, never the files beside ``config``, which
     may be older than the calibration code) and truth files measuring E_r as the calibrated
     ones do, both made in ``workdir`` (kept and reused there; a temporary folder if None)."""
     room = load_room(config)

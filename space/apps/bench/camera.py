@@ -5,7 +5,7 @@ spots is rendered by a small physical sensor model (:class:`SyntheticCamera`: Ga
 a halo integrated over pixel areas, dark current and ambient, Poisson shot noise, read noise,
 full well, black level, a nonlinear response, quantisation). The inverse response the
 estimator uses is estimated from a rendered exposure stack of another scene with another seed
-(:func:`calibration.response.estimate_inverse_response`); the renderer's curve is never read.
+(:func:`space.calibration.response.estimate_inverse_response`); the renderer's curve is never read.
 
 Timed on one core (``cv2.setNumThreads(1)``), medians over many repetitions:
 - :func:`space.spots.measure_bracket` on the bracket;
@@ -140,7 +140,7 @@ def estimate_response(
 ) -> InverseResponse:
     """Inverse response from a rendered exposure stack of a smooth ramp scene (own seed);
     ``max_samples`` pixel locations are fitted (fewer: faster, slightly less linear)."""
-    from calibration.response import estimate_inverse_response
+    from space.calibration.response import estimate_inverse_response
 
     small = SyntheticCamera(**{**camera.__dict__, "width_px": 128, "height_px": 96})
     rng = np.random.default_rng(seed)
