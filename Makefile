@@ -1,10 +1,11 @@
-# Two entry points: `make demo` (install, then run the main job) and `make test`
-# (install, then lint and the whole test suite). Both create .venv themselves.
+# Entry points: `make demo` (install, then run the main job), `make test` (install, then lint
+# and the whole test suite: what CI runs) and `make test-fast` (the suite without the tests
+# marked slow). All create .venv themselves.
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: demo test install lint
+.PHONY: demo test test-fast install lint
 
 $(BIN)/space: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -23,3 +24,7 @@ lint: install
 
 test: lint
 	$(BIN)/python -m pytest
+
+# The edit-test loop: everything but the end-to-end tests marked slow (a few minutes).
+test-fast: install
+	$(BIN)/python -m pytest -m "not slow"
