@@ -31,8 +31,6 @@ from space.viz import (
     RrdAppender,
     Sinks,
     VizError,
-    _covariance_ellipsoid,
-    _History,
     finalise_rrd,
     read_config,
     read_raw,
@@ -40,6 +38,7 @@ from space.viz import (
     scene_from_room,
     stream_messages,
 )
+from space.viz.drawing import History, covariance_ellipsoid
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "deploy" / "room.example.toml"
@@ -58,7 +57,7 @@ EXAMPLE = ROOT / "deploy" / "room.example.toml"
 def test_covariance_ellipsoid_reproduces_the_covariance(q: list, variances: list) -> None:
     R = Rotation.from_quat(np.array(q) / np.linalg.norm(q)).as_matrix()
     cov = R @ np.diag(variances) @ R.T
-    half_sizes, quaternion = _covariance_ellipsoid(cov, 3.0)
+    half_sizes, quaternion = covariance_ellipsoid(cov, 3.0)
     assert np.linalg.norm(quaternion) == pytest.approx(1.0)
     axes = Rotation.from_quat(quaternion).as_matrix()
     rebuilt = axes @ np.diag((half_sizes / 3.0) ** 2) @ axes.T
@@ -66,7 +65,7 @@ def test_covariance_ellipsoid_reproduces_the_covariance(q: list, variances: list
 
 
 def test_history_thins_keeps_a_window_and_interpolates() -> None:
-    history = _History(keep_s=1.0, spacing_s=0.1)
+    history = History(keep_s=1.0, spacing_s=0.1)
     for i in range(40):  # every 50 ms
         history.add(i * 50_000_000, np.array([i * 0.05, 0.0, 0.0]))
     points = history.points()
