@@ -34,7 +34,7 @@ def synthetic(tmp_path_factory: pytest.TempPathFactory) -> dict:
     room = bench.synthetic_room(load_room(bench.EXAMPLE_ROOM), tmp_path_factory.mktemp("bench"))
     cameras = camera_models(room)
     traffic = bench.synthetic_observations(room, cameras, 5.0, seed=3)
-    truth_at = bench._robot_truth(room, bench.SYNTHETIC_START_S)
+    truth_at = bench.robot_truth(room, bench.SYNTHETIC_START_S)
     frames = []
     for _, obs in traffic:
         truth = truth_at(obs.timestamp_ns)

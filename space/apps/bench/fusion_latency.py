@@ -1,0 +1,239 @@
+"""The fusion bench's latency: observations published in real time over Zenoh on loopback (a
+router and clients) to the fusion node in its own process, timed to its positions, beside a
+relay process that republishes each observation unchanged (the transport's floor).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from space.apps.replay import code_period_ns
+from space.config import RoomConfig, ZenohSettings, dump_room
+from space.errors import SpaceError
+from space.messages import Observation, Position, decode, encode, fusion_status_key
+from space.processes import free_port
+from space.realtime import current_scheduling, realtime_priority, use_realtime_priority
+
+RELAY_HELLO = b"{}"
+LATENCY_PRIORITY = 10  # SCHED_FIFO priority of the latency part's processes and sessions
+
+
+def relay_key(room: str) -> str:
+    """Where the relay baseline republishes observations."""
+    return f"space/{room}/bench/relay"
+
+
+def relay_main(endpoint: str, room: str, priority: int = 0) -> None:
+    """The baseline process: republish every observation of ``room`` unchanged, until
+    SIGTERM; under ``SCHED_FIFO`` at ``priority`` as the fusion node is (0: normal)."""
+    from space.messages import all_observations_key
+    from space.transport import open_transport
+
+    if priority > 0:
+        use_realtime_priority(priority)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    with open_transport(ZenohSettings(mode="client", connect=(endpoint,))) as transport:
+        out = relay_key(room)
+        transport.publish(out, RELAY_HELLO)  # declare the publisher before the first observation
+        transport.subscribe(all_observations_key(room), lambda k, p: transport.publish(out, p))
+        print("ready", flush=True)
+        stop.wait()
+
+
+def _spawn(argv: list[str]) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )  # fmt: skip
+
+
+def _end(proc: subprocess.Popen) -> int:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        return proc.wait(10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return proc.wait(5)
+
+
+def _percentiles_ms(samples_s: list[float]) -> dict[str, float | int | None]:
+    if not samples_s:
+        return {"p50_ms": None, "p99_ms": None, "max_ms": None, "samples": 0}
+    values = 1e3 * np.asarray(samples_s)
+    return {
+        "p50_ms": float(np.percentile(values, 50)),
+        "p99_ms": float(np.percentile(values, 99)),
+        "max_ms": float(values.max()),
+        "samples": int(values.size),
+    }
+
+
+def _publish_paced(
+    transport,
+    traffic: Sequence[tuple[str, Observation]],
+    period_ns: int,
+    sent: dict[int, tuple[int, int]],
+    *,
+    lead_s: float = 0.005,
+) -> None:
+    """Publish observations restamped onto the wall clock (shifted by whole identity code
+    periods), each ``lead_s`` after its capture time; ``sent``: timestamp_ns -> send time
+    (perf_counter_ns, time_ns)."""
+    first = traffic[0][1].timestamp_ns
+    shift = math.ceil((time.time_ns() - first) / period_ns) * period_ns
+    for key, obs in traffic:
+        stamped = dataclasses.replace(obs, timestamp_ns=obs.timestamp_ns + shift)
+        payload = encode(stamped)
+        wait_s = (stamped.timestamp_ns - time.time_ns()) / 1e9 + lead_s
+        if wait_s > 0:
+            time.sleep(wait_s)
+        sent[stamped.timestamp_ns] = (time.perf_counter_ns(), time.time_ns())
+        transport.publish(key, payload)
+
+
+@dataclass(frozen=True)
+class _Leg:
+    """One latency measurement: the process to run, the key its output comes on and the type
+    of that output, and where it says it is ready (None: a "ready" line on its stdout)."""
+
+    argv: tuple[str, ...]
+    output_key: str
+    output_type: type
+    status_key: str | None
+
+
+def _measure_leg(
+    bus,
+    leg: _Leg,
+    traffic: Sequence[tuple[str, Observation]],
+    period_ns: int,
+    warm_ns: int,
+) -> dict[str, Any]:
+    sent: dict[int, tuple[int, int]] = {}
+    got: list[tuple[bytes, int, int | None]] = []
+    statuses: list[bytes] = []
+    ready = threading.Event()
+
+    def on_status(key: str, payload: bytes) -> None:
+        statuses.append(payload)
+        ready.set()
+
+    def on_output(key: str, payload: bytes, published_ns: int | None) -> None:
+        got.append((payload, time.perf_counter_ns(), published_ns))
+
+    handles = [bus.subscribe_timed(leg.output_key, on_output)]
+    if leg.status_key is not None:
+        handles.append(bus.subscribe(leg.status_key, on_status))
+    proc = _spawn(list(leg.argv))
+    try:
+        if leg.status_key is None and proc.stdout.readline().strip() == "ready":
+            time.sleep(0.3)  # let the relay's subscription reach the router
+            ready.set()
+        if not ready.wait(30):
+            detail = proc.stderr.read() if proc.poll() is not None else "no answer"
+            raise SpaceError(f"bench fusion: {' '.join(leg.argv)} did not start: {detail}")
+        _publish_paced(bus, traffic, period_ns, sent)
+        time.sleep(0.2)
+    finally:
+        code = _end(proc)
+        for handle in handles:
+            handle.close()
+    shift = next(iter(sent)) - traffic[0][1].timestamp_ns if sent else 0
+    published, received, seen, unstamped = [], [], set(), 0
+    for payload, t, published_ns in got:
+        if payload == RELAY_HELLO:
+            continue
+        timestamp_ns = decode(payload, leg.output_type).timestamp_ns
+        if timestamp_ns in sent and timestamp_ns not in seen:
+            seen.add(timestamp_ns)
+            if timestamp_ns - shift >= warm_ns:
+                sent_perf_ns, sent_wall_ns = sent[timestamp_ns]
+                received.append((t - sent_perf_ns) / 1e9)
+                if published_ns is None:
+                    unstamped += 1
+                else:
+                    published.append((published_ns - sent_wall_ns) / 1e9)
+    out = {
+        **_percentiles_ms(published),
+        "received": _percentiles_ms(received),
+        "unstamped": unstamped,
+        "exit_code": code,
+        "published": len(sent),
+    }
+    if statuses:
+        out["dropped"] = dict(decode(statuses[-1]).dropped)
+    return out
+
+
+def run_latency(
+    room: RoomConfig,
+    workdir: Path,
+    traffic: Sequence[tuple[str, Observation]],
+    *,
+    duration_s: float,
+    warmup_s: float = 1.0,
+    priority: int = LATENCY_PRIORITY,
+) -> dict[str, Any]:
+    """End-to-end latency over Zenoh on loopback with the fusion node in its own process, and
+    the relay baseline the same way; ``traffic`` of the synthetic room, ``duration_s`` of it.
+
+    Both processes, and this one's Zenoh sessions (the router, the publisher of observations
+    and the subscriber), run under ``SCHED_FIFO`` at ``priority`` as a deployment would run
+    its latency-critical nodes (0, or where that is not permitted: normal scheduling; the
+    result says which). This thread, which publishes, keeps it too while the legs run: at
+    normal priority it could be preempted holding the interpreter's lock, which the
+    subscriber's callbacks wait for."""
+    from space.transport import open_transport
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    client = ZenohSettings(mode="client", connect=(endpoint,), connect_timeout_s=10.0)
+    with realtime_priority(priority) as problem:
+        scheduling = current_scheduling() + ("" if problem is None else f" ({problem})")
+        priority = priority if problem is None else 0
+        fusion = dataclasses.replace(room.fusion, realtime_priority=priority)
+        config = dump_room(
+            dataclasses.replace(room, zenoh=client, fusion=fusion), workdir / "latency-room.toml"
+        )
+        first = traffic[0][1].timestamp_ns
+        chosen = [(k, o) for k, o in traffic if o.timestamp_ns - first <= duration_s * 1e9]
+        warm_ns = first + round(warmup_s * 1e9)
+        legs = {
+            "node": _Leg(
+                ("-m", "space.nodes.fusion", "--config", str(config), "--log-level", "WARNING"),
+                f"space/{room.room}/robots/*/position",
+                Position,
+                fusion_status_key(room.room),
+            ),
+            "relay": _Leg(
+                ("-m", "space.apps.bench.fusion", "--relay", endpoint, room.room, str(priority)),
+                relay_key(room.room),
+                Observation,
+                None,
+            ),
+        }
+        out: dict[str, Any] = {
+            "endpoint": "loopback tcp, router + clients, no multicast scouting",
+            "scheduling": scheduling,
+        }
+        with (
+            open_transport(ZenohSettings(mode="router", listen=(endpoint,))),
+            open_transport(ZenohSettings(mode="client", connect=(endpoint,))) as bus,
+        ):
+            for name, leg in legs.items():
+                out[name] = _measure_leg(bus, leg, chosen, code_period_ns(room), warm_ns)
+    return out

@@ -1,0 +1,79 @@
+"""The fusion bench's throughput: spots per CPU second, pinned to one core, through the
+tracker's association and update, the whole node path (decode, fuse, name, encode) and JSON
+decode + encode alone.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from space.config import RoomConfig
+from space.fusion.step import FusionStep, camera_models, spots_of
+from space.fusion.tracker import Tracker
+from space.messages import Observation, decode, encode
+
+
+class _OneCore:
+    """Pin this process to one CPU while inside (where the platform allows it)."""
+
+    def __enter__(self) -> _OneCore:
+        self.previous = None
+        if hasattr(os, "sched_getaffinity"):
+            self.previous = os.sched_getaffinity(0)
+            os.sched_setaffinity(0, {min(self.previous)})
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.previous is not None:
+            os.sched_setaffinity(0, self.previous)
+
+
+def _timed(work: Callable[[], object], repeats: int) -> tuple[float, float]:
+    """Best CPU (thread time) and best wall time of ``repeats`` runs of ``work`` (s)."""
+    cpu, wall = math.inf, math.inf
+    for _ in range(repeats):
+        c0, w0 = time.thread_time(), time.perf_counter()
+        work()
+        cpu = min(cpu, time.thread_time() - c0)
+        wall = min(wall, time.perf_counter() - w0)
+    return cpu, wall
+
+
+def run_throughput(
+    room: RoomConfig, traffic: Sequence[tuple[str, Observation]], *, repeats: int = 3
+) -> dict[str, Any]:
+    """Spots per second, on one core, through the tracker (association + update), the whole
+    node path (decode, fuse, name, encode) and JSON decode + encode alone."""
+    cameras = camera_models(room)
+    observations = [obs for _, obs in traffic]
+    spots = [spots_of(obs) for obs in observations]
+    payloads = [encode(obs) for obs in observations]
+    count = sum(len(s) for s in spots)
+    config = FusionStep(room, cameras).engine.tracker.config
+
+    def tracker() -> None:
+        t = Tracker(cameras, config)
+        for obs, s in zip(observations, spots, strict=True):
+            t.update(obs.camera, obs.timestamp_ns, s)
+
+    def node_path() -> None:
+        step = FusionStep(room, cameras)
+        for payload in payloads:
+            for pos in step(decode(payload, Observation)):
+                encode(pos)
+
+    def codec() -> None:
+        for payload in payloads:
+            encode(decode(payload, Observation))
+
+    out: dict[str, Any] = {"spots": count, "brackets": len(observations)}
+    with _OneCore():
+        for name, work in (("tracker", tracker), ("node_path", node_path), ("codec", codec)):
+            cpu, wall = _timed(work, repeats)
+            out[f"{name}_per_cpu_s"] = count / cpu
+            out[f"{name}_per_wall_s"] = count / wall
+    return out
