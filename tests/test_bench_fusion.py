@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from space.bench import fusion as bench
+from space.apps.bench import fusion as bench
 from space.config import load_room
+from space.fusion.step import FusionStep, camera_models
 from space.messages import Position
-from space.replay import FusionStep, camera_models
 
 KEYS = (
     "rmse_multi_m",
@@ -34,7 +34,7 @@ def synthetic(tmp_path_factory: pytest.TempPathFactory) -> dict:
     room = bench.synthetic_room(load_room(bench.EXAMPLE_ROOM), tmp_path_factory.mktemp("bench"))
     cameras = camera_models(room)
     traffic = bench.synthetic_observations(room, cameras, 5.0, seed=3)
-    truth_at = bench._robot_truth(room, bench.SYNTHETIC_START_S)
+    truth_at = bench.robot_truth(room, bench.SYNTHETIC_START_S)
     frames = []
     for _, obs in traffic:
         truth = truth_at(obs.timestamp_ns)

@@ -19,9 +19,9 @@ from cryptography import x509
 from cryptography.hazmat.primitives import serialization
 from cryptography.x509.oid import ExtensionOID
 
-from space import cli
 from space.acl import room_identities
-from space.config import SecuritySettings, ZenohSettings, dump_room, load_room
+from space.apps import cli
+from space.config import EXAMPLE_ROOM, SecuritySettings, ZenohSettings, dump_room, load_room
 from space.credentials import (
     CredentialsError,
     add_node,
@@ -34,7 +34,6 @@ from space.credentials import (
     node_files,
     write_node,
 )
-from space.demo_room import EXAMPLE_ROOM
 from space.errors import ConfigError
 
 

@@ -9,8 +9,7 @@ import dataclasses
 import pytest
 
 from space.acl import permissions, room_acl, room_identities
-from space.config import FolderSource, SecuritySettings, load_room
-from space.demo_room import EXAMPLE_ROOM
+from space.config import EXAMPLE_ROOM, FolderSource, SecuritySettings, load_room
 
 
 @pytest.fixture(scope="module")
@@ -102,7 +101,7 @@ def test_the_clock_is_for_its_participants_and_only_in_a_simulated_room(room) ->
 
 @pytest.mark.slow
 def test_bench_security_refuses_every_attack_and_carries_every_flow() -> None:
-    from space.bench.security import format_security_bench, run_security_bench
+    from space.apps.bench.security import format_security_bench, run_security_bench
 
     result = run_security_bench(attempts=2, latency_s=3.0)
     assert result["sessions_joined"] == 0
@@ -168,9 +167,9 @@ def test_a_federated_rooms_router_brings_its_own_rooms_keys_only(room) -> None:
 
 
 def _federated_room(root, room_id: str, port: int, peer: str, peer_port: int | None):
+    from space.apps.keys import router_hosts
     from space.config import ZenohSettings, dump_room
     from space.credentials import init_folder
-    from space.keys import router_hosts
 
     folder = root / room_id
     folder.mkdir()

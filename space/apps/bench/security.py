@@ -44,18 +44,29 @@ from typing import Any
 import numpy as np
 
 from space.acl import room_identities
-from space.bench.fusion import (
+from space.apps.bench.fusion_latency import (
     LATENCY_PRIORITY,
-    SYNTHETIC_START_S,
     _end,
     _percentiles_ms,
     _publish_paced,
-    _robot_truth,
     _spawn,
+)
+from space.apps.bench.fusion_scoring import robot_truth
+from space.apps.bench.fusion_synthetic import (
+    SYNTHETIC_START_S,
     synthetic_observations,
     synthetic_room,
 )
-from space.config import RoomConfig, SecuritySettings, ZenohSettings, dump_room, load_room
+from space.apps.keys import router_hosts
+from space.apps.replay import code_period_ns
+from space.config import (
+    EXAMPLE_ROOM,
+    RoomConfig,
+    SecuritySettings,
+    ZenohSettings,
+    dump_room,
+    load_room,
+)
 from space.credentials import (
     common_name_of,
     identity,
@@ -65,9 +76,8 @@ from space.credentials import (
     node_files,
     write_node,
 )
-from space.demo_room import EXAMPLE_ROOM
 from space.errors import SpaceError
-from space.keys import router_hosts
+from space.fusion.step import camera_models
 from space.messages import (
     Observation,
     Position,
@@ -85,7 +95,6 @@ from space.messages import (
 )
 from space.processes import free_port
 from space.realtime import current_scheduling, realtime_priority
-from space.replay import camera_models, code_period_ns
 from space.security import SessionSecurity, session_security
 from space.transport import Transport, TransportError, open_transport
 
@@ -114,7 +123,7 @@ class Router:
     its threads under ``SCHED_FIFO`` at ``priority`` (0: normal scheduling)."""
 
     def __init__(self, room: RoomConfig, priority: int = 0) -> None:
-        self.proc = _spawn(["-m", "nodes.router", "--config", str(room.path),
+        self.proc = _spawn(["-m", "space.nodes.router", "--config", str(room.path),
                             "--realtime-priority", str(priority)])  # fmt: skip
         line = self.proc.stdout.readline()
         if not line.startswith("router of room"):
@@ -317,7 +326,7 @@ def run_legitimate(room: RoomConfig, sessions: dict[str, Transport], counter: Ta
 
 class _PerCamera:
     """Each camera's observations published from that camera's own session; subscriptions
-    from one client session (what :func:`space.bench.fusion._publish_paced` needs)."""
+    from one client session (what :func:`space.apps.bench.fusion_latency._publish_paced` needs)."""
 
     def __init__(self, room: RoomConfig, client: str) -> None:
         self.cameras = {c: _session(room, identity("camera", c)) for c in room.camera_ids}
@@ -350,7 +359,7 @@ def run_latency_leg(room: RoomConfig, traffic: Sequence[tuple[str, Observation]]
         all_positions_key(room.room), lambda k, p, ns: got.append((p, time.perf_counter_ns(), ns))
     )
     credentials = ["--credentials", str(room.security.credentials)] if secure else []
-    proc = _spawn(["-m", "nodes.fusion", "--config", str(room.path), "--log-level", "WARNING",
+    proc = _spawn(["-m", "space.nodes.fusion", "--config", str(room.path), "--log-level", "WARNING",
                    *credentials])  # fmt: skip
     sent: dict[int, tuple[int, int]] = {}
     try:
@@ -371,7 +380,7 @@ def _score_leg(got, sent, traffic, truth_room: RoomConfig) -> dict[str, Any]:
     """Latency after the first ``WARMUP_S`` of traffic; the error of every position."""
     shift = next(iter(sent)) - traffic[0][1].timestamp_ns if sent else 0
     warm_ns = traffic[0][1].timestamp_ns + shift + round(WARMUP_S * 1e9)
-    truth_at = _robot_truth(truth_room, SYNTHETIC_START_S)
+    truth_at = robot_truth(truth_room, SYNTHETIC_START_S)
     published, received, errors, seen = [], [], [], set()
     for payload, t_ns, published_ns in got:
         pos = decode(payload, Position)

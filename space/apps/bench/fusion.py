@@ -1,0 +1,290 @@
+"""``space bench fusion``: the fusion node in the simulated example room, against ground truth.
+
+The room of ``deploy/room.example.toml`` (four corner cameras, three robots; alpha and bravo
+cross twice per 20 s lap with their IREDs about 5 cm apart) is run two ways:
+
+- **rendered** (the headline figures): simulated frames of the room's cameras (the physical
+  simulator, every camera on its own clock phase, identity codes blinking) -> the camera step
+  with the calibration files :func:`space.calibration.room.calibrate_room_sim` produced from other
+  simulated sessions -> observations -> the fusion node's step; every camera for ``real_s``
+  (60 s by default), then each alone in turn for ``real_single_s`` in all.
+- **synthetic**: ``space.fusion.synthetic`` observations (projected IREDs with 0.1 px and 1 %
+  range noise, identity codes blinking, unsynchronised cameras at 25 brackets/s) for
+  ``duration_s`` with every camera, then ``single_s`` with one camera at a time; the fusion
+  knows exactly the cameras the traffic is made with. It isolates the fusion from the camera
+  chain, and its traffic feeds the throughput and latency parts.
+
+Figures, each beside its baseline from the same run:
+
+- ``rmse_multi_m``: 3D RMS error of the published (bound) positions of a robot that two or more
+  cameras saw within the last ``seen_window_s`` (the truth says which spot is whose);
+  ``rmse_multi_dlt_m``: linear (DLT) triangulation of the same observations: each
+  bracket's spot of a robot with, from every other camera, that robot's spot nearest in time
+  (within ``dlt_window_s``; the truth says which spot is whose, a favour to the baseline),
+  scored at the bracket's time; ``rmse_multi_dlt_interpolated_m`` and ``rmse_multi_snapshot_m``:
+  DLT and the point solver (pixels only: the weighted, robust triangulation) with every other
+  camera's spot interpolated to the bracket's time
+  from that camera's spots before and after it (stronger baselines than the observations as
+  they are, since the cameras are not synchronised);
+- ``rel_err_single_pct``: RMS of error / camera distance of the positions of a robot that only
+  one camera saw in that window;
+- ``identity_swaps``: times a bound name went to a position that is clearly another robot's;
+- ``observations_per_s``: camera observations (one camera's spot of one IRED) per CPU second
+  through the tracker's association and update, pinned to one core; beside it the whole node
+  path (decode, fuse, name, encode) and JSON decode+encode alone;
+- ``latency_p50_ms``/``latency_p99_ms``: over Zenoh on loopback (a router; the fusion node as a
+  separate client process; this process a client publishing observations in real time and
+  subscribing to positions): observation published -> position published, the latter the
+  Zenoh timestamp the node's session gives the position's sample as it puts it (the same
+  machine's clock as the observation's send time); ``latency_received_p50_ms``/``_p99_ms``:
+  to the position's arrival at this process, one hop through the router further. Beside both
+  a relay process that republishes each observation unchanged (the transport's floor).
+
+Each part is a module of its own: ``fusion_scoring`` (the scorer and its baselines),
+``fusion_synthetic``, ``fusion_rendered``, ``fusion_throughput`` and ``fusion_latency`` (with
+the relay, which ``--relay`` runs); this one runs them and reports the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from space.apps.bench.fusion_latency import relay_main, run_latency
+from space.apps.bench.fusion_rendered import calibrated_room, run_real_chain, score_rendered
+from space.apps.bench.fusion_scoring import Frame, Scorer, robot_truth, single_windows
+from space.apps.bench.fusion_synthetic import (
+    SYNTHETIC_START_S,
+    run_synthetic,
+    synthetic_observations,
+    synthetic_room,
+)
+from space.apps.bench.fusion_throughput import run_throughput
+from space.config import EXAMPLE_ROOM, load_room
+
+__all__ = [
+    "EXAMPLE_ROOM",
+    "SYNTHETIC_START_S",
+    "TARGETS",
+    "Frame",
+    "Scorer",
+    "add_arguments",
+    "calibrated_room",
+    "format_fusion_bench",
+    "robot_truth",
+    "run",
+    "run_fusion_bench",
+    "run_real_chain",
+    "score_rendered",
+    "single_windows",
+    "synthetic_observations",
+    "synthetic_room",
+]
+
+TARGETS = {
+    "rmse_multi_m": 0.005,
+    "rel_err_single_pct": 1.5,
+    "identity_swaps": 0,
+    "observations_per_s": 20_000,
+    "latency_p99_ms": 2.0,
+}
+
+
+def run_fusion_bench(
+    config: str | Path = EXAMPLE_ROOM,
+    *,
+    duration_s: float = 60.0,
+    single_s: float = 20.0,
+    latency_s: float = 20.0,
+    real_s: float = 60.0,
+    real_single_s: float = 20.0,
+    workers: int = 2,
+    seed: int = 2024,
+    repeats: int = 3,
+    workdir: str | Path | None = None,
+) -> dict[str, Any]:
+    """Run every part of the bench (see the module notes); ``real_s`` 0 skips the real chain,
+    ``latency_s`` 0 the Zenoh part. ``workdir`` keeps the calibration and configurations (and
+    reuses a calibration already there). Returns the figures as a JSON-ready dict."""
+    room = load_room(config)
+    with tempfile.TemporaryDirectory(prefix="space-bench-fusion-") as tmp:
+        work = Path(workdir) if workdir is not None else Path(tmp)
+        work.mkdir(parents=True, exist_ok=True)
+        synthetic, synth_room, traffic = run_synthetic(
+            room, work, duration_s=duration_s, single_s=single_s, seed=seed
+        )
+        first = traffic[0][1].timestamp_ns
+        all_cameras = [t for t in traffic if t[1].timestamp_ns - first <= duration_s * 1e9]
+        throughput = run_throughput(synth_room, all_cameras[: 25 * 4 * 20], repeats=repeats)
+        latency = (
+            run_latency(synth_room, work, all_cameras, duration_s=latency_s)
+            if latency_s > 0
+            else None
+        )
+        real = (
+            run_real_chain(room, work, real_s=real_s, single_s=real_single_s, workers=workers)
+            if real_s > 0
+            else None
+        )
+    node = (latency or {}).get("node", {})
+    headline = real if real is not None else synthetic
+    return {
+        "rmse_multi_m": headline["rmse_multi_m"],
+        "rmse_multi_dlt_m": headline["rmse_multi_dlt_m"],
+        "rel_err_single_pct": headline["rel_err_single_pct"],
+        "identity_swaps": headline["identity_swaps"],
+        "observations_per_s": throughput["tracker_per_cpu_s"],
+        "latency_p50_ms": node.get("p50_ms"),
+        "latency_p99_ms": node.get("p99_ms"),
+        "latency_received_p50_ms": node.get("received", {}).get("p50_ms"),
+        "latency_received_p99_ms": node.get("received", {}).get("p99_ms"),
+        "accuracy_source": "rendered" if real is not None else "synthetic",
+        "settings": {
+            "duration_s": duration_s,
+            "single_s": single_s,
+            "latency_s": latency_s,
+            "real_s": real_s,
+            "real_single_s": real_single_s,
+            "seed": seed,
+        },
+        "synthetic": synthetic,
+        "real_chain": real,
+        "throughput": throughput,
+        "latency": latency,
+        "targets": TARGETS,
+    }
+
+
+def _fmt(value: float | None, scale: float = 1.0, digits: int = 2) -> str:
+    return "-" if value is None else f"{value * scale:.{digits}f}"
+
+
+def format_fusion_bench(result: dict[str, Any]) -> str:
+    """A human-readable report of :func:`run_fusion_bench`."""
+    s = result["settings"]
+    lines = ["fusion bench, simulated example room (4 cameras, 3 robots)"]
+
+    def accuracy(title: str, r: dict[str, Any]) -> None:
+        lines.append(title)
+        lines.append(
+            f"  3D RMS, >= 2 cameras   {_fmt(r['rmse_multi_m'], 1e3)} mm"
+            f"   (DLT of the same observations {_fmt(r['rmse_multi_dlt_m'], 1e3)} mm, "
+            f"mean time gap {_fmt(r['dlt_mean_gap_ms'])} ms)   target <= 5 mm"
+        )
+        lines.append(
+            "                         other cameras' spots interpolated to each spot's time: "
+            f"DLT {_fmt(r['rmse_multi_dlt_interpolated_m'], 1e3)} mm, point solver "
+            f"{_fmt(r['rmse_multi_snapshot_m'], 1e3)} mm"
+        )
+        lines.append(
+            f"  3D RMS, every bound    {_fmt(r['rmse_all_bound_m'], 1e3)} mm   (p99 "
+            f"{_fmt(r['p99_all_bound_m'], 1e3)} mm; with those one camera saw, e.g. first "
+            "after an IRED's off slot)"
+        )
+        lines.append(
+            f"  1 camera               {_fmt(r['rel_err_single_pct'])} % of the distance"
+            f"   ({r['single_positions']} positions)   target <= 1.5 %"
+        )
+        lines.append(
+            f"  identity swaps         {r['identity_swaps']}   (mislabelled positions "
+            f"{r['mislabelled_positions']}; {r['bound_positions']}/{r['positions']} positions "
+            f"bound; first bound at {r['first_bound_s']} s)   target 0"
+        )
+
+    if result["real_chain"] is not None:
+        real = result["real_chain"]
+        accuracy(
+            f"rendered frames -> calibrated camera steps -> fusion (the headline figures; "
+            f"{s['real_s']:g} s every camera + {s['real_single_s']:g} s one camera at a time, "
+            f"{real['brackets_per_s']:.1f} brackets/s in all):",
+            real,
+        )
+        lines.append(f"  spot flags             {real['spot_flags']}")
+    accuracy(
+        f"synthetic observations (projected IREDs with 0.1 px and 1 % range noise; "
+        f"{s['duration_s']:g} s all cameras + {s['single_s']:g} s one camera at a time):",
+        result["synthetic"],
+    )
+    t = result["throughput"]
+    lines.append("throughput, one core (spots per CPU second; wall in brackets):")
+    for name, title in (
+        ("tracker", "association + update"),
+        ("node_path", "decode, fuse, name, encode"),
+        ("codec", "baseline: JSON decode + encode only"),
+    ):
+        lines.append(
+            f"  {title:36s} {t[f'{name}_per_cpu_s']:9.0f}/s  ({t[f'{name}_per_wall_s']:.0f}/s)"
+        )
+    lines.append("    target: association + update >= 20000/s")
+    latency = result["latency"]
+    if latency is not None:
+        lines.append(
+            f"latency over Zenoh ({latency['endpoint']}; {latency['scheduling']} scheduling):"
+        )
+        for part, title in (
+            (None, "observation published -> position published (Zenoh timestamp at the put)"),
+            ("received", "observation published -> position received here (one hop further)"),
+        ):
+            lines.append(f"  {title}")
+            for name, who in (("node", "through the fusion node"), ("relay", "baseline: relay")):
+                r = latency[name] if part is None else latency[name][part]
+                lines.append(
+                    f"    {who:24s} p50 {_fmt(r['p50_ms'], digits=3)} ms  p99 "
+                    f"{_fmt(r['p99_ms'], digits=3)} ms  max {_fmt(r['max_ms'], digits=3)} ms  "
+                    f"({r['samples']} samples)"
+                )
+        if "dropped" in latency["node"]:
+            lines.append(f"  node dropped           {latency['node']['dropped'] or 'nothing'}")
+        lines.append("    target: observation published -> position published p99 <= 2 ms")
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- command
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``space bench fusion``."""
+    parser.add_argument("--json", action="store_true", help="print the figures as JSON")
+    parser.add_argument("--config", type=Path, default=EXAMPLE_ROOM, help="room TOML")
+    parser.add_argument("--duration-s", type=float, default=60.0, help="synthetic, all cameras")
+    parser.add_argument("--single-s", type=float, default=20.0, help="synthetic, one at a time")
+    parser.add_argument("--latency-s", type=float, default=20.0, help="Zenoh part; 0 skips it")
+    parser.add_argument(
+        "--real-s", type=float, default=60.0, help="rendered frames, every camera; 0 skips them"
+    )
+    parser.add_argument(
+        "--real-single-s", type=float, default=20.0, help="rendered, one camera at a time"
+    )
+    parser.add_argument("--workers", type=int, default=2, help="processes rendering frames")
+    parser.add_argument("--seed", type=int, default=2024)
+    parser.add_argument("--workdir", type=Path, default=None, help="keep (and reuse) files here")
+
+
+def run(args: argparse.Namespace) -> int:
+    """``space bench fusion [--json]``."""
+    result = run_fusion_bench(
+        args.config,
+        duration_s=args.duration_s,
+        single_s=args.single_s,
+        latency_s=args.latency_s,
+        real_s=args.real_s,
+        real_single_s=args.real_single_s,
+        workers=args.workers,
+        seed=args.seed,
+        workdir=args.workdir,
+    )
+    print(json.dumps(result) if args.json else format_fusion_bench(result))
+    return 0
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 5 and sys.argv[1] == "--relay":
+        relay_main(sys.argv[2], sys.argv[3], int(sys.argv[4]))
+        sys.exit(0)
+    from space.runtime import run_module
+
+    sys.exit(run_module("space bench fusion", __doc__.splitlines()[0], add_arguments, run))
