@@ -228,3 +228,41 @@ def test_federated_rooms_routers_link_over_tls_and_carry_each_rooms_own_keys(tmp
     assert ("space/demo/robots/alpha/position", b"demo") in heard_b
     assert ("space/lab2/cameras/cam0/observations", b"lab2") in heard_a
     assert all(payload != b"forged" for _, payload in heard_a + heard_b)
+
+
+def test_a_program_reads_a_secure_rooms_positions_as_its_client(tmp_path) -> None:
+    import time
+
+    from space.client import latest_positions, subscribe_positions
+    from space.errors import ConfigError
+    from space.messages import Position, encode
+    from space.processes import free_port
+    from space.security import session_security
+    from space.transport import open_transport
+
+    room = _federated_room(tmp_path, "demo", free_port(), "lab2", None)
+    with pytest.raises(ConfigError, match="name the client whose credentials to use"):
+        subscribe_positions(room.path)
+    covariance = ((1e-6, 0.0, 0.0), (0.0, 1e-6, 0.0), (0.0, 0.0, 1e-6))
+    position = Position(room="demo", robot="alpha", track=1, timestamp_ns=time.time_ns(),
+                        position_m=(1.0, 2.0, 0.3), covariance_m2=covariance,
+                        velocity_m_s=(0.0, 0.0, 0.0), cameras=("cam0", "cam1"),
+                        identity_bound=True)  # fmt: skip
+    payload = encode(position)
+    with (
+        open_transport(room.router, session_security(room, "router")),
+        open_transport(room.zenoh, session_security(room, "fusion")) as fusion,
+        subscribe_positions(room.path, "alpha", client="viewer") as stream,
+    ):
+        fusion.declare_queryable(
+            "space/demo/robots/*/position",
+            lambda s: [("space/demo/robots/alpha/position", payload)],
+        )
+        deadline = time.monotonic() + 10
+        got = None
+        while got is None and time.monotonic() < deadline:
+            fusion.publish("space/demo/robots/alpha/position", payload)
+            got = stream.get(timeout_s=0.2)
+        assert got is not None and got.robot == "alpha"
+        latest = latest_positions(room.path, client="viewer", timeout_s=2.0)
+        assert list(latest) == ["alpha"]
