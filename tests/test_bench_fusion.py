@@ -116,6 +116,7 @@ def test_a_short_run_gives_every_figure_beside_its_baseline(tmp_path: Path) -> N
         assert words in text
 
 
+@pytest.mark.slow
 def test_the_real_chain_renders_calibrated_observations_and_scores_them(
     room_calibration, tmp_path: Path
 ) -> None:

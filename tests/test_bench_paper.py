@@ -34,6 +34,7 @@ def test_paper_protocol_targets(profile, renderer, limit1_pct, limit2_pct):
     assert {row["current_ma"] for row in report["figure2"]} == {3.0, 5.0, 7.0}
 
 
+@pytest.mark.slow
 def test_bench_json_shape(tmp_path):
     proc = subprocess.run(
         [

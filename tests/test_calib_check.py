@@ -13,6 +13,8 @@ from space.calibration.check import check_room
 from space.calibration.commands import add_check_arguments, run_check
 from space.config import dump_room, load_room
 
+pytestmark = pytest.mark.slow
+
 
 def test_calibrated_room_passes_and_cameras_agree(room_calibration):
     report = check_room(room_calibration)

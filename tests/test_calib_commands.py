@@ -18,6 +18,8 @@ from space.calibration.sim_sessions import true_pose
 from space.config import load_room
 from space.sim.sessions import render_distance_series
 
+pytestmark = pytest.mark.slow
+
 
 def _run(name, *argv):
     parser = argparse.ArgumentParser()

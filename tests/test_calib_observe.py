@@ -15,6 +15,8 @@ from space.frames import read_frame_folder
 from space.sim.sessions import render_distance_series
 from space.spots import measure_bracket
 
+pytestmark = pytest.mark.slow
+
 ROI_PX = 40
 
 

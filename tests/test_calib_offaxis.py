@@ -84,6 +84,7 @@ def test_emitter_file_round_trip_and_errors(tmp_path):
         read_emitter(tmp_path / "none.toml")
 
 
+@pytest.mark.slow
 def test_emitter_sweep_recovers_the_datasheet_lobe(room_calibration):
     """The simulated IRED is a ±60° cos^m lobe (m = 1); the sweep's captures find it."""
     response = read_calibration(room_calibration.cameras[0].calibration).response
@@ -138,6 +139,7 @@ def test_stop_fit_follows_a_clipped_lens_the_polynomial_cannot():
     assert fit.falloff.max_theta_rad == pytest.approx(theta.max())
 
 
+@pytest.mark.slow
 def test_falloff_sweep_follows_the_lens_out_to_the_corner(room_calibration):
     """The room lens's stop starts clipping at 44.6°; the sweep reaches 48°, the image's
     corner is at 54° (where the lens passes 2 % of the light)."""

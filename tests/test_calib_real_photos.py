@@ -92,6 +92,7 @@ def test_there_are_thirteen_photographs():
     assert [p.name for p in IMAGES] == [f"left{i:02d}.jpg" for i in range(1, 15) if i != 10]
 
 
+@pytest.mark.slow
 def test_every_board_is_found_and_reported(ours, opencv_sample):
     assert opencv_sample["missing"] == []
     assert sorted(ours["views"]) == [p.name for p in IMAGES]
@@ -108,6 +109,7 @@ def test_every_board_is_found_and_reported(ours, opencv_sample):
     assert overall == pytest.approx(ours["toml"]["intrinsics"]["rms_px"], abs=2e-3)
 
 
+@pytest.mark.slow
 def test_fit_as_good_as_opencv_sample_and_agrees_with_it(ours, opencv_sample):
     k = ours["toml"]["intrinsics"]
     K = opencv_sample["K"]
@@ -128,6 +130,7 @@ def test_fit_as_good_as_opencv_sample_and_agrees_with_it(ours, opencv_sample):
     assert k["distortion"][0] < -0.1 and opencv_sample["distortion"][0] < -0.1
 
 
+@pytest.mark.slow
 def test_wrong_board_size_is_one_clear_line(tmp_path):
     """10x7 inner corners cannot be found on a 9x6 board (no sub-board either)."""
     for path in IMAGES[:3]:

@@ -34,6 +34,8 @@ from space.config import load_room
 from space.frames import read_frame_folder
 from space.sim.sessions import render_distance_series
 
+pytestmark = pytest.mark.slow
+
 ROI_PX = 100 if ROOM_SETTINGS.roi_px != 100 else 40  # the first camera's; the others' differ
 
 

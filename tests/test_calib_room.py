@@ -11,6 +11,8 @@ from space.calibration.room import pose_errors
 from space.calibration.sim_sessions import true_pose
 from space.sim import Emitter, SimCamera
 
+pytestmark = pytest.mark.slow
+
 
 def _calibrations(room):
     return {cam.id: read_calibration(cam.calibration) for cam in room.cameras}

@@ -28,6 +28,7 @@ def rooms(room_calibration, tmp_path_factory):
     return calibrated, truth_room(calibrated, root / "truth", repeats=1, settings=settings)
 
 
+@pytest.mark.slow
 def test_truth_files_hold_the_lens_pose_response_and_falloff(rooms):
     calibrated, truth = rooms
     cam = truth.cameras[0]
@@ -53,6 +54,7 @@ def _labelled_spots(frames):
                     yield frame, spot, robot
 
 
+@pytest.mark.slow
 def test_truth_files_give_rays_on_the_ireds(rooms):
     calibrated, truth = rooms
     still = {
@@ -78,6 +80,7 @@ def test_truth_files_give_rays_on_the_ireds(rooms):
     assert len(ranges) >= 8 and math.sqrt(np.mean(np.square(ranges))) < 0.05
 
 
+@pytest.mark.slow
 def test_fused_comparison_on_a_small_run(rooms):
     calibrated, truth = rooms
     result = run_fused(calibrated, truth, real_s=0.6, synchronised=True)

@@ -12,6 +12,8 @@ from space.calibration.wand import WandCamera, calibrate_wand, observe_cameras
 from space.errors import CalibrationError
 from space.sim import SimCamera
 
+pytestmark = pytest.mark.slow
+
 
 def _cameras(room):
     cams = {}

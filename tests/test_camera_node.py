@@ -105,6 +105,7 @@ def sim_source(room, camera_id="cam0", start_ns=10**9):
     return SimFrameSource(room, camera_id, clock=clock), clock
 
 
+@pytest.mark.slow
 def test_node_publishes_one_observation_per_bracket_and_status(room_calibration):
     room = room_calibration
     bus = LocalBus()
@@ -130,6 +131,7 @@ def test_node_publishes_one_observation_per_bracket_and_status(room_calibration)
     assert got.statuses[-1].source.startswith("sim camera cam0")
 
 
+@pytest.mark.slow
 def test_previews_are_downscaled_longest_exposures_at_the_configured_rate(room_calibration):
     """Two previews a second of capture time at ten brackets a second: the first bracket's,
     then one on each half-second after it; each decodes to the longest exposure reduced to
@@ -163,6 +165,7 @@ def test_previews_are_downscaled_longest_exposures_at_the_configured_rate(room_c
     assert max(int(image.max()) for _, image in previews) > 4 * background
 
 
+@pytest.mark.slow
 def test_no_previews_at_rate_zero(room_calibration):
     room = room_calibration
     bus = LocalBus()
@@ -176,6 +179,7 @@ def test_no_previews_at_rate_zero(room_calibration):
         NodeOptions(preview_hz=-1.0)
 
 
+@pytest.mark.slow
 def test_failing_source_is_retried_with_backoff_and_the_status_says_so(room_calibration):
     room = room_calibration
     bus = LocalBus()
@@ -196,6 +200,7 @@ def test_failing_source_is_retried_with_backoff_and_the_status_says_so(room_cali
     assert got.statuses[-1].state == "stopped" and got.statuses[-1].errors == 5
 
 
+@pytest.mark.slow
 def test_wrong_frames_are_named_and_the_node_recovers(room_calibration):
     room = room_calibration
     bus = LocalBus()
@@ -211,6 +216,7 @@ def test_wrong_frames_are_named_and_the_node_recovers(room_calibration):
     assert any(s.state == "ok" for s in got.statuses[got.statuses.index(failed[0]) :])
 
 
+@pytest.mark.slow
 def test_stop_event_ends_a_node_that_never_gets_a_camera(room_calibration):
     room = room_calibration
     bus = LocalBus()
@@ -234,6 +240,7 @@ def test_stop_event_ends_a_node_that_never_gets_a_camera(room_calibration):
     assert got.statuses[-1].state == "stopped" and got.statuses[-1].errors == never.opens
 
 
+@pytest.mark.slow
 def test_stop_during_a_frame_ends_the_node_at_once_without_an_error(room_calibration):
     """A simulated camera waiting on a room clock that does not move: the stop request ends
     the wait, the half-made bracket is dropped and the node stops cleanly."""
@@ -254,6 +261,7 @@ def test_stop_during_a_frame_ends_the_node_at_once_without_an_error(room_calibra
     assert got.statuses[-1].state == "stopped" and got.statuses[-1].errors == 0
 
 
+@pytest.mark.slow
 def test_a_node_on_the_shared_clock_stops_within_a_second(room_calibration, capsys):
     """``space.nodes.simtime camera``: a frame waits for a room time no one grants (the room's
     conductor gone); the stop request ends that wait instead of the clock's grace of 2 s."""
@@ -285,6 +293,7 @@ def test_a_node_on_the_shared_clock_stops_within_a_second(room_calibration, caps
     assert waits[-1].waiting_ns is None  # the clock said it was leaving
 
 
+@pytest.mark.slow
 def test_folder_replay_gives_the_observations_of_the_live_run(room_calibration, tmp_path):
     """Recorded brackets replay through the same path: the same spots as when captured; a
     gap in the recording is one named error; the end of the recording stops the node."""
@@ -321,6 +330,7 @@ def test_folder_replay_gives_the_observations_of_the_live_run(room_calibration, 
     assert replay.statuses[-1].state == "stopped"
 
 
+@pytest.mark.slow
 def test_a_node_nobody_listens_to_warns_once_and_runs(room_calibration, caplog):
     room = room_calibration
     bus = LocalBus()
@@ -360,6 +370,7 @@ def test_sigint_and_sigterm_set_the_stop_event_instead_of_raising():
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
+@pytest.mark.slow
 def test_the_first_observation_waits_for_a_subscriber_on_zenoh(room_calibration):
     """A subscriber that comes while the node waits gets its first observation, sequence 0
     (without the wait it is published, to nobody, as soon as its frames are rendered)."""
@@ -391,6 +402,7 @@ def test_the_first_observation_waits_for_a_subscriber_on_zenoh(room_calibration)
     assert sequences == [0, 1]
 
 
+@pytest.mark.slow
 def test_a_stop_ends_the_wait_for_a_subscriber(room_calibration, caplog):
     room = room_calibration
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -414,6 +426,7 @@ def test_a_stop_ends_the_wait_for_a_subscriber(room_calibration, caplog):
     assert not [r for r in caplog.records if "no subscriber" in r.getMessage()]
 
 
+@pytest.mark.slow
 def test_node_process_on_loopback_zenoh_publishes_schema_valid_messages(room_calibration, tmp_path):
     room = room_calibration
     endpoint = f"tcp/127.0.0.1:{free_port()}"

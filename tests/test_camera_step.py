@@ -138,6 +138,7 @@ def field(room_calibration):
     return measure_field(*calibrated(room_calibration))
 
 
+@pytest.mark.slow
 def test_off_axis_corrected_distances_across_the_field_are_unbiased_and_honest(field):
     """After the off-axis correction the errors across the field average out (no bias left),
     each bracket's error is consistent with its σ, and centroids are within 0.05 px RMS."""
@@ -162,6 +163,7 @@ def test_off_axis_corrected_distances_across_the_field_are_unbiased_and_honest(f
     assert abs(slope_per_rad) * (theta.max() - theta.min()) < 0.03
 
 
+@pytest.mark.slow
 def test_distance_error_target_across_the_field(field):
     """The field target: every place's distance within 1.5 % (mean of its brackets), and
     every single bracket within 3 %."""
@@ -170,6 +172,7 @@ def test_distance_error_target_across_the_field(field):
     assert max(abs(b[0]) for b in brackets) <= 0.03
 
 
+@pytest.mark.slow
 def test_reported_sigma_matches_the_scatter(field):
     """Distance σ neither too small nor too large: z = error / σ has an RMS near 1."""
     brackets, _ = field
@@ -177,6 +180,7 @@ def test_reported_sigma_matches_the_scatter(field):
     assert 0.6 < np.sqrt(np.mean(z**2)) < 1.6
 
 
+@pytest.mark.slow
 def test_rays_and_ranges_of_the_robots_ireds(room_calibration):
     """Three IREDs pointing up, as on the robots, measured with the bracket adapted to them:
     each spot's ray passes within 5 mm of its IRED, and its range is the on-axis-equivalent
@@ -212,6 +216,7 @@ def test_rays_and_ranges_of_the_robots_ireds(room_calibration):
 # ----------------------------------------------------------------------------- messages
 
 
+@pytest.mark.slow
 def test_observations_are_schema_valid_json_with_mid_bracket_time(room_calibration):
     room, paths = calibrated(room_calibration)
     sim = world_camera(room, "cam0", 5301)
@@ -231,6 +236,7 @@ def test_observations_are_schema_valid_json_with_mid_bracket_time(room_calibrati
     assert not obs.adapted
 
 
+@pytest.mark.slow
 def test_no_spot_gives_an_empty_observation(room_calibration):
     room, paths = calibrated(room_calibration)
     sim = world_camera(room, "cam3", 5401)
@@ -241,6 +247,7 @@ def test_no_spot_gives_an_empty_observation(room_calibration):
     jsonschema.validate(json.loads(encode(obs)), schema_document(Observation))
 
 
+@pytest.mark.slow
 def test_saturating_spot_shortens_the_next_brackets_and_the_observation_says_so(
     room_calibration,
 ):
@@ -263,6 +270,7 @@ def test_saturating_spot_shortens_the_next_brackets_and_the_observation_says_so(
     assert gone.next_exposures_s == (0.002, 0.009, 0.010, 0.011)
 
 
+@pytest.mark.slow
 def test_saturated_reference_is_null_never_nan(room_calibration):
     room, paths = calibrated(room_calibration)
     sim = world_camera(room, "cam0", 5601)
@@ -277,6 +285,7 @@ def test_saturated_reference_is_null_never_nan(room_calibration):
     assert not step.adapted
 
 
+@pytest.mark.slow
 def test_spot_beyond_the_calibrated_falloff_has_no_distance(room_calibration):
     room, paths = calibrated(room_calibration)
     sim = world_camera(room, "cam0", 5701)
@@ -289,6 +298,7 @@ def test_spot_beyond_the_calibrated_falloff_has_no_distance(room_calibration):
     assert spot.distance_m is None and {OUTSIDE_FALLOFF, NO_ESTIMATE} <= set(spot.flags)
 
 
+@pytest.mark.slow
 def test_ambient_change_is_removed_or_flagged(room_calibration):
     """Three times the calibration's ambient IR: with the background removed (as calibrated)
     the distance holds; with a calibration that kept the background, the spot is flagged."""
@@ -317,6 +327,7 @@ def test_ambient_change_is_removed_or_flagged(room_calibration):
 # ----------------------------------------------------------------------------- bad input
 
 
+@pytest.mark.slow
 def test_frames_of_the_wrong_size_are_named(room_calibration):
     room, paths = calibrated(room_calibration)
     step = make_step(room, paths, "cam0")
@@ -330,6 +341,7 @@ def test_frames_of_the_wrong_size_are_named(room_calibration):
         step.process([np.zeros((1024, 1280), np.float32)] * 4, BRACKET_S, [0] * 4)
 
 
+@pytest.mark.slow
 def test_calibration_problems_name_the_file_and_section(room_calibration, tmp_path):
     room, paths = calibrated(room_calibration)
     calibration = read_calibration(paths["cam0"])

@@ -54,6 +54,7 @@ def calibrated(tmp_path_factory):
     return root
 
 
+@pytest.mark.slow
 def test_calibration_file_holds_what_measure_needs(calibrated):
     calib = read_calibration(calibrated / "cam.toml")
     assert calib.response is not None and calib.response.bits == 8
@@ -63,6 +64,7 @@ def test_calibration_file_holds_what_measure_needs(calibrated):
     assert k1 > 0  # more drive current, more light
 
 
+@pytest.mark.slow
 def test_measure_json_lines_recover_distance(calibrated):
     test_frames = render_distance_series(
         calibrated / "test",
@@ -84,6 +86,7 @@ def test_measure_json_lines_recover_distance(calibrated):
         assert abs(row["u_px"] - 640) < 40 and abs(row["v_px"] - 512) < 40
 
 
+@pytest.mark.slow
 def test_bad_input_is_one_line_error(calibrated, tmp_path):
     (tmp_path / "frames.csv").write_text("file,camera\n")
     proc = _space(
@@ -113,6 +116,7 @@ def _ambient_folder(path, ambient_scale, distances_m=(2.6, 3.4)):
     return read_frame_folder(path)
 
 
+@pytest.mark.slow
 def test_ambient_change_is_removed_or_flagged(calibrated, tmp_path):
     calib = read_calibration(calibrated / "cam.toml")
     folder = _ambient_folder(tmp_path / "bright", ambient_scale=20.0)

@@ -151,6 +151,7 @@ def test_the_demo_room_takes_the_first_cameras_and_robots_and_moves_the_noise_se
             demo_room(example, endpoint="tcp/127.0.0.1:1", calibration_dir=tmp_path, **bad)
 
 
+@pytest.mark.slow
 def test_a_cached_calibration_is_used_as_it_is_and_an_incomplete_one_is_not(
     example, room_calibration, tmp_path: Path
 ) -> None:
@@ -175,6 +176,7 @@ def test_the_run_ends_just_before_a_bracket_starts(example) -> None:
 # ----------------------------------------------------------------------------- processes
 
 
+@pytest.mark.slow
 def test_demo_runs_the_room_to_its_summary_and_recording(
     room_calibration, tmp_path_factory: pytest.TempPathFactory
 ) -> None:
@@ -220,6 +222,7 @@ def test_demo_runs_the_room_to_its_summary_and_recording(
 ZENOH_THREAD = re.compile(r"(app|net|acc|rx|tx)-\d+")
 
 
+@pytest.mark.slow
 def test_the_router_fusion_node_and_listener_run_under_sched_fifo_and_the_cameras_do_not(
     room_calibration, tmp_path_factory: pytest.TempPathFactory
 ) -> None:
@@ -281,6 +284,7 @@ def _grown(path: Path, size: int, demo: subprocess.Popen, timeout_s: float = 120
     return path.stat().st_size
 
 
+@pytest.mark.slow
 def test_a_camera_that_dies_is_left_out_and_ctrl_c_stops_every_node_with_summary_and_recording(
     room_calibration, tmp_path: Path
 ) -> None:
@@ -327,6 +331,7 @@ def _demo(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=120)  # fmt: skip
 
 
+@pytest.mark.slow
 def test_a_config_with_a_typo_and_impossible_options_get_one_line_each(tmp_path: Path) -> None:
     bad = tmp_path / "room.toml"
     bad.write_text(EXAMPLE_ROOM.read_text().replace("rate_hz", "rate_hx", 1))
@@ -342,6 +347,7 @@ def test_a_config_with_a_typo_and_impossible_options_get_one_line_each(tmp_path:
         assert text in done.stderr and "Traceback" not in done.stderr
 
 
+@pytest.mark.slow
 def test_a_router_port_in_use_is_named_and_nothing_is_left_running(
     room_calibration, tmp_path: Path
 ) -> None:
@@ -362,6 +368,7 @@ def test_a_router_port_in_use_is_named_and_nothing_is_left_running(
     assert not leftovers(marker)
 
 
+@pytest.mark.slow
 def test_a_camera_id_the_room_does_not_have_is_one_line() -> None:
     done = subprocess.run(
         [sys.executable, "-m", "space.nodes.simtime", "camera", "--config", str(EXAMPLE_ROOM),

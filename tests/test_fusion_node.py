@@ -310,6 +310,7 @@ def nearest_robot_m(room, pos: Position) -> float:
     return min(math.dist(pos.position_m, r.position_m(t_s)) for r in room.robots)
 
 
+@pytest.mark.slow
 def test_fusion_node_on_loopback_zenoh_fed_by_camera_nodes_serves_valid_positions(
     room_calibration, tmp_path: Path, capsys: pytest.CaptureFixture
 ) -> None:

@@ -94,6 +94,7 @@ def hosts():
         assert not any(ns in _ip("netns", "list").stdout for ns in made.ns.values())
 
 
+@pytest.mark.slow
 def test_the_room_over_namespaced_hosts_gives_the_positions_it_gives_on_loopback(
     hosts: Hosts, room_calibration, tmp_path_factory: pytest.TempPathFactory
 ) -> None:
@@ -130,6 +131,7 @@ def test_the_room_over_namespaced_hosts_gives_the_positions_it_gives_on_loopback
     assert run.summary["robots"]["alpha"]["identity_bound"]
 
 
+@pytest.mark.slow
 def test_cleanup_leaves_no_namespace_behind(hosts: Hosts) -> None:
     names = list(hosts.ns.values())
     hosts.remove()

@@ -48,6 +48,7 @@ def test_threads_started_after_the_request_inherit_it_and_it_can_be_given_back()
     assert current_scheduling() == "normal"  # the test's own thread never changed
 
 
+@pytest.mark.slow
 @linux_only
 def test_without_permission_it_says_why_in_one_line_and_changes_nothing() -> None:
     # Imported first: the unprivileged user need not be able to read the checkout.

@@ -83,6 +83,7 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> dict:
     return {"room": room, "rrd": rrd, "heard": heard.items, "counts": counts, **result}
 
 
+@pytest.mark.slow
 def test_recording_verifies_and_keeps_every_message_in_order(recorded: dict) -> None:
     done = rrd_verify(recorded["rrd"])
     assert done.returncode == 0, done.stderr
@@ -124,6 +125,7 @@ def test_capture_times_of_raw_messages_are_their_timestamps(recorded: dict) -> N
 # ----------------------------------------------------------------------------- SIGKILL
 
 
+@pytest.mark.slow
 def test_a_recorder_killed_with_sigkill_leaves_a_valid_file_holding_all_it_had_flushed(
     tmp_path: Path,
 ) -> None:

@@ -65,6 +65,7 @@ def wait_for(predicate, timeout_s: float = 10.0) -> bool:
     return False
 
 
+@pytest.mark.slow
 def test_client_nodes_meet_through_the_router_for_messages_and_queries(tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = Router(room_file(tmp_path, endpoint))
@@ -85,6 +86,7 @@ def test_client_nodes_meet_through_the_router_for_messages_and_queries(tmp_path:
     assert code == 0 and "stopped" in out
 
 
+@pytest.mark.slow
 def test_rooms_federate_through_their_routers(tmp_path: Path) -> None:
     first, second = (f"tcp/127.0.0.1:{free_port()}" for _ in range(2))
     a = Router(room_file(tmp_path, first, name="a.toml"))
@@ -103,6 +105,7 @@ def test_rooms_federate_through_their_routers(tmp_path: Path) -> None:
         a.stop()
 
 
+@pytest.mark.slow
 def test_a_port_in_use_and_a_config_typo_are_one_line_each(tmp_path: Path) -> None:
     with socket.socket() as busy:
         busy.bind(("127.0.0.1", 0))
@@ -118,6 +121,7 @@ def test_a_port_in_use_and_a_config_typo_are_one_line_each(tmp_path: Path) -> No
     assert "zenoh.multicast_scoutin: unknown key; did you mean 'multicast_scouting'?" in err
 
 
+@pytest.mark.slow
 def test_the_router_runs_under_sched_fifo_when_asked_and_at_normal_priority_where_it_may_not(
     tmp_path: Path,
 ) -> None:
@@ -154,6 +158,7 @@ def test_the_router_runs_under_sched_fifo_when_asked_and_at_normal_priority_wher
     assert "--realtime-priority must be 0 to 99, got 100" in err
 
 
+@pytest.mark.slow
 def test_a_node_started_before_its_router_joins_when_the_router_comes(tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     opened: dict = {}
@@ -185,6 +190,7 @@ def test_a_router_that_never_comes_is_named_in_one_line() -> None:
     assert "\n" not in message and f"connecting to {endpoint}" in message
 
 
+@pytest.mark.slow
 def test_a_program_without_space_reads_positions_with_the_plain_zenoh_api(tmp_path: Path) -> None:
     """The README's "from anything else" recipe: zenoh alone, client of the room's router."""
     import json
@@ -266,6 +272,7 @@ def test_each_unit_runs_a_space_command_with_options_it_has(unit: Path) -> None:
         assert "time-sync.target" in unit.read_text()
 
 
+@pytest.mark.slow
 def test_clients_carry_on_when_their_router_restarts(tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     config = room_file(tmp_path, endpoint)

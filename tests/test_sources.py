@@ -326,6 +326,7 @@ print(json.dumps(out))
 """
 
 
+@pytest.mark.slow
 def test_pylon_emulated_camera_delivers_rendered_frames_through_the_sdk(room_calibration, tmp_path):
     """The emulated Basler camera serves a rendered bracket from a folder (in file order);
     exposure, software trigger, grab/retrieve and timestamps go through the real SDK, and a
@@ -387,6 +388,7 @@ def test_pylon_emulated_camera_delivers_rendered_frames_through_the_sdk(room_cal
     assert expected.spots
 
 
+@pytest.mark.slow
 def test_pylon_without_emulation_finds_no_camera_here():
     pytest.importorskip("pypylon")
     script = (

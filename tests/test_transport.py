@@ -408,6 +408,7 @@ def procs() -> Iterator[list[Proc]]:
             stream.close()
 
 
+@pytest.mark.slow
 def test_router_client_publisher_and_client_subscriber_in_separate_processes(
     procs: list[Proc],
 ) -> None:
@@ -444,6 +445,7 @@ def test_router_client_publisher_and_client_subscriber_in_separate_processes(
     assert subscriber.popen.wait(5) == 0
 
 
+@pytest.mark.slow
 def test_subscriber_sees_only_its_room(procs: list[Proc]) -> None:
     """Keys are not prefix-matched: another room's observations stay out of this room's wildcard."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"

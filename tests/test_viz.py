@@ -285,6 +285,7 @@ def flushed(tmp_path_factory: pytest.TempPathFactory) -> dict:
     return {"rrd": rrd, "head_bytes": head_bytes, "payloads": payloads}
 
 
+@pytest.mark.slow
 def test_a_file_cut_anywhere_after_its_head_verifies_and_reads_up_to_the_cut(
     flushed: dict, tmp_path: Path
 ) -> None:
@@ -303,6 +304,7 @@ def test_a_file_cut_anywhere_after_its_head_verifies_and_reads_up_to_the_cut(
     assert RrdReader(flushed["rrd"]).blueprints(), "the default blueprint is in the head"
 
 
+@pytest.mark.slow
 def test_a_finalised_file_is_one_stream_whose_footer_indexes_every_chunk(
     flushed: dict, tmp_path: Path
 ) -> None:
