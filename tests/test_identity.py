@@ -96,7 +96,7 @@ def test_codes_must_be_distinguishable():
     assert longest_off_s("10011101", 0.2) == pytest.approx(0.4)
     assert longest_off_s("01111110", 0.2) == pytest.approx(0.4)  # wraps round
     with pytest.raises(FusionError, match="dark for"):
-        Fusion(CAMERAS, {"a": "1000000001"}, tracker=TrackerConfig(timeout_s=1.0))
+        Fusion(CAMERAS, {"a": "1000000001"}, tracker=TrackerConfig(track_timeout_s=1.0))
 
 
 def crossing(seed):
@@ -164,7 +164,7 @@ def test_tracks_coast_through_off_slots():
         codes=codes,
         start_s=START_S,
     )
-    fusion = Fusion(CAMERAS, codes, tracker=TrackerConfig(timeout_s=0.5))
+    fusion = Fusion(CAMERAS, codes, tracker=TrackerConfig(track_timeout_s=0.5))
     dark_brackets = 0
     for bracket in stream:
         fusion.update(bracket.camera_id, bracket.timestamp_ns, bracket.spots)

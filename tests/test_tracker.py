@@ -161,7 +161,7 @@ def test_a_dead_stop_keeps_its_track():
 def test_birth_from_one_camera_bearing_and_range():
     trajectories = {"r1": line((2.0, 2.0, 0.3), (2.5, 2.0, 0.3), 4.0)}
     stream = brackets(CAMERAS[:1], trajectories, duration_s=3.0, rng=np.random.default_rng(5))
-    tracker = Tracker(CAMERAS, TrackerConfig(confirm_hits=5))
+    tracker = Tracker(CAMERAS, TrackerConfig(confirm_updates=5))
     for bracket in stream[:4]:
         tracker.update(bracket.camera_id, bracket.timestamp_ns, bracket.spots)
     assert tracker.estimates() == []  # tentative until confirmed
@@ -203,7 +203,7 @@ def test_birth_without_ranges_needs_two_cameras():
 def test_tracks_coast_then_die_after_the_timeout():
     trajectories = {"r1": circle((3.0, 2.5), 1.0, 10.0, 0.3)}
     stream = brackets(CAMERAS, trajectories, duration_s=3.0, rng=np.random.default_rng(7))
-    tracker = Tracker(CAMERAS, TrackerConfig(timeout_s=0.5))
+    tracker = Tracker(CAMERAS, TrackerConfig(track_timeout_s=0.5))
     for bracket in stream:
         tracker.update(bracket.camera_id, bracket.timestamp_ns, bracket.spots)
     last = tracker.time_ns
@@ -226,8 +226,8 @@ def test_bad_input_is_reported():
         )
     with pytest.raises(FusionError, match="spot 0"):
         tracker.update("cam-a", 0, [Spot(np.array([10.0, 10.0]), 0.1, -2.0, 0.1)])
-    with pytest.raises(FusionError, match="timeout_s"):
-        TrackerConfig(timeout_s=0)
+    with pytest.raises(FusionError, match="track_timeout_s"):
+        TrackerConfig(track_timeout_s=0)
 
 
 finite = {"allow_nan": False, "allow_infinity": False}

@@ -38,7 +38,7 @@ def test_a_robust_loss_moves_a_track_less_for_an_outlying_range():
     for loss in ("linear", "huber", "cauchy"):
         after = []
         for factor in (1.0, 1.05):  # as measured, and ~4σ long: an outlier inside the gate
-            tracker, stream = _settled_tracker(TrackerConfig(loss=loss), trajectories)
+            tracker, stream = _settled_tracker(TrackerConfig(robust_loss=loss), trajectories)
             last = stream[-1]
             spot = last.spots[0]
             changed = Spot(spot.pixel_px, spot.sigma_px, spot.range_m * factor, spot.sigma_range_m)
@@ -55,7 +55,7 @@ def test_the_height_prior_holds_a_single_camera_track_near_its_height():
     one = CAMERAS[:1]
     errors = {}
     for prior in (None, lambda ids: np.full(len(ids), 0.3)):
-        config = TrackerConfig(height_sigma_m=0.005)
+        config = TrackerConfig(height_prior_sigma_m=0.005)
         tracker, _ = _settled_tracker(config, trajectories, 6.0, one, height_prior=prior)
         estimate = tracker.estimates()[0]
         errors[prior is None] = np.linalg.norm(
@@ -115,7 +115,7 @@ def test_scalar_and_array_association_agree(monkeypatch):
     outputs = []
     for limit in (0, 10_000):
         monkeypatch.setattr(tracker_module, "_SCALAR_MAX_PAIRS", limit)
-        tracker = Tracker(CAMERAS, TrackerConfig(loss="huber", loss_scale=1.0))
+        tracker = Tracker(CAMERAS, TrackerConfig(robust_loss="huber", robust_loss_scale=1.0))
         outputs.append(
             [
                 (e.track_id, e.timestamp_ns, e.position_m)

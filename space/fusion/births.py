@@ -3,7 +3,7 @@
 A spot with a range gives a point by itself: bearing × range, the range corrected for the
 emitter pattern along that bearing. A rangeless spot (no range, or one flagged unusable)
 waits up to ``pair_window_s`` for another camera's rangeless ray that passes within
-``pair_gap_m`` of it; the two are then triangulated with the point solver.
+``birth_gate_m`` of it; the two are then triangulated with the point solver.
 """
 
 from __future__ import annotations
@@ -40,17 +40,17 @@ class Births:
         emitter_axis: np.ndarray,
         pattern: Callable[[np.ndarray], np.ndarray],
         pair_window_s: float,
-        pair_gap_m: float,
-        loss: str = "linear",
-        loss_scale: float = 2.5,
+        birth_gate_m: float,
+        robust_loss: str,
+        robust_loss_scale: float,
     ) -> None:
         self._cameras = cameras
         self._axis = emitter_axis
         self._pattern = pattern
         self._window_ns = int(pair_window_s * 1e9)
-        self._gap_m = pair_gap_m
+        self._gap_m = birth_gate_m
         self._pending: list[_Pending] = []
-        self._loss, self._loss_scale = loss, loss_scale
+        self._loss, self._loss_scale = robust_loss, robust_loss_scale
 
     def from_spots(
         self,

@@ -45,7 +45,7 @@ class Fusion:
     ``codes``: robot id -> identity code. The tracker's timeout must outlast every code's
     longest off stretch, or tracks would die while their IRED is dark. ``heights_m``: robot
     id -> IRED height (m), held as a prior on the tracks bound to those robots (see
-    ``TrackerConfig.height_sigma_m``); None: no height prior.
+    ``TrackerConfig.height_prior_sigma_m``); None: no height prior.
     """
 
     def __init__(
@@ -61,10 +61,10 @@ class Fusion:
         identity = identity or IdentityConfig()
         for robot, code in codes.items():
             dark_s = longest_off_s(code, identity.cycle_s)
-            if dark_s + identity.cycle_s > tracker.timeout_s:
+            if dark_s + identity.cycle_s > tracker.track_timeout_s:
                 raise FusionError(
                     f"fusion: robot {robot!r} code {code!r} is dark for {dark_s:.2f} s; the "
-                    f"track timeout {tracker.timeout_s} s must exceed that plus one cycle"
+                    f"track timeout {tracker.track_timeout_s} s must exceed that plus one cycle"
                 )
         self.identity = IdentityDecoder(codes, identity)
         self._heights = dict(heights_m or {})

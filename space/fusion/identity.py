@@ -8,7 +8,8 @@ its brackets saw the track, 0 when some expected it and none saw it, nothing oth
 brackets within ``guard_s`` of a slot boundary are ignored (their frames may straddle the
 switch).
 
-A track is bound to a robot when, over at least ``min_slots`` read slots, one code explains
+A track is bound to a robot when, over at least ``identity_bind_cycles`` read slots (and one
+period of the codes), one code explains
 the readings within ``max_mismatch_fraction`` and beats every other code by ``min_margin_slots``
 mismatches, and that robot is not bound to another live track. A binding lasts as long as the
 track; until then the track is named ``track-<n>``. Bound tracks also tell the tracker when
@@ -23,34 +24,45 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from space.config import FusionParams
 from space.fusion.errors import FusionError
 from space.fusion.tracker import Association
 
 
 @dataclass(frozen=True)
 class IdentityConfig:
-    """Decoder parameters: ``cycle_s`` code slot length T; ``guard_s`` ignored margin at slot
-    boundaries; ``min_slots`` read slots before binding (never fewer than one code period,
-    the default);
-    ``max_mismatch_fraction`` tolerated misreads; ``min_margin_slots`` lead over the
-    second-best code; ``min_seen_fraction`` of a slot's brackets that must see a track for a 1;
-    ``history_slots`` slots of evidence kept per track."""
+    """Decoder parameters. Those the room's ``[fusion]`` section sets carry its key names,
+    units and defaults (:class:`~space.config.FusionParams`, the one place that defines them):
+    ``identity_cycle_ns`` code slot length T; ``identity_bind_cycles`` read slots before
+    binding (never fewer than one code period). ``guard_s`` ignored margin at slot
+    boundaries; ``max_mismatch_fraction`` tolerated misreads; ``min_margin_slots`` lead over
+    the second-best code; ``min_seen_fraction`` of a slot's brackets that must see a track for
+    a 1; ``history_slots`` slots of evidence kept per track."""
 
-    cycle_s: float = 0.2
+    identity_cycle_ns: int = FusionParams.identity_cycle_ns
     guard_s: float = 0.02
-    min_slots: int | None = None
+    identity_bind_cycles: int = FusionParams.identity_bind_cycles
     max_mismatch_fraction: float = 0.15
     min_margin_slots: int = 2
     min_seen_fraction: float = 0.2
     history_slots: int = 64
 
+    @property
+    def cycle_s(self) -> float:
+        """The code slot length T in seconds."""
+        return self.identity_cycle_ns / 1e9
+
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.cycle_s) and self.cycle_s > 0):
-            raise FusionError(f"identity config: cycle_s must be > 0, got {self.cycle_s}")
+        if self.identity_cycle_ns <= 0:
+            raise FusionError(
+                f"identity config: identity_cycle_ns must be > 0, got {self.identity_cycle_ns}"
+            )
         if not 0 <= self.guard_s < self.cycle_s / 2:
             raise FusionError(
                 f"identity config: guard_s must be in [0, cycle_s/2), got {self.guard_s}"
             )
+        if self.identity_bind_cycles < 1:
+            raise FusionError("identity config: identity_bind_cycles must be >= 1")
         if not 0 <= self.max_mismatch_fraction < 0.5:
             raise FusionError("identity config: max_mismatch_fraction must be in [0, 0.5)")
         if not 0 < self.min_seen_fraction <= 1:
@@ -89,8 +101,8 @@ class IdentityDecoder:
             dtype=bool,
         ).reshape(len(self._robots), self._period)
         self._check_distinct()
-        self._min_slots = max(config.min_slots or 0, self._period)
-        self._cycle_ns = config.cycle_s * 1e9
+        self._min_slots = max(config.identity_bind_cycles, self._period)
+        self._cycle_ns = float(config.identity_cycle_ns)
         self._guard = config.guard_s / config.cycle_s
         # per track: slot -> [seen brackets, expected-but-unseen brackets]
         self._evidence: dict[int, dict[int, list[int]]] = {}

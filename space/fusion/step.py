@@ -10,9 +10,9 @@ simulated-time runner, replay and the benches all run this one step.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import fields
 
 import numpy as np
-from scipy.stats import chi2
 
 from space.calibfile import read_calibration
 from space.config import FusionParams, RobotConfig, RoomConfig
@@ -33,32 +33,31 @@ def camera_models(room: RoomConfig) -> dict[str, CameraModel]:
     return models
 
 
+def _shared(engine: type) -> tuple[str, ...]:
+    """The fields of an engine config that are also ``[fusion]`` keys."""
+    keys = {f.name for f in fields(FusionParams)}
+    return tuple(f.name for f in fields(engine) if f.name in keys)
+
+
+TRACKER_KEYS = _shared(TrackerConfig)
+IDENTITY_KEYS = _shared(IdentityConfig)
+
+
 def fusion_configs(
     params: FusionParams, robots: Sequence[RobotConfig]
 ) -> tuple[TrackerConfig, IdentityConfig]:
     """The engine's tracker and identity-decoder settings from the room's fusion parameters:
-    track timeout, confirmation count, acceleration noise (horizontal and vertical), the
-    association gate (χ², 2 dof, as a probability), the birth gate, the robust loss, the
-    height prior's σ, the identity cycle and evidence needed to bind, and the IREDs' common
-    axis."""
+    each ``[fusion]`` key the tracker (:data:`TRACKER_KEYS`) or the identity decoder
+    (:data:`IDENTITY_KEYS`) has is passed on under its own name, unchanged; the tracker also
+    gets the IREDs' common axis."""
     axes = {tuple(r.ired_axis) for r in robots}
     if len(axes) > 1:
         raise FusionError(f"fusion: the robots' IREDs point different ways {sorted(axes)}")
     tracker = TrackerConfig(
-        accel_noise_m_s2=params.process_noise_m_s2,
-        vertical_accel_noise_m_s2=params.vertical_process_noise_m_s2,
-        gate_probability=float(chi2.cdf(params.gate_chi2, 2)),
-        confirm_hits=params.confirm_updates,
-        timeout_s=params.track_timeout_s,
-        pair_gap_m=params.birth_gate_m,
         emitter_axis=axes.pop() if axes else (0.0, 0.0, 1.0),
-        loss=params.robust_loss,
-        loss_scale=params.robust_loss_scale,
-        height_sigma_m=params.height_prior_sigma_m,
+        **{key: getattr(params, key) for key in TRACKER_KEYS},
     )
-    identity = IdentityConfig(
-        cycle_s=params.identity_cycle_ns / 1e9, min_slots=params.identity_bind_cycles
-    )
+    identity = IdentityConfig(**{key: getattr(params, key) for key in IDENTITY_KEYS})
     return tracker, identity
 
 

@@ -20,8 +20,8 @@ take updates them only loosely (pixel σ ``resolve_px``/2, no range) and says no
 their identity codes; the cameras that see them apart carry them through a crossing. Still
 unassigned spots give births: from one camera's bearing × range, or, without range, from two
 cameras' rays that meet.
-Tracks are tentative until ``confirm_hits`` updates and die ``timeout_s`` after their last;
-a tentative track indistinguishable from an older one is removed.
+Tracks are tentative until ``confirm_updates`` updates and die ``track_timeout_s`` after their
+last; a tentative track indistinguishable from an older one is removed.
 """
 
 from __future__ import annotations
@@ -35,6 +35,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.stats import chi2
 
+from space.config import FusionParams
 from space.fusion.births import Births
 from space.fusion.errors import FusionError
 from space.fusion.measurement import CameraView, measure_rows
@@ -76,86 +77,92 @@ class Spot:
 
 @dataclass(frozen=True)
 class TrackerConfig:
-    """Tracker parameters.
+    """Tracker parameters. Those the room's ``[fusion]`` section sets carry its key names,
+    units and defaults (:class:`~space.config.FusionParams`, the one place that defines them).
 
-    ``accel_noise_m_s2``: σ of the white acceleration noise (its spectral density is the
-    square, m²/s³), horizontally; ``vertical_accel_noise_m_s2`` the same along z (None: as
+    ``process_noise_m_s2``: σ of the white acceleration noise (its spectral density is the
+    square, m²/s³), horizontally; ``vertical_process_noise_m_s2`` the same along z (None: as
     horizontally; small for robots on a floor, whose IREDs keep their height).
-    ``gate_probability``: χ² quantile of the association gate.
+    ``gate_chi2``: the association gate on a spot's pixel innovation (χ², 2 dof); a pixel and
+    range innovation (3 dof) is gated at the same probability.
     ``birth_velocity_sigma_m_s``: initial velocity σ; ``birth_inflation``: factor on the
-    initial position σ. ``confirm_hits``: updates before a track is confirmed.
+    initial position σ. ``confirm_updates``: updates before a track is confirmed.
     ``manoeuvre_accel_m_s2``/``manoeuvre_window_s``: the process noise added when a confirmed
-    track misses its gate, to try again before a spot gives a new track. ``timeout_s``:
+    track misses its gate, to try again before a spot gives a new track. ``track_timeout_s``:
     time without updates before a track dies (must outlast an identity code's off slots).
     ``max_lag_s``: oldest out-of-sequence bracket applied. ``range_ignored_flags``: spot flags
-    that make its range unusable. ``pair_window_s``/``pair_gap_m``: rangeless births need two
+    that make its range unusable. ``pair_window_s``/``birth_gate_m``: rangeless births need two
     cameras' rays this close in time and space. ``duplicate_probability``: χ² quantile under
     which a tentative track coincides with an older one and is removed. ``emitter_axis`` and
     ``emitter_pattern``: the IREDs' axis and P(θe) (None: cos^m, 60° half-angle).
     ``resolve_px``: IREDs closer than this in one camera's image are unresolved there.
-    ``loss``/``loss_scale``: robust weighting of an update (one of :data:`LOSSES`): a spot
-    whose innovation's Mahalanobis distance exceeds ``loss_scale`` (σ) has its measurement
-    variance inflated by the inverse of the loss's weight (iteratively
-    reweighted least squares in one step), so one bad pixel or range moves a track less.
-    ``height_sigma_m``: with a ``height_prior`` hook, a track whose height σ grows past this
-    is pulled back to its prior height within it.
+    ``robust_loss``/``robust_loss_scale``: robust weighting of an update (one of
+    :data:`LOSSES`): a spot whose innovation's Mahalanobis distance exceeds
+    ``robust_loss_scale`` (σ) has its measurement variance inflated by the inverse of the
+    loss's weight (iteratively reweighted least squares in one step), so one bad pixel or
+    range moves a track less.
+    ``height_prior_sigma_m``: with a ``height_prior`` hook, a track whose height σ grows past
+    this is pulled back to its prior height within it.
     """
 
-    accel_noise_m_s2: float = 0.5
-    vertical_accel_noise_m_s2: float | None = None
-    gate_probability: float = 0.9999
+    process_noise_m_s2: float = FusionParams.process_noise_m_s2
+    vertical_process_noise_m_s2: float | None = FusionParams.vertical_process_noise_m_s2
+    gate_chi2: float = FusionParams.gate_chi2
     birth_velocity_sigma_m_s: float = 0.5
     birth_inflation: float = 2.0
-    confirm_hits: int = 5
+    confirm_updates: int = FusionParams.confirm_updates
     manoeuvre_accel_m_s2: float = 3.0
     manoeuvre_window_s: float = 0.05
-    timeout_s: float = 1.0
+    track_timeout_s: float = FusionParams.track_timeout_s
     max_lag_s: float = 0.2
     range_ignored_flags: frozenset[str] = frozenset({"saturated"})
     pair_window_s: float = 0.08
-    pair_gap_m: float = 0.05
+    birth_gate_m: float = FusionParams.birth_gate_m
     duplicate_probability: float = 0.99
     emitter_axis: tuple[float, float, float] = (0.0, 0.0, 1.0)
     emitter_pattern: Callable[[np.ndarray], np.ndarray] | None = None
     resolve_px: float = 15.0
-    loss: str = "linear"
-    loss_scale: float = 2.5
-    height_sigma_m: float = 0.01
+    robust_loss: str = FusionParams.robust_loss
+    robust_loss_scale: float = FusionParams.robust_loss_scale
+    height_prior_sigma_m: float = FusionParams.height_prior_sigma_m
 
     def __post_init__(self) -> None:
         for name in (
-            "accel_noise_m_s2",
+            "process_noise_m_s2",
+            "gate_chi2",
             "manoeuvre_accel_m_s2",
             "manoeuvre_window_s",
             "birth_velocity_sigma_m_s",
             "birth_inflation",
-            "timeout_s",
+            "track_timeout_s",
             "pair_window_s",
-            "pair_gap_m",
-            "loss_scale",
-            "height_sigma_m",
+            "birth_gate_m",
+            "robust_loss_scale",
+            "height_prior_sigma_m",
             "resolve_px",
         ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise FusionError(f"tracker config: {name} must be > 0, got {value}")
-        vertical = self.vertical_accel_noise_m_s2
+        vertical = self.vertical_process_noise_m_s2
         if vertical is not None and not (math.isfinite(vertical) and vertical > 0):
             raise FusionError(
-                f"tracker config: vertical_accel_noise_m_s2 must be > 0, got {vertical}"
+                f"tracker config: vertical_process_noise_m_s2 must be > 0, got {vertical}"
             )
         if not (math.isfinite(self.max_lag_s) and self.max_lag_s >= 0):
             raise FusionError(f"tracker config: max_lag_s must be >= 0, got {self.max_lag_s}")
-        for name in ("gate_probability", "duplicate_probability"):
-            if not 0 < getattr(self, name) < 1:
-                raise FusionError(f"tracker config: {name} must be in (0, 1)")
-        if self.loss not in LOSSES:
+        if not 0 < self.duplicate_probability < 1:
+            raise FusionError("tracker config: duplicate_probability must be in (0, 1)")
+        if self.robust_loss not in LOSSES:
             raise FusionError(
-                f"tracker config: loss must be one of {sorted(LOSSES)}, got {self.loss!r}"
+                f"tracker config: robust_loss must be one of {sorted(LOSSES)}, "
+                f"got {self.robust_loss!r}"
             )
         object.__setattr__(self, "range_ignored_flags", frozenset(self.range_ignored_flags))
-        if self.confirm_hits < 1:
-            raise FusionError(f"tracker config: confirm_hits must be >= 1, got {self.confirm_hits}")
+        if self.confirm_updates < 1:
+            raise FusionError(
+                f"tracker config: confirm_updates must be >= 1, got {self.confirm_updates}"
+            )
         axis = np.asarray(self.emitter_axis, dtype=np.float64)
         if axis.shape != (3,) or not np.all(np.isfinite(axis)) or np.linalg.norm(axis) == 0:
             raise FusionError(f"tracker config: emitter_axis {self.emitter_axis} is not usable")
@@ -255,24 +262,22 @@ class Tracker:
         self.config = config
         self._known_off = known_off
         self._height_prior = height_prior
-        self._weight = LOSSES[config.loss] if config.loss != "linear" else None
-        self._loss_scale2 = config.loss_scale**2
+        self._weight = LOSSES[config.robust_loss] if config.robust_loss != "linear" else None
+        self._loss_scale2 = config.robust_loss_scale**2
         self._axis = np.asarray(config.emitter_axis, dtype=np.float64)
         self._axis = self._axis / np.linalg.norm(self._axis)
-        vertical = config.vertical_accel_noise_m_s2
-        vertical = config.accel_noise_m_s2 if vertical is None else vertical
-        self._q = ProcessNoise(np.array([config.accel_noise_m_s2**2] * 2 + [vertical**2]))
+        vertical = config.vertical_process_noise_m_s2
+        vertical = config.process_noise_m_s2 if vertical is None else vertical
+        self._q = ProcessNoise(np.array([config.process_noise_m_s2**2] * 2 + [vertical**2]))
         self._pattern = config.emitter_pattern or default_pattern()
-        self._timeout_ns = int(config.timeout_s * 1e9)
+        self._timeout_ns = int(config.track_timeout_s * 1e9)
         self._oldest_ns = 2**62  # at most the oldest last update of a live track
         self._all_confirmed = True  # every live track confirmed
         self._manoeuvre_noise = process_noise(
             config.manoeuvre_window_s, config.manoeuvre_accel_m_s2**2
         )
-        self._gate = {
-            2: chi2.ppf(config.gate_probability, 2),
-            3: chi2.ppf(config.gate_probability, 3),
-        }
+        gate_probability = float(chi2.cdf(config.gate_chi2, 2))
+        self._gate = {2: chi2.ppf(gate_probability, 2), 3: chi2.ppf(gate_probability, 3)}
         self._duplicate = chi2.ppf(config.duplicate_probability, 3)
         self._tracks = TrackStates()
         self._track_cameras: dict[int, dict[str, int]] = {}
@@ -281,9 +286,9 @@ class Tracker:
             self._axis,
             self._pattern,
             config.pair_window_s,
-            config.pair_gap_m,
-            config.loss,
-            config.loss_scale,
+            config.birth_gate_m,
+            config.robust_loss,
+            config.robust_loss_scale,
         )
         self._next_id = 1
         self.time_ns: int | None = None
@@ -360,7 +365,7 @@ class Tracker:
             return []
         now_ns = self.time_ns if now_ns is None else int(now_ns)
         tracks = self._tracks
-        alive = (now_ns - tracks.last_ns) * 1e-9 <= self.config.timeout_s
+        alive = (now_ns - tracks.last_ns) * 1e-9 <= self.config.track_timeout_s
         if not include_tentative:
             alive &= tracks.confirmed
         return self._estimates(now_ns, np.nonzero(alive)[0].tolist())
@@ -684,7 +689,7 @@ class Tracker:
         tracks.P[rows] = P
         tracks.hits[rows] += 1
         if not self._all_confirmed:
-            tracks.confirmed[rows] |= tracks.hits[rows] >= self.config.confirm_hits
+            tracks.confirmed[rows] |= tracks.hits[rows] >= self.config.confirm_updates
             self._all_confirmed = bool(tracks.confirmed.all())
         if timestamp_ns >= self.time_ns:
             tracks.last_ns[rows] = timestamp_ns
@@ -699,13 +704,13 @@ class Tracker:
                 track_cameras[track_id] = dict(sorted(cameras.items()))
 
     def _hold_height(self, rows: list[int]) -> None:
-        """Pull tracks ``rows`` whose height σ exceeds ``height_sigma_m`` back to their prior
+        """Pull tracks ``rows`` whose height σ exceeds ``height_prior_sigma_m`` back to their prior
         height: a scalar update on z whose variance leaves exactly that σ. The prior is not
         applied again and again as if new each bracket, so it never makes a track surer of its
         height than the prior itself is. Tracks already within that σ (most, most of the
         time) are passed over before their priors are looked up."""
         tracks = self._tracks
-        sigma2 = self.config.height_sigma_m**2
+        sigma2 = self.config.height_prior_sigma_m**2
         limit = sigma2 * 1.0001
         Pzz = tracks.P[rows, 2, 2].tolist()
         loose = [t for t, pzz in zip(rows, Pzz, strict=True) if pzz > limit]
@@ -750,9 +755,9 @@ class Tracker:
         x = np.concatenate([position, np.zeros(3)])
         track_id = self._next_id
         self._next_id += 1
-        self._tracks.add(track_id, x, P, timestamp_ns, self.config.confirm_hits <= 1)
+        self._tracks.add(track_id, x, P, timestamp_ns, self.config.confirm_updates <= 1)
         self._oldest_ns = min(self._oldest_ns, timestamp_ns)
-        self._all_confirmed = self._all_confirmed and self.config.confirm_hits <= 1
+        self._all_confirmed = self._all_confirmed and self.config.confirm_updates <= 1
         self._track_cameras[track_id] = {camera_id: timestamp_ns}
         return track_id
 
