@@ -55,7 +55,9 @@ def test_the_height_prior_holds_a_single_camera_track_near_its_height():
     one = CAMERAS[:1]
     errors = {}
     for prior in (None, lambda ids: np.full(len(ids), 0.3)):
-        config = TrackerConfig(height_prior_sigma_m=0.005)
+        # Vertical process noise as loose as horizontally: without the prior the height of a
+        # track one camera sees drifts (the room's small vertical noise holds it by itself).
+        config = TrackerConfig(height_prior_sigma_m=0.005, vertical_process_noise_m_s2=None)
         tracker, _ = _settled_tracker(config, trajectories, 6.0, one, height_prior=prior)
         estimate = tracker.estimates()[0]
         errors[prior is None] = np.linalg.norm(
