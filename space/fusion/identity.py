@@ -9,11 +9,11 @@ brackets within ``guard_s`` of a slot boundary are ignored (their frames may str
 switch).
 
 A track is bound to a robot when, over at least ``identity_bind_cycles`` read slots (and one
-period of the codes), one code explains
-the readings within ``max_mismatch_fraction`` and beats every other code by ``min_margin_slots``
-mismatches, and that robot is not bound to another live track. A binding lasts as long as the
-track; until then the track is named ``track-<n>``. Bound tracks also tell the tracker when
-their IRED is off, so a nearby robot's spot cannot be taken for theirs.
+period of the codes), one code explains the readings within ``max_mismatch_fraction`` and beats
+every other code by ``min_margin_slots`` mismatches, and that robot is not bound to another live
+track. A binding lasts as long as the track; until then the track is named ``track-<n>``. Bound
+tracks also tell the tracker when their IRED is off, so a nearby robot's spot cannot be taken
+for theirs.
 """
 
 from __future__ import annotations
