@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from space.config import FusionParams
 from space.fusion.range_model import predict_range
 from space.fusion.solver import PointObservation
 from space.fusion.tracker import Spot
@@ -188,7 +189,7 @@ def brackets(
     noise: NoiseModel = NoiseModel(),
     rate_hz: float = 25.0,
     codes: Mapping[str, str] | None = None,
-    cycle_s: float = 0.2,
+    cycle_s: float = FusionParams.identity_cycle_ns / 1e9,
     bracket_s: float = 0.032,
     start_s: float = 1000.0,
     merge_px: float = 4.0,
@@ -202,7 +203,8 @@ def brackets(
     it on or off at random (the frames straddle the switch). Spots of two robots closer than
     ``merge_px`` in a camera are both dropped (they would blend into one blob); those closer
     than ``blend_px`` (if larger) are reported as one spot midway, as a blob of two IREDs
-    measures.
+    measures. ``cycle_s``: the codes' slot length, by default the room's
+    (``identity_cycle_ns``), which the identity decoder also takes by default.
     """
     out = []
     for camera in cameras:
