@@ -96,6 +96,7 @@ def test_there_are_thirteen_photographs():
 def test_every_board_is_found_and_reported(ours, opencv_sample):
     assert opencv_sample["missing"] == []
     assert sorted(ours["views"]) == [p.name for p in IMAGES]
+    assert ours["views"], "nothing to check"
     for name, (corners, rms_px, reason) in ours["views"].items():
         assert corners == BOARD[0] * BOARD[1], f"{name}: board not found"
         assert reason or 0 < rms_px < 0.5, f"{name}: {rms_px} px"
@@ -121,6 +122,7 @@ def test_fit_as_good_as_opencv_sample_and_agrees_with_it(ours, opencv_sample):
     for name, (_, rms_px, reason) in ours["views"].items():
         print(f"  {name}: {rms_px:.3f} / {opencv_sample['per_view_px'][name]:.3f} {reason or ''}")
     assert k["rms_px"] <= 1.05 * opencv_sample["rms_px"]
+    assert theirs, "nothing to check"
     for p, v in theirs.items():
         assert k[p] == pytest.approx(v, rel=PARAM_REL_TOL), p
     assert len(k["distortion"]) == 5

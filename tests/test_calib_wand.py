@@ -54,6 +54,7 @@ def test_poses_meet_the_targets(wand):
 def test_refined_focal_lengths_meet_the_target(wand):
     _, result = wand
     truth = SimCamera("room").true_intrinsics
+    assert result.intrinsics, "nothing to check"
     for k in result.intrinsics.values():
         assert k.fx == pytest.approx(truth.fx, rel=0.005)
         assert k.fy == pytest.approx(truth.fy, rel=0.005)

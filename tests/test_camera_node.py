@@ -123,6 +123,7 @@ def test_node_publishes_one_observation_per_bracket_and_status(room_calibration)
     # paced at the configured 25 Hz in simulated time (brackets take longer: as fast as that)
     assert np.all(np.diff(stamps) >= 40_000_000)
     assert any(o.spots for o in got.observations)
+    assert seen, "nothing to check"
     for captures, result in seen:
         assert result.observation in got.observations
         assert len(captures) == 4 and captures[0].truth is not None

@@ -195,6 +195,7 @@ def test_rays_and_ranges_of_the_robots_ireds(room_calibration):
     assert obs.adapted and len(obs.spots) == len(emitters)
     centre = step.camera.centre_m
     matched = set()
+    assert obs.spots, "nothing to check"
     for spot in obs.spots:
         ray = np.asarray(spot.ray_world)
         assert np.linalg.norm(ray) == pytest.approx(1.0, abs=1e-9)

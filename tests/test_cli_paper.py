@@ -121,16 +121,22 @@ def test_ambient_change_is_removed_or_flagged(calibrated, tmp_path):
     calib = read_calibration(calibrated / "cam.toml")
     folder = _ambient_folder(tmp_path / "bright", ambient_scale=20.0)
     # Default: the ROI's annulus gives each frame's background, so the distance holds.
-    for r in measure_folder(folder, calib):
+    results = measure_folder(folder, calib)
+    assert results, "no bracket measured"
+    for r in results:
         assert r.distance_m == pytest.approx(r.true_distance_m, rel=0.02)
         assert "background_changed" not in r.flags
     # The paper's way (background kept, absorbed by k5, k6 at calibration) is biased by the
     # change; the border's level against exposure time shows it and the result says so.
     kept = read_calibration(calibrated / "cam_kept.toml")
     assert kept.settings.subtract_background is False
-    for r in measure_folder(_ambient_folder(tmp_path / "same", ambient_scale=1.0), kept):
+    same = measure_folder(_ambient_folder(tmp_path / "same", ambient_scale=1.0), kept)
+    assert same, "no bracket measured"
+    for r in same:
         assert r.distance_m == pytest.approx(r.true_distance_m, rel=0.02)
         assert "background_changed" not in r.flags
-    for r in measure_folder(folder, kept):
+    changed = measure_folder(folder, kept)
+    assert changed, "no bracket measured"
+    for r in changed:
         assert "background_changed" in r.flags
         assert r.distance_m is None or abs(r.distance_m / r.true_distance_m - 1) > 0.02

@@ -238,6 +238,7 @@ def test_the_router_fusion_node_and_listener_run_under_sched_fifo_and_the_camera
     roles = {"space.nodes.router": "router", "simtime fusion": "fusion", "simtime camera": "camera",
              "simtime record": "recorder", "space.apps.demo": "demo"}  # fmt: skip
     seen: dict[str, int] = {}
+    assert run.threads, "nothing to check"
     for pid, proc in run.threads.items():
         role = next((r for text, r in roles.items() if text in proc.cmdline), None)
         if role is None:

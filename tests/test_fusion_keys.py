@@ -42,8 +42,10 @@ def test_every_key_has_one_destination():
 
 def test_defaults_agree():
     params, tracker, identity = FusionParams(), TrackerConfig(), IdentityConfig()
+    assert TRACKER_KEYS, "nothing to check"
     for key in TRACKER_KEYS:
         assert getattr(tracker, key) == getattr(params, key), key
+    assert IDENTITY_KEYS, "nothing to check"
     for key in IDENTITY_KEYS:
         assert getattr(identity, key) == getattr(params, key), key
     assert fusion_configs(params, []) == (tracker, identity)
@@ -54,8 +56,10 @@ def test_every_key_reaches_the_engine_unchanged():
     changed = {key: _changed(getattr(defaults, key)) for key in (*TRACKER_KEYS, *IDENTITY_KEYS)}
     params = dataclasses.replace(defaults, **changed)
     tracker, identity = fusion_configs(params, [])
+    assert TRACKER_KEYS, "nothing to check"
     for key in TRACKER_KEYS:
         assert getattr(tracker, key) == changed[key] != getattr(defaults, key), key
+    assert IDENTITY_KEYS, "nothing to check"
     for key in IDENTITY_KEYS:
         assert getattr(identity, key) == changed[key] != getattr(defaults, key), key
 

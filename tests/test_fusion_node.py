@@ -112,6 +112,7 @@ def test_positions_are_published_bound_and_accurate_and_the_queryable_answers_th
     latest = latest_positions(h.room, transport=h.bus)
     assert set(latest) == {"alpha", "bravo", "charlie"}
     last_published = {pos.robot: pos for _, pos in h.positions}
+    assert latest, "nothing to check"
     for name, pos in latest.items():
         assert pos == last_published[name]
     only = latest_positions(h.room, "bravo", transport=h.bus)

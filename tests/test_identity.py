@@ -125,6 +125,7 @@ def test_crossing_robots_are_identified_and_never_swapped(seed):
     fusion = Fusion(CAMERAS, CODES)
     names_of_robot, errors = {}, []
     closest_ns = None
+    assert stream, "nothing to check"
     for bracket in stream:
         for estimate in fusion.update(bracket.camera_id, bracket.timestamp_ns, bracket.spots):
             if not estimate.bound:
@@ -166,6 +167,7 @@ def test_tracks_coast_through_off_slots():
     )
     fusion = Fusion(CAMERAS, codes, tracker=TrackerConfig(track_timeout_s=0.5))
     dark_brackets = 0
+    assert stream, "nothing to check"
     for bracket in stream:
         fusion.update(bracket.camera_id, bracket.timestamp_ns, bracket.spots)
         dark_brackets += not bracket.spots

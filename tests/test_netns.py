@@ -112,6 +112,7 @@ def test_the_room_over_namespaced_hosts_gives_the_positions_it_gives_on_loopback
     assert run.returncode == 0, run.stderr[-3000:]
     assert f"router on tcp/{SUBNET}.1:{PORT}" in run.stderr
     # Nothing but the namespaces' own addresses exists on these hosts (loopback is down).
+    assert hosts.ns, "nothing to check"
     for ns in hosts.ns.values():
         shown = _ip("-n", ns, "-o", "addr").stdout
         assert "127.0.0.1" not in shown and shown.count("inet ") == 1

@@ -96,6 +96,7 @@ def test_the_installed_wheel_runs_the_demo_outside_the_checkout(
     assert proc.returncode == 0, proc.stderr[-2000:]
     summary = json.loads(proc.stdout)
     assert set(summary["robots"]) == {r.id for r in room_calibration.robots}
+    assert summary["robots"], "nothing to check"
     for robot, figures in summary["robots"].items():
         assert figures["identity_bound"], f"{robot} was never identified"
         assert figures["samples"] > 0 and figures["rmse_m"] < 0.002, (robot, figures)

@@ -117,9 +117,14 @@ def test_read_back_positions_are_the_published_ones(recorded: dict) -> None:
 
 
 def test_capture_times_of_raw_messages_are_their_timestamps(recorded: dict) -> None:
-    for m in read_raw(recorded["rrd"]):
-        if m.key.endswith("/observations") and m.payload.endswith(b"}"):
-            assert m.timestamp_ns == decode(m.payload).timestamp_ns
+    observations = [
+        m
+        for m in read_raw(recorded["rrd"])
+        if m.key.endswith("/observations") and m.payload.endswith(b"}")
+    ]
+    assert observations, "the recording holds no observations"
+    for m in observations:
+        assert m.timestamp_ns == decode(m.payload).timestamp_ns
 
 
 # ----------------------------------------------------------------------------- SIGKILL

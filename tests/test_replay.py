@@ -78,6 +78,7 @@ def test_offline_replay_reproduces_the_published_positions_within_1_mm(
         assert r["matched"] == r["recorded"] == r["positions"] > 0
         assert r["max_diff_m"] < 1e-3
     last = {p.robot: p for p in published}
+    assert robots, "nothing to check"
     for name, r in robots.items():
         np.testing.assert_allclose(r["last_position_m"], last[name].position_m, atol=1e-3)
         assert r["last_timestamp_ns"] == last[name].timestamp_ns
@@ -161,6 +162,7 @@ def test_publish_puts_observations_on_zenoh_with_their_recorded_timing(tmp_path:
     # Restamped onto the current clock by whole identity-code periods.
     shift = done.shift_ns
     assert shift > 0 and shift % code_period_ns(room) == 0
+    assert arrivals, "nothing to check"
     for (_, payload), original in zip(arrivals, messages, strict=True):
         assert decode(payload).timestamp_ns == original.timestamp_ns + shift
     assert abs(time.time_ns() - (messages[0].timestamp_ns + shift)) < 60 * 10**9

@@ -86,6 +86,7 @@ def test_roi_sum_is_linear_in_exposure_within_noise(paper):
 def test_electrons_scale_with_integration_time_and_exposure_is_reported(paper):
     frames = [paper.capture([bench_emitter(3.0, 5.0)], t, full_frame=False) for t in (0.002, 0.009)]
     offset = paper.profile.sensor.exposure_offset_s
+    assert frames, "nothing to check"
     for frame, t in zip(frames, (0.002, 0.009), strict=True):
         assert frame.exposure_s == pytest.approx(t, abs=1e-12)
         assert frame.true_integration_s == pytest.approx(t + offset, rel=1e-12)
@@ -166,6 +167,7 @@ def test_determinism_per_seed_and_difference_across_seeds():
         ]
 
     first, again, other = frames(5), frames(5), frames(6)
+    assert first, "nothing to check"
     for a, b, c in zip(first, again, other, strict=True):
         assert np.array_equal(a, b)
         assert np.count_nonzero(a != c) > 0.1 * a.size
@@ -266,6 +268,7 @@ def test_fast_path_matches_full_frame_statistics(paper):
     full = [paper.capture(emitter, 0.010) for _ in range(3)]
     fast = [paper.capture(emitter, 0.010, full_frame=False) for _ in range(3)]
     background = (slice(0, 300), slice(0, 400))
+    assert full, "nothing to check"
     for a, b in zip(full, fast, strict=True):
         ga, gb = a.image[background].astype(float), b.image[background].astype(float)
         assert gb.mean() == pytest.approx(ga.mean(), rel=0.02)

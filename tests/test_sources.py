@@ -53,6 +53,7 @@ def test_sim_frames_follow_the_simulated_clock_and_the_robots(room):
     with SimFrameSource(room, "cam0", clock=clock) as source:
         captures = source.capture_bracket(BRACKET_S)
     t_ns = start_ns
+    assert captures, "nothing to check"
     for capture, commanded in zip(captures, BRACKET_S, strict=True):
         assert capture.image.shape == (1024, 1280) and capture.image.dtype == np.uint8
         assert capture.exposure_s == pytest.approx(commanded, abs=1e-6)
@@ -60,6 +61,7 @@ def test_sim_frames_follow_the_simulated_clock_and_the_robots(room):
         t_ns += round((capture.exposure_s + 0.010) * 1e9)  # the room profile reads out in 10 ms
     assert clock.now_ns() == t_ns
     cycle = room.fusion.identity_cycle_ns
+    assert captures, "nothing to check"
     for capture in captures:
         truth = capture.truth
         assert truth.robot_ids == room.robot_ids
@@ -191,9 +193,11 @@ def test_folder_replays_brackets_as_recorded(recorded, tmp_path):
     source = FolderFrameSource(write_folder(tmp_path, recorded), "cam0", resolution_px=(1280, 1024))
     assert not source.controls_exposure
     with source:
+        assert recorded, "nothing to check"
         for captures in recorded:
             # asked in another order: frames come in the order asked
             replayed = source.capture_bracket((0.011, 0.002, 0.010, 0.009))
+            assert replayed, "nothing to check"
             for got, want in zip(replayed, [captures[i] for i in (3, 0, 2, 1)], strict=True):
                 np.testing.assert_array_equal(got.image, want.image)
                 assert got.timestamp_ns == want.timestamp_ns
@@ -375,6 +379,7 @@ def test_pylon_emulated_camera_delivers_rendered_frames_through_the_sdk(room_cal
         [c.image for c in rendered], [c.exposure_s for c in rendered], stamps
     ).observation
     assert out["errors"] == 0 and len(out["observations"]) == 2, out["statuses"][-1]["last_error"]
+    assert out["observations"], "nothing to check"
     for published in out["observations"]:
         assert before < published["timestamp_ns"] < after
         # The same frames as the step above; each bracket's own frame times place the

@@ -408,6 +408,7 @@ def test_separated_boxes_never_overlap_and_keep_their_centres(centres, roi_px):
         for k in (i, j)
     }  # fmt: skip
     assert {i for i, c in enumerate(crowded) if c} <= overlapping
+    assert placed, "nothing to check"
     for i, a in enumerate(placed):
         for j in range(i + 1, len(placed)):
             if overlap(a, placed[j]):

@@ -134,6 +134,7 @@ def test_crossing_robots_keep_their_tracks():
     )
     rows = run(Tracker(CAMERAS), stream, trajectories)
     robots_of_track = {}
+    assert rows, "nothing to check"
     for track, robot, error, _ in rows:
         robots_of_track.setdefault(track, set()).add(robot)
         assert error < 0.03
@@ -283,5 +284,6 @@ def test_rangeless_births_of_two_robots_at_once():
     truth = truth_at(trajectories, tracker.time_ns)
     estimates = tracker.estimates()
     assert len(estimates) == 2
+    assert truth, "nothing to check"
     for robot in truth.values():
         assert min(np.linalg.norm(e.position_m - robot) for e in estimates) < 0.01

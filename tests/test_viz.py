@@ -96,6 +96,7 @@ def test_scene_takes_calibrated_poses_and_labels_sim_truth_poses(tmp_path: Path)
         "cam2": POSE_FROM_SIM,
         "cam3": POSE_FROM_SIM,
     }
+    assert scene.cameras[1:], "nothing to check"
     for cam in scene.cameras[1:]:
         source = example.camera(cam.model.id).source
         # The sim camera sits where the config says and looks at its target.
@@ -168,6 +169,7 @@ def logged(tmp_path: Path) -> dict:
 
 
 def test_cameras_are_posed_pinholes_looking_where_the_calibration_says(logged: dict) -> None:
+    assert logged["scene"].cameras, "nothing to check"
     for cam in logged["scene"].cameras:
         got = columns(logged["rrd"], f"/world/cameras/{cam.model.id}")
         R = np.array(got["Transform3D:mat3x3"][0]).reshape(3, 3, order="F")
@@ -219,6 +221,7 @@ def test_bad_messages_are_kept_raw_and_counted(logged: dict) -> None:
 def test_the_recording_keeps_the_room_config_and_calibrations(logged: dict) -> None:
     files = read_config(logged["rrd"])
     assert set(files) == {"room.toml"} | {f"calibration/cam{i}.toml" for i in range(4)}
+    assert logged["room"].cameras, "nothing to check"
     for cam in logged["room"].cameras:
         assert files[f"calibration/{cam.id}.toml"] == cam.calibration.read_text()
 
@@ -237,7 +240,9 @@ def test_epoch_clocks_make_the_capture_timeline_a_timestamp(tmp_path: Path) -> N
     logger.flush()
     recording.close()
     entity = "/world/robots/alpha/position"
-    for chunk in RrdReader(rrd).stream().filter(content=entity, is_static=False):
+    chunks = list(RrdReader(rrd).stream().filter(content=entity, is_static=False))
+    assert chunks, f"no temporal chunk of {entity} in the recording"
+    for chunk in chunks:
         column = chunk.to_record_batch().column(CAPTURE_TIMELINE)
         assert pa.types.is_timestamp(column.type)
         assert column.cast(pa.int64()).to_pylist() == [t]
