@@ -26,7 +26,8 @@ import datetime as _dt
 import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from collections.abc import Callable
+from typing import Any, NoReturn
 
 import numpy as np
 import tomli_w
@@ -37,6 +38,7 @@ from space.offaxis import FILE_KEYS as FALLOFF_KEYS
 from space.offaxis import Falloff
 from space.radiometry import DifferentialModel
 from space.response import InverseResponse
+from space.validate import Table, array, boolean, integer, number, string
 
 SCHEMA = "space.calibration/1"
 
@@ -102,15 +104,77 @@ class CameraCalibration:
         return replace(self, **changes)
 
 
-def _get(table: dict, key: str, kind: type | tuple[type, ...], where: str):
-    if key not in table:
-        raise CalibrationError(f"{where}: missing key {key!r}")
-    value = table[key]
-    if isinstance(value, bool) and kind is not bool:
-        raise CalibrationError(f"{where}.{key}: expected a number, got {value!r}")
-    if not isinstance(value, kind):
-        raise CalibrationError(f"{where}.{key}: expected {kind}, got {type(value).__name__}")
-    return value
+class _Section(Table):
+    """A section of a calibration file: errors name it as ``<file> [section].key``; the keys
+    it does not read are kept (:meth:`rest`), not refused."""
+
+    error = CalibrationError
+
+    def fail(self, key: str | None, what: str) -> NoReturn:
+        raise CalibrationError(f"{self.file} [{self.where}]{'.' + key if key else ''}: {what}")
+
+    def missing(self, key: str) -> NoReturn:
+        raise CalibrationError(f"{self.file} [{self.where}]: missing key {key!r}")
+
+    def built(self, make: Callable[[], Any]) -> Any:
+        """``make()``, its errors (the model's own checks) named as this section's."""
+        try:
+            return make()
+        except (ValueError, TypeError, SpaceError) as exc:
+            self.fail(None, str(exc))
+
+
+_NUMBERS = array(number)
+_ROWS = array(_NUMBERS)
+
+
+def _read_response(t: _Section) -> tuple[InverseResponse, dict[str, Any]]:
+    bits = t.get("bits", integer)
+    table = np.asarray(t.get("inverse", _NUMBERS), dtype=np.float64)
+    saturation = t.get("saturation_level", integer, -1)
+    return t.built(lambda: InverseResponse(bits, table, saturation)), t.rest()
+
+
+def _read_radiometric(t: _Section) -> tuple[DifferentialModel, MeasureSettings, dict[str, Any]]:
+    k = [t.get(name, number) for name in ("k1", "k3", "k5", "k6")]
+    covariance = np.asarray(t.get("covariance", _ROWS), dtype=np.float64)
+    reference = t.get("reference_exposure_s", number)
+    extra = {
+        name: t.get(name, number, 0.0)
+        for name in ("rms_residual", "rel_model_sigma", "border_slope_per_s", "border_slope_sigma")
+    }
+    roi_px = t.get("roi_px", integer, 100)
+    subtract = t.get("subtract_background", boolean, True)
+    combine = t.get("combine", string, "mean")
+    model = t.built(
+        lambda: DifferentialModel(
+            k=np.array(k), covariance=covariance, reference_exposure_s=reference, **extra
+        )
+    )
+    settings = t.built(lambda: MeasureSettings(roi_px, subtract, combine))
+    return model, settings, t.rest()
+
+
+def _read_falloff(t: _Section) -> tuple[Falloff, dict[str, Any]]:
+    t.get("coefficients", _NUMBERS)
+    falloff = t.built(lambda: Falloff.from_file_keys(t.data))
+    return falloff, {k: v for k, v in t.data.items() if k not in FALLOFF_KEYS}
+
+
+def _read_intrinsics(t: _Section) -> tuple[Intrinsics, dict[str, Any]]:
+    values = {name: t.get(name, number) for name in ("fx", "fy", "cx", "cy")}
+    distortion = np.asarray(t.get("distortion", _NUMBERS), dtype=np.float64)
+    width, height = t.get("width", integer), t.get("height", integer)
+    intrinsics = t.built(
+        lambda: Intrinsics(**values, distortion=distortion, width=width, height=height)
+    )
+    return intrinsics, t.rest()
+
+
+def _read_extrinsics(t: _Section) -> tuple[Pose, dict[str, Any]]:
+    rotation = np.asarray(t.get("R_world_from_cam", _ROWS), dtype=np.float64)
+    centre = np.asarray(t.get("t_world_from_cam", _NUMBERS), dtype=np.float64)
+    return t.built(lambda: Pose(rotation, centre)), t.rest()
 
 
 def read_calibration(path: str | Path) -> CameraCalibration:
@@ -131,82 +195,19 @@ def read_calibration(path: str | Path) -> CameraCalibration:
         camera=str(data.get("camera", "")), created=str(data.get("created", ""))
     )
     if "response" in data:
-        sec, where = data["response"], f"{p} [response]"
-        bits = _get(sec, "bits", int, where)
-        inverse = _get(sec, "inverse", list, where)
-        try:
-            table = np.asarray(inverse, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise CalibrationError(f"{where}.inverse: values are not all numbers") from None
-        try:
-            response = InverseResponse(bits, table, int(sec.get("saturation_level", -1)))
-        except CalibrationError as exc:
-            raise CalibrationError(f"{where}: {exc}") from None
-        info = {k: v for k, v in sec.items() if k not in ("bits", "inverse", "saturation_level")}
+        response, info = _read_response(_Section(p, "response", data["response"]))
         calib = calib.with_(response=response, response_info=info)
     if "radiometric" in data:
-        sec, where = data["radiometric"], f"{p} [radiometric]"
-        k = [float(_get(sec, name, (int, float), where)) for name in ("k1", "k3", "k5", "k6")]
-        cov = _get(sec, "covariance", list, where)
-        try:
-            model = DifferentialModel(
-                k=np.array(k),
-                covariance=np.asarray(cov, dtype=np.float64),
-                reference_exposure_s=float(_get(sec, "reference_exposure_s", (int, float), where)),
-                rms_residual=float(sec.get("rms_residual", 0.0)),
-                rel_model_sigma=float(sec.get("rel_model_sigma", 0.0)),
-                border_slope_per_s=float(sec.get("border_slope_per_s", 0.0)),
-                border_slope_sigma=float(sec.get("border_slope_sigma", 0.0)),
-            )
-            settings = MeasureSettings(
-                roi_px=int(sec.get("roi_px", 100)),
-                subtract_background=bool(sec.get("subtract_background", True)),
-                combine=str(sec.get("combine", "mean")),
-            )
-        except (ValueError, TypeError) as exc:
-            raise CalibrationError(f"{where}: {exc}") from None
-        known = {
-            "k1", "k3", "k5", "k6", "covariance", "reference_exposure_s", "rms_residual",
-            "rel_model_sigma", "border_slope_per_s", "border_slope_sigma", "roi_px",
-            "subtract_background", "combine",
-        }  # fmt: skip
-        info = {key: v for key, v in sec.items() if key not in known}
+        model, settings, info = _read_radiometric(_Section(p, "radiometric", data["radiometric"]))
         calib = calib.with_(radiometric=model, radiometric_info=info, settings=settings)
     if "falloff" in data:
-        sec, where = data["falloff"], f"{p} [falloff]"
-        _get(sec, "coefficients", list, where)
-        try:
-            falloff = Falloff.from_file_keys(sec)
-        except (ValueError, TypeError, SpaceError) as exc:
-            raise CalibrationError(f"{where}: {exc}") from None
-        info = {k: v for k, v in sec.items() if k not in FALLOFF_KEYS}
+        falloff, info = _read_falloff(_Section(p, "falloff", data["falloff"]))
         calib = calib.with_(falloff=falloff, falloff_info=info)
     if "intrinsics" in data:
-        sec, where = data["intrinsics"], f"{p} [intrinsics]"
-        names = ("fx", "fy", "cx", "cy")
-        values = {n: float(_get(sec, n, (int, float), where)) for n in names}
-        try:
-            intrinsics = Intrinsics(
-                **values,
-                distortion=np.asarray(_get(sec, "distortion", list, where), dtype=np.float64),
-                width=_get(sec, "width", int, where),
-                height=_get(sec, "height", int, where),
-            )
-        except (ValueError, TypeError, SpaceError) as exc:
-            raise CalibrationError(f"{where}: {exc}") from None
-        known = {*names, "distortion", "width", "height"}
-        info = {k: v for k, v in sec.items() if k not in known}
+        intrinsics, info = _read_intrinsics(_Section(p, "intrinsics", data["intrinsics"]))
         calib = calib.with_(intrinsics=intrinsics, intrinsics_info=info)
     if "extrinsics" in data:
-        sec, where = data["extrinsics"], f"{p} [extrinsics]"
-        try:
-            pose = Pose(
-                np.asarray(_get(sec, "R_world_from_cam", list, where), dtype=np.float64),
-                np.asarray(_get(sec, "t_world_from_cam", list, where), dtype=np.float64),
-            )
-        except (ValueError, TypeError, SpaceError) as exc:
-            raise CalibrationError(f"{where}: {exc}") from None
-        info = {k: v for k, v in sec.items() if k not in ("R_world_from_cam", "t_world_from_cam")}
+        pose, info = _read_extrinsics(_Section(p, "extrinsics", data["extrinsics"]))
         calib = calib.with_(extrinsics=pose, extrinsics_info=info)
     return calib
 

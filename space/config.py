@@ -13,7 +13,6 @@ The room frame has its origin on the floor in one corner, x along the first dime
 
 from __future__ import annotations
 
-import difflib
 import math
 import os
 import re
@@ -22,18 +21,33 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Any, ClassVar, NoReturn
+from typing import Any, ClassVar
 
 import numpy as np
 import tomli_w
 
 from space.errors import ConfigError
+from space.validate import (
+    ID_PATTERN,
+    Invalid,
+    Table,
+    array,
+    boolean,
+    identifier,
+    in_range,
+    integer,
+    non_negative,
+    number,
+    one_of,
+    positive,
+    string,
+    vector,
+)
 
 EXAMPLE_ROOM = Path(str(resources.files("space").joinpath("rooms", "example.toml")))
 """The example room (6 x 5 x 3 m, four cameras, three robots), shipped with the package; the
 repository shows it as ``deploy/room.example.toml``."""
 
-ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}")
 TRACK_PREFIX = "track-"
 ZENOH_MODES = ("peer", "client", "router")
 ROBUST_LOSSES = ("linear", "huber", "soft_l1", "cauchy", "arctan")
@@ -340,212 +354,60 @@ class RoomConfig:
 # ----------------------------------------------------------------------------- field readers
 
 
-class _Bad(Exception):
-    """A value is wrong; ``suffix`` extends the field path (e.g. an index into a list)."""
-
-    def __init__(self, what: str, suffix: str = "") -> None:
-        super().__init__(what)
-        self.what = what
-        self.suffix = suffix
-
-
-def _describe(value: Any) -> str:
-    names = {str: "string", int: "integer", float: "number", bool: "boolean", list: "array"}
-    kind = "table" if isinstance(value, dict) else names.get(type(value), type(value).__name__)
-    text = repr(value)
-    return f"{kind} {text}" if len(text) <= 40 and kind != "table" else kind
-
-
-def _str(value: Any) -> str:
-    if not isinstance(value, str):
-        raise _Bad(f"expected a string, got {_describe(value)}")
-    return value
-
-
-def _id(value: Any) -> str:
-    text = _str(value)
-    if not ID_PATTERN.fullmatch(text):
-        raise _Bad(
-            f"{text!r} is not a valid id (letters, digits, '_', '.', '-'; starting with a "
-            "letter or digit; at most 64 characters)"
-        )
-    return text
-
-
-def _bool(value: Any) -> bool:
-    if not isinstance(value, bool):
-        raise _Bad(f"expected true or false, got {_describe(value)}")
-    return value
-
-
-def _int(value: Any) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise _Bad(f"expected an integer, got {_describe(value)}")
-    return value
-
-
-def _float(value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise _Bad(f"expected a number, got {_describe(value)}")
-    if not math.isfinite(value):
-        raise _Bad(f"must be finite, got {value}")
-    return float(value)
-
-
-def _positive(convert: Callable[[Any], Any]) -> Callable[[Any], Any]:
-    def check(value: Any) -> Any:
-        number = convert(value)
-        if number <= 0:
-            raise _Bad(f"must be positive, got {number}")
-        return number
-
-    return check
-
-
-def _non_negative(convert: Callable[[Any], Any]) -> Callable[[Any], Any]:
-    def check(value: Any) -> Any:
-        number = convert(value)
-        if number < 0:
-            raise _Bad(f"must not be negative, got {number}")
-        return number
-
-    return check
-
-
-def _priority(value: Any) -> int:
-    number = _int(value)
-    if not 0 <= number <= 99:
-        raise _Bad(f"must be 0 (normal scheduling) to 99, got {number}")
-    return number
-
-
-def _one_of(choices: Sequence[str]) -> Callable[[Any], str]:
-    def check(value: Any) -> str:
-        text = _str(value)
-        if text not in choices:
-            raise _Bad(f"{text!r} is not one of {', '.join(choices)}")
-        return text
-
-    return check
-
-
-def _array(
-    item: Callable[[Any], Any], length: int | None = None, min_length: int = 0
-) -> Callable[[Any], tuple]:
-    def check(value: Any) -> tuple:
-        if not isinstance(value, list):
-            raise _Bad(f"expected an array, got {_describe(value)}")
-        if length is not None and len(value) != length:
-            raise _Bad(f"expected {length} values, got {len(value)}")
-        if len(value) < min_length:
-            raise _Bad(f"expected at least {min_length} values, got {len(value)}")
-        out = []
-        for index, element in enumerate(value):
-            try:
-                out.append(item(element))
-            except _Bad as bad:
-                raise _Bad(bad.what, f"[{index}]{bad.suffix}") from None
-        return tuple(out)
-
-    return check
+_priority = in_range(integer, 0, 99, "must be 0 (normal scheduling) to 99")
 
 
 def _endpoint(listen: bool) -> Callable[[Any], str]:
+    """A Zenoh locator (``tcp/127.0.0.1:7447``); port 0 only where it listens."""
+
     def check(value: Any) -> str:
-        text = _str(value)
+        text = string(value)
         core = _ENDPOINT_SUFFIX.sub("", text)
         if core.startswith("unixsock-stream/") and len(core) > len("unixsock-stream/"):
             return text
         match = _ENDPOINT.fullmatch(core)
         if match is None:
-            raise _Bad(
+            raise Invalid(
                 f"{text!r} is not a Zenoh endpoint like 'tcp/127.0.0.1:7447' "
                 "(protocol/host:port; protocols tcp, udp, tls, quic, ws, unixsock-stream)"
             )
         port = int(match["port"])
         if port > 65535 or (port == 0 and not listen):
-            raise _Bad(f"{text!r} has port {port}, outside 1..65535")
+            raise Invalid(f"{text!r} has port {port}, outside 1..65535")
         return text
 
     return check
 
 
-_VEC2 = _array(_float, 2)
-_VEC3 = _array(_float, 3)
-_REQUIRED = object()
+_VEC2 = vector(2)
+_VEC3 = vector(3)
 
 
-class _Table:
-    """A TOML table being read: typed access by key, and a check for unknown keys at the end."""
+class _Table(Table):
+    """A table of the room file: errors are ConfigErrors."""
 
-    def __init__(self, file: Path, where: str, data: Any) -> None:
-        self.file = file
-        self.where = where
-        if not isinstance(data, dict):
-            self.fail(None, f"expected a table, got {_describe(data)}")
-        self.data = data
-        self.used: set[str] = set()
-
-    def field(self, key: str | None) -> str:
-        if key is None:
-            return self.where or "(top level)"
-        return f"{self.where}.{key}" if self.where else key
-
-    def fail(self, key: str | None, what: str) -> NoReturn:
-        raise ConfigError(f"{self.file}: {self.field(key)}: {what}")
-
-    def has(self, key: str) -> bool:
-        return key in self.data
-
-    def get(self, key: str, convert: Callable[[Any], Any], default: Any = _REQUIRED) -> Any:
-        self.used.add(key)
-        if key not in self.data:
-            if default is _REQUIRED:
-                self.fail(key, "missing required field")
-            return default
-        try:
-            return convert(self.data[key])
-        except _Bad as bad:
-            raise ConfigError(f"{self.file}: {self.field(key)}{bad.suffix}: {bad.what}") from None
-
-    def table(self, key: str) -> _Table:
-        self.used.add(key)
-        return _Table(self.file, self.field(key), self.data.get(key, {}))
-
-    def tables(self, key: str) -> list[_Table]:
-        self.used.add(key)
-        items = self.data.get(key, [])
-        if not isinstance(items, list):
-            self.fail(key, f"expected an array of tables ([[{key}]]), got {_describe(items)}")
-        return [_Table(self.file, f"{self.field(key)}[{i}]", item) for i, item in enumerate(items)]
-
-    def done(self) -> None:
-        for key in self.data:
-            if key not in self.used:
-                close = difflib.get_close_matches(key, sorted(self.used), n=1, cutoff=0.6)
-                hint = f"did you mean {close[0]!r}?" if close else f"known: {', '.join(self.used)}"
-                self.fail(key, f"unknown key; {hint}")
+    error = ConfigError
 
 
 # ----------------------------------------------------------------------------- sections
 
 
 def _resolve(base: Path, value: Any) -> Path:
-    text = _str(value)
+    text = string(value)
     if not text:
-        raise _Bad("empty path")
+        raise Invalid("empty path")
     return (base / Path(text).expanduser()).resolve()
 
 
 def _read_zenoh(t: _Table, base: Path, mode: str | None = None) -> ZenohSettings:
-    mode = mode or t.get("mode", _one_of(ZENOH_MODES), "peer")
-    timeout = t.get("connect_timeout_s", _non_negative(_float), None)
+    mode = mode or t.get("mode", one_of(ZENOH_MODES), "peer")
+    timeout = t.get("connect_timeout_s", non_negative(number), None)
     settings = ZenohSettings(
         mode=mode,
-        listen=t.get("listen", _array(_endpoint(listen=True)), ()),
-        connect=t.get("connect", _array(_endpoint(listen=False)), ()),
-        multicast_scouting=t.get("multicast_scouting", _bool, False),
-        gossip=t.get("gossip", _bool, False),
+        listen=t.get("listen", array(_endpoint(listen=True)), ()),
+        connect=t.get("connect", array(_endpoint(listen=False)), ()),
+        multicast_scouting=t.get("multicast_scouting", boolean, False),
+        gossip=t.get("gossip", boolean, False),
         connect_timeout_s=timeout,
         config_file=t.get("config_file", lambda v: _resolve(base, v), None),
     )
@@ -565,7 +427,7 @@ def _read_zenoh(t: _Table, base: Path, mode: str | None = None) -> ZenohSettings
 
 def _read_fusion(t: _Table) -> FusionParams:
     d = FusionParams()
-    pos_f, pos_i = _positive(_float), _positive(_int)
+    pos_f, pos_i = positive(number), positive(integer)
     params = FusionParams(
         gate_chi2=t.get("gate_chi2", pos_f, d.gate_chi2),
         track_timeout_s=t.get("track_timeout_s", pos_f, d.track_timeout_s),
@@ -575,9 +437,9 @@ def _read_fusion(t: _Table) -> FusionParams:
         vertical_process_noise_m_s2=t.get(
             "vertical_process_noise_m_s2", pos_f, d.vertical_process_noise_m_s2
         ),
-        robust_loss=t.get("robust_loss", _one_of(ROBUST_LOSSES), d.robust_loss),
+        robust_loss=t.get("robust_loss", one_of(ROBUST_LOSSES), d.robust_loss),
         robust_loss_scale=t.get("robust_loss_scale", pos_f, d.robust_loss_scale),
-        use_height_prior=t.get("use_height_prior", _bool, d.use_height_prior),
+        use_height_prior=t.get("use_height_prior", boolean, d.use_height_prior),
         height_prior_sigma_m=t.get("height_prior_sigma_m", pos_f, d.height_prior_sigma_m),
         identity_cycle_ns=t.get("identity_cycle_ns", pos_i, d.identity_cycle_ns),
         identity_bind_cycles=t.get("identity_bind_cycles", pos_i, d.identity_bind_cycles),
@@ -599,28 +461,28 @@ def _inside(t: _Table, key: str, point: Sequence[float], size_m: Sequence[float]
 
 
 def _read_source(t: _Table, base: Path, size_m: tuple[float, float, float]) -> Source:
-    kind = t.get("kind", _one_of(("sim", "folder", "opencv", "pylon")))
+    kind = t.get("kind", one_of(("sim", "folder", "opencv", "pylon")))
     source: Source
     if kind == "sim":
         source = SimSource(
-            seed=t.get("seed", _non_negative(_int)),
+            seed=t.get("seed", non_negative(integer)),
             position_m=t.get("position_m", _VEC3),
             look_at_m=t.get("look_at_m", _VEC3),
-            profile=t.get("profile", _str, "room"),
-            renderer=t.get("renderer", _one_of(("main", "alt")), "main"),
+            profile=t.get("profile", string, "room"),
+            renderer=t.get("renderer", one_of(("main", "alt")), "main"),
         )
         _inside(t, "position_m", source.position_m, size_m)
         if math.dist(source.position_m, source.look_at_m) < 1e-6:
             t.fail("look_at_m", "is the camera's own position")
     elif kind == "folder":
         source = FolderSource(
-            path=t.get("path", lambda v: _resolve(base, v)), loop=t.get("loop", _bool, False)
+            path=t.get("path", lambda v: _resolve(base, v)), loop=t.get("loop", boolean, False)
         )
     elif kind == "opencv":
-        source = OpenCVSource(device=t.get("device", _non_negative(_int), 0))
+        source = OpenCVSource(device=t.get("device", non_negative(integer), 0))
     else:
-        serial = t.get("serial", _str, None)
-        source = PylonSource(serial=serial or None, emulation=t.get("emulation", _bool, False))
+        serial = t.get("serial", string, None)
+        source = PylonSource(serial=serial or None, emulation=t.get("emulation", boolean, False))
     t.done()
     return source
 
@@ -645,9 +507,9 @@ def _read_bracket(t: _Table, readout_s: float = 0.0) -> BracketConfig:
     """The bracket table; ``readout_s``: each frame's time beyond its exposure, which a
     ``rate_hz`` must leave room for."""
     d = BracketConfig()
-    ref = t.get("reference_exposure_s", _positive(_float), d.reference_exposure_s)
-    exposures = t.get("exposures_s", _array(_positive(_float), min_length=1), d.exposures_s)
-    rate = t.get("rate_hz", _positive(_float), None)
+    ref = t.get("reference_exposure_s", positive(number), d.reference_exposure_s)
+    exposures = t.get("exposures_s", array(positive(number), min_length=1), d.exposures_s)
+    rate = t.get("rate_hz", positive(number), None)
     t.done()
     for index, exposure in enumerate(exposures):
         if exposure <= ref:
@@ -674,47 +536,47 @@ def _read_bracket(t: _Table, readout_s: float = 0.0) -> BracketConfig:
 
 
 def _read_camera(t: _Table, base: Path, size_m: tuple[float, float, float]) -> CameraConfig:
-    camera_id = t.get("id", _id)
+    camera_id = t.get("id", identifier)
     source = _read_source(t.table("source"), base, size_m)
     calibration = t.get(
         "calibration", lambda v: _resolve(base, v), (base / "calibration" / f"{camera_id}.toml")
     )
     bracket = _read_bracket(t.table("bracket"), _readout_s(source))
-    resolution = t.get("resolution_px", _array(_positive(_int), 2), (1280, 1024))
+    resolution = t.get("resolution_px", array(positive(integer), 2), (1280, 1024))
     t.done()
     return CameraConfig(camera_id, source, Path(calibration), bracket, resolution)
 
 
 def _read_trajectory(t: _Table) -> Trajectory:
-    kind = t.get("kind", _one_of(("circle", "line", "figure8", "waypoints")))
-    pos = _positive(_float)
+    kind = t.get("kind", one_of(("circle", "line", "figure8", "waypoints")))
+    pos = positive(number)
     trajectory: Trajectory
     if kind == "circle":
         trajectory = CircleTrajectory(
             centre_m=t.get("centre_m", _VEC2),
             radius_m=t.get("radius_m", pos),
             period_s=t.get("period_s", pos),
-            phase_rad=t.get("phase_rad", _float, 0.0),
-            clockwise=t.get("clockwise", _bool, False),
+            phase_rad=t.get("phase_rad", number, 0.0),
+            clockwise=t.get("clockwise", boolean, False),
         )
     elif kind == "line":
         trajectory = LineTrajectory(
             start_m=t.get("start_m", _VEC2),
             end_m=t.get("end_m", _VEC2),
             period_s=t.get("period_s", pos),
-            phase_rad=t.get("phase_rad", _float, 0.0),
+            phase_rad=t.get("phase_rad", number, 0.0),
         )
     elif kind == "figure8":
         trajectory = Figure8Trajectory(
             centre_m=t.get("centre_m", _VEC2),
-            half_size_m=t.get("half_size_m", _array(pos, 2)),
+            half_size_m=t.get("half_size_m", array(pos, 2)),
             period_s=t.get("period_s", pos),
-            phase_rad=t.get("phase_rad", _float, 0.0),
+            phase_rad=t.get("phase_rad", number, 0.0),
         )
     else:
-        points = t.get("points_m", _array(_VEC2, min_length=2))
+        points = t.get("points_m", array(_VEC2, min_length=2))
         trajectory = WaypointsTrajectory(
-            points_m=points, speed_m_s=t.get("speed_m_s", pos), closed=t.get("closed", _bool, True)
+            points_m=points, speed_m_s=t.get("speed_m_s", pos), closed=t.get("closed", boolean, True)
         )
         if trajectory._arc_lengths()[-1] <= 0:
             t.fail("points_m", "all waypoints are the same point")
@@ -723,18 +585,18 @@ def _read_trajectory(t: _Table) -> Trajectory:
 
 
 def _read_robot(t: _Table, size_m: tuple[float, float, float]) -> RobotConfig:
-    robot_id = t.get("id", _id)
+    robot_id = t.get("id", identifier)
     if robot_id.startswith(TRACK_PREFIX):
         t.fail("id", f"{robot_id!r}: ids starting with {TRACK_PREFIX!r} name unbound tracks")
-    current = t.get("current_ma", _positive(_float))
-    height = t.get("ired_height_m", _non_negative(_float))
+    current = t.get("current_ma", positive(number))
+    height = t.get("ired_height_m", non_negative(number))
     if height > size_m[2]:
         t.fail("ired_height_m", f"{height:g} m is above the ceiling ({size_m[2]:g} m)")
     axis = t.get("ired_axis", _VEC3, (0.0, 0.0, 1.0))
     norm = math.hypot(*axis)
     if norm < 1e-9:
         t.fail("ired_axis", "must not be the zero vector")
-    code = t.get("identity_code", _str)
+    code = t.get("identity_code", string)
     if not code or set(code) - {"0", "1"}:
         t.fail("identity_code", f"{code!r} must be a string of 0s and 1s, like '11011101'")
     if "1" not in code:
@@ -783,8 +645,8 @@ def room_from_dict(data: dict[str, Any], path: Path) -> RoomConfig:
     base = path.parent
     top = _Table(path, "", data)
     room_t = top.table("room")
-    room_id = room_t.get("id", _id)
-    size_m = room_t.get("size_m", _array(_positive(_float), 3))
+    room_id = room_t.get("id", identifier)
+    size_m = room_t.get("size_m", array(positive(number), 3))
     room_t.done()
 
     zenoh_t = top.table("zenoh")
