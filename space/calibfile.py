@@ -24,9 +24,9 @@ from __future__ import annotations
 
 import datetime as _dt
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from collections.abc import Callable
 from typing import Any, NoReturn
 
 import numpy as np

@@ -28,7 +28,6 @@ import tomli_w
 
 from space.errors import ConfigError
 from space.validate import (
-    ID_PATTERN,
     Invalid,
     Table,
     array,
@@ -576,7 +575,9 @@ def _read_trajectory(t: _Table) -> Trajectory:
     else:
         points = t.get("points_m", array(_VEC2, min_length=2))
         trajectory = WaypointsTrajectory(
-            points_m=points, speed_m_s=t.get("speed_m_s", pos), closed=t.get("closed", boolean, True)
+            points_m=points,
+            speed_m_s=t.get("speed_m_s", pos),
+            closed=t.get("closed", boolean, True),
         )
         if trajectory._arc_lengths()[-1] <= 0:
             t.fail("points_m", "all waypoints are the same point")

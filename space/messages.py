@@ -25,18 +25,21 @@ exists is a valid one; :func:`decode` raises :class:`MessageError` whose ``reaso
 
 from __future__ import annotations
 
+import argparse
 import functools
 import json
 import math
 import re
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import MISSING, dataclass, field, fields
 from importlib import resources
+from pathlib import Path
 from types import MappingProxyType
 from typing import Any, ClassVar, NamedTuple, TypeVar
 
 import orjson
 
+from space import validate
 from space.errors import SpaceError
 
 ENCODING = "application/json"
@@ -50,7 +53,7 @@ DECODE_REASONS = (
 CAMERA_STATES = ("ok", "retrying", "failed", "stopped")
 SPOT_FLAGS = ("saturated", "clipped", "low_signal", "no_estimate", "merged", "background_changed")
 TRACK_PREFIX = "track-"
-_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}")
+_ID = validate.ID_PATTERN
 _FLAG = re.compile(r"[a-z][a-z0-9_]*")
 _SCHEMA = re.compile(r"(space\.[a-z_]+)/(\d+)(?:\.(\d+))?")
 _UNIT_TOLERANCE = 1e-6
@@ -70,6 +73,25 @@ class MessageError(SpaceError):
 
 # ----------------------------------------------------------------------------- keys
 
+KEYS: Mapping[str, str] = MappingProxyType(
+    {  # kind -> key expression; ``{name}`` is an id, ``*`` in its place names every one
+        "observations": "space/{room}/cameras/{camera}/observations",
+        "camera_status": "space/{room}/cameras/{camera}/status",
+        "preview": "space/{room}/cameras/{camera}/preview",
+        "position": "space/{room}/robots/{robot}/position",
+        "fusion_status": "space/{room}/fusion/status",
+        "truth": "space/{room}/sim/truth",
+        "clock_grant": "space-sim/{room}/clock/grant",
+        "clock_wait": "space-sim/{room}/clock/wait/{participant}",
+    }
+)
+ROOM_KEY = "space/{room}/**"
+"""Everything published in a room (the simulated clock's keys lie outside it)."""
+BENCH_RELAY_KEY = "space/{room}/bench/relay"
+"""Where the fusion bench's relay baseline republishes observations; not a key of the
+registry (parse_key refuses it), nothing but the bench speaks it."""
+_PART = re.compile(r"\{(\w+)\}")
+
 
 def _chunk(name: str, value: str) -> str:
     if not isinstance(value, str) or not _ID.fullmatch(value):
@@ -77,69 +99,87 @@ def _chunk(name: str, value: str) -> str:
     return value
 
 
+def _key(expression: str, every: str | None = None, **ids: str) -> str:
+    """``expression`` with its ids filled in (each checked); ``every``: the id that is ``*``."""
+    values = {name: _chunk(name, value) for name, value in ids.items()}
+    if every is not None:
+        values[every] = "*"
+    return expression.format(**values)
+
+
+def key_pattern(kind: str) -> str:
+    """The key of ``kind`` as documentation writes it: ``space/<room>/fusion/status``."""
+    return _PART.sub(r"<\1>", KEYS[kind])
+
+
 def observations_key(room: str, camera: str) -> str:
     """``space/<room>/cameras/<camera>/observations``."""
-    return f"space/{_chunk('room', room)}/cameras/{_chunk('camera', camera)}/observations"
+    return _key(KEYS["observations"], room=room, camera=camera)
 
 
 def camera_status_key(room: str, camera: str) -> str:
     """``space/<room>/cameras/<camera>/status``."""
-    return f"space/{_chunk('room', room)}/cameras/{_chunk('camera', camera)}/status"
+    return _key(KEYS["camera_status"], room=room, camera=camera)
 
 
 def preview_key(room: str, camera: str) -> str:
     """``space/<room>/cameras/<camera>/preview``: a low-rate PNG preview for viewers."""
-    return f"space/{_chunk('room', room)}/cameras/{_chunk('camera', camera)}/preview"
+    return _key(KEYS["preview"], room=room, camera=camera)
 
 
 def position_key(room: str, robot: str) -> str:
     """``space/<room>/robots/<robot>/position``; ``robot`` is an id or ``track-<n>``."""
-    return f"space/{_chunk('room', room)}/robots/{_chunk('robot', robot)}/position"
+    return _key(KEYS["position"], room=room, robot=robot)
 
 
 def fusion_status_key(room: str) -> str:
     """``space/<room>/fusion/status``."""
-    return f"space/{_chunk('room', room)}/fusion/status"
+    return _key(KEYS["fusion_status"], room=room)
 
 
 def all_observations_key(room: str) -> str:
     """Every camera's observations in a room: ``space/<room>/cameras/*/observations``."""
-    return f"space/{_chunk('room', room)}/cameras/*/observations"
+    return _key(KEYS["observations"], "camera", room=room)
 
 
 def all_camera_status_key(room: str) -> str:
     """Every camera's status in a room: ``space/<room>/cameras/*/status``."""
-    return f"space/{_chunk('room', room)}/cameras/*/status"
+    return _key(KEYS["camera_status"], "camera", room=room)
 
 
 def all_positions_key(room: str) -> str:
     """Every robot's position in a room: ``space/<room>/robots/*/position``."""
-    return f"space/{_chunk('room', room)}/robots/*/position"
+    return _key(KEYS["position"], "robot", room=room)
 
 
 def room_key(room: str) -> str:
     """Everything published in a room: ``space/<room>/**``."""
-    return f"space/{_chunk('room', room)}/**"
+    return _key(ROOM_KEY, room=room)
+
+
+def bench_relay_key(room: str) -> str:
+    """``space/<room>/bench/relay``: the fusion bench's relay baseline (see BENCH_RELAY_KEY)."""
+    return _key(BENCH_RELAY_KEY, room=room)
 
 
 def truth_key(room: str) -> str:
     """``space/<room>/sim/truth``: a simulated room's true robot positions."""
-    return f"space/{_chunk('room', room)}/sim/truth"
+    return _key(KEYS["truth"], room=room)
 
 
 def clock_grant_key(room: str) -> str:
     """``space-sim/<room>/clock/grant``: the time a simulated room's clock has granted."""
-    return f"space-sim/{_chunk('room', room)}/clock/grant"
+    return _key(KEYS["clock_grant"], room=room)
 
 
 def clock_wait_key(room: str, participant: str) -> str:
     """``space-sim/<room>/clock/wait/<participant>``: the time a participant waits for."""
-    return f"space-sim/{_chunk('room', room)}/clock/wait/{_chunk('participant', participant)}"
+    return _key(KEYS["clock_wait"], room=room, participant=participant)
 
 
 def all_clock_waits_key(room: str) -> str:
     """Every participant's wait requests: ``space-sim/<room>/clock/wait/*``."""
-    return f"space-sim/{_chunk('room', room)}/clock/wait/*"
+    return _key(KEYS["clock_wait"], "participant", room=room)
 
 
 class KeyInfo(NamedTuple):
@@ -152,233 +192,87 @@ class KeyInfo(NamedTuple):
     id: str | None
 
 
-_KEY_FORMS = {
-    ("cameras", "observations"): "observations",
-    ("cameras", "status"): "camera_status",
-    ("cameras", "preview"): "preview",
-    ("robots", "position"): "position",
-}
-_ROOM_KEY_FORMS = {  # keys naming a room only: (prefix, the parts after the room) -> kind
-    ("space", "fusion/status"): "fusion_status",
-    ("space", "sim/truth"): "truth",
-    ("space-sim", "clock/grant"): "clock_grant",
-}
+def _key_regex(expression: str) -> re.Pattern[str]:
+    parts = _PART.split(expression)  # text, name, text, name, ..., text
+    pieces = [re.escape(p) if i % 2 == 0 else f"({_ID.pattern})" for i, p in enumerate(parts)]
+    return re.compile("".join(pieces))
+
+
+_KEY_REGEXES = tuple((kind, _key_regex(expression)) for kind, expression in KEYS.items())
 
 
 def parse_key(key: str) -> KeyInfo:
     """Split a concrete key of this registry; MessageError(invalid_field) for any other key."""
-    parts = key.split("/")
-    if len(parts) >= 2 and _ID.fullmatch(parts[1]):
-        kind = _ROOM_KEY_FORMS.get((parts[0], "/".join(parts[2:])))
-        if kind is not None:
-            return KeyInfo(kind, parts[1], None)
-        if len(parts) == 5 and parts[0] == "space" and (parts[2], parts[4]) in _KEY_FORMS:
-            if _ID.fullmatch(parts[3]):
-                return KeyInfo(_KEY_FORMS[parts[2], parts[4]], parts[1], parts[3])
-        if len(parts) == 5 and parts[0] == "space-sim" and parts[2:4] == ["clock", "wait"]:
-            if _ID.fullmatch(parts[4]):
-                return KeyInfo("clock_wait", parts[1], parts[4])
+    if isinstance(key, str):
+        for kind, regex in _KEY_REGEXES:
+            match = regex.fullmatch(key)
+            if match is not None:
+                return KeyInfo(kind, match[1], match[2] if regex.groups > 1 else None)
     raise MessageError("invalid_field", f"{key!r} is not a key of the space registry", "key")
 
 
 # ----------------------------------------------------------------------------- value checks
 
-_Check = Callable[[Any, str], Any]
+# The checks are the validator kit's (space.validate): each validates and normalises a value
+# (numpy in, plain floats and tuples out), raising Invalid, and carries its JSON Schema.
+_Check = validate.Check
+_float = validate.number
+_non_negative_float = validate.non_negative(validate.number)
+_positive_float = validate.positive(validate.number)
+_uint = validate.non_negative(validate.whole_number)
+_bool = validate.boolean
+_str = validate.string
+_id = validate.identifier
+_optional = validate.optional
+_list = validate.array
+_state = validate.one_of(CAMERA_STATES)
+_flag = validate.matching(_FLAG, "a flag name (lower case, '_')")
+_vec3 = validate.with_schema(
+    validate.vector(3), {"$ref": "#/$defs/vec3"}, {"vec3": validate.json_schema(validate.vector(3))}
+)
+_mat3 = validate.array(_vec3, 3, noun="rows of 3 numbers")
+_count_map = validate.mapping(_uint, "an object of counts")
+_exposures = validate.array(_positive_float, min_length=1, noun="exposures")
 
 
-def _bad(path: str, what: str, value: Any) -> MessageError:
-    text = repr(value)
-    shown = text if len(text) <= 40 else type(value).__name__
-    return MessageError("invalid_field", f"expected {what}, got {shown}", path)
-
-
-def _plain(value: Any) -> Any:
-    """numpy arrays and scalars as Python lists and numbers (duck-typed: no numpy import)."""
-    tolist = getattr(value, "tolist", None)
-    return tolist() if tolist is not None and not isinstance(value, list | tuple) else value
-
-
-def _float(value: Any, path: str) -> float:
-    if type(value) is float and value - value == 0.0:  # finite (inf - inf and NaN are NaN)
-        return value
-    value = _plain(value)
-    if type(value) is float:
-        if math.isfinite(value):
-            return value
-        raise MessageError("non_finite", f"{value} is not a finite number", path)
-    if type(value) is int:
-        return float(value)
-    raise _bad(path, "a number", value)
-
-
-def _non_negative_float(value: Any, path: str) -> float:
-    number = _float(value, path)
-    if number < 0:
-        raise _bad(path, "a number >= 0", value)
-    return number
-
-
-def _positive_float(value: Any, path: str) -> float:
-    number = _float(value, path)
-    if number <= 0:
-        raise _bad(path, "a number > 0", value)
-    return number
-
-
-def _optional(check: _Check) -> _Check:
-    def optional(value: Any, path: str) -> Any:
-        return None if value is None else check(value, path)
-
-    return optional
-
-
-def _uint(value: Any, path: str) -> int:
-    if type(value) is int and value >= 0:
-        return value
-    value = _plain(value)
-    if type(value) is float and value.is_integer():
-        value = int(value)
-    if type(value) is not int or value < 0:
-        raise _bad(path, "an integer >= 0", value)
-    return value
-
-
-def _bool(value: Any, path: str) -> bool:
-    if value is True or value is False:
-        return value
-    value = _plain(value)
-    if type(value) is not bool:
-        raise _bad(path, "true or false", value)
-    return value
-
-
-def _str(value: Any, path: str) -> str:
-    if type(value) is not str:
-        raise _bad(path, "a string", value)
-    return value
-
-
-def _id(value: Any, path: str) -> str:
-    if type(value) is str and value in _KNOWN_IDS:
-        return value
-    if type(value) is not str or not _ID.fullmatch(value):
-        raise _bad(path, "an id (letters, digits, '_', '.', '-')", value)
-    if len(_KNOWN_IDS) < _KNOWN_IDS_MAX:
-        _KNOWN_IDS.add(value)
-    return value
-
-
-# A room has a few ids (room, cameras, robots, tracks) repeated in every message: each is
-# matched against _ID once.
-_KNOWN_IDS: set[str] = set()
-_KNOWN_IDS_MAX = 4096
-
-
-def _state(value: Any, path: str) -> str:
-    if value not in CAMERA_STATES:
-        raise _bad(path, f"one of {', '.join(CAMERA_STATES)}", value)
-    return value
-
-
-def _flag(value: Any, path: str) -> str:
-    if type(value) is not str or not _FLAG.fullmatch(value):
-        raise _bad(path, "a flag name (lower case, '_')", value)
-    return value
-
-
-def _list(item: _Check, length: int | None = None, what: str = "") -> _Check:
-    def check(value: Any, path: str) -> tuple:
-        value = _plain(value)
-        if not isinstance(value, list | tuple) or (length is not None and len(value) != length):
-            raise _bad(path, what or "an array", value)
-        try:  # items' paths are only spelt out for the error
-            return tuple([item(v, path) for v in value])
-        except MessageError:
-            return tuple(item(v, f"{path}[{i}]") for i, v in enumerate(value))
-
-    return check
-
-
-def _floats(length: int, what: str) -> _Check:
-    """``length`` finite numbers; a fast path for a tuple or list of Python floats."""
-    slow = _list(_float, length, what)
-
-    def check(value: Any, path: str) -> tuple:
-        if type(value) is not tuple and type(value) is not list:
-            value = _plain(value)
-        if (type(value) is tuple or type(value) is list) and len(value) == length:
-            if length == 3:  # the common case, unrolled
-                a, b, c = value
-                if type(a) is float and type(b) is float and type(c) is float:
-                    total = a + b + c  # finite unless an item is not (or it overflows)
-                    if total - total == 0.0:
-                        return (a, b, c)
-            elif all(type(v) is float for v in value):
-                total = sum(value)
-                if total - total == 0.0:
-                    return tuple(value)
-        return slow(value, path)
-
-    return check
-
-
-def _mat3(value: Any, path: str) -> tuple:
-    """3 rows of 3 finite numbers; numpy (3, 3) arrays come in as nested lists."""
-    if type(value) is not tuple and type(value) is not list:
-        value = _plain(value)
-    if (type(value) is tuple or type(value) is list) and len(value) == 3:
-        try:
-            return (_vec3(value[0], path), _vec3(value[1], path), _vec3(value[2], path))
-        except MessageError:
-            pass
-    return _mat3_slow(value, path)
-
-
-_vec3 = _floats(3, "3 numbers")
-_mat3_slow = _list(_vec3, 3, "3 rows of 3 numbers")
-
-
-def _unit3(value: Any, path: str) -> tuple[float, ...]:
-    vector = _vec3(value, path)
+def _unit3(value: Any) -> tuple[float, ...]:
+    vector = _vec3(value)
     a, b, c = vector
     norm = math.sqrt(a * a + b * b + c * c)
     if abs(norm - 1.0) > _UNIT_TOLERANCE:
-        raise MessageError("invalid_field", f"expected a unit vector, its norm is {norm:.9g}", path)
+        raise validate.Invalid(f"expected a unit vector, its norm is {norm:.9g}")
     return vector
 
 
-def _count_map(value: Any, path: str) -> Mapping[str, int]:
-    if not isinstance(value, Mapping):
-        raise _bad(path, "an object of counts", value)
-    return MappingProxyType({_str(k, path): _uint(v, f"{path}.{k}") for k, v in value.items()})
+validate.with_schema(_unit3, validate.json_schema(_vec3), validate.json_defs(_vec3))
 
 
-def _exposures(value: Any, path: str) -> tuple[float, ...]:
-    exposures = _list(_positive_float)(value, path)
-    if not exposures:
-        raise _bad(path, "at least one exposure", value)
-    return exposures
+def _message_error(bad: validate.Invalid, name: str) -> MessageError:
+    reason = "non_finite" if bad.reason == "non_finite" else "invalid_field"
+    return MessageError(reason, bad.what, f"{name}{bad.suffix}")
 
 
 class _Validated:
     """Base of the message dataclasses: ``_checks`` maps each field to its check, which
-    validates and normalises the value (run on construction and so on decode)."""
+    validates and normalises the value (run on construction and so on decode); ``_docs``
+    describes fields in the JSON Schema, ``_description`` the message (``{kind}`` names a key
+    of KEYS as documentation writes it)."""
 
     _checks: ClassVar[dict[str, _Check]]
+    _docs: ClassVar[dict[str, str]] = {}
+    _description: ClassVar[str] = ""
 
     def __post_init__(self) -> None:
         values = self.__dict__  # frozen: only attribute assignment is refused
         for name, check in self._checks.items():
-            values[name] = check(values[name], name)
+            try:
+                values[name] = check(values[name])
+            except validate.Invalid as bad:
+                raise _message_error(bad, name) from None
         self._check_consistency()
 
     def _check_consistency(self) -> None:
         """Rules that tie several fields together (override where there are some)."""
-
-
-def _prefixed(prefix: str, error: MessageError) -> MessageError:
-    path = f"{prefix}.{error.field}" if error.field else prefix
-    return MessageError(error.reason, error.detail, path)
 
 
 # ----------------------------------------------------------------------------- message types
@@ -403,6 +297,25 @@ class Spot(_Validated):
     current_ma: float
     flags: tuple[str, ...] = ()
 
+    _docs: ClassVar[dict[str, str]] = {
+        "u_px": "Sub-pixel column of the spot centre in the (distorted) image, px.",
+        "v_px": "Sub-pixel row of the spot centre, px.",
+        "sigma_px": "Standard deviation of the centre, px.",
+        "ray_world": "Unit direction from the camera centre towards the spot, room frame (Z up).",
+        "theta_c_rad": "Angle between the ray and the optical axis, rad.",
+        "slope": "Fitted slope of accumulated irradiance E_r against exposure, linear units per s.",
+        "slope_residual": "RMS residual of that fit, linear units.",
+        "distance_m": (
+            "Radiometric camera-IRED distance, m (on-axis equivalent for the emitter); null when "
+            "there is no estimate."
+        ),
+        "sigma_m": "Standard deviation of distance_m, m; null exactly when distance_m is null.",
+        "current_ma": "IRED drive current assumed for the estimate, mA.",
+        "flags": (
+            "saturated, clipped, low_signal, no_estimate, merged, background_changed, or later "
+            "additions."
+        ),
+    }
     _checks: ClassVar[dict[str, _Check]] = {
         "u_px": _float,
         "v_px": _float,
@@ -424,22 +337,31 @@ class Spot(_Validated):
             )
 
 
+def _def_name(cls: type) -> str:
+    """A nested message's name in the schemas' ``$defs``: ``TruePosition`` -> ``true_position``."""
+    return re.sub(r"(?<!^)([A-Z])", r"_\1", cls.__name__).lower()
+
+
 def _objects(cls: type, what: str) -> _Check:
     """Check of an array of nested ``cls`` objects (given as such or as JSON objects)."""
 
-    def check(value: Any, path: str) -> tuple:
-        value = _plain(value)
+    def check(value: Any) -> tuple:
+        value = validate.plain(value)
         if not isinstance(value, list | tuple):
-            raise _bad(path, what, value)
+            raise validate.Invalid(f"expected {what}, got {validate.describe(value)}")
         out = []
         for index, item in enumerate(value):
             try:
                 out.append(item if isinstance(item, cls) else _build(cls, item))
             except MessageError as error:
-                raise _prefixed(f"{path}[{index}]", error) from None
+                path = f"[{index}].{error.field}" if error.field else f"[{index}]"
+                reason = "non_finite" if error.reason == "non_finite" else "invalid"
+                raise validate.Invalid(error.detail, path, reason) from None
         return tuple(out)
 
-    return check
+    name = _def_name(cls)
+    schema = {"type": "array", "items": {"$ref": f"#/$defs/{name}"}}
+    return validate.with_schema(check, schema, {name: cls})
 
 
 @dataclass(frozen=True)
@@ -458,6 +380,21 @@ class Observation(_Validated):
     spots: tuple[Spot, ...]
     schema: str = field(default="space.observation/1", init=False)
 
+    _description: ClassVar[str] = (
+        "What one camera saw in one exposure bracket. Published on {observations}. SI units; "
+        "timestamps in integer nanoseconds. Readers ignore unknown fields (later minor versions "
+        "only add optional fields)."
+    )
+    _docs: ClassVar[dict[str, str]] = {
+        "sequence": "Bracket counter of this camera node, from 0.",
+        "timestamp_ns": (
+            "Capture time at mid-bracket, ns since the Unix epoch (or since the start of a "
+            "simulation)."
+        ),
+        "reference_exposure_s": "Reference exposure t_r, s.",
+        "exposures_s": "Exposures t_n compared with t_r in this bracket, s.",
+        "adapted": "True when t_n were changed because spots saturated or were too dim.",
+    }
     _checks: ClassVar[dict[str, _Check]] = {
         "room": _id,
         "camera": _id,
@@ -486,6 +423,17 @@ class CameraStatus(_Validated):
     source: str
     schema: str = field(default="space.camera_status/1", init=False)
 
+    _description: ClassVar[str] = (
+        "Health of one camera node, about once a second, on {camera_status}. Readers ignore "
+        "unknown fields."
+    )
+    _docs: ClassVar[dict[str, str]] = {
+        "frames": "Frames captured since the node started.",
+        "brackets": "Brackets processed since the node started.",
+        "errors": "Errors since the node started.",
+        "last_error": "One-line text of the last error, or null.",
+        "source": "Description of the frame source.",
+    }
     _checks: ClassVar[dict[str, _Check]] = {
         "room": _id,
         "camera": _id,
@@ -516,6 +464,17 @@ class Position(_Validated):
     identity_bound: bool
     schema: str = field(default="space.position/1", init=False)
 
+    _description: ClassVar[str] = (
+        "A fused robot IRED position on {position}, also answered by the fusion node's queryable "
+        "on {all_positions}. Room frame: metres, Z up. Readers ignore unknown fields."
+    )
+    _docs: ClassVar[dict[str, str]] = {
+        "robot": "Robot id from the room config once the identity is bound, track-<track> before.",
+        "track": "Track number in the fusion node.",
+        "timestamp_ns": "Time the estimate refers to, ns.",
+        "covariance_m2": "3x3 covariance of position_m, m^2, rows.",
+        "cameras": "Cameras whose observations went into this estimate.",
+    }
     _checks: ClassVar[dict[str, _Check]] = {
         "room": _id,
         "robot": _id,
@@ -553,6 +512,21 @@ class FusionStatus(_Validated):
     missing_cameras: tuple[str, ...]
     schema: str = field(default="space.fusion_status/1", init=False)
 
+    _description: ClassVar[str] = (
+        "Health of the fusion node on {fusion_status}. Readers ignore unknown fields."
+    )
+    _docs: ClassVar[dict[str, str]] = {
+        "observations_per_s": "Observations processed per second over the last status period.",
+        "positions_per_s": "Positions published per second over the last status period.",
+        "tracks": "Live tracks.",
+        "dropped": (
+            "Messages dropped since start, by reason (malformed_json, unknown_schema, "
+            "unsupported_version, invalid_field, non_finite, unknown_camera, stale_timestamp, "
+            "...)."
+        ),
+        "cameras": "Per camera id, timestamp_ns of its last observation.",
+        "missing_cameras": "Configured cameras silent for longer than the camera timeout.",
+    }
     _checks: ClassVar[dict[str, _Check]] = {
         "room": _id,
         "timestamp_ns": _uint,
@@ -572,6 +546,10 @@ class TruePosition(_Validated):
     robot: str
     position_m: tuple[float, float, float]
 
+    _docs: ClassVar[dict[str, str]] = {
+        "robot": "Robot id from the room config.",
+        "position_m": "True IRED position, room frame, m.",
+    }
     _checks: ClassVar[dict[str, _Check]] = {"robot": _id, "position_m": _vec3}
 
 
@@ -586,6 +564,16 @@ class Truth(_Validated):
     robots: tuple[TruePosition, ...]
     schema: str = field(default="space.truth/1", init=False)
 
+    _description: ClassVar[str] = (
+        "A simulated room's ground truth on {truth}: every robot's true IRED position at "
+        "timestamp_ns, on the room's clock. Only simulators publish it (space demo); viewers draw "
+        "it beside the fused positions, the estimator never reads it. Room frame: metres, Z up. "
+        "Readers ignore unknown fields."
+    )
+    _docs: ClassVar[dict[str, str]] = {
+        "timestamp_ns": "Time the positions hold at, ns on the room's clock.",
+        "robots": "One entry per robot, each robot once.",
+    }
     _checks: ClassVar[dict[str, _Check]] = {
         "room": _id,
         "timestamp_ns": _uint,
@@ -609,6 +597,15 @@ class ClockGrant(_Validated):
     granted_ns: int
     schema: str = field(default="space.sim_grant/1", init=False)
 
+    _description: ClassVar[str] = (
+        "A simulated room's clock on {clock_grant}: the conductor lets simulated time run up to "
+        "granted_ns once every simulated camera has asked for at least that much "
+        "(space.sim_wait/1); repeated about twice a second. Outside {room}: it coordinates a "
+        "simulated room's processes and is not recorded. Readers ignore unknown fields."
+    )
+    _docs: ClassVar[dict[str, str]] = {
+        "granted_ns": "Simulated time granted so far, ns on the room's clock; it never goes back.",
+    }
     _checks: ClassVar[dict[str, _Check]] = {"granted_ns": _uint}
 
 
@@ -621,6 +618,15 @@ class ClockWait(_Validated):
     waiting_ns: int | None
     schema: str = field(default="space.sim_wait/1", init=False)
 
+    _description: ClassVar[str] = (
+        "A participant of a simulated room's clock (a simulated camera) on {clock_wait}: it is "
+        "blocked until the clock grants waiting_ns (space.sim_grant/1); repeated while it waits. "
+        "null: it is leaving and is no longer waited for. Readers ignore unknown fields."
+    )
+    _docs: ClassVar[dict[str, str]] = {
+        "participant": "The participant's id (a camera id of the room).",
+        "waiting_ns": "Simulated time it waits for, ns on the room's clock; null when leaving.",
+    }
     _checks: ClassVar[dict[str, _Check]] = {
         "participant": _id,
         "waiting_ns": _optional(_uint),
@@ -681,7 +687,9 @@ def _build(cls: type, data: Any) -> Any:
     """A ``cls`` from its JSON object: each field checked once, straight from ``data`` (the
     dataclass constructor would set every field and then ``__post_init__`` set it again)."""
     if not isinstance(data, dict):
-        raise _bad("", "a JSON object", data)
+        raise MessageError(
+            "invalid_field", f"expected a JSON object, got {validate.describe(data)}"
+        )
     checks = cls._checks
     values = {}
     for name, default in _init_fields(cls):
@@ -692,7 +700,10 @@ def _build(cls: type, data: Any) -> Any:
         else:
             raise MessageError("invalid_field", "missing required field", name)
         check = checks.get(name)
-        values[name] = value if check is None else check(value, name)
+        try:
+            values[name] = value if check is None else check(value)
+        except validate.Invalid as bad:
+            raise _message_error(bad, name) from None
     msg = object.__new__(cls)
     msg.__dict__.update(values)
     msg.__dict__.update(_fixed_fields(cls))
@@ -815,6 +826,76 @@ def decode(payload: bytes | bytearray | memoryview | str, expected: type[M] | No
 
 # ----------------------------------------------------------------------------- JSON Schemas
 
+_DRAFT = "https://json-schema.org/draft/2020-12/schema"
+
+
+def _documented_keys() -> dict[str, str]:
+    """The keys a schema's description may name: each kind of KEYS, ``all_positions`` and
+    ``room``, as documentation writes them."""
+    keys = {kind: key_pattern(kind) for kind in KEYS}
+    keys["all_positions"] = keys["position"].replace("<robot>", "*")
+    keys["room"] = _PART.sub(r"<\1>", ROOM_KEY)
+    return keys
+
+
+def _object_schema(cls: type, defs: dict[str, Any]) -> dict[str, Any]:
+    """The JSON Schema of a message class's object (its ``schema`` field aside); the
+    ``$defs`` its fields refer to are added to ``defs``."""
+    required = [name for name, default in _init_fields(cls) if default is MISSING]
+    properties: dict[str, Any] = {}
+    for name, check in cls._checks.items():
+        properties[name] = validate.json_schema(check)
+        if name in cls._docs:
+            properties[name]["description"] = cls._docs[name]
+        for def_name, definition in validate.json_defs(check).items():
+            if def_name not in defs:
+                defs[def_name] = None  # its place, before what it refers to
+                is_class = isinstance(definition, type)
+                defs[def_name] = _object_schema(definition, defs) if is_class else definition
+    return {"type": "object", "required": required, "properties": properties}
+
+
+def generate_schema(msg_type: type | str) -> dict[str, Any]:
+    """The JSON Schema (draft 2020-12) of a message class or type name, made from its fields,
+    their checks and their descriptions: what ships in ``space/schemas/``."""
+    cls = MESSAGE_TYPES.get(msg_type, msg_type) if isinstance(msg_type, str) else msg_type
+    if cls not in MESSAGE_TYPES.values():
+        raise MessageError("unknown_schema", f"no schema for {msg_type!r}")
+    name = _type_name(cls)
+    short = name.split(".", 1)[1]
+    defs: dict[str, Any] = {}
+    body = _object_schema(cls, defs)
+    pattern = f"^{re.escape(name)}/{SUPPORTED_MAJOR}(\\.[0-9]+)?$"
+    doc = {
+        "$schema": _DRAFT,
+        "$id": f"urn:space:schema:{short}:{SUPPORTED_MAJOR}",
+        "title": f"{name}/{SUPPORTED_MAJOR}",
+        "description": cls._description.format(**_documented_keys()),
+        "type": "object",
+        "required": ["schema", *body["required"]],
+        "properties": {"schema": {"type": "string", "pattern": pattern}, **body["properties"]},
+    }
+    if defs:
+        doc["$defs"] = defs
+    return doc
+
+
+def schema_text(msg_type: type | str) -> str:
+    """:func:`generate_schema` as the text of its file."""
+    return json.dumps(generate_schema(msg_type), indent=2, ensure_ascii=False) + "\n"
+
+
+def write_schemas(folder: str | Path) -> list[Path]:
+    """Write every message type's generated JSON Schema into ``folder``; returns the files."""
+    out = Path(folder)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for name, file_name in SCHEMA_FILES.items():
+        path = out / file_name
+        path.write_text(schema_text(name), encoding="utf-8")
+        written.append(path)
+    return written
+
 
 def schema_document(msg_type: type | str) -> dict[str, Any]:
     """The shipped JSON Schema (draft 2020-12) of a message class or type name."""
@@ -823,3 +904,19 @@ def schema_document(msg_type: type | str) -> dict[str, Any]:
         raise MessageError("unknown_schema", f"no schema file for {name!r}")
     text = resources.files("space").joinpath("schemas", SCHEMA_FILES[name]).read_text("utf-8")
     return json.loads(text)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m space.messages --write-schemas DIR``: write the generated JSON Schemas."""
+    parser = argparse.ArgumentParser(
+        prog="python -m space.messages", description="Write the messages' JSON Schema files."
+    )
+    parser.add_argument("--write-schemas", metavar="DIR", required=True, type=Path)
+    args = parser.parse_args(argv)
+    for path in write_schemas(args.write_schemas):
+        print(path)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

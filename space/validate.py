@@ -74,7 +74,7 @@ def json_defs(check: Check) -> dict[str, Any]:
     return dict(getattr(check, "json_defs", {}))
 
 
-def _plain(value: Any) -> Any:
+def plain(value: Any) -> Any:
     """numpy arrays and scalars as Python lists and numbers (duck-typed: no numpy import)."""
     tolist = getattr(value, "tolist", None)
     return tolist() if tolist is not None and not isinstance(value, list | tuple) else value
@@ -87,7 +87,7 @@ def number(value: Any) -> float:
     """A finite number (an integer becomes a float); not a boolean."""
     if type(value) is float and value - value == 0.0:  # finite (inf - inf and NaN are NaN)
         return value
-    value = _plain(value)
+    value = plain(value)
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise Invalid(f"expected a number, got {describe(value)}")
     if not math.isfinite(value):
@@ -99,7 +99,7 @@ def integer(value: Any) -> int:
     """An integer (not a boolean, not a float)."""
     if type(value) is int:
         return value
-    value = _plain(value)
+    value = plain(value)
     if isinstance(value, bool) or not isinstance(value, int):
         raise Invalid(f"expected an integer, got {describe(value)}")
     return int(value)
@@ -109,7 +109,7 @@ def whole_number(value: Any) -> int:
     """An integer, or a float with an integral value (JSON writers may write ``5.0``)."""
     if type(value) is int:
         return value
-    value = _plain(value)
+    value = plain(value)
     if type(value) is float and value.is_integer():
         return int(value)
     return integer(value)
@@ -119,7 +119,7 @@ def boolean(value: Any) -> bool:
     """``true`` or ``false``."""
     if value is True or value is False:
         return value
-    value = _plain(value)
+    value = plain(value)
     if type(value) is not bool:
         raise Invalid(f"expected true or false, got {describe(value)}")
     return value
@@ -240,7 +240,7 @@ def array(
     many, ``min_length``: at least; ``noun`` names the items in a length error."""
 
     def check(value: Any) -> tuple:
-        value = _plain(value)
+        value = plain(value)
         if not isinstance(value, list | tuple):
             raise Invalid(f"expected an array, got {describe(value)}")
         if length is not None and len(value) != length:

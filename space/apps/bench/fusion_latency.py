@@ -23,7 +23,15 @@ import numpy as np
 from space.apps.replay import code_period_ns
 from space.config import RoomConfig, ZenohSettings, dump_room
 from space.errors import SpaceError
-from space.messages import Observation, Position, decode, encode, fusion_status_key
+from space.messages import (
+    Observation,
+    Position,
+    all_positions_key,
+    bench_relay_key,
+    decode,
+    encode,
+    fusion_status_key,
+)
 from space.processes import free_port
 from space.realtime import current_scheduling, realtime_priority, use_realtime_priority
 
@@ -33,7 +41,7 @@ LATENCY_PRIORITY = 10  # SCHED_FIFO priority of the latency part's processes and
 
 def relay_key(room: str) -> str:
     """Where the relay baseline republishes observations."""
-    return f"space/{room}/bench/relay"
+    return bench_relay_key(room)
 
 
 def relay_main(endpoint: str, room: str, priority: int = 0) -> None:
@@ -215,7 +223,7 @@ def run_latency(
         legs = {
             "node": _Leg(
                 ("-m", "space.nodes.fusion", "--config", str(config), "--log-level", "WARNING"),
-                f"space/{room.room}/robots/*/position",
+                all_positions_key(room.room),
                 Position,
                 fusion_status_key(room.room),
             ),
