@@ -110,3 +110,25 @@ def test_offaxis_models():
     assert float(pattern(0.0)) == 1.0 and float(pattern(np.radians(100))) == 0.0
     with pytest.raises(CalibrationError, match="half-angle"):
         EmitterPattern.from_half_angle(95.0)
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (
+            lambda s: s.replace("roi_px = 64", 'roi_px = "big"'),
+            r"\[radiometric\]\.roi_px: expected",
+        ),
+        (
+            lambda s: s.replace("subtract_background = false", 'subtract_background = "no"'),
+            r"\[radiometric\]\.subtract_background: expected true or false",
+        ),
+        (lambda s: s.replace("bits = 8", "bits = 8.0"), r"\[response\]\.bits: expected an integer"),
+    ],
+)
+def test_typed_reads_name_the_section_and_key(tmp_path, edit, message):
+    path = write_calibration(tmp_path / "c.toml", _calib())
+    path.write_text(edit(path.read_text()))
+    with pytest.raises(CalibrationError, match=message) as info:
+        read_calibration(path)
+    assert str(info.value).startswith(str(path)) and "\n" not in str(info.value)

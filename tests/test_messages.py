@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+from importlib import resources
 
 import jsonschema
 import numpy as np
@@ -15,6 +16,8 @@ from hypothesis import strategies as st
 from space.messages import (
     DECODE_REASONS,
     KEY_MESSAGE_TYPES,
+    KEYS,
+    SCHEMA_FILES,
     CameraStatus,
     ClockGrant,
     ClockWait,
@@ -29,18 +32,23 @@ from space.messages import (
     all_clock_waits_key,
     all_observations_key,
     all_positions_key,
+    bench_relay_key,
     camera_status_key,
     clock_grant_key,
     clock_wait_key,
     decode,
     encode,
     fusion_status_key,
+    generate_schema,
+    key_pattern,
+    main,
     observations_key,
     parse_key,
     position_key,
     preview_key,
     room_key,
     schema_document,
+    schema_text,
     to_json_object,
     truth_key,
 )
@@ -239,6 +247,19 @@ def test_keys_refuse_ids_that_would_break_the_key() -> None:
             observations_key("demo", bad)
 
 
+def test_every_key_of_the_table_parses_back_to_its_kind() -> None:
+    for kind, expression in KEYS.items():
+        ids = {name: f"x{i}" for i, name in enumerate(("room", "camera", "robot", "participant"))}
+        key = expression.format(**ids)
+        info = parse_key(key)
+        assert info.kind == kind and info.room == "x0"
+        assert (info.id is None) == (expression.count("{") == 1)
+    assert key_pattern("clock_wait") == "space-sim/<room>/clock/wait/<participant>"
+    assert bench_relay_key("demo") == "space/demo/bench/relay"
+    with pytest.raises(MessageError, match="not a key of the space registry"):
+        parse_key(bench_relay_key("demo"))
+
+
 def test_parse_key_inverts_the_key_functions() -> None:
     assert parse_key(observations_key("demo", "cam1")) == ("observations", "demo", "cam1")
     assert parse_key(camera_status_key("r", "c")).kind == "camera_status"
@@ -430,6 +451,23 @@ def test_schema_files_and_dataclasses_agree_on_fields(cls: type) -> None:
         assert set(item_schema["required"]) == {
             f.name for f in item_fields if f.default is dataclasses.MISSING
         }
+
+
+@pytest.mark.parametrize("name", sorted(SCHEMA_FILES))
+def test_shipped_schema_files_are_the_generated_ones(name: str) -> None:
+    """Regenerate with ``python -m space.messages --write-schemas space/schemas``."""
+    shipped = resources.files("space").joinpath("schemas", SCHEMA_FILES[name]).read_text("utf-8")
+    assert shipped == schema_text(name)
+    assert schema_document(name) == generate_schema(name)
+
+
+def test_write_schemas_command_writes_every_file(tmp_path, capsys) -> None:
+    assert main(["--write-schemas", str(tmp_path / "out")]) == 0
+    written = sorted(p.name for p in (tmp_path / "out").iterdir())
+    assert written == sorted(SCHEMA_FILES.values())
+    assert len(capsys.readouterr().out.splitlines()) == len(SCHEMA_FILES)
+    with pytest.raises(MessageError, match="no schema"):
+        generate_schema("space.teleport")
 
 
 def test_schema_files_reject_what_decode_rejects() -> None:
