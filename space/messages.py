@@ -230,7 +230,11 @@ _flag = validate.matching(_FLAG, "a flag name (lower case, '_')")
 _vec3 = validate.with_schema(
     validate.vector(3), {"$ref": "#/$defs/vec3"}, {"vec3": validate.json_schema(validate.vector(3))}
 )
-_mat3 = validate.array(_vec3, 3, noun="rows of 3 numbers")
+_mat3 = validate.with_schema(
+    validate.matrix(3, 3),
+    {"type": "array", "items": validate.json_schema(_vec3), "minItems": 3, "maxItems": 3},
+    validate.json_defs(_vec3),
+)
 _count_map = validate.mapping(_uint, "an object of counts")
 _exposures = validate.array(_positive_float, min_length=1, noun="exposures")
 

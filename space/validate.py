@@ -76,6 +76,8 @@ def json_defs(check: Check) -> dict[str, Any]:
 
 def plain(value: Any) -> Any:
     """numpy arrays and scalars as Python lists and numbers (duck-typed: no numpy import)."""
+    if type(value) is tuple or type(value) is list:
+        return value
     tolist = getattr(value, "tolist", None)
     return tolist() if tolist is not None and not isinstance(value, list | tuple) else value
 
@@ -185,10 +187,20 @@ def one_of(choices: Sequence[str]) -> Check:
     return with_schema(check, {"enum": list(choices)})
 
 
-def _bounded(check: Check, test: Callable[[Any], bool], what: str, schema: dict) -> Check:
+def _bounded(check: Check, low: float | None, high: float | None, what: str, schema: dict) -> Check:
+    """``check``'s number within [low, high] (None: unbounded; ``low`` excluded when the schema
+    says ``exclusiveMinimum``)."""
+    strict = "exclusiveMinimum" in schema
+    low_ = -math.inf if low is None else low
+    high_ = math.inf if high is None else high
+
+    integral = check is integer or check is whole_number
+
     def bounded(value: Any) -> Any:
+        if integral and type(value) is int and low_ < value <= high_:
+            return value
         result = check(value)
-        if not test(result):
+        if result > high_ or result < low_ or (strict and result == low_):
             raise Invalid(f"{what}, got {result}")
         return result
 
@@ -197,22 +209,18 @@ def _bounded(check: Check, test: Callable[[Any], bool], what: str, schema: dict)
 
 def positive(check: Check) -> Check:
     """``check``'s number, > 0."""
-    return _bounded(check, lambda x: x > 0, "must be positive", {"exclusiveMinimum": 0})
+    return _bounded(check, 0, None, "must be positive", {"exclusiveMinimum": 0})
 
 
 def non_negative(check: Check) -> Check:
     """``check``'s number, >= 0."""
-    return _bounded(check, lambda x: x >= 0, "must not be negative", {"minimum": 0})
+    return _bounded(check, 0, None, "must not be negative", {"minimum": 0})
 
 
 def in_range(check: Check, low: float, high: float, what: str = "") -> Check:
     """``check``'s number in [low, high]; ``what`` replaces ``must be low to high``."""
-    return _bounded(
-        check,
-        lambda x: low <= x <= high,
-        what or f"must be {low:g} to {high:g}",
-        {"minimum": low, "maximum": high},
-    )
+    what = what or f"must be {low:g} to {high:g}"
+    return _bounded(check, low, high, what, {"minimum": low, "maximum": high})
 
 
 def optional(check: Check) -> Check:
@@ -240,9 +248,10 @@ def array(
     many, ``min_length``: at least; ``noun`` names the items in a length error."""
 
     def check(value: Any) -> tuple:
-        value = plain(value)
-        if not isinstance(value, list | tuple):
-            raise Invalid(f"expected an array, got {describe(value)}")
+        if type(value) is not tuple and type(value) is not list:
+            value = plain(value)
+            if not isinstance(value, list | tuple):
+                raise Invalid(f"expected an array, got {describe(value)}")
         if length is not None and len(value) != length:
             raise Invalid(f"expected {length} {noun}, got {len(value)}")
         if len(value) < min_length:
@@ -272,10 +281,34 @@ def vector(length: int) -> Check:
 
     def check(value: Any) -> tuple:
         if (type(value) is tuple or type(value) is list) and len(value) == length:
-            if all(type(v) is float for v in value):
-                total = sum(value)  # finite unless an item is not (or it overflows)
+            if length == 3:  # the common case, unrolled
+                a, b, c = value
+                if type(a) is float and type(b) is float and type(c) is float:
+                    total = a + b + c  # finite unless an item is not (or it overflows)
+                    if total - total == 0.0:
+                        return (a, b, c)
+            elif all(type(v) is float for v in value):
+                total = sum(value)
                 if total - total == 0.0:
                     return tuple(value)
+        return slow(value)
+
+    return with_schema(check, json_schema(slow))
+
+
+def matrix(rows: int, columns: int) -> Check:
+    """``rows`` rows of ``columns`` finite numbers (a numpy array comes in as nested lists)."""
+    row = vector(columns)
+    slow = array(row, rows, noun=f"rows of {columns} numbers")
+
+    def check(value: Any) -> tuple:
+        if type(value) is not tuple and type(value) is not list:
+            value = plain(value)
+        if (type(value) is tuple or type(value) is list) and len(value) == rows:
+            try:
+                return tuple([row(r) for r in value])
+            except Invalid:
+                pass
         return slow(value)
 
     return with_schema(check, json_schema(slow))
