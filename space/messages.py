@@ -20,7 +20,12 @@ nanoseconds. Schemas only grow by adding optional fields, so a reader accepts an
 ``space.<type>/1`` or ``/1.<minor>`` and ignores fields it does not know. Constructing a message
 validates and normalises it (numpy values become plain floats and tuples), so a message that
 exists is a valid one; :func:`decode` raises :class:`MessageError` whose ``reason`` is one of
-:data:`DECODE_REASONS`. JSON Schema files for other languages ship in ``space/schemas/``.
+:data:`DECODE_REASONS`. The field checks are the validator kit's (:mod:`space.validate`).
+
+One source per concept: the key expressions are the table :data:`KEYS`, from which the key
+functions and :func:`parse_key` are made; the JSON Schema files for other languages, shipped
+in ``space/schemas/``, are generated from the message classes (their fields, checks and
+``_docs``) by :func:`generate_schema` (``python -m space.messages --write-schemas DIR``).
 """
 
 from __future__ import annotations
