@@ -27,6 +27,7 @@ import numpy as np
 import tomli_w
 
 from space.errors import ConfigError
+from space.validate import ID_PATTERN as ID_PATTERN  # the room's ids (re-exported)
 from space.validate import (
     Invalid,
     Table,
