@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import queue
-import signal
 import sys
 import threading
 import time
@@ -35,7 +34,7 @@ from typing import Any
 
 from space.config import RoomConfig, load_room
 from space.messages import room_key
-from space.runtime import sparse
+from space.runtime import sparse, stop_on_signals
 from space.transport import Transport
 from space.viz import Recording, RoomLogger, Scene, Sinks, scene_from_room
 
@@ -206,8 +205,6 @@ def run(args: argparse.Namespace) -> int:
         flush_s=args.flush_s,
     )
     stop_event = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop_event.set())
     if args.duration_s is not None:
         timer = threading.Timer(args.duration_s, stop_event.set)
         timer.daemon = True
@@ -220,7 +217,7 @@ def run(args: argparse.Namespace) -> int:
             flush=True,
         )
 
-    with open_transport(room.zenoh) as transport:
+    with stop_on_signals(stop_event), open_transport(room.zenoh) as transport:
         stats = main(room, transport, sinks, stop_event=stop_event, on_ready=ready)
     kinds = ", ".join(f"{k} {v}" for k, v in sorted(stats.kinds.items())) or "nothing"
     print(f"recorded {stats.received} messages ({kinds}); dropped {stats.dropped}", flush=True)

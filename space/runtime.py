@@ -1,7 +1,8 @@
 """Running a process of the room: signals, logging set-up, sparse logging, one-line errors and
 exit codes, shared by every node and application so each behaves the same way.
 
-- :func:`stop_on_signals`: SIGINT and SIGTERM set a stop event while inside.
+- :func:`on_signals`, :func:`stop_on_signals`: SIGINT and SIGTERM call an action (set a stop
+  event) while inside.
 - :func:`setup_logging`: one format for every node's log lines.
 - :func:`sparse`: the rule for repeated events — log the 1st, 10th, 100th, then every 1000th.
 - :func:`run_module`: a module's own ``python -m`` entry; a user's mistake (``SpaceError``) is one
@@ -16,7 +17,7 @@ import signal
 import sys
 import threading
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager
 
 from space.errors import SpaceError
 
@@ -41,16 +42,22 @@ def setup_logging(level: str | int = "INFO", default: int = logging.INFO) -> Non
 
 
 @contextmanager
-def stop_on_signals(stop: threading.Event) -> Iterator[None]:
-    """SIGINT and SIGTERM set ``stop`` while inside (main thread only)."""
+def on_signals(action: Callable[[], object]) -> Iterator[None]:
+    """SIGINT and SIGTERM call ``action`` while inside (main thread only); the previous handlers
+    come back on the way out."""
     previous = {}
     for sig in (signal.SIGINT, signal.SIGTERM):
-        previous[sig] = signal.signal(sig, lambda *_: stop.set())
+        previous[sig] = signal.signal(sig, lambda *_: action())
     try:
         yield
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+
+
+def stop_on_signals(stop: threading.Event) -> AbstractContextManager[None]:
+    """SIGINT and SIGTERM set ``stop`` while inside (main thread only)."""
+    return on_signals(stop.set)
 
 
 def run_guarded(prog: str, run: Callable[[], int | None]) -> int:

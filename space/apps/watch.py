@@ -11,15 +11,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import sys
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import TextIO
 
 from space.client import PositionStream, latest_positions, subscribe_positions
 from space.messages import Position, to_json_object
+from space.runtime import on_signals
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -38,18 +36,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def position_line(pos: Position) -> str:
     """One position as a compact JSON line (no newline)."""
     return json.dumps(to_json_object(pos), separators=(",", ":"))
-
-
-@contextmanager
-def _closed_on_signals(stream: PositionStream) -> Iterator[None]:
-    previous = {}
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        previous[sig] = signal.signal(sig, lambda *_: stream.close())
-    try:
-        yield
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
 
 
 def watch(stream: PositionStream, out: TextIO, count: int | None = None) -> int:
@@ -74,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
                 sys.stdout.write(position_line(pos) + "\n")
             sys.stdout.flush()
             return 0
-        with subscribe_positions(args.config, args.robot) as stream, _closed_on_signals(stream):
+        with subscribe_positions(args.config, args.robot) as stream, on_signals(stream.close):
             watch(stream, sys.stdout, args.count)
     except BrokenPipeError:  # the reader went away (e.g. `| head`): end quietly
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())

@@ -48,13 +48,16 @@ def relay_main(endpoint: str, room: str, priority: int = 0) -> None:
     """The baseline process: republish every observation of ``room`` unchanged, until
     SIGTERM; under ``SCHED_FIFO`` at ``priority`` as the fusion node is (0: normal)."""
     from space.messages import all_observations_key
+    from space.runtime import stop_on_signals
     from space.transport import open_transport
 
     if priority > 0:
         use_realtime_priority(priority)
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    with open_transport(ZenohSettings(mode="client", connect=(endpoint,))) as transport:
+    with (
+        stop_on_signals(stop),
+        open_transport(ZenohSettings(mode="client", connect=(endpoint,))) as transport,
+    ):
         out = relay_key(room)
         transport.publish(out, RELAY_HELLO)  # declare the publisher before the first observation
         transport.subscribe(all_observations_key(room), lambda k, p: transport.publish(out, p))
