@@ -70,7 +70,7 @@ def test_the_clock_speaks_the_registry_messages_the_demo_has_always_sent() -> No
 
 def test_a_malformed_clock_message_is_refused_in_one_line_and_moves_no_clock() -> None:
     bad = b'{"schema": "space.sim_grant/1", "granted_ns": -1}'
-    with pytest.raises(MessageError, match=r"granted_ns: expected an integer >= 0") as info:
+    with pytest.raises(MessageError, match=r"granted_ns: must not be negative") as info:
         decode(bad, ClockGrant)
     assert "\n" not in str(info.value)
     bus = LocalBus()
