@@ -92,9 +92,11 @@ def test_there_are_thirteen_photographs():
     assert [p.name for p in IMAGES] == [f"left{i:02d}.jpg" for i in range(1, 15) if i != 10]
 
 
+@pytest.mark.slow
 def test_every_board_is_found_and_reported(ours, opencv_sample):
     assert opencv_sample["missing"] == []
     assert sorted(ours["views"]) == [p.name for p in IMAGES]
+    assert ours["views"], "nothing to check"
     for name, (corners, rms_px, reason) in ours["views"].items():
         assert corners == BOARD[0] * BOARD[1], f"{name}: board not found"
         assert reason or 0 < rms_px < 0.5, f"{name}: {rms_px} px"
@@ -108,6 +110,7 @@ def test_every_board_is_found_and_reported(ours, opencv_sample):
     assert overall == pytest.approx(ours["toml"]["intrinsics"]["rms_px"], abs=2e-3)
 
 
+@pytest.mark.slow
 def test_fit_as_good_as_opencv_sample_and_agrees_with_it(ours, opencv_sample):
     k = ours["toml"]["intrinsics"]
     K = opencv_sample["K"]
@@ -119,6 +122,7 @@ def test_fit_as_good_as_opencv_sample_and_agrees_with_it(ours, opencv_sample):
     for name, (_, rms_px, reason) in ours["views"].items():
         print(f"  {name}: {rms_px:.3f} / {opencv_sample['per_view_px'][name]:.3f} {reason or ''}")
     assert k["rms_px"] <= 1.05 * opencv_sample["rms_px"]
+    assert theirs, "nothing to check"
     for p, v in theirs.items():
         assert k[p] == pytest.approx(v, rel=PARAM_REL_TOL), p
     assert len(k["distortion"]) == 5
@@ -128,6 +132,7 @@ def test_fit_as_good_as_opencv_sample_and_agrees_with_it(ours, opencv_sample):
     assert k["distortion"][0] < -0.1 and opencv_sample["distortion"][0] < -0.1
 
 
+@pytest.mark.slow
 def test_wrong_board_size_is_one_clear_line(tmp_path):
     """10x7 inner corners cannot be found on a 9x6 board (no sub-board either)."""
     for path in IMAGES[:3]:

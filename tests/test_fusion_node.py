@@ -112,6 +112,7 @@ def test_positions_are_published_bound_and_accurate_and_the_queryable_answers_th
     latest = latest_positions(h.room, transport=h.bus)
     assert set(latest) == {"alpha", "bravo", "charlie"}
     last_published = {pos.robot: pos for _, pos in h.positions}
+    assert latest, "nothing to check"
     for name, pos in latest.items():
         assert pos == last_published[name]
     only = latest_positions(h.room, "bravo", transport=h.bus)
@@ -310,6 +311,7 @@ def nearest_robot_m(room, pos: Position) -> float:
     return min(math.dist(pos.position_m, r.position_m(t_s)) for r in room.robots)
 
 
+@pytest.mark.slow
 def test_fusion_node_on_loopback_zenoh_fed_by_camera_nodes_serves_valid_positions(
     room_calibration, tmp_path: Path, capsys: pytest.CaptureFixture
 ) -> None:

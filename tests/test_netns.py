@@ -94,6 +94,7 @@ def hosts():
         assert not any(ns in _ip("netns", "list").stdout for ns in made.ns.values())
 
 
+@pytest.mark.slow
 def test_the_room_over_namespaced_hosts_gives_the_positions_it_gives_on_loopback(
     hosts: Hosts, room_calibration, tmp_path_factory: pytest.TempPathFactory
 ) -> None:
@@ -111,6 +112,7 @@ def test_the_room_over_namespaced_hosts_gives_the_positions_it_gives_on_loopback
     assert run.returncode == 0, run.stderr[-3000:]
     assert f"router on tcp/{SUBNET}.1:{PORT}" in run.stderr
     # Nothing but the namespaces' own addresses exists on these hosts (loopback is down).
+    assert hosts.ns, "nothing to check"
     for ns in hosts.ns.values():
         shown = _ip("-n", ns, "-o", "addr").stdout
         assert "127.0.0.1" not in shown and shown.count("inet ") == 1
@@ -130,6 +132,7 @@ def test_the_room_over_namespaced_hosts_gives_the_positions_it_gives_on_loopback
     assert run.summary["robots"]["alpha"]["identity_bound"]
 
 
+@pytest.mark.slow
 def test_cleanup_leaves_no_namespace_behind(hosts: Hosts) -> None:
     names = list(hosts.ns.values())
     hosts.remove()

@@ -83,6 +83,7 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> dict:
     return {"room": room, "rrd": rrd, "heard": heard.items, "counts": counts, **result}
 
 
+@pytest.mark.slow
 def test_recording_verifies_and_keeps_every_message_in_order(recorded: dict) -> None:
     done = rrd_verify(recorded["rrd"])
     assert done.returncode == 0, done.stderr
@@ -116,14 +117,20 @@ def test_read_back_positions_are_the_published_ones(recorded: dict) -> None:
 
 
 def test_capture_times_of_raw_messages_are_their_timestamps(recorded: dict) -> None:
-    for m in read_raw(recorded["rrd"]):
-        if m.key.endswith("/observations") and m.payload.endswith(b"}"):
-            assert m.timestamp_ns == decode(m.payload).timestamp_ns
+    observations = [
+        m
+        for m in read_raw(recorded["rrd"])
+        if m.key.endswith("/observations") and m.payload.endswith(b"}")
+    ]
+    assert observations, "the recording holds no observations"
+    for m in observations:
+        assert m.timestamp_ns == decode(m.payload).timestamp_ns
 
 
 # ----------------------------------------------------------------------------- SIGKILL
 
 
+@pytest.mark.slow
 def test_a_recorder_killed_with_sigkill_leaves_a_valid_file_holding_all_it_had_flushed(
     tmp_path: Path,
 ) -> None:
