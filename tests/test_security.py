@@ -104,8 +104,8 @@ def test_bench_security_refuses_every_attack_and_carries_every_flow() -> None:
     from space.apps.bench.security import format_security_bench, run_security_bench
 
     result = run_security_bench(attempts=2, latency_s=3.0)
-    assert result["sessions_joined"] == 0
-    assert result["messages_delivered"] == 0
+    assert result["sessions_joined"] == 0, result["sessions"]
+    assert result["messages_delivered"] == 0, result["messages"]
     assert set(result["sessions"]) == {
         "plain_tcp",
         "tls_without_client_certificate",
@@ -115,14 +115,16 @@ def test_bench_security_refuses_every_attack_and_carries_every_flow() -> None:
     assert all(v["attempts"] == 2 for v in result["messages"].values())
     assert len(result["messages"]) >= 12
     assert result["legitimate_all_delivered"], result["legitimate"]
-    assert result["router_refusals_logged"] >= 6  # every refused TLS handshake is logged
+    # every refused TLS handshake is logged
+    assert result["router_refusals_logged"] >= 6, result["router_refusal_example"]
     tcp, tls = result["latency"]["tcp"], result["latency"]["tls"]
     for leg in (tcp, tls):
-        assert leg["exit_code"] == 0
-        assert leg["p50_ms"] is not None and leg["received"]["samples"] > 50
-        assert leg["rmse_multi_m"] is not None and leg["rmse_multi_m"] < 0.005
-    # The same observations through the same node: security changes no position.
-    assert tls["rmse_multi_m"] == pytest.approx(tcp["rmse_multi_m"], rel=0.2)
+        assert leg["exit_code"] == 0, leg
+        assert leg["p50_ms"] is not None and leg["received"]["samples"] > 50, leg
+        assert leg["rmse_multi_m"] is not None and leg["rmse_multi_m"] < 0.005, leg
+    # The same observations through the same node: security changes no position (the order
+    # in which two cameras' observations of one instant arrive may vary a little).
+    assert tls["rmse_multi_m"] == pytest.approx(tcp["rmse_multi_m"], abs=0.0005)
     assert "tls_expired_certificate" in format_security_bench(result)
 
 
@@ -218,8 +220,9 @@ def test_federated_rooms_routers_link_over_tls_and_carry_each_rooms_own_keys(tmp
         ):
             viewer_b.subscribe("space/*/robots/*/position", lambda k, p: heard_b.append((k, p)))
             viewer_a.subscribe("space/**", lambda k, p: heard_a.append((k, p)))
-            deadline = time.monotonic() + 10
-            while not heard_b and time.monotonic() < deadline:
+            lab2 = ("space/lab2/cameras/cam0/observations", b"lab2")
+            deadline = time.monotonic() + 30
+            while not (heard_b and lab2 in heard_a) and time.monotonic() < deadline:
                 fusion_a.publish("space/demo/robots/alpha/position", b"demo")
                 camera_b.publish("space/demo/robots/alpha/position", b"forged")
                 camera_b.publish("space/lab2/cameras/cam0/observations", b"lab2")

@@ -12,8 +12,10 @@ through. Each attempt is repeated ``attempts`` times:
   sessions past it, as an intruder's program would);
 - **messages** that must not be delivered, from sessions that did join: a camera's credentials
   putting on another camera's observations, status and preview, on a robot's position, on the
-  fusion status and on the simulated clock; a client's and the recorder's putting anything; a
-  camera asking for positions;
+  fusion status and on the simulated clock (its session hears of the subscribers, so the puts
+  go out and the router drops them); a client's and the recorder's putting anything (their
+  sessions hear of no subscriber, so Zenoh does not even send these); a camera asking for
+  positions;
 - **legitimate flows**, which must all arrive: a camera's observations and status (at the
   fusion node's identity and the recorder), positions (at a client), the positions queryable
   (a client's query), the simulated clock (grant and wait);
@@ -102,6 +104,7 @@ CLIENT = "bench"
 MARK = b"bench-security "
 SETTLE_S = 0.5  # declarations reach the router and the sessions that need them
 WARMUP_S = 1.0  # latency counts from this far into a leg's traffic
+MATCH_S = 10.0  # how long a publisher may wait to hear of its subscribers (a loaded machine)
 
 
 def _room(base: RoomConfig, folder: Path, endpoint: str, secure: bool) -> RoomConfig:
@@ -261,14 +264,17 @@ def run_messages(room: RoomConfig, sessions: dict[str, Transport], counter: Tall
     out: dict[str, dict[str, int]] = {}
     forged = _forgeries(room)
     grant_heard = _heard(sessions[identity("camera", room.camera_ids[1])], clock_grant_key(r))
+    forged.append(("camera_on_clock_grant", identity("camera", room.camera_ids[0]),
+                   clock_grant_key(r)))  # fmt: skip
     time.sleep(SETTLE_S)
     for label, who, key in forged:
+        # A camera hears of the subscribers (the counter's, cam1's grant), so its forged puts
+        # do go out, to be dropped by the router; the recorder's and a client's sessions hear
+        # of none, and Zenoh does not even send theirs.
+        if who.startswith("camera:"):
+            sessions[who].wait_for_subscribers(key, MATCH_S)
         for _ in range(attempts):
             sessions[who].publish(key, MARK + label.encode())
-    for _ in range(attempts):
-        sessions[identity("camera", room.camera_ids[0])].publish(
-            clock_grant_key(r), MARK + b"camera_on_clock_grant"
-        )
     replies = sum(
         len(sessions[identity("camera", room.camera_ids[0])].get(all_positions_key(r), 0.2))
         for _ in range(attempts)
@@ -276,7 +282,7 @@ def run_messages(room: RoomConfig, sessions: dict[str, Transport], counter: Tall
     time.sleep(SETTLE_S)
     for label, _, _ in forged:
         out[label] = {"attempts": attempts, "delivered": counter.count(label)}
-    out["camera_on_clock_grant"] = {"attempts": attempts, "delivered": grant_heard()}
+    out["camera_on_clock_grant"]["delivered"] = grant_heard()
     out["camera_query_positions"] = {"attempts": attempts, "delivered": replies}
     return out
 
@@ -294,7 +300,6 @@ def run_legitimate(room: RoomConfig, sessions: dict[str, Transport], counter: Ta
     sim_wait = _heard(sessions["sim"], clock_wait_key(r, cam))
     answer = [(position_key(r, "alpha"), MARK + b"answer")]
     sessions["fusion"].declare_queryable(all_positions_key(r), lambda selector: answer)
-    time.sleep(SETTLE_S)
     flows = {
         "camera_observations": (as_cam, observations_key(r, cam)),
         "camera_status": (as_cam, camera_status_key(r, cam)),
@@ -303,8 +308,13 @@ def run_legitimate(room: RoomConfig, sessions: dict[str, Transport], counter: Ta
         "clock_wait": (as_cam, clock_wait_key(r, cam)),
     }
     for label, (who, key) in flows.items():
+        if not sessions[who].wait_for_subscribers(key, MATCH_S):
+            raise SpaceError(f"bench security: {who} heard of no subscriber of {key}")
         for _ in range(attempts):
             sessions[who].publish(key, MARK + label.encode())
+    deadline = time.monotonic() + MATCH_S  # the queryable's declaration reaches the router
+    while not sessions[client].get(all_positions_key(r), 0.5) and time.monotonic() < deadline:
+        pass
     queried = sum(len(sessions[client].get(all_positions_key(r), 1.0)) for _ in range(attempts))
     time.sleep(SETTLE_S)
     return {
