@@ -56,6 +56,7 @@ def score(synthetic: dict, wrap=None, *, baseline: bool = False) -> dict:
     return scorer.score.to_json()
 
 
+@pytest.mark.slow
 def test_scoring_sees_an_offset_and_a_swap_that_are_there(synthetic: dict) -> None:
     clean = score(synthetic, baseline=True)
     assert clean["rmse_multi_m"] < 0.005 and clean["identity_swaps"] == 0
@@ -81,6 +82,7 @@ def test_scoring_sees_an_offset_and_a_swap_that_are_there(synthetic: dict) -> No
     assert swaps["mislabelled_positions"] > 30
 
 
+@pytest.mark.slow
 def test_a_short_run_gives_every_figure_beside_its_baseline(tmp_path: Path) -> None:
     result = bench.run_fusion_bench(
         duration_s=6.0, single_s=4.0, latency_s=1.5, real_s=0.0, repeats=1, workdir=tmp_path

@@ -14,6 +14,7 @@ import pytest
 from space.apps.bench.paper import EXPERIMENT1_M, EXPERIMENT2_M, run_paper_bench
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("profile", "renderer", "limit1_pct", "limit2_pct"),
     [("paper", "main", 1.0, 2.5), ("paper", "alt", 1.0, 2.5), ("noise_free", "main", 0.1, 0.1)],

@@ -34,6 +34,7 @@ THETA = np.radians(np.linspace(0.0, 45.0, 24))
 
 
 @settings(max_examples=25, deadline=None)
+@pytest.mark.slow
 @given(
     a1=st.floats(-1.5, 0.0), a2=st.floats(-0.5, 0.5), s0=st.floats(0.01, 100.0),
 )  # fmt: skip
