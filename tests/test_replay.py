@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from space.apps.bench.recorder import publish_session, write_synthetic_room
 from space.apps.replay import (
@@ -21,6 +23,7 @@ from space.apps.replay import (
     code_period_ns,
     publish_recording,
     replay_offline,
+    restamp_shift_ns,
     run,
 )
 from space.config import ZenohSettings, dump_room, load_room
@@ -109,8 +112,9 @@ def test_replay_needs_observations(session: dict) -> None:
 # ----------------------------------------------------------------------------- onto Zenoh
 
 
-def timed_recording(room, path: Path, gaps_s: list[float]) -> list:
-    """A recording of observations that arrived ``gaps_s`` apart (recorder clock)."""
+def timed_recording(room, path: Path, gaps_s: list[float], start_ns: int = 5 * 10**9) -> list:
+    """A recording of observations that arrived ``gaps_s`` apart (recorder clock), the first
+    captured at ``start_ns``."""
     recording = Recording(scene_from_room(room), Sinks(rrd=path))
     logger = RoomLogger(recording.stream, scene_from_room(room))
     spot = MessageSpot(640.0, 512.0, 0.1, (0.0, 0.0, 1.0), 0.1, 1.0, 0.0, 3.0, 0.01, 5.0)
@@ -118,7 +122,7 @@ def timed_recording(room, path: Path, gaps_s: list[float]) -> list:
     for i, gap in enumerate([0.0, *gaps_s]):
         received += round(gap * 1e9)
         obs = Observation(
-            room.room, "cam0", i, 5_000_000_000 + i * 40_000_000, 0.002, (0.009,), False, (spot,)
+            room.room, "cam0", i, start_ns + i * 40_000_000, 0.002, (0.009,), False, (spot,)
         )
         logger.handle(observations_key(room.room, "cam0"), encode(obs), received)
     logger.flush()
@@ -197,3 +201,36 @@ def test_replaying_a_recording_without_calibration_files_says_what_to_give(
     add_arguments(parser)
     with pytest.raises(ReplayError, match=r"without calibration files for cam0, cam1, cam2, cam3"):
         run(parser.parse_args([str(rrd)]))
+
+
+@given(
+    first_ns=st.integers(0, 2**63 - 1),
+    now_ns=st.integers(0, 2**63 - 1),
+    period_ns=st.integers(1, 10**11),
+)
+def test_the_restamping_shift_is_whole_periods_onto_the_clock_either_way(
+    first_ns: int, now_ns: int, period_ns: int
+) -> None:
+    shift = restamp_shift_ns(first_ns, now_ns, period_ns)
+    assert shift % period_ns == 0
+    assert abs(first_ns + shift - now_ns) * 2 <= period_ns
+
+
+def test_publish_brings_a_recording_from_ahead_of_the_clock_back_onto_it(tmp_path: Path) -> None:
+    """The simulated room's clock starts in 2027: replayed in 2026 its observations are
+    shifted back by whole code periods, not left in the future."""
+    room = load_room(EXAMPLE)
+    period = code_period_ns(room)
+    in_2027 = 1_798_761_600 * 10**9  # 2027-01-01 UTC
+    messages = timed_recording(room, tmp_path / "ahead.rrd", [0.001] * 3, start_ns=in_2027)
+    now = in_2027 - 400 * 86_400 * 10**9 + period // 3  # 400 days before
+    bus = LocalBus()
+    got: list[bytes] = []
+    bus.subscribe("space/demo/**", lambda k, p: got.append(p))
+    done = publish_recording(
+        messages, bus, speed=100.0, restamp_period_ns=period, now_ns=lambda: now
+    )
+    assert done.shift_ns < 0 and done.shift_ns % period == 0
+    stamps = [decode(p).timestamp_ns for p in got]
+    assert stamps == [m.timestamp_ns + done.shift_ns for m in messages]
+    assert abs(stamps[0] - now) <= period // 2

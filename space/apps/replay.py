@@ -187,6 +187,20 @@ def code_period_ns(room: RoomConfig) -> int:
     return math.lcm(*lengths) * room.fusion.identity_cycle_ns
 
 
+def restamp_shift_ns(first_ns: int, now_ns: int, period_ns: int) -> int:
+    """The whole number of ``period_ns`` (ns, > 0) that brings ``first_ns`` nearest to
+    ``now_ns`` (both ns on the room's clock): positive for a recording from the past, negative
+    for one that lies ahead of the clock (the simulated room's clock starts in 2027), so that
+    the first timestamp lands within half a period of ``now_ns`` either way. Integer
+    arithmetic throughout: a span of years in ns is beyond a float's exact integers."""
+    if period_ns <= 0:
+        raise ReplayError(f"replay: the restamping period must be > 0 ns, got {period_ns}")
+    periods, rest = divmod(now_ns - first_ns, period_ns)
+    if 2 * rest >= period_ns:
+        periods += 1
+    return periods * period_ns
+
+
 @dataclass
 class PublishResult:
     """Messages published, the wall time it took (s), the recorded span it covered (s) and
@@ -212,8 +226,8 @@ def publish_recording(
 ) -> PublishResult:
     """Publish the recorded messages of ``kinds`` on their keys, spaced as they arrived at the
     recorder divided by ``speed``. ``restamp_period_ns``: shift their ``timestamp_ns`` onto
-    the current clock by a whole number of this period (see :func:`code_period_ns`); None
-    keeps them as recorded."""
+    the current clock (``now_ns``) by a whole number of this period, forwards or backwards
+    (see :func:`restamp_shift_ns`, :func:`code_period_ns`); None keeps them as recorded."""
     if not (math.isfinite(speed) and speed > 0):
         raise ReplayError(f"replay: speed must be > 0, got {speed}")
     chosen = list(iter_raw(messages, kinds))
@@ -223,8 +237,7 @@ def publish_recording(
     if restamp_period_ns:
         first = min((m.timestamp_ns for m in chosen if m.timestamp_ns is not None), default=None)
         if first is not None:
-            periods = max(0, math.ceil((now_ns() - first) / restamp_period_ns))
-            shift_ns = periods * restamp_period_ns
+            shift_ns = restamp_shift_ns(first, now_ns(), restamp_period_ns)
     base_rx = chosen[0].received_ns
     start = clock()
     published = 0
