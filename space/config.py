@@ -68,8 +68,11 @@ class ZenohSettings:
     ``tcp/127.0.0.1:7447``. Multicast scouting is off unless asked for, so a session only uses the
     configured links. ``gossip`` lets peers that meet through a router discover each other.
     ``connect_timeout_s``: how long a session keeps trying its connect endpoints before failing
-    (None: Zenoh's default, which for a client is to fail at once). ``config_file``: an optional
-    Zenoh JSON5 file loaded first; the fields here override it.
+    (None: Zenoh's default, which for a client is to fail at once). ``reconnect_initial_s``,
+    ``reconnect_max_s``: how soon a session tries its connect endpoints again once a link is
+    lost (a restarted router), the wait doubling from the first to the largest (None: Zenoh's
+    1 s and 4 s, which leave a client up to 4 s without its router after the router is back).
+    ``config_file``: an optional Zenoh JSON5 file loaded first; the fields here override it.
     """
 
     mode: str = "peer"
@@ -79,6 +82,8 @@ class ZenohSettings:
     gossip: bool = False
     connect_timeout_s: float | None = None
     config_file: Path | None = None
+    reconnect_initial_s: float | None = None
+    reconnect_max_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -430,7 +435,11 @@ def _read_zenoh(t: _Table, base: Path, mode: str | None = None) -> ZenohSettings
         gossip=t.get("gossip", boolean, False),
         connect_timeout_s=timeout,
         config_file=t.get("config_file", lambda v: _resolve(base, v), None),
+        reconnect_initial_s=t.get("reconnect_initial_s", _positive(_float), None),
+        reconnect_max_s=t.get("reconnect_max_s", _positive(_float), None),
     )
+    if (settings.reconnect_initial_s or 0.0) > (settings.reconnect_max_s or math.inf):
+        t.fail("reconnect_max_s", "must be at least reconnect_initial_s")
     alone = not (settings.multicast_scouting or settings.config_file)
     if mode == "client" and not settings.connect and alone:
         t.fail(

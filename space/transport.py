@@ -263,6 +263,7 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
             timeout_ms = round(settings.connect_timeout_s * 1000)
             conf.insert_json5("connect/timeout_ms", json.dumps(timeout_ms))
             conf.insert_json5("connect/exit_on_failure", "true")
+        _insert_retry(conf, settings)
     except zenoh.ZError as exc:
         source = f" from {settings.config_file}" if settings.config_file else ""
         raise TransportError(f"zenoh configuration{source}: {_clean(exc)}") from None
@@ -295,6 +296,24 @@ def secure_config(conf: zenoh.Config, security: SessionSecurity) -> zenoh.Config
     except zenoh.ZError as exc:
         raise TransportError(f"zenoh TLS configuration: {_clean(exc)}") from None
     return conf
+
+
+def _insert_retry(conf: zenoh.Config, settings: ZenohSettings) -> None:
+    """Zenoh's connect retry backoff from ``reconnect_initial_s`` and ``reconnect_max_s``
+    (either alone sets both when the other would be out of order with Zenoh's defaults)."""
+    initial_s, max_s = settings.reconnect_initial_s, settings.reconnect_max_s
+    if initial_s is None and max_s is None:
+        return
+    if initial_s is None:
+        initial_s = min(1.0, max_s)
+    if max_s is None:
+        max_s = max(4.0, initial_s)
+    retry = {
+        "period_init_ms": max(1, round(initial_s * 1000)),
+        "period_max_ms": max(1, round(max_s * 1000)),
+        "period_increase_factor": 2.0,
+    }
+    conf.insert_json5("connect/retry", json.dumps(retry))
 
 
 def _describe(settings: ZenohSettings) -> str:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import json
 import math
 import tomllib
 from collections.abc import Callable
@@ -22,6 +23,7 @@ from space.config import (
     PylonSource,
     SimSource,
     WaypointsTrajectory,
+    ZenohSettings,
     dump_room,
     load_room,
 )
@@ -399,3 +401,30 @@ def test_robot_position_and_identity_bits() -> None:
     no_path = dataclasses.replace(alpha, trajectory=None)
     with pytest.raises(ConfigError, match="has no trajectory"):
         no_path.position_m(0.0)
+
+
+def test_reconnect_backoff_is_read_checked_and_written_back(tmp_path: Path) -> None:
+    from space.transport import zenoh_config
+
+    room = load_room(EXAMPLE)
+    assert (room.zenoh.reconnect_initial_s, room.zenoh.reconnect_max_s) == (0.1, 0.25)
+    retry = json.loads(zenoh_config(room.zenoh).get_json("connect/retry"))
+    assert retry["period_init_ms"] == 100 and retry["period_max_ms"] == 250
+    again = load_room(dump_room(room, tmp_path / "again.toml"))
+    assert again.zenoh == room.zenoh
+    data = example_data()
+    data["zenoh"]["reconnect_max_s"] = 0.05
+    assert "zenoh.reconnect_max_s: must be at least reconnect_initial_s" in load_error(
+        tmp_path, data
+    )
+    data["zenoh"]["reconnect_initial_s"] = -1.0
+    assert "zenoh.reconnect_initial_s" in load_error(tmp_path, data)
+    alone = ZenohSettings(mode="client", connect=("tcp/127.0.0.1:7447",), reconnect_max_s=0.5)
+    retry = json.loads(zenoh_config(alone).get_json("connect/retry"))
+    assert retry["period_init_ms"] == 500 and retry["period_max_ms"] == 500
+    assert (
+        json.loads(
+            zenoh_config(ZenohSettings(listen=("tcp/127.0.0.1:0",))).get_json("connect/retry")
+        )
+        is None
+    )

@@ -84,6 +84,8 @@ def demo_room(
         mode="client",
         connect=(endpoint,),
         connect_timeout_s=base.zenoh.connect_timeout_s or CONNECT_TIMEOUT_S,
+        reconnect_initial_s=base.zenoh.reconnect_initial_s,
+        reconnect_max_s=base.zenoh.reconnect_max_s,
     )
     router = dataclasses.replace(base.router, listen=(endpoint,), connect=())
     return dataclasses.replace(
