@@ -435,8 +435,8 @@ def _read_zenoh(t: _Table, base: Path, mode: str | None = None) -> ZenohSettings
         gossip=t.get("gossip", boolean, False),
         connect_timeout_s=timeout,
         config_file=t.get("config_file", lambda v: _resolve(base, v), None),
-        reconnect_initial_s=t.get("reconnect_initial_s", _positive(_float), None),
-        reconnect_max_s=t.get("reconnect_max_s", _positive(_float), None),
+        reconnect_initial_s=t.get("reconnect_initial_s", positive(number), None),
+        reconnect_max_s=t.get("reconnect_max_s", positive(number), None),
     )
     if (settings.reconnect_initial_s or 0.0) > (settings.reconnect_max_s or math.inf):
         t.fail("reconnect_max_s", "must be at least reconnect_initial_s")

@@ -143,7 +143,21 @@ def read_frame_folder(path: str | Path) -> FrameFolder:
         raise FrameFolderError(f"{folder}: not a folder")
     if not csv_path.is_file():
         raise FrameFolderError(f"{csv_path}: missing")
-    with csv_path.open(newline="") as handle:
+    try:
+        records = _read_records(folder, csv_path)
+    except UnicodeDecodeError as exc:
+        where = f"{exc.reason} at byte {exc.start}"
+        raise FrameFolderError(f"{csv_path}: not UTF-8 text ({where})") from None
+    except csv.Error as exc:
+        raise FrameFolderError(f"{csv_path}: not CSV ({exc})") from None
+    if not records:
+        raise FrameFolderError(f"{csv_path}: no frames")
+    return FrameFolder(folder, tuple(records))
+
+
+def _read_records(folder: Path, csv_path: Path) -> list[FrameRecord]:
+    """The rows of ``frames.csv``, each checked (see :func:`read_frame_folder`)."""
+    with csv_path.open(newline="", encoding="utf-8") as handle:
         reader = csv.DictReader(handle)
         header = [c.strip() for c in (reader.fieldnames or [])]
         missing = [c for c in REQUIRED_COLUMNS if c not in header]
@@ -184,9 +198,7 @@ def read_frame_folder(path: str | Path) -> FrameFolder:
                     line=line,
                 )
             )
-    if not records:
-        raise FrameFolderError(f"{csv_path}: no frames")
-    return FrameFolder(folder, tuple(records))
+    return records
 
 
 def check_new_frame(

@@ -797,7 +797,7 @@ def _parse(payload: bytes | bytearray | memoryview | str) -> Any:
     try:
         text = payload if isinstance(payload, str) else bytes(payload).decode("utf-8")
         return _DECODER.decode(text)
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+    except (ValueError, RecursionError) as exc:  # bad UTF-8, bad JSON, a 5000-digit number
         raise MessageError("malformed_json", f"not UTF-8 JSON: {exc}") from None
 
 
