@@ -10,13 +10,15 @@ position of every live robot or track, and ``space/<room>/fusion/status``
 (``space.fusion_status/1``) reports rates, live tracks, dropped messages by reason, each
 camera's last capture time and the cameras gone silent, once per ``status_period_s``.
 
-Bad input never ends the node: a message that does not decode (its :class:`MessageError`
-reason: malformed_json, unknown_schema, unsupported_version, invalid_field, non_finite), from
-a camera the room does not have (``unknown_camera``), on another camera's key
-(``key_mismatch``) or room (``wrong_room``), stamped further than ``max_timestamp_skew_s`` in
-the past (``stale_timestamp``) or future (``future_timestamp``) of the node's clock, too late
-for the tracker (``late``), or that the step refuses (``fusion_error``) is dropped, counted
-and logged the 1st, 10th, 100th, then every 1000th time per reason.
+Bad input never ends the node: a message larger than ``MAX_OBSERVATION_BYTES`` (``too_large``,
+dropped unread: an observation of a hundred spots is some 30 kB), one that does not decode (its
+:class:`MessageError` reason: malformed_json, unknown_schema, unsupported_version,
+invalid_field, non_finite), from a camera the room does not have (``unknown_camera``), on
+another camera's key (``key_mismatch``) or room (``wrong_room``), stamped further than
+``max_timestamp_skew_s`` in the past (``stale_timestamp``) or future (``future_timestamp``) of
+the node's clock, too late for the tracker (``late``), or that the step refuses
+(``fusion_error``) is dropped, counted and logged the 1st, 10th, 100th, then every 1000th time
+per reason.
 
 ``space fusion --config ROOM.toml`` runs it (:func:`add_arguments`, :func:`run`); SIGINT and
 SIGTERM stop it cleanly within a second. With ``fusion.realtime_priority`` (or
@@ -60,6 +62,7 @@ from space.sources.clock import Clock, WallClock
 from space.transport import Closeable, Transport
 
 log = logging.getLogger("space.fusion")
+MAX_OBSERVATION_BYTES = 256 * 1024
 
 
 @dataclass
@@ -138,6 +141,9 @@ class FusionNode:
     def on_observation(self, key: str, payload: bytes) -> None:
         """The subscriber callback: check, fuse and publish one observation."""
         now_ns = self.clock.now_ns()
+        if len(payload) > MAX_OBSERVATION_BYTES:
+            self.drop("too_large", key, f"{len(payload)} bytes")
+            return
         try:
             obs = decode(payload, Observation)
         except MessageError as exc:

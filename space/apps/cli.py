@@ -236,6 +236,13 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
 
         security_bench.add_arguments(p)
         p.set_defaults(run=security_bench.run)
+
+    p = bench.add_parser("faults", help="faults injected into a room of real processes")
+    if words[:2] == ["bench", "faults"]:
+        from space.apps.bench import faults as faults_bench
+
+        faults_bench.add_arguments(p)
+        p.set_defaults(run=faults_bench.run)
     return parser
 
 

@@ -41,6 +41,7 @@ from space.viz.names import (
 )
 from space.viz.scene import Scene
 
+BAD_KEEP_BYTES = 4096  # of a message that cannot be read, this much is kept raw
 _MAX_LATENCY_NS = 60 * 10**9  # beyond this the recorder's and the cameras' clocks differ
 _TRAIL_PERIOD_NS = 200_000_000  # trails are redrawn at most 5 times per (capture) second
 _TRUTH_GAP_NS = 200_000_000  # truth is interpolated between samples at most this far apart
@@ -89,11 +90,12 @@ class RoomLogger:
 
     ``handle(key, payload, received_ns)`` takes any message heard in the room (JSON messages,
     PNG previews, truth) and returns its kind; a message it cannot read is kept raw, noted in
-    the status log and counted in ``bad``. Rows are sent in batches: when ``batch_s`` (wall
-    time) has passed since the last batch, when ``batch_rows`` are waiting, and on
-    :meth:`flush` (call it before closing the recording). Not thread-safe: call it from one
-    thread. ``trail_s``: length of the
-    trails; ``stale_s``: a robot not updated for this long (capture time) is cleared.
+    the status log and counted in ``bad`` (kept raw up to its first ``BAD_KEEP_BYTES``, with
+    its full length in the log: a flood of garbage must not fill the disk). Rows are sent in
+    batches: when ``batch_s`` (wall time) has passed since the last batch, when ``batch_rows``
+    are waiting, and on :meth:`flush` (call it before closing the recording). Not thread-safe:
+    call it from one thread. ``trail_s``: length of the trails; ``stale_s``: a robot not
+    updated for this long (capture time) is cleared.
     """
 
     def __init__(
@@ -249,9 +251,11 @@ class RoomLogger:
         except MessageError as exc:
             self.bad += 1
             kind = "bad"
-            self._raw(key, payload, received_ns, None)
+            self._raw(key, payload[:BAD_KEEP_BYTES], received_ns, None)
             self._set_time(None)
-            self.rec.log("logs/bad", rr.TextLog(f"{key}: {exc}", level="WARN"))
+            size = f" ({len(payload)} bytes)" if len(payload) > BAD_KEEP_BYTES else ""
+            detail = str(exc)[:300]
+            self.rec.log("logs/bad", rr.TextLog(f"{key}{size}: {detail}", level="WARN"))
         self.counts[kind] = self.counts.get(kind, 0) + 1
         if self.columns.rows >= self.batch_rows or time.monotonic() - self._sent_at >= self.batch_s:
             self.flush()

@@ -1,0 +1,698 @@
+"""``space bench faults``: what a real room does to its nodes, injected on purpose, with figures.
+
+A room is started as it runs for real, every node its own process talking over Zenoh on
+loopback (a free port, multicast scouting off): the router, camera nodes rendering the
+simulated room in wall time, the fusion node, the recorder, and this process's own session as
+a subscriber of observations, positions and the fusion status. Then each scenario injects one
+fault, undoes it, and measures, all in wall time (``time.monotonic``):
+
+- ``camera_killed``: a camera node SIGKILLed and, ``down_s`` later, started again. Recovery:
+  from the restarted node's first observation heard to the first position fused with it.
+  Also when the fusion status named it missing (from the kill), and the positions the other
+  cameras kept giving meanwhile.
+- ``router_killed``: the router SIGKILLed and started again on the same port ``down_s``
+  later. Recovery: from the new router's ready line to the first position heard (every node
+  is a Zenoh client and reconnects by itself, with the [zenoh] ``reconnect_*`` backoff). The
+  recording is read back afterwards: positions before and after are in it, and its largest
+  gap between observations is the outage.
+- ``fusion_killed``: the fusion node SIGKILLed and started again ``down_s`` later.
+  Recovery: from the new node's first status message to its first position; also when the
+  positions queryable answered again and when an identity was bound again.
+- ``garbage``: ``count`` malformed messages on every key the fusion node and the recorder
+  subscribe to (random bytes, truncated JSON, wrong types, NaN and infinities, huge arrays,
+  deep nesting, a few payloads of several MB). Both must live on; the fusion node's dropped
+  counters (by reason, from its status) must account for every one it received, and the
+  resident memory growth of both is reported. Recovery: after the flood, the time to the next
+  position.
+
+Per scenario: ``survived`` (no process exited that the scenario did not kill), ``recover_s``,
+``lost``/``sent`` (observations the cameras published, by their sequence numbers, that no
+running fusion node could have had: not heard on the router, or heard while the fusion node was
+down), and the RMS error (mm) of the positions against the simulated truth ``during`` the fault
+and in the ``after_s`` seconds after recovery. The figures are wall-clock ones from this
+machine, printed by the bench, never asserted by a timed test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import itertools
+import json
+import math
+import os
+import random
+import shutil
+import signal
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from space.config import EXAMPLE_ROOM, RoomConfig, ZenohSettings, dump_room, load_room
+from space.errors import SpaceError
+from space.messages import (
+    FusionStatus,
+    MessageError,
+    Observation,
+    Position,
+    all_observations_key,
+    all_positions_key,
+    decode,
+    fusion_status_key,
+    observations_key,
+    parse_key,
+    position_key,
+    truth_key,
+)
+from space.processes import Child, free_port
+from space.transport import Transport, open_transport
+
+CAMERAS = ("cam0", "cam2")  # opposite corners: each sees every robot
+STARTUP_S = 120.0
+SCENARIOS = ("camera_killed", "router_killed", "fusion_killed", "garbage")
+
+
+class FaultBenchError(SpaceError):
+    """The room of the fault bench did not start or did not come back."""
+
+
+# ----------------------------------------------------------------------------- what is heard
+
+
+@dataclass
+class Heard:
+    """Everything this process's subscriber heard, with its arrival (``time.monotonic``)."""
+
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    observations: list[tuple[float, str, int, int]] = field(default_factory=list)
+    positions: list[tuple[float, Position]] = field(default_factory=list)
+    statuses: list[tuple[float, FusionStatus]] = field(default_factory=list)
+
+    def on_observation(self, key: str, payload: bytes) -> None:
+        now = time.monotonic()
+        try:
+            obs = decode(payload, Observation)
+        except MessageError:
+            return  # the garbage scenario's own messages
+        with self.lock:
+            self.observations.append((now, obs.camera, obs.sequence, obs.timestamp_ns))
+
+    def on_position(self, key: str, payload: bytes) -> None:
+        now = time.monotonic()
+        try:
+            pos = decode(payload, Position)
+        except MessageError:
+            return
+        with self.lock:
+            self.positions.append((now, pos))
+
+    def on_status(self, key: str, payload: bytes) -> None:
+        now = time.monotonic()
+        try:
+            status = decode(payload, FusionStatus)
+        except MessageError:
+            return
+        with self.lock:
+            self.statuses.append((now, status))
+
+    def positions_between(self, start: float, end: float) -> list[Position]:
+        with self.lock:
+            return [p for t, p in self.positions if start <= t < end]
+
+    def first_position_after(self, start: float, where: Callable[[Position], bool] = bool):
+        with self.lock:
+            return next((t for t, p in self.positions if t >= start and where(p)), None)
+
+
+def wait_until(predicate: Callable[[], Any], timeout_s: float, step_s: float = 0.02) -> Any:
+    """``predicate()``'s first truthy value within ``timeout_s`` (None at the timeout)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = predicate()
+        if value or time.monotonic() > deadline:
+            return value or None
+        time.sleep(step_s)
+
+
+def position_error_m(room: RoomConfig, pos: Position) -> float:
+    """Distance (m) from a position to its robot's true IRED position at its capture time (the
+    nearest robot's for a track not yet bound)."""
+    t_s = pos.timestamp_ns * 1e-9
+    robots = {r.id: r for r in room.robots}
+    if pos.identity_bound and pos.robot in robots:
+        return math.dist(pos.position_m, robots[pos.robot].position_m(t_s))
+    return min(math.dist(pos.position_m, r.position_m(t_s)) for r in room.robots)
+
+
+def rms_mm(room: RoomConfig, positions: list[Position]) -> float | None:
+    if not positions:
+        return None
+    errors = [position_error_m(room, p) for p in positions]
+    return 1e3 * math.sqrt(sum(e * e for e in errors) / len(errors))
+
+
+def sent_and_heard(
+    observations: list[tuple[float, str, int, int]], start: float, end: float
+) -> tuple[int, list[tuple[float, str, int, int]]]:
+    """Observations published in [start, end) by the cameras' sequence numbers (a restarted
+    node counts from 0 again), and those of them heard."""
+    sent = 0
+    heard = []
+    by_camera: dict[str, list[tuple[float, str, int, int]]] = {}
+    for item in observations:
+        by_camera.setdefault(item[1], []).append(item)
+    for items in by_camera.values():
+        runs: list[list[tuple[float, str, int, int]]] = []
+        for item in items:
+            if not runs or item[2] <= runs[-1][-1][2]:
+                runs.append([])
+            runs[-1].append(item)
+        for run in runs:
+            inside = [i for i in run if start <= i[0] < end]
+            if not inside:
+                continue
+            # the first of a run inside the window may follow others published before it
+            before = [i for i in run if i[0] < start]
+            first = before[-1][2] + 1 if before else inside[0][2]
+            sent += inside[-1][2] - first + 1
+            heard.extend(inside)
+    return sent, heard
+
+
+# ----------------------------------------------------------------------------- the room
+
+
+def rss_mb(pid: int) -> float:
+    """Resident memory of a process (MB, from /proc)."""
+    with open(f"/proc/{pid}/status", encoding="ascii") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return math.nan
+
+
+class FaultRoom:
+    """A room of real processes on loopback (see the module notes); a context manager."""
+
+    def __init__(self, room: RoomConfig, workdir: Path, cameras: tuple[str, ...] = CAMERAS):
+        self.workdir = Path(workdir)
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        base = room.zenoh
+        client = ZenohSettings(
+            mode="client",
+            connect=(self.endpoint,),
+            connect_timeout_s=10.0,
+            reconnect_initial_s=base.reconnect_initial_s,
+            reconnect_max_s=base.reconnect_max_s,
+        )
+        chosen = tuple(c for c in room.cameras if c.id in cameras)
+        self.room = dataclasses.replace(
+            room,
+            zenoh=client,
+            router=ZenohSettings(mode="router", listen=(self.endpoint,)),
+            cameras=chosen,
+        )
+        self.config = dump_room(self.room, self.workdir / "room.toml")
+        self.room = load_room(self.config)
+        self.camera_ids = tuple(c.id for c in chosen)
+        self.rrd = self.workdir / "faults.rrd"
+        self.heard = Heard()
+        self.children: dict[str, Child] = {}
+        self.killed: list[Child] = []  # ended on purpose
+        self.transport: Transport | None = None
+        self._handles: list[Any] = []
+
+    # --- processes ---------------------------------------------------------------------
+
+    def spawn(self, name: str, module: str, *args: str, ready_text: str = "\0") -> Child:
+        argv = [sys.executable, "-m", module, "--config", str(self.config), *args]
+        child = Child(name, argv, self.workdir / f"{name}.{len(self.killed)}.log", ready_text)
+        self.children[name] = child
+        return child
+
+    def start_router(self) -> float:
+        """Start the router; the moment it said it listens."""
+        router = self.spawn("router", "space.nodes.router", ready_text="router of room")
+        if not router.ready.wait(STARTUP_S):
+            raise FaultBenchError(f"the router did not start: {router.error_line()}")
+        return time.monotonic()
+
+    def start_fusion(self) -> float:
+        """Start the fusion node; the moment its first status was heard."""
+        started = time.monotonic()
+        self.spawn("fusion", "space.nodes.fusion", "--log-level", "WARNING")
+        ready = wait_until(lambda: self._status_after(started), STARTUP_S)
+        if ready is None:
+            raise FaultBenchError(f"the fusion node did not start: {self.error_of('fusion')}")
+        return ready
+
+    def _status_after(self, start: float) -> float | None:
+        with self.heard.lock:
+            return next((t for t, _ in self.heard.statuses if t >= start), None)
+
+    def start_recorder(self) -> None:
+        recorder = self.spawn("recorder", "space.nodes.recorder", "--rrd", str(self.rrd),
+                              "--flush-s", "0.5", ready_text="recording room")  # fmt: skip
+        if not recorder.ready.wait(STARTUP_S):
+            raise FaultBenchError(f"the recorder did not start: {recorder.error_line()}")
+
+    def start_camera(self, camera: str) -> float:
+        """Start a camera node; the moment its first observation was heard."""
+        started = time.monotonic()
+        self.spawn(camera, "space.nodes.camera", "--camera", camera, "--log-level", "WARNING")
+        ready = wait_until(lambda: self.first_observation(camera, started), STARTUP_S)
+        if ready is None:
+            raise FaultBenchError(f"camera {camera} did not start: {self.error_of(camera)}")
+        return ready
+
+    def first_observation(self, camera: str, start: float) -> float | None:
+        with self.heard.lock:
+            return next((t for t, c, *_ in self.heard.observations
+                         if c == camera and t >= start), None)  # fmt: skip
+
+    def kill(self, name: str) -> float:
+        """SIGKILL a node; the moment it was dead."""
+        child = self.children[name]
+        child.stop(signal.SIGKILL)
+        child.wait(10)
+        self.killed.append(child)
+        return time.monotonic()
+
+    def error_of(self, name: str) -> str:
+        child = self.children.get(name)
+        return "never started" if child is None else child.error_line()
+
+    def survivors(self) -> dict[str, bool]:
+        """Every node started: alive, or ended on purpose."""
+        return {name: c.running() for name, c in self.children.items()}
+
+    # --- the subscriber ----------------------------------------------------------------
+
+    def listen(self) -> None:
+        transport = self.transport = open_transport(self.room.zenoh)
+        room = self.room.room
+        self._handles = [
+            transport.subscribe(all_observations_key(room), self.heard.on_observation),
+            transport.subscribe(all_positions_key(room), self.heard.on_position),
+            transport.subscribe(fusion_status_key(room), self.heard.on_status),
+        ]
+
+    def start(self) -> None:
+        """Router, subscriber, recorder, fusion node, cameras; then until positions flow."""
+        self.start_router()
+        self.listen()
+        self.start_recorder()
+        self.start_fusion()
+        for camera in self.camera_ids:
+            self.start_camera(camera)
+        bound = wait_until(
+            lambda: self.heard.first_position_after(0.0, lambda p: p.identity_bound), STARTUP_S
+        )
+        if bound is None:
+            raise FaultBenchError("no identified position came from the room")
+
+    def close(self) -> dict[str, str]:
+        """Stop every node (cameras first, recorder last but the router); their last lines."""
+        for handle in self._handles:
+            with contextlib.suppress(Exception):
+                handle.close()
+        last = {}
+        order = [*self.camera_ids, "fusion", "recorder", "router"]
+        for name in order:
+            child = self.children.get(name)
+            if child is None:
+                continue
+            child.stop()
+            child.wait(30)
+            last[name] = child.error_line()
+        if self.transport is not None:
+            with contextlib.suppress(Exception):
+                self.transport.close()
+        return last
+
+    def __enter__(self) -> FaultRoom:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# ----------------------------------------------------------------------------- scenarios
+
+
+@dataclass
+class ScenarioResult:
+    """One scenario's figures (see the module notes); ``details`` are its own."""
+
+    name: str
+    survived: bool
+    recover_s: float | None
+    lost: int
+    sent: int
+    error_during_mm: float | None
+    error_after_mm: float | None
+    details: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class FaultOptions:
+    """Timings of the scenarios (s, wall time) and the garbage scenario's count per key."""
+
+    before_s: float = 2.0
+    down_s: float = 3.0
+    after_s: float = 3.0
+    garbage_per_key: int = 100_000
+    scenarios: tuple[str, ...] = SCENARIOS
+
+
+def _result(
+    fr: FaultRoom,
+    name: str,
+    window: tuple[float, float, float],
+    recovered: float | None,
+    back: float,
+    lost_while: tuple[float, float] | None = None,
+    **details: Any,
+) -> ScenarioResult:
+    """The common figures: ``window`` = (fault, back, end of the after window)."""
+    fault, _, end = window
+    with fr.heard.lock:
+        observations = list(fr.heard.observations)
+    sent, heard = sent_and_heard(observations, fault, end)
+    unseen = 0
+    if lost_while is not None:
+        unseen = sum(1 for t, *_ in heard if lost_while[0] <= t < lost_while[1])
+    split = recovered if recovered is not None else end
+    alive = fr.survivors()
+    return ScenarioResult(
+        name=name,
+        survived=all(alive.values()),
+        recover_s=None if recovered is None else round(recovered - back, 3),
+        lost=sent - len(heard) + unseen,
+        sent=sent,
+        error_during_mm=rms_mm(fr.room, fr.heard.positions_between(fault, split)),
+        error_after_mm=rms_mm(fr.room, fr.heard.positions_between(split, end)),
+        details={"processes_alive": alive, **details},
+    )
+
+
+def camera_killed(fr: FaultRoom, opts: FaultOptions) -> ScenarioResult:
+    camera, other = fr.camera_ids[0], fr.camera_ids[-1]
+    time.sleep(opts.before_s)
+    fault = fr.kill(camera)
+
+    def named_missing() -> float | None:
+        with fr.heard.lock:
+            return next((t for t, s in fr.heard.statuses
+                         if t >= fault and camera in s.missing_cameras), None)  # fmt: skip
+
+    missing_at = wait_until(named_missing, opts.down_s + 10.0)
+    time.sleep(max(0.0, opts.down_s - (time.monotonic() - fault)))
+    during = fr.heard.positions_between(fault, time.monotonic())
+    back = fr.start_camera(camera)
+    recovered = wait_until(
+        lambda: fr.heard.first_position_after(back, lambda p: camera in p.cameras), 10.0
+    )
+    end = (recovered or back) + opts.after_s
+    time.sleep(max(0.0, end - time.monotonic()))
+    return _result(
+        fr, "camera_killed", (fault, back, end), recovered, back,
+        camera=camera,
+        missing_in_status_after_s=None if missing_at is None else round(missing_at - fault, 3),
+        camera_timeout_s=fr.room.fusion.camera_timeout_s,
+        positions_while_down=len(during),
+        positions_while_down_from_other=sum(1 for p in during if p.cameras == (other,)),
+        bound_while_down=sorted({p.robot for p in during if p.identity_bound}),
+    )  # fmt: skip
+
+
+def router_killed(fr: FaultRoom, opts: FaultOptions) -> ScenarioResult:
+    time.sleep(opts.before_s)
+    fault = fr.kill("router")
+    time.sleep(opts.down_s)
+    back = fr.start_router()
+    recovered = wait_until(lambda: fr.heard.first_position_after(back), 20.0)
+    end = (recovered or back) + opts.after_s
+    time.sleep(max(0.0, end - time.monotonic()))
+    return _result(
+        fr, "router_killed", (fault, back, end), recovered, back, down_s=round(back - fault, 3)
+    )
+
+
+def fusion_killed(fr: FaultRoom, opts: FaultOptions) -> ScenarioResult:
+    from space.client import latest_positions
+
+    time.sleep(opts.before_s)
+    fault = fr.kill("fusion")
+    time.sleep(opts.down_s)
+    back = fr.start_fusion()
+    recovered = wait_until(lambda: fr.heard.first_position_after(back), 20.0)
+    answered = None
+    while answered is None and time.monotonic() < back + 20.0:
+        with contextlib.suppress(SpaceError):
+            if latest_positions(fr.room, transport=fr.transport, timeout_s=0.5):
+                answered = time.monotonic()
+    bound = wait_until(
+        lambda: fr.heard.first_position_after(back, lambda p: p.identity_bound), 20.0
+    )
+    end = max(recovered or back, answered or back) + opts.after_s
+    time.sleep(max(0.0, end - time.monotonic()))
+    return _result(
+        fr, "fusion_killed", (fault, back, end), recovered, back, lost_while=(fault, back),
+        query_answered_after_s=None if answered is None else round(answered - back, 3),
+        identity_bound_after_s=None if bound is None else round(bound - back, 3),
+    )  # fmt: skip
+
+
+# --- garbage
+
+
+def garbage_payloads(rng: random.Random) -> Iterator[tuple[str, bytes]]:
+    """Endless malformed payloads, each with its kind, in turn: random bytes, truncated JSON,
+    wrong types, NaN and infinities, huge arrays, deep nesting and (one in 2000) several MB."""
+    valid = {
+        "schema": "space.observation/1", "room": "demo", "camera": "cam0", "sequence": 1,
+        "timestamp_ns": time.time_ns(), "reference_exposure_s": 0.002, "exposures_s": [0.009],
+        "adapted": False, "spots": [],
+    }  # fmt: skip
+    text = json.dumps(valid)
+    huge = json.dumps({**valid, "spots": [0] * 100_000}).encode()
+    deep = ("[" * 100_000 + "]" * 100_000).encode()
+    several_mb = b'{"schema": "space.observation/1", "x": "' + b"a" * 4_000_000 + b'"}'
+    wrong = [
+        {**valid, "sequence": "one"}, {**valid, "spots": {"a": 1}}, {**valid, "room": 7},
+        {**valid, "exposures_s": "0.009"}, [valid], "observation", 12, None,
+        {**valid, "schema": 5}, {**valid, "schema": "space.observation/9"},
+    ]  # fmt: skip
+    n = 0
+    while True:
+        n += 1
+        kind = n % 6
+        if n % 2000 == 0:
+            yield "several_mb", several_mb
+        elif kind == 0:
+            yield "random_bytes", rng.randbytes(rng.randrange(1, 300))
+        elif kind == 1:
+            yield "truncated_json", text[: rng.randrange(1, len(text))].encode()
+        elif kind == 2:
+            yield "wrong_types", json.dumps(rng.choice(wrong)).encode()
+        elif kind == 3:
+            value = rng.choice(["NaN", "Infinity", "-Infinity", "1e400"])
+            field_text = f'"reference_exposure_s": {value}'
+            yield "non_finite", text.replace('"reference_exposure_s": 0.002', field_text).encode()
+        elif kind == 4:
+            yield "huge_array", huge
+        else:
+            yield "deep_nesting", deep
+
+
+def garbage_keys(room: RoomConfig) -> list[str]:
+    """Every key the fusion node (observations) and the recorder (the whole room) hear."""
+    keys = [observations_key(room.room, c.id) for c in room.cameras]
+    keys += [position_key(room.room, r.id) for r in room.robots]
+    keys += [fusion_status_key(room.room), truth_key(room.room)]
+    return keys
+
+
+def garbage(fr: FaultRoom, opts: FaultOptions) -> ScenarioResult:
+    """The flood: see the module notes."""
+    assert fr.transport is not None
+    time.sleep(opts.before_s)
+    pids = {name: fr.children[name].proc.pid for name in ("fusion", "recorder")}
+    rss_before = {name: rss_mb(pid) for name, pid in pids.items()}
+    dropped_before = _last_dropped(fr)
+    rng = random.Random(15)
+    payloads = garbage_payloads(rng)
+    keys = garbage_keys(fr.room)
+    fault = time.monotonic()
+    kinds: dict[str, int] = {}
+    sent_to_fusion = 0
+    for _ in range(opts.garbage_per_key):
+        for key in keys:
+            kind, payload = next(payloads)
+            kinds[kind] = kinds.get(kind, 0) + 1
+            fr.transport.publish(key, payload)
+            sent_to_fusion += "/observations" in key
+    back = time.monotonic()
+    recovered = wait_until(lambda: fr.heard.first_position_after(back), 20.0)
+    # the fusion node's status (once a second) shows what it dropped by then
+    time.sleep(2.0 * fr.room.fusion.status_period_s + 0.5)
+    dropped_after = _last_dropped(fr)
+    dropped = {k: v - dropped_before.get(k, 0) for k, v in dropped_after.items()}
+    dropped = {k: v for k, v in dropped.items() if v}
+    rss_after = {name: rss_mb(pid) for name, pid in pids.items()}
+    end = (recovered or back) + opts.after_s
+    time.sleep(max(0.0, end - time.monotonic()))
+    return _result(
+        fr, "garbage", (fault, back, end), recovered, back,
+        garbage_sent=sum(kinds.values()), garbage_kinds=kinds, keys=len(keys),
+        garbage_to_fusion=sent_to_fusion, fusion_dropped=dropped,
+        fusion_dropped_total=sum(dropped.values()),
+        flood_s=round(back - fault, 3),
+        rss_growth_mb={n: round(rss_after[n] - rss_before[n], 1) for n in pids},
+    )  # fmt: skip
+
+
+def _last_dropped(fr: FaultRoom) -> dict[str, int]:
+    with fr.heard.lock:
+        return dict(fr.heard.statuses[-1][1].dropped) if fr.heard.statuses else {}
+
+
+RUNNERS: dict[str, Callable[[FaultRoom, FaultOptions], ScenarioResult]] = {
+    "camera_killed": camera_killed,
+    "router_killed": router_killed,
+    "fusion_killed": fusion_killed,
+    "garbage": garbage,
+}
+
+
+# ----------------------------------------------------------------------------- the bench
+
+
+def run_faults(
+    room: RoomConfig,
+    opts: FaultOptions = FaultOptions(),
+    *,
+    workdir: Path | None = None,
+    progress: Callable[[str], None] = lambda _: None,
+) -> dict[str, Any]:
+    """Start the room, run the chosen scenarios in turn, stop the room; the report."""
+    unknown = [s for s in opts.scenarios if s not in RUNNERS]
+    if unknown:
+        raise FaultBenchError(f"unknown scenario {unknown[0]!r}; choose from {', '.join(RUNNERS)}")
+    with contextlib.ExitStack() as stack:
+        if workdir is None:
+            workdir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="faults-")))
+        fr = FaultRoom(room, workdir)
+        results = []
+        progress(f"starting the room: router, recorder, fusion node, {', '.join(fr.camera_ids)}")
+        try:
+            fr.start()
+            for name in opts.scenarios:
+                progress(f"scenario {name}")
+                results.append(RUNNERS[name](fr, opts))
+        finally:
+            last = fr.close()
+        recording = recording_summary(fr.rrd)
+    return {
+        "cameras": list(fr.camera_ids),
+        "reconnect_s": [room.zenoh.reconnect_initial_s, room.zenoh.reconnect_max_s],
+        "scenarios": [r.to_json() for r in results],
+        "recording": recording,
+        "last_lines": last,
+    }
+
+
+def recording_summary(rrd: Path) -> dict[str, Any]:
+    """What the recorder's file holds after the run: messages by kind, and its largest gap
+    between two observations (s, receive time)."""
+    from space.viz import iter_raw, read_raw
+
+    if not rrd.is_file():
+        return {"valid": False}
+    try:
+        messages = read_raw(rrd)
+    except SpaceError as exc:
+        return {"valid": False, "error": str(exc)}
+    kinds: dict[str, int] = {}
+    for m in messages:
+        with contextlib.suppress(MessageError):
+            kind = parse_key(m.key).kind
+            kinds[kind] = kinds.get(kind, 0) + 1
+    stamps = sorted(m.received_ns for m in iter_raw(messages, ("observations",)))
+    gap = max((b - a for a, b in itertools.pairwise(stamps)), default=0) / 1e9
+    return {"valid": True, "messages": kinds, "largest_observation_gap_s": round(gap, 3)}
+
+
+def _fmt(value: float | None, scale: str = "{:.2f}") -> str:
+    return "—" if value is None else scale.format(value)
+
+
+def format_report(report: dict[str, Any]) -> str:
+    """The table the bench prints."""
+    lines = [
+        f"{'scenario':<15} {'survived':>8} {'recover s':>9} {'lost/sent':>11} "
+        f"{'err during mm':>13} {'err after mm':>12}",
+        "-" * 73,
+    ]
+    for s in report["scenarios"]:
+        lost = f"{s['lost']}/{s['sent']}"
+        lines.append(
+            f"{s['name']:<15} {'yes' if s['survived'] else 'NO':>8} {_fmt(s['recover_s']):>9} "
+            f"{lost:>11} {_fmt(s['error_during_mm'], '{:.1f}'):>13} "
+            f"{_fmt(s['error_after_mm'], '{:.1f}'):>12}"
+        )
+    for s in report["scenarios"]:
+        d = {k: v for k, v in s["details"].items() if k != "processes_alive"}
+        lines.append(f"{s['name']}: " + ", ".join(f"{k} {v}" for k, v in d.items()))
+    lines.append(f"recording: {report['recording']}")
+    return "\n".join(lines)
+
+
+def bench_room(cache_dir: Path | None = None) -> RoomConfig:
+    """The example room with calibrated simulated cameras (the demo's cache)."""
+    from space.apps.demo_room import default_cache_dir, demo_room, ensure_calibration
+
+    base = load_room(EXAMPLE_ROOM)
+    probe = demo_room(base, endpoint="tcp/127.0.0.1:7447", calibration_dir=Path("."))
+    calibration = ensure_calibration(probe, cache_dir or default_cache_dir())
+    return demo_room(base, endpoint="tcp/127.0.0.1:7447", calibration_dir=Path(calibration))
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``space bench faults``."""
+    parser.add_argument("--json", action="store_true", help="print the report as JSON")
+    parser.add_argument("--scenario", action="append", choices=SCENARIOS, default=None,
+                        help="run this scenario (repeatable; default all)")  # fmt: skip
+    parser.add_argument("--garbage", type=int, default=100_000, metavar="N",
+                        help="malformed messages per key in the garbage scenario")  # fmt: skip
+    parser.add_argument("--down-s", type=float, default=3.0, help="how long a node stays down")
+    parser.add_argument("--keep", type=Path, default=None, help="keep logs and recording here")
+
+
+def run(args: argparse.Namespace) -> int:
+    """``space bench faults [--json]``."""
+    if args.garbage < 1 or not (0 < args.down_s < 60):
+        raise FaultBenchError("--garbage must be >= 1 and --down-s between 0 and 60")
+    opts = FaultOptions(
+        down_s=args.down_s,
+        garbage_per_key=args.garbage,
+        scenarios=tuple(args.scenario or SCENARIOS),
+    )
+    if args.keep is not None:
+        shutil.rmtree(args.keep, ignore_errors=True)
+        os.makedirs(args.keep)
+    report = run_faults(
+        bench_room(), opts, workdir=args.keep, progress=lambda s: print(s, file=sys.stderr)
+    )
+    print(json.dumps(report) if args.json else format_report(report))
+    return 0
