@@ -478,7 +478,8 @@ def fusion_killed(fr: FaultRoom, opts: FaultOptions) -> ScenarioResult:
 
 def garbage_payloads(rng: random.Random) -> Iterator[tuple[str, bytes]]:
     """Endless malformed payloads, each with its kind, in turn: random bytes, truncated JSON,
-    wrong types, NaN and infinities, huge arrays, deep nesting and (one in 2000) several MB."""
+    wrong types, NaN and infinities; one in 100 a huge array (300 kB), one in 100 nested 100 000
+    deep, one in 2000 of 4 MB."""
     valid = {
         "schema": "space.observation/1", "room": "demo", "camera": "cam0", "sequence": 1,
         "timestamp_ns": time.time_ns(), "reference_exposure_s": 0.002, "exposures_s": [0.009],
@@ -496,23 +497,23 @@ def garbage_payloads(rng: random.Random) -> Iterator[tuple[str, bytes]]:
     n = 0
     while True:
         n += 1
-        kind = n % 6
+        kind = n % 4
         if n % 2000 == 0:
             yield "several_mb", several_mb
+        elif n % 100 == 0:
+            yield "huge_array", huge
+        elif n % 100 == 50:
+            yield "deep_nesting", deep
         elif kind == 0:
             yield "random_bytes", rng.randbytes(rng.randrange(1, 300))
         elif kind == 1:
             yield "truncated_json", text[: rng.randrange(1, len(text))].encode()
         elif kind == 2:
             yield "wrong_types", json.dumps(rng.choice(wrong)).encode()
-        elif kind == 3:
+        else:
             value = rng.choice(["NaN", "Infinity", "-Infinity", "1e400"])
             field_text = f'"reference_exposure_s": {value}'
             yield "non_finite", text.replace('"reference_exposure_s": 0.002', field_text).encode()
-        elif kind == 4:
-            yield "huge_array", huge
-        else:
-            yield "deep_nesting", deep
 
 
 def garbage_keys(room: RoomConfig) -> list[str]:
