@@ -4,7 +4,9 @@ Subscribes to everything published in the room (``space/<room>/**``) and logs it
 through ``space.viz``: to a file, to a running viewer, and/or serving the web viewer and a gRPC
 server on 127.0.0.1 (``--bind`` to open it wider). Zenoh's callbacks only queue what they
 hear; one worker thread draws it, so a slow sink never blocks the network. The queue is
-bounded: if logging falls behind, messages are dropped and counted rather than memory grown.
+bounded, in messages and in bytes (``queue_bytes``, 64 MB: a flood of payloads of megabytes
+must not grow memory either): if logging falls behind, messages are dropped and counted rather
+than memory grown.
 
 Flushing: every ``--flush-s`` seconds (1 s by default) what was logged is appended to the file
 with one write and an fsync. The file is valid at every moment: a recorder killed with SIGKILL
@@ -65,6 +67,7 @@ class Recorder:
         *,
         scene: Scene | None = None,
         queue_size: int = 20_000,
+        queue_bytes: int = 64 * 1024 * 1024,
         clock_ns: Callable[[], int] = time.time_ns,
     ) -> None:
         self.room = room
@@ -72,15 +75,29 @@ class Recorder:
         self.logger = RoomLogger(recording.stream, scene or scene_from_room(room))
         self.stats = RecorderStats()
         self._queue: queue.Queue[Any] = queue.Queue(maxsize=queue_size)
+        self._queue_bytes = queue_bytes
+        self._queued_bytes = 0
+        self._bytes_lock = threading.Lock()
         self._clock_ns = clock_ns
         self._handle: Any = None
         self._worker = threading.Thread(target=self._work, name="recorder", daemon=True)
 
     def _on_sample(self, key: str, payload: bytes) -> None:
+        size = len(payload)
+        with self._bytes_lock:
+            if self._queued_bytes + size > self._queue_bytes:
+                self.stats.dropped += 1
+                return
+            self._queued_bytes += size
         try:
             self._queue.put_nowait((key, payload, self._clock_ns()))
         except queue.Full:
+            self._dequeued(size)
             self.stats.dropped += 1
+
+    def _dequeued(self, size: int) -> None:
+        with self._bytes_lock:
+            self._queued_bytes -= size
 
     def _work(self) -> None:
         while True:
@@ -93,6 +110,7 @@ class Recorder:
                 self.logger.flush()
                 return
             self.stats.received += 1
+            self._dequeued(len(item[1]))
             try:
                 self.logger.handle(*item)
             except Exception as exc:  # a drawing bug must not stop the recording

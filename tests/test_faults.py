@@ -133,3 +133,15 @@ def test_the_room_comes_back_by_itself_from_each_fault(room_calibration, tmp_pat
     # the recorder kept the room before and after the router was down: the gap is in it
     assert recording["largest_observation_gap_s"] >= opts.down_s
     assert all("exit status 0" in line for line in report["last_lines"].values()), report
+
+
+def test_the_recorder_queue_is_bounded_in_bytes_and_counts_what_it_drops(
+    synthetic_room, tmp_path: Path
+) -> None:
+    recording = Recording(scene_from_room(synthetic_room), Sinks(rrd=tmp_path / "b.rrd"))
+    recorder = Recorder(synthetic_room, recording, queue_bytes=1_000_000)
+    key = garbage_keys(synthetic_room)[0]
+    for _ in range(10):  # nothing drains the queue: the worker is not started
+        recorder._on_sample(key, b"x" * 300_000)
+    assert recorder.stats.dropped == 7 and recorder._queue.qsize() == 3
+    recording.close()
