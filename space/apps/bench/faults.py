@@ -659,14 +659,17 @@ def format_report(report: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def bench_room(cache_dir: Path | None = None) -> RoomConfig:
-    """The example room with calibrated simulated cameras (the demo's cache)."""
+def bench_room(calibration_dir: Path | None = None) -> RoomConfig:
+    """The example room with calibrated simulated cameras: the files in ``calibration_dir``, or
+    the demo's (calibrated once and cached)."""
     from space.apps.demo_room import default_cache_dir, demo_room, ensure_calibration
 
     base = load_room(EXAMPLE_ROOM)
-    probe = demo_room(base, endpoint="tcp/127.0.0.1:7447", calibration_dir=Path("."))
-    calibration = ensure_calibration(probe, cache_dir or default_cache_dir())
-    return demo_room(base, endpoint="tcp/127.0.0.1:7447", calibration_dir=Path(calibration))
+    endpoint = "tcp/127.0.0.1:7447"  # replaced by a free port when the room starts
+    if calibration_dir is None:
+        probe = demo_room(base, endpoint=endpoint, calibration_dir=Path("."))
+        calibration_dir = Path(ensure_calibration(probe, default_cache_dir()))
+    return demo_room(base, endpoint=endpoint, calibration_dir=calibration_dir)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -678,6 +681,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="malformed messages per key in the garbage scenario")  # fmt: skip
     parser.add_argument("--down-s", type=float, default=3.0, help="how long a node stays down")
     parser.add_argument("--keep", type=Path, default=None, help="keep logs and recording here")
+    parser.add_argument("--calibration-dir", type=Path, default=None,
+                        help="the cameras' calibration files (default: the demo's)")  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
@@ -693,7 +698,10 @@ def run(args: argparse.Namespace) -> int:
         shutil.rmtree(args.keep, ignore_errors=True)
         os.makedirs(args.keep)
     report = run_faults(
-        bench_room(), opts, workdir=args.keep, progress=lambda s: print(s, file=sys.stderr)
+        bench_room(args.calibration_dir),
+        opts,
+        workdir=args.keep,
+        progress=lambda s: print(s, file=sys.stderr),
     )
     print(json.dumps(report) if args.json else format_report(report))
     return 0
