@@ -45,6 +45,7 @@ import os
 import random
 import shutil
 import signal
+import statistics
 import sys
 import tempfile
 import threading
@@ -155,6 +156,13 @@ def rms_mm(room: RoomConfig, positions: list[Position]) -> float | None:
         return None
     errors = [position_error_m(room, p) for p in positions]
     return 1e3 * math.sqrt(sum(e * e for e in errors) / len(errors))
+
+
+def median_mm(room: RoomConfig, positions: list[Position]) -> float | None:
+    """The median error (mm): the RMS of a few brackets a second is a few wild births'."""
+    if not positions:
+        return None
+    return 1e3 * statistics.median(position_error_m(room, p) for p in positions)
 
 
 def sent_and_heard(
@@ -357,6 +365,8 @@ class ScenarioResult:
     sent: int
     error_during_mm: float | None
     error_after_mm: float | None
+    error_during_p50_mm: float | None
+    error_after_p50_mm: float | None
     details: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
@@ -392,6 +402,8 @@ def _result(
     if lost_while is not None:
         unseen = sum(1 for t, *_ in heard if lost_while[0] <= t < lost_while[1])
     split = recovered if recovered is not None else end
+    during = fr.heard.positions_between(fault, split)
+    after = fr.heard.positions_between(split, end)
     alive = fr.survivors()
     return ScenarioResult(
         name=name,
@@ -399,8 +411,10 @@ def _result(
         recover_s=None if recovered is None else round(recovered - back, 3),
         lost=sent - len(heard) + unseen,
         sent=sent,
-        error_during_mm=rms_mm(fr.room, fr.heard.positions_between(fault, split)),
-        error_after_mm=rms_mm(fr.room, fr.heard.positions_between(split, end)),
+        error_during_mm=rms_mm(fr.room, during),
+        error_after_mm=rms_mm(fr.room, after),
+        error_during_p50_mm=median_mm(fr.room, during),
+        error_after_p50_mm=median_mm(fr.room, after),
         details={"processes_alive": alive, **details},
     )
 
@@ -639,19 +653,23 @@ def _fmt(value: float | None, scale: str = "{:.2f}") -> str:
 
 
 def format_report(report: dict[str, Any]) -> str:
-    """The table the bench prints."""
+    """The table the bench prints (errors: median / RMS, mm)."""
     lines = [
         f"{'scenario':<15} {'survived':>8} {'recover s':>9} {'lost/sent':>11} "
-        f"{'err during mm':>13} {'err after mm':>12}",
-        "-" * 73,
+        f"{'error during mm':>17} {'error after mm':>17}",
+        "-" * 82,
     ]
     for s in report["scenarios"]:
         lost = f"{s['lost']}/{s['sent']}"
+        during = (
+            f"{_fmt(s['error_during_p50_mm'], '{:.1f}')} / {_fmt(s['error_during_mm'], '{:.0f}')}"
+        )
+        after = f"{_fmt(s['error_after_p50_mm'], '{:.1f}')} / {_fmt(s['error_after_mm'], '{:.0f}')}"
         lines.append(
             f"{s['name']:<15} {'yes' if s['survived'] else 'NO':>8} {_fmt(s['recover_s']):>9} "
-            f"{lost:>11} {_fmt(s['error_during_mm'], '{:.1f}'):>13} "
-            f"{_fmt(s['error_after_mm'], '{:.1f}'):>12}"
+            f"{lost:>11} {during:>17} {after:>17}"
         )
+    lines.append("(errors against the simulated truth: median / RMS)")
     for s in report["scenarios"]:
         d = {k: v for k, v in s["details"].items() if k != "processes_alive"}
         lines.append(f"{s['name']}: " + ", ".join(f"{k} {v}" for k, v in d.items()))
