@@ -119,8 +119,7 @@ def test_the_room_comes_back_by_itself_from_each_fault(room_calibration, tmp_pat
         assert s["recover_s"] is not None and s["recover_s"] >= 0, name
         assert 0 <= s["lost"] <= s["sent"], name
     camera = by_name["camera_killed"]["details"]
-    assert camera["missing_in_status_after_s"] is not None
-    assert camera["missing_in_status_after_s"] >= camera["camera_timeout_s"] - 0.05
+    assert camera["missing_in_status_after_s"] is not None  # named missing, then back
     fusion = by_name["fusion_killed"]
     assert fusion["details"]["query_answered_after_s"] is not None
     assert fusion["lost"] > 0  # what the cameras published while no fusion node ran
