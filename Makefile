@@ -10,7 +10,7 @@ BIN := $(VENV)/bin
 $(BIN)/space: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e '.[dev,pylon]'
+	$(BIN)/python -m pip install -q -e '.[dev,pylon,ros2]'
 	touch $@
 
 install: $(BIN)/space

@@ -13,6 +13,7 @@ The room frame has its origin on the floor in one corner, x along the first dime
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import re
@@ -47,6 +48,7 @@ from space.validate import (
 EXAMPLE_ROOM = Path(str(resources.files("space").joinpath("rooms", "example.toml")))
 """The example room (6 x 5 x 3 m, four cameras, three robots), shipped with the package; the
 repository shows it as ``deploy/room.example.toml``."""
+from space.rosmsg import RosNameError, check_namespace
 
 TRACK_PREFIX = "track-"
 ZENOH_MODES = ("peer", "client", "router")
@@ -84,6 +86,37 @@ class ZenohSettings:
     config_file: Path | None = None
     reconnect_initial_s: float | None = None
     reconnect_max_s: float | None = None
+
+
+ROS2_WIRES = ("dds", "rmw_zenoh")
+ROS2_RELIABILITY = ("reliable", "best_effort")
+ROS2_DURABILITY = ("volatile", "transient_local")
+ROS2_DISCOVERY = ("loopback", "network")
+
+
+@dataclass(frozen=True)
+class Ros2Settings:
+    """The ``[ros2]`` section: how ``space ros2`` publishes the room's robots to ROS 2.
+
+    ``prefix``: topic namespace (None: ``/space/<room>``); ``frame_id`` of every header;
+    ``odometry``: also publish ``nav_msgs/Odometry``; QoS ``reliability``, ``durability`` and
+    ``depth`` (keep last); ``wire``: ``dds`` (rclpy over the installed RMW) or ``rmw_zenoh``
+    (rmw_zenoh's own format on the room's Zenoh network); ``domain_id`` for rmw_zenoh's keys
+    (None: ``ROS_DOMAIN_ID``, else 0); ``node_name`` (None: ``space_<room>``); ``discovery``
+    (DDS): ``loopback`` keeps every DDS socket on 127.0.0.1 (nothing leaves the host),
+    ``network`` is Fast DDS's own default (multicast discovery on every interface).
+    """
+
+    prefix: str | None = None
+    frame_id: str = "map"
+    odometry: bool = False
+    reliability: str = "reliable"
+    durability: str = "volatile"
+    depth: int = 10
+    wire: str = "dds"
+    domain_id: int | None = None
+    node_name: str | None = None
+    discovery: str = "loopback"
 
 
 @dataclass(frozen=True)
@@ -348,6 +381,7 @@ class RoomConfig:
     cameras: tuple[CameraConfig, ...]
     robots: tuple[RobotConfig, ...]
     security: SecuritySettings = SecuritySettings()
+    ros2: Ros2Settings = Ros2Settings()
 
     @property
     def camera_ids(self) -> tuple[str, ...]:
@@ -479,6 +513,53 @@ def _read_fusion(t: _Table) -> FusionParams:
     )
     t.done()
     return params
+
+
+def _ros_namespace(value: Any) -> str:
+    try:
+        return check_namespace(string(value), "ROS name")
+    except RosNameError as exc:
+        raise Invalid(str(exc)) from None
+
+
+def _ros_name(value: Any) -> str:
+    return _ros_namespace(value).lstrip("/")
+
+
+def _read_ros2(t: _Table) -> Ros2Settings:
+    d = Ros2Settings()
+    settings = Ros2Settings(
+        prefix=t.get("prefix", _ros_namespace, d.prefix),
+        frame_id=t.get("frame_id", _ros_name, d.frame_id),
+        odometry=t.get("odometry", boolean, d.odometry),
+        reliability=t.get("reliability", one_of(ROS2_RELIABILITY), d.reliability),
+        durability=t.get("durability", one_of(ROS2_DURABILITY), d.durability),
+        depth=t.get("depth", positive(integer), d.depth),
+        wire=t.get("wire", one_of(ROS2_WIRES), d.wire),
+        domain_id=t.get(
+            "domain_id", in_range(integer, 0, 232, "is not a ROS domain id (0..232)"), d.domain_id
+        ),
+        node_name=t.get("node_name", _ros_name, d.node_name),
+        discovery=t.get("discovery", one_of(ROS2_DISCOVERY), d.discovery),
+    )
+    t.done()
+    return settings
+
+
+def ros2_settings(values: dict[str, Any], where: str) -> Ros2Settings:
+    """``[ros2]`` keys read elsewhere (a recording's room file) validated as in a room file;
+    ConfigError naming ``where`` and the key."""
+    return _read_ros2(_Table(Path(where), "", values))
+
+
+def ros2_overrides(base: Ros2Settings, values: dict[str, Any]) -> Ros2Settings:
+    """``base`` with the ``values`` that are not None (command-line options, named by their
+    ``[ros2]`` keys) over it, validated as in a room file."""
+    given = {k: v for k, v in values.items() if v is not None}
+    if not given:
+        return base
+    checked = ros2_settings(given, "command line")
+    return dataclasses.replace(base, **{k: getattr(checked, k) for k in given})
 
 
 def _inside(t: _Table, key: str, point: Sequence[float], size_m: Sequence[float]) -> None:
@@ -690,6 +771,7 @@ def room_from_dict(data: dict[str, Any], path: Path) -> RoomConfig:
     zenoh_t.done()
 
     fusion = _read_fusion(top.table("fusion"))
+    ros2 = _read_ros2(top.table("ros2"))
 
     camera_tables = top.tables("cameras")
     if not camera_tables:
@@ -734,6 +816,7 @@ def room_from_dict(data: dict[str, Any], path: Path) -> RoomConfig:
         cameras=tuple(cameras),
         robots=tuple(robots),
         security=security,
+        ros2=ros2,
     )
 
 
@@ -822,6 +905,7 @@ def room_to_dict(room: RoomConfig, path: Path) -> dict[str, Any]:
         **(
             {"security": _plain(room.security, base)} if room.security != SecuritySettings() else {}
         ),
+        **({"ros2": _plain(room.ros2, base)} if room.ros2 != Ros2Settings() else {}),
     }
 
 

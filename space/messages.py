@@ -460,7 +460,8 @@ class CameraStatus(_Validated):
 class Position(_Validated):
     """A fused robot position. ``robot`` is the bound robot id, or ``track-<track>`` while the
     track's identity is not bound; ``covariance_m2`` is 3×3 in the room frame; ``cameras`` are
-    the cameras whose observations went into it."""
+    the cameras whose observations went into it; ``velocity_covariance_m2_s2`` (optional,
+    None where the publisher gives none) is the velocity's 3×3 covariance."""
 
     room: str
     robot: str
@@ -471,6 +472,7 @@ class Position(_Validated):
     velocity_m_s: tuple[float, float, float]
     cameras: tuple[str, ...]
     identity_bound: bool
+    velocity_covariance_m2_s2: tuple[tuple[float, float, float], ...] | None = None
     schema: str = field(default="space.position/1", init=False)
 
     _description: ClassVar[str] = (
@@ -483,6 +485,8 @@ class Position(_Validated):
         "timestamp_ns": "Time the estimate refers to, ns.",
         "covariance_m2": "3x3 covariance of position_m, m^2, rows.",
         "cameras": "Cameras whose observations went into this estimate.",
+        "velocity_covariance_m2_s2": "Optional: 3x3 covariance of velocity_m_s, m^2/s^2, rows "
+        "(null or absent where the publisher gives none).",
     }
     _checks: ClassVar[dict[str, _Check]] = {
         "room": _id,
@@ -494,6 +498,7 @@ class Position(_Validated):
         "velocity_m_s": _vec3,
         "cameras": _list(_id),
         "identity_bound": _bool,
+        "velocity_covariance_m2_s2": _optional(_mat3),
     }
 
     def _check_consistency(self) -> None:

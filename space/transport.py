@@ -35,6 +35,7 @@ import re
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Protocol, Self
 
 import zenoh
@@ -484,3 +485,79 @@ class ZenohTransport(_Base):
                 publisher.undeclare()
             self._publishers.clear()
         self.session.close()
+
+
+# ----------------------------------------------------------------------------- raw Zenoh extras
+# For peers that speak another protocol on Zenoh (rmw_zenoh): plain-bytes publications with an
+# attachment, liveliness tokens, the session's id. Zenoh sessions only.
+
+AttachedCallback = Callable[[str, bytes, bytes | None, int | None], None]
+"""(key, payload, attachment or None, publication time in ns or None)."""
+
+
+def _session(transport: Transport) -> zenoh.Session:
+    if not isinstance(transport, ZenohTransport):
+        raise TransportError("this needs a Zenoh session (not the in-process bus)")
+    return transport.session
+
+
+def session_id(transport: Transport) -> str:
+    """The Zenoh session's id as hex text (as Zenoh prints it)."""
+    return str(_session(transport).info.zid())
+
+
+def declare_token(transport: Transport, key: str) -> _Handle:
+    """A liveliness token on ``key``, alive until closed (or the session ends)."""
+    session = _session(transport)
+    token = session.liveliness().declare_token(as_key_expr(key))
+
+    def undeclare() -> None:
+        if not session.is_closed():
+            token.undeclare()
+
+    return _Handle(undeclare)
+
+
+def liveliness_keys(transport: Transport, key_expr: str, timeout_s: float = 1.0) -> list[str]:
+    """The keys of the live tokens intersecting ``key_expr``."""
+    replies = _session(transport).liveliness().get(as_key_expr(key_expr), timeout=timeout_s)
+    return [str(reply.ok.key_expr) for reply in replies if reply.ok is not None]
+
+
+@dataclass
+class AttachedPublisher:
+    """Publishes plain bytes (Zenoh's default encoding) on one key, each with an attachment."""
+
+    transport: Transport
+    key: str
+    express: bool = True
+    _publisher: zenoh.Publisher | None = None
+
+    def put(self, payload: bytes, attachment: bytes) -> None:
+        if self._publisher is None:
+            session = _session(self.transport)
+            self._publisher = session.declare_publisher(as_key_expr(self.key), express=self.express)
+        self._publisher.put(payload, attachment=attachment)
+
+    def close(self) -> None:
+        publisher, self._publisher = self._publisher, None
+        if publisher is not None and not _session(self.transport).is_closed():
+            publisher.undeclare()
+
+
+def subscribe_attached(transport: Transport, key_expr: str, callback: AttachedCallback) -> _Handle:
+    """Subscribe, handing each sample's attachment and publication time to ``callback``."""
+    _session(transport)
+
+    def deliver(sample: zenoh.Sample) -> None:
+        stamp = sample.timestamp
+        published_ns = None if stamp is None else stamp.get_time_as_ntp64().as_nanos()
+        extra = sample.attachment
+        callback(
+            str(sample.key_expr),
+            sample.payload.to_bytes(),
+            None if extra is None else extra.to_bytes(),
+            published_ns,
+        )
+
+    return transport._subscribe(key_expr, deliver)  # type: ignore[attr-defined]

@@ -115,6 +115,8 @@ MODULE_COMMANDS = {
     "record": ("space.nodes.recorder", "log the room to Rerun (file, viewer or web viewer)"),
     "replay": ("space.apps.replay", "re-run fusion from a recording, or publish it again"),
     "keys": ("space.apps.keys", "a secure room's credentials and the router's access control"),
+    "ros2": ("space.nodes.ros2", "publish the room's robots to ROS 2 (poses, odometry)"),
+    "export": ("space.apps.export", "write a recording's positions as MCAP (ROS 2) or CSV"),
 }
 
 
@@ -243,6 +245,13 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
 
         faults_bench.add_arguments(p)
         p.set_defaults(run=faults_bench.run)
+
+    p = bench.add_parser("ros2", help="Zenoh position -> ROS 2 subscriber latency and losses")
+    if words[:2] == ["bench", "ros2"]:
+        from space.apps.bench import ros2 as ros2_bench
+
+        ros2_bench.add_arguments(p)
+        p.set_defaults(run=ros2_bench.run)
     return parser
 
 

@@ -23,7 +23,8 @@ from space.geometry import CameraModel
 class RobotEstimate(NamedTuple):
     """A published position: ``name`` (robot id, or ``track-<n>`` while unbound), the bound
     ``robot_id`` or None, the ``track_id``, and the track's state at ``timestamp_ns``:
-    ``position_m`` (3,), ``velocity_m_s`` (3,), ``covariance_m2`` (3, 3), ``cameras`` used."""
+    ``position_m`` (3,), ``velocity_m_s`` (3,), ``covariance_m2`` (3, 3), ``cameras`` used,
+    ``velocity_covariance_m2_s2`` (3, 3)."""
 
     name: str
     robot_id: str | None
@@ -33,6 +34,7 @@ class RobotEstimate(NamedTuple):
     velocity_m_s: np.ndarray
     covariance_m2: np.ndarray
     cameras: tuple[str, ...]
+    velocity_covariance_m2_s2: np.ndarray | None = None
 
     @property
     def bound(self) -> bool:
@@ -106,4 +108,5 @@ class Fusion:
             estimate.velocity_m_s,
             estimate.covariance_m2,
             estimate.cameras,
+            estimate.velocity_covariance_m2_s2,
         )

@@ -115,6 +115,7 @@ class FusionStep:
                 velocity_m_s=e.velocity_m_s,
                 cameras=e.cameras,
                 identity_bound=e.bound,
+                velocity_covariance_m2_s2=e.velocity_covariance_m2_s2,
             )
             for e in estimates
         ]
