@@ -46,8 +46,8 @@ from space.config import (
     ros2_overrides,
 )
 from space.messages import MessageError, Position, all_positions_key, decode
-from space.runtime import sparse
 from space.rosmsg import RobotNamer, RosPose, default_prefix, odom_topic, pose_topic, ros_pose
+from space.runtime import sparse
 from space.transport import Closeable, Transport
 
 log = logging.getLogger("space.ros2")

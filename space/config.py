@@ -28,6 +28,7 @@ import numpy as np
 import tomli_w
 
 from space.errors import ConfigError
+from space.rosmsg import RosNameError, check_namespace
 from space.validate import ID_PATTERN as ID_PATTERN  # the room's ids (re-exported)
 from space.validate import (
     Invalid,
@@ -48,7 +49,6 @@ from space.validate import (
 EXAMPLE_ROOM = Path(str(resources.files("space").joinpath("rooms", "example.toml")))
 """The example room (6 x 5 x 3 m, four cameras, three robots), shipped with the package; the
 repository shows it as ``deploy/room.example.toml``."""
-from space.rosmsg import RosNameError, check_namespace
 
 TRACK_PREFIX = "track-"
 ZENOH_MODES = ("peer", "client", "router")

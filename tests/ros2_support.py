@@ -1,5 +1,6 @@
 """Helpers for the ROS 2 tests: a room written for a loopback router and the ``space ros2``
-node as a process (the rclpy subscriber is the bench's, :class:`space.apps.bench.ros2.RosListener`)."""
+node as a process (the rclpy subscriber is the bench's,
+:class:`space.apps.bench.ros2.RosListener`)."""
 
 from __future__ import annotations
 

@@ -16,11 +16,11 @@ import pytest
 from demo_support import reference_run
 from test_rosmsg import position
 
-from space.nodes.recorder import main as recorder_main
 from space.apps.cli import main as cli_main
-from space.config import load_room
 from space.apps.export import CSV_FIELDS
+from space.config import load_room
 from space.messages import CameraStatus, Position, decode, encode, position_key
+from space.nodes.recorder import main as recorder_main
 from space.rosmsg import covariance_6x6, stamp_ns
 from space.transport import LocalBus
 from space.viz import Sinks, iter_raw, read_raw

@@ -132,12 +132,14 @@ def test_without_the_ros_wheels_the_node_says_which_extra_to_install() -> None:
 
 def test_a_bad_option_is_one_line(tmp_path: Path) -> None:
     proc = subprocess.run(
-        [sys.executable, "-m", "space.apps.cli", "ros2", "--config", str(EXAMPLE), "--prefix", "a/2b"],
+        [sys.executable, "-m", "space.apps.cli", "ros2", "--config", str(EXAMPLE),
+         "--prefix", "a/2b"],
         cwd=ROOT, capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert "prefix" in one_line_error(proc)
 
 
+@pytest.mark.slow
 def test_with_no_environment_set_the_node_starts_and_names_topic_frame_wire_and_qos(
     tmp_path: Path, domain: int
 ) -> None:

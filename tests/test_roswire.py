@@ -17,10 +17,10 @@ import pytest
 from ros2_support import loopback_room, wait_for
 from test_rosmsg import COV, position
 
-from space.nodes.ros2 import main as ros2_main
 from space import roswire
 from space.config import ZenohSettings
 from space.messages import encode, position_key
+from space.nodes.ros2 import main as ros2_main
 from space.rosmsg import UNKNOWN_VARIANCE, ros_pose
 from space.transport import liveliness_keys, open_transport, subscribe_attached
 
