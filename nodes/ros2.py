@@ -46,7 +46,15 @@ from space.config import (
     ros2_overrides,
 )
 from space.messages import MessageError, Position, all_positions_key, decode
-from space.rosmsg import RobotNamer, RosPose, default_prefix, odom_topic, pose_topic, ros_pose
+from space.rosmsg import (
+    RobotNamer,
+    RosPose,
+    default_prefix,
+    legal_token,
+    odom_topic,
+    pose_topic,
+    ros_pose,
+)
 from space.runtime import sparse
 from space.transport import Closeable, Transport
 
@@ -73,6 +81,11 @@ class Ros2Stats:
     unidentified: int = 0
     refused: int = 0
     bad: int = 0
+
+
+def node_name(settings: Ros2Settings, room: str) -> str:
+    """The ROS node's name: configured, or ``space_<room>``."""
+    return settings.node_name or f"space_{legal_token(room)}"
 
 
 def topics(settings: Ros2Settings, room: str, name: str) -> tuple[str, str | None]:
@@ -179,7 +192,7 @@ class RclpySink:
         self._pose_type, self._odom_type = PoseWithCovarianceStamped, Odometry
         self.context = rclpy.context.Context()
         rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
-        name = settings.node_name or f"space_{room.room}".replace("-", "_").replace(".", "_")
+        name = node_name(settings, room.room)
         self.node = rclpy.create_node(name, context=self.context)
         self.settings = settings
         self.room = room.room
@@ -236,7 +249,7 @@ class RmwZenohSink:
         if domain is None:
             domain = int(os.environ.get("ROS_DOMAIN_ID", "0") or 0)
         self.domain_id = domain
-        name = settings.node_name or f"space_{room.room}".replace("-", "_").replace(".", "_")
+        name = node_name(settings, room.room)
         self.node = roswire.ZenohNode(session_id(transport), 0, name, domain_id=domain)
         self.qos = roswire.qos_keyexpr(settings.reliability, settings.durability, settings.depth)
         self._tokens: list[Closeable] = [declare_token(transport, self.node.token())]

@@ -107,9 +107,13 @@ def test_the_node_on_the_rmw_zenoh_wire_puts_what_the_document_describes(tmp_pat
     ready = threading.Event()
     result: dict = {}
 
+    def on_ready(bridge) -> None:
+        result["bridge"] = bridge
+        ready.set()
+
     def run() -> None:
         result["stats"] = ros2_main(
-            room, transport=node_session, stop_event=stop, on_ready=lambda _b: ready.set()
+            room, transport=node_session, stop_event=stop, on_ready=on_ready
         )
 
     thread = threading.Thread(target=run)
@@ -126,7 +130,9 @@ def test_the_node_on_the_rmw_zenoh_wire_puts_what_the_document_describes(tmp_pat
         before_ns = time.time_ns()
         for pos in sent:
             publisher.publish(position_key(pos.room, pos.robot), encode(pos))
+        publisher.publish(position_key("demo", "alpha"), b'{"schema": "space.position/1"')
         assert wait_for(lambda: len(samples) >= 10, 10)
+        assert wait_for(lambda: result["bridge"].stats.bad == 1, 10)
         after_ns = time.time_ns()
         publisher.close()
     finally:
@@ -141,7 +147,8 @@ def test_the_node_on_the_rmw_zenoh_wire_puts_what_the_document_describes(tmp_pat
         "3/space/demo/alpha/pose/geometry_msgs::msg::dds_::PoseWithCovarianceStamped_/RIHS01_"
     )
     assert {k for k, _, _ in samples} == {pose_key, odom_key}  # nothing for track-7
-    assert result["stats"].unidentified == 1 and result["stats"].published == 5
+    stats = result["stats"]  # a message that does not decode is counted, not published
+    assert (stats.published, stats.unidentified, stats.bad) == (5, 1, 1)
 
     # Liveliness: the node and one publisher per topic of every room robot, one session.
     nodes = [t for t in tokens if "/NN/" in t]
