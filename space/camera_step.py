@@ -18,7 +18,11 @@ a spot whose background grows with exposure unlike at calibration is flagged
 ``background_changed``.
 
 Drive current: the camera cannot tell robots apart, so every spot is measured with one
-assumed current, which each spot reports (:func:`assumed_current_ma` picks it).
+assumed current, which each spot reports (:func:`assumed_current_ma` picks it). In a room whose
+robots use current-level identity codes (``identity_levels_ma``) each spot also carries its
+range at every level (``levels``) and the slope's σ, and the fusion decides which level the
+IRED had; each observation says how long its bracket lasted (``span_ns``), so the fusion knows
+whether a level switch fell inside it.
 
 Exposure adaptation: when a spot saturates or every spot is too dim, ``measure_bracket``
 suggests other t_n; the step uses them from the next bracket on, and each observation
@@ -42,7 +46,8 @@ from space.config import BracketConfig, RobotConfig, RoomConfig
 from space.errors import CalibrationError
 from space.frames import same_exposure
 from space.geometry import CameraModel
-from space.messages import Observation, Spot
+from space.levels import check_levels, room_levels_ma
+from space.messages import LevelRange, Observation, Spot
 from space.offaxis import Falloff
 from space.radiometry import DifferentialModel
 from space.response import InverseResponse
@@ -123,6 +128,7 @@ class CameraStep:
     ``calibration``: the camera's calibration (response, radiometric, falloff, intrinsics and
     extrinsics are all needed; ``calibration_path`` names the file in errors). ``bracket``:
     the configured exposures. ``current_ma``: the drive current assumed for every spot.
+    ``levels_ma``: the room's current levels (level codes), each spot's range at each.
     """
 
     def __init__(
@@ -135,6 +141,7 @@ class CameraStep:
         *,
         calibration_path: str = "calibration",
         settings: StepSettings | None = None,
+        levels_ma: Sequence[float] = (),
     ) -> None:
         path = calibration_path
         self.camera_id = camera_id
@@ -162,6 +169,7 @@ class CameraStep:
         self.subtract_background = calibration.settings.subtract_background
         self.configured = bracket
         self.current_ma = float(current_ma)
+        self.levels_ma = tuple(float(level) for level in levels_ma)
         self.settings = settings or StepSettings()
         self.sequence = 0
         self._exposures_s: tuple[float, ...] = tuple(bracket.exposures_s)
@@ -222,19 +230,17 @@ class CameraStep:
             r0, r1, c0, c1 = spot.box
             sigma_px = 0.5 * max(r1 - r0, c1 - c0)
             flags.append(NO_CENTROID)
-        distance = sigma = None
+        gain = 0.0
         if theta_c > self.falloff.max_theta_rad:
             flags.append(OUTSIDE_FALLOFF)
         else:
             gain = float(self.falloff(theta_c))
-            if gain > 0:
-                estimate = spot_distance(spot, self.model, self.current_ma, gain=gain)
-                if bool(estimate.valid):
-                    distance = _finite(float(estimate.distance_m))
-                    sigma = _finite(float(estimate.sigma_m))
-        if distance is None or sigma is None:
-            distance = sigma = None
+        distance, sigma = self._distance(spot, self.current_ma, gain)
+        if distance is None:
             flags.append(NO_ESTIMATE)
+        levels = tuple(
+            LevelRange(level, *self._distance(spot, level, gain)) for level in self.levels_ma
+        )
         return Spot(
             u_px=spot.u_px,
             v_px=spot.v_px,
@@ -247,7 +253,23 @@ class CameraStep:
             sigma_m=sigma,
             current_ma=self.current_ma,
             flags=tuple(dict.fromkeys(flags)),
+            sigma_slope=_finite(spot.sigma_slope) if self.levels_ma else None,
+            levels=levels,
         )
+
+    def _distance(
+        self, spot: MeasuredSpot, current_ma: float, gain: float
+    ) -> tuple[float, float] | tuple[None, None]:
+        """Eq. 5 for ``spot`` at ``current_ma`` and off-axis ``gain``: (distance m, σ m), or
+        (None, None) without an estimate."""
+        if gain > 0:
+            estimate = spot_distance(spot, self.model, current_ma, gain=gain)
+            if bool(estimate.valid):
+                distance = _finite(float(estimate.distance_m))
+                sigma = _finite(float(estimate.sigma_m))
+                if distance is not None and sigma is not None:
+                    return distance, sigma
+        return None, None
 
     def process(
         self,
@@ -299,6 +321,7 @@ class CameraStep:
             exposures_s=used_tn,
             adapted=adapted,
             spots=spots,
+            span_ns=max(end - start, 0),
         )
         self.sequence += 1
         if self.settings.adapt:
@@ -316,6 +339,7 @@ def make_step(room: RoomConfig, camera_id: str, *, adapt: bool = True) -> Camera
     naming the file when a section is missing)."""
     camera = room.camera(camera_id)
     calibration = read_calibration(camera.calibration)
+    check_levels(room, [(camera_id, str(camera.calibration), calibration)])
     current_ma, note = assumed_current_ma(room.robots)
     if note:
         logging.getLogger("space.camera").warning("camera %s: %s", camera_id, note)
@@ -327,4 +351,5 @@ def make_step(room: RoomConfig, camera_id: str, *, adapt: bool = True) -> Camera
         current_ma,
         calibration_path=str(camera.calibration),
         settings=StepSettings(adapt=adapt),
+        levels_ma=room_levels_ma(room.robots) or (),
     )

@@ -325,7 +325,12 @@ Trajectory = CircleTrajectory | LineTrajectory | Figure8Trajectory | WaypointsTr
 @dataclass(frozen=True)
 class RobotConfig:
     """A robot carrying one IRED: drive current, IRED height above the floor and pointing axis
-    (unit, room frame), identity code (on/off per identity cycle), optional simulated trajectory."""
+    (unit, room frame), identity code, optional simulated trajectory.
+
+    The code has one bit per identity cycle. Without ``identity_levels_ma`` it switches the
+    IRED on ("1", at ``current_ma``) and off ("0"). With ``identity_levels_ma = (high, low)``
+    the IRED is never dark: a "1" drives it at ``high`` mA, a "0" at ``low`` mA
+    (``current_ma`` is then ``high``), and the fusion reads the bits from the brightness."""
 
     id: str
     current_ma: float
@@ -333,6 +338,7 @@ class RobotConfig:
     identity_code: str
     ired_axis: tuple[float, float, float] = (0.0, 0.0, 1.0)
     trajectory: Trajectory | None = None
+    identity_levels_ma: tuple[float, float] | None = None
 
     def position_m(self, time_s: float | np.ndarray) -> np.ndarray:
         """IRED position on the simulated trajectory at ``time_s`` (s, scalar or (N,)) ->
@@ -343,10 +349,21 @@ class RobotConfig:
         z = np.full((*xy.shape[:-1], 1), self.ired_height_m)
         return np.concatenate([xy, z], axis=-1)
 
+    def bit(self, timestamp_ns: int, identity_cycle_ns: int) -> bool:
+        """The identity code's bit at ``timestamp_ns`` on the room's clock (True: "1")."""
+        index = (timestamp_ns // identity_cycle_ns) % len(self.identity_code)
+        return self.identity_code[index] == "1"
+
     def ired_on(self, timestamp_ns: int, identity_cycle_ns: int) -> bool:
-        """Whether the identity code has the IRED on at ``timestamp_ns`` on the room's clock."""
-        bit = (timestamp_ns // identity_cycle_ns) % len(self.identity_code)
-        return self.identity_code[bit] == "1"
+        """Whether the IRED emits at ``timestamp_ns`` (always, with level codes)."""
+        return self.identity_levels_ma is not None or self.bit(timestamp_ns, identity_cycle_ns)
+
+    def current_at_ma(self, timestamp_ns: int, identity_cycle_ns: int) -> float:
+        """The IRED's drive current (mA) at ``timestamp_ns`` by its code (0 while dark)."""
+        one = self.bit(timestamp_ns, identity_cycle_ns)
+        if self.identity_levels_ma is not None:
+            return self.identity_levels_ma[0 if one else 1]
+        return self.current_ma if one else 0.0
 
 
 @dataclass(frozen=True)
@@ -700,7 +717,20 @@ def _read_robot(t: _Table, size_m: tuple[float, float, float]) -> RobotConfig:
     robot_id = t.get("id", identifier)
     if robot_id.startswith(TRACK_PREFIX):
         t.fail("id", f"{robot_id!r}: ids starting with {TRACK_PREFIX!r} name unbound tracks")
-    current = t.get("current_ma", positive(number))
+    levels = t.get("identity_levels_ma", array(positive(number), 2), None)
+    if levels is not None and not levels[0] > levels[1]:
+        t.fail(
+            "identity_levels_ma",
+            f"{list(levels)}: the first level (a 1 bit) must be above the second (a 0 bit)",
+        )
+    current = t.get("current_ma", positive(number), None if levels is None else levels[0])
+    if current is None:
+        t.fail("current_ma", "missing required field")
+    if levels is not None and current != levels[0]:
+        t.fail(
+            "current_ma",
+            f"{current:g} mA differs from identity_levels_ma's first level {levels[0]:g} mA",
+        )
     height = t.get("ired_height_m", non_negative(number))
     if height > size_m[2]:
         t.fail("ired_height_m", f"{height:g} m is above the ceiling ({size_m[2]:g} m)")
@@ -711,7 +741,7 @@ def _read_robot(t: _Table, size_m: tuple[float, float, float]) -> RobotConfig:
     code = t.get("identity_code", string)
     if not code or set(code) - {"0", "1"}:
         t.fail("identity_code", f"{code!r} must be a string of 0s and 1s, like '11011101'")
-    if "1" not in code:
+    if "1" not in code and levels is None:
         t.fail("identity_code", f"{code!r} never switches the IRED on")
     trajectory = _read_trajectory(t.table("trajectory")) if t.has("trajectory") else None
     t.done()
@@ -722,6 +752,7 @@ def _read_robot(t: _Table, size_m: tuple[float, float, float]) -> RobotConfig:
         identity_code=code,
         ired_axis=tuple(a / norm for a in axis),
         trajectory=trajectory,
+        identity_levels_ma=None if levels is None else (float(levels[0]), float(levels[1])),
     )
     if trajectory is not None:
         _check_on_floor(t, robot, size_m)
@@ -748,6 +779,11 @@ def _unique(tables: list[_Table], ids: list[str], what: str) -> None:
         if item_id in seen:
             table.fail("id", f"duplicate {what} id {item_id!r} (also {what}s[{seen[item_id]}])")
         seen[item_id] = len(seen)
+
+
+def _scheme(robot: RobotConfig) -> str:
+    levels = robot.identity_levels_ma
+    return "on/off" if levels is None else f"levels {levels[0]:g}/{levels[1]:g} mA"
 
 
 def room_from_dict(data: dict[str, Any], path: Path) -> RoomConfig:
@@ -799,9 +835,18 @@ def room_from_dict(data: dict[str, Any], path: Path) -> RoomConfig:
                 f"{code!r} has {len(code)} bits but robot {first.id!r} has "
                 f"{len(first.identity_code)}; all codes must be the same length",
             )
+        if robot.identity_levels_ma != first.identity_levels_ma:
+            table.fail(
+                "identity_levels_ma",
+                f"robot {robot.id!r} codes with {_scheme(robot)} but robot {first.id!r} with "
+                f"{_scheme(first)}; a room's robots share one identity scheme",
+            )
         for other in robots[:index]:
             if other.identity_code == code:
-                table.fail("identity_code", f"{code!r} is already the code of robot {other.id!r}")
+                table.fail(
+                    "identity_code",
+                    f"robots {other.id!r} and {robot.id!r} both have the code {code!r}",
+                )
     security = _read_security(top.table("security"), base)
     if security.enabled:
         _check_tls_only(zenoh_t, router_t, zenoh, router)

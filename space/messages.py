@@ -287,65 +287,6 @@ class _Validated:
 # ----------------------------------------------------------------------------- message types
 
 
-@dataclass(frozen=True)
-class Spot(_Validated):
-    """One IRED spot in one bracket: pixel position (distorted image, px) and its σ, unit ray
-    in the room frame, off-axis angle θc, the ΔE_r/Δt slope (linear units per s) and its fit
-    residual, the radiometric distance and σ (None: no estimate), the drive current assumed and
-    flags (see SPOT_FLAGS; other lower-case names are allowed)."""
-
-    u_px: float
-    v_px: float
-    sigma_px: float
-    ray_world: tuple[float, float, float]
-    theta_c_rad: float
-    slope: float
-    slope_residual: float
-    distance_m: float | None
-    sigma_m: float | None
-    current_ma: float
-    flags: tuple[str, ...] = ()
-
-    _docs: ClassVar[dict[str, str]] = {
-        "u_px": "Sub-pixel column of the spot centre in the (distorted) image, px.",
-        "v_px": "Sub-pixel row of the spot centre, px.",
-        "sigma_px": "Standard deviation of the centre, px.",
-        "ray_world": "Unit direction from the camera centre towards the spot, room frame (Z up).",
-        "theta_c_rad": "Angle between the ray and the optical axis, rad.",
-        "slope": "Fitted slope of accumulated irradiance E_r against exposure, linear units per s.",
-        "slope_residual": "RMS residual of that fit, linear units.",
-        "distance_m": (
-            "Radiometric camera-IRED distance, m (on-axis equivalent for the emitter); null when "
-            "there is no estimate."
-        ),
-        "sigma_m": "Standard deviation of distance_m, m; null exactly when distance_m is null.",
-        "current_ma": "IRED drive current assumed for the estimate, mA.",
-        "flags": (
-            "saturated, clipped, low_signal, no_estimate, merged, background_changed, or later "
-            "additions."
-        ),
-    }
-    _checks: ClassVar[dict[str, _Check]] = {
-        "u_px": _float,
-        "v_px": _float,
-        "sigma_px": _non_negative_float,
-        "ray_world": _unit3,
-        "theta_c_rad": _non_negative_float,
-        "slope": _float,
-        "slope_residual": _non_negative_float,
-        "distance_m": _optional(_positive_float),
-        "sigma_m": _optional(_non_negative_float),
-        "current_ma": _non_negative_float,
-        "flags": _list(_flag),
-    }
-
-    def _check_consistency(self) -> None:
-        if (self.distance_m is None) != (self.sigma_m is None):
-            raise MessageError(
-                "invalid_field", "is null exactly when distance_m is null", "sigma_m"
-            )
-
-
 def _def_name(cls: type) -> str:
     """A nested message's name in the schemas' ``$defs``: ``TruePosition`` -> ``true_position``."""
     return re.sub(r"(?<!^)([A-Z])", r"_\1", cls.__name__).lower()
@@ -374,10 +315,114 @@ def _objects(cls: type, what: str) -> _Check:
 
 
 @dataclass(frozen=True)
+class LevelRange(_Validated):
+    """A spot's radiometric range had its IRED been driven at ``current_ma``: eq. 5 at that
+    current (on-axis equivalent, m) and its σ, None where there is no estimate. Observations
+    carry one per current level of a room whose robots use level codes (``Spot.levels``)."""
+
+    current_ma: float
+    distance_m: float | None
+    sigma_m: float | None
+
+    _docs: ClassVar[dict[str, str]] = {
+        "current_ma": "Drive current this range assumes, mA.",
+        "distance_m": (
+            "Eq. 5 at that current: on-axis-equivalent camera-IRED range, m; null when there is "
+            "no estimate."
+        ),
+        "sigma_m": "Standard deviation of distance_m, m; null exactly when distance_m is null.",
+    }
+    _checks: ClassVar[dict[str, _Check]] = {
+        "current_ma": _positive_float,
+        "distance_m": _optional(_positive_float),
+        "sigma_m": _optional(_non_negative_float),
+    }
+
+    def _check_consistency(self) -> None:
+        if (self.distance_m is None) != (self.sigma_m is None):
+            raise MessageError(
+                "invalid_field", "is null exactly when distance_m is null", "sigma_m"
+            )
+
+
+@dataclass(frozen=True)
+class Spot(_Validated):
+    """One IRED spot in one bracket: pixel position (distorted image, px) and its σ, unit ray
+    in the room frame, off-axis angle θc, the ΔE_r/Δt slope (linear units per s) and its fit
+    residual, the radiometric distance and σ (None: no estimate), the drive current assumed and
+    flags (see SPOT_FLAGS; other lower-case names are allowed).
+
+    Added in 1.1, optional: ``sigma_slope`` the slope's σ (None: not given), and ``levels``
+    the range at each current level of the room's level codes (empty for on/off codes)."""
+
+    u_px: float
+    v_px: float
+    sigma_px: float
+    ray_world: tuple[float, float, float]
+    theta_c_rad: float
+    slope: float
+    slope_residual: float
+    distance_m: float | None
+    sigma_m: float | None
+    current_ma: float
+    flags: tuple[str, ...] = ()
+    sigma_slope: float | None = None
+    levels: tuple[LevelRange, ...] = ()
+
+    _docs: ClassVar[dict[str, str]] = {
+        "u_px": "Sub-pixel column of the spot centre in the (distorted) image, px.",
+        "v_px": "Sub-pixel row of the spot centre, px.",
+        "sigma_px": "Standard deviation of the centre, px.",
+        "ray_world": "Unit direction from the camera centre towards the spot, room frame (Z up).",
+        "theta_c_rad": "Angle between the ray and the optical axis, rad.",
+        "slope": "Fitted slope of accumulated irradiance E_r against exposure, linear units per s.",
+        "slope_residual": "RMS residual of that fit, linear units.",
+        "distance_m": (
+            "Radiometric camera-IRED distance, m (on-axis equivalent for the emitter); null when "
+            "there is no estimate."
+        ),
+        "sigma_m": "Standard deviation of distance_m, m; null exactly when distance_m is null.",
+        "current_ma": "IRED drive current assumed for the estimate, mA.",
+        "flags": (
+            "saturated, clipped, low_signal, no_estimate, merged, background_changed, or later "
+            "additions."
+        ),
+        "sigma_slope": "Since 1.1, optional: standard deviation of slope, linear units per s.",
+        "levels": (
+            "Since 1.1, optional: for a room whose robots use current-level identity codes, the "
+            "range had the IRED been driven at each of the room's levels (empty otherwise)."
+        ),
+    }
+    _checks: ClassVar[dict[str, _Check]] = {
+        "u_px": _float,
+        "v_px": _float,
+        "sigma_px": _non_negative_float,
+        "ray_world": _unit3,
+        "theta_c_rad": _non_negative_float,
+        "slope": _float,
+        "slope_residual": _non_negative_float,
+        "distance_m": _optional(_positive_float),
+        "sigma_m": _optional(_non_negative_float),
+        "current_ma": _non_negative_float,
+        "flags": _list(_flag),
+        "sigma_slope": _optional(_non_negative_float),
+        "levels": _objects(LevelRange, "an array of level ranges"),
+    }
+
+    def _check_consistency(self) -> None:
+        if (self.distance_m is None) != (self.sigma_m is None):
+            raise MessageError(
+                "invalid_field", "is null exactly when distance_m is null", "sigma_m"
+            )
+
+
+@dataclass(frozen=True)
 class Observation(_Validated):
     """What one camera saw in one exposure bracket. ``timestamp_ns``: capture time at
     mid-bracket; ``exposures_s``: the t_n used (``adapted``: they were changed because spots
-    saturated or were too dim)."""
+    saturated or were too dim). Added in 1.1, optional: ``span_ns`` the bracket's length,
+    from the start of its first exposure to the end of its last (``timestamp_ns`` is its
+    middle; None: not given)."""
 
     room: str
     camera: str
@@ -387,7 +432,8 @@ class Observation(_Validated):
     exposures_s: tuple[float, ...]
     adapted: bool
     spots: tuple[Spot, ...]
-    schema: str = field(default="space.observation/1", init=False)
+    span_ns: int | None = None
+    schema: str = field(default="space.observation/1.1", init=False)
 
     _description: ClassVar[str] = (
         "What one camera saw in one exposure bracket. Published on {observations}. SI units; "
@@ -403,6 +449,10 @@ class Observation(_Validated):
         "reference_exposure_s": "Reference exposure t_r, s.",
         "exposures_s": "Exposures t_n compared with t_r in this bracket, s.",
         "adapted": "True when t_n were changed because spots saturated or were too dim.",
+        "span_ns": (
+            "Since 1.1, optional: the bracket's length, from the start of its first exposure to "
+            "the end of its last, ns (timestamp_ns is its middle)."
+        ),
     }
     _checks: ClassVar[dict[str, _Check]] = {
         "room": _id,
@@ -413,6 +463,7 @@ class Observation(_Validated):
         "exposures_s": _exposures,
         "adapted": _bool,
         "spots": _objects(Spot, "an array of spots"),
+        "span_ns": _optional(_uint),
     }
 
 

@@ -1,4 +1,4 @@
-"""Robot identity from IRED on/off codes: binding tracks to robots, never swapping them.
+"""Robot identity from IRED codes: binding tracks to robots, never swapping them.
 
 Each robot's IRED follows its code, e.g. "11011101": bit k is lit during [k·T, (k+1)·T) of
 the shared clock (T the identity cycle), repeating. Per track and code slot the decoder counts
@@ -14,6 +14,17 @@ every other code by ``min_margin_slots`` mismatches, and that robot is not bound
 track. A binding lasts as long as the track; until then the track is named ``track-<n>``. Bound
 tracks also tell the tracker when their IRED is off, so a nearby robot's spot cannot be taken
 for theirs.
+
+Current-level codes (``levels=True``): the IRED is never dark; a 1 bit drives it at the
+room's first level, a 0 bit at the second. A slot then reads from the brightness instead of
+from seen/unseen, two ways: the level the geometry decided for the track's spots (the
+tracker's association, where two or more cameras fix the distance), and, per camera, the
+change of the spot's log range at the first level between two consecutive slots, at a nearly
+unchanged distance: a rise by about the log ratio of the two levels' ranges is a 1 followed by
+a 0, a fall the opposite, no change the same bit twice (which carries a reading on to the
+neighbouring slot). Brackets across a slot boundary say nothing (the tracker leaves their
+levels out). Binding then runs as for on/off codes, with the same margins, and a bound track
+tells the tracker its level in each slot (``level_of``).
 """
 
 from __future__ import annotations
@@ -71,6 +82,10 @@ class IdentityConfig:
             raise FusionError("identity config: min_margin_slots and history_slots must be >= 1")
 
 
+RISE_FRACTION = 0.6  # of the log range ratio: a change of level between two slots
+SAME_FRACTION = 0.35  # below it: the same level in both
+
+
 def longest_off_s(code: str, cycle_s: float) -> float:
     """Longest time (s) an IRED with ``code`` stays off, the code repeating."""
     if "1" not in code:
@@ -82,11 +97,17 @@ def longest_off_s(code: str, cycle_s: float) -> float:
 class IdentityDecoder:
     """Binds tracks to robots from their IRED codes (``codes``: robot id -> "1101...")."""
 
-    def __init__(self, codes: Mapping[str, str], config: IdentityConfig = IdentityConfig()):
+    def __init__(
+        self,
+        codes: Mapping[str, str],
+        config: IdentityConfig = IdentityConfig(),
+        *,
+        levels: bool = False,
+    ):
         self.config = config
         self._codes = dict(codes)
         for robot, code in self._codes.items():
-            if not code or set(code) - {"0", "1"} or "1" not in code:
+            if not code or set(code) - {"0", "1"} or ("1" not in code and not levels):
                 raise FusionError(
                     f"identity: robot {robot!r} code {code!r} must be 0s and 1s with at least one 1"
                 )
@@ -101,6 +122,7 @@ class IdentityDecoder:
             dtype=bool,
         ).reshape(len(self._robots), self._period)
         self._check_distinct()
+        self.levels = levels
         self._min_slots = max(config.identity_bind_cycles, self._period)
         self._cycle_ns = float(config.identity_cycle_ns)
         self._guard = config.guard_s / config.cycle_s
@@ -110,6 +132,10 @@ class IdentityDecoder:
         self._bound: dict[int, str] = {}
         self._track_of: dict[str, int] = {}
         self._latest_slot = -(2**62)
+        # level codes, per track: slot -> [votes for level 0, votes for level 1]
+        self._votes: dict[int, dict[int, list[int]]] = {}
+        # per track: (slot, camera) -> [sum of ln range at level 0, sum of ln ratio, count]
+        self._bright: dict[int, dict[tuple[int, str], list[float]]] = {}
 
     def _check_distinct(self) -> None:
         for i in range(len(self._robots)):
@@ -148,7 +174,7 @@ class IdentityDecoder:
         """(T,) bool: True where a bound track's IRED is off at ``timestamp_ns`` by its code
         (never within the guard of a slot boundary). The tracker's ``known_off`` hook."""
         out = np.zeros(len(track_ids), dtype=bool)
-        if not self._bound:
+        if not self._bound or self.levels:
             return out
         slot, clear = self.slot(timestamp_ns)
         if not clear:
@@ -160,6 +186,19 @@ class IdentityDecoder:
                 out[k] = not self._bits[self._row[robot], phase]
         return out
 
+    def level_of(self, track_ids: np.ndarray, timestamp_ns: int) -> list[int | None]:
+        """Per track, the level index (0 for a 1 bit, 1 for a 0 bit) a bound track's IRED
+        has at ``timestamp_ns`` by its code, None for unbound tracks and on/off codes. The
+        tracker's ``level_of`` hook (it asks only of brackets clear of slot boundaries)."""
+        if not self._bound or not self.levels:
+            return [None] * len(track_ids)
+        phase = math.floor(timestamp_ns / self._cycle_ns) % self._period
+        out: list[int | None] = []
+        for track_id in track_ids.tolist():
+            robot = self._bound.get(track_id)
+            out.append(None if robot is None else int(not self._bits[self._row[robot], phase]))
+        return out
+
     # -- evidence --------------------------------------------------------------------------
 
     def observe(self, association: Association) -> list[tuple[int, str]]:
@@ -167,7 +206,9 @@ class IdentityDecoder:
         for track_id in association.died:
             self.forget(track_id)
         slot, clear = self.slot(association.timestamp_ns)
-        if clear:
+        if self.levels:
+            self._count_levels(association, slot)
+        elif clear:
             for track_id in association.seen:
                 self._count(track_id, slot, 0)
             for track_id in association.expected:
@@ -175,7 +216,7 @@ class IdentityDecoder:
         made = []
         if slot > self._latest_slot:
             self._latest_slot = slot
-            for track_id in list(self._evidence):
+            for track_id in list(self._votes if self.levels else self._evidence):
                 if track_id not in self._bound and self._decided_slot.get(track_id) != slot:
                     self._decided_slot[track_id] = slot
                     robot = self._decide(track_id, slot)
@@ -188,6 +229,8 @@ class IdentityDecoder:
     def forget(self, track_id: int) -> None:
         """Drop a dead track's evidence and binding (its robot may bind again)."""
         self._evidence.pop(track_id, None)
+        self._votes.pop(track_id, None)
+        self._bright.pop(track_id, None)
         self._decided_slot.pop(track_id, None)
         robot = self._bound.pop(track_id, None)
         if robot is not None and self._track_of.get(robot) == track_id:
@@ -202,8 +245,74 @@ class IdentityDecoder:
                 del slots[min(slots)]
         counts[which] += 1
 
+    def _count_levels(self, association: Association, slot: int) -> None:
+        """Take a bracket's level readings (the tracker's ``Association.levels``)."""
+        history = self.config.history_slots
+        for track_id, decided, log_range, log_ratio in association.levels:
+            votes = self._votes.setdefault(track_id, {})
+            counts = votes.get(slot)
+            if counts is None:
+                counts = votes[slot] = [0, 0]
+                if len(votes) > history:
+                    del votes[min(votes)]
+            if decided >= 0:
+                counts[decided] += 1
+            bright = self._bright.setdefault(track_id, {})
+            key = (slot, association.camera_id)
+            sums = bright.get(key)
+            if sums is None:
+                sums = bright[key] = [0.0, 0.0, 0]
+                if len(bright) > 4 * history:
+                    del bright[min(bright)]
+            sums[0] += log_range
+            sums[1] += log_ratio
+            sums[2] += 1
+
+    def _level_readings(self, track_id: int, before_slot: int) -> dict[int, bool]:
+        """A level-coded track's read slots before ``before_slot``: slot -> bit."""
+        votes: dict[int, list[int]] = {}
+        for slot, (zero, one) in self._votes.get(track_id, {}).items():
+            if slot < before_slot and (zero or one):
+                votes[slot] = [zero, one]
+        same: list[tuple[int, int]] = []
+        means = {
+            key: (sums[0] / sums[2], sums[1] / sums[2])
+            for key, sums in self._bright.get(track_id, {}).items()
+            if key[0] < before_slot
+        }
+        for (slot, camera), (level_now, ratio) in means.items():
+            before = means.get((slot - 1, camera))
+            if before is None or not ratio > 0:
+                continue
+            change = (level_now - before[0]) / ratio
+            if change > RISE_FRACTION:  # dimmer: the first level, then the second
+                pairs = ((slot - 1, 0), (slot, 1))
+            elif change < -RISE_FRACTION:
+                pairs = ((slot - 1, 1), (slot, 0))
+            else:
+                if abs(change) < SAME_FRACTION:
+                    same.append((slot - 1, slot))
+                continue
+            for s, level in pairs:
+                votes.setdefault(s, [0, 0])[level] += 1
+        bits = {s: one < zero for s, (zero, one) in votes.items() if zero != one}
+        for _ in range(len(same)):  # carry readings along unchanged neighbours
+            grew = False
+            for a, b in same:
+                if a in bits and b not in bits:
+                    bits[b], grew = bits[a], True
+                elif b in bits and a not in bits:
+                    bits[a], grew = bits[b], True
+            if not grew:
+                break
+        return bits
+
     def readings(self, track_id: int, before_slot: int) -> tuple[np.ndarray, np.ndarray]:
         """A track's read slots before ``before_slot``: absolute slots (K,) and bits (K,)."""
+        if self.levels:
+            read = self._level_readings(track_id, before_slot)
+            order = sorted(read)
+            return np.array(order, dtype=np.int64), np.array([read[s] for s in order], dtype=bool)
         slots, bits = [], []
         for slot, (seen, unseen) in sorted(self._evidence.get(track_id, {}).items()):
             if slot >= before_slot:

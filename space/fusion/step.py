@@ -5,6 +5,10 @@ the cameras' calibrated models (:func:`camera_models`, from their calibration fi
 the simulator), the robots' identity codes and heights, and the tracker's and identity decoder's
 settings from the room's ``[fusion]`` section (:func:`fusion_configs`). The fusion node, the
 simulated-time runner, replay and the benches all run this one step.
+
+In a room whose robots use current-level identity codes the step checks, when it is made, that
+the cameras' calibrations can tell the levels apart (:func:`space.levels.check_levels`), and
+hands the tracker each spot's range at every level and each bracket's span.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from space.fusion.errors import FusionError
 from space.fusion.identity import IdentityConfig
 from space.fusion.tracker import Spot, TrackerConfig
 from space.geometry import CameraModel
+from space.levels import CURRENT_TOLERANCE_MA, check_levels, room_levels_ma
 from space.messages import Observation, Position
 
 
@@ -61,13 +66,32 @@ def fusion_configs(
     return tracker, identity
 
 
-def spots_of(obs: Observation) -> list[Spot]:
+def spots_of(obs: Observation, levels_ma: Sequence[float] = ()) -> list[Spot]:
     """An observation's spots as the tracker takes them: distorted pixel and σ, and the
-    on-axis-equivalent radiometric range and σ where the camera gave one."""
+    on-axis-equivalent radiometric range and σ where the camera gave one; with the room's
+    current levels ``levels_ma``, the range and σ at each level (None where the spot has none
+    at that level; a spot without levels keeps its one range)."""
     return [
-        Spot(np.array([s.u_px, s.v_px]), s.sigma_px, s.distance_m, s.sigma_m, s.flags)
+        Spot(
+            np.array([s.u_px, s.v_px]),
+            s.sigma_px,
+            s.distance_m,
+            s.sigma_m,
+            s.flags,
+            _level_ranges(s.levels, levels_ma) if levels_ma and s.levels else (),
+        )
         for s in obs.spots
     ]
+
+
+def _level_ranges(levels, levels_ma: Sequence[float]) -> tuple[tuple[float, float] | None, ...]:
+    by_current = [(lr.current_ma, lr) for lr in levels]
+    out: list[tuple[float, float] | None] = []
+    for level in levels_ma:
+        match = next((lr for c, lr in by_current if abs(c - level) <= CURRENT_TOLERANCE_MA), None)
+        ok = match is not None and match.distance_m is not None and match.sigma_m is not None
+        out.append((match.distance_m, max(match.sigma_m, 1e-9)) if ok else None)
+    return tuple(out)
 
 
 class FusionStep:
@@ -88,6 +112,16 @@ class FusionStep:
         default_tracker, default_identity = fusion_configs(room.fusion, room.robots)
         self.room = room.room
         self.cameras = dict(cameras)
+        self.levels_ma = room_levels_ma(room.robots) or ()
+        if self.levels_ma:
+            check_levels(
+                room,
+                [
+                    (c.id, str(c.calibration), read_calibration(c.calibration))
+                    for c in room.cameras
+                    if c.id in self.cameras
+                ],
+            )
         self.engine = Fusion(
             self.cameras,
             {r.id: r.identity_code for r in room.robots},
@@ -96,6 +130,7 @@ class FusionStep:
             heights_m={r.id: r.ired_height_m for r in room.robots}
             if room.fusion.use_height_prior
             else None,
+            levels=bool(self.levels_ma),
         )
 
     def __call__(self, obs: Observation) -> list[Position]:
@@ -103,7 +138,9 @@ class FusionStep:
             raise FusionError(f"fusion: observation from room {obs.room!r}, not {self.room!r}")
         if obs.camera not in self.cameras:
             raise FusionError(f"fusion: unknown camera {obs.camera!r}")
-        estimates = self.engine.update(obs.camera, obs.timestamp_ns, spots_of(obs))
+        estimates = self.engine.update(
+            obs.camera, obs.timestamp_ns, spots_of(obs, self.levels_ma), obs.span_ns
+        )
         return [
             Position(
                 room=self.room,

@@ -22,6 +22,16 @@ unassigned spots give births: from one camera's bearing × range, or, without ra
 cameras' rays that meet.
 Tracks are tentative until ``confirm_updates`` updates and die ``track_timeout_s`` after their
 last; a tentative track indistinguishable from an older one is removed.
+
+Current-level identity codes: a spot may carry its range at each of the room's drive-current
+levels (``Spot.level_ranges``) instead of one. Before association each such spot is matched to
+the track whose predicted pixel is nearest within the gate; the range it then offers is the
+level the ``level_of`` hook gives for that track (a bound track: its code's level in this
+slot), else the level whose range the track's predicted range picks out when the geometry
+knows that range well enough (``level_sigmas``), else one wide range covering both levels. The
+bracket's association reports, per track that took such a spot, the level the geometry
+decided (or -1) and the spot's log range at the first level with the log of the two ranges'
+ratio, from which the identity decoder reads brightness changes between code slots.
 """
 
 from __future__ import annotations
@@ -65,7 +75,9 @@ class Spot:
 
     ``pixel_px`` (2,) distorted pixel, ``sigma_px`` its σ per axis; ``range_m`` the camera's
     on-axis-equivalent radiometric range and ``sigma_range_m`` its σ (both or neither);
-    ``flags`` the camera's flags (e.g. "saturated").
+    ``flags`` the camera's flags (e.g. "saturated"). ``level_ranges``: with current-level
+    codes, (range m, σ m) at each of the room's levels in order (None: no estimate at that
+    level); the tracker then chooses among them instead of ``range_m``.
     """
 
     pixel_px: np.ndarray
@@ -73,6 +85,7 @@ class Spot:
     range_m: float | None = None
     sigma_range_m: float | None = None
     flags: tuple[str, ...] = ()
+    level_ranges: tuple[tuple[float, float] | None, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -102,7 +115,9 @@ class TrackerConfig:
     loss's weight (iteratively reweighted least squares in one step), so one bad pixel or
     range moves a track less.
     ``height_prior_sigma_m``: with a ``height_prior`` hook, a track whose height σ grows past
-    this is pulled back to its prior height within it.
+    this is pulled back to its prior height within it. ``level_sigmas``: a track's predicted
+    range decides a spot's current level when the two levels' ranges lie this many σ (the
+    prediction's and the spot's together) apart.
     """
 
     process_noise_m_s2: float = FusionParams.process_noise_m_s2
@@ -125,6 +140,7 @@ class TrackerConfig:
     robust_loss: str = FusionParams.robust_loss
     robust_loss_scale: float = FusionParams.robust_loss_scale
     height_prior_sigma_m: float = FusionParams.height_prior_sigma_m
+    level_sigmas: float = 6.0
 
     def __post_init__(self) -> None:
         for name in (
@@ -188,7 +204,10 @@ class TrackEstimate(NamedTuple):
 class Association(NamedTuple):
     """What one bracket did: tracks it updated (``seen``), tracks it should have seen — in
     the camera's image and facing it — but did not (``expected``), tracks ``born`` and
-    tracks that ``died`` (timed out or merged) while processing it."""
+    tracks that ``died`` (timed out or merged) while processing it. ``levels``: with
+    current-level codes, per seen track whose spot carried level ranges, (track id, level
+    index the geometry decided or -1, ln of the spot's range at the first level, ln of the
+    ratio of its ranges at the first and second levels)."""
 
     camera_id: str
     timestamp_ns: int
@@ -196,6 +215,7 @@ class Association(NamedTuple):
     expected: tuple[int, ...]
     born: tuple[int, ...]
     died: tuple[int, ...]
+    levels: tuple[tuple[int, int, float, float], ...] = ()
 
 
 @dataclass
@@ -216,6 +236,8 @@ class _Bracket:
     unassigned: list[bool] = field(init=False)
     left: int = field(init=False)
     h: list[tuple[float, float, float]] | None = None
+    taken: dict[int, int] = field(default_factory=dict)
+    level_spots: dict[int, tuple[int, int, float, float]] = field(default_factory=dict)
     J: np.ndarray | None = None
     HP: np.ndarray | None = None
     unresolved: list[bool] | None = None
@@ -244,7 +266,9 @@ class Tracker:
     (track_ids (T,), timestamp_ns) -> (T,) bool, True where a track's IRED is known to be off
     then (from its identity code); such tracks are not associated and coast.
     ``height_prior``: optional callable track_ids (T,) -> (T,) prior IRED heights (m), NaN
-    where none (a track bound to a robot gets that robot's IRED height).
+    where none (a track bound to a robot gets that robot's IRED height). ``level_of``:
+    optional callable (track_ids (T,), timestamp_ns) -> T level indices or None, the drive
+    level a track's IRED has then by its code (current-level codes; see the module notes).
     """
 
     def __init__(
@@ -254,6 +278,7 @@ class Tracker:
         *,
         known_off: Callable[[np.ndarray, int], np.ndarray] | None = None,
         height_prior: Callable[[np.ndarray], np.ndarray] | None = None,
+        level_of: Callable[[np.ndarray, int], Sequence[int | None]] | None = None,
     ) -> None:
         models = list(cameras.values()) if isinstance(cameras, Mapping) else list(cameras)
         self._cameras = {c.id: CameraView.of(c) for c in models}
@@ -262,6 +287,7 @@ class Tracker:
         self.config = config
         self._known_off = known_off
         self._height_prior = height_prior
+        self._level_of = level_of
         self._weight = LOSSES[config.robust_loss] if config.robust_loss != "linear" else None
         self._loss_scale2 = config.robust_loss_scale**2
         self._axis = np.asarray(config.emitter_axis, dtype=np.float64)
@@ -298,18 +324,25 @@ class Tracker:
     # -- public ----------------------------------------------------------------------------
 
     def update(
-        self, camera_id: str, timestamp_ns: int, spots: Sequence[Spot]
+        self,
+        camera_id: str,
+        timestamp_ns: int,
+        spots: Sequence[Spot],
+        *,
+        levels_clear: bool = True,
     ) -> list[TrackEstimate]:
         """Apply one camera bracket captured at ``timestamp_ns`` (mid-exposure, shared clock).
 
         Returns the confirmed tracks this bracket updated, at the tracker's time. Brackets
         older than ``max_lag_s`` behind the newest are dropped (counted in ``dropped``).
+        ``levels_clear``: False when a drive-level switch may fall inside the bracket, whose
+        spots' level ranges are then left out (the pixels still count).
         """
         camera = self._cameras.get(camera_id)
         if camera is None:
             raise FusionError(f"tracker: unknown camera {camera_id!r}")
         timestamp_ns = int(timestamp_ns)
-        measured = self._measurements(camera_id, spots)
+        measured = self._measurements(camera_id, spots, levels_clear)
         if self.time_ns is None:
             self.time_ns = timestamp_ns
         lag_s = (self.time_ns - timestamp_ns) * 1e-9
@@ -330,6 +363,8 @@ class Tracker:
         n_tracks = tracks.ids.size
         if n_tracks:
             S, visible = self._predict_measurements(bracket)
+            if measured and levels_clear and any(spot.level_ranges for spot in spots):
+                self._pick_levels(bracket, spots, S, visible)
             if measured:
                 rows = self._assign_all(bracket, S)
                 if rows and self._height_prior is not None:
@@ -351,8 +386,18 @@ class Tracker:
         born = self._births(bracket)
         if born or not all_confirmed:
             died += self._prune_duplicates()
+        levels = ()
+        if bracket.level_spots:
+            unresolved = bracket.unresolved
+            levels = tuple(
+                entry
+                for row, spot in bracket.taken.items()
+                if not unresolved[row]
+                and (entry := bracket.level_spots.get(spot)) is not None
+                and entry[0] == int(tracks.ids[row])
+            )
         self.last_association = Association(
-            camera_id, timestamp_ns, tuple(seen), expected, tuple(born), tuple(died)
+            camera_id, timestamp_ns, tuple(seen), expected, tuple(born), tuple(died), levels
         )
         return result
 
@@ -373,15 +418,19 @@ class Tracker:
     # -- steps -----------------------------------------------------------------------------
 
     def _measurements(
-        self, camera_id: str, spots: Sequence[Spot]
+        self, camera_id: str, spots: Sequence[Spot], levels_clear: bool = True
     ) -> list[tuple[float, float, float, float, float, float, bool]]:
-        """Spots -> rows (u px, v px, range m, the three variances, whether ranged)."""
+        """Spots -> rows (u px, v px, range m, the three variances, whether ranged). A spot
+        with level ranges offers one range wide enough for every level (or none when a
+        level switch may fall inside the bracket)."""
         ignored = self.config.range_ignored_flags
         rows = []
         isfinite = math.isfinite
         for spot in spots:
             u, v = spot.pixel_px.tolist()  # Python floats: numpy scalars are slow one by one
             sigma, r, sigma_r = float(spot.sigma_px), spot.range_m, spot.sigma_range_m
+            if spot.level_ranges:
+                r, sigma_r = _any_level(spot.level_ranges) if levels_clear else (None, None)
             ok = isfinite(u) and isfinite(v) and isfinite(sigma) and sigma > 0
             if r is None or sigma_r is None or (spot.flags and not ignored.isdisjoint(spot.flags)):
                 rows.append((u, v, 0.0, sigma * sigma, sigma * sigma, _UNRANGED_VARIANCE, False))
@@ -395,6 +444,61 @@ class Tracker:
                     "non-positive pixel, sigma or range"
                 )
         return rows
+
+    def _pick_levels(
+        self, bracket: _Bracket, spots: Sequence[Spot], S: np.ndarray, visible: list[bool]
+    ) -> None:
+        """Choose the range each spot with level ranges offers (see the module notes) and
+        note, per such spot, its nearest track and what the spot says of that track's level
+        (``bracket.level_spots``)."""
+        tracks, predicted, unresolved = self._tracks, bracket.h, bracket.unresolved
+        candidates = [t for t in range(tracks.ids.size) if visible[t] and not unresolved[t]]
+        if not candidates:
+            return
+        ids = tracks.ids.tolist()
+        S_rows = S.reshape(-1, 9).tolist()
+        known = (
+            list(self._level_of(tracks.ids, bracket.timestamp_ns))
+            if self._level_of is not None
+            else [None] * len(ids)
+        )
+        gate2, sigmas2 = self._gate[2], self.config.level_sigmas**2
+        ignored = self.config.range_ignored_flags
+        for k, spot in enumerate(spots):
+            levels = spot.level_ranges
+            if len(levels) < 2 or (spot.flags and not ignored.isdisjoint(spot.flags)):
+                continue
+            zu, zv, _, ru, rv, _, _ = bracket.spots[k]
+            best, best_d2 = -1, gate2
+            for t in candidates:
+                s00, s01, _, _, s11, _, _, _, _ = S_rows[t]
+                a, b, d = s00 + ru, s01, s11 + rv
+                det = a * d - b * b
+                x, y = zu - predicted[t][0], zv - predicted[t][1]
+                d2 = (d * x * x - 2.0 * b * x * y + a * y * y) / det if det > 0 else math.inf
+                if d2 < best_d2:
+                    best, best_d2 = t, d2
+            if best < 0:
+                continue
+            level, decided = known[best], -1
+            first, second = levels[0], levels[1]
+            if level is None and first is not None and second is not None:
+                hr, var_pred = predicted[best][2], S_rows[best][8]
+                var = max(first[1], second[1]) ** 2 + var_pred
+                if (first[0] - second[0]) ** 2 > sigmas2 * var:
+                    decided = level = 0 if abs(first[0] - hr) <= abs(second[0] - hr) else 1
+            chosen = levels[level] if level is not None and level < len(levels) else None
+            if chosen is not None:
+                r, sigma_r = chosen
+                row = bracket.spots[k]
+                bracket.spots[k] = (row[0], row[1], r, row[3], row[4], sigma_r * sigma_r, True)
+            if first is not None and second is not None:
+                bracket.level_spots[k] = (
+                    ids[best],
+                    decided,
+                    math.log(first[0]),
+                    math.log(first[0] / second[0]),
+                )
 
     def _expire(self, now_ns: int) -> list[int]:
         tracks = self._tracks
@@ -496,8 +600,9 @@ class Tracker:
         index = slice(None) if len(picked) == n_tracks else np.array(picked, dtype=np.int64)
         HP = bracket.HP[index] if HP is None else HP[picked_local]
         self._correct(index, HP, S_inv, nu, bracket.camera.model.id, bracket.timestamp_ns)
-        for k in spots:
+        for t, k in zip(picked, spots, strict=True):
             bracket.unassigned[cols[k]] = False
+            bracket.taken[t] = cols[k]
         bracket.left -= len(spots)
         return picked
 
@@ -823,6 +928,20 @@ class Tracker:
                 )
             )
         return out
+
+
+def _any_level(
+    levels: Sequence[tuple[float, float] | None],
+) -> tuple[float, float] | tuple[None, None]:
+    """One range (m) and σ covering every level's: the middle of their ranges, its σ the
+    largest of theirs and half their spread together (None, None: no level has one)."""
+    valid = [lr for lr in levels if lr is not None]
+    if not valid:
+        return None, None
+    ranges = [r for r, _ in valid]
+    half = 0.5 * (max(ranges) - min(ranges))
+    sigma = max(s for _, s in valid)
+    return 0.5 * (max(ranges) + min(ranges)), math.sqrt(sigma * sigma + half * half)
 
 
 def _adjugate3(a: float, b: float, c: float, d: float, e: float, f: float) -> tuple:

@@ -4,7 +4,9 @@ The camera sits at its TRUE pose in the simulated world (the room config's sim s
 ``position_m`` looking at ``look_at_m``); a node using this source still only knows what its
 calibration file says. Robots move on their configured trajectories, each IRED on or off by
 its identity code at the frame's time (``RobotConfig.ired_on`` with the room's identity
-cycle) and pointing along its configured axis.
+cycle) or, with current-level codes, driven at the level of the code's bit then
+(``RobotConfig.current_at_ma``; the renderer's emitter turns that current into light with its
+threshold, droop and thermal drift), and pointing along its configured axis.
 
 Time: each frame starts at the clock's present, is stamped at mid-exposure, and the source
 then waits on the clock for the frame's duration (exposure plus readout); a ``stop`` event
@@ -133,12 +135,15 @@ class SimFrameSource(FrameSource):
     def emitters(self, timestamp_ns: int) -> list[Emitter]:
         """The robots' IREDs at ``timestamp_ns`` on the room's clock."""
         time_s = timestamp_ns * 1e-9
+        cycle = self._cycle_ns
         return [
             Emitter(
                 position_m=robot.position_m(time_s),
                 axis=robot.ired_axis,
-                current_ma=robot.current_ma,
-                on=robot.ired_on(timestamp_ns, self._cycle_ns),
+                current_ma=robot.current_at_ma(timestamp_ns, cycle)
+                if robot.identity_levels_ma
+                else robot.current_ma,
+                on=robot.ired_on(timestamp_ns, cycle),
                 drift_seed=seed,
             )
             for robot, seed in zip(self.room.robots, self._drift_seeds, strict=True)

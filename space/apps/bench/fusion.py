@@ -26,8 +26,12 @@ Figures, each beside its baseline from the same run:
   camera's spot interpolated to the bracket's time
   from that camera's spots before and after it (stronger baselines than the observations as
   they are, since the cameras are not synchronised);
+- ``max_multi_m``: the largest error of those positions (a coasting spike shows here);
 - ``rel_err_single_pct``: RMS of error / camera distance of the positions of a robot that only
   one camera saw in that window;
+- ``seen_share``: per robot, the share of the brackets whose camera has its IRED in the image
+  in which that camera saw its spot (an IRED dark for its code's 0 bits is not seen then;
+  current-level codes keep every IRED lit);
 - ``identity_swaps``: times a bound name went to a position that is clearly another robot's;
 - ``observations_per_s``: camera observations (one camera's spot of one IRED) per CPU second
   through the tracker's association and update, pinned to one core; beside it the whole node
@@ -135,6 +139,11 @@ def run_fusion_bench(
     return {
         "rmse_multi_m": headline["rmse_multi_m"],
         "rmse_multi_dlt_m": headline["rmse_multi_dlt_m"],
+        "max_multi_m": headline["max_multi_m"],
+        "rmse_all_bound_m": headline["rmse_all_bound_m"],
+        "seen_share": headline["seen_share"],
+        "first_bound_s": headline["first_bound_s"],
+        "mislabelled_positions": headline["mislabelled_positions"],
         "rel_err_single_pct": headline["rel_err_single_pct"],
         "identity_swaps": headline["identity_swaps"],
         "observations_per_s": throughput["tracker_per_cpu_s"],
@@ -175,6 +184,7 @@ def format_fusion_bench(result: dict[str, Any]) -> str:
             f"   (DLT of the same observations {_fmt(r['rmse_multi_dlt_m'], 1e3)} mm, "
             f"mean time gap {_fmt(r['dlt_mean_gap_ms'])} ms)   target <= 5 mm"
         )
+        lines.append(f"  max error, >= 2 cams   {_fmt(r['max_multi_m'], 1e3)} mm")
         lines.append(
             "                         other cameras' spots interpolated to each spot's time: "
             f"DLT {_fmt(r['rmse_multi_dlt_interpolated_m'], 1e3)} mm, point solver "
@@ -194,6 +204,8 @@ def format_fusion_bench(result: dict[str, Any]) -> str:
             f"{r['mislabelled_positions']}; {r['bound_positions']}/{r['positions']} positions "
             f"bound; first bound at {r['first_bound_s']} s)   target 0"
         )
+        seen = ", ".join(f"{k} {100 * v:.1f} %" for k, v in r["seen_share"].items())
+        lines.append(f"  seen when in view      {seen}")
 
     if result["real_chain"] is not None:
         real = result["real_chain"]

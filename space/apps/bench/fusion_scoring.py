@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import bisect
 import math
+from collections import Counter
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -68,6 +69,8 @@ class Score:
     mislabelled: int = 0
     observations: int = 0
     first_bound_s: dict[str, float] = field(default_factory=dict)
+    in_view: Counter = field(default_factory=Counter)
+    seen: Counter = field(default_factory=Counter)
 
     def to_json(self) -> dict[str, Any]:
         def rms(values: list[float]) -> float | None:
@@ -78,6 +81,8 @@ class Score:
         )
         return {
             "rmse_multi_m": rms(self.multi_sq_m2),
+            "max_multi_m": float(math.sqrt(max(self.multi_sq_m2))) if self.multi_sq_m2 else None,
+            "seen_share": {r: self.seen[r] / n for r, n in sorted(self.in_view.items()) if n},
             "rmse_multi_dlt_m": rms(self.dlt_sq_m2),
             "rmse_multi_snapshot_m": rms(self.snapshot_sq_m2),
             "rmse_multi_dlt_interpolated_m": rms(self.dlt_interp_sq_m2),
@@ -145,7 +150,12 @@ class Scorer:
     def feed(self, frame: Frame) -> list[Position]:
         obs = frame.obs
         self._t0_ns = obs.timestamp_ns if self._t0_ns is None else self._t0_ns
-        for robot, index in _label_spots(frame).items():
+        labelled = _label_spots(frame)
+        for robot, true_px in frame.truth_px.items():
+            if np.all(np.isfinite(true_px)):
+                self.score.in_view[robot] += 1
+                self.score.seen[robot] += robot in labelled
+        for robot, index in labelled.items():
             s = obs.spots[index]
             self._last_seen.setdefault(robot, {})[obs.camera] = obs.timestamp_ns
             self._labelled.setdefault((robot, obs.camera), []).append(

@@ -12,6 +12,7 @@ samples the recorder process's resident memory.
 from __future__ import annotations
 
 import dataclasses
+import math
 import tempfile
 import threading
 import time
@@ -26,7 +27,9 @@ from space.config import RoomConfig, dump_room, load_room
 from space.fusion.step import FusionStep, camera_models
 from space.fusion.synthetic import brackets, room_cameras
 from space.geometry import CameraModel
+from space.levels import room_levels_ma
 from space.messages import (
+    LevelRange,
     Observation,
     TruePosition,
     Truth,
@@ -40,6 +43,8 @@ from space.transport import LocalBus, Transport
 from space.viz import Sinks
 
 # ----------------------------------------------------------------------------- synthetic load
+
+SYNTHETIC_SPAN_NS = 32_000_000  # a synthetic bracket's length (space.fusion.synthetic)
 
 
 def synthetic_room_cameras(room: RoomConfig) -> dict[str, CameraModel]:
@@ -63,19 +68,24 @@ def synthetic_traffic(
 ) -> Iterator[tuple[str, Observation, dict[str, np.ndarray]]]:
     """Observations of the room's robots driving on their configured trajectories, seen by
     ``cameras`` (projected, with pixel and range noise; no images), in capture-time order:
-    (key, observation, true IRED positions at its capture time)."""
+    (key, observation, true IRED positions at its capture time). With current-level codes
+    the IREDs never go dark and each spot carries its range at each level: the range at the
+    level of the robot's bit then, scaled by sqrt(level / that level) for the other (eq. 5
+    with k3 = 0)."""
     rng = np.random.default_rng(seed)
     robots = {r.id: r for r in room.robots if r.trajectory is not None}
     trajectories = {name: (lambda t, r=r: r.position_m(t)) for name, r in robots.items()}
     codes = {name: r.identity_code for name, r in robots.items()}
+    levels = room_levels_ma(room.robots)
+    cycle_ns = room.fusion.identity_cycle_ns
     stream = brackets(
         list(cameras.values()),
         trajectories,
         duration_s=duration_s,
         rng=rng,
         rate_hz=rate_hz,
-        codes=codes,
-        cycle_s=room.fusion.identity_cycle_ns / 1e9,
+        codes=None if levels else codes,
+        cycle_s=cycle_ns / 1e9,
         start_s=start_s,
     )
     sequences: dict[str, int] = {}
@@ -97,6 +107,9 @@ def synthetic_traffic(
                     distance_m=spot.range_m,
                     sigma_m=spot.sigma_range_m,
                     current_ma=robots[name].current_ma,
+                    levels=_level_ranges(
+                        levels, robots[name].current_at_ma(bracket.timestamp_ns, cycle_ns), spot
+                    ),
                 )
             )
         obs = Observation(
@@ -108,10 +121,25 @@ def synthetic_traffic(
             exposures_s=(0.009, 0.010, 0.011),
             adapted=False,
             spots=tuple(spots),
+            span_ns=SYNTHETIC_SPAN_NS,
         )
         t_s = bracket.timestamp_ns / 1e9 - start_s
         truth = {name: robot.position_m(t_s) for name, robot in robots.items()}
         yield observations_key(room.room, bracket.camera_id), obs, truth
+
+
+def _level_ranges(levels, true_ma: float, spot) -> tuple[LevelRange, ...]:
+    """A synthetic spot's range at each level (none without level codes or a range)."""
+    if not levels or spot.range_m is None:
+        return ()
+    return tuple(
+        LevelRange(
+            level,
+            spot.range_m * math.sqrt(level / true_ma),
+            spot.sigma_range_m * math.sqrt(level / true_ma),
+        )
+        for level in levels
+    )
 
 
 def write_synthetic_room(room: RoomConfig, folder: str | Path) -> RoomConfig:
