@@ -4,6 +4,7 @@ IREDs, the decoder and the fusion on synthetic brackets (fast: no images)."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 from pathlib import Path
 
@@ -154,8 +155,17 @@ def level_spot(**extra) -> MessageSpot:
 
 
 def observation(spots) -> Observation:
-    return Observation(room="r", camera="cam0", sequence=0, timestamp_ns=10, reference_exposure_s=
-                       0.002, exposures_s=(0.01,), adapted=False, spots=tuple(spots), span_ns=70)  # fmt: skip
+    return Observation(
+        room="r",
+        camera="cam0",
+        sequence=0,
+        timestamp_ns=10,
+        reference_exposure_s=0.002,
+        exposures_s=(0.01,),
+        adapted=False,
+        spots=tuple(spots),
+        span_ns=70,
+    )
 
 
 def test_observations_carry_level_ranges_and_old_readers_still_match():
@@ -165,17 +175,17 @@ def test_observations_carry_level_ranges_and_old_readers_still_match():
     back = decode(encode(obs), Observation)
     assert back.spots[0].levels == levels and back.span_ns == 70
     jsonschema.validate(
-        __import__("json").loads(encode(obs)),
+        json.loads(encode(obs)),
         schema_document("space.observation"),
         cls=jsonschema.Draft202012Validator,
     )
-    old = __import__("json").loads(encode(observation([level_spot()])))
+    old = json.loads(encode(observation([level_spot()])))
     old["schema"] = "space.observation/1"
     for key in ("span_ns",):
         old.pop(key)
     for spot in old["spots"]:
         spot.pop("levels"), spot.pop("sigma_slope")
-    plain = decode(__import__("json").dumps(old), Observation)
+    plain = decode(json.dumps(old), Observation)
     assert plain.spots[0].levels == () and plain.span_ns is None
 
 
@@ -244,7 +254,10 @@ def test_an_unchanging_brightness_never_binds():
 # ----------------------------------------------------------------------------- fusion
 
 
-def level_stream(cameras, duration_s, seed, *, noise=NoiseModel(range_sigma_fraction=0.003)):
+NOISE = NoiseModel(range_sigma_fraction=0.003)
+
+
+def level_stream(cameras, duration_s, seed, *, noise=NOISE):
     """Synthetic brackets of three robots (two crossing) with level ranges: the true level's
     range scaled by the levels' range factor for the other."""
     trajectories = {
