@@ -743,6 +743,12 @@ def _read_robot(t: _Table, size_m: tuple[float, float, float]) -> RobotConfig:
         t.fail("identity_code", f"{code!r} must be a string of 0s and 1s, like '11011101'")
     if "1" not in code and levels is None:
         t.fail("identity_code", f"{code!r} never switches the IRED on")
+    if levels is not None and len(set(code)) < 2:
+        t.fail(
+            "identity_code",
+            f"{code!r} never changes the IRED's level; a level code needs both 0s and 1s "
+            "(one camera reads it from the changes)",
+        )
     trajectory = _read_trajectory(t.table("trajectory")) if t.has("trajectory") else None
     t.done()
     robot = RobotConfig(

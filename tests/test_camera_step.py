@@ -7,6 +7,7 @@ from other simulated captures.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -368,3 +369,29 @@ def test_assumed_current():
     current, note = assumed_current_ma([robot("a", 7.0), robot("b", 3.0)])
     assert current == 3.0 and "a (7 mA)" in note
     assert assumed_current_ma([])[0] == 5.0
+
+
+def test_each_spot_carries_its_range_at_every_current_level(room_calibration):
+    """An IRED driven at the lower of two levels: the range at that level is its distance
+    (the emitter's real response to the current, within the calibration's range of currents),
+    the range at the higher level is off by the levels' factor; the bracket says its span."""
+    room, paths = calibrated(room_calibration)
+    sim = world_camera(room, "cam1", 5102)
+    step = make_step(room, paths, "cam1", levels_ma=(5.0, 3.5))
+    emitter = dataclasses.replace(facing_emitter(sim, 600.0, 500.0, 3.5), current_ma=3.5)
+    errors = []
+    for repeat in range(4):
+        frames = render(sim, [emitter], step.exposures_s, 10**12 + repeat * 10**8)
+        observation = process(step, frames).observation
+        (spot,) = observation.spots
+        high, low = spot.levels
+        assert (high.current_ma, low.current_ma) == (5.0, 3.5)
+        assert spot.distance_m == high.distance_m and spot.sigma_slope > 0
+        truth = frames[0].truth[0].distance_m
+        errors.append((low.distance_m - truth) / truth)
+        assert high.distance_m / low.distance_m > 1.15
+        first, last = frames[0], frames[-1]
+        span = last.timestamp_ns - first.timestamp_ns
+        assert span < observation.span_ns < span + 0.012e9
+    assert abs(float(np.mean(errors))) < 0.01
+    assert decode(encode(observation), Observation) == observation

@@ -186,10 +186,10 @@ MISTAKES = {
     ),
     "same code twice": (
         _set("robots.2.identity_code", "10101111"),
-        "robots[2].identity_code: '10101111' is already the code of robot 'alpha'",
+        "robots[2].identity_code: robots 'alpha' and 'charlie' both have the code '10101111'",
     ),
     "code not binary": (_set("robots.2.identity_code", "1101x101"), "0s and 1s"),
-    "code never on": (_set("robots.2.identity_code", "00000000"), "never switches the IRED on"),
+    "code never changes level": (_set("robots.2.identity_code", "00000000"), "never changes"),
     "exposure not longer than the reference": (
         _set("cameras.0.bracket.exposures_s", [0.009, 0.001]),
         "cameras[0].bracket.exposures_s[1]: 0.001 s must be longer than",
@@ -396,8 +396,9 @@ def test_robot_position_and_identity_bits() -> None:
     assert alpha.position_m(np.zeros(4)).shape == (4, 3)
     assert alpha.position_m(1.0)[2] == pytest.approx(0.30)
     cycle_ns = room.fusion.identity_cycle_ns
-    bits = "".join("1" if alpha.ired_on(k * cycle_ns + 1, cycle_ns) else "0" for k in range(16))
+    bits = "".join("1" if alpha.bit(k * cycle_ns + 1, cycle_ns) else "0" for k in range(16))
     assert bits == alpha.identity_code * 2
+    assert all(alpha.ired_on(k * cycle_ns + 1, cycle_ns) for k in range(16))  # level code
     no_path = dataclasses.replace(alpha, trajectory=None)
     with pytest.raises(ConfigError, match="has no trajectory"):
         no_path.position_m(0.0)

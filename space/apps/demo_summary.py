@@ -31,24 +31,32 @@ from space.messages import Position
 
 @dataclass(frozen=True)
 class ErrorStats:
-    """RMS and 95th-percentile 3D error (m) over ``samples`` positions (NaN when none)."""
+    """RMS, 95th-percentile and largest 3D error (m) over ``samples`` positions (NaN when
+    none)."""
 
     samples: int
     rmse_m: float
     p95_m: float
+    max_m: float = math.nan
 
     @classmethod
     def of(cls, errors_m: Sequence[float] | np.ndarray) -> ErrorStats:
         e = np.asarray(errors_m, dtype=np.float64)
         if e.size == 0:
             return cls(0, math.nan, math.nan)
-        return cls(int(e.size), float(np.sqrt(np.mean(e**2))), float(np.percentile(e, 95)))
+        return cls(
+            int(e.size),
+            float(np.sqrt(np.mean(e**2))),
+            float(np.percentile(e, 95)),
+            float(np.max(e)),
+        )
 
     def to_json(self) -> dict[str, Any]:
         finite = self.samples > 0
         return {
             "rmse_m": self.rmse_m if finite else None,
             "p95_m": self.p95_m if finite else None,
+            "max_m": self.max_m if finite else None,
             "samples": self.samples,
         }
 
@@ -224,7 +232,7 @@ def _mm(x: float) -> str:
 def format_summary(summary: Summary) -> str:
     """The summary as a table for people."""
     head = (
-        f"{'robot':<10} {'≥2 cams: RMS':>12} {'p95':>7} {'n':>6}   {'1 cam: RMS':>10} "
+        f"{'robot':<10} {'≥2 cams: RMS':>12} {'p95':>7} {'max':>7} {'n':>6}   {'1 cam: RMS':>10} "
         f"{'p95':>7} {'n':>5}   {'seen ≥2':>7} {'seen 1':>6}   identity"
     )
     lines = [
@@ -241,7 +249,8 @@ def format_summary(summary: Summary) -> str:
             ident += f", {r.misidentified} misidentified"
         lines.append(
             f"{r.robot:<10} {_mm(r.multi.rmse_m):>12} {_mm(r.multi.p95_m):>7} "
-            f"{r.multi.samples:>6}   {_mm(r.single.rmse_m):>10} {_mm(r.single.p95_m):>7} "
+            f"{_mm(r.multi.max_m):>7} {r.multi.samples:>6}   {_mm(r.single.rmse_m):>10} "
+            f"{_mm(r.single.p95_m):>7} "
             f"{r.single.samples:>5}   {100 * r.seen_multi_share:>6.0f}% "
             f"{100 * r.seen_single_share:>5.0f}%   {ident}"
         )

@@ -104,8 +104,9 @@ class TrackerConfig:
     track misses its gate, to try again before a spot gives a new track. ``track_timeout_s``:
     time without updates before a track dies (must outlast an identity code's off slots).
     ``max_lag_s``: oldest out-of-sequence bracket applied. ``range_ignored_flags``: spot flags
-    that make its range unusable. ``pair_window_s``/``birth_gate_m``: rangeless births need two
-    cameras' rays this close in time and space. ``duplicate_probability``: χ² quantile under
+    that make its range unusable (saturated; crowded: its ROI was cut short at a neighbour's,
+    and its light mixed with the neighbour's). ``pair_window_s``/``birth_gate_m``: rangeless
+    births need two cameras' rays this close in time and space. ``duplicate_probability``: χ² quantile under
     which a tentative track coincides with an older one and is removed. ``emitter_axis`` and
     ``emitter_pattern``: the IREDs' axis and P(θe) (None: cos^m, 60° half-angle).
     ``resolve_px``: IREDs closer than this in one camera's image are unresolved there.
@@ -130,7 +131,7 @@ class TrackerConfig:
     manoeuvre_window_s: float = 0.05
     track_timeout_s: float = FusionParams.track_timeout_s
     max_lag_s: float = 0.2
-    range_ignored_flags: frozenset[str] = frozenset({"saturated"})
+    range_ignored_flags: frozenset[str] = frozenset({"saturated", "crowded"})
     pair_window_s: float = 0.08
     birth_gate_m: float = FusionParams.birth_gate_m
     duplicate_probability: float = 0.99
