@@ -934,7 +934,7 @@ def generate_schema(msg_type: type | str) -> dict[str, Any]:
     doc = {
         "$schema": _DRAFT,
         "$id": f"urn:space:schema:{short}:{SUPPORTED_MAJOR}",
-        "title": f"{name}/{SUPPORTED_MAJOR}",
+        "title": fields(cls)[-1].default,  # the version written, minor included
         "description": cls._description.format(**_documented_keys()),
         "type": "object",
         "required": ["schema", *body["required"]],

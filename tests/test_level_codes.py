@@ -236,7 +236,7 @@ def feed_levels(decoder, code, slots, *, geometry, track_id=3, first_slot=5000):
 
 @pytest.mark.parametrize("geometry", [True, False])
 def test_level_codes_bind_within_a_period_plus_the_bind_cycles(geometry):
-    decoder = IdentityDecoder(CODES, IdentityConfig(min_slots=8), levels=True)
+    decoder = IdentityDecoder(CODES, IdentityConfig(identity_bind_cycles=8), levels=True)
     bound = feed_levels(decoder, CODES["r3"], 40, geometry=geometry)
     assert bound is not None and bound - 5000 <= 8 + 8
     assert decoder.robot_of(3) == "r3"

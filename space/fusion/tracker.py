@@ -106,9 +106,10 @@ class TrackerConfig:
     ``max_lag_s``: oldest out-of-sequence bracket applied. ``range_ignored_flags``: spot flags
     that make its range unusable (saturated; crowded: its ROI was cut short at a neighbour's,
     and its light mixed with the neighbour's). ``pair_window_s``/``birth_gate_m``: rangeless
-    births need two cameras' rays this close in time and space. ``duplicate_probability``: χ² quantile under
-    which a tentative track coincides with an older one and is removed. ``emitter_axis`` and
-    ``emitter_pattern``: the IREDs' axis and P(θe) (None: cos^m, 60° half-angle).
+    births need two cameras' rays this close in time and space. ``duplicate_probability``: χ²
+    quantile under which a tentative track coincides with an older one and is removed.
+    ``emitter_axis`` and ``emitter_pattern``: the IREDs' axis and P(θe) (None: cos^m, 60°
+    half-angle).
     ``resolve_px``: IREDs closer than this in one camera's image are unresolved there.
     ``robust_loss``/``robust_loss_scale``: robust weighting of an update (one of
     :data:`LOSSES`): a spot whose innovation's Mahalanobis distance exceeds
