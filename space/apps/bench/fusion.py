@@ -30,8 +30,8 @@ Figures, each beside its baseline from the same run:
 - ``rel_err_single_pct``: RMS of error / camera distance of the positions of a robot that only
   one camera saw in that window;
 - ``seen_share``: per robot, the share of the brackets whose camera has its IRED in the image
-  in which that camera saw its spot (an IRED dark for its code's 0 bits is not seen then;
-  current-level codes keep every IRED lit);
+  in which that camera saw its spot, alone or blended with a neighbour's (an IRED dark for its
+  code's 0 bits is not seen then; current-level codes keep every IRED lit);
 - ``identity_swaps``: times a bound name went to a position that is clearly another robot's;
 - ``observations_per_s``: camera observations (one camera's spot of one IRED) per CPU second
   through the tracker's association and update, pinned to one core; beside it the whole node

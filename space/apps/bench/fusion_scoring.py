@@ -24,6 +24,7 @@ from space.geometry import CameraModel
 from space.messages import Observation, Position
 
 LABEL_PX = 3.0
+BLEND_PX = 15.0  # two IREDs this close in an image make one blob (the tracker's resolve_px)
 UNAMBIGUOUS_RATIO = 2.0
 SWAP_MIN_ERROR_M = 0.05
 INTERPOLATION_SPAN_NS = 250_000_000  # the baselines interpolate a camera's spots this far apart
@@ -118,6 +119,25 @@ def _label_spots(frame: Frame) -> dict[str, int]:
     return out
 
 
+def _seen(frame: Frame) -> set[str]:
+    """The robots whose IRED this camera imaged: a spot within LABEL_PX of its true pixel,
+    or of the middle of it and another robot's within BLEND_PX (one blob of both IREDs)."""
+    pixels = np.array([[s.u_px, s.v_px] for s in frame.obs.spots]).reshape(-1, 2)
+    truth = {r: p for r, p in frame.truth_px.items() if np.all(np.isfinite(p))}
+    seen = set()
+    for robot, true_px in truth.items():
+        places = [true_px] + [
+            0.5 * (true_px + other)
+            for name, other in truth.items()
+            if name != robot and np.linalg.norm(other - true_px) < BLEND_PX
+        ]
+        if pixels.size and any(
+            np.min(np.linalg.norm(pixels - p, axis=1)) < LABEL_PX for p in places
+        ):
+            seen.add(robot)
+    return seen
+
+
 class Scorer:
     """Feeds frames through a fusion step and scores its positions against the truth.
 
@@ -150,11 +170,11 @@ class Scorer:
     def feed(self, frame: Frame) -> list[Position]:
         obs = frame.obs
         self._t0_ns = obs.timestamp_ns if self._t0_ns is None else self._t0_ns
-        labelled = _label_spots(frame)
+        labelled, seen = _label_spots(frame), _seen(frame)
         for robot, true_px in frame.truth_px.items():
             if np.all(np.isfinite(true_px)):
                 self.score.in_view[robot] += 1
-                self.score.seen[robot] += robot in labelled
+                self.score.seen[robot] += robot in seen
         for robot, index in labelled.items():
             s = obs.spots[index]
             self._last_seen.setdefault(robot, {})[obs.camera] = obs.timestamp_ns
