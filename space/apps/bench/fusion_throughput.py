@@ -50,10 +50,11 @@ def run_throughput(
     node path (decode, fuse, name, encode) and JSON decode + encode alone."""
     cameras = camera_models(room)
     observations = [obs for _, obs in traffic]
-    spots = [spots_of(obs) for obs in observations]
+    first = FusionStep(room, cameras)
+    spots = [spots_of(obs, first.levels_ma) for obs in observations]
     payloads = [encode(obs) for obs in observations]
     count = sum(len(s) for s in spots)
-    config = FusionStep(room, cameras).engine.tracker.config
+    config = first.engine.tracker.config
 
     def tracker() -> None:
         t = Tracker(cameras, config)
