@@ -3,6 +3,7 @@ pylon's own camera emulation)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -85,7 +86,11 @@ def test_sim_frames_follow_the_simulated_clock_and_the_robots(room):
 
 
 def test_sim_identity_codes_switch_ireds_between_brackets(room):
-    """Over one code length of brackets every robot is seen off at least once and on mostly."""
+    """On/off codes: over one code length of brackets every robot is seen off at least once
+    and on mostly."""
+    room = dataclasses.replace(
+        room, robots=tuple(dataclasses.replace(r, identity_levels_ma=None) for r in room.robots)
+    )
     cycle = room.fusion.identity_cycle_ns
     clock = SimulatedClock(0)
     seen_on = np.zeros(len(room.robots))
