@@ -371,6 +371,7 @@ def test_assumed_current():
     assert assumed_current_ma([])[0] == 5.0
 
 
+@pytest.mark.slow
 def test_each_spot_carries_its_range_at_every_current_level(room_calibration):
     """An IRED driven at the lower of two levels: the range at that level is its distance
     (the emitter's real response to the current, within the calibration's range of currents),
