@@ -56,16 +56,40 @@ def add_intrinsics_arguments(p: argparse.ArgumentParser) -> None:
         "--board",
         type=_board_size,
         required=True,
-        help="chessboard inner corners COLSxROWS (ChArUco: squares)",
+        help="chessboard inner corners COLSxROWS (ChArUco: squares; circle grid: circles per "
+        "row x rows)",
     )
-    p.add_argument("--square-m", type=float, required=True, help="square side in metres")
+    p.add_argument(
+        "--square-m",
+        type=float,
+        required=True,
+        help="square side in metres (circle grid: spacing between centres; asymmetric: half "
+        "the distance between neighbours in a row, as OpenCV)",
+    )
     p.add_argument(
         "--out", type=Path, required=True, help="calibration TOML to add [intrinsics] to"
     )
     p.add_argument("--charuco", action="store_true", help="the board is a ChArUco board")
     p.add_argument("--marker-m", type=float, default=None, help="ChArUco marker side (m)")
     p.add_argument("--dictionary", default="DICT_5X5_100", help="ChArUco ArUco dictionary")
+    p.add_argument("--circles", action="store_true", help="the board is a circle grid")
+    p.add_argument("--asymmetric", action="store_true", help="circle grid: asymmetric layout")
+    p.add_argument("--diameter-m", type=float, default=None,
+                   help="circle diameter (m); default half the spacing")  # fmt: skip
+    p.add_argument(
+        "--polarity",
+        choices=("dark", "bright", "auto"),
+        default="auto",
+        help="circle grid: dark circles on a bright sheet, bright (backlit, retro-reflective) "
+        "on a dark ground, or try both",
+    )
     p.add_argument("--fix-k3", action="store_true", help="keep k3 at 0 (few or narrow views)")
+    p.add_argument("--fix-principal-point", action="store_true",
+                   help="hold the principal point at the image centre (narrow view sets)")
+    p.add_argument("--fix-aspect-ratio", action="store_true",
+                   help="hold fx = fy (square pixels; narrow view sets)")
+    p.add_argument("--max-focal-sigma-rel", type=float, default=0.01,
+                   help="refuse a fit whose focal length σ exceeds this share of it")  # fmt: skip
     p.add_argument("--camera", default="", help="camera id recorded in a new file")
     p.add_argument("--report", type=Path, default=None, help="folder for PNG reports")
     p.add_argument(
@@ -81,12 +105,18 @@ def add_intrinsics_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_intrinsics(args: argparse.Namespace) -> int:
+    from space.calibration.circlegrid import CircleGrid
     from space.calibration.intrinsics import CharucoSpec, Chessboard, calibrate_intrinsics
-    from space.calibration.report import reprojection_png
+    from space.calibration.report import coverage_png, reprojection_png
     from space.frames import load_grey
 
     cols, rows = args.board
-    if args.charuco:
+    if args.circles:
+        if args.charuco:
+            raise CalibrationError("intrinsics: a board is ChArUco or a circle grid, not both")
+        board = CircleGrid(cols, rows, args.square_m, args.diameter_m or 0.5 * args.square_m,
+                           asymmetric=args.asymmetric, polarity=args.polarity)  # fmt: skip
+    elif args.charuco:
         board = CharucoSpec(cols, rows, args.square_m, args.marker_m or 0.7 * args.square_m,
                             args.dictionary)  # fmt: skip
     else:
@@ -105,7 +135,10 @@ def run_intrinsics(args: argparse.Namespace) -> int:
     if not files:
         raise CalibrationError(f"intrinsics: no files match {pattern!r}")
     images = [(Path(f).name, load_grey(Path(f))) for f in files]
-    result = calibrate_intrinsics(images, board, fix_k3=args.fix_k3)
+    result = calibrate_intrinsics(images, board, fix_k3=args.fix_k3,
+                                  fix_principal_point=args.fix_principal_point,
+                                  fix_aspect_ratio=args.fix_aspect_ratio,
+                                  max_focal_sigma_rel=args.max_focal_sigma_rel)  # fmt: skip
     calib = _load_or_new(args.out, args.camera)
     calib = calib.with_(intrinsics=result.intrinsics, intrinsics_info=result.info(), created="")
     write_calibration(args.out, calib)
@@ -115,7 +148,8 @@ def run_intrinsics(args: argparse.Namespace) -> int:
         f"  fx {k.fx:.2f} ± {result.sigma.get('fx', 0):.2f}, fy {k.fy:.2f}, "
         f"cx {k.cx:.2f} ± {result.sigma.get('cx', 0):.2f}, cy {k.cy:.2f} px; "
         f"distortion {np.round(k.distortion, 5).tolist()}",
-        f"  rms_px {result.rms_px:.4f} -> {args.out}",
+        f"  rms_px {result.rms_px:.4f}, image coverage {100 * result.coverage:.0f} %"
+        f"{', fixed: ' + ', '.join(result.fixed) if result.fixed else ''} -> {args.out}",
     )
     for v in result.views:
         state = f"{v.rms_px:.3f} px" if v.used else f"left out: {v.reason}"
@@ -123,7 +157,8 @@ def run_intrinsics(args: argparse.Namespace) -> int:
     if args.report:
         path = reprojection_png(args.report / "intrinsics_residuals.png", result.points_px,
                                 result.residuals_px, k.width, k.height)  # fmt: skip
-        _say(f"  report: {path}")
+        cover = coverage_png(args.report / "intrinsics_coverage.png", result)
+        _say(f"  report: {path}, {cover}")
     return 0
 
 

@@ -1,13 +1,19 @@
-"""Camera intrinsics from views of a planar board: chessboard or ChArUco, OpenCV underneath.
+"""Camera intrinsics from views of a planar board: chessboard, ChArUco or circle grid (symmetric
+or asymmetric, dark circles on a bright sheet or bright ones on a dark ground — the backlit or
+retro-reflective targets that cameras behind infrared-pass filters see best), OpenCV underneath.
 
 Each image is searched for the board; chessboard corners are refined to sub-pixel precision
 (``cv2.cornerSubPix``, window sized from the board's spacing in the image), ChArUco corners
-come refined from OpenCV's detector and may be partial. ``cv2.calibrateCameraExtended`` then
-fits ``fx, fy, cx, cy`` and the 5-coefficient distortion (k1, k2, p1, p2, k3). Views whose
+come refined from OpenCV's detector and may be partial, circle centres come from a blob
+detector whose size, spacing and threshold range follow from the board's geometry, the image
+size and the image's own grey levels (:mod:`calibration.circlegrid`). ``cv2.calibrateCameraExtended`` then
+fits ``fx, fy, cx, cy`` and the 5-coefficient distortion (k1, k2, p1, p2, k3); for narrow
+view sets the principal point can be held at the image centre and fx/fy at 1. Views whose
 reprojection error stands out from the others are left out one at a time, with the reason,
 and the fit repeated. Everything a person needs to judge the result is in
 :class:`IntrinsicsResult`: the overall RMS (px), each view's RMS, the left-out views and why,
-and the standard deviations OpenCV estimates for the parameters.
+and the standard deviations OpenCV estimates for the parameters, and the share of the image the
+used views' points cover.
 
 Bad input (images of different sizes, a board never found, too few views, views that do not
 determine the focal length) raises :class:`CalibrationError` saying what to capture next.
@@ -22,6 +28,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from calibration.circlegrid import CircleGrid, detect_circles
 from space.errors import CalibrationError
 from space.geometry import Intrinsics
 
@@ -32,6 +39,7 @@ OUTLIER_FLOOR_PX = 0.3  # ... and above this absolute RMS
 MAX_FOCAL_REL_SIGMA = 0.01  # focal length standard deviation above this: views too similar
 MIN_TILT_DEG = 10.0  # some view must be tilted at least this much for the focal length
 DETECT_MAX_SIDE_PX = 800
+COVERAGE_CELLS = (8, 6)  # the image is cut into this many cells (across, down) for coverage
 _CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 60, 1e-4)
 
@@ -99,7 +107,7 @@ class CharucoSpec:
         )
 
 
-Board = Chessboard | CharucoSpec
+Board = Chessboard | CharucoSpec | CircleGrid
 
 
 @dataclass(frozen=True, eq=False)
@@ -137,6 +145,8 @@ class IntrinsicsResult:
     board: str
     points_px: np.ndarray = field(repr=False)
     residuals_px: np.ndarray = field(repr=False)
+    coverage: float = math.nan
+    fixed: tuple[str, ...] = ()
 
     @property
     def used(self) -> tuple[ViewReport, ...]:
@@ -153,8 +163,25 @@ class IntrinsicsResult:
             "board": self.board,
             "views_used": len(self.used),
             "views_left_out": [f"{v.name}: {v.reason}" for v in self.left_out],
+            "view_rms_px": {v.name: v.rms_px for v in self.used},
+            "coverage": self.coverage,
+            "fixed": list(self.fixed),
             "sigma": dict(self.sigma),
         }
+
+
+def image_coverage(points_px: np.ndarray, width: int, height: int) -> float:
+    """Share (0–1) of the image's :data:`COVERAGE_CELLS` cells that hold at least one of
+    ``points_px`` (N, 2): 1 when the views reach every part of the image, corners included."""
+    nx, ny = COVERAGE_CELLS
+    pts = np.asarray(points_px, dtype=np.float64).reshape(-1, 2)
+    inside = (pts[:, 0] >= 0) & (pts[:, 0] < width) & (pts[:, 1] >= 0) & (pts[:, 1] < height)
+    pts = pts[inside]
+    if not len(pts):
+        return 0.0
+    cx = np.minimum((pts[:, 0] / width * nx).astype(int), nx - 1)
+    cy = np.minimum((pts[:, 1] / height * ny).astype(int), ny - 1)
+    return len(set(zip(cx.tolist(), cy.tolist(), strict=True))) / (nx * ny)
 
 
 def _subpix_window(corners: np.ndarray, board: Chessboard) -> int:
@@ -239,6 +266,9 @@ def find_views(
         if isinstance(board, Chessboard):
             corners = detect_chessboard(grey, board)
             found = None if corners is None else (corners, board.object_points())
+        elif isinstance(board, CircleGrid):
+            centres = detect_circles(grey, board)
+            found = None if centres is None else (centres, board.object_points())
         else:
             found = detect_charuco(grey, board)
         if found is None:
@@ -251,7 +281,23 @@ def find_views(
 def _fit(views: list[BoardView], size: tuple[int, int], flags: int):
     obj = [v.object_m.astype(np.float32) for v in views]
     img = [v.image_px.astype(np.float32).reshape(-1, 1, 2) for v in views]
-    return cv2.calibrateCameraExtended(obj, img, size, None, None, flags=flags, criteria=_CRITERIA)
+    # Only read for the fixed parts: fx/fy = 1 and the principal point at the image centre.
+    start = np.array([[1.0, 0.0, (size[0] - 1) / 2], [0.0, 1.0, (size[1] - 1) / 2], [0, 0, 1]])
+    return cv2.calibrateCameraExtended(
+        obj, img, size, start, None, flags=flags, criteria=_CRITERIA
+    )
+
+
+def _flags(fix_k3: bool, fix_principal_point: bool, fix_aspect_ratio: bool):
+    chosen = {
+        "k3": (fix_k3, cv2.CALIB_FIX_K3),
+        "principal_point": (fix_principal_point, cv2.CALIB_FIX_PRINCIPAL_POINT),
+        "aspect_ratio": (fix_aspect_ratio, cv2.CALIB_FIX_ASPECT_RATIO),
+    }
+    flags = 0
+    for on, flag in chosen.values():
+        flags |= flag if on else 0
+    return flags, tuple(name for name, (on, _) in chosen.items() if on)
 
 
 def _view_residuals(view: BoardView, K, dist, rvec, tvec) -> np.ndarray:
@@ -266,11 +312,16 @@ def calibrate_views(
     *,
     reports: Sequence[ViewReport] = (),
     fix_k3: bool = False,
+    fix_principal_point: bool = False,
+    fix_aspect_ratio: bool = False,
     outlier_factor: float = OUTLIER_FACTOR,
+    max_focal_sigma_rel: float = MAX_FOCAL_REL_SIGMA,
 ) -> IntrinsicsResult:
-    """Fit intrinsics to board views of one camera at image ``size`` (width, height)."""
+    """Fit intrinsics to board views of one camera at image ``size`` (width, height).
+    ``fix_principal_point``: hold (cx, cy) at the image centre; ``fix_aspect_ratio``: hold
+    fx = fy (both for narrow view sets that cannot separate them)."""
     reports = list(reports)
-    flags = cv2.CALIB_FIX_K3 if fix_k3 else 0
+    flags, fixed = _flags(fix_k3, fix_principal_point, fix_aspect_ratio)
     active = list(views)
     while True:
         if len(active) < MIN_VIEWS:
@@ -303,11 +354,13 @@ def calibrate_views(
     sigma = {n: float(s) for n, s in zip(names, std[: len(names)], strict=False)}
     fx = float(K[0, 0])
     tilts = [math.degrees(math.acos(min(abs(cv2.Rodrigues(r)[0][2, 2]), 1.0))) for r in rvecs]
-    if sigma.get("fx", 0.0) > MAX_FOCAL_REL_SIGMA * fx or max(tilts) < MIN_TILT_DEG:
+    sigma_f = max(sigma.get("fx", 0.0), sigma.get("fy", 0.0))  # fx is fy's with a fixed ratio
+    if sigma_f > max_focal_sigma_rel * fx or max(tilts) < MIN_TILT_DEG:
         raise CalibrationError(
-            f"intrinsics: focal length poorly determined (fx = {fx:.1f} ± {sigma['fx']:.1f} px "
-            f"from {len(active)} views); capture views with the board tilted 20-45° in "
-            "different directions, not only facing the camera"
+            f"intrinsics: focal length poorly determined (fx = {fx:.1f} ± {sigma_f:.1f} px "
+            f"from {len(active)} views, more than {100 * max_focal_sigma_rel:g} %); capture "
+            "more views with the board tilted 20-45° in different directions, not only facing "
+            "the camera"
         )
     dist5 = np.zeros(5)
     dist5[: min(5, dist.size)] = dist.reshape(-1)[:5]
@@ -329,14 +382,17 @@ def calibrate_views(
     ]
     order = {name: i for i, name in enumerate(v.name for v in views)}
     all_reports = sorted([*used, *reports], key=lambda r: (order.get(r.name, len(order)), r.name))
+    points = np.concatenate([v.image_px for v in active])
     return IntrinsicsResult(
         intrinsics=intrinsics,
         rms_px=float(rms),
         views=tuple(all_reports),
         sigma=sigma,
         board=board_name,
-        points_px=np.concatenate([v.image_px for v in active]),
+        points_px=points,
         residuals_px=np.concatenate(residuals),
+        coverage=image_coverage(points, size[0], size[1]),
+        fixed=fixed,
     )
 
 
@@ -345,16 +401,22 @@ def calibrate_intrinsics(
     board: Board,
     *,
     fix_k3: bool = False,
+    fix_principal_point: bool = False,
+    fix_aspect_ratio: bool = False,
     outlier_factor: float = OUTLIER_FACTOR,
+    max_focal_sigma_rel: float = MAX_FOCAL_REL_SIGMA,
 ) -> IntrinsicsResult:
     """Intrinsics from ``images`` (``(name, (H, W) grey or BGR image)`` pairs) of ``board``."""
     views, missing, size = find_views(images, board)
     if not views:
         raise CalibrationError(
             f"intrinsics: the {board.name} was not found in any of the {len(images)} images; "
-            "check the board size (inner corners for a chessboard, squares for ChArUco) and "
-            "capture the whole board, sharp and evenly lit, with a white margin around it"
+            "check the board size (inner corners for a chessboard, squares for ChArUco, "
+            "circles per row and rows for a circle grid) and capture the whole board, sharp "
+            "and evenly lit, with a margin around it"
         )
     return calibrate_views(
-        views, size, board.name, reports=missing, fix_k3=fix_k3, outlier_factor=outlier_factor
-    )
+        views, size, board.name, reports=missing, fix_k3=fix_k3,
+        fix_principal_point=fix_principal_point, fix_aspect_ratio=fix_aspect_ratio,
+        outlier_factor=outlier_factor, max_focal_sigma_rel=max_focal_sigma_rel,
+    )  # fmt: skip

@@ -4,7 +4,9 @@
   current at one calibration distance;
 - :func:`reprojection_png`: reprojection residuals across the image (arrows, magnified);
 - :func:`camera_residuals_png`: per camera, the distribution of reprojection errors;
-- :func:`falloff_png`: measured relative transmission and the fitted V(θc).
+- :func:`falloff_png`: measured relative transmission and the fitted V(θc);
+- :func:`coverage_png`: the image cells a camera calibration's points cover, per-view RMS and the
+  views left out.
 """
 
 from __future__ import annotations
@@ -177,4 +179,53 @@ def falloff_png(path: str | Path, fit) -> Path:
                "theta_c (deg)", "V")  # fmt: skip
     ax.line(np.degrees(grid), v, COLOURS[2])
     ax.points(theta_deg, fit.relative, COLOURS[0])
+    return _save(path, canvas)
+
+
+def coverage_png(path: str | Path, result) -> Path:
+    """An :class:`~calibration.intrinsics.IntrinsicsResult`'s coverage and views: the image
+    area cut into cells (shaded where some point fell), the used points, each used view's RMS
+    as a bar, and the views left out with their reasons."""
+    from calibration.intrinsics import COVERAGE_CELLS
+
+    k = result.intrinsics
+    scale = min(520 / k.width, 400 / k.height)
+    w, h = round(k.width * scale), round(k.height * scale)
+    used = result.used
+    canvas = np.full((max(h + 90, 150 + 18 * len(result.views)), w + 420, 3), 255, np.uint8)
+    x0, y0 = 10, 50
+    nx, ny = COVERAGE_CELLS
+    pts = result.points_px
+    for i in range(nx):
+        for j in range(ny):
+            u0, u1 = i * k.width / nx, (i + 1) * k.width / nx
+            v0, v1 = j * k.height / ny, (j + 1) * k.height / ny
+            inside = (pts[:, 0] >= u0) & (pts[:, 0] < u1) & (pts[:, 1] >= v0) & (pts[:, 1] < v1)
+            if inside.any():
+                a = (x0 + round(u0 * scale), y0 + round(v0 * scale))
+                b = (x0 + round(u1 * scale), y0 + round(v1 * scale))
+                cv2.rectangle(canvas, a, b, (225, 240, 225), -1)
+    cv2.rectangle(canvas, (x0, y0), (x0 + w, y0 + h), BLACK)
+    for p in pts:
+        centre = (x0 + round(p[0] * scale), y0 + round(p[1] * scale))
+        cv2.circle(canvas, centre, 2, COLOURS[2], -1, cv2.LINE_AA)
+    cv2.putText(canvas, f"{result.board}", (x0, 20), FONT, 0.45, BLACK, 1)
+    cv2.putText(canvas, f"{len(pts)} points of {len(used)} views, coverage "
+                f"{100 * result.coverage:.0f} % of {nx}x{ny} cells, rms {result.rms_px:.3f} px",
+                (x0, 40), FONT, 0.45, BLACK, 1)  # fmt: skip
+    bx = x0 + w + 20
+    top = max([v.rms_px for v in used] or [1.0])
+    cv2.putText(canvas, "per-view rms (px)", (bx, y0 - 4), FONT, 0.45, BLACK, 1)
+    for n, view in enumerate(result.views):
+        y = y0 + 8 + 18 * n
+        label = view.name[:18]
+        cv2.putText(canvas, label, (bx, y + 10), FONT, 0.4, BLACK, 1)
+        if view.used:
+            length = round(200 * view.rms_px / top)
+            cv2.rectangle(canvas, (bx + 150, y), (bx + 150 + length, y + 12), COLOURS[0], -1)
+            cv2.putText(canvas, f"{view.rms_px:.3f}", (bx + 155 + length, y + 10), FONT, 0.35,
+                        BLACK, 1)  # fmt: skip
+        else:
+            cv2.putText(canvas, f"left out: {view.reason}"[:40], (bx + 150, y + 10), FONT, 0.35,
+                        (30, 30, 200), 1)  # fmt: skip
     return _save(path, canvas)
