@@ -9,8 +9,12 @@ The blob detector's settings come from the board and the image, not from fixed c
   shorter side and one spanning the whole longer side, so blob areas outside that range are
   rejected before the grid search;
 - **separation**: blobs closer than a third of the smallest expected spacing are one blob;
-- **contrast**: the threshold sweep runs between the image's 2nd and 98th grey-level
-  percentiles (a dim infrared image with grey levels 20–70 is swept over 20–70, not 10–220).
+- **contrast**: the threshold sweep runs between the darkest and the brightest grey level of
+  the image after a 5 × 5 median filter (which keeps circles and drops pixel noise), so a dim
+  infrared image with grey levels 20–70 is swept over 20–70, not over 10–220;
+- **clutter**: an image where the detector finds more than :data:`MAX_BLOBS_PER_CIRCLE` times
+  as many blobs as the grid has circles is given up at once (OpenCV's grid search takes
+  minutes on thousands of blobs).
 
 Asymmetric grids follow OpenCV's layout: ``cols`` circles per row, ``rows`` rows, circle (i, j)
 at ``((2 j + i mod 2) s, i s)`` with ``s`` half the distance between neighbours in a row.
@@ -29,6 +33,7 @@ from space.errors import CalibrationError
 POLARITIES = ("dark", "bright", "auto")
 SMALLEST_BOARD_SHARE = 1.0 / 12.0  # the board spans at least this share of the shorter side
 THRESHOLD_STEPS = 16
+MAX_BLOBS_PER_CIRCLE = 6
 
 
 @dataclass(frozen=True)
@@ -108,7 +113,8 @@ def blob_parameters(
     params.minConvexity = 0.8
     params.filterByInertia = True
     params.minInertiaRatio = 0.1  # a circle tilted by 84° still passes
-    lo, hi = (float(v) for v in np.percentile(image, [2.0, 98.0]))
+    smooth = cv2.medianBlur(image, 5)
+    lo, hi = float(smooth.min()), float(smooth.max())
     if hi - lo < 8.0:
         lo, hi = max(lo - 4.0, 0.0), min(hi + 4.0, 255.0)
     params.minThreshold = lo
@@ -125,6 +131,9 @@ def detect_circles(image: np.ndarray, grid: CircleGrid) -> np.ndarray | None:
     polarities = {"dark": (False,), "bright": (True,), "auto": (False, True)}[grid.polarity]
     for bright in polarities:
         detector = cv2.SimpleBlobDetector_create(blob_parameters(image, grid, bright))
+        blobs = len(detector.detect(image))
+        if blobs < grid.cols * grid.rows or blobs > MAX_BLOBS_PER_CIRCLE * grid.cols * grid.rows:
+            continue
         found, centres = cv2.findCirclesGrid(
             image, (grid.cols, grid.rows), flags=flags, blobDetector=detector
         )

@@ -84,10 +84,16 @@ def add_intrinsics_arguments(p: argparse.ArgumentParser) -> None:
         "on a dark ground, or try both",
     )
     p.add_argument("--fix-k3", action="store_true", help="keep k3 at 0 (few or narrow views)")
-    p.add_argument("--fix-principal-point", action="store_true",
-                   help="hold the principal point at the image centre (narrow view sets)")
-    p.add_argument("--fix-aspect-ratio", action="store_true",
-                   help="hold fx = fy (square pixels; narrow view sets)")
+    p.add_argument(
+        "--fix-principal-point",
+        action="store_true",
+        help="hold the principal point at the image centre (narrow view sets)",
+    )
+    p.add_argument(
+        "--fix-aspect-ratio",
+        action="store_true",
+        help="hold fx = fy (square pixels; narrow view sets)",
+    )
     p.add_argument("--max-focal-sigma-rel", type=float, default=0.01,
                    help="refuse a fit whose focal length σ exceeds this share of it")  # fmt: skip
     p.add_argument("--camera", default="", help="camera id recorded in a new file")
@@ -167,8 +173,38 @@ def run_intrinsics(args: argparse.Namespace) -> int:
 
 def add_extrinsics_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, required=True, help="room TOML (cameras' files)")
-    p.add_argument("--frames", type=Path, required=True, help="frame folder of the session")
+    p.add_argument("--frames", type=Path, default=None, help="frame folder of the session")
     p.add_argument("--method", choices=("survey", "wand"), default="survey")
+    p.add_argument(
+        "--tags",
+        type=Path,
+        default=None,
+        metavar="SURVEY.csv",
+        help="a surveyed tag object: CSV tag,x_m,y_m,z_m of each tag's centre; its images come "
+        "from --images CAMERA=GLOB (or its detections from --detections)",
+    )
+    p.add_argument(
+        "--images",
+        action="append",
+        default=[],
+        metavar="CAMERA=GLOB",
+        help="--tags: one camera's images of the tag object (repeat per camera)",
+    )
+    p.add_argument(
+        "--dictionary",
+        default="DICT_APRILTAG_36h11",
+        help="--tags: OpenCV tag dictionary (AprilTag families included)",
+    )
+    p.add_argument(
+        "--detections",
+        action="append",
+        default=[],
+        type=Path,
+        metavar="PATH",
+        help="pixels another tool found instead of frames: a CSV camera,point,u_px,v_px "
+        "[,frame,timestamp_ns], a braid-april-cal AprilTag CSV, or an MCSC folder "
+        "(points.dat, IdMat.dat, Res.dat, camera_order.txt); repeatable",
+    )
     p.add_argument(
         "--survey",
         type=Path,
@@ -204,6 +240,109 @@ def _emitter_pattern(args: argparse.Namespace):
     return EmitterPattern.from_half_angle(args.half_angle_deg)
 
 
+def _read_detection_inputs(paths: list[Path]):
+    """Detections and image sizes from every ``--detections`` path, whatever its format."""
+    from calibration.detections import read_braid_apriltags, read_detections, read_mcsc
+
+    detections, sizes = [], {}
+    for path in paths:
+        if path.is_dir():
+            folder = read_mcsc(path)
+            detections += folder.detections
+            sizes.update(folder.resolution_px)
+        elif path.is_file() and path.read_text(encoding="utf-8-sig")[:1] == "#":
+            camera, size, found = read_braid_apriltags(path)
+            detections += found
+            sizes[camera] = size
+        else:
+            detections += read_detections(path)
+    return detections, sizes
+
+
+def _tag_views(specs: list[str], room) -> dict[str, list[tuple[str, np.ndarray]]]:
+    from space.frames import load_grey
+
+    views: dict[str, list[tuple[str, np.ndarray]]] = {}
+    for spec in specs:
+        camera, sep, pattern = spec.partition("=")
+        if not sep or not camera or not pattern:
+            raise CalibrationError(f"--images {spec!r}: give CAMERA=GLOB, like cam0='tags/*.png'")
+        room.camera(camera)
+        files = sorted(glob.glob(pattern))
+        if not files:
+            raise CalibrationError(f"--images {spec}: no files match {pattern!r}")
+        views.setdefault(camera, []).extend((Path(f).name, load_grey(Path(f))) for f in files)
+    return views
+
+
+def run_tag_extrinsics(args: argparse.Namespace, room) -> int:
+    """``--tags`` or ``--detections`` with the survey method: per camera, its pose from the
+    surveyed points it sees (with its intrinsics, or fitting them when it has none)."""
+    from calibration.extrinsics import read_survey
+    from calibration.report import camera_residuals_png, reprojection_png
+    from calibration.tags import calibrate_tags, detect_tag_views
+
+    if args.method != "survey":
+        raise CalibrationError(
+            "extrinsics: --tags and --detections work with the survey method; the wand-free "
+            "method measures its IRED's ranges in frames (give --frames)"
+        )
+    survey_path = args.tags or args.survey
+    if survey_path is None:
+        raise CalibrationError("extrinsics: --detections needs --survey SURVEY.csv (or --tags)")
+    survey = read_survey(survey_path)
+    detections, sizes = _read_detection_inputs(args.detections)
+    if args.images:
+        if args.tags is None:
+            raise CalibrationError("extrinsics: --images CAMERA=GLOB goes with --tags")
+        views = _tag_views(args.images, room)
+        found, empty = detect_tag_views(views, args.dictionary)
+        detections += found
+        for camera, images in views.items():
+            sizes[camera] = (images[0][1].shape[1], images[0][1].shape[0])
+        for line in empty:
+            _say(f"  left out: {line}")
+    if not detections:
+        raise CalibrationError("extrinsics: --tags needs --images CAMERA=GLOB or --detections")
+    seen = {d.camera for d in detections}
+    calibs, intrinsics = {}, {}
+    for cam in room.cameras:
+        if cam.id not in seen:
+            continue
+        calibs[cam.id] = _load_or_new(cam.calibration, cam.id)
+        intrinsics[cam.id] = calibs[cam.id].intrinsics
+        sizes.setdefault(cam.id, cam.resolution_px)
+    fits = calibrate_tags(detections, survey, intrinsics, sizes)
+    for cam_id, fit in fits.items():
+        path = room.camera(cam_id).calibration
+        calib = calibs[cam_id].with_(extrinsics=fit.pose.pose, extrinsics_info=fit.pose.info(),
+                                     created="")  # fmt: skip
+        if fit.fitted_intrinsics:
+            info = {"method": fit.pose.method, "rms_px": fit.pose.rms_px,
+                    "points": fit.pose.points}  # fmt: skip
+            calib = calib.with_(intrinsics=fit.intrinsics, intrinsics_info=info)
+        write_calibration(path, calib)
+        k = fit.intrinsics
+        c = fit.pose.pose.t_world_from_cam
+        _say(
+            f"{cam_id}: {fit.pose.method}, {fit.pose.points} surveyed points, rms "
+            f"{fit.pose.rms_px:.3f} px; centre {np.round(c, 4).tolist()} ± "
+            f"{np.round(fit.pose.sigma_centre_m, 4).tolist()}; fx {k.fx:.1f} fy {k.fy:.1f} "
+            f"cx {k.cx:.1f} cy {k.cy:.1f} px -> {path}"
+        )
+    if args.report:
+        path = camera_residuals_png(args.report / "extrinsics_residuals.png",
+                                    {c: f.pose.residuals_px for c, f in fits.items()})  # fmt: skip
+        _say(f"  report: {path}")
+        for cam_id, fit in fits.items():
+            k = fit.intrinsics
+            arrows = reprojection_png(args.report / f"extrinsics_{cam_id}.png",
+                                      fit.pose.points_px, fit.pose.residuals_px, k.width,
+                                      k.height, title=f"{cam_id} tags")  # fmt: skip
+            _say(f"  report: {arrows}")
+    return 0
+
+
 def run_extrinsics(args: argparse.Namespace) -> int:
     from space.calibration.extrinsics import calibrate_survey, read_survey
     from space.calibration.report import camera_residuals_png
@@ -221,6 +360,12 @@ def run_extrinsics(args: argparse.Namespace) -> int:
     from space.frames import read_frame_folder
 
     room = load_room(args.config)
+    if args.tags is not None or args.detections:
+        if args.sim:
+            raise CalibrationError("extrinsics: --sim renders frames; not with --tags/--detections")
+        return run_tag_extrinsics(args, room)
+    if args.frames is None:
+        raise CalibrationError("extrinsics: give --frames DIR (or --tags / --detections)")
     survey_path = args.survey or args.frames / SURVEY_CSV
     if args.sim:
         if args.method == "survey":

@@ -61,22 +61,24 @@ class PoseFit:
 
 
 def read_survey(path: str | Path) -> dict[str, np.ndarray]:
-    """``point, x_m, y_m, z_m`` CSV -> {point name: (3,) m}; one-line errors naming the line."""
+    """``point, x_m, y_m, z_m`` CSV -> {point name: (3,) m}; one-line errors naming the line.
+    A tag object's survey may call the first column ``tag`` (the tag id)."""
     p = Path(path)
     try:
-        handle = p.open(newline="")
+        handle = p.open(newline="", encoding="utf-8-sig")
     except OSError as exc:
         raise CalibrationError(f"{p}: cannot read the survey ({exc.strerror or exc})") from None
     points: dict[str, np.ndarray] = {}
     with handle:
         reader = csv.DictReader(handle)
-        need = ("point", "x_m", "y_m", "z_m")
+        first = "tag" if "tag" in (reader.fieldnames or []) else "point"
+        need = (first, "x_m", "y_m", "z_m")
         missing = [c for c in need if c not in (reader.fieldnames or [])]
         if missing:
             raise CalibrationError(f"{p}: survey lacks column(s) {', '.join(missing)}")
         for row in reader:
             where = f"{p} line {reader.line_num}"
-            name = (row["point"] or "").strip()
+            name = (row[first] or "").strip()
             if not name:
                 raise CalibrationError(f"{where}: empty point name")
             if name in points:

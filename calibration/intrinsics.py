@@ -6,9 +6,10 @@ Each image is searched for the board; chessboard corners are refined to sub-pixe
 (``cv2.cornerSubPix``, window sized from the board's spacing in the image), ChArUco corners
 come refined from OpenCV's detector and may be partial, circle centres come from a blob
 detector whose size, spacing and threshold range follow from the board's geometry, the image
-size and the image's own grey levels (:mod:`calibration.circlegrid`). ``cv2.calibrateCameraExtended`` then
-fits ``fx, fy, cx, cy`` and the 5-coefficient distortion (k1, k2, p1, p2, k3); for narrow
-view sets the principal point can be held at the image centre and fx/fy at 1. Views whose
+size and the image's own grey levels (:mod:`calibration.circlegrid`).
+``cv2.calibrateCameraExtended`` then fits ``fx, fy, cx, cy`` and the 5-coefficient distortion
+(k1, k2, p1, p2, k3); for narrow view sets the principal point can be held at the image centre
+and fx/fy at 1. Views whose
 reprojection error stands out from the others are left out one at a time, with the reason,
 and the fit repeated. Everything a person needs to judge the result is in
 :class:`IntrinsicsResult`: the overall RMS (px), each view's RMS, the left-out views and why,
@@ -283,9 +284,7 @@ def _fit(views: list[BoardView], size: tuple[int, int], flags: int):
     img = [v.image_px.astype(np.float32).reshape(-1, 1, 2) for v in views]
     # Only read for the fixed parts: fx/fy = 1 and the principal point at the image centre.
     start = np.array([[1.0, 0.0, (size[0] - 1) / 2], [0.0, 1.0, (size[1] - 1) / 2], [0, 0, 1]])
-    return cv2.calibrateCameraExtended(
-        obj, img, size, start, None, flags=flags, criteria=_CRITERIA
-    )
+    return cv2.calibrateCameraExtended(obj, img, size, start, None, flags=flags, criteria=_CRITERIA)
 
 
 def _flags(fix_k3: bool, fix_principal_point: bool, fix_aspect_ratio: bool):
