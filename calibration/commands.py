@@ -278,7 +278,7 @@ def _tag_views(specs: list[str], room) -> dict[str, list[tuple[str, np.ndarray]]
 def run_tag_extrinsics(args: argparse.Namespace, room) -> int:
     """``--tags`` or ``--detections`` with the survey method: per camera, its pose from the
     surveyed points it sees (with its intrinsics, or fitting them when it has none)."""
-    from calibration.extrinsics import read_survey
+    from calibration.extrinsics import commented_out, read_survey
     from calibration.report import camera_residuals_png, reprojection_png
     from calibration.tags import calibrate_tags, detect_tag_views
 
@@ -312,7 +312,11 @@ def run_tag_extrinsics(args: argparse.Namespace, room) -> int:
         calibs[cam.id] = _load_or_new(cam.calibration, cam.id)
         intrinsics[cam.id] = calibs[cam.id].intrinsics
         sizes.setdefault(cam.id, cam.resolution_px)
-    fits = calibrate_tags(detections, survey, intrinsics, sizes)
+    excluded = commented_out(survey_path)
+    for name in sorted(excluded & {d.point for d in detections}):
+        count = sum(d.point == name for d in detections)
+        _say(f"  left out: {name}: commented out in the survey ({count} detections)")
+    fits = calibrate_tags(detections, survey, intrinsics, sizes, excluded)
     for cam_id, fit in fits.items():
         path = room.camera(cam_id).calibration
         calib = calibs[cam_id].with_(extrinsics=fit.pose.pose, extrinsics_info=fit.pose.info(),

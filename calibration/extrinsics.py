@@ -62,7 +62,8 @@ class PoseFit:
 
 def read_survey(path: str | Path) -> dict[str, np.ndarray]:
     """``point, x_m, y_m, z_m`` CSV -> {point name: (3,) m}; one-line errors naming the line.
-    A tag object's survey may call the first column ``tag`` (the tag id)."""
+    A tag object's survey may call the first column ``tag`` (the tag id). A row whose name
+    starts with ``#`` is commented out: see :func:`commented_out`."""
     p = Path(path)
     try:
         handle = p.open(newline="", encoding="utf-8-sig")
@@ -79,6 +80,8 @@ def read_survey(path: str | Path) -> dict[str, np.ndarray]:
         for row in reader:
             where = f"{p} line {reader.line_num}"
             name = (row[first] or "").strip()
+            if name.startswith("#"):
+                continue
             if not name:
                 raise CalibrationError(f"{where}: empty point name")
             if name in points:
@@ -93,6 +96,17 @@ def read_survey(path: str | Path) -> dict[str, np.ndarray]:
     if not points:
         raise CalibrationError(f"{p}: the survey lists no points")
     return points
+
+
+def commented_out(path: str | Path) -> set[str]:
+    """Names of the survey's commented-out rows (``#name,…``): points known to exist (a tag
+    on the object, say) but not to be used, whose detections are left out, not refused."""
+    p = Path(path)
+    try:
+        lines = p.read_text(encoding="utf-8-sig").splitlines()
+    except OSError:
+        return set()
+    return {line[1:].split(",")[0].strip() for line in lines[1:] if line.startswith("#")}
 
 
 def check_spread(points_m: np.ndarray, what: str) -> None:

@@ -21,8 +21,9 @@ points all on a line stop the procedure with one line naming it.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping, Sequence, Set
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -37,10 +38,17 @@ _CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
 
 
 def _dictionary(name: str):
+    if Path(name).is_file():  # OpenCV's dictionary YAML (nmarkers, markersize, marker_N)
+        dictionary = cv2.aruco.Dictionary()
+        storage = cv2.FileStorage(name, cv2.FILE_STORAGE_READ)
+        if not storage.isOpened() or not dictionary.readDictionary(storage.root()):
+            raise CalibrationError(f"{name}: not an OpenCV tag dictionary file")
+        return dictionary
     if not name.startswith("DICT_") or not hasattr(cv2.aruco, name):
         known = ", ".join(n for n in dir(cv2.aruco) if n.startswith("DICT_APRILTAG"))
         raise CalibrationError(
-            f"unknown tag dictionary {name!r}; OpenCV's, e.g. DICT_6X6_250 or one of {known}"
+            f"unknown tag dictionary {name!r}: a dictionary file, or OpenCV's, e.g. "
+            f"DICT_6X6_250 or one of {known}"
         )
     return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name))
 
@@ -180,12 +188,16 @@ def correspondences(
     detections: Sequence[Detection],
     survey: Mapping[str, np.ndarray],
     cameras: Sequence[str],
+    excluded: Set[str] = frozenset(),
 ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """{camera: ((N, 3) surveyed points, (N, 2) pixels)} from detections naming survey
-    points; a camera or point the room or survey lacks stops with the row that names it."""
+    points; a camera or point the room or survey lacks stops with the row that names it;
+    detections of ``excluded`` points (commented out in the survey) are skipped."""
     known = set(cameras)
-    pairs: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {c: [] for c in cameras}
+    pairs: dict[str, list[tuple[str, np.ndarray]]] = {c: [] for c in cameras}
     for d in detections:
+        if d.point in excluded:
+            continue
         if d.camera not in known:
             raise CalibrationError(
                 f"{d.where}: camera {d.camera!r} is not in the room (cameras: {', '.join(cameras)})"
@@ -217,7 +229,8 @@ def calibrate_tags(
     survey: Mapping[str, np.ndarray],
     intrinsics: Mapping[str, Intrinsics | None],
     sizes_px: Mapping[str, tuple[int, int]],
+    excluded: Set[str] = frozenset(),
 ) -> dict[str, TagFit]:
     """:func:`fit_camera` for every camera of ``intrinsics`` (None: fit them too)."""
-    pairs = correspondences(detections, survey, list(intrinsics))
+    pairs = correspondences(detections, survey, list(intrinsics), excluded)
     return {c: fit_camera(c, *pairs[c], intrinsics[c], sizes_px[c]) for c in intrinsics}
