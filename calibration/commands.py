@@ -214,10 +214,20 @@ def add_extrinsics_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--scale",
-        choices=("radiometric", "floor"),
+        choices=("radiometric", "floor", "distance"),
         default="radiometric",
-        help="wand: metric scale from the IRED's ranges or from the floor marks",
+        help="wand: metric scale from the IRED's ranges, from the floor marks, or from "
+        "--known-distance (detections have no ranges: floor or distance)",
     )
+    p.add_argument(
+        "--known-distance",
+        nargs=3,
+        metavar=("A", "B", "METRES"),
+        default=None,
+        help="wand: two named IRED positions (or marks) and their distance",
+    )
+    p.add_argument("--detection-sigma-px", type=float, default=0.5,
+                   help="wand with --detections: the detections' pixel σ")  # fmt: skip
     p.add_argument("--emitter", type=Path, default=None, help="emitter TOML (P(θe)) for ranges")
     p.add_argument(
         "--half-angle-deg",
@@ -282,11 +292,6 @@ def run_tag_extrinsics(args: argparse.Namespace, room) -> int:
     from calibration.report import camera_residuals_png, reprojection_png
     from calibration.tags import calibrate_tags, detect_tag_views
 
-    if args.method != "survey":
-        raise CalibrationError(
-            "extrinsics: --tags and --detections work with the survey method; the wand-free "
-            "method measures its IRED's ranges in frames (give --frames)"
-        )
     survey_path = args.tags or args.survey
     if survey_path is None:
         raise CalibrationError("extrinsics: --detections needs --survey SURVEY.csv (or --tags)")
@@ -347,6 +352,83 @@ def run_tag_extrinsics(args: argparse.Namespace, room) -> int:
     return 0
 
 
+def _known_distance(args: argparse.Namespace) -> tuple[str, str, float] | None:
+    if args.known_distance is None:
+        return None
+    a, b, metres = args.known_distance
+    try:
+        length = float(metres)
+    except ValueError:
+        raise CalibrationError(f"--known-distance {a} {b} {metres}: not metres") from None
+    if not length > 0:
+        raise CalibrationError(f"--known-distance {a} {b} {metres}: the distance must be > 0")
+    return a, b, length
+
+
+def run_wand_detections(args: argparse.Namespace, room) -> int:
+    """``--method wand --detections``: the wand-free method on detections another tool made
+    (an MCSC folder, a CSV), scale from the floor marks or a known distance."""
+    from calibration.detections import as_observations
+    from calibration.extrinsics import read_survey
+    from calibration.report import camera_residuals_png
+    from calibration.wand import WandCamera, calibrate_wand
+
+    if args.scale == "radiometric":
+        raise CalibrationError(
+            "extrinsics: detections carry no radiometric ranges; give --scale floor (the "
+            "surveyed floor marks) or --scale distance with --known-distance A B METRES"
+        )
+    if args.survey is None:
+        raise CalibrationError("extrinsics: the wand-free method needs --survey (floor marks)")
+    marks = read_survey(args.survey)
+    known = _known_distance(args)
+    detections, _ = _read_detection_inputs(args.detections)
+    for d in detections:
+        if d.camera not in room.camera_ids:
+            raise CalibrationError(
+                f"{d.where}: camera {d.camera!r} is not in the room (cameras: "
+                f"{', '.join(room.camera_ids)})"
+            )
+    named = [*marks, *(known[:2] if known else ())]
+    observations = as_observations(detections, named, sigma_px=args.detection_sigma_px)
+    calibs = {c.id: _load_or_new(c.calibration, c.id) for c in room.cameras}
+    cams = {}
+    for c, k in calibs.items():
+        if k.intrinsics is None:
+            raise CalibrationError(
+                f"{room.camera(c).calibration}: no [intrinsics] section; the wand-free method "
+                "refines the board calibration's intrinsics (run space calibrate intrinsics)"
+            )
+        cams[c] = WandCamera.from_info(k.intrinsics, k.radiometric, k.falloff, k.intrinsics_info)
+    _progress(f"bundle adjustment over {len(observations)} detections")
+    result = calibrate_wand(observations, cams, marks, emitter=_emitter_pattern(args),
+                            scale=args.scale, known_distance=known)  # fmt: skip
+    _say(
+        f"wand ({args.scale} scale) from detections: {len(result.points_m)} IRED positions; "
+        f"floor marks' scale / solution's = {result.scale_ratio:.5f}, floor marks rms "
+        f"{1e3 * result.floor_rms_m:.1f} mm"
+    )
+    for cam in room.cameras:
+        fit = result.poses[cam.id]
+        info = {**calibs[cam.id].intrinsics_info, "refined_by": "wand bundle adjustment"}
+        calib = calibs[cam.id].with_(extrinsics=fit.pose, extrinsics_info=fit.info(),
+                                     intrinsics=result.intrinsics[cam.id],
+                                     intrinsics_info=info, created="")  # fmt: skip
+        write_calibration(cam.calibration, calib)
+        _say(
+            f"{cam.id}: centre {np.round(fit.pose.t_world_from_cam, 4).tolist()} m ± "
+            f"{np.round(1e3 * fit.sigma_centre_m, 2).tolist()} mm, {fit.points} sightings, rms "
+            f"{fit.rms_px:.3f} px -> {cam.calibration}"
+        )
+    if args.report:
+        path = camera_residuals_png(
+            args.report / "extrinsics_residuals.png",
+            {c: f.residuals_px for c, f in result.poses.items()},
+        )
+        _say(f"  report: {path}")  # fmt: skip
+    return 0
+
+
 def run_extrinsics(args: argparse.Namespace) -> int:
     from space.calibration.extrinsics import calibrate_survey, read_survey
     from space.calibration.report import camera_residuals_png
@@ -367,6 +449,8 @@ def run_extrinsics(args: argparse.Namespace) -> int:
     if args.tags is not None or args.detections:
         if args.sim:
             raise CalibrationError("extrinsics: --sim renders frames; not with --tags/--detections")
+        if args.method == "wand":
+            return run_wand_detections(args, room)
         return run_tag_extrinsics(args, room)
     if args.frames is None:
         raise CalibrationError("extrinsics: give --frames DIR (or --tags / --detections)")

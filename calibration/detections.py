@@ -15,6 +15,9 @@ Three readers, one result (a list of :class:`Detection`, each remembering where 
   tag centre is (h02, h12)).
 
 Pixel positions are distorted image pixels, as the camera delivered them.
+:func:`as_observations` turns a wand-free session's detections into the spot observations the
+wand-free method takes (without slopes: no radiometric ranges, so its scale comes from floor
+marks or a known distance).
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from calibration.observe import SpotObservation
 from space.errors import CalibrationError
 
 COLUMNS = ("camera", "point", "u_px", "v_px")
@@ -241,4 +245,32 @@ def by_camera(detections: Iterable[Detection]) -> dict[str, list[Detection]]:
     out: dict[str, list[Detection]] = {}
     for d in detections:
         out.setdefault(d.camera, []).append(d)
+    return out
+
+
+def as_observations(
+    detections: Iterable[Detection],
+    named: Iterable[str] = (),
+    *,
+    sigma_px: float = 0.5,
+    point_column: str = "point",
+) -> list[SpotObservation]:
+    """Detections of a wand-free session as spot observations without slopes: one IRED
+    position per ``frame`` (or per ``point`` name where no frame is given), pixel σ
+    ``sigma_px``; a detection whose ``point`` is in ``named`` (a floor mark, an end of a known
+    distance) carries that name in ``extra[point_column]``."""
+    names = set(named)
+    position: dict[object, int] = {}
+    out = []
+    for d in detections:
+        key = ("frame", d.frame) if d.frame is not None else ("point", d.point)
+        bracket = position.setdefault(key, len(position))
+        out.append(
+            SpotObservation(
+                camera=d.camera, bracket=bracket, timestamp_ns=d.timestamp_ns or 0,
+                current_ma=0.0, u_px=d.u_px, v_px=d.v_px, sigma_px=sigma_px,
+                slope=math.nan, sigma_slope=math.nan, flags=(),
+                extra={point_column: d.point} if d.point in names else {},
+            )
+        )  # fmt: skip
     return out

@@ -57,7 +57,7 @@ MIN_SHARED = 12  # sightings a camera must share with the others
 MIN_FLOOR_MARKS = 3
 RANSAC_THRESHOLD_PX = 1.0
 ROBUST_SCALE = 3.0  # Huber transition, in normalised residual units
-SCALES = ("radiometric", "floor")
+SCALES = ("radiometric", "floor", "distance")
 
 
 INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
@@ -69,10 +69,11 @@ DEFAULT_INTRINSIC_SIGMA = (5.0, 5.0, 5.0, 5.0, 0.02, 0.02, 0.002, 0.002, 0.02)
 class WandCamera:
     """What the wand procedure needs of one camera's calibration: intrinsics with their σ
     (9,) in the order of :data:`INTRINSIC_NAMES` (the board calibration's, as a prior), the
-    radiometric model and the falloff."""
+    radiometric model (None for detections without slopes, whose scale comes from floor marks
+    or a known distance) and the falloff."""
 
     intrinsics: Intrinsics
-    radiometric: DifferentialModel
+    radiometric: DifferentialModel | None
     falloff: Falloff = NO_FALLOFF
     intrinsics_sigma: tuple[float, ...] = DEFAULT_INTRINSIC_SIGMA
 
@@ -80,7 +81,7 @@ class WandCamera:
     def from_info(
         cls,
         intrinsics: Intrinsics,
-        radiometric: DifferentialModel,
+        radiometric: DifferentialModel | None,
         falloff: Falloff | None,
         info: Mapping[str, object],
     ) -> WandCamera:
@@ -361,6 +362,7 @@ class _Full:
     prior_weight: np.ndarray  # (C, 9) 1/σ
     frame: np.ndarray  # (F, 3N) linear functionals of the points that fix the room frame
     frame_target: np.ndarray  # (F,) their surveyed values (already divided by σ)
+    distance: tuple[int, int, float, float] | None = None  # points a, b; known length, σ (m)
 
 
 def frame_rows(
@@ -428,12 +430,17 @@ def _full_residuals(
     rng = np.where(ok, (d - np.where(ok, ranges, 0.0)) * range_weight, 0.0)
     prior = ((intr - f.prior) * f.prior_weight).ravel()
     frame = f.frame @ points.ravel() - f.frame_target
-    return np.concatenate([reproj.ravel(), rng, prior, frame])
+    out = [reproj.ravel(), rng, prior, frame]
+    if f.distance is not None:
+        a, b, length, sigma = f.distance
+        out.append(np.array([(np.linalg.norm(points[a] - points[b]) - length) / sigma]))
+    return np.concatenate(out)
 
 
 def _full_sparsity(p: _Problem, f: _Full, free_mask: np.ndarray):
     n, m = len(p.cameras), len(p.cam_index)
-    A = lil_matrix((3 * m + 9 * n + len(f.frame), free_mask.size), dtype=np.int8)
+    rows = 3 * m + 9 * n + len(f.frame) + (f.distance is not None)
+    A = lil_matrix((rows, free_mask.size), dtype=np.int8)
     for s in range(m):
         c, q = p.cam_index[s], p.point_index[s]
         cam_cols = list(range(6 * c, 6 * c + 6))
@@ -446,6 +453,9 @@ def _full_sparsity(p: _Problem, f: _Full, free_mask: np.ndarray):
         A[3 * m + i, 6 * n + i] = 1
     for r, row in enumerate(f.frame):
         A[3 * m + 9 * n + r, 15 * n + np.nonzero(row)[0]] = 1
+    if f.distance is not None:
+        for q in f.distance[:2]:
+            A[rows - 1, 15 * n + 3 * q : 15 * n + 3 * q + 3] = 1
     return A.tocsr()[:, free_mask]
 
 
@@ -597,13 +607,17 @@ def _problem(
 
 
 def _floor_marks(
-    observations: Sequence[SpotObservation], marks: Mapping[str, np.ndarray], column: str
+    observations: Sequence[SpotObservation],
+    marks: Mapping[str, np.ndarray],
+    column: str,
+    others: Sequence[str] = (),
 ) -> dict[int, np.ndarray]:
-    """{bracket: surveyed (3,) m} for the brackets that name a floor mark."""
+    """{bracket: surveyed (3,) m} for the brackets that name a floor mark (names in
+    ``others`` are named points that are not marks)."""
     found: dict[int, np.ndarray] = {}
     for o in observations:
         name = o.extra.get(column, "").strip()
-        if name:
+        if name and name not in others:
             if name not in marks:
                 raise CalibrationError(
                     f"wand: bracket {o.bracket} names mark {name!r}, which is not in the survey"
@@ -634,6 +648,8 @@ def calibrate_wand(
     scale: str = "radiometric",
     point_column: str = "point",
     floor_sigma_m: float = 0.001,
+    known_distance: tuple[str, str, float] | None = None,
+    distance_sigma_m: float = 0.001,
 ) -> WandResult:
     """Camera poses in the room from a wand-free session's spot observations (one IRED, one
     position per bracket, seen by several cameras), their calibrations and the surveyed floor
@@ -641,12 +657,19 @@ def calibrate_wand(
     IRED's pointing direction in the room during the session (unit). ``floor_sigma_m``: the
     marks' survey accuracy. With ``scale="radiometric"`` the marks fix only the frame (their
     heights, one mark's position and the direction to another), the ranges the scale; with
-    ``"floor"`` the marks' full coordinates enter and set the scale too."""
+    ``"floor"`` the marks' full coordinates enter and set the scale too; with ``"distance"``
+    the marks fix the frame as for ``"radiometric"`` and ``known_distance`` (two names that
+    brackets give in ``point_column``, their distance in m, known to ``distance_sigma_m``)
+    sets the scale. Without radiometric ranges (detections made by another tool) the scale
+    must be ``"floor"`` or ``"distance"``."""
     if scale not in SCALES:
         raise CalibrationError(f"wand: scale must be one of {', '.join(SCALES)}, got {scale!r}")
+    if (scale == "distance") != (known_distance is not None):
+        raise CalibrationError("wand: a known distance goes with scale 'distance', and back")
     p, kept = _problem(observations, cameras)
     n_cams = len(p.cameras)
-    marks = _floor_marks(kept, floor_marks, point_column)
+    ends = known_distance[:2] if known_distance is not None else ()
+    marks = _floor_marks(kept, floor_marks, point_column, ends)
     if len(marks) < MIN_FLOOR_MARKS:
         raise CalibrationError(
             f"wand: {len(marks)} floor mark(s) seen by two or more cameras, at least "
@@ -680,6 +703,17 @@ def calibrate_wand(
     frame, frame_target = frame_rows(
         mark_idx, mark_xyz, len(p.brackets), floor_sigma_m, full=scale == "floor"
     )
+    distance = None
+    if known_distance is not None:
+        named = {o.extra.get(point_column, "").strip(): o.bracket for o in kept}
+        for name in ends:
+            if name not in named:
+                raise CalibrationError(
+                    f"wand: no bracket seen by two or more cameras names {name!r}, an end of "
+                    "the known distance; set the IRED on both ends during the session"
+                )
+        a, b_end = (point_of[int(named[name])] for name in ends)
+        distance = (a, b_end, float(known_distance[2]), distance_sigma_m)
     full = _Full(
         pixels=np.array([[o.u_px, o.v_px] for o in kept]),
         weight=p.weight / p.focal[p.cam_index],
@@ -688,11 +722,12 @@ def calibrate_wand(
         / np.maximum(np.array([cameras[c].intrinsics_sigma for c in p.cameras]), 1e-9),
         frame=frame,
         frame_target=frame_target,
+        distance=distance,
     )
     intr = full.prior.copy()
     for _ in range(2):
         ranges, range_weight = _gains_and_ranges(p, params, kept, cameras, emitter, up)
-        if np.count_nonzero(np.isfinite(ranges)) < MIN_SHARED:
+        if scale == "radiometric" and np.count_nonzero(np.isfinite(ranges)) < MIN_SHARED:
             raise CalibrationError(
                 "wand: too few sightings with a radiometric range to set the scale; keep the "
                 "IRED lit and unsaturated in the cameras' brackets"
