@@ -670,6 +670,13 @@ def calibrate_wand(
     n_cams = len(p.cameras)
     ends = known_distance[:2] if known_distance is not None else ()
     marks = _floor_marks(kept, floor_marks, point_column, ends)
+    named = {o.extra.get(point_column, "").strip(): o.bracket for o in kept}
+    for name in ends:
+        if name not in named:
+            raise CalibrationError(
+                f"wand: no bracket seen by two or more cameras names {name!r}, an end of the "
+                "known distance; set the IRED on both ends during the session"
+            )
     if len(marks) < MIN_FLOOR_MARKS:
         raise CalibrationError(
             f"wand: {len(marks)} floor mark(s) seen by two or more cameras, at least "
@@ -705,13 +712,6 @@ def calibrate_wand(
     )
     distance = None
     if known_distance is not None:
-        named = {o.extra.get(point_column, "").strip(): o.bracket for o in kept}
-        for name in ends:
-            if name not in named:
-                raise CalibrationError(
-                    f"wand: no bracket seen by two or more cameras names {name!r}, an end of "
-                    "the known distance; set the IRED on both ends during the session"
-                )
         a, b_end = (point_of[int(named[name])] for name in ends)
         distance = (a, b_end, float(known_distance[2]), distance_sigma_m)
     full = _Full(
