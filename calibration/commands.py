@@ -252,7 +252,7 @@ def _emitter_pattern(args: argparse.Namespace):
 
 def _read_detection_inputs(paths: list[Path]):
     """Detections and image sizes from every ``--detections`` path, whatever its format."""
-    from calibration.detections import read_braid_apriltags, read_detections, read_mcsc
+    from space.calibration.detections import read_braid_apriltags, read_detections, read_mcsc
 
     detections, sizes = [], {}
     for path in paths:
@@ -288,9 +288,9 @@ def _tag_views(specs: list[str], room) -> dict[str, list[tuple[str, np.ndarray]]
 def run_tag_extrinsics(args: argparse.Namespace, room) -> int:
     """``--tags`` or ``--detections`` with the survey method: per camera, its pose from the
     surveyed points it sees (with its intrinsics, or fitting them when it has none)."""
-    from calibration.extrinsics import commented_out, read_survey
-    from calibration.report import camera_residuals_png, reprojection_png
-    from calibration.tags import calibrate_tags, detect_tag_views
+    from space.calibration.extrinsics import commented_out, read_survey
+    from space.calibration.report import camera_residuals_png, reprojection_png
+    from space.calibration.tags import calibrate_tags, detect_tag_views
 
     survey_path = args.tags or args.survey
     if survey_path is None:
@@ -368,10 +368,10 @@ def _known_distance(args: argparse.Namespace) -> tuple[str, str, float] | None:
 def run_wand_detections(args: argparse.Namespace, room) -> int:
     """``--method wand --detections``: the wand-free method on detections another tool made
     (an MCSC folder, a CSV), scale from the floor marks or a known distance."""
-    from calibration.detections import as_observations
-    from calibration.extrinsics import read_survey
-    from calibration.report import camera_residuals_png
-    from calibration.wand import WandCamera, calibrate_wand
+    from space.calibration.detections import as_observations
+    from space.calibration.extrinsics import read_survey
+    from space.calibration.report import camera_residuals_png
+    from space.calibration.wand import WandCamera, calibrate_wand
 
     if args.scale == "radiometric":
         raise CalibrationError(

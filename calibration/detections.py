@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calibration.observe import SpotObservation
+from space.calibration.observe import SpotObservation
 from space.errors import CalibrationError
 
 COLUMNS = ("camera", "point", "u_px", "v_px")

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from calibration.circlegrid import CircleGrid, detect_circles
+from space.calibration.circlegrid import CircleGrid, detect_circles
 from space.errors import CalibrationError
 from space.geometry import Intrinsics
 

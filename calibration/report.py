@@ -186,7 +186,7 @@ def coverage_png(path: str | Path, result) -> Path:
     """An :class:`~calibration.intrinsics.IntrinsicsResult`'s coverage and views: the image
     area cut into cells (shaded where some point fell), the used points, each used view's RMS
     as a bar, and the views left out with their reasons."""
-    from calibration.intrinsics import COVERAGE_CELLS
+    from space.calibration.intrinsics import COVERAGE_CELLS
 
     k = result.intrinsics
     scale = min(520 / k.width, 400 / k.height)

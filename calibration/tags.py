@@ -28,8 +28,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from calibration.detections import Detection
-from calibration.extrinsics import MIN_POINTS, PoseFit, check_spread, pose_from_points
+from space.calibration.detections import Detection
+from space.calibration.extrinsics import MIN_POINTS, PoseFit, check_spread, pose_from_points
 from space.errors import CalibrationError
 from space.geometry import Intrinsics
 

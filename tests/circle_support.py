@@ -7,7 +7,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from calibration.circlegrid import CircleGrid
+from space.calibration.circlegrid import CircleGrid
 
 K_TRUE = np.array([[820.0, 0.0, 508.0], [0.0, 820.0, 390.0], [0.0, 0.0, 1.0]])
 SIZE = (1024, 768)

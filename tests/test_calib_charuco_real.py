@@ -50,7 +50,7 @@ def _opencv_sample() -> dict:
 
 def _cli(*argv: str) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "space.cli", "calibrate", "intrinsics", *argv],
+        [sys.executable, "-m", "space.apps.cli", "calibrate", "intrinsics", *argv],
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip
 

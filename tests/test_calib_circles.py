@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 from circle_support import K_TRUE, render_views
 
-from calibration.circlegrid import CircleGrid, blob_parameters, detect_circles
-from calibration.intrinsics import calibrate_intrinsics
+from space.calibration.circlegrid import CircleGrid, blob_parameters, detect_circles
+from space.calibration.intrinsics import calibrate_intrinsics
 from space.errors import CalibrationError
 
 ASYM = CircleGrid(4, 11, 0.02, 0.02, asymmetric=True)
@@ -92,7 +92,7 @@ def test_command_with_reports_and_one_line_errors(tmp_path):
     for name, image in render_views(ASYM, 6, bright=True, levels=(25, 60), seed=6):
         cv2.imwrite(str(tmp_path / name), image)
     out = tmp_path / "cam.toml"
-    base = [sys.executable, "-m", "space.cli", "calibrate", "intrinsics", "--images",
+    base = [sys.executable, "-m", "space.apps.cli", "calibrate", "intrinsics", "--images",
             str(tmp_path / "view_*.png"), "--circles", "--asymmetric", "--square-m", "0.02",
             "--diameter-m", "0.02", "--polarity", "bright", "--out", str(out)]  # fmt: skip
     run = subprocess.run([*base, "--board", "4x11", "--report", str(tmp_path / "report"),

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 import pytest
 
-from calibration.detections import (
+from space.calibration.detections import (
     Detection,
     by_camera,
     read_braid_apriltags,

@@ -22,10 +22,10 @@ import cv2
 import numpy as np
 import pytest
 
-from calibration.detections import read_braid_apriltags
-from calibration.extrinsics import commented_out, read_survey
-from calibration.tags import dlt
 from space.calibfile import CameraCalibration, write_calibration
+from space.calibration.detections import read_braid_apriltags
+from space.calibration.extrinsics import commented_out, read_survey
+from space.calibration.tags import dlt
 from space.geometry import Intrinsics
 
 DATA = Path(__file__).resolve().parent / "data"
@@ -52,7 +52,7 @@ def _room(tmp: Path, cameras: dict[str, tuple[int, int]]) -> Path:
 
 def _cli(*argv: str) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "space.cli", "calibrate", "extrinsics", *argv],
+        [sys.executable, "-m", "space.apps.cli", "calibrate", "extrinsics", *argv],
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip
 

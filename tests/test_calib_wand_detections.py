@@ -15,18 +15,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from calibration.detections import Detection, write_detections
-from calibration.extrinsics import read_survey
-from calibration.room import pose_errors
-from calibration.sim_sessions import (
+from space.calibfile import read_calibration
+from space.calibration.detections import Detection, write_detections
+from space.calibration.extrinsics import read_survey
+from space.calibration.room import pose_errors
+from space.calibration.sim_sessions import (
     floor_marks,
     render_wand_session,
     true_pose,
     wand_path,
     write_survey,
 )
-from calibration.wand import observe_cameras
-from space.calibfile import read_calibration
+from space.calibration.wand import observe_cameras
 from space.config import load_room
 from space.geometry import Pose
 
@@ -64,7 +64,7 @@ def _error_lines(run: subprocess.CompletedProcess) -> list[str]:
 
 def _cli(room, *argv: str) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "space.cli", "calibrate", "extrinsics", "--config",
+        [sys.executable, "-m", "space.apps.cli", "calibrate", "extrinsics", "--config",
          str(room.path), "--method", "wand", *argv],
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
