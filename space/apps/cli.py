@@ -141,8 +141,8 @@ def _bench_camera(args: argparse.Namespace) -> int:
 
 
 ROOM_CALIBRATION_COMMANDS = {
-    "intrinsics": "intrinsics from chessboard or ChArUco images (OpenCV calibration)",
-    "extrinsics": "camera poses in the room: surveyed IRED points or a wand-free session",
+    "intrinsics": "intrinsics from chessboard, ChArUco or circle-grid images (OpenCV calibration)",
+    "extrinsics": "camera poses: surveyed IRED points, tags, detections, or a wand-free session",
     "falloff": "the camera's off-axis falloff V(θc) from IRED captures across the image",
     "emitter": "an IRED's radiation pattern P(θe) from captures at several angles",
     "check": "what is missing, stale or inconsistent in a room's calibration files",
