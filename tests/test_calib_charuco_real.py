@@ -20,6 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from cli_support import run_space
 
 DATA = Path(__file__).resolve().parent / "data" / "opencv-charuco"
 IMAGES = sorted(DATA.glob("img_0*.jpg"))
@@ -56,7 +57,15 @@ def _cli(*argv: str) -> subprocess.CompletedProcess:
 
 
 def test_four_views_are_flagged_as_too_few_by_default(tmp_path):
-    run = _cli("--images", str(DATA / "img_0*.jpg"), *ARGS, "--out", str(tmp_path / "c.toml"))
+    run = run_space(
+        "calibrate",
+        "intrinsics",
+        "--images",
+        str(DATA / "img_0*.jpg"),
+        *ARGS,
+        "--out",
+        str(tmp_path / "c.toml"),
+    )
     assert run.returncode == 2
     lines = run.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in run.stderr
@@ -98,7 +107,7 @@ def test_against_the_published_calibration_and_opencv_sample(tmp_path):
 
 def test_fixing_the_aspect_ratio_narrows_the_focal_length(tmp_path):
     out = tmp_path / "c.toml"
-    run = _cli("--images", str(DATA / "img_0*.jpg"), *ARGS, "--out", str(out),
+    run = run_space("calibrate", "intrinsics", "--images", str(DATA / "img_0*.jpg"), *ARGS, "--out", str(out),
                "--fix-aspect-ratio", "--max-focal-sigma-rel", "0.05")  # fmt: skip
     assert run.returncode == 0, run.stderr
     with out.open("rb") as f:

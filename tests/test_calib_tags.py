@@ -13,14 +13,13 @@ See each folder's README for source and licence.
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import tomllib
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from cli_support import Ran, run_space
 
 from space.calibfile import CameraCalibration, write_calibration
 from space.calibration.detections import read_braid_apriltags
@@ -50,14 +49,11 @@ def _room(tmp: Path, cameras: dict[str, tuple[int, int]]) -> Path:
     return path
 
 
-def _cli(*argv: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "space.apps.cli", "calibrate", "extrinsics", *argv],
-        capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
+def _cli(*argv: str) -> Ran:
+    return run_space("calibrate", "extrinsics", *argv)
 
 
-def _one_line_error(run: subprocess.CompletedProcess, *words: str) -> str:
+def _one_line_error(run: Ran, *words: str) -> str:
     assert run.returncode == 2, run.stdout + run.stderr
     lines = run.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in run.stderr, run.stderr

@@ -7,13 +7,13 @@ positions. Compared with the simulator's true poses."""
 from __future__ import annotations
 
 import shutil
-import subprocess
-import sys
 import tomllib
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_support import Ran, run_space
 
 from space.calibfile import read_calibration
 from space.calibration.detections import Detection, write_detections
@@ -29,6 +29,8 @@ from space.calibration.sim_sessions import (
 from space.calibration.wand import observe_cameras
 from space.config import load_room
 from space.geometry import Pose
+
+pytestmark = pytest.mark.slow  # the calibrated simulated room
 
 RULER = (5, 23)  # the two wand positions whose distance is "measured with a tape"
 
@@ -55,19 +57,44 @@ def session(room_calibration, tmp_path_factory):
     detections = write_detections(root / "detections.csv", rows)
     survey = write_survey(root / "marks.csv", np.array(list(marks.values())), list(marks))
     ruler_m = float(np.linalg.norm(positions[RULER[0]] - positions[RULER[1]]))
-    return {"room": room, "detections": detections, "survey": survey, "ruler_m": ruler_m}
+    mcsc, marks_csv = _as_mcsc(root, room, rows, set(marks))
+    return {"room": room, "detections": detections, "survey": survey, "ruler_m": ruler_m,
+            "mcsc": mcsc, "marks_csv": marks_csv}  # fmt: skip
 
 
-def _error_lines(run: subprocess.CompletedProcess) -> list[str]:
+def _as_mcsc(root: Path, room, rows: list[Detection], marks: set[str]) -> tuple[Path, Path]:
+    """The carried positions as an MCSC folder (as a tracker would export them), the floor
+    marks' sightings as a detections CSV beside it."""
+    folder = root / "mcsc"
+    folder.mkdir()
+    cameras = [c.id for c in room.cameras]
+    frames = sorted({d.frame for d in rows if d.point not in marks})
+    column = {f: i for i, f in enumerate(frames)}
+    points = np.full((3 * len(cameras), len(frames)), np.nan)
+    seen = np.zeros((len(cameras), len(frames)))
+    for d in rows:
+        if d.point in marks:
+            continue
+        c, f = cameras.index(d.camera), column[d.frame]
+        points[3 * c : 3 * c + 3, f] = (d.u_px, d.v_px, 1.0)
+        seen[c, f] = 1
+    np.savetxt(folder / "points.dat", points, fmt="%.6f")
+    np.savetxt(folder / "IdMat.dat", seen, fmt="%d")
+    np.savetxt(folder / "Res.dat", [c.resolution_px for c in room.cameras], fmt="%d")
+    (folder / "camera_order.txt").write_text("\n".join(cameras) + "\n")
+    marks_csv = write_detections(
+        root / "marks-detections.csv", [replace(d, frame=None) for d in rows if d.point in marks]
+    )
+    return folder, marks_csv  # fmt: skip
+
+
+def _error_lines(run: Ran) -> list[str]:
     return [line for line in run.stderr.splitlines() if line.strip() and "…" not in line]
 
 
-def _cli(room, *argv: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "space.apps.cli", "calibrate", "extrinsics", "--config",
-         str(room.path), "--method", "wand", *argv],
-        capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+def _cli(room, *argv: str) -> Ran:
+    return run_space("calibrate", "extrinsics", "--config", str(room.path), "--method",
+                     "wand", *argv)  # fmt: skip
 
 
 def _poses(room) -> dict[str, tuple[Pose, dict]]:
@@ -99,6 +126,26 @@ def test_wand_from_detections_meets_the_targets(session, scale):
         )
         assert info["method"] == f"wand ({scale} scale)"
         assert centre_m < 0.01 and angle_deg < 0.1 and info["rms_px"] < 0.2
+
+
+def test_wand_from_an_mcsc_folder_and_floor_mark_detections(session):
+    room = session["room"]
+    run = _cli(
+        room,
+        "--detections",
+        str(session["mcsc"]),
+        "--detections",
+        str(session["marks_csv"]),
+        "--survey",
+        str(session["survey"]),
+        "--scale",
+        "floor",
+    )
+    assert run.returncode == 0, run.stderr
+    for cam in room.cameras:
+        pose, info = _poses(room)[cam.id]
+        centre_m, angle_deg = pose_errors(pose, true_pose(cam))
+        assert centre_m < 0.01 and angle_deg < 0.1 and info["rms_px"] < 0.2, cam.id
 
 
 def test_detections_need_a_scale_other_than_ranges(session):
