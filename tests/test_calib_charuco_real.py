@@ -107,8 +107,18 @@ def test_against_the_published_calibration_and_opencv_sample(tmp_path):
 
 def test_fixing_the_aspect_ratio_narrows_the_focal_length(tmp_path):
     out = tmp_path / "c.toml"
-    run = run_space("calibrate", "intrinsics", "--images", str(DATA / "img_0*.jpg"), *ARGS, "--out", str(out),
-               "--fix-aspect-ratio", "--max-focal-sigma-rel", "0.05")  # fmt: skip
+    run = run_space(
+        "calibrate",
+        "intrinsics",
+        "--images",
+        str(DATA / "img_0*.jpg"),
+        *ARGS,
+        "--out",
+        str(out),
+        "--fix-aspect-ratio",
+        "--max-focal-sigma-rel",
+        "0.05",
+    )
     assert run.returncode == 0, run.stderr
     with out.open("rb") as f:
         k = tomllib.load(f)["intrinsics"]
