@@ -56,16 +56,46 @@ def add_intrinsics_arguments(p: argparse.ArgumentParser) -> None:
         "--board",
         type=_board_size,
         required=True,
-        help="chessboard inner corners COLSxROWS (ChArUco: squares)",
+        help="chessboard inner corners COLSxROWS (ChArUco: squares; circle grid: circles per "
+        "row x rows)",
     )
-    p.add_argument("--square-m", type=float, required=True, help="square side in metres")
+    p.add_argument(
+        "--square-m",
+        type=float,
+        required=True,
+        help="square side in metres (circle grid: spacing between centres; asymmetric: half "
+        "the distance between neighbours in a row, as OpenCV)",
+    )
     p.add_argument(
         "--out", type=Path, required=True, help="calibration TOML to add [intrinsics] to"
     )
     p.add_argument("--charuco", action="store_true", help="the board is a ChArUco board")
     p.add_argument("--marker-m", type=float, default=None, help="ChArUco marker side (m)")
     p.add_argument("--dictionary", default="DICT_5X5_100", help="ChArUco ArUco dictionary")
+    p.add_argument("--circles", action="store_true", help="the board is a circle grid")
+    p.add_argument("--asymmetric", action="store_true", help="circle grid: asymmetric layout")
+    p.add_argument("--diameter-m", type=float, default=None,
+                   help="circle diameter (m); default half the spacing")  # fmt: skip
+    p.add_argument(
+        "--polarity",
+        choices=("dark", "bright", "auto"),
+        default="auto",
+        help="circle grid: dark circles on a bright sheet, bright (backlit, retro-reflective) "
+        "on a dark ground, or try both",
+    )
     p.add_argument("--fix-k3", action="store_true", help="keep k3 at 0 (few or narrow views)")
+    p.add_argument(
+        "--fix-principal-point",
+        action="store_true",
+        help="hold the principal point at the image centre (narrow view sets)",
+    )
+    p.add_argument(
+        "--fix-aspect-ratio",
+        action="store_true",
+        help="hold fx = fy (square pixels; narrow view sets)",
+    )
+    p.add_argument("--max-focal-sigma-rel", type=float, default=0.01,
+                   help="refuse a fit whose focal length σ exceeds this share of it")  # fmt: skip
     p.add_argument("--camera", default="", help="camera id recorded in a new file")
     p.add_argument("--report", type=Path, default=None, help="folder for PNG reports")
     p.add_argument(
@@ -81,12 +111,18 @@ def add_intrinsics_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_intrinsics(args: argparse.Namespace) -> int:
+    from space.calibration.circlegrid import CircleGrid
     from space.calibration.intrinsics import CharucoSpec, Chessboard, calibrate_intrinsics
-    from space.calibration.report import reprojection_png
+    from space.calibration.report import coverage_png, reprojection_png
     from space.frames import load_grey
 
     cols, rows = args.board
-    if args.charuco:
+    if args.circles:
+        if args.charuco:
+            raise CalibrationError("intrinsics: a board is ChArUco or a circle grid, not both")
+        board = CircleGrid(cols, rows, args.square_m, args.diameter_m or 0.5 * args.square_m,
+                           asymmetric=args.asymmetric, polarity=args.polarity)  # fmt: skip
+    elif args.charuco:
         board = CharucoSpec(cols, rows, args.square_m, args.marker_m or 0.7 * args.square_m,
                             args.dictionary)  # fmt: skip
     else:
@@ -105,7 +141,10 @@ def run_intrinsics(args: argparse.Namespace) -> int:
     if not files:
         raise CalibrationError(f"intrinsics: no files match {pattern!r}")
     images = [(Path(f).name, load_grey(Path(f))) for f in files]
-    result = calibrate_intrinsics(images, board, fix_k3=args.fix_k3)
+    result = calibrate_intrinsics(images, board, fix_k3=args.fix_k3,
+                                  fix_principal_point=args.fix_principal_point,
+                                  fix_aspect_ratio=args.fix_aspect_ratio,
+                                  max_focal_sigma_rel=args.max_focal_sigma_rel)  # fmt: skip
     calib = _load_or_new(args.out, args.camera)
     calib = calib.with_(intrinsics=result.intrinsics, intrinsics_info=result.info(), created="")
     write_calibration(args.out, calib)
@@ -115,7 +154,8 @@ def run_intrinsics(args: argparse.Namespace) -> int:
         f"  fx {k.fx:.2f} ± {result.sigma.get('fx', 0):.2f}, fy {k.fy:.2f}, "
         f"cx {k.cx:.2f} ± {result.sigma.get('cx', 0):.2f}, cy {k.cy:.2f} px; "
         f"distortion {np.round(k.distortion, 5).tolist()}",
-        f"  rms_px {result.rms_px:.4f} -> {args.out}",
+        f"  rms_px {result.rms_px:.4f}, image coverage {100 * result.coverage:.0f} %"
+        f"{', fixed: ' + ', '.join(result.fixed) if result.fixed else ''} -> {args.out}",
     )
     for v in result.views:
         state = f"{v.rms_px:.3f} px" if v.used else f"left out: {v.reason}"
@@ -123,7 +163,8 @@ def run_intrinsics(args: argparse.Namespace) -> int:
     if args.report:
         path = reprojection_png(args.report / "intrinsics_residuals.png", result.points_px,
                                 result.residuals_px, k.width, k.height)  # fmt: skip
-        _say(f"  report: {path}")
+        cover = coverage_png(args.report / "intrinsics_coverage.png", result)
+        _say(f"  report: {path}, {cover}")
     return 0
 
 
@@ -132,8 +173,38 @@ def run_intrinsics(args: argparse.Namespace) -> int:
 
 def add_extrinsics_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, required=True, help="room TOML (cameras' files)")
-    p.add_argument("--frames", type=Path, required=True, help="frame folder of the session")
+    p.add_argument("--frames", type=Path, default=None, help="frame folder of the session")
     p.add_argument("--method", choices=("survey", "wand"), default="survey")
+    p.add_argument(
+        "--tags",
+        type=Path,
+        default=None,
+        metavar="SURVEY.csv",
+        help="a surveyed tag object: CSV tag,x_m,y_m,z_m of each tag's centre; its images come "
+        "from --images CAMERA=GLOB (or its detections from --detections)",
+    )
+    p.add_argument(
+        "--images",
+        action="append",
+        default=[],
+        metavar="CAMERA=GLOB",
+        help="--tags: one camera's images of the tag object (repeat per camera)",
+    )
+    p.add_argument(
+        "--dictionary",
+        default="DICT_APRILTAG_36h11",
+        help="--tags: OpenCV tag dictionary (AprilTag families included)",
+    )
+    p.add_argument(
+        "--detections",
+        action="append",
+        default=[],
+        type=Path,
+        metavar="PATH",
+        help="pixels another tool found instead of frames: a CSV camera,point,u_px,v_px "
+        "[,frame,timestamp_ns], a braid-april-cal AprilTag CSV, or an MCSC folder "
+        "(points.dat, IdMat.dat, Res.dat, camera_order.txt); repeatable",
+    )
     p.add_argument(
         "--survey",
         type=Path,
@@ -143,10 +214,20 @@ def add_extrinsics_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--scale",
-        choices=("radiometric", "floor"),
+        choices=("radiometric", "floor", "distance"),
         default="radiometric",
-        help="wand: metric scale from the IRED's ranges or from the floor marks",
+        help="wand: metric scale from the IRED's ranges, from the floor marks, or from "
+        "--known-distance (detections have no ranges: floor or distance)",
     )
+    p.add_argument(
+        "--known-distance",
+        nargs=3,
+        metavar=("A", "B", "METRES"),
+        default=None,
+        help="wand: two named IRED positions (or marks) and their distance",
+    )
+    p.add_argument("--detection-sigma-px", type=float, default=0.5,
+                   help="wand with --detections: the detections' pixel σ")  # fmt: skip
     p.add_argument("--emitter", type=Path, default=None, help="emitter TOML (P(θe)) for ranges")
     p.add_argument(
         "--half-angle-deg",
@@ -169,6 +250,185 @@ def _emitter_pattern(args: argparse.Namespace):
     return EmitterPattern.from_half_angle(args.half_angle_deg)
 
 
+def _read_detection_inputs(paths: list[Path]):
+    """Detections and image sizes from every ``--detections`` path, whatever its format."""
+    from space.calibration.detections import read_braid_apriltags, read_detections, read_mcsc
+
+    detections, sizes = [], {}
+    for path in paths:
+        if path.is_dir():
+            folder = read_mcsc(path)
+            detections += folder.detections
+            sizes.update(folder.resolution_px)
+        elif path.is_file() and path.read_text(encoding="utf-8-sig")[:1] == "#":
+            camera, size, found = read_braid_apriltags(path)
+            detections += found
+            sizes[camera] = size
+        else:
+            detections += read_detections(path)
+    return detections, sizes
+
+
+def _tag_views(specs: list[str], room) -> dict[str, list[tuple[str, np.ndarray]]]:
+    from space.frames import load_grey
+
+    views: dict[str, list[tuple[str, np.ndarray]]] = {}
+    for spec in specs:
+        camera, sep, pattern = spec.partition("=")
+        if not sep or not camera or not pattern:
+            raise CalibrationError(f"--images {spec!r}: give CAMERA=GLOB, like cam0='tags/*.png'")
+        room.camera(camera)
+        files = sorted(glob.glob(pattern))
+        if not files:
+            raise CalibrationError(f"--images {spec}: no files match {pattern!r}")
+        views.setdefault(camera, []).extend((Path(f).name, load_grey(Path(f))) for f in files)
+    return views
+
+
+def run_tag_extrinsics(args: argparse.Namespace, room) -> int:
+    """``--tags`` or ``--detections`` with the survey method: per camera, its pose from the
+    surveyed points it sees (with its intrinsics, or fitting them when it has none)."""
+    from space.calibration.extrinsics import commented_out, read_survey
+    from space.calibration.report import camera_residuals_png, reprojection_png
+    from space.calibration.tags import calibrate_tags, detect_tag_views
+
+    survey_path = args.tags or args.survey
+    if survey_path is None:
+        raise CalibrationError("extrinsics: --detections needs --survey SURVEY.csv (or --tags)")
+    survey = read_survey(survey_path)
+    detections, sizes = _read_detection_inputs(args.detections)
+    if args.images:
+        if args.tags is None:
+            raise CalibrationError("extrinsics: --images CAMERA=GLOB goes with --tags")
+        views = _tag_views(args.images, room)
+        found, empty = detect_tag_views(views, args.dictionary)
+        detections += found
+        for camera, images in views.items():
+            sizes[camera] = (images[0][1].shape[1], images[0][1].shape[0])
+        for line in empty:
+            _say(f"  left out: {line}")
+    if not detections:
+        raise CalibrationError("extrinsics: --tags needs --images CAMERA=GLOB or --detections")
+    seen = {d.camera for d in detections}
+    calibs, intrinsics = {}, {}
+    for cam in room.cameras:
+        if cam.id not in seen:
+            continue
+        calibs[cam.id] = _load_or_new(cam.calibration, cam.id)
+        intrinsics[cam.id] = calibs[cam.id].intrinsics
+        sizes.setdefault(cam.id, cam.resolution_px)
+    excluded = commented_out(survey_path)
+    for name in sorted(excluded & {d.point for d in detections}):
+        count = sum(d.point == name for d in detections)
+        _say(f"  left out: {name}: commented out in the survey ({count} detections)")
+    fits = calibrate_tags(detections, survey, intrinsics, sizes, excluded)
+    for cam_id, fit in fits.items():
+        path = room.camera(cam_id).calibration
+        calib = calibs[cam_id].with_(extrinsics=fit.pose.pose, extrinsics_info=fit.pose.info(),
+                                     created="")  # fmt: skip
+        if fit.fitted_intrinsics:
+            info = {"method": fit.pose.method, "rms_px": fit.pose.rms_px,
+                    "points": fit.pose.points}  # fmt: skip
+            calib = calib.with_(intrinsics=fit.intrinsics, intrinsics_info=info)
+        write_calibration(path, calib)
+        k = fit.intrinsics
+        c = fit.pose.pose.t_world_from_cam
+        _say(
+            f"{cam_id}: {fit.pose.method}, {fit.pose.points} surveyed points, rms "
+            f"{fit.pose.rms_px:.3f} px; centre {np.round(c, 4).tolist()} ± "
+            f"{np.round(fit.pose.sigma_centre_m, 4).tolist()}; fx {k.fx:.1f} fy {k.fy:.1f} "
+            f"cx {k.cx:.1f} cy {k.cy:.1f} px -> {path}"
+        )
+    if args.report:
+        path = camera_residuals_png(args.report / "extrinsics_residuals.png",
+                                    {c: f.pose.residuals_px for c, f in fits.items()})  # fmt: skip
+        _say(f"  report: {path}")
+        for cam_id, fit in fits.items():
+            k = fit.intrinsics
+            arrows = reprojection_png(args.report / f"extrinsics_{cam_id}.png",
+                                      fit.pose.points_px, fit.pose.residuals_px, k.width,
+                                      k.height, title=f"{cam_id} tags")  # fmt: skip
+            _say(f"  report: {arrows}")
+    return 0
+
+
+def _known_distance(args: argparse.Namespace) -> tuple[str, str, float] | None:
+    if args.known_distance is None:
+        return None
+    a, b, metres = args.known_distance
+    try:
+        length = float(metres)
+    except ValueError:
+        raise CalibrationError(f"--known-distance {a} {b} {metres}: not metres") from None
+    if not length > 0:
+        raise CalibrationError(f"--known-distance {a} {b} {metres}: the distance must be > 0")
+    return a, b, length
+
+
+def run_wand_detections(args: argparse.Namespace, room) -> int:
+    """``--method wand --detections``: the wand-free method on detections another tool made
+    (an MCSC folder, a CSV), scale from the floor marks or a known distance."""
+    from space.calibration.detections import as_observations
+    from space.calibration.extrinsics import read_survey
+    from space.calibration.report import camera_residuals_png
+    from space.calibration.wand import WandCamera, calibrate_wand
+
+    if args.scale == "radiometric":
+        raise CalibrationError(
+            "extrinsics: detections carry no radiometric ranges; give --scale floor (the "
+            "surveyed floor marks) or --scale distance with --known-distance A B METRES"
+        )
+    if args.survey is None:
+        raise CalibrationError("extrinsics: the wand-free method needs --survey (floor marks)")
+    marks = read_survey(args.survey)
+    known = _known_distance(args)
+    detections, _ = _read_detection_inputs(args.detections)
+    for d in detections:
+        if d.camera not in room.camera_ids:
+            raise CalibrationError(
+                f"{d.where}: camera {d.camera!r} is not in the room (cameras: "
+                f"{', '.join(room.camera_ids)})"
+            )
+    named = [*marks, *(known[:2] if known else ())]
+    observations = as_observations(detections, named, sigma_px=args.detection_sigma_px)
+    calibs = {c.id: _load_or_new(c.calibration, c.id) for c in room.cameras}
+    cams = {}
+    for c, k in calibs.items():
+        if k.intrinsics is None:
+            raise CalibrationError(
+                f"{room.camera(c).calibration}: no [intrinsics] section; the wand-free method "
+                "refines the board calibration's intrinsics (run space calibrate intrinsics)"
+            )
+        cams[c] = WandCamera.from_info(k.intrinsics, k.radiometric, k.falloff, k.intrinsics_info)
+    _progress(f"bundle adjustment over {len(observations)} detections")
+    result = calibrate_wand(observations, cams, marks, emitter=_emitter_pattern(args),
+                            scale=args.scale, known_distance=known)  # fmt: skip
+    _say(
+        f"wand ({args.scale} scale) from detections: {len(result.points_m)} IRED positions; "
+        f"floor marks' scale / solution's = {result.scale_ratio:.5f}, floor marks rms "
+        f"{1e3 * result.floor_rms_m:.1f} mm"
+    )
+    for cam in room.cameras:
+        fit = result.poses[cam.id]
+        info = {**calibs[cam.id].intrinsics_info, "refined_by": "wand bundle adjustment"}
+        calib = calibs[cam.id].with_(extrinsics=fit.pose, extrinsics_info=fit.info(),
+                                     intrinsics=result.intrinsics[cam.id],
+                                     intrinsics_info=info, created="")  # fmt: skip
+        write_calibration(cam.calibration, calib)
+        _say(
+            f"{cam.id}: centre {np.round(fit.pose.t_world_from_cam, 4).tolist()} m ± "
+            f"{np.round(1e3 * fit.sigma_centre_m, 2).tolist()} mm, {fit.points} sightings, rms "
+            f"{fit.rms_px:.3f} px -> {cam.calibration}"
+        )
+    if args.report:
+        path = camera_residuals_png(
+            args.report / "extrinsics_residuals.png",
+            {c: f.residuals_px for c, f in result.poses.items()},
+        )
+        _say(f"  report: {path}")  # fmt: skip
+    return 0
+
+
 def run_extrinsics(args: argparse.Namespace) -> int:
     from space.calibration.extrinsics import calibrate_survey, read_survey
     from space.calibration.report import camera_residuals_png
@@ -186,6 +446,14 @@ def run_extrinsics(args: argparse.Namespace) -> int:
     from space.frames import read_frame_folder
 
     room = load_room(args.config)
+    if args.tags is not None or args.detections:
+        if args.sim:
+            raise CalibrationError("extrinsics: --sim renders frames; not with --tags/--detections")
+        if args.method == "wand":
+            return run_wand_detections(args, room)
+        return run_tag_extrinsics(args, room)
+    if args.frames is None:
+        raise CalibrationError("extrinsics: give --frames DIR (or --tags / --detections)")
     survey_path = args.survey or args.frames / SURVEY_CSV
     if args.sim:
         if args.method == "survey":
