@@ -275,8 +275,9 @@ def _flat(value: int, shape=(8, 8), dtype=np.uint8) -> np.ndarray:
         ([_flat(10), _flat(20), _flat(30)], [1e-3, -2e-3, 3e-3], "exposure 1 is -0.002 s"),
         ([_flat(10), _flat(20), _flat(30)], [1e-3, float("nan"), 3e-3], "exposure 1 is nan"),
         ([_flat(10), _flat(20), _flat(30)], [3e-3, 1e-3, 3e-3], "exposures 0 and 2 are both"),
-        ([_flat(10), _flat(10), _flat(10)], [1e-3, 2e-3, 3e-3], "no pixel is well exposed"),
-        ([_flat(255), _flat(255), _flat(255)], [1e-3, 2e-3, 3e-3], "no pixel is well exposed"),
+        ([_flat(10), _flat(10), _flat(10)], [1e-3, 2e-3, 3e-3], r"frame 0 \(0.001 s\) is all dark"),
+        ([_flat(255)] * 3, [1e-3, 2e-3, 3e-3], r"frame 0 \(0.001 s\) is all saturated"),
+        ([_flat(10), _flat(20), _flat(30)], [1e-3, 1.2e-3, 1.5e-3], "span only 1.50x"),
         (
             [np.zeros((8, 8), np.float32)] * 3,
             [1e-3, 2e-3, 3e-3],

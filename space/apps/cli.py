@@ -15,26 +15,9 @@ from space.runtime import run_guarded
 
 
 def _calibrate_response(args: argparse.Namespace) -> int:
-    from space.calibfile import CameraCalibration, write_calibration
-    from space.calibration.response import estimate_from_folder
+    from space.calibration.response_command import run_response
 
-    kwargs = {"method": args.method} if args.method else {}
-    fit = estimate_from_folder(args.frames, **kwargs)
-    calib = CameraCalibration(
-        camera=args.camera,
-        response=fit.response,
-        response_info={
-            "method": fit.method,
-            "residual_rms": fit.residual_rms,
-            "samples": fit.samples,
-        },
-    )
-    write_calibration(args.out, calib)
-    print(
-        f"response ({fit.method}, {fit.response.bits} bit) from {fit.samples} samples, "
-        f"residual rms {fit.residual_rms:.4g} -> {args.out}"
-    )
-    return 0
+    return run_response(args)
 
 
 def _calibrate_radiometric(args: argparse.Namespace) -> int:
@@ -172,11 +155,10 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     cal = sub.add_parser("calibrate", help="produce calibration files").add_subparsers(
         dest="what", required=True, metavar="WHAT"
     )
+    from space.calibration.response_command import add_response_arguments
+
     p = cal.add_parser("response", help="inverse camera response from an exposure stack")
-    p.add_argument("--frames", type=Path, required=True, help="frame folder of one stack")
-    p.add_argument("--out", type=Path, required=True, help="calibration TOML to write")
-    p.add_argument("--method", choices=("spline", "debevec"), default="spline")
-    p.add_argument("--camera", default="", help="camera id recorded in the file")
+    add_response_arguments(p)
     p.set_defaults(run=_calibrate_response)
 
     p = cal.add_parser("radiometric", help="differential-model k's from space.calibration captures")
