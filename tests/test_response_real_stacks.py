@@ -129,6 +129,9 @@ def test_16_bit_files_carry_their_exposure_time(tmp_path, suffix):
     assert stack.exposures_s == pytest.approx(exposures)
     assert all(image.dtype == np.uint16 for image in stack.images)
     assert np.array_equal(stack.images[2], images[2])
+    found = calibrate_stack(stack.images, stack.exposures_s, stack.names)
+    assert found.fit.response.bits == 16 and found.peers == {}
+    assert any("8-bit stacks only" in note for note in found.notes)
 
 
 def test_a_folders_frames_csv_gives_the_times(tmp_path, capsys):
@@ -159,6 +162,7 @@ def test_a_linear_camera_is_recognised_and_declared(tmp_path):
     assert not curved.is_linear
     wrong = calibrate_stack(*_synthetic(linear=False), linear=True)
     assert any("declared linear, but a curve fits" in w for w in wrong.warnings)
+    assert any(w.startswith("poor fit: ") for w in wrong.warnings)
 
 
 def test_a_scene_that_moved_is_refused():
