@@ -31,6 +31,7 @@ MAX_SHIFT_PX = 2.0
 # A phase-correlation peak below this height is no measurement (a scene without edges, such
 # as a smooth gradient, gives none): such a pair is not judged.
 MIN_PEAK = 0.2
+REGISTER_SIDE_PX = 720
 MAX_OUTLIER_FRACTION = 0.25
 OUTLIER_LOG_ERROR = 0.3
 
@@ -73,13 +74,17 @@ def _edges(frame: np.ndarray) -> np.ndarray:
 
 def frame_shifts(stack: Stack) -> list[tuple[float, float, float]]:
     """(dx, dy, peak): shift in pixels of each frame against the one before it and the
-    height of the correlation peak (0..1), (J-1) pairs."""
-    window = cv2.createHanningWindow(stack.frames[0].shape[::-1], cv2.CV_32F)
-    edges = [_edges(frame) for frame in stack.frames]
+    height of the correlation peak (0..1), (J-1) pairs. Large frames are correlated halved
+    (to at most ``REGISTER_SIDE_PX`` a side), the shifts given in full-size pixels."""
+    frames, scale = list(stack.frames), 1
+    while max(frames[0].shape) > REGISTER_SIDE_PX:
+        frames, scale = [cv2.pyrDown(frame) for frame in frames], 2 * scale
+    window = cv2.createHanningWindow(frames[0].shape[::-1], cv2.CV_32F)
+    edges = [_edges(frame) for frame in frames]
     shifts = []
     for a, b in itertools.pairwise(edges):
         (dx, dy), peak = cv2.phaseCorrelate(a, b, window)
-        shifts.append((float(dx), float(dy), float(peak)))
+        shifts.append((scale * float(dx), scale * float(dy), float(peak)))
     return shifts
 
 
