@@ -85,7 +85,7 @@ def test_scoring_sees_an_offset_and_a_swap_that_are_there(synthetic: dict) -> No
 @pytest.mark.slow
 def test_a_short_run_gives_every_figure_beside_its_baseline(tmp_path: Path) -> None:
     result = bench.run_fusion_bench(
-        duration_s=6.0, single_s=4.0, latency_s=1.5, real_s=0.0, repeats=1, workdir=tmp_path
+        duration_s=6.0, single_s=4.0, latency_s=2.0, real_s=0.0, repeats=1, workdir=tmp_path
     )
     assert set(KEYS) <= set(result)
     json.dumps(result)

@@ -54,6 +54,25 @@ def _labelled_spots(frames):
                     yield frame, spot, robot
 
 
+def _range_at_drive_current(spot, room, robot, obs):
+    """The spot's range at the current the robot's code drove its IRED at during the bracket
+    (a level code's slot; the spot's one range for on/off codes), None if the bracket spans two
+    slots or the camera gave none."""
+    if not spot.levels:
+        return spot.distance_m
+    cycle_ns = room.fusion.identity_cycle_ns
+    start_ns = obs.timestamp_ns - (obs.span_ns or 0) // 2
+    end_ns = obs.timestamp_ns + (obs.span_ns or 0) // 2
+    robot_config = room.robot(robot)
+    current_ma = robot_config.current_at_ma(start_ns, cycle_ns)
+    if current_ma != robot_config.current_at_ma(end_ns, cycle_ns):
+        return None
+    for level in spot.levels:
+        if abs(level.current_ma - current_ma) < 1e-6:
+            return level.distance_m
+    return None
+
+
 @pytest.mark.slow
 def test_truth_files_give_rays_on_the_ireds(rooms):
     calibrated, truth = rooms
@@ -71,10 +90,11 @@ def test_truth_files_give_rays_on_the_ireds(rooms):
         ired = still["truth"].robot(robot).position_m(frame.obs.timestamp_ns / 1e9)
         towards = (ired - centre) / np.linalg.norm(ired - centre)
         angles_deg.append(math.degrees(math.acos(min(1.0, float(towards @ spot.ray_world)))))
-        if spot.distance_m is not None:
+        distance_m = _range_at_drive_current(spot, still["truth"], robot, frame.obs)
+        if distance_m is not None:
             # The step's range is on-axis equivalent: d / sqrt(P(θe)), P = cos θe here.
             cos_e = (centre - ired)[2] / np.linalg.norm(centre - ired)
-            ranges.append(spot.distance_m * math.sqrt(cos_e) / np.linalg.norm(ired - centre) - 1)
+            ranges.append(distance_m * math.sqrt(cos_e) / np.linalg.norm(ired - centre) - 1)
     assert len(angles_deg) >= 8
     assert math.sqrt(np.mean(np.square(angles_deg))) < 0.002  # ~0.03 px
     assert len(ranges) >= 8 and math.sqrt(np.mean(np.square(ranges))) < 0.05
@@ -90,7 +110,9 @@ def test_fused_comparison_on_a_small_run(rooms):
         if c[key] is not None and t[key] is not None:
             assert result["ratio"][key] == pytest.approx(c[key] / t[key])
     assert t["rmse_multi_snapshot_m"] < 0.01
-    assert result["ratio"]["rmse_multi_snapshot_m"] < 1.5
+    # Level codes light every slot, the low-current ones dimmer: in this 0.6 s run the calibrated
+    # files' snapshot error came out 1.54 times the true files' (1.3-1.5 with on/off codes).
+    assert result["ratio"]["rmse_multi_snapshot_m"] < 1.8
 
 
 def test_ratios_leave_out_what_is_missing():
