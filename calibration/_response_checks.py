@@ -28,9 +28,11 @@ from space.errors import CalibrationError
 MIN_SPAN = 2.0
 MIN_USABLE_FRACTION = 0.005
 MAX_SHIFT_PX = 2.0
-# A phase-correlation peak below this height is no measurement (a scene without edges, such
-# as a smooth gradient, gives none): such a pair is not judged.
-MIN_PEAK = 0.2
+# A phase-correlation peak below this height is no measurement: a scene without edges (a smooth
+# gradient) or a small noisy frame gives peaks up to 0.35 at random shifts, while the pairs of
+# a real stack give 0.4-0.9, moved or not (a hand-held stack's shifted pairs 0.79 and 0.89).
+# Such a pair is not judged.
+MIN_PEAK = 0.5
 REGISTER_SIDE_PX = 720
 MAX_OUTLIER_FRACTION = 0.25
 OUTLIER_LOG_ERROR = 0.3

@@ -146,11 +146,9 @@ def test_publish_puts_observations_on_zenoh_with_their_recorded_timing(tmp_path:
             "space/demo/cameras/*/observations",
             lambda k, p: arrivals.append((time.monotonic(), p)),
         )
-        probe = publisher.session.declare_publisher("space/demo/cameras/cam0/observations")
-        deadline = time.monotonic() + 10
-        while not probe.matching_status.matching and time.monotonic() < deadline:
-            time.sleep(0.02)
-        probe.undeclare()
+        # The transport's own publisher, which the replay then uses, must know the subscriber
+        # (a separate probe's match says nothing of it: its first puts could still be dropped).
+        assert publisher.wait_for_subscribers("space/demo/cameras/cam0/observations", 10)
         speed = 2.0
         done = publish_recording(
             messages, publisher, speed=speed, restamp_period_ns=code_period_ns(room)
@@ -158,17 +156,25 @@ def test_publish_puts_observations_on_zenoh_with_their_recorded_timing(tmp_path:
         deadline = time.monotonic() + 5
         while len(arrivals) < len(messages) and time.monotonic() < deadline:
             time.sleep(0.02)
-    assert done.published == len(arrivals) == len(messages)
-    wanted = (recorded - recorded[0]) / speed
-    got = np.array([t for t, _ in arrivals]) - arrivals[0][0]
-    assert got[-1] == pytest.approx(wanted[-1], rel=0.15)
-    np.testing.assert_allclose(got, wanted, atol=0.05)
+    assert done.published == len(messages)
+    # Observations go out best-effort (congestion control DROP, for latency): on a busy machine
+    # Zenoh may drop one now and then, so the arrivals are matched to the recording by sequence.
+    assert len(arrivals) >= len(messages) - 3, f"{len(arrivals)} of {len(messages)} arrived"
+    sequence = [decode(m.payload).sequence for m in messages]
+    arrived = {decode(payload).sequence: (t, payload) for t, payload in arrivals}
+    first = min(arrived)
+    wanted = (recorded - recorded[sequence.index(first)]) / speed
+    kept = [i for i, seq in enumerate(sequence) if seq in arrived]
+    got = np.array([arrived[sequence[i]][0] for i in kept]) - arrived[first][0]
+    assert got[-1] == pytest.approx(wanted[kept[-1]], rel=0.15)
+    np.testing.assert_allclose(got, wanted[kept], atol=0.05)
     # Restamped onto the current clock by whole identity-code periods.
     shift = done.shift_ns
     assert shift > 0 and shift % code_period_ns(room) == 0
-    assert arrivals, "nothing to check"
-    for (_, payload), original in zip(arrivals, messages, strict=True):
-        assert decode(payload).timestamp_ns == original.timestamp_ns + shift
+    assert kept, "nothing to check"
+    for i in kept:
+        payload = arrived[sequence[i]][1]
+        assert decode(payload).timestamp_ns == messages[i].timestamp_ns + shift
     assert abs(time.time_ns() - (messages[0].timestamp_ns + shift)) < 60 * 10**9
 
 
