@@ -7,6 +7,7 @@ Errors a user can cause (``SpaceError``) print one line and exit 2; no traceback
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 from pathlib import Path
@@ -206,34 +207,19 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=300, help="timed rounds (medians reported)")
     p.set_defaults(run=_bench_camera)
 
-    p = bench.add_parser("fusion", help="fusion accuracy, identity, throughput and latency")
+    # Benches whose options live in their own modules: imported only when that bench runs.
     words = [a for a in (sys.argv[1:] if argv is None else argv) if not a.startswith("-")]
-    if words[:2] == ["bench", "fusion"]:
-        from space.apps.bench import fusion as fusion_bench
-
-        fusion_bench.add_arguments(p)
-        p.set_defaults(run=fusion_bench.run)
-
-    p = bench.add_parser("security", help="what a secure room's router refuses; TLS's latency")
-    if words[:2] == ["bench", "security"]:
-        from space.apps.bench import security as security_bench
-
-        security_bench.add_arguments(p)
-        p.set_defaults(run=security_bench.run)
-
-    p = bench.add_parser("faults", help="faults injected into a room of real processes")
-    if words[:2] == ["bench", "faults"]:
-        from space.apps.bench import faults as faults_bench
-
-        faults_bench.add_arguments(p)
-        p.set_defaults(run=faults_bench.run)
-
-    p = bench.add_parser("ros2", help="Zenoh position -> ROS 2 subscriber latency and losses")
-    if words[:2] == ["bench", "ros2"]:
-        from space.apps.bench import ros2 as ros2_bench
-
-        ros2_bench.add_arguments(p)
-        p.set_defaults(run=ros2_bench.run)
+    for name, summary in (
+        ("fusion", "fusion accuracy, identity, throughput and latency"),
+        ("security", "what a secure room's router refuses; TLS's latency"),
+        ("faults", "faults injected into a room of real processes"),
+        ("ros2", "Zenoh position -> ROS 2 subscriber latency and losses"),
+    ):
+        p = bench.add_parser(name, help=summary)
+        if words[:2] == ["bench", name]:
+            module = importlib.import_module(f"space.apps.bench.{name}")
+            module.add_arguments(p)
+            p.set_defaults(run=module.run)
     return parser
 
 
