@@ -326,11 +326,25 @@ if len(sys.argv) > 5:  # the camera node on the emulated camera, reopened: frame
     bus = LocalBus()
     published = []
     bus.subscribe("space/**", lambda key, payload: published.append(json.loads(payload)))
+    brackets = []
+    grab = source.capture_bracket
+
+    def recorded(exposures_s):
+        got = grab(exposures_s)
+        brackets.append(got)
+        return got
+
+    source.capture_bracket = recorded
     stats = main(room, "cam0", source=source, transport=bus, options=NodeOptions(max_brackets=2),
                  step=make_step(room, "cam0", adapt=False))
     out["observations"] = [m for m in published if m["schema"].startswith("space.observation")]
     out["errors"] = stats.errors
     out["statuses"] = [m for m in published if "last_error" in m]
+    out["brackets"] = []
+    for b, bracket in enumerate(brackets):
+        for i, c in enumerate(bracket):
+            np.save(f"{folder}/../node{b}-{i}.npy", c.image)
+        out["brackets"].append([[c.exposure_s, c.timestamp_ns] for c in bracket])
 print(json.dumps(out))
 """
 
@@ -379,23 +393,33 @@ def test_pylon_emulated_camera_delivers_rendered_frames_through_the_sdk(room_cal
     assert out["exposures"] == pytest.approx([0.002, 0.009, 0.010, 0.011], abs=1e-12)
     stamps = out["timestamps"]
     assert before < stamps[0] < stamps[1] < stamps[2] < stamps[3] < out["again"] < after
-    step = make_step(room, "cam0", adapt=False)
-    expected = step.process(
-        [c.image for c in rendered], [c.exposure_s for c in rendered], stamps
-    ).observation
     assert out["errors"] == 0 and len(out["observations"]) == 2, out["statuses"][-1]["last_error"]
-    assert out["observations"], "nothing to check"
-    for published in out["observations"]:
+    assert len(out["brackets"]) == 2
+    seen = 0
+    for b, (published, bracket) in enumerate(
+        zip(out["observations"], out["brackets"], strict=True)
+    ):
         assert before < published["timestamp_ns"] < after
-        # The same frames as the step above; each bracket's own frame times place the
-        # centroids (a line through the frames' centroids), so those agree to noise only.
+        images = [np.load(tmp_path / f"node{b}-{i}.npy") for i in range(len(bracket))]
+        # the emulation serves the folder in file order, bracket after bracket
+        for i, image in enumerate(images):
+            np.testing.assert_array_equal(
+                image, rendered[(b * len(images) + i) % len(rendered)].image
+            )
+        # Each bracket's own frame times place its centroids (a line through the frames'
+        # centroids), so the step is run on the frames and times the node grabbed.
+        step = make_step(room, "cam0", adapt=False)
+        expected = step.process(
+            images, [e for e, _ in bracket], [t for _, t in bracket]
+        ).observation
         spots = [Spot(**spot) for spot in published["spots"]]
         assert len(spots) == len(expected.spots)
         for got, want in zip(spots, expected.spots, strict=True):
-            assert math.hypot(got.u_px - want.u_px, got.v_px - want.v_px) < 0.2
-            assert got.distance_m == pytest.approx(want.distance_m, rel=0.005)
+            assert math.hypot(got.u_px - want.u_px, got.v_px - want.v_px) < 1e-6
+            assert got.distance_m == pytest.approx(want.distance_m, rel=1e-9)
             assert got.flags == want.flags
-    assert expected.spots
+        seen += len(spots)
+    assert seen
 
 
 @pytest.mark.slow
