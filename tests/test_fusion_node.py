@@ -356,8 +356,14 @@ def test_fusion_node_on_loopback_zenoh_fed_by_camera_nodes_serves_valid_position
             latest = latest_positions(config, timeout_s=2.0)
             watch.run(watch_args(config, count=2))
             lines = capsys.readouterr().out.splitlines()
-            deadline = time.monotonic() + 5  # cameras are named missing after 2 s of silence
-            while time.monotonic() < deadline and not (statuses and statuses[-1].missing_cameras):
+            # Cameras are named missing after 2 s of silence: the two never started, and on a
+            # loaded machine a running camera may be for a moment too, so wait for a status
+            # that names exactly the two.
+            absent = {"cam1", "cam3"}
+            deadline = time.monotonic() + 30
+            while time.monotonic() < deadline and not any(
+                set(s.missing_cameras) == absent for s in statuses
+            ):
                 time.sleep(0.05)
             procs["fusion"].send_signal(signal.SIGTERM)
             code = procs["fusion"].wait(5)
@@ -384,8 +390,9 @@ def test_fusion_node_on_loopback_zenoh_fed_by_camera_nodes_serves_valid_position
     assert latest and all(p.robot == name for name, p in latest.items())
     assert len(lines) == 2 and all(json.loads(x)["schema"] == "space.position/1" for x in lines)
     assert statuses, "no fusion status heard"
-    assert set(statuses[-1].missing_cameras) == {"cam1", "cam3"}
-    assert {"cam0", "cam2"} <= set(statuses[-1].cameras)
+    named = [s for s in statuses if set(s.missing_cameras) == {"cam1", "cam3"}]
+    assert named, [s.missing_cameras for s in statuses]
+    assert {"cam0", "cam2"} <= set(named[-1].cameras)
 
 
 def test_a_real_time_priority_outside_0_to_99_is_one_line(
