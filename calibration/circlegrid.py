@@ -6,9 +6,13 @@ The blob detector's settings come from the board and the image, not from fixed c
 
 - **size**: a circle's image diameter is ``diameter_m / spacing_m`` times the grid spacing in
   the image; the spacing lies between that of a board spanning a twelfth of the image's
-  shorter side and one spanning the whole longer side, so blob areas outside that range are
-  rejected before the grid search;
-- **separation**: blobs closer than a third of the smallest expected spacing are one blob;
+  shorter side and one spanning the whole longer side. That range (40× in diameter) is
+  searched in windows of :data:`SIZE_WINDOW` in diameter, the largest first, so the grid
+  search sees the circles of one size and not the print, the texture and the noise of a real
+  room at every other size (what it meets in one wide window);
+- **separation**: blobs closer than a third of the window's spacing are one blob;
+- **shape**: blobs must be convex and not too elongated (a circle tilted by 84° passes), and
+  as round as a circle tilted by 65° (circularity 0.6), which drops letters and corners;
 - **contrast**: the threshold sweep runs between the darkest and the brightest grey level of
   the image after a 5 × 5 median filter (which keeps circles and drops pixel noise), so a dim
   infrared image with grey levels 20–70 is swept over 20–70, not over 10–220;
@@ -34,6 +38,8 @@ POLARITIES = ("dark", "bright", "auto")
 SMALLEST_BOARD_SHARE = 1.0 / 12.0  # the board spans at least this share of the shorter side
 THRESHOLD_STEPS = 16
 MAX_BLOBS_PER_CIRCLE = 6
+SIZE_WINDOW = 3.0  # largest / smallest circle diameter one search accepts
+MIN_CIRCULARITY = 0.6
 
 
 @dataclass(frozen=True)
@@ -90,25 +96,45 @@ class CircleGrid:
         return float(width), float(self.rows - 1)
 
 
-def blob_parameters(
-    image: np.ndarray, grid: CircleGrid, bright: bool
-) -> cv2.SimpleBlobDetector_Params:
-    """Blob detector settings for ``grid`` in the (H, W) uint8 ``image`` (see module doc)."""
-    h, w = image.shape[:2]
+def size_windows(image_shape: tuple[int, ...], grid: CircleGrid) -> list[tuple[float, float]]:
+    """(smallest, largest) circle diameters (px) to search, largest first, each window
+    :data:`SIZE_WINDOW` wide and overlapping the next by half, covering every board size from a
+    twelfth of the image's shorter side up to all of its longer side (see module doc)."""
+    h, w = image_shape[:2]
     width_u, height_u = grid.extent_units()
-    # Nearest-neighbour distance between centres in grid units.
-    pitch_u = math.sqrt(2.0) if grid.asymmetric else 1.0
-    smallest = SMALLEST_BOARD_SHARE * min(w, h) / max(width_u, height_u)
-    largest = max(w, h) / min(width_u, height_u)
     ratio = grid.diameter_m / grid.spacing_m
+    smallest = max(0.5 * ratio * SMALLEST_BOARD_SHARE * min(w, h) / max(width_u, height_u), 2.3)
+    largest = 1.5 * ratio * max(w, h) / min(width_u, height_u)
+    windows = []
+    top = largest
+    while True:
+        bottom = max(top / SIZE_WINDOW, smallest)
+        windows.append((bottom, top))
+        if bottom <= smallest:
+            return windows
+        top = bottom * math.sqrt(SIZE_WINDOW)
+
+
+def blob_parameters(
+    image: np.ndarray,
+    grid: CircleGrid,
+    bright: bool,
+    diameters_px: tuple[float, float] | None = None,
+) -> cv2.SimpleBlobDetector_Params:
+    """Blob detector settings for ``grid`` in the (H, W) uint8 ``image`` (see module doc), for
+    circles of ``diameters_px`` (smallest, largest; default the whole range)."""
+    windows = size_windows(image.shape, grid)
+    lo_d, hi_d = diameters_px or (windows[-1][0], windows[0][1])
+    pitch_ratio = (math.sqrt(2.0) if grid.asymmetric else 1.0) * grid.spacing_m / grid.diameter_m
     params = cv2.SimpleBlobDetector_Params()
     params.blobColor = 255 if bright else 0
     params.filterByColor = True
     params.filterByArea = True
-    params.minArea = max(math.pi / 4 * (0.5 * ratio * smallest) ** 2, 4.0)
-    params.maxArea = math.pi / 4 * (1.5 * ratio * largest) ** 2
-    params.minDistBetweenBlobs = max(pitch_u * smallest / 3.0, 2.0)
-    params.filterByCircularity = False
+    params.minArea = max(math.pi / 4 * lo_d**2, 4.0)
+    params.maxArea = math.pi / 4 * hi_d**2
+    params.minDistBetweenBlobs = max(pitch_ratio * lo_d / 3.0, 2.0)
+    params.filterByCircularity = True
+    params.minCircularity = MIN_CIRCULARITY
     params.filterByConvexity = True
     params.minConvexity = 0.8
     params.filterByInertia = True
@@ -129,14 +155,17 @@ def detect_circles(image: np.ndarray, grid: CircleGrid) -> np.ndarray | None:
     :meth:`CircleGrid.object_points`, or None when the whole grid is not found."""
     flags = cv2.CALIB_CB_ASYMMETRIC_GRID if grid.asymmetric else cv2.CALIB_CB_SYMMETRIC_GRID
     polarities = {"dark": (False,), "bright": (True,), "auto": (False, True)}[grid.polarity]
+    circles = grid.cols * grid.rows
     for bright in polarities:
-        detector = cv2.SimpleBlobDetector_create(blob_parameters(image, grid, bright))
-        blobs = len(detector.detect(image))
-        if blobs < grid.cols * grid.rows or blobs > MAX_BLOBS_PER_CIRCLE * grid.cols * grid.rows:
-            continue
-        found, centres = cv2.findCirclesGrid(
-            image, (grid.cols, grid.rows), flags=flags, blobDetector=detector
-        )
-        if found and centres is not None:
-            return centres.reshape(-1, 2).astype(np.float64)
+        for window in size_windows(image.shape, grid):
+            params = blob_parameters(image, grid, bright, window)
+            detector = cv2.SimpleBlobDetector_create(params)
+            blobs = len(detector.detect(image))
+            if blobs < circles or blobs > MAX_BLOBS_PER_CIRCLE * circles:
+                continue
+            found, centres = cv2.findCirclesGrid(
+                image, (grid.cols, grid.rows), flags=flags, blobDetector=detector
+            )
+            if found and centres is not None:
+                return centres.reshape(-1, 2).astype(np.float64)
     return None

@@ -1,9 +1,9 @@
 """Circle-grid intrinsics: symmetric and asymmetric grids, dark on white and bright on a dark
 ground at infrared-like contrast, detector settings from the board and the image.
 
-No redistributable set of real circle-grid photographs was found, so the views are drawn
-(``tests/circle_support.py``: OpenCV's perspective warp of a drawn grid, blur, sensor noise)
-with known intrinsics; the chessboard and ChArUco paths are the ones proven on photographs.
+The views here are drawn (``tests/circle_support.py``: OpenCV's perspective warp of a drawn
+grid, blur, sensor noise) with known intrinsics, for the infrared-like contrasts no public
+photographs show; ``tests/test_calib_circles_real.py`` calibrates on OpenCV's photographs.
 """
 
 from __future__ import annotations
