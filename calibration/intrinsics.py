@@ -4,7 +4,9 @@ retro-reflective targets that cameras behind infrared-pass filters see best), Op
 
 Each image is searched for the board; chessboard corners are refined to sub-pixel precision
 (``cv2.cornerSubPix``, window sized from the board's spacing in the image), ChArUco corners
-come refined from OpenCV's detector and may be partial, circle centres come from a blob
+come from OpenCV's detector, refined until a step is under 1e-4 px (OpenCV's default stops at
+the first step under 0.1 px, which leaves a corner up to 0.1 px from where the search began
+rather than where the corner is), and may be partial, circle centres come from a blob
 detector whose size, spacing and threshold range follow from the board's geometry, the image
 size and the image's own grey levels (:mod:`calibration.circlegrid`).
 ``cv2.calibrateCameraExtended`` then fits ``fx, fy, cx, cy`` and the 5-coefficient distortion
@@ -222,7 +224,11 @@ def detect_charuco(image: np.ndarray, spec: CharucoSpec) -> tuple[np.ndarray, np
     """(H, W) uint8 grey -> ((N, 2) corners px, (N, 3) board points m), or None if fewer than
     ``MIN_CHARUCO_CORNERS`` corners are found (a partly visible board is fine)."""
     board = spec.board()
-    corners, ids, _, _ = cv2.aruco.CharucoDetector(board).detectBoard(image)
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMaxIterations = _SUBPIX_CRITERIA[1]
+    params.cornerRefinementMinAccuracy = _SUBPIX_CRITERIA[2]
+    detector = cv2.aruco.CharucoDetector(board, cv2.aruco.CharucoParameters(), params)
+    corners, ids, _, _ = detector.detectBoard(image)
     if ids is None or len(ids) < MIN_CHARUCO_CORNERS:
         return None
     obj, img = board.matchImagePoints(corners, ids)

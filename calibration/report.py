@@ -126,7 +126,9 @@ def reprojection_png(
     """Arrows from each point (N, 2) px along its residual (N, 2) px, magnified, over the
     image area, coloured green (small) to red (large)."""
     scale = 0.5
-    canvas = np.full((round(height * scale) + 70, round(width * scale) + 20, 3), 255, np.uint8)
+    # At least as wide as the title line, which a 640 px image's half would cut.
+    canvas_w = max(round(width * scale) + 20, 600)
+    canvas = np.full((round(height * scale) + 70, canvas_w, 3), 255, np.uint8)
     x0, y0 = 10, 50
     cv2.rectangle(canvas, (x0, y0), (x0 + round(width * scale), y0 + round(height * scale)), BLACK)
     norms = np.linalg.norm(residuals_px, axis=1)
