@@ -30,6 +30,8 @@ import numpy as np
 import pytest
 from cli_support import run_space
 
+from space.calibration.intrinsics import CharucoSpec, detect_charuco
+
 DATA = Path(__file__).resolve().parent / "data" / "opencv-charuco"
 IMAGES = sorted(DATA.glob("img_0*.jpg"))
 ARGS = ("--board", "5x7", "--square-m", "0.04", "--charuco", "--marker-m", "0.02",
@@ -87,6 +89,18 @@ def _tutorial_pipeline(accuracy_px: float = 0.1) -> dict:
         found.append(corners.reshape(-1, 2)[np.argsort(ids.ravel())])
     rms, K, *_ = cv2.calibrateCamera(obj, img, (640, 480), None, None)
     return {"rms_px": rms, "fx": K[0, 0], "corners": np.concatenate(found)}
+
+
+def _product_corners() -> np.ndarray:
+    """The product's ChArUco corners, in id order (= board point order), view after view."""
+    spec = CharucoSpec(5, 7, 0.04, 0.02, "DICT_6X6_250")
+    chessboard = spec.board().getChessboardCorners()
+    found = []
+    for path in IMAGES:
+        image_px, object_m = detect_charuco(cv2.imread(str(path), cv2.IMREAD_GRAYSCALE), spec)
+        ids = [int(np.argmin(np.linalg.norm(chessboard - o, axis=1))) for o in object_m]
+        found.append(image_px[np.argsort(ids)])
+    return np.concatenate(found)
 
 
 def _cli(*argv: str) -> subprocess.CompletedProcess:
@@ -189,6 +203,9 @@ def test_the_published_error_comes_from_corners_left_near_the_model_prediction(t
     assert converged["rms_px"] == pytest.approx(ours["rms_px"], rel=0.001)
     assert converged["fx"] == pytest.approx(ours["fx"], rel=0.001)
     assert moved.max() > 0.05
+    same = np.linalg.norm(converged["corners"] - _product_corners(), axis=1)
+    print(f"  the product's corners and the tutorial's refined to 1e-4 px: max {same.max():.4f} px")
+    assert same.max() < 0.005
 
 
 def _opencv_sample_corners() -> np.ndarray:
