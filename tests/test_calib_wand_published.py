@@ -4,15 +4,16 @@ five 656 × 491 cameras in millimetres: each camera's 3 × 4 projection (``camer
 its centre (``Cst.dat``) and the bright point's detections it was fitted to, each beside the
 point's reconstructed position (``cam*.points4cal.dat``: x, y, z, 1, u, v, 1).
 
-What a lab would do with the product: take each camera's intrinsics as known (here the
-published projection's own, split by RQ), name four reconstructed positions as surveyed marks
-that fix the room frame, and one distance between two others (a tape measure's), and let
+What a lab would do with the product: give each camera's intrinsics from a prior calibration
+(here the published projection's own, split by RQ, no distortion), name four reconstructed
+positions as surveyed marks that fix the room frame and one distance between two others (a
+tape measure's), and let
 ``space calibrate extrinsics --method wand --scale distance`` find the poses from the
 detections alone. The camera centres are then compared with the published ones (mm), and the
 distances between cameras, lengths that neither the marks nor the known distance give, and
 each camera's reprojection error with the published projection's on the same detections.
-The method refines the intrinsics and a 5-coefficient distortion with the poses (the published
-projections have no distortion), so the two fits differ in more than the poses.
+The method refines the intrinsics (prior σ 5 px) and a 5-coefficient distortion with the poses
+(the published projections have none), so the two fits differ in more than the poses.
 """
 
 from __future__ import annotations
@@ -67,9 +68,8 @@ def _intrinsics(P: np.ndarray) -> Intrinsics:
 def _room(tmp: Path, P: dict) -> Path:
     blocks = []
     for c in CAMERAS:
-        write_calibration(
-            tmp / f"{c}.toml", CameraCalibration(camera=c, intrinsics=_intrinsics(P[c]))
-        )
+        calibration = CameraCalibration(camera=c, intrinsics=_intrinsics(P[c]))
+        write_calibration(tmp / f"{c}.toml", calibration)
         blocks.append(f'[[cameras]]\nid = "{c}"\ncalibration = "{c}.toml"\n'
                       f"resolution_px = [{SIZE[0]}, {SIZE[1]}]\n"
                       '[cameras.source]\nkind = "folder"\npath = "frames"\n')  # fmt: skip
