@@ -12,19 +12,38 @@ from typing import Any
 import numpy as np
 
 from space.apps.bench.fusion_scoring import Frame, robot_truth, score_frames, single_windows
-from space.config import RoomConfig
+from space.config import RoomConfig, SimSource
 from space.fusion.step import camera_models
-from space.geometry import CameraModel
+from space.fusion.synthetic import room_cameras
+from space.geometry import CameraModel, Pose
 from space.messages import Observation
 
 SYNTHETIC_START_S = 1000.0
+
+
+def synthetic_cameras(room: RoomConfig) -> dict[str, CameraModel] | None:
+    """The synthetic cameras of a room whose every camera is simulated: each at its simulated
+    pose (``position_m`` looking at ``look_at_m``) with the lenses of
+    ``space.fusion.synthetic.room_cameras`` in turn (for the example room: exactly those four
+    corner cameras). None for other rooms (space.apps.bench.recorder's corner cameras)."""
+    if not all(isinstance(c.source, SimSource) for c in room.cameras):
+        return None
+    lenses = [m.intrinsics for m in room_cameras(room.size_m)]
+    return {
+        c.id: CameraModel(
+            c.id,
+            lenses[i % len(lenses)],
+            Pose.look_at(c.source.position_m, c.source.look_at_m),
+        )
+        for i, c in enumerate(room.cameras)
+    }
 
 
 def synthetic_room(room: RoomConfig, folder: Path) -> RoomConfig:
     """``room`` with the synthetic cameras' calibration files (see space.apps.bench.recorder)."""
     from space.apps.bench.recorder import write_synthetic_room
 
-    return write_synthetic_room(room, folder)
+    return write_synthetic_room(room, folder, synthetic_cameras(room))
 
 
 def synthetic_observations(

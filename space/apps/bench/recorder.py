@@ -142,11 +142,13 @@ def _level_ranges(levels, true_ma: float, spot) -> tuple[LevelRange, ...]:
     )
 
 
-def write_synthetic_room(room: RoomConfig, folder: str | Path) -> RoomConfig:
-    """``room`` with :func:`synthetic_room_cameras` as its cameras' calibration files, written
-    with its TOML under ``folder`` and loaded back from there."""
+def write_synthetic_room(
+    room: RoomConfig, folder: str | Path, models: dict[str, CameraModel] | None = None
+) -> RoomConfig:
+    """``room`` with ``models`` (by default :func:`synthetic_room_cameras`) as its cameras'
+    calibration files, written with its TOML under ``folder`` and loaded back from there."""
     folder = Path(folder)
-    models = synthetic_room_cameras(room)
+    models = synthetic_room_cameras(room) if models is None else models
     cameras = []
     for cam in room.cameras[: len(models)]:
         path = folder / "calibration" / f"{cam.id}.toml"
