@@ -32,7 +32,15 @@ from space.fusion.errors import FusionError
 from space.fusion.range_model import distance_from_range, predict_range
 from space.geometry import CameraModel, project_cam_points
 
-__all__ = ["PointObservation", "PointSolution", "solve_point", "triangulate_dlt"]
+__all__ = [
+    "PointObservation",
+    "PointSolution",
+    "PointSolutions",
+    "solve_point",
+    "solve_points",
+    "stack_observations",
+    "triangulate_dlt",
+]
 
 _LOSSES = ("linear", "huber", "soft_l1", "cauchy", "arctan")
 # A start is judged with a gate this many times looser: the most cameras' pixels it explains
@@ -423,3 +431,570 @@ def _solution(
         message="; ".join(messages),
         ranges_used=problem.use_range & inliers,
     )
+
+
+# ----------------------------------------------------------------------------- many points
+
+_EPS = np.finfo(np.float64).eps
+
+
+def _rho(loss: str, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """scipy's robust loss ρ(z), ρ'(z), ρ''(z) of squared scaled residuals ``z`` (any shape)."""
+    if loss == "linear":
+        return z, np.ones_like(z), np.zeros_like(z)
+    if loss == "huber":
+        inside = z <= 1.0
+        root = np.sqrt(np.where(inside, 1.0, z))
+        return (
+            np.where(inside, z, 2.0 * root - 1.0),
+            np.where(inside, 1.0, 1.0 / root),
+            np.where(inside, 0.0, -0.5 / (root * root * root)),
+        )
+    if loss == "soft_l1":
+        t = 1.0 + z
+        return 2.0 * (np.sqrt(t) - 1.0), t**-0.5, -0.5 * t**-1.5
+    if loss == "cauchy":
+        t = 1.0 + z
+        return np.log1p(z), 1.0 / t, -1.0 / (t * t)
+    t = 1.0 + z * z  # arctan
+    return np.arctan(z), 1.0 / t, -2.0 * z / (t * t)
+
+
+@dataclass(frozen=True, eq=False)
+class PointSolutions:
+    """Result of ``solve_points`` for P points seen through M observation slots.
+
+    ``position_m`` (P, 3) and ``covariance_m2`` (P, 3, 3), NaN where a point was not solved;
+    ``residuals`` (P, M, 3) normalised [u, v, range] (NaN where a slot has no observation or
+    no range); ``inliers`` (P, M) and ``ranges_used`` (P, M) bool; ``cost`` (P,); ``ok`` (P,)
+    whether each solution is trustworthy (as ``PointSolution.ok``), ``message`` (P,) why not;
+    ``solved`` (P,) False where the observations do not fix a point (``message`` says why:
+    what ``solve_point`` raises on them); ``cameras`` the slots' camera ids (M,).
+    """
+
+    position_m: np.ndarray
+    covariance_m2: np.ndarray
+    residuals: np.ndarray
+    inliers: np.ndarray
+    ranges_used: np.ndarray
+    cost: np.ndarray
+    ok: np.ndarray
+    solved: np.ndarray
+    message: tuple[str, ...]
+    cameras: tuple[str, ...]
+    present: np.ndarray
+
+    def __len__(self) -> int:
+        return self.position_m.shape[0]
+
+    def solution(self, index: int) -> PointSolution:
+        """Point ``index`` as ``solve_point`` gives it (its observations in slot order);
+        raises FusionError where it was not solved."""
+        if not self.solved[index]:
+            raise FusionError(self.message[index])
+        slots = np.nonzero(self.present[index])[0]
+        return PointSolution(
+            position_m=self.position_m[index],
+            covariance_m2=self.covariance_m2[index],
+            residuals=self.residuals[index, slots],
+            cameras=tuple(self.cameras[m] for m in slots),
+            inliers=self.inliers[index, slots],
+            cost=float(self.cost[index]),
+            ok=bool(self.ok[index]),
+            message=self.message[index],
+            ranges_used=self.ranges_used[index, slots],
+        )
+
+
+class _Batch:
+    """P points' observations through M slots as arrays, and their residuals at P points."""
+
+    def __init__(self, cameras, pixels, sigma, ranges, sigma_ranges, axis, pattern, height, sh):
+        self.cams = list(cameras)
+        self.R = np.stack([c.pose.R_cam_from_world for c in self.cams])  # (M, 3, 3)
+        self.centre = np.stack([c.centre_m for c in self.cams])  # (M, 3)
+        k = [c.intrinsics for c in self.cams]
+        self.f = np.array([[i.fx, i.fy, i.cx, i.cy] for i in k])
+        self.dist = np.stack([i.distortion for i in k])
+        self.present = np.all(np.isfinite(pixels), axis=2)  # (P, M)
+        self.pixel = np.where(self.present[:, :, None], pixels, 0.0)
+        self.sigma = np.where(self.present, sigma, 1.0)
+        self.has_range = self.present & np.isfinite(ranges)
+        self.range = np.where(self.has_range, ranges, 1.0)
+        self.sigma_range = np.where(self.has_range, sigma_ranges, 1.0)
+        self.use_range = self.has_range.copy()
+        self.axis, self.pattern = axis, pattern
+        self.has_height = np.isfinite(height)  # (P,)
+        self.height = np.where(self.has_height, height, 0.0)
+        self.sigma_height = sh
+        ids = [c.id for c in self.cams]
+        distinct = sorted(set(ids))
+        self.groups = np.zeros((len(ids), len(distinct)))  # slot -> camera one-hot (M, G)
+        self.groups[np.arange(len(ids)), [distinct.index(i) for i in ids]] = 1.0
+
+    def cameras_in(self, mask: np.ndarray) -> np.ndarray:
+        """Distinct cameras among each point's slots in ``mask`` (P, M) -> (P,)."""
+        return np.count_nonzero(mask.astype(np.float64) @ self.groups, axis=1)
+
+    def constrained(self, rows: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """Whether each point ``rows`` (n,) is fixed by its slots in ``mask`` (n, M) with its
+        height prior (n,)."""
+        distinct = self.cameras_in(mask)
+        single = np.any(self.use_range[rows] & mask, axis=1) | self.has_height[rows]
+        return (distinct >= 2) | ((distinct == 1) & single)
+
+    def per_slot(self, points: np.ndarray, rows: np.ndarray, jacobian: bool):
+        """Normalised residuals at ``points`` (n, 3) of the points ``rows`` (n,) through every
+        slot: pixel (n, M, 2), range (n, M) and, if asked, gradients (n, M, 2, 3), (n, M, 3)."""
+        n, m = rows.size, len(self.cams)
+        cam = (self.R @ (points[:, None, :] - self.centre[None])[:, :, :, None])[:, :, :, 0]
+        f = np.broadcast_to(self.f, (n, m, 4)).reshape(-1, 4)
+        dist = np.broadcast_to(self.dist, (n, m, 5)).reshape(-1, 5)
+        pixels, jac = project_cam_points(
+            cam.reshape(-1, 3), f[:, 0], f[:, 1], f[:, 2], f[:, 3], dist, jacobian=jacobian
+        )
+        sigma = self.sigma[rows]
+        res_px = (pixels.reshape(n, m, 2) - self.pixel[rows]) / sigma[:, :, None]
+        flat_points = np.broadcast_to(points[:, None, :], (n, m, 3)).reshape(-1, 3)
+        flat_centres = np.broadcast_to(self.centre, (n, m, 3)).reshape(-1, 3)
+        predicted, d_range = predict_range(flat_points, flat_centres, self.axis, self.pattern)
+        res_range = (predicted.reshape(n, m) - self.range[rows]) / self.sigma_range[rows]
+        if not jacobian:
+            return res_px, res_range, None, None
+        jac_px = jac.reshape(n, m, 2, 3) @ self.R
+        jac_px = jac_px / sigma[:, :, None, None]
+        jac_range = d_range.reshape(n, m, 3) / self.sigma_range[rows][:, :, None]
+        return res_px, res_range, jac_px, jac_range
+
+    def stacked(self, points, rows, inliers):
+        """Every point's residuals (n, K) and Jacobian (n, K, 3), K = 3M + 1, zero where a
+        residual is not used (outside ``inliers`` (n, M), an unused range, no height prior)."""
+        res_px, res_range, jac_px, jac_range = self.per_slot(points, rows, jacobian=True)
+        ranged = self.use_range[rows] & inliers
+        n = rows.size
+        res = np.concatenate(
+            [
+                (res_px * inliers[:, :, None]).reshape(n, -1),
+                np.where(ranged, res_range, 0.0),
+                np.where(
+                    self.has_height[rows],
+                    (points[:, 2] - self.height[rows]) / self.sigma_height,
+                    0.0,
+                )[:, None],
+            ],
+            axis=1,
+        )
+        height_jac = np.zeros((n, 1, 3))
+        height_jac[:, 0, 2] = np.where(self.has_height[rows], 1.0 / self.sigma_height, 0.0)
+        jac = np.concatenate(
+            [
+                (jac_px * inliers[:, :, None, None]).reshape(n, -1, 3),
+                jac_range * ranged[:, :, None],
+                height_jac,
+            ],
+            axis=1,
+        )
+        return res, jac
+
+    def chi2(self, points: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel χ² (n, M) (inf where no observation) and range χ² (n, M) (0 where none)."""
+        res_px, res_range, _, _ = self.per_slot(points, rows, jacobian=False)
+        pixel = np.where(self.present[rows], np.sum(res_px**2, axis=2), np.inf)
+        return pixel, np.where(self.has_range[rows], res_range**2, 0.0)
+
+
+def _fit(batch, points, rows, inliers, loss, scale, *, tolerance=1e-12, max_iterations=100):
+    """Robust least squares of each point ``rows`` from ``points`` (n, 3) on its ``inliers``
+    (n, M): damped Gauss-Newton on the robust cost with scipy's loss scaling (the same
+    stationary point ``least_squares`` finds). Returns the points, the scaled Jacobians
+    (n, K, 3), the costs (n,) and whether each converged (n,)."""
+
+    def evaluate(x, which):
+        res, jac = batch.stacked(x, rows[which], inliers[which])
+        z = (res / scale) ** 2
+        rho0, rho1, rho2 = _rho(loss, z)
+        cost = 0.5 * scale**2 * rho0.sum(axis=1)
+        grad = ((rho1 * res)[:, None, :] @ jac)[:, 0]
+        weight = np.maximum(rho1 + 2.0 * rho2 * z, _EPS) if loss != "linear" else rho1
+        scaled = jac * np.sqrt(weight)[:, :, None]
+        return cost, grad, scaled
+
+    x = points.copy()
+    n = x.shape[0]
+    cost, grad, scaled = evaluate(x, np.arange(n))
+    damping = np.zeros(n)
+    converged = np.zeros(n, dtype=bool)
+    for _ in range(max_iterations):
+        todo = np.nonzero(~converged)[0]
+        if todo.size == 0:
+            break
+        hessian = np.swapaxes(scaled[todo], 1, 2) @ scaled[todo]
+        diagonal = np.einsum("nii->ni", hessian)
+        lifted = hessian + (damping[todo, None] * np.maximum(diagonal, 1e-12))[:, :, None] * np.eye(
+            3
+        )
+        try:
+            step = -np.linalg.solve(lifted, grad[todo][:, :, None])[:, :, 0]
+        except np.linalg.LinAlgError:  # a singular system: the least-norm step
+            step = -(np.linalg.pinv(lifted) @ grad[todo][:, :, None])[:, :, 0]
+        trial = x[todo] + step
+        t_cost, t_grad, t_scaled = evaluate(trial, todo)
+        better = np.isfinite(t_cost) & (t_cost <= cost[todo])
+        good = todo[better]
+        small = np.linalg.norm(step, axis=1) <= tolerance * (
+            tolerance + np.linalg.norm(x[todo], axis=1)
+        )
+        flat = np.abs(cost[todo] - t_cost) <= tolerance * np.maximum(cost[todo], 1e-300)
+        x[good], cost[good], grad[good], scaled[good] = (
+            trial[better],
+            t_cost[better],
+            t_grad[better],
+            t_scaled[better],
+        )
+        damping[good] = np.where(damping[good] > 0, damping[good] / 10.0, 0.0)
+        bad = todo[~better]
+        damping[bad] = np.where(damping[bad] > 0, damping[bad] * 10.0, 1e-6)
+        converged[todo[(better & (small | flat)) | (~better & small)]] = True
+        converged[todo[damping[todo] > 1e12]] = True
+    return x, scaled, cost, converged
+
+
+def _as_per_point(value, shape: tuple[int, ...], what: str) -> np.ndarray:
+    array = np.asarray(value, dtype=np.float64)
+    try:
+        return np.broadcast_to(array, shape).astype(np.float64)
+    except ValueError:
+        raise FusionError(f"solve_points: {what} has shape {array.shape}, not {shape}") from None
+
+
+def _check_batch(pixels, sigma, ranges, sigma_ranges, present) -> None:
+    """One line naming the first point and slot whose values are not usable."""
+    checks = (
+        (np.isnan(pixels[..., 0]) != np.isnan(pixels[..., 1]), "pixel_px has one NaN coordinate"),
+        (~np.isnan(pixels).all(axis=2) & ~present, "pixel_px is not finite"),
+        (present & ~(np.isfinite(sigma) & (sigma > 0)), "sigma_px must be > 0"),
+        (np.isfinite(ranges) != np.isfinite(sigma_ranges), "range_m and sigma_range_m go together"),
+        (np.isfinite(ranges) & ~(ranges > 0), "range_m must be > 0"),
+        (np.isfinite(sigma_ranges) & ~(sigma_ranges > 0), "sigma_range_m must be > 0"),
+        (~np.isnan(ranges) & ~np.isfinite(ranges), "range_m is not finite (NaN: no range)"),
+    )
+    for bad, what in checks:
+        if np.any(bad):
+            p, m = np.argwhere(bad)[0]
+            raise FusionError(f"solve_points: point {p}, slot {m}: {what}")
+
+
+def _starts(batch: _Batch, rows: np.ndarray, limits) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``solve_point``'s starting point for each point ``rows`` where it is its first choice:
+    the DLT of every observation refined, if every pixel agrees with it (or two cameras), and
+    one camera's only observation's bearing × range (or the ray meeting the height-prior
+    plane). Returns the points (n, 3), whether each was found that way (n,) (else
+    ``solve_point``'s search over pairs decides), and whether no start exists at all (n,)."""
+    n, m = rows.size, len(batch.cams)
+    present = batch.present[rows]
+    distinct = batch.cameras_in(present)
+    points = np.full((n, 3), np.nan)
+    found = np.zeros(n, dtype=bool)
+    none = np.zeros(n, dtype=bool)
+    normalised = np.zeros((n, m, 2))
+    for j, camera in enumerate(batch.cams):
+        seen = present[:, j]
+        if np.any(seen):
+            normalised[seen, j] = camera.intrinsics.normalise(batch.pixel[rows[seen], j])
+    multi = np.nonzero(distinct >= 2)[0]
+    if multi.size:
+        t = -np.einsum("mij,mj->mi", batch.R, batch.centre)
+        projection = np.concatenate([batch.R, t[:, :, None]], axis=2)  # (M, 3, 4)
+        x, y = normalised[multi, :, 0:1], normalised[multi, :, 1:2]
+        weight = present[multi][:, :, None]
+        system = np.concatenate(
+            [(x * projection[:, 2] - projection[:, 0]) * weight,
+             (y * projection[:, 2] - projection[:, 1]) * weight],
+            axis=1,
+        )  # fmt: skip
+        homogeneous = np.linalg.eigh(np.swapaxes(system, 1, 2) @ system)[1][:, :, 0]
+        finite = np.abs(homogeneous[:, 3]) >= 1e-12 * np.linalg.norm(homogeneous[:, :3], axis=1)
+        dlt = (
+            np.where(finite[:, None], homogeneous[:, :3], np.nan)
+            / np.where(finite, homogeneous[:, 3], 1.0)[:, None]
+        )
+        use = multi[finite]
+        if use.size:
+            refined, _, _, _ = _fit(batch, dlt[finite], rows[use], present[use], "linear", 1.0)
+            pixel_chi2, _ = batch.chi2(refined, rows[use])
+            agree = np.all(pixel_chi2 < limits[2], axis=1, where=present[use]) | (
+                distinct[use] == 2
+            )
+            points[use[agree]] = refined[agree]
+            found[use[agree]] = True
+    single = np.nonzero((distinct == 1) & (present.sum(axis=1) == 1))[0]
+    if single.size:
+        slot = np.argmax(present[single], axis=1)
+        ray = np.einsum("nji,nj->ni", batch.R[slot], normalised[single, slot, :] @ np.eye(2, 3)
+                        + np.array([0.0, 0.0, 1.0]))  # fmt: skip
+        ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+        centre = batch.centre[slot]
+        ranged = batch.has_range[rows[single], slot]
+        distance = np.full(single.size, np.nan)
+        if np.any(ranged):
+            distance[ranged] = distance_from_range(
+                batch.range[rows[single[ranged]], slot[ranged]], ray[ranged], batch.axis,
+                batch.pattern,
+            )  # fmt: skip
+        height = batch.has_height[rows[single]] & ~ranged & (np.abs(ray[:, 2]) > 1e-9)
+        to_plane = (batch.height[rows[single]] - centre[:, 2]) / np.where(height, ray[:, 2], 1.0)
+        height &= to_plane > 0
+        distance[height] = to_plane[height]
+        ok = np.isfinite(distance)
+        points[single[ok]] = centre[ok] + ray[ok] * distance[ok, None]
+        found[single[ok]] = True
+        none[single[~ok]] = True
+    return points, found, none
+
+
+def solve_points(
+    cameras: Sequence[CameraModel],
+    pixels_px: np.ndarray,
+    sigma_px: np.ndarray | float,
+    range_m: np.ndarray | None = None,
+    sigma_range_m: np.ndarray | None = None,
+    *,
+    emitter_axis: Sequence[float] = (0.0, 0.0, 1.0),
+    emitter_pattern: Callable[[np.ndarray], np.ndarray] | None = None,
+    height_prior_m: np.ndarray | float | None = None,
+    sigma_height_m: float = 0.02,
+    loss: str = "huber",
+    loss_scale: float = 3.0,
+    initial_m: np.ndarray | None = None,
+    gate_probability: float = 0.999,
+) -> PointSolutions:
+    """``solve_point`` for P points at once (many IREDs, or many instants), vectorised.
+
+    ``cameras`` (M,): the observation slots' cameras (a camera may fill several slots);
+    ``pixels_px`` (P, M, 2) distorted pixels, NaN where slot m has no observation of point p;
+    ``sigma_px`` (P, M) or a scalar; ``range_m``/``sigma_range_m`` (P, M), NaN where a slot has
+    no range (None: no ranges); ``height_prior_m`` (P,) or a scalar, NaN for none;
+    ``initial_m`` (P, 3) starting points. The other arguments are ``solve_point``'s, shared
+    by every point. Each point's solution is the one ``solve_point`` gives on its
+    observations in slot order. A point the observations do not fix is not solved
+    (``solved`` False, NaN position, ``message`` what ``solve_point`` raises); unusable
+    arguments raise FusionError. The points whose pixels do not all agree with their DLT start
+    (an outlier among three or more cameras), or with no DLT, are handed to ``solve_point``
+    itself, which searches camera pairs for a start.
+    """
+    if loss not in _LOSSES:
+        raise FusionError(f"solve_points: loss {loss!r} is not one of {', '.join(_LOSSES)}")
+    if not (np.isfinite(loss_scale) and loss_scale > 0):
+        raise FusionError(f"solve_points: loss_scale must be > 0, got {loss_scale}")
+    if not (np.isfinite(sigma_height_m) and sigma_height_m > 0):
+        raise FusionError(f"solve_points: sigma_height_m must be > 0, got {sigma_height_m}")
+    axis = np.asarray(emitter_axis, dtype=np.float64).reshape(-1)
+    if axis.shape != (3,) or not np.all(np.isfinite(axis)) or np.linalg.norm(axis) < 1e-9:
+        raise FusionError(f"solve_points: emitter_axis must be a non-zero 3-vector, got {axis}")
+    axis = axis / np.linalg.norm(axis)
+    cams = list(cameras)
+    pixels = np.asarray(pixels_px, dtype=np.float64)
+    if pixels.ndim != 3 or pixels.shape[1:] != (len(cams), 2):
+        raise FusionError(
+            f"solve_points: pixels_px has shape {pixels.shape}, not (P, {len(cams)}, 2)"
+        )
+    shape = pixels.shape[:2]
+    sigma = _as_per_point(sigma_px, shape, "sigma_px")
+    nan = np.full(shape, np.nan)
+    ranges = nan if range_m is None else _as_per_point(range_m, shape, "range_m")
+    sigma_ranges = (
+        nan if sigma_range_m is None else _as_per_point(sigma_range_m, shape, "sigma_range_m")
+    )
+    height = _as_per_point(
+        np.nan if height_prior_m is None else height_prior_m, shape[:1], "height_prior_m"
+    )
+    if np.any(np.isinf(height)):
+        raise FusionError("solve_points: height_prior_m must be finite (NaN: none)")
+    present = np.all(np.isfinite(pixels), axis=2)
+    _check_batch(pixels, sigma, ranges, sigma_ranges, present)
+    batch = _Batch(cams, pixels, sigma, ranges, sigma_ranges, axis, emitter_pattern, height,
+                   sigma_height_m)  # fmt: skip
+    p = shape[0]
+    limits = {dof: chi2.ppf(gate_probability, dof) for dof in (1, 2)}
+    messages = [""] * p
+    solved = batch.constrained(np.arange(p), present)
+    for i in np.nonzero(~solved)[0]:
+        messages[i] = (
+            "solve_point: no observations"
+            if not present[i].any()
+            else f"camera {cams[int(np.argmax(present[i]))].id!r}: one camera without range_m "
+            "or a height prior does not fix a 3D point"
+        )
+    rows = np.nonzero(solved)[0]
+    if initial_m is not None:
+        start = _as_per_point(initial_m, (p, 3), "initial_m")[rows]
+        if not np.all(np.isfinite(start)):
+            raise FusionError("solve_points: initial_m is not finite")
+        found, none = np.ones(rows.size, dtype=bool), np.zeros(rows.size, dtype=bool)
+    else:
+        start, found, none = _starts(batch, rows, limits)
+    for i in rows[none]:
+        messages[i] = "observations do not fix a 3D point (no usable pair or range)"
+        solved[i] = False
+    out = _empty_solutions(p, len(cams))
+    fast = rows[found]
+    if fast.size:
+        _solve_batch(batch, fast, start[found], present[fast], loss, loss_scale, limits, out,
+                     messages)  # fmt: skip
+    slow = rows[~found & ~none]
+    kwargs = dict(
+        emitter_axis=axis, emitter_pattern=emitter_pattern, sigma_height_m=sigma_height_m,
+        loss=loss, loss_scale=loss_scale, gate_probability=gate_probability,
+    )  # fmt: skip
+    for i in slow:
+        _solve_one(batch, i, out, messages, kwargs)
+    return PointSolutions(
+        position_m=out["position"],
+        covariance_m2=out["covariance"],
+        residuals=out["residuals"],
+        inliers=out["inliers"],
+        ranges_used=out["ranges_used"],
+        cost=out["cost"],
+        ok=out["ok"],
+        solved=solved,
+        message=tuple(messages),
+        cameras=tuple(c.id for c in cams),
+        present=present,
+    )
+
+
+def _empty_solutions(p: int, m: int) -> dict[str, np.ndarray]:
+    return {
+        "position": np.full((p, 3), np.nan),
+        "covariance": np.full((p, 3, 3), np.nan),
+        "residuals": np.full((p, m, 3), np.nan),
+        "inliers": np.zeros((p, m), dtype=bool),
+        "ranges_used": np.zeros((p, m), dtype=bool),
+        "cost": np.full(p, np.nan),
+        "ok": np.zeros(p, dtype=bool),
+    }
+
+
+def _solve_one(batch: _Batch, i: int, out: dict, messages: list[str], kwargs: dict) -> None:
+    """Point ``i`` through ``solve_point`` itself (its pair search for a start)."""
+    slots = np.nonzero(batch.present[i])[0]
+    obs = [
+        PointObservation(
+            batch.cams[m],
+            batch.pixel[i, m],
+            float(batch.sigma[i, m]),
+            float(batch.range[i, m]) if batch.has_range[i, m] else None,
+            float(batch.sigma_range[i, m]) if batch.has_range[i, m] else None,
+        )
+        for m in slots
+    ]
+    height = float(batch.height[i]) if batch.has_height[i] else None
+    try:
+        solution = solve_point(obs, height_prior_m=height, **kwargs)
+    except FusionError as error:  # pragma: no cover - constrained points always start
+        messages[i] = str(error)
+        return
+    out["position"][i] = solution.position_m
+    out["covariance"][i] = solution.covariance_m2
+    out["residuals"][i, slots] = solution.residuals
+    out["inliers"][i, slots] = solution.inliers
+    out["ranges_used"][i, slots] = solution.ranges_used
+    out["cost"][i] = solution.cost
+    out["ok"][i] = solution.ok
+    messages[i] = solution.message
+
+
+def _solve_batch(batch, rows, start, inliers, loss, scale, limits, out, messages) -> None:
+    """``solve_point``'s fit, gate and refit rounds for the points ``rows`` at once."""
+    n = rows.size
+    point = start.copy()
+    use_range = batch.has_range[rows].copy()
+    scaled = np.zeros((n, 3 * len(batch.cams) + 1, 3))
+    cost = np.zeros(n)
+    converged = np.zeros(n, dtype=bool)
+    live = np.ones(n, dtype=bool)
+    for _ in range(4):
+        todo = np.nonzero(live)[0]
+        if todo.size == 0:
+            break
+        batch.use_range[rows[todo]] = use_range[todo]
+        x, s, c, conv = _fit(batch, point[todo], rows[todo], inliers[todo], loss, scale)
+        point[todo], scaled[todo], cost[todo], converged[todo] = x, s, c, conv
+        pixel_chi2, range_chi2 = batch.chi2(x, rows[todo])
+        updated = pixel_chi2 < limits[2]
+        keep = (batch.cameras_in(updated) < 2) & (batch.cameras_in(inliers[todo]) >= 2)
+        updated[keep] = inliers[todo][keep]
+        new_range = batch.has_range[rows[todo]] & (range_chi2 < limits[1])
+        batch.use_range[rows[todo]] = new_range
+        constrained = batch.constrained(rows[todo], updated)
+        stop = ~constrained
+        same = np.all(updated == inliers[todo], axis=1) & np.all(
+            new_range == use_range[todo], axis=1
+        )
+        use_range[todo[constrained]] = new_range[constrained]
+        stop |= same
+        inliers[todo[~stop]] = updated[~stop]
+        live[todo[stop]] = False
+    batch.use_range[rows] = use_range
+    _finish(batch, rows, point, scaled, cost, converged, inliers, use_range, out, messages)
+
+
+def _finish(batch, rows, point, scaled, cost, converged, inliers, use_range, out, messages):
+    """``solve_point``'s solution of each point ``rows``: covariance from the scaled Jacobian,
+    the residual table and why a solution is not trustworthy."""
+    information = np.swapaxes(scaled, 1, 2) @ scaled
+    unconstrained = np.linalg.cond(information) > 1e14
+    covariance = np.full(information.shape, np.inf)
+    if np.any(~unconstrained):
+        inverse = np.linalg.inv(information[~unconstrained])
+        covariance[~unconstrained] = 0.5 * (inverse + np.swapaxes(inverse, 1, 2))
+    depth = np.einsum("mj,nmj->nm", batch.R[:, 2], point[:, None, :] - batch.centre[None])
+    behind = inliers & (depth <= 0)
+    res_px, res_range, _, _ = batch.per_slot(point, rows, jacobian=False)
+    table = np.concatenate(
+        [res_px, np.where(batch.has_range[rows], res_range, np.nan)[:, :, None]], axis=2
+    )
+    table[~batch.present[rows]] = np.nan
+    out["position"][rows] = point
+    out["covariance"][rows] = covariance
+    out["residuals"][rows] = table
+    out["inliers"][rows] = inliers
+    out["ranges_used"][rows] = use_range & inliers
+    out["cost"][rows] = cost
+    out["ok"][rows] = converged & ~unconstrained & ~behind.any(axis=1)
+    for k in np.nonzero(~out["ok"][rows])[0]:
+        i = rows[k]
+        why = []
+        if not converged[k]:
+            why.append("least squares did not converge: the iteration limit was reached")
+        if unconstrained[k]:
+            why.append("the observations leave the position unconstrained")
+        if behind[k].any():
+            names = ", ".join(batch.cams[m].id for m in np.nonzero(behind[k])[0])
+            why.append(f"solution is behind camera(s) {names}")
+        messages[i] = "; ".join(why)
+
+
+def stack_observations(
+    cameras: Sequence[CameraModel], points: Sequence[Sequence[PointObservation]]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``solve_points``'s arrays from P lists of observations: each observation fills the
+    first free slot of its camera (by id) in ``cameras`` (M,). Returns ``pixels_px``
+    (P, M, 2), ``sigma_px``, ``range_m`` and ``sigma_range_m`` (P, M), NaN where empty."""
+    slots: dict[str, list[int]] = {}
+    for m, camera in enumerate(cameras):
+        slots.setdefault(camera.id, []).append(m)
+    p, m = len(points), len(cameras)
+    pixels = np.full((p, m, 2), np.nan)
+    sigma, ranges, sigma_ranges = (np.full((p, m), np.nan) for _ in range(3))
+    for i, observations in enumerate(points):
+        free = {k: list(v) for k, v in slots.items()}
+        for o in observations:
+            if not free.get(o.camera.id):
+                raise FusionError(f"point {i}: no free slot for camera {o.camera.id!r}")
+            j = free[o.camera.id].pop(0)
+            pixels[i, j] = o.pixel_px
+            sigma[i, j] = o.sigma_px
+            if o.range_m is not None:
+                ranges[i, j], sigma_ranges[i, j] = o.range_m, o.sigma_range_m
+    return pixels, sigma, ranges, sigma_ranges
