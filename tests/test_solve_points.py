@@ -128,7 +128,7 @@ def test_degenerate_points_have_defined_outcomes():
     for i, obs in enumerate(lists):
         if not batch.solved[i]:
             height = None if np.isnan(heights[i]) else heights[i]
-            with pytest.raises(FusionError, match="fix a 3D point|no observations"):
+            with pytest.raises(FusionError, match=r"fix a 3D point|no observations"):
                 solve_point(obs, height_prior_m=height)
     assert np.linalg.norm(batch.position_m[3] - point) < 0.01
     empty = solve_points(CAMERAS, np.zeros((0, 4, 2)), 0.1)
