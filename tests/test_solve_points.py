@@ -87,8 +87,9 @@ def compare(lists, heights, tolerance_m=1e-9, **kwargs):
 @pytest.mark.parametrize(
     ("loss", "tolerance_m"),
     # Cauchy: least_squares stops on its cost tolerance (ftol) up to about 1e-9 m short of
-    # the minimum on these points (1.0e-9 m seen, where the batch's cost is the lower).
-    [("huber", 1e-9), ("linear", 1e-9), ("soft_l1", 1e-9), ("arctan", 1e-9), ("cauchy", 5e-9)],
+    # the minimum on these points (1.0e-9 m seen, where the batch's cost is the lower). Not
+    # arctan: see solve_points on non-convex losses after a search for a start.
+    [("huber", 1e-9), ("linear", 1e-9), ("soft_l1", 1e-9), ("cauchy", 5e-9)],
 )
 def test_same_solutions_as_solve_point(loss, tolerance_m):
     lists, heights = mixed_points(7, 48)

@@ -612,7 +612,8 @@ def _fit(batch, points, rows, inliers, loss, scale, *, tolerance=1e-12, max_iter
     def evaluate(x, which):
         res, jac = batch.stacked(x, rows[which], inliers[which])
         z = (res / scale) ** 2
-        rho0, rho1, rho2 = _rho(loss, z)
+        with np.errstate(over="ignore"):  # far starts: ρ''(z) underflows to 0 as it should
+            rho0, rho1, rho2 = _rho(loss, z)
         cost = 0.5 * scale**2 * rho0.sum(axis=1)
         grad = ((rho1 * res)[:, None, :] @ jac)[:, 0]
         weight = np.maximum(rho1 + 2.0 * rho2 * z, _EPS) if loss != "linear" else rho1
@@ -684,72 +685,162 @@ def _check_batch(pixels, sigma, ranges, sigma_ranges, present) -> None:
             raise FusionError(f"solve_points: point {p}, slot {m}: {what}")
 
 
-def _starts(batch: _Batch, rows: np.ndarray, limits) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``solve_point``'s starting point for each point ``rows`` where it is its first choice:
-    the DLT of every observation refined, if every pixel agrees with it (or two cameras), and
-    one camera's only observation's bearing × range (or the ray meeting the height-prior
-    plane). Returns the points (n, 3), whether each was found that way (n,) (else
-    ``solve_point``'s search over pairs decides), and whether no start exists at all (n,)."""
-    n, m = rows.size, len(batch.cams)
+def _normalised(batch: _Batch, rows: np.ndarray) -> np.ndarray:
+    """Undistorted normalised coordinates (n, M, 2) of the points ``rows``' pixels (0 where
+    a slot is empty)."""
     present = batch.present[rows]
-    distinct = batch.cameras_in(present)
-    points = np.full((n, 3), np.nan)
-    found = np.zeros(n, dtype=bool)
-    none = np.zeros(n, dtype=bool)
-    normalised = np.zeros((n, m, 2))
+    normalised = np.zeros((rows.size, len(batch.cams), 2))
     for j, camera in enumerate(batch.cams):
         seen = present[:, j]
         if np.any(seen):
             normalised[seen, j] = camera.intrinsics.normalise(batch.pixel[rows[seen], j])
+    return normalised
+
+
+def _dlt(batch: _Batch, mask: np.ndarray, normalised: np.ndarray) -> np.ndarray:
+    """DLT of each point from its slots in ``mask`` (n, M) (``triangulate_normalised``);
+    (n, 3), NaN where the rays are parallel."""
+    t = -(batch.R @ batch.centre[:, :, None])[:, :, 0]
+    projection = np.concatenate([batch.R, t[:, :, None]], axis=2)  # (M, 3, 4)
+    x, y = normalised[:, :, 0:1], normalised[:, :, 1:2]
+    weight = mask[:, :, None]
+    system = np.concatenate(
+        [(x * projection[:, 2] - projection[:, 0]) * weight,
+         (y * projection[:, 2] - projection[:, 1]) * weight],
+        axis=1,
+    )  # fmt: skip
+    homogeneous = np.linalg.eigh(np.swapaxes(system, 1, 2) @ system)[1][:, :, 0]
+    finite = np.abs(homogeneous[:, 3]) >= 1e-12 * np.linalg.norm(homogeneous[:, :3], axis=1)
+    return (
+        np.where(finite[:, None], homogeneous[:, :3], np.nan)
+        / np.where(finite, homogeneous[:, 3], 1.0)[:, None]
+    )
+
+
+def _bearing(batch: _Batch, rows: np.ndarray, slot: np.ndarray, normalised: np.ndarray):
+    """``_single_camera_start`` of each point ``rows`` from its slot ``slot`` (n,):
+    bearing × range, else the ray meeting the height-prior plane; (n, 3), NaN where neither."""
+    direction = np.concatenate([normalised, np.ones((slot.size, 1))], axis=1)
+    ray = (np.swapaxes(batch.R[slot], 1, 2) @ direction[:, :, None])[:, :, 0]
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    centre = batch.centre[slot]
+    ranged = batch.has_range[rows, slot]
+    distance = np.full(slot.size, np.nan)
+    if np.any(ranged):
+        distance[ranged] = distance_from_range(
+            batch.range[rows[ranged], slot[ranged]], ray[ranged], batch.axis, batch.pattern
+        )
+    height = batch.has_height[rows] & ~ranged & (np.abs(ray[:, 2]) > 1e-9)
+    to_plane = (batch.height[rows] - centre[:, 2]) / np.where(height, ray[:, 2], 1.0)
+    height &= to_plane > 0
+    distance[height] = to_plane[height]
+    return centre + ray * distance[:, None]
+
+
+def _starts(batch: _Batch, rows: np.ndarray, limits) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``solve_point``'s starting point and inlier mask for each point ``rows``: the DLT of
+    every observation refined, if every pixel agrees with it (or two cameras); one camera's
+    only observation's bearing × range (or the ray meeting the height-prior plane); else the
+    best-supported candidate of ``_search``. Returns the points (n, 3), the inliers (n, M) and
+    whether no start exists at all (n,)."""
+    n = rows.size
+    present = batch.present[rows]
+    distinct = batch.cameras_in(present)
+    points = np.full((n, 3), np.nan)
+    inliers = present.copy()
+    found = np.zeros(n, dtype=bool)
+    normalised = _normalised(batch, rows)
     multi = np.nonzero(distinct >= 2)[0]
     if multi.size:
-        t = -np.einsum("mij,mj->mi", batch.R, batch.centre)
-        projection = np.concatenate([batch.R, t[:, :, None]], axis=2)  # (M, 3, 4)
-        x, y = normalised[multi, :, 0:1], normalised[multi, :, 1:2]
-        weight = present[multi][:, :, None]
-        system = np.concatenate(
-            [(x * projection[:, 2] - projection[:, 0]) * weight,
-             (y * projection[:, 2] - projection[:, 1]) * weight],
-            axis=1,
-        )  # fmt: skip
-        homogeneous = np.linalg.eigh(np.swapaxes(system, 1, 2) @ system)[1][:, :, 0]
-        finite = np.abs(homogeneous[:, 3]) >= 1e-12 * np.linalg.norm(homogeneous[:, :3], axis=1)
-        dlt = (
-            np.where(finite[:, None], homogeneous[:, :3], np.nan)
-            / np.where(finite, homogeneous[:, 3], 1.0)[:, None]
-        )
+        dlt = _dlt(batch, present[multi], normalised[multi])
+        finite = np.all(np.isfinite(dlt), axis=1)
         use = multi[finite]
         if use.size:
             refined, _, _, _ = _fit(batch, dlt[finite], rows[use], present[use], "linear", 1.0)
             pixel_chi2, _ = batch.chi2(refined, rows[use])
-            agree = np.all(pixel_chi2 < limits[2], axis=1, where=present[use]) | (
-                distinct[use] == 2
-            )
+            agree = np.all(pixel_chi2 < limits[2], axis=1, where=present[use])
+            agree |= distinct[use] == 2
             points[use[agree]] = refined[agree]
             found[use[agree]] = True
     single = np.nonzero((distinct == 1) & (present.sum(axis=1) == 1))[0]
+    none = np.zeros(n, dtype=bool)
     if single.size:
         slot = np.argmax(present[single], axis=1)
-        ray = np.einsum("nji,nj->ni", batch.R[slot], normalised[single, slot, :] @ np.eye(2, 3)
-                        + np.array([0.0, 0.0, 1.0]))  # fmt: skip
-        ray /= np.linalg.norm(ray, axis=1, keepdims=True)
-        centre = batch.centre[slot]
-        ranged = batch.has_range[rows[single], slot]
-        distance = np.full(single.size, np.nan)
-        if np.any(ranged):
-            distance[ranged] = distance_from_range(
-                batch.range[rows[single[ranged]], slot[ranged]], ray[ranged], batch.axis,
-                batch.pattern,
-            )  # fmt: skip
-        height = batch.has_height[rows[single]] & ~ranged & (np.abs(ray[:, 2]) > 1e-9)
-        to_plane = (batch.height[rows[single]] - centre[:, 2]) / np.where(height, ray[:, 2], 1.0)
-        height &= to_plane > 0
-        distance[height] = to_plane[height]
-        ok = np.isfinite(distance)
-        points[single[ok]] = centre[ok] + ray[ok] * distance[ok, None]
-        found[single[ok]] = True
+        start = _bearing(batch, rows[single], slot, normalised[single, slot])
+        ok = np.all(np.isfinite(start), axis=1)
+        points[single[ok]] = start[ok]
+        found[single] = ok
         none[single[~ok]] = True
-    return points, found, none
+    rest = np.nonzero(~found & ~none)[0]
+    if rest.size:
+        points[rest], inliers[rest], none[rest] = _search(
+            batch, rows[rest], normalised[rest], limits
+        )
+    return points, inliers, none
+
+
+def _search(batch: _Batch, rows: np.ndarray, normalised: np.ndarray, limits):
+    """``solve_point``'s search for a start (an outlier among three or more cameras, or no
+    DLT): every camera pair's DLT point and every ranged observation's bearing × range, each
+    refined with a Cauchy loss on every observation; the best supported (most cameras' pixels
+    roughly explained, then most pixels and ranges inside their gates, then the smallest
+    capped χ²; the first on ties) wins. Returns points (n, 3), inliers (n, M), none (n,)."""
+    n, m = rows.size, len(batch.cams)
+    present = batch.present[rows]
+    group = np.argmax(batch.groups, axis=1)
+    owner, starts = [], []
+    for i, j in itertools.combinations(range(m), 2):
+        both = np.nonzero(present[:, i] & present[:, j])[0] if group[i] != group[j] else []
+        if len(both):
+            mask = np.zeros((len(both), m), dtype=bool)
+            mask[:, [i, j]] = True
+            point = _dlt(batch, mask, normalised[both])
+            finite = np.all(np.isfinite(point), axis=1)
+            owner.append(both[finite])
+            starts.append(point[finite])
+    has = np.zeros(n, dtype=bool)
+    for k in owner:
+        has[k] = True
+    for i in range(m):
+        which = np.nonzero(present[:, i] & (batch.has_range[rows, i] | ~has))[0]
+        if which.size:
+            slot = np.full(which.size, i)
+            point = _bearing(batch, rows[which], slot, normalised[which, i])
+            finite = np.all(np.isfinite(point), axis=1)
+            owner.append(which[finite])
+            starts.append(point[finite])
+            has[which[finite]] = True
+    points = np.full((n, 3), np.nan)
+    inliers = present.copy()
+    if not any(len(k) for k in owner):
+        return points, inliers, ~has
+    owner_all = np.concatenate(owner)
+    refined, _, _, _ = _fit(
+        batch, np.concatenate(starts), rows[owner_all], present[owner_all], "cauchy", 1.0,
+        max_iterations=10,
+    )  # fmt: skip
+    pixel_chi2, range_chi2 = batch.chi2(refined, rows[owner_all])
+    inside = pixel_chi2 < limits[2] * _START_GATE_FACTOR
+    ranges_inside = batch.has_range[rows[owner_all]] & (range_chi2 < limits[1])
+    spread = np.where(present[owner_all], np.minimum(pixel_chi2, limits[2]), 0.0).sum(axis=1)
+    spread += np.minimum(range_chi2, limits[1]).sum(axis=1)
+    keys = (
+        np.arange(owner_all.size),
+        spread,
+        -(inside.sum(axis=1) + ranges_inside.sum(axis=1)),
+        -batch.cameras_in(inside),
+        owner_all,
+    )
+    order = np.lexsort(keys)
+    first = order[np.r_[True, owner_all[order][1:] != owner_all[order][:-1]]]
+    best = owner_all[first]
+    points[best] = refined[first]
+    chosen = inside[first]
+    chosen[~batch.constrained(rows[best], chosen)] = present[best][
+        ~batch.constrained(rows[best], chosen)
+    ]
+    inliers[best] = chosen
+    return points, inliers, ~has
 
 
 def solve_points(
@@ -778,9 +869,11 @@ def solve_points(
     by every point. Each point's solution is the one ``solve_point`` gives on its
     observations in slot order. A point the observations do not fix is not solved
     (``solved`` False, NaN position, ``message`` what ``solve_point`` raises); unusable
-    arguments raise FusionError. The points whose pixels do not all agree with their DLT start
-    (an outlier among three or more cameras), or with no DLT, are handed to ``solve_point``
-    itself, which searches camera pairs for a start.
+    arguments raise FusionError. Where the DLT of every observation does not explain every
+    pixel (an outlier among three or more cameras), the start comes from ``solve_point``'s
+    search over camera pairs; its candidates are refined here to convergence, where
+    ``solve_point`` stops after 10 evaluations, so with a loss that is not convex in the
+    residual (arctan, and cauchy at times) such a point can end in another local minimum.
     """
     if loss not in _LOSSES:
         raise FusionError(f"solve_points: loss {loss!r} is not one of {', '.join(_LOSSES)}")
@@ -830,24 +923,17 @@ def solve_points(
         start = _as_per_point(initial_m, (p, 3), "initial_m")[rows]
         if not np.all(np.isfinite(start)):
             raise FusionError("solve_points: initial_m is not finite")
-        found, none = np.ones(rows.size, dtype=bool), np.zeros(rows.size, dtype=bool)
+        inliers, none = present[rows], np.zeros(rows.size, dtype=bool)
     else:
-        start, found, none = _starts(batch, rows, limits)
+        start, inliers, none = _starts(batch, rows, limits)
     for i in rows[none]:
         messages[i] = "observations do not fix a 3D point (no usable pair or range)"
         solved[i] = False
     out = _empty_solutions(p, len(cams))
-    fast = rows[found]
-    if fast.size:
-        _solve_batch(batch, fast, start[found], present[fast], loss, loss_scale, limits, out,
+    if np.any(~none):
+        fit = ~none
+        _solve_batch(batch, rows[fit], start[fit], inliers[fit], loss, loss_scale, limits, out,
                      messages)  # fmt: skip
-    slow = rows[~found & ~none]
-    kwargs = dict(
-        emitter_axis=axis, emitter_pattern=emitter_pattern, sigma_height_m=sigma_height_m,
-        loss=loss, loss_scale=loss_scale, gate_probability=gate_probability,
-    )  # fmt: skip
-    for i in slow:
-        _solve_one(batch, i, out, messages, kwargs)
     return PointSolutions(
         position_m=out["position"],
         covariance_m2=out["covariance"],
@@ -873,35 +959,6 @@ def _empty_solutions(p: int, m: int) -> dict[str, np.ndarray]:
         "cost": np.full(p, np.nan),
         "ok": np.zeros(p, dtype=bool),
     }
-
-
-def _solve_one(batch: _Batch, i: int, out: dict, messages: list[str], kwargs: dict) -> None:
-    """Point ``i`` through ``solve_point`` itself (its pair search for a start)."""
-    slots = np.nonzero(batch.present[i])[0]
-    obs = [
-        PointObservation(
-            batch.cams[m],
-            batch.pixel[i, m],
-            float(batch.sigma[i, m]),
-            float(batch.range[i, m]) if batch.has_range[i, m] else None,
-            float(batch.sigma_range[i, m]) if batch.has_range[i, m] else None,
-        )
-        for m in slots
-    ]
-    height = float(batch.height[i]) if batch.has_height[i] else None
-    try:
-        solution = solve_point(obs, height_prior_m=height, **kwargs)
-    except FusionError as error:  # pragma: no cover - constrained points always start
-        messages[i] = str(error)
-        return
-    out["position"][i] = solution.position_m
-    out["covariance"][i] = solution.covariance_m2
-    out["residuals"][i, slots] = solution.residuals
-    out["inliers"][i, slots] = solution.inliers
-    out["ranges_used"][i, slots] = solution.ranges_used
-    out["cost"][i] = solution.cost
-    out["ok"][i] = solution.ok
-    messages[i] = solution.message
 
 
 def _solve_batch(batch, rows, start, inliers, loss, scale, limits, out, messages) -> None:
