@@ -58,11 +58,12 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from space.apps.bench.fusion_latency import relay_main, run_latency
+from space.apps.bench.fusion_latency import STAGE_PARTS, relay_main, run_latency
 from space.apps.bench.fusion_rendered import calibrated_room, run_real_chain, score_rendered
 from space.apps.bench.fusion_scoring import Frame, Scorer, robot_truth, single_windows
 from space.apps.bench.fusion_synthetic import (
     SYNTHETIC_START_S,
+    room_path,
     run_synthetic,
     synthetic_observations,
     synthetic_room,
@@ -137,6 +138,9 @@ def run_fusion_bench(
     node = (latency or {}).get("node", {})
     headline = real if real is not None else synthetic
     return {
+        "room": room.room,
+        "cameras": len(room.cameras),
+        "robots": len(room.robots),
         "rmse_multi_m": headline["rmse_multi_m"],
         "rmse_multi_dlt_m": headline["rmse_multi_dlt_m"],
         "max_multi_m": headline["max_multi_m"],
@@ -175,7 +179,10 @@ def _fmt(value: float | None, scale: float = 1.0, digits: int = 2) -> str:
 def format_fusion_bench(result: dict[str, Any]) -> str:
     """A human-readable report of :func:`run_fusion_bench`."""
     s = result["settings"]
-    lines = ["fusion bench, simulated example room (4 cameras, 3 robots)"]
+    lines = [
+        f"fusion bench, simulated room {result.get('room', 'demo')} "
+        f"({result.get('cameras', 4)} cameras, {result.get('robots', 3)} robots)"
+    ]
 
     def accuracy(title: str, r: dict[str, Any]) -> None:
         lines.append(title)
@@ -249,6 +256,25 @@ def format_fusion_bench(result: dict[str, Any]) -> str:
                     f"{_fmt(r['p99_ms'], digits=3)} ms  max {_fmt(r['max_ms'], digits=3)} ms  "
                     f"({r['samples']} samples)"
                 )
+        stages = latency["node"].get("stages", {})
+        if stages.get("samples"):
+            lines.append(
+                "  where the node's time goes (observation published -> first position put; "
+                f"{stages['samples']} observations):"
+            )
+            lines.append(f"    {'part':58s}   p50 ms   p99 ms   mean in the top 1 %")
+            for name, title in (*STAGE_PARTS, ("total", "total")):
+                r = stages[name]
+                figures = f"{r['p50_ms']:8.3f} {r['p99_ms']:8.3f} {r['tail_mean_ms']:8.3f}"
+                lines.append(f"    {title:58s} {figures}")
+            g = stages["gc"]
+            lines.append(
+                f"    garbage collection inside callbacks: {g['pauses']} pauses, longest "
+                f"{g['max_ms']:.3f} ms, {g['tail_mean_ms']:.3f} ms on average in the top 1 %"
+            )
+            node_p99, relay_p99 = latency["node"]["p99_ms"], latency["relay"]["p99_ms"]
+            ratio = node_p99 / relay_p99 if node_p99 and relay_p99 else None
+            lines.append(f"    ratio of p99s, node / relay: {_fmt(ratio)}   target <= 1.5")
         if "dropped" in latency["node"]:
             lines.append(f"  node dropped           {latency['node']['dropped'] or 'nothing'}")
         lines.append("    target: observation published -> position published p99 <= 2 ms")
@@ -261,7 +287,13 @@ def format_fusion_bench(result: dict[str, Any]) -> str:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``space bench fusion``."""
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
-    parser.add_argument("--config", type=Path, default=EXAMPLE_ROOM, help="room TOML")
+    parser.add_argument(
+        "--config",
+        type=room_path,
+        default=EXAMPLE_ROOM,
+        help="room TOML, or a room shipped with the package: example, hall (16 cameras, "
+        "12 robots; with --real-s 0)",
+    )
     parser.add_argument("--duration-s", type=float, default=60.0, help="synthetic, all cameras")
     parser.add_argument("--single-s", type=float, default=20.0, help="synthetic, one at a time")
     parser.add_argument("--latency-s", type=float, default=20.0, help="Zenoh part; 0 skips it")

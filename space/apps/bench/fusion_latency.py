@@ -126,6 +126,7 @@ class _Leg:
     output_key: str
     output_type: type
     status_key: str | None
+    stages: Path | None = None  # where the process writes its stage times (fusion_probe)
 
 
 def _measure_leg(
@@ -166,6 +167,7 @@ def _measure_leg(
             handle.close()
     shift = next(iter(sent)) - traffic[0][1].timestamp_ns if sent else 0
     published, received, seen, unstamped = [], [], set(), 0
+    firsts: dict[int, tuple[int, int]] = {}  # timestamp_ns -> (sent, first put) wall ns
     for payload, t, published_ns in got:
         if payload == RELAY_HELLO:
             continue
@@ -179,6 +181,7 @@ def _measure_leg(
                     unstamped += 1
                 else:
                     published.append((published_ns - sent_wall_ns) / 1e9)
+                    firsts[timestamp_ns] = (sent_wall_ns, published_ns)
     out = {
         **_percentiles_ms(published),
         "received": _percentiles_ms(received),
@@ -188,6 +191,62 @@ def _measure_leg(
     }
     if statuses:
         out["dropped"] = dict(decode(statuses[-1]).dropped)
+    if leg.stages is not None and leg.stages.exists():
+        out["stages"] = decompose(np.load(leg.stages), firsts)
+    return out
+
+
+# The parts of observation published -> position published, in order (see ``decompose``).
+STAGE_PARTS = (
+    ("queued", "waiting for the previous observation's callback to end"),
+    ("transit", "publisher -> router -> node, to its callback running (Zenoh, wake-up, GIL)"),
+    ("decode", "decode and checks"),
+    ("fuse", "fusion step (association, update, identity, positions built)"),
+    ("publish", "first position encoded and put"),
+)
+
+
+def decompose(stages: np.ndarray, firsts: dict[int, tuple[int, int]]) -> dict[str, Any]:
+    """Split each observation's latency to its first position into ``STAGE_PARTS``.
+
+    ``stages``: the fusion probe's rows (``space.apps.bench.fusion_probe.STAGES``);
+    ``firsts``: timestamp_ns -> (wall ns the bench sent it, Zenoh timestamp of its first
+    position). ``queued`` is the part of the time from the send to the callback's start during
+    which the node was still running the callback before it (one observation at a time: the
+    node's lock and the interpreter's), ``transit`` the rest. Returns per part p50 and p99
+    (ms) and its mean over the observations in the total's top 1 % (where the tail comes
+    from), and the garbage collector's pauses inside callbacks."""
+    if stages.size == 0 or not firsts:
+        return {"samples": 0}
+    stages = stages[np.argsort(stages[:, 1])]
+    previous_done = np.r_[0, stages[:-1, 5]]
+    rows = [i for i, ts in enumerate(stages[:, 0]) if int(ts) in firsts]
+    pairs = np.array([firsts[int(stages[i, 0])] for i in rows], dtype=np.int64)
+    s = stages[rows]
+    sent, put = pairs[:, 0], pairs[:, 1]
+    waited = np.clip(previous_done[rows] - sent, 0, None)
+    arrival = np.maximum(s[:, 1] - sent, 0)
+    waited = np.minimum(waited, arrival)
+    parts = {
+        "queued": waited,
+        "transit": arrival - waited,
+        "decode": s[:, 2] - s[:, 1],
+        "fuse": s[:, 3] - s[:, 2],
+        "publish": put - s[:, 3],
+    }
+    total = put - sent
+    tail = total >= np.percentile(total, 99)
+    out: dict[str, Any] = {"samples": len(rows)}
+    for name, values in {**parts, "total": total}.items():
+        ms = values / 1e6
+        out[name] = {
+            "p50_ms": float(np.percentile(ms, 50)),
+            "p99_ms": float(np.percentile(ms, 99)),
+            "tail_mean_ms": float(ms[tail].mean()),
+        }
+    gc_ms = s[:, 6] / 1e6
+    out["gc"] = {"pauses": int(np.count_nonzero(gc_ms)), "max_ms": float(gc_ms.max()),
+                 "tail_mean_ms": float(gc_ms[tail].mean())}  # fmt: skip
     return out
 
 
@@ -223,12 +282,23 @@ def run_latency(
         first = traffic[0][1].timestamp_ns
         chosen = [(k, o) for k, o in traffic if o.timestamp_ns - first <= duration_s * 1e9]
         warm_ns = first + round(warmup_s * 1e9)
+        stages = workdir / "node-stages.npy"
+        stages.unlink(missing_ok=True)
         legs = {
             "node": _Leg(
-                ("-m", "space.nodes.fusion", "--config", str(config), "--log-level", "WARNING"),
+                (
+                    "-m",
+                    "space.apps.bench.fusion_probe",
+                    str(stages),
+                    "--config",
+                    str(config),
+                    "--log-level",
+                    "WARNING",
+                ),
                 all_positions_key(room.room),
                 Position,
                 fusion_status_key(room.room),
+                stages,
             ),
             "relay": _Leg(
                 ("-m", "space.apps.bench.fusion", "--relay", endpoint, room.room, str(priority)),

@@ -12,13 +12,21 @@ from typing import Any
 import numpy as np
 
 from space.apps.bench.fusion_scoring import Frame, robot_truth, score_frames, single_windows
-from space.config import RoomConfig, SimSource
+from space.config import EXAMPLE_ROOM, RoomConfig, SimSource
 from space.fusion.step import camera_models
 from space.fusion.synthetic import room_cameras
 from space.geometry import CameraModel, Pose
 from space.messages import Observation
 
 SYNTHETIC_START_S = 1000.0
+# The rooms shipped with the package, by name: the example room and the hall (16 cameras on
+# the walls and ceiling of 20 x 15 x 4 m, 12 robots).
+ROOMS = {"example": EXAMPLE_ROOM, "hall": EXAMPLE_ROOM.with_name("hall.toml")}
+
+
+def room_path(config: str | Path) -> Path:
+    """A room TOML's path, or that of a room shipped with the package by name (``ROOMS``)."""
+    return ROOMS.get(str(config), Path(config))
 
 
 def synthetic_cameras(room: RoomConfig) -> dict[str, CameraModel] | None:

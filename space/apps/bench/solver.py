@@ -27,20 +27,13 @@ from typing import Any
 
 import numpy as np
 
-from space.apps.bench.fusion_synthetic import synthetic_cameras
+from space.apps.bench.fusion_synthetic import room_path, synthetic_cameras
 from space.apps.bench.recorder import synthetic_room_cameras
 from space.config import EXAMPLE_ROOM, load_room
 from space.fusion.dlt import triangulate_dlt
 from space.fusion.errors import FusionError
 from space.fusion.solver import PointObservation, solve_point, solve_points, stack_observations
 from space.fusion.synthetic import observe_point
-
-ROOMS = {"example": EXAMPLE_ROOM, "hall": EXAMPLE_ROOM.with_name("hall.toml")}
-
-
-def room_path(config: str | Path) -> Path:
-    """A room TOML's path, or that of a room shipped with the package by name (``ROOMS``)."""
-    return ROOMS.get(str(config), Path(config))
 
 
 def _points(cameras: list, size_m, count: int, seed: int) -> list[list[PointObservation]]:

@@ -1,0 +1,97 @@
+"""The fusion node with a stopwatch, for the fusion bench's latency decomposition.
+
+``python -m space.apps.bench.fusion_probe STAGES.npy --config ROOM.toml ...`` runs the fusion
+node (``space fusion``, the same code, options and process) and records, for every
+observation its callback fused, the wall-clock times (``time.time_ns``, the clock the bench
+stamps its sends with) at which the callback started, the fusion step started (the message
+decoded and checked) and ended, the positions began to be published, and the callback ended,
+with the garbage collector's pauses inside the callback; written to STAGES.npy
+(:data:`STAGES`, one row per observation) when the node stops. Recording costs a few clock
+reads per observation.
+"""
+
+from __future__ import annotations
+
+import gc
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+# Columns of the recorded array: the observation's timestamp_ns, then wall-clock ns.
+STAGES = ("timestamp_ns", "callback_ns", "step_ns", "stepped_ns", "publish_ns", "done_ns", "gc_ns")
+
+
+def install() -> list[tuple[int, ...]]:
+    """Wrap the fusion node's callback, step and publishing with clock reads; returns the
+    list the rows are appended to."""
+    from space.fusion.step import FusionStep
+    from space.nodes import fusion
+
+    rows: list[tuple[int, ...]] = []
+    local = threading.local()
+    on_observation, publish, step = (
+        fusion.FusionNode.on_observation,
+        fusion.FusionNode._publish,
+        FusionStep.__call__,
+    )
+
+    def timed_observation(self, key: str, payload: bytes) -> None:
+        local.stages = stages = {"callback_ns": time.time_ns(), "gc_ns": 0}
+        on_observation(self, key, payload)
+        if "publish_ns" in stages:
+            stages["done_ns"] = time.time_ns()
+            rows.append(tuple(stages.get(name, 0) for name in STAGES))
+        local.stages = None
+
+    def timed_step(self, observation):
+        stages = getattr(local, "stages", None)
+        if stages is not None:
+            stages["timestamp_ns"] = observation.timestamp_ns
+            stages["step_ns"] = time.time_ns()
+        out = step(self, observation)
+        if stages is not None:
+            stages["stepped_ns"] = time.time_ns()
+        return out
+
+    def timed_publish(self, positions) -> None:
+        stages = getattr(local, "stages", None)
+        if stages is not None and positions:
+            stages["publish_ns"] = time.time_ns()
+        publish(self, positions)
+
+    collecting: dict[int, int] = {}
+
+    def on_gc(phase: str, info: dict) -> None:
+        stages = getattr(local, "stages", None)
+        if stages is None:
+            return
+        if phase == "start":
+            collecting[threading.get_ident()] = time.time_ns()
+        else:
+            began = collecting.pop(threading.get_ident(), None)
+            if began is not None:
+                stages["gc_ns"] += time.time_ns() - began
+
+    fusion.FusionNode.on_observation = timed_observation
+    fusion.FusionNode._publish = timed_publish
+    FusionStep.__call__ = timed_step
+    gc.callbacks.append(on_gc)
+    return rows
+
+
+def main(argv: list[str]) -> int:
+    """Run the fusion node with ``argv[1:]``, then write the stages to ``argv[0]``."""
+    out = Path(argv[0])
+    rows = install()
+    from space.nodes import fusion
+
+    code = fusion._cli(argv[1:])
+    np.save(out, np.array(rows, dtype=np.int64).reshape(-1, len(STAGES)))
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

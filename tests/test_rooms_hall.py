@@ -1,0 +1,103 @@
+"""The hall shipped with the package: 16 cameras, 12 robots; it loads, validates, every robot
+is in view of two or more cameras all along its path, and the fusion bench runs on it."""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from space.apps.bench import fusion as bench
+from space.apps.bench.fusion_latency import decompose
+from space.apps.bench.fusion_synthetic import room_path, synthetic_cameras
+from space.config import EXAMPLE_ROOM, load_room
+from space.fusion.identity import IdentityDecoder
+
+HALL = room_path("hall")
+
+
+def test_the_hall_loads_and_validates() -> None:
+    room = load_room(HALL)
+    assert HALL.parent == EXAMPLE_ROOM.parent and HALL.name == "hall.toml"
+    assert room.size_m == (20.0, 15.0, 4.0)
+    assert len(room.cameras) == 16 and len(room.robots) == 12
+    assert len({c.source.seed for c in room.cameras}) == 16
+    # The example room's scheme: current-level codes, the same two levels for every robot.
+    example = load_room(EXAMPLE_ROOM).robots[0]
+    assert {r.identity_levels_ma for r in room.robots} == {example.identity_levels_ma}
+    codes = [r.identity_code for r in room.robots]
+    assert len(set(codes)) == 12 and {len(c) for c in codes} == {len(example.identity_code)}
+    for a, b in itertools.combinations(codes, 2):
+        assert sum(x != y for x, y in zip(a, b, strict=True)) >= 4
+    IdentityDecoder({r.id: r.identity_code for r in room.robots}, levels=True)
+    ceiling = [c for c in room.cameras if c.source.position_m[2] > 3.85]
+    assert len(ceiling) == 4
+
+
+def test_every_robot_is_seen_by_two_cameras_along_its_path() -> None:
+    room = load_room(HALL)
+    cameras = synthetic_cameras(room)
+    assert cameras is not None and len(cameras) == 16
+    for robot in room.robots:
+        times = np.linspace(0.0, 2 * robot.trajectory.period_s, 400)
+        points = robot.position_m(times)
+        seen = np.zeros(times.size, dtype=int)
+        for camera in cameras.values():
+            _, visible = camera.project(points)
+            facing = (camera.centre_m - points) @ np.asarray(robot.ired_axis) > 0
+            seen += visible & facing
+        assert seen.min() >= 2, f"{robot.id} is seen by {seen.min()} camera(s) at times"
+
+
+def test_the_example_rooms_synthetic_cameras_are_the_corner_cameras() -> None:
+    from space.apps.bench.recorder import synthetic_room_cameras
+
+    room = load_room(EXAMPLE_ROOM)
+    ours, corners = synthetic_cameras(room), synthetic_room_cameras(room)
+    for name, model in corners.items():
+        assert np.allclose(ours[name].pose.R_cam_from_world, model.pose.R_cam_from_world)
+        assert np.allclose(ours[name].centre_m, model.centre_m)
+        assert ours[name].intrinsics.fx == model.intrinsics.fx
+
+
+def test_the_decomposition_adds_up_to_the_latency() -> None:
+    ms = 1_000_000
+    # timestamp, callback, step, stepped, publish, done, gc  (wall ns)
+    stages = np.array(
+        [
+            [1, 10 * ms, 11 * ms, 13 * ms, 13 * ms, 14 * ms, 0],
+            [2, 14 * ms, 15 * ms, 16 * ms, 16 * ms, 17 * ms, ms // 2],
+        ],
+        dtype=np.int64,
+    )
+    # sent, first position put: the second was sent at 12 ms, while the first was fused.
+    firsts = {1: (9 * ms, 13 * ms + ms // 10), 2: (12 * ms, 16 * ms + ms // 2)}
+    out = decompose(stages, firsts)
+    assert out["samples"] == 2
+    parts = ("queued", "transit", "decode", "fuse", "publish")
+    assert out["queued"]["tail_mean_ms"] == pytest.approx(2.0)  # 12 -> 14 ms, the first's end
+    assert out["transit"]["tail_mean_ms"] == pytest.approx(0.0)
+    assert sum(out[p]["tail_mean_ms"] for p in parts) == pytest.approx(out["total"]["tail_mean_ms"])
+    assert out["gc"]["pauses"] == 1 and out["gc"]["tail_mean_ms"] == pytest.approx(0.5)
+    assert decompose(np.zeros((0, 7), dtype=np.int64), {}) == {"samples": 0}
+
+
+@pytest.mark.slow
+def test_the_fusion_bench_runs_in_the_hall(tmp_path: Path) -> None:
+    result = bench.run_fusion_bench(
+        HALL, duration_s=3.0, single_s=0.0, latency_s=2.0, real_s=0.0, repeats=1,
+        workdir=tmp_path,
+    )  # fmt: skip
+    assert (result["room"], result["cameras"], result["robots"]) == ("hall", 16, 12)
+    assert result["synthetic"]["multi_positions"] > 100
+    latency = result["latency"]
+    for leg in ("node", "relay"):
+        assert latency[leg]["samples"] > 50 and latency[leg]["exit_code"] == 0
+    stages = latency["node"]["stages"]
+    assert stages["samples"] > 50
+    for part in ("queued", "transit", "decode", "fuse", "publish"):
+        assert stages[part]["p50_ms"] >= 0
+    text = bench.format_fusion_bench(result)
+    assert "room hall (16 cameras, 12 robots)" in text and "where the node's time goes" in text
