@@ -267,6 +267,10 @@ def format_fusion_bench(result: dict[str, Any]) -> str:
                 r = stages[name]
                 figures = f"{r['p50_ms']:8.3f} {r['p99_ms']:8.3f} {r['tail_mean_ms']:8.3f}"
                 lines.append(f"    {title:58s} {figures}")
+            lines.append(
+                f"    the node's callbacks were running {100 * stages['busy_share']:.0f} % of "
+                "the time (one observation at a time)"
+            )
             g = stages["gc"]
             lines.append(
                 f"    garbage collection inside callbacks: {g['pauses']} pauses, longest "

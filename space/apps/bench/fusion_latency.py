@@ -215,7 +215,8 @@ def decompose(stages: np.ndarray, firsts: dict[int, tuple[int, int]]) -> dict[st
     which the node was still running the callback before it (one observation at a time: the
     node's lock and the interpreter's), ``transit`` the rest. Returns per part p50 and p99
     (ms) and its mean over the observations in the total's top 1 % (where the tail comes
-    from), and the garbage collector's pauses inside callbacks."""
+    from), the garbage collector's pauses inside callbacks and ``busy_share``, the share of
+    the time the node spent in callbacks (what makes an observation wait for another)."""
     if stages.size == 0 or not firsts:
         return {"samples": 0}
     stages = stages[np.argsort(stages[:, 1])]
@@ -236,7 +237,9 @@ def decompose(stages: np.ndarray, firsts: dict[int, tuple[int, int]]) -> dict[st
     }
     total = put - sent
     tail = total >= np.percentile(total, 99)
-    out: dict[str, Any] = {"samples": len(rows)}
+    span_ns = max(int(stages[-1, 5] - stages[0, 1]), 1)
+    busy = float(np.sum(stages[:, 5] - stages[:, 1])) / span_ns
+    out: dict[str, Any] = {"samples": len(rows), "busy_share": busy}
     for name, values in {**parts, "total": total}.items():
         ms = values / 1e6
         out[name] = {

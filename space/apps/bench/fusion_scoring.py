@@ -18,7 +18,7 @@ import numpy as np
 from space.config import RoomConfig
 from space.fusion.dlt import triangulate_dlt
 from space.fusion.errors import FusionError
-from space.fusion.solver import PointObservation, solve_point
+from space.fusion.solver import PointObservation, solve_points, stack_observations
 from space.fusion.step import FusionStep
 from space.geometry import CameraModel
 from space.messages import Observation, Position
@@ -230,6 +230,7 @@ class Scorer:
         pixel and range interpolated to the spot's time between that camera's spots before
         and after it (the cameras are not synchronised, and a robot moves ~4 mm in 9 ms)."""
         by_robot: dict[str, dict[str, list[_Labelled]]] = {}
+        self._pending: list[tuple[np.ndarray, np.ndarray, list]] = []
         for (robot, camera), spots in self._labelled.items():
             by_robot.setdefault(robot, {})[camera] = spots
         for robot, per_camera in by_robot.items():
@@ -253,6 +254,7 @@ class Scorer:
                         self._baseline_point(robot, ref.timestamp_ns, group, gaps)
                     if len(paired) >= 2:
                         self._interpolated_point(robot, ref.timestamp_ns, paired)
+        self._solve_interpolated()
 
     def _baseline_point(self, robot: str, timestamp_ns: int, group, gaps) -> None:
         truth = self.truth_at(timestamp_ns)[robot]
@@ -269,14 +271,29 @@ class Scorer:
         models = [self.cameras[c] for c, _ in group]
         try:
             dlt = triangulate_dlt(models, np.array([s.pixel_px for _, s in group]))
-            solution = solve_point(
-                [PointObservation(self.cameras[c], s.pixel_px, max(s.sigma_px, 1e-3))
-                 for c, s in group]
-            )  # fmt: skip
         except FusionError:
             return
-        self.score.dlt_interp_sq_m2.append(float(np.sum((dlt - truth) ** 2)))
-        self.score.snapshot_sq_m2.append(float(np.sum((solution.position_m - truth) ** 2)))
+        observations = [
+            PointObservation(self.cameras[c], s.pixel_px, max(s.sigma_px, 1e-3)) for c, s in group
+        ]
+        self._pending.append((truth, dlt, observations))
+
+    def _solve_interpolated(self) -> None:
+        """The point solver on every interpolated group at once (``solve_points``: the
+        solutions ``solve_point`` gives one by one); a group it cannot solve is left out of
+        both baselines."""
+        pending, self._pending = self._pending, []
+        if not pending:
+            return
+        cameras = list(self.cameras.values())
+        arrays = stack_observations(cameras, [observations for _, _, observations in pending])
+        solutions = solve_points(cameras, arrays[0], arrays[1])
+        for (truth, dlt, _), position, solved in zip(
+            pending, solutions.position_m, solutions.solved, strict=True
+        ):
+            if solved:
+                self.score.dlt_interp_sq_m2.append(float(np.sum((dlt - truth) ** 2)))
+                self.score.snapshot_sq_m2.append(float(np.sum((position - truth) ** 2)))
 
 
 def _interpolated(times: list[int], spots: list[_Labelled], t: int) -> _Labelled | None:
