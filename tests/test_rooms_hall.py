@@ -101,3 +101,21 @@ def test_the_fusion_bench_runs_in_the_hall(tmp_path: Path) -> None:
         assert stages[part]["p50_ms"] >= 0
     text = bench.format_fusion_bench(result)
     assert "room hall (16 cameras, 12 robots)" in text and "where the node's time goes" in text
+
+
+@pytest.mark.slow
+def test_the_tracker_reads_level_spots_before_new_tracks_renumber_its_rows(tmp_path: Path) -> None:
+    # Ten seconds of the hall's traffic: half a second in, a bracket both takes level spots
+    # for its tracks and prunes a duplicate; the rows were once read after the pruning.
+    from space.apps.bench.fusion_synthetic import synthetic_observations, synthetic_room
+    from space.fusion.step import FusionStep, camera_models, spots_of
+    from space.fusion.tracker import Tracker
+
+    room = synthetic_room(load_room(HALL), tmp_path)
+    cameras = camera_models(room)
+    traffic = synthetic_observations(room, cameras, 10.0, 2024)[:400]
+    step = FusionStep(room, cameras)
+    tracker = Tracker(cameras, step.engine.tracker.config)
+    for _, obs in traffic:
+        tracker.update(obs.camera, obs.timestamp_ns, spots_of(obs, step.levels_ma))
+    assert len(tracker.estimates()) >= 10

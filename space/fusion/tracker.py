@@ -385,9 +385,7 @@ class Tracker:
         else:
             confirmed = tracks.confirmed.tolist()
             result = self._estimates(self.time_ns, [t for t in rows if confirmed[t]])
-        born = self._births(bracket)
-        if born or not all_confirmed:
-            died += self._prune_duplicates()
+        # Rows are this association's: read before births and pruning renumber them.
         levels = ()
         if bracket.level_spots:
             unresolved = bracket.unresolved
@@ -398,6 +396,9 @@ class Tracker:
                 and (entry := bracket.level_spots.get(spot)) is not None
                 and entry[0] == int(tracks.ids[row])
             )
+        born = self._births(bracket)
+        if born or not all_confirmed:
+            died += self._prune_duplicates()
         self.last_association = Association(
             camera_id, timestamp_ns, tuple(seen), expected, tuple(born), tuple(died), levels
         )
