@@ -262,11 +262,11 @@ def format_fusion_bench(result: dict[str, Any]) -> str:
                 "  where the node's time goes (observation published -> first position put; "
                 f"{stages['samples']} observations):"
             )
-            lines.append(f"    {'part':58s}   p50 ms   p99 ms   mean in the top 1 %")
+            lines.append(f"    {'part':48s}   p50 ms   p99 ms   mean in the top 1 %")
             for name, title in (*STAGE_PARTS, ("total", "total")):
                 r = stages[name]
                 figures = f"{r['p50_ms']:8.3f} {r['p99_ms']:8.3f} {r['tail_mean_ms']:8.3f}"
-                lines.append(f"    {title:58s} {figures}")
+                lines.append(f"    {title:48s} {figures}")
             lines.append(
                 f"    the node's callbacks were running {100 * stages['busy_share']:.0f} % of "
                 "the time (one observation at a time)"

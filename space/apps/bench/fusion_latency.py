@@ -198,10 +198,10 @@ def _measure_leg(
 
 # The parts of observation published -> position published, in order (see ``decompose``).
 STAGE_PARTS = (
-    ("queued", "waiting for the previous observation's callback to end"),
-    ("transit", "publisher -> router -> node, to its callback running (Zenoh, wake-up, GIL)"),
+    ("queued", "waiting for the node's previous callback"),
+    ("transit", "Zenoh hop to the node's callback (wake-up, GIL)"),
     ("decode", "decode and checks"),
-    ("fuse", "fusion step (association, update, identity, positions built)"),
+    ("fuse", "fusion step (association, update, identity)"),
     ("publish", "first position encoded and put"),
 )
 
