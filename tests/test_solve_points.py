@@ -152,3 +152,20 @@ def test_unusable_arguments_are_named():
         solve_points(CAMERAS, bad, 0.1)
     with pytest.raises(FusionError, match="loss"):
         solve_points(CAMERAS, pixels, 0.1, loss="square")
+
+
+def test_the_solver_bench_prints_every_figure_beside_its_baselines(capsys) -> None:
+    import json
+
+    from space.apps.cli import main
+
+    argv = ["bench", "solver", "--json", "--points", "40", "--reference-points", "6"]
+    assert main([*argv, "--repeats", "1"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    for key in ("solve_point_us", "solve_points_us", "dlt_us", "dlt_batched_us"):
+        assert result[key] > 0
+    assert result["points"] == 40 and result["not_solved"] == 0
+    assert result["max_difference_m"] <= 1e-9
+    assert result["speedup_over_solve_point"] == pytest.approx(
+        result["solve_point_us"] / result["solve_points_us"]
+    )

@@ -44,6 +44,13 @@ Figures, each beside its baseline from the same run:
   to the position's arrival at this process, one hop through the router further. Beside both
   a relay process that republishes each observation unchanged (the transport's floor).
 
+Rooms: ``--config`` takes a room TOML or a shipped room by name (``fusion_synthetic.ROOMS``):
+``example`` (the default, above) and ``hall`` (``space/rooms/hall.toml``: 20 x 15 x 4 m, 16
+cameras on the walls and the ceiling, 12 robots; synthetic observations only, ``--real-s 0``).
+The latency part's node runs under ``fusion_probe``'s stopwatch, and the bench splits its
+latency into waiting for the node's previous callback, the Zenoh hop, decode, the fusion step
+and the first put (``fusion_latency.decompose``).
+
 Each part is a module of its own: ``fusion_scoring`` (the scorer and its baselines),
 ``fusion_synthetic``, ``fusion_rendered``, ``fusion_throughput`` and ``fusion_latency`` (with
 the relay, which ``--relay`` runs); this one runs them and reports the figures.
