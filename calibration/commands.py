@@ -20,6 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from space.calibfile import CameraCalibration, read_calibration, write_calibration
+from space.calibration.inplace_command import add_inplace_arguments, run_inplace
+from space.calibration.inplace_command import known_distance as _known_distance
 from space.calibration.progress import bar
 from space.errors import CalibrationError
 
@@ -352,19 +354,6 @@ def run_tag_extrinsics(args: argparse.Namespace, room) -> int:
     return 0
 
 
-def _known_distance(args: argparse.Namespace) -> tuple[str, str, float] | None:
-    if args.known_distance is None:
-        return None
-    a, b, metres = args.known_distance
-    try:
-        length = float(metres)
-    except ValueError:
-        raise CalibrationError(f"--known-distance {a} {b} {metres}: not metres") from None
-    if not length > 0:
-        raise CalibrationError(f"--known-distance {a} {b} {metres}: the distance must be > 0")
-    return a, b, length
-
-
 def run_wand_detections(args: argparse.Namespace, room) -> int:
     """``--method wand --detections``: the wand-free method on detections another tool made
     (an MCSC folder, a CSV), scale from the floor marks or a known distance."""
@@ -671,8 +660,7 @@ def add_room_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--sim",
         action="store_true",
-        required=True,
-        help="render every procedure's captures (the only mode)",
+        help="render every procedure's captures (without --in-place: the only mode)",
     )
     p.add_argument("--method", choices=("survey", "wand"), default="survey")
     p.add_argument("--seed", type=int, default=7)
@@ -684,12 +672,17 @@ def add_room_arguments(p: argparse.ArgumentParser) -> None:
         help="folder for the files (default: the paths the config names)",
     )
     p.add_argument("--report", type=Path, default=None, help="folder for PNG reports")  # fmt: skip
+    add_inplace_arguments(p)
 
 
 def run_room(args: argparse.Namespace) -> int:
     from space.calibration.room import calibrate_room_sim
     from space.config import load_room
 
+    if args.in_place:
+        return run_inplace(args)
+    if not args.sim:
+        raise CalibrationError("room: give --sim (a simulated room) or --in-place (a wave)")
     room = load_room(args.config)
     written = calibrate_room_sim(room, args.out, seed=args.seed, work_dir=args.work,
                                  extrinsics=args.method, report_dir=args.report,

@@ -649,6 +649,37 @@ def wand_path(room: RoomConfig, samples: int, rng: np.random.Generator) -> np.nd
     return np.stack([x, y, z], axis=1)
 
 
+def wave_path(room: RoomConfig, samples: int, rng: np.random.Generator, margin_m: float = 0.3):
+    """(samples, 3) m IRED positions of one wave through the whole room: a person walks once
+    round along the walls (``margin_m`` from them), then back and forth across the middle in
+    four lanes, waving the IRED on a pole between 0.15 and 2.25 m; the walls bring the spot
+    to the image's edges, where the falloff bends."""
+    sx, sy, _ = room.size_m
+    m = margin_m
+    corners = np.array([[m, m], [sx - m, m], [sx - m, sy - m], [m, sy - m], [m, m]])
+    along = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(corners, axis=0), axis=1))]
+    first = samples // 2
+    s = np.linspace(0.0, along[-1], first, endpoint=False)
+    walls = np.column_stack(
+        [np.interp(s, along, corners[:, 0]), np.interp(s, along, corners[:, 1])]
+    )
+    lanes = 4
+    u = np.linspace(0.0, lanes, samples - first, endpoint=False)
+    lane, f = np.floor(u), u - np.floor(u)
+    x = m + (sx - 2 * m) * np.where(lane % 2 == 0, f, 1.0 - f)
+    y = m + (sy - 2 * m) * (lane + 0.5) / lanes
+    xy = np.vstack([walls, np.column_stack([x, y])]) + 0.05 * rng.standard_normal((samples, 2))
+    z = 1.2 + 1.05 * np.sin(2 * np.pi * np.arange(samples) / 9.0)
+    return np.column_stack([xy, z + 0.03 * rng.standard_normal(samples)])
+
+
+def current_levels(stops: int, levels_ma: Sequence[float], every: int = 10) -> np.ndarray:
+    """(stops,) drive currents switched through ``levels_ma`` every ``every`` stops, as a
+    person presses the wand's button now and then."""
+    levels = np.asarray(levels_ma, dtype=np.float64)
+    return levels[(np.arange(stops) // every) % levels.size]
+
+
 def floor_marks(room: RoomConfig) -> dict[str, np.ndarray]:
     """Surveyed floor marks for a wand session: four marks near the floor's corners and one
     in the middle, ``{name: (3,) m}``."""
@@ -667,28 +698,32 @@ def render_wand_session(
     current_ma: float = 5.0,
     axis: tuple[float, float, float] = (0.0, 0.0, 1.0),
     camera_ids: Sequence[str] | None = None,
+    currents_ma: Sequence[float] | None = None,
+    stop_s: float = 0.5,
 ) -> FrameFolder:
     """Frame folder (``out_dir``, or memory if None): the IRED at each of ``positions_m`` in
     turn, then on each floor mark of ``marks`` (column ``point`` names it), one bracket per
     position, captured by every camera (or those of ``camera_ids``) with its configured
     bracket. The carried positions are not written: a wand-free session knows only the
-    images and the marks."""
+    images and the marks. ``currents_ma``: the drive current at each carried position (the
+    marks at ``current_ma``); default ``current_ma`` throughout. ``stop_s``: time from one
+    position to the next."""
     chosen = [c for c in room.cameras if camera_ids is None or c.id in camera_ids]
     cams = [room_camera(c, session_seed(seed, i, 4)) for i, c in enumerate(chosen)]
     t_ns = _start_ns(seed, None)
     stops = [("", p) for p in np.asarray(positions_m, dtype=np.float64)]
     stops += [(name, np.asarray(p, dtype=np.float64)) for name, p in (marks or {}).items()]
+    currents = [float(c) for c in currents_ma] if currents_ma is not None else []
+    currents += [current_ma] * (len(stops) - len(currents))
     output = _Output(out_dir, "wand session", ("point",))
     with output as writer:
-        for index, (name, p) in enumerate(stops):
-            emitter = Emitter(p, axis, current_ma, drift_seed=seed)
+        for index, ((name, p), current) in enumerate(zip(stops, currents, strict=True)):
+            emitter = Emitter(p, axis, current, drift_seed=seed)
             for cam, cfg in zip(cams, chosen, strict=True):
                 b = cfg.bracket
                 exposures = (b.reference_exposure_s, *b.exposures_s)
-                _write_bracket(
-                    writer, cam, [emitter], exposures, index, t_ns, current_ma, point=name
-                )
-            t_ns += int(0.5e9)
+                _write_bracket(writer, cam, [emitter], exposures, index, t_ns, current, point=name)
+            t_ns += int(stop_s * 1e9)
     return output.folder()
 
 
