@@ -11,6 +11,7 @@ pan-tilt sweep.
 
 from __future__ import annotations
 
+import math
 import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -23,6 +24,7 @@ from space.calibration.emitter import EmitterFile, write_emitter
 from space.calibration.inplace import InPlaceResult, calibrate_in_place
 from space.calibration.inplace_report import inplace_png
 from space.calibration.intrinsics import calibrate_intrinsics
+from space.calibration.observe import SpotObservation
 from space.calibration.response import estimate_from_folder
 from space.calibration.room import (
     BOARD,
@@ -39,6 +41,7 @@ from space.calibration.sim_sessions import (
     floor_marks,
     profile_of,
     render_board_views,
+    render_wand_chunks,
     render_wand_session,
     session_seed,
     wave_path,
@@ -72,25 +75,7 @@ def _reference_exposure_s(folder: FrameFolder) -> float:
     return float(min(r.exposure_s for r in folder.records))
 
 
-def fit_room_in_place(
-    room: RoomConfig,
-    folder: FrameFolder,
-    calibs: Mapping[str, CameraCalibration],
-    marks: Mapping[str, np.ndarray],
-    *,
-    out_dir: Path | None = None,
-    emitter_path: Path | None = None,
-    emitter: EmitterPattern = SIM_EMITTER,
-    scale: str = "floor",
-    known_distance: tuple[str, str, float] | None = None,
-    ired_axis: Sequence[float] = (0.0, 0.0, 1.0),
-    report_dir: Path | None = None,
-    emitter_name: str = "",
-) -> InPlaceRun:
-    """Fit a wave ``folder`` in place and write each camera's complete file (to ``out_dir``
-    or the config's paths) and the emitter file (``emitter_path``, default beside the first
-    file). ``calibs``: every camera's calibration with ``[response]`` and ``[intrinsics]``
-    (its measurement settings are those the slopes are measured with)."""
+def _check_basics(room: RoomConfig, calibs: Mapping[str, CameraCalibration]) -> None:
     for c in room.camera_ids:
         if c not in calibs:
             raise CalibrationError(f"in-place: no calibration for camera {c}")
@@ -100,13 +85,50 @@ def fit_room_in_place(
                 f"{room.camera(c).calibration}: no [intrinsics] section; run space calibrate "
                 "intrinsics for this camera first"
             )
+
+
+def fit_room_in_place(
+    room: RoomConfig,
+    folder: FrameFolder,
+    calibs: Mapping[str, CameraCalibration],
+    marks: Mapping[str, np.ndarray],
+    **kwargs,
+) -> InPlaceRun:
+    """Fit a wave ``folder`` in place (:func:`fit_observations`, whose keywords it takes):
+    its spots measured with each camera's response and measurement settings."""
+    _check_basics(room, calibs)
     observations, _ = observe_cameras(folder, calibs)
+    t_r = _reference_exposure_s(folder)
+    return fit_observations(room, observations, calibs, marks, reference_exposure_s=t_r, **kwargs)
+
+
+def fit_observations(
+    room: RoomConfig,
+    observations: Sequence[SpotObservation],
+    calibs: Mapping[str, CameraCalibration],
+    marks: Mapping[str, np.ndarray],
+    *,
+    reference_exposure_s: float,
+    out_dir: Path | None = None,
+    emitter_path: Path | None = None,
+    emitter: EmitterPattern = SIM_EMITTER,
+    scale: str = "floor",
+    known_distance: tuple[str, str, float] | None = None,
+    ired_axis: Sequence[float] = (0.0, 0.0, 1.0),
+    report_dir: Path | None = None,
+    emitter_name: str = "",
+) -> InPlaceRun:
+    """Fit a wave's observations in place and write each camera's complete file (to
+    ``out_dir`` or the config's paths) and the emitter file (``emitter_path``, default beside
+    the first file). ``calibs``: every camera's calibration with ``[response]`` and
+    ``[intrinsics]`` (its measurement settings are those the slopes were measured with)."""
+    _check_basics(room, calibs)
     cameras = {
         c: WandCamera.from_info(k.intrinsics, None, None, k.intrinsics_info)
         for c, k in calibs.items()
     }
     result = calibrate_in_place(
-        observations, cameras, marks, reference_exposure_s=_reference_exposure_s(folder),
+        observations, cameras, marks, reference_exposure_s=reference_exposure_s,
         emitter=emitter, scale=scale, known_distance=known_distance, ired_axis=ired_axis,
     )  # fmt: skip
     paths = _out_paths(room, out_dir)
@@ -184,12 +206,19 @@ def render_wave(
 ) -> FrameFolder:
     """A simulated wave: :func:`~space.calibration.sim_sessions.wave_path`, one position per
     ``stop_s``, the current switched through ``levels_ma`` every 5 s, then the floor marks."""
+    return render_wand_session(room, out_dir, **_wave_arguments(room, seed, positions, levels_ma,
+                                                                stop_s))  # fmt: skip
+
+
+def _wave_arguments(room, seed, positions, levels_ma, stop_s) -> dict:
     rng = np.random.default_rng([seed, 0xA7E])
-    return render_wand_session(
-        room, out_dir, wave_path(room, positions, rng), marks=floor_marks(room),
-        seed=seed + WAVE_SEED_OFFSET, stop_s=stop_s,
-        currents_ma=current_levels(positions, levels_ma, every=max(round(5.0 / stop_s), 1)),
-    )  # fmt: skip
+    return {
+        "positions_m": wave_path(room, positions, rng),
+        "marks": floor_marks(room),
+        "seed": seed + WAVE_SEED_OFFSET,
+        "stop_s": stop_s,
+        "currents_ma": current_levels(positions, levels_ma, every=max(round(5.0 / stop_s), 1)),
+    }
 
 
 def calibrate_room_in_place_sim(
@@ -216,8 +245,37 @@ def calibrate_room_in_place_sim(
             else sim_camera_basics(room, work, seed=seed, keep=keep, progress=progress)
         )
         progress(f"room: a wave of {positions} positions")
-        folder = render_wave(room, work / "wave" if keep else None, seed=seed,
-                             positions=positions, levels_ma=levels_ma)  # fmt: skip
+        if keep:
+            folder = render_wave(room, work / "wave", seed=seed, positions=positions,
+                                 levels_ma=levels_ma)  # fmt: skip
+            progress("room: fitting in place")
+            return fit_room_in_place(room, folder, calibs, floor_marks(room), out_dir=out_dir,
+                                     report_dir=report_dir)  # fmt: skip
+        observations, reference_s = observe_wave_sim(
+            room, calibs, seed=seed, positions=positions, levels_ma=levels_ma
+        )
         progress("room: fitting in place")
-        return fit_room_in_place(room, folder, calibs, floor_marks(room), out_dir=out_dir,
-                                 report_dir=report_dir)  # fmt: skip
+        return fit_observations(room, observations, calibs, floor_marks(room),
+                                reference_exposure_s=reference_s, out_dir=out_dir,
+                                report_dir=report_dir)  # fmt: skip
+
+
+def observe_wave_sim(
+    room: RoomConfig,
+    calibs: Mapping[str, CameraCalibration],
+    *,
+    seed: int,
+    positions: int = WAVE_POSITIONS,
+    levels_ma: Sequence[float] = WAVE_LEVELS_MA,
+    stop_s: float = WAVE_STOP_S,
+) -> tuple[list[SpotObservation], float]:
+    """The spots of a simulated wave (as :func:`render_wave` renders it), rendered and
+    measured a chunk at a time so its frames are never all in memory; and t_r."""
+    _check_basics(room, calibs)
+    observations: list[SpotObservation] = []
+    reference_s = math.inf
+    for folder in render_wand_chunks(room, **_wave_arguments(room, seed, positions, levels_ma,
+                                                             stop_s)):  # fmt: skip
+        observations += observe_cameras(folder, calibs)[0]
+        reference_s = min(reference_s, _reference_exposure_s(folder))
+    return observations, reference_s

@@ -26,7 +26,7 @@ from __future__ import annotations
 import csv
 import functools
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -708,6 +708,55 @@ def render_wand_session(
     images and the marks. ``currents_ma``: the drive current at each carried position (the
     marks at ``current_ma``); default ``current_ma`` throughout. ``stop_s``: time from one
     position to the next."""
+    output = _Output(out_dir, "wand session", ("point",))
+    with output as writer:
+        for _ in _wand_stops(room, positions_m, lambda: writer, marks=marks, seed=seed,
+                             current_ma=current_ma, axis=axis, camera_ids=camera_ids,
+                             currents_ma=currents_ma, stop_s=stop_s):  # fmt: skip
+            pass
+    return output.folder()
+
+
+def render_wand_chunks(
+    room: RoomConfig, positions_m: np.ndarray, *, chunk: int = 50, **kwargs
+) -> Iterator[FrameFolder]:
+    """:func:`render_wand_session` in memory, ``chunk`` positions at a time (the same session:
+    one noise stream per camera, one clock, brackets numbered through): a long wave's frames
+    never all in memory at once. Keyword arguments as :func:`render_wand_session`'s."""
+    writers: list[MemoryFolderWriter] = []
+
+    def fresh() -> MemoryFolderWriter:
+        writers.append(MemoryFolderWriter("wand session", ("point",)))
+        return writers[-1]
+
+    fresh()
+    pending = 0
+    for _ in _wand_stops(room, positions_m, lambda: writers[-1], **kwargs):
+        pending += 1
+        if pending == chunk:
+            yield writers[-1].folder()
+            writers[:] = []
+            fresh()
+            pending = 0
+    if pending:
+        yield writers[-1].folder()
+
+
+def _wand_stops(
+    room: RoomConfig,
+    positions_m: np.ndarray,
+    writer_of,
+    *,
+    marks: dict[str, np.ndarray] | None = None,
+    seed: int = 0,
+    current_ma: float = 5.0,
+    axis: tuple[float, float, float] = (0.0, 0.0, 1.0),
+    camera_ids: Sequence[str] | None = None,
+    currents_ma: Sequence[float] | None = None,
+    stop_s: float = 0.5,
+) -> Iterator[int]:
+    """Render a wand session stop by stop into ``writer_of()`` (asked at every stop),
+    yielding each stop's index once it is written."""
     chosen = [c for c in room.cameras if camera_ids is None or c.id in camera_ids]
     cams = [room_camera(c, session_seed(seed, i, 4)) for i, c in enumerate(chosen)]
     t_ns = _start_ns(seed, None)
@@ -715,16 +764,15 @@ def render_wand_session(
     stops += [(name, np.asarray(p, dtype=np.float64)) for name, p in (marks or {}).items()]
     currents = [float(c) for c in currents_ma] if currents_ma is not None else []
     currents += [current_ma] * (len(stops) - len(currents))
-    output = _Output(out_dir, "wand session", ("point",))
-    with output as writer:
-        for index, ((name, p), current) in enumerate(zip(stops, currents, strict=True)):
-            emitter = Emitter(p, axis, current, drift_seed=seed)
-            for cam, cfg in zip(cams, chosen, strict=True):
-                b = cfg.bracket
-                exposures = (b.reference_exposure_s, *b.exposures_s)
-                _write_bracket(writer, cam, [emitter], exposures, index, t_ns, current, point=name)
-            t_ns += int(stop_s * 1e9)
-    return output.folder()
+    for index, ((name, p), current) in enumerate(zip(stops, currents, strict=True)):
+        emitter = Emitter(p, axis, current, drift_seed=seed)
+        writer = writer_of()
+        for cam, cfg in zip(cams, chosen, strict=True):
+            b = cfg.bracket
+            exposures = (b.reference_exposure_s, *b.exposures_s)
+            _write_bracket(writer, cam, [emitter], exposures, index, t_ns, current, point=name)
+        t_ns += int(stop_s * 1e9)
+        yield index
 
 
 def profile_of(cam: CameraConfig) -> str:

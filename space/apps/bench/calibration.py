@@ -6,6 +6,10 @@ with their own seeds), then compares every file with the truth that only this be
 length and principal point, camera centres and orientations, the falloff V(θc) at several
 angles, and the room check's agreement figures. CPU seconds are reported for the calibration.
 
+``python -m space.apps.bench.calibration --in-place [--json]``: the room calibrated from one
+wand wave beside the bench-and-sweep path, on the same rendered frames
+(:mod:`space.apps.bench.calibration_inplace`).
+
 ``python -m space.apps.bench.calibration --fused [--real-s S] [--json]``: the fused 3D error of
 the room with calibrated parameters against its error with the true ones. The same rendered
 frames (every camera for ``real_s``, then each alone for ``single_s``) go through two camera
@@ -443,7 +447,22 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--each-s", type=float, default=2.0, help="per parked scene (--fused)")
     parser.add_argument("--workers", type=int, default=1, help="rendering processes (--fused)")
     parser.add_argument("--workdir", type=Path, default=None, help="keep files here (--fused)")
+    parser.add_argument(
+        "--in-place", action="store_true", help="the room calibrated from one wave, beside"
+    )
+    parser.add_argument("--positions", type=int, default=None, help="wave positions (--in-place)")
+    parser.add_argument("--places", type=int, default=8, help="field places per camera")
     args = parser.parse_args(argv)
+    if args.in_place:
+        from space.apps.bench.calibration_inplace import format_inplace, run_inplace_bench
+
+        extra = {} if args.positions is None else {"positions": args.positions}
+        result = run_inplace_bench(
+            seed=args.seed, places=args.places, fused_s=args.real_s, workers=args.workers,
+            workdir=args.workdir, **extra,
+        )  # fmt: skip
+        print(json.dumps(result, default=float) if args.json else format_inplace(result))
+        return
     if args.fused:
         result = run_fused_bench(
             args.config, real_s=args.real_s, single_s=args.single_s,

@@ -1,0 +1,202 @@
+"""The room calibrated in place from one wand wave: radiometry, falloff and the emitter's
+pattern fitted from the sightings' triangulated distances and angles, against the
+simulator's truth; and waves that cannot work, each refused in one line with exit status 2.
+
+The accuracy test fits a rendered wave with each camera's response and intrinsics from the
+shared calibrated room (other sessions); the bad-input tests need only files a wave can be
+measured with, so they carry the simulated lens's own response and intrinsics (what the
+error says does not depend on them).
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from space.apps.cli import main as cli_main
+from space.calibfile import CameraCalibration, read_calibration, write_calibration
+from space.calibration.emitter import read_emitter
+from space.calibration.inplace import Sightings, _check_spread
+from space.calibration.inplace_room import fit_observations, fit_room_in_place, observe_wave_sim
+from space.calibration.room import ROOM_SETTINGS, pose_errors
+from space.calibration.sim_sessions import (
+    floor_marks,
+    render_wand_session,
+    true_pose,
+    wave_path,
+    write_survey,
+)
+from space.calibration.truthfiles import true_falloff
+from space.config import load_room
+from space.errors import CalibrationError
+from space.sim import SimCamera
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "deploy" / "room.example.toml"
+
+
+def _room_copy(folder: Path):
+    folder.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(EXAMPLE, folder / "room.toml")
+    return load_room(folder / "room.toml")
+
+
+# ------------------------------------------------------------------------------ accuracy
+
+
+@pytest.fixture(scope="module")
+def inplace(room_calibration, tmp_path_factory):
+    """A 300-position wave (one every 0.5 s, 5 and 3 mA) fitted in place with the calibrated
+    room's responses and intrinsics."""
+    root = tmp_path_factory.mktemp("inplace")
+    room = _room_copy(root)
+    basics = {}
+    for cam in room_calibration.cameras:
+        c = read_calibration(cam.calibration)
+        basics[cam.id] = CameraCalibration(
+            camera=cam.id, response=c.response, settings=c.settings, intrinsics=c.intrinsics,
+            intrinsics_info=c.intrinsics_info,
+        )  # fmt: skip
+    observations, t_r = observe_wave_sim(room, basics, seed=31, positions=300, stop_s=0.5)
+    run = fit_observations(room, observations, basics, floor_marks(room),
+                           reference_exposure_s=t_r, report_dir=root / "report")  # fmt: skip
+    return room, run
+
+
+@pytest.mark.slow
+def test_the_wave_gives_the_emitter_falloff_and_ranges(inplace):
+    room, run = inplace
+    r = run.result
+    print(f"m = {r.emitter.m:.4f} ± {r.sigma_m:.4f}, {run.sightings} sightings")
+    assert r.emitter.m == pytest.approx(1.0, abs=0.02)  # the simulated IRED's cos θe
+    truth = SimCamera("room", 5)
+    for cam in room.cameras:
+        c = r.cameras[cam.id]
+        rms = float(np.sqrt(np.mean(c.range_residual_rel**2)))
+        falloff = c.falloff.falloff
+        errors = {
+            a: float(falloff(math.radians(a)) / true_falloff(truth, np.radians([a]))[0] - 1)
+            for a in (10, 20, 30, 40)
+        }
+        print(
+            cam.id,
+            f"ranges {100 * rms:.2f} % rms",
+            {a: f"{100 * e:+.2f} %" for a, e in errors.items()},
+        )
+        assert rms < 0.02
+        assert c.currents_ma == (3.0, 5.0)
+        assert all(abs(e) < 0.015 for e in errors.values()), cam.id
+        centre_m, angle_deg = pose_errors(r.geometry.poses[cam.id].pose, true_pose(cam))
+        assert centre_m < 0.005 and angle_deg < 0.05
+
+
+@pytest.mark.slow
+def test_the_files_hold_everything_the_nodes_need(inplace):
+    room, run = inplace
+    for cam in room.cameras:
+        calib = read_calibration(run.written[cam.id])
+        assert calib.radiometric is not None and calib.falloff is not None
+        assert calib.extrinsics is not None and calib.intrinsics is not None
+        assert calib.settings == ROOM_SETTINGS
+        assert calib.radiometric_info["method"].startswith("in place")
+        assert calib.radiometric_info["currents_ma"] == [3.0, 5.0]
+        assert np.all(np.linalg.eigvalsh(calib.radiometric.covariance) > 0)
+    emitter = read_emitter(run.emitter_path)
+    assert emitter.source == "calibrated" and emitter.pattern.m == pytest.approx(1.0, abs=0.02)
+    assert all(p.stat().st_size > 0 for p in run.reports)
+
+
+# ------------------------------------------------------------------------------ bad input
+
+
+@pytest.fixture(scope="module")
+def lens_room(tmp_path_factory):
+    """The example room with files holding the simulated lens's own response and intrinsics
+    and the room's measurement settings: enough to measure a wave."""
+    root = tmp_path_factory.mktemp("inplace-bad")
+    room = _room_copy(root)
+    truth = SimCamera("room", 5)
+    for cam in room.cameras:
+        write_calibration(cam.calibration, CameraCalibration(
+            camera=cam.id, response=truth.true_inverse_response(), settings=ROOM_SETTINGS,
+            intrinsics=truth.true_intrinsics,
+        ))  # fmt: skip
+    return room
+
+
+def _wave(room, folder: Path, positions: int, **kwargs) -> Path:
+    """A short wave written as a frame folder with its survey (full frames: keep it short)."""
+    rng = np.random.default_rng(5)
+    marks = floor_marks(room)
+    path = wave_path(room, positions, rng)
+    render_wand_session(room, folder, path, marks=marks, seed=41, **kwargs)
+    write_survey(folder / "survey.csv", np.array(list(marks.values())), list(marks))
+    return folder
+
+
+def _run(room, frames: Path, capsys) -> tuple[int, str]:
+    code = cli_main(["calibrate", "room", "--in-place", "--config", str(room.path),
+                     "--frames", str(frames)])  # fmt: skip
+    return code, capsys.readouterr().err
+
+
+def test_a_wave_no_two_cameras_saw_at_once_is_refused(lens_room, tmp_path, capsys):
+    frames = _wave(lens_room, tmp_path / "wave", 4, camera_ids=["cam0"])
+    code, err = _run(lens_room, frames, capsys)
+    assert code == 2
+    line = err.strip().splitlines()[-1]
+    assert "two cameras at once" in line and "views overlap" in line
+
+
+def test_a_wave_at_one_current_says_k1_and_k3_cannot_be_separated(lens_room):
+    """(In memory: the command's way to this line is the test above's.)"""
+    marks = floor_marks(lens_room)
+    path = wave_path(lens_room, 12, np.random.default_rng(6))
+    folder = render_wand_session(lens_room, None, path, marks=marks, seed=42)  # 5 mA throughout
+    calibs = {c.id: read_calibration(c.calibration) for c in lens_room.cameras}
+    with pytest.raises(CalibrationError) as info:
+        fit_room_in_place(lens_room, folder, calibs, marks)
+    line = str(info.value)
+    assert "one drive current (5 mA)" in line and "k1 and k3" in line and "\n" not in line
+    assert "switch the IRED between two or three currents" in line
+
+
+def _sightings(distance_m, theta_c_deg, theta_e_deg, current_ma=(3.0, 5.0), n=60):
+    """Sightings of one camera spread over the given ranges (each a (low, high) pair)."""
+    t = np.linspace(0.0, 1.0, n)
+
+    def spread(lo_hi):
+        return lo_hi[0] + (lo_hi[1] - lo_hi[0]) * t
+
+    return Sightings(
+        cameras=("cam0",), camera=np.zeros(n, dtype=int), slope=np.ones(n),
+        sigma_slope=np.full(n, 0.01), current_ma=np.resize(np.asarray(current_ma), n),
+        distance_m=spread(distance_m), theta_c_rad=np.radians(spread(theta_c_deg)),
+        theta_e_rad=np.radians(spread(theta_e_deg)), bracket=np.arange(n),
+    )  # fmt: skip
+
+
+def test_a_good_spread_passes():
+    _check_spread(_sightings((1.5, 6.0), (1.0, 45.0), (25.0, 75.0)))
+
+
+@pytest.mark.parametrize(
+    ("args", "words"),
+    [
+        (((3.1, 3.4), (1.0, 45.0), (25.0, 75.0)), "between 3.10 and 3.40 m; carry it nearer"),
+        (((1.5, 6.0), (1.0, 20.0), (25.0, 75.0)), "θc 1°–20° only; its falloff needs"),
+        (((1.5, 6.0), (1.0, 45.0), (50.0, 60.0)), r"θe 50°–60° only; P\(θe\) needs a spread"),
+    ],
+)
+def test_too_narrow_a_spread_names_what_is_missing(args, words):
+    with pytest.raises(CalibrationError, match=words) as info:
+        _check_spread(_sightings(*args))
+    assert "\n" not in str(info.value)
+
+
+def test_a_camera_at_one_current_only_is_named():
+    with pytest.raises(CalibrationError, match="camera cam0 saw the IRED at one drive current"):
+        _check_spread(_sightings((1.5, 6.0), (1.0, 45.0), (25.0, 75.0), current_ma=(5.0,)))
