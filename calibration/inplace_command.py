@@ -141,5 +141,5 @@ def _summary(run, cpu_s: float, say) -> int:
             f"{np.degrees(c.theta_c_max_rad):.0f}° -> {path}")  # fmt: skip
     for report in run.reports:
         say(f"  report: {report}")
-    say(f"  fitted in {cpu_s:.0f} s CPU")
+    say(f"  {cpu_s:.0f} s CPU in all, the fit {run.fit_cpu_s:.0f} s")
     return 0

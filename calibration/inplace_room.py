@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import tempfile
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -54,7 +55,7 @@ from space.offaxis import EmitterPattern
 from space.sim.sessions import render_response_stack
 
 WAVE_POSITIONS = 1500  # every bracket of 10 brackets/s: a 2.5 minute wave
-WAVE_STOP_S = 0.1
+WAVE_S = 150.0  # how long the person waves
 WAVE_LEVELS_MA = (5.0, 3.0)
 WAVE_SEED_OFFSET = 900  # the wave's noise differs from every other session of the same seed
 EMITTER_FILE = "emitter.toml"
@@ -69,6 +70,7 @@ class InPlaceRun:
     result: InPlaceResult
     sightings: int
     reports: tuple[Path, ...] = ()
+    fit_cpu_s: float = 0.0  # CPU seconds of the fit (bundle adjustments and radiometry)
 
 
 def _reference_exposure_s(folder: FrameFolder) -> float:
@@ -127,10 +129,12 @@ def fit_observations(
         c: WandCamera.from_info(k.intrinsics, None, None, k.intrinsics_info)
         for c, k in calibs.items()
     }
+    start = time.process_time()
     result = calibrate_in_place(
         observations, cameras, marks, reference_exposure_s=reference_exposure_s,
         emitter=emitter, scale=scale, known_distance=known_distance, ired_axis=ired_axis,
     )  # fmt: skip
+    fit_cpu_s = time.process_time() - start
     paths = _out_paths(room, out_dir)
     written = {}
     for cam in room.cameras:
@@ -155,7 +159,8 @@ def fit_observations(
     reports: tuple[Path, ...] = ()
     if report_dir is not None:
         reports = (inplace_png(Path(report_dir) / "inplace_residuals.png", result),)
-    return InPlaceRun(written, Path(epath), result, int(result.sightings.slope.size), reports)
+    sightings = int(result.sightings.slope.size)
+    return InPlaceRun(written, Path(epath), result, sightings, reports, fit_cpu_s)
 
 
 def sim_camera_basics(
@@ -202,15 +207,17 @@ def render_wave(
     seed: int,
     positions: int = WAVE_POSITIONS,
     levels_ma: Sequence[float] = WAVE_LEVELS_MA,
-    stop_s: float = WAVE_STOP_S,
+    stop_s: float | None = None,
 ) -> FrameFolder:
     """A simulated wave: :func:`~space.calibration.sim_sessions.wave_path`, one position per
-    ``stop_s``, the current switched through ``levels_ma`` every 5 s, then the floor marks."""
+    ``stop_s`` (default: the positions spread over :data:`WAVE_S`), the current switched
+    through ``levels_ma`` every 5 s, then the floor marks."""
     return render_wand_session(room, out_dir, **_wave_arguments(room, seed, positions, levels_ma,
                                                                 stop_s))  # fmt: skip
 
 
 def _wave_arguments(room, seed, positions, levels_ma, stop_s) -> dict:
+    stop_s = WAVE_S / positions if stop_s is None else stop_s
     rng = np.random.default_rng([seed, 0xA7E])
     return {
         "positions_m": wave_path(room, positions, rng),
@@ -267,7 +274,7 @@ def observe_wave_sim(
     seed: int,
     positions: int = WAVE_POSITIONS,
     levels_ma: Sequence[float] = WAVE_LEVELS_MA,
-    stop_s: float = WAVE_STOP_S,
+    stop_s: float | None = None,
 ) -> tuple[list[SpotObservation], float]:
     """The spots of a simulated wave (as :func:`render_wave` renders it), rendered and
     measured a chunk at a time so its frames are never all in memory; and t_r."""

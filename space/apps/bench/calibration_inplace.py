@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from space.calibfile import CameraCalibration, read_calibration
-from space.calibration.inplace_room import WAVE_POSITIONS, WAVE_STOP_S
+from space.calibration.inplace_room import WAVE_POSITIONS, WAVE_S
 from space.camera_step import CameraStep
 from space.config import EXAMPLE_ROOM, RoomConfig, load_room
 from space.geometry import Pose
@@ -153,10 +153,11 @@ def run_inplace_bench(
         work = Path(workdir) if workdir is not None else Path(tmp)
         bench = _copy_room(EXAMPLE_ROOM, work / "bench")
         inplace = _copy_room(EXAMPLE_ROOM, work / "inplace")
-        start = time.process_time()
+        bench_cpu_s = None  # files already in the work folder: reused
         if not all(c.calibration.is_file() for c in bench.cameras):
+            start = time.process_time()
             calibrate_room_sim(bench, None, seed=seed)
-        bench_cpu_s = time.process_time() - start
+            bench_cpu_s = time.process_time() - start
         start = time.process_time()
         run = calibrate_room_in_place_sim(
             inplace, None, seed=seed, positions=positions, levels_ma=levels_ma,
@@ -183,13 +184,17 @@ def run_inplace_bench(
         return {
             "wave": {
                 "positions": positions,
-                "minutes": positions * WAVE_STOP_S / 60,
+                "minutes": WAVE_S / 60,
                 "levels_ma": list(levels_ma),
                 "sightings": run.sightings,
             },
             "emitter_m": r.emitter.m,
             "emitter_sigma_m": r.sigma_m,
-            "cpu_s": {"bench_path": bench_cpu_s, "inplace_wave_and_fit": inplace_cpu_s},
+            "cpu_s": {
+                "bench_path": bench_cpu_s,
+                "inplace_wave_and_fit": inplace_cpu_s,
+                "inplace_fit": run.fit_cpu_s,
+            },
             "field": field,
             "ratio_field": field["inplace"]["rms_pct"] / field["bench"]["rms_pct"],
             "falloff_err_pct": falloff,
@@ -201,6 +206,10 @@ def run_inplace_bench(
         }
 
 
+def _seconds(value: float | None) -> str:
+    return "reused from the work folder" if value is None else f"{value:.0f} s"
+
+
 def format_inplace(result: dict[str, Any]) -> str:
     w = result["wave"]
     f = result["field"]
@@ -209,9 +218,10 @@ def format_inplace(result: dict[str, Any]) -> str:
         f"({w['minutes']:.1f} min) at {'/'.join(f'{x:g}' for x in w['levels_ma'])} mA, "
         f"{w['sightings']} sightings; emitter m = {result['emitter_m']:.3f} ± "
         f"{result['emitter_sigma_m']:.3f} (the lens's IRED: 1.000)",
-        f"CPU: bench path {result['cpu_s']['bench_path']:.0f} s (stack, bench, boards, sweep, "
-        f"survey), in place {result['cpu_s']['inplace_wave_and_fit']:.0f} s (wave rendered, "
-        "measured and fitted; stacks and boards shared)",
+        f"CPU: bench path {_seconds(result['cpu_s']['bench_path'])} (stack, bench, boards, "
+        f"sweep, survey), in place {result['cpu_s']['inplace_wave_and_fit']:.0f} s (wave "
+        f"rendered, measured and fitted; stacks and boards shared), of which the fit "
+        f"{result['cpu_s']['inplace_fit']:.0f} s",
         "single camera across the field (IRED facing the camera, 2-6 m, same frames):",
     ]
     for name in ("bench", "inplace"):
