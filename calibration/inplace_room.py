@@ -56,7 +56,6 @@ from space.sim.sessions import render_response_stack
 
 WAVE_POSITIONS = 1500  # every bracket of 10 brackets/s: a 2.5 minute wave
 WAVE_S = 150.0  # how long the person waves
-MARK_HOLD_S = 2.0  # then holds the IRED still on each floor mark
 WAVE_LEVELS_MA = (5.0, 3.0)
 WAVE_SEED_OFFSET = 900  # the wave's noise differs from every other session of the same seed
 EMITTER_FILE = "emitter.toml"
@@ -212,7 +211,7 @@ def render_wave(
 ) -> FrameFolder:
     """A simulated wave: :func:`~space.calibration.sim_sessions.wave_path`, one position per
     ``stop_s`` (default: the positions spread over :data:`WAVE_S`), the current switched
-    through ``levels_ma`` every 5 s, then the floor marks, each held :data:`MARK_HOLD_S`."""
+    through ``levels_ma`` every 5 s, then the floor marks."""
     return render_wand_session(room, out_dir, **_wave_arguments(room, seed, positions, levels_ma,
                                                                 stop_s))  # fmt: skip
 
@@ -225,7 +224,6 @@ def _wave_arguments(room, seed, positions, levels_ma, stop_s) -> dict:
         "marks": floor_marks(room),
         "seed": seed + WAVE_SEED_OFFSET,
         "stop_s": stop_s,
-        "mark_brackets": max(round(MARK_HOLD_S / stop_s), 1),
         "currents_ma": current_levels(positions, levels_ma, every=max(round(5.0 / stop_s), 1)),
     }
 

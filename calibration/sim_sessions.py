@@ -700,7 +700,6 @@ def render_wand_session(
     camera_ids: Sequence[str] | None = None,
     currents_ma: Sequence[float] | None = None,
     stop_s: float = 0.5,
-    mark_brackets: int = 1,
 ) -> FrameFolder:
     """Frame folder (``out_dir``, or memory if None): the IRED at each of ``positions_m`` in
     turn, then on each floor mark of ``marks`` (column ``point`` names it), one bracket per
@@ -708,13 +707,12 @@ def render_wand_session(
     bracket. The carried positions are not written: a wand-free session knows only the
     images and the marks. ``currents_ma``: the drive current at each carried position (the
     marks at ``current_ma``); default ``current_ma`` throughout. ``stop_s``: time from one
-    position to the next; ``mark_brackets``: brackets the IRED stays on each mark."""
+    position to the next."""
     output = _Output(out_dir, "wand session", ("point",))
     with output as writer:
         for _ in _wand_stops(room, positions_m, lambda: writer, marks=marks, seed=seed,
                              current_ma=current_ma, axis=axis, camera_ids=camera_ids,
-                             currents_ma=currents_ma, stop_s=stop_s,
-                             mark_brackets=mark_brackets):  # fmt: skip
+                             currents_ma=currents_ma, stop_s=stop_s):  # fmt: skip
             pass
     return output.folder()
 
@@ -756,17 +754,14 @@ def _wand_stops(
     camera_ids: Sequence[str] | None = None,
     currents_ma: Sequence[float] | None = None,
     stop_s: float = 0.5,
-    mark_brackets: int = 1,
 ) -> Iterator[int]:
     """Render a wand session stop by stop into ``writer_of()`` (asked at every stop),
-    yielding each stop's index once it is written; the IRED stays on each floor mark for
-    ``mark_brackets`` brackets."""
+    yielding each stop's index once it is written."""
     chosen = [c for c in room.cameras if camera_ids is None or c.id in camera_ids]
     cams = [room_camera(c, session_seed(seed, i, 4)) for i, c in enumerate(chosen)]
     t_ns = _start_ns(seed, None)
     stops = [("", p) for p in np.asarray(positions_m, dtype=np.float64)]
-    for name, p in (marks or {}).items():
-        stops += [(name, np.asarray(p, dtype=np.float64))] * mark_brackets
+    stops += [(name, np.asarray(p, dtype=np.float64)) for name, p in (marks or {}).items()]
     currents = [float(c) for c in currents_ma] if currents_ma is not None else []
     currents += [current_ma] * (len(stops) - len(currents))
     for index, ((name, p), current) in enumerate(zip(stops, currents, strict=True)):
