@@ -459,7 +459,7 @@ def main(argv: list[str] | None = None) -> None:
         extra = {} if args.positions is None else {"positions": args.positions}
         result = run_inplace_bench(
             seed=args.seed, places=args.places, fused_s=args.real_s, workers=args.workers,
-            workdir=args.workdir, **extra,
+            workdir=args.workdir, falloff_errors=falloff_errors, run_fused=run_fused, **extra,
         )  # fmt: skip
         print(json.dumps(result, default=float) if args.json else format_inplace(result))
         return

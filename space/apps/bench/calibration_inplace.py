@@ -22,6 +22,7 @@ import math
 import shutil
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -143,9 +144,11 @@ def run_inplace_bench(
     fused_s: float = 10.0,
     workers: int = 1,
     workdir: Path | None = None,
+    falloff_errors: Callable[[CameraCalibration], dict[str, float]],
+    run_fused: Callable[..., dict[str, Any]],
 ) -> dict[str, Any]:
-    """Both paths on the example room; the figures of the module notes."""
-    from space.apps.bench.calibration import falloff_errors, run_fused
+    """Both paths on the example room; the figures of the module notes. ``falloff_errors``
+    and ``run_fused``: the calibration bench's own (:mod:`space.apps.bench.calibration`)."""
     from space.calibration.inplace_room import calibrate_room_in_place_sim
     from space.calibration.room import calibrate_room_sim
 
