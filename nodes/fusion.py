@@ -16,9 +16,18 @@ dropped unread: an observation of a hundred spots is some 30 kB), one that does 
 invalid_field, non_finite), from a camera the room does not have (``unknown_camera``), on
 another camera's key (``key_mismatch``) or room (``wrong_room``), stamped further than
 ``max_timestamp_skew_s`` in the past (``stale_timestamp``) or future (``future_timestamp``) of
-the node's clock, too late for the tracker (``late``), or that the step refuses
-(``fusion_error``) is dropped, counted and logged the 1st, 10th, 100th, then every 1000th time
-per reason.
+the node's clock, too late for the tracker (``late``), from a camera whose clock is off by more
+than the tracker's ``max_lag_s`` against the other cameras' (``clock_offset``, estimated by
+:class:`~space.fusion.clock_offsets.ClockOffsets` from when its observations arrive; the
+estimates are in the status), or that the step refuses (``fusion_error``) is dropped, counted
+and logged the 1st, 10th, 100th, then every 1000th time per reason.
+
+Overload: :func:`main` gives the node a bounded input queue (:class:`~space.nodes.inbox.Inbox`,
+``QUEUE_SIZE`` observations) so that the transport's callback only queues and one worker
+thread fuses; when observations come faster than it fuses, the oldest waiting is dropped
+(``overload``), so memory stays flat and no position is older than the queue's few handling
+times. A node made without a queue (``queue_size=0``, as tests on the in-process bus do) fuses
+in the callback itself.
 
 ``space fusion --config ROOM.toml`` runs it (:func:`add_arguments`, :func:`run`); SIGINT and
 SIGTERM stop it cleanly within a second. With ``fusion.realtime_priority`` (or
@@ -40,6 +49,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from space.config import RoomConfig, load_room
+from space.fusion.clock_offsets import ClockOffsets
 from space.fusion.step import FusionStep, camera_models
 from space.geometry import CameraModel
 from space.messages import (
@@ -55,6 +65,7 @@ from space.messages import (
     observations_key,
     position_key,
 )
+from space.nodes.inbox import Inbox
 from space.realtime import check_priority, current_scheduling, use_realtime_priority
 from space.runtime import setup_logging, sparse
 from space.security import add_credentials_argument, session_security
@@ -63,6 +74,7 @@ from space.transport import Closeable, Transport
 
 log = logging.getLogger("space.fusion")
 MAX_OBSERVATION_BYTES = 256 * 1024
+QUEUE_SIZE = 32  # observations: at ~1 ms each, a position waits at most some 30 ms more
 
 
 @dataclass
@@ -82,7 +94,8 @@ class FusionNode:
     ``cameras``: camera id -> calibrated model. ``clock``: the room's clock, against which
     observation timestamps are checked and status messages stamped (wall time by default).
     ``on_positions(observation, positions)`` is called after each fused observation
-    (benches, viewers, tests).
+    (benches, viewers, tests). ``queue_size``: the bounded input queue's length (0: fuse in
+    the transport's callback).
     """
 
     def __init__(
@@ -92,6 +105,7 @@ class FusionNode:
         *,
         clock: Clock | None = None,
         on_positions: Callable[[Observation, list[Position]], None] | None = None,
+        queue_size: int = 0,
     ) -> None:
         self.room = room
         self.params = room.fusion
@@ -101,6 +115,7 @@ class FusionNode:
         self.stats = FusionStats()
         self.skew_ns = round(self.params.max_timestamp_skew_s * 1e9)
         self._lock = threading.RLock()
+        self._count_lock = threading.Lock()
         self._obs_keys = {c.id: observations_key(room.room, c.id) for c in room.cameras}
         self._position_keys: dict[str, str] = {}
         self._latest: dict[str, bytes] = {}
@@ -111,6 +126,11 @@ class FusionNode:
         self._rate_mark = (time.monotonic(), 0, 0)
         self._transport: Transport | None = None
         self._handles: list[Closeable] = []
+        self.clock_offsets = ClockOffsets(stale_ns=round(self.params.camera_timeout_s * 1e9))
+        self._max_offset_s = self.step.engine.tracker.config.max_lag_s
+        self._inbox: Inbox[tuple[str, bytes, int]] | None = None
+        if queue_size > 0:
+            self._inbox = Inbox(queue_size, self._fuse_item, self._overloaded, name="fusion")
 
     # --- wiring ------------------------------------------------------------------------------
 
@@ -127,20 +147,41 @@ class FusionNode:
         handles, self._handles = self._handles, []
         for handle in handles:
             handle.close()
+        if self._inbox is not None:
+            self._inbox.close()
+
+    def idle(self) -> bool:
+        """Nothing waiting in the input queue nor being fused (always, without a queue)."""
+        return self._inbox is None or self._inbox.idle()
 
     # --- observations in, positions out ------------------------------------------------------
 
     def drop(self, reason: str, key: str, detail: object) -> None:
-        """Count and (sparsely) log one dropped message."""
-        with self._lock:
+        """Count and (sparsely) log one dropped message (never waits for the fusing thread)."""
+        with self._count_lock:
             count = self.stats.dropped.get(reason, 0) + 1
             self.stats.dropped[reason] = count
         if sparse(count):
             log.warning("dropped %s on %s: %s (%d so far)", reason, key, detail, count)
 
     def on_observation(self, key: str, payload: bytes) -> None:
-        """The subscriber callback: check, fuse and publish one observation."""
+        """The subscriber callback: queue (or, without a queue, check, fuse and publish) one
+        observation, stamped with the node's clock on arrival."""
         now_ns = self.clock.now_ns()
+        if self._inbox is not None:
+            self._inbox.put((key, payload, now_ns))
+        else:
+            self.fuse(key, payload, now_ns)
+
+    def _overloaded(self, item: tuple[str, bytes, int]) -> None:
+        assert self._inbox is not None
+        self.drop("overload", item[0], f"input queue full ({self._inbox.capacity}), oldest dropped")
+
+    def _fuse_item(self, item: tuple[str, bytes, int]) -> None:
+        self.fuse(*item)
+
+    def fuse(self, key: str, payload: bytes, now_ns: int) -> None:
+        """Check, fuse and publish one observation heard at ``now_ns`` (the node's clock)."""
         if len(payload) > MAX_OBSERVATION_BYTES:
             self.drop("too_large", key, f"{len(payload)} bytes")
             return
@@ -163,6 +204,12 @@ class FusionNode:
         if abs(skew_ns) > self.skew_ns:
             reason = "stale_timestamp" if skew_ns < 0 else "future_timestamp"
             self.drop(reason, key, f"timestamp {skew_ns / 1e9:+.3f} s from the node's clock")
+            return
+        self.clock_offsets.add(obs.camera, now_ns, obs.timestamp_ns)
+        offset_s = self.clock_offsets.offset_s(obs.camera, now_ns)
+        if offset_s is not None and abs(offset_s) > self._max_offset_s:
+            self.drop("clock_offset", key, f"camera {obs.camera}'s clock {offset_s:+.3f} s off "
+                      "the other cameras'")  # fmt: skip
             return
         with self._lock:
             self._last_heard_ns[obs.camera] = now_ns
@@ -239,8 +286,10 @@ class FusionNode:
             heard = dict(self._last_heard_ns)
             captured = dict(self._last_capture_ns)
             observations = self.stats.observations - mark_obs
-            dropped = dict(self.stats.dropped)
+            with self._count_lock:
+                dropped = dict(self.stats.dropped)
             positions = self.stats.positions - mark_pos
+            offsets = self.clock_offsets.offsets_s(now_ns)
         missing = tuple(
             cam.id
             for cam in self.room.cameras
@@ -255,6 +304,8 @@ class FusionNode:
             dropped=dropped,
             cameras=captured,
             missing_cameras=missing,
+            clock_offsets_s={c: round(o, 4) for c, o in offsets.items()},
+            queued=0 if self._inbox is None else len(self._inbox),
         )
 
     def publish_status(self) -> FusionStatus:
@@ -277,15 +328,18 @@ def main(
     clock: Clock | None = None,
     status_period_s: float | None = None,
     on_ready: Callable[[FusionNode], None] | None = None,
+    queue_size: int = QUEUE_SIZE,
 ) -> FusionStats:
     """Run the fusion node of ``room`` on ``transport`` until ``stop_event`` is set; returns
     its counters.
 
     ``cameras`` defaults to the models in the cameras' calibration files. ``clock``: the
     room's clock (wall time by default). ``status_period_s`` defaults to the room's
-    ``fusion.status_period_s``. ``on_ready(node)`` is called once subscribed.
+    ``fusion.status_period_s``. ``on_ready(node)`` is called once subscribed. ``queue_size``:
+    the bounded input queue's length (0: fuse in the transport's callback).
     """
-    node = FusionNode(room, camera_models(room) if cameras is None else cameras, clock=clock)
+    models = camera_models(room) if cameras is None else cameras
+    node = FusionNode(room, models, clock=clock, queue_size=queue_size)
     stop = stop_event or threading.Event()
     period_s = status_period_s or room.fusion.status_period_s
     node.start(transport)

@@ -575,6 +575,8 @@ class FusionStatus(_Validated):
     dropped: Mapping[str, int]
     cameras: Mapping[str, int]
     missing_cameras: tuple[str, ...]
+    clock_offsets_s: Mapping[str, float] | None = None
+    queued: int = 0
     schema: str = field(default="space.fusion_status/1", init=False)
 
     _description: ClassVar[str] = (
@@ -591,6 +593,13 @@ class FusionStatus(_Validated):
         ),
         "cameras": "Per camera id, timestamp_ns of its last observation.",
         "missing_cameras": "Configured cameras silent for longer than the camera timeout.",
+        "clock_offsets_s": (
+            "Per camera id, its clock's offset estimated from its observations against the "
+            "others' (s, positive: ahead of the node's clock); observations of a camera off by "
+            "more than the tracker's max_lag_s are dropped as clock_offset. Optional (null: "
+            "not given)."
+        ),
+        "queued": "Observations waiting in the node's bounded input queue. Optional (0).",
     }
     _checks: ClassVar[dict[str, _Check]] = {
         "room": _id,
@@ -601,6 +610,8 @@ class FusionStatus(_Validated):
         "dropped": _count_map,
         "cameras": _count_map,
         "missing_cameras": _list(_id),
+        "clock_offsets_s": _optional(validate.mapping(_float, "an object of seconds")),
+        "queued": _uint,
     }
 
 
