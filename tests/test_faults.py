@@ -4,8 +4,11 @@ comes back by itself from a camera node, the router and the fusion node killed, 
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
+import math
 import random
+import threading
 from pathlib import Path
 
 import pytest
@@ -16,13 +19,18 @@ from space.apps.bench.faults import (
     garbage_payloads,
     run_faults,
     sent_and_heard,
+    wait_until,
 )
-from space.apps.bench.recorder import write_synthetic_room
+from space.apps.bench.faults_load import SYNTHETIC_START_S, LoadOptions, run_load
+from space.apps.bench.recorder import synthetic_traffic, write_synthetic_room
 from space.config import EXAMPLE_ROOM, load_room
+from space.fusion.clock_offsets import ClockOffsets
 from space.fusion.step import camera_models
-from space.messages import MessageError, decode, observations_key
-from space.nodes.fusion import FusionNode
+from space.messages import MessageError, Position, decode, encode, observations_key
+from space.nodes.fusion import QUEUE_SIZE, FusionNode
+from space.nodes.inbox import Inbox
 from space.nodes.recorder import Recorder
+from space.sources.clock import SimulatedClock
 from space.transport import LocalBus
 from space.viz import Recording, Sinks, read_raw, scene_from_room
 from space.viz.logger import BAD_KEEP_BYTES
@@ -144,3 +152,139 @@ def test_the_recorder_queue_is_bounded_in_bytes_and_counts_what_it_drops(
         recorder._on_sample(key, b"x" * 300_000)
     assert recorder.stats.dropped == 7 and recorder._queue.qsize() == 3
     recording.close()
+
+
+# ----------------------------------------------------------------------------- overload
+
+
+def test_the_inbox_is_bounded_drops_the_oldest_first_and_keeps_the_order() -> None:
+    gate = threading.Event()
+    handled: list[int] = []
+    dropped: list[int] = []
+
+    def handle(item: int) -> None:
+        gate.wait(10)
+        handled.append(item)
+
+    inbox = Inbox(3, handle, dropped.append)
+    for item in range(10):
+        inbox.put(item)  # the worker holds item 0 (or none) until the gate opens
+    assert len(inbox) <= 3 and len(dropped) >= 6
+    gate.set()
+    inbox.close()
+    assert handled == sorted(handled) and handled[-3:] == [7, 8, 9]
+    assert sorted(handled + dropped) == list(range(10))
+    assert inbox.idle()
+
+
+def test_an_overloaded_fusion_node_drops_the_oldest_as_overload_and_says_so_in_status(
+    synthetic_room,
+) -> None:
+    """The fusing thread is held while observations come: the queue stays bounded, what no
+    longer fits is counted, and the rest is fused in order once it goes on."""
+    room = synthetic_room
+    cameras = camera_models(room)
+    traffic = list(synthetic_traffic(room, cameras, duration_s=2.0, seed=3))
+    clock = SimulatedClock(traffic[0][1].timestamp_ns)
+    gate = threading.Event()
+    node = FusionNode(room, cameras, clock=clock, queue_size=8)
+    fuse = node.fuse
+
+    def held(key: str, payload: bytes, now_ns: int) -> None:
+        gate.wait(10)
+        fuse(key, payload, now_ns)
+
+    node.fuse = held  # type: ignore[method-assign]
+    bus = LocalBus()
+    node.start(bus)
+    for key, obs, _ in traffic[:40]:
+        clock.sleep_until(obs.timestamp_ns)
+        bus.publish(key, encode(obs))
+    status = node.status()
+    assert status.queued == 8 and status.dropped["overload"] >= 40 - 8 - 1
+    gate.set()
+    wait_until(node.idle, 30.0)
+    node.stop()
+    assert node.stats.observations + node.stats.dropped["overload"] == 40
+    assert node.stats.observations >= 8 and node.status().queued == 0
+
+
+# ----------------------------------------------------------------------------- clock offsets
+
+
+def test_a_camera_clock_ahead_or_behind_is_estimated_against_the_others() -> None:
+    for cameras in (("a", "b"), ("a", "b", "c", "d")):
+        for offset_ns in (500_000_000, -500_000_000):
+            est = ClockOffsets()
+            for i in range(40):
+                t = 10**12 + i * 40_000_000
+                for j, cam in enumerate(cameras):
+                    latency = 5_000_000 + 1_000_000 * j + (i % 3) * 2_000_000
+                    stamp = t + (offset_ns if cam == "a" else 0)
+                    est.add(cam, t + latency, stamp)
+            offsets = est.offsets_s(10**12 + 40 * 40_000_000)
+            assert offsets["a"] == pytest.approx(offset_ns / 1e9, abs=0.01), (cameras, offset_ns)
+            assert all(abs(o) < 0.01 for c, o in offsets.items() if c != "a")
+
+
+def test_the_same_capture_counts_once_and_a_camera_long_silent_is_left_out() -> None:
+    est = ClockOffsets(min_samples=2, stale_ns=1_000_000_000)
+    for i in range(4):
+        est.add("a", 10 + i, 0)  # one capture heard four times
+    assert est.offset_s("a", 20) is None  # one sample, not four
+    est.add("a", 100, 90)
+    est.add("b", 5_000_000_000 + 100, 5_000_000_000 - 400_000_000)
+    est.add("b", 5_000_000_000 + 200, 5_000_000_000 - 399_999_900)
+    # "a" was last heard 5 s ago: "b" is its own reference, nothing is off
+    assert est.offset_s("b", 5_000_000_200) == 0.0
+
+
+def test_a_camera_clock_half_a_second_ahead_is_reported_and_its_observations_dropped(
+    synthetic_room,
+) -> None:
+    room = synthetic_room
+    cameras = camera_models(room)
+    traffic = list(synthetic_traffic(room, cameras, duration_s=6.0, seed=4))
+    clock = SimulatedClock(traffic[0][1].timestamp_ns)
+    node = FusionNode(room, cameras, clock=clock)
+    bus = LocalBus()
+    node.start(bus)
+    positions: list[Position] = []
+    bus.subscribe("space/demo/robots/*/position", lambda k, p: positions.append(decode(p)))
+    off = room.cameras[0].id
+    for key, obs, _ in traffic:
+        clock.sleep_until(obs.timestamp_ns + 3_000_000)  # 3 ms latency
+        if obs.camera == off:
+            obs = dataclasses.replace(obs, timestamp_ns=obs.timestamp_ns + 500_000_000)
+        bus.publish(key, encode(obs))
+    status = node.status()
+    node.stop()
+    assert status.clock_offsets_s[off] == pytest.approx(0.5, abs=0.01)
+    assert all(abs(o) < 0.01 for c, o in status.clock_offsets_s.items() if c != off)
+    sent_by_it = sum(1 for _, obs, _ in traffic if obs.camera == off)
+    assert status.dropped["clock_offset"] >= sent_by_it - 8  # all but the first few
+    late = positions[len(positions) // 2 :]
+    assert late and all(off not in p.cameras for p in late)
+    assert all(position_error_synthetic(room, p) < 0.01 for p in late if p.identity_bound)
+
+
+def position_error_synthetic(room, pos: Position) -> float:
+    t_s = pos.timestamp_ns / 1e9 - SYNTHETIC_START_S
+    robot = next(r for r in room.robots if r.id == pos.robot)
+    return math.dist(pos.position_m, robot.position_m(t_s))
+
+
+@pytest.mark.slow
+def test_overload_and_a_clock_offset_over_real_processes(tmp_path: Path) -> None:
+    """The bench's synthetic scenarios, short: the node lives, counts what it drops as
+    overload, names the camera whose clock is off and fuses it again once it is right."""
+    opts = LoadOptions(baseline_s=3.0, overload_s=4.0, after_s=3.0, fault_s=4.0)
+    results = {r.name: r for r in run_load(("overload", "clock_offset"), opts, tmp_path)}
+    over, offset = results["overload"], results["clock_offset"]
+    assert over.survived and offset.survived
+    assert over.details["latency_ms_overload"]["n"] > 0
+    assert over.details["max_queued"] <= QUEUE_SIZE
+    assert offset.details["estimated_offset_s"] == pytest.approx(0.5, abs=0.05)
+    assert offset.details["fusion_dropped"].get("clock_offset", 0) > 0
+    assert offset.recover_s is not None
+    assert all("exit status 0" in line for line in over.details["last_lines"].values())

@@ -38,9 +38,13 @@ class ClockOffsets:
         self._delays: dict[str, collections.deque[int]] = {}
         self._median_ns: dict[str, int] = {}
         self._heard_ns: dict[str, int] = {}
+        self._last_ns: dict[str, int] = {}
 
     def add(self, camera: str, received_ns: int, timestamp_ns: int) -> None:
         """One observation of ``camera`` captured at ``timestamp_ns``, heard at ``received_ns``."""
+        if self._last_ns.get(camera) == timestamp_ns:
+            return  # the same capture again: one observation counts once
+        self._last_ns[camera] = timestamp_ns
         delays = self._delays.get(camera)
         if delays is None:
             delays = self._delays[camera] = collections.deque(maxlen=self.window)

@@ -76,7 +76,9 @@ from space.transport import Transport, open_transport
 
 CAMERAS = ("cam0", "cam2")  # opposite corners: each sees every robot
 STARTUP_S = 120.0
-SCENARIOS = ("camera_killed", "router_killed", "fusion_killed", "garbage")
+ROOM_SCENARIOS = ("camera_killed", "router_killed", "fusion_killed", "garbage")
+SYNTHETIC_SCENARIOS = ("overload", "clock_offset")  # space.apps.bench.faults_load
+SCENARIOS = (*ROOM_SCENARIOS, *SYNTHETIC_SCENARIOS)
 
 
 class FaultBenchError(SpaceError):
@@ -302,14 +304,18 @@ class FaultRoom:
 
     # --- the subscriber ----------------------------------------------------------------
 
-    def listen(self) -> None:
+    def listen(self, observations: bool = True) -> None:
+        """Subscribe to positions, the fusion status and (``observations``) observations."""
         transport = self.transport = open_transport(self.room.zenoh)
         room = self.room.room
         self._handles = [
-            transport.subscribe(all_observations_key(room), self.heard.on_observation),
             transport.subscribe(all_positions_key(room), self.heard.on_position),
             transport.subscribe(fusion_status_key(room), self.heard.on_status),
         ]
+        if observations:
+            self._handles.append(
+                transport.subscribe(all_observations_key(room), self.heard.on_observation)
+            )
 
     def start(self) -> None:
         """Router, subscriber, recorder, fusion node, cameras; then until positions flow."""
@@ -382,6 +388,7 @@ class FaultOptions:
     after_s: float = 3.0
     garbage_per_key: int = 100_000
     scenarios: tuple[str, ...] = SCENARIOS
+    load: Any = None  # space.apps.bench.faults_load.LoadOptions (its defaults if None)
 
 
 def _result(
@@ -601,29 +608,41 @@ def run_faults(
     progress: Callable[[str], None] = lambda _: None,
 ) -> dict[str, Any]:
     """Start the room, run the chosen scenarios in turn, stop the room; the report."""
-    unknown = [s for s in opts.scenarios if s not in RUNNERS]
+    unknown = [s for s in opts.scenarios if s not in SCENARIOS]
     if unknown:
-        raise FaultBenchError(f"unknown scenario {unknown[0]!r}; choose from {', '.join(RUNNERS)}")
+        raise FaultBenchError(
+            f"unknown scenario {unknown[0]!r}; choose from {', '.join(SCENARIOS)}"
+        )
+    in_room = [s for s in opts.scenarios if s in ROOM_SCENARIOS]
+    synthetic = tuple(s for s in opts.scenarios if s in SYNTHETIC_SCENARIOS)
+    results: list[ScenarioResult] = []
+    report: dict[str, Any] = {"cameras": [], "recording": {"valid": False}, "last_lines": {}}
     with contextlib.ExitStack() as stack:
         if workdir is None:
             workdir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="faults-")))
-        fr = FaultRoom(room, workdir)
-        results = []
-        progress(f"starting the room: router, recorder, fusion node, {', '.join(fr.camera_ids)}")
-        try:
-            fr.start()
-            for name in opts.scenarios:
-                progress(f"scenario {name}")
-                results.append(RUNNERS[name](fr, opts))
-        finally:
-            last = fr.close()
-        recording = recording_summary(fr.rrd)
+        if in_room:
+            fr = FaultRoom(room, workdir)
+            progress(
+                f"starting the room: router, recorder, fusion node, {', '.join(fr.camera_ids)}"
+            )
+            try:
+                fr.start()
+                for name in in_room:
+                    progress(f"scenario {name}")
+                    results.append(RUNNERS[name](fr, opts))
+            finally:
+                report["last_lines"] = fr.close()
+            report["cameras"] = list(fr.camera_ids)
+            report["recording"] = recording_summary(fr.rrd)
+        if synthetic:
+            from space.apps.bench.faults_load import LoadOptions, run_load
+
+            load = opts.load or LoadOptions()
+            results += run_load(synthetic, load, workdir / "synthetic-room", progress)
     return {
-        "cameras": list(fr.camera_ids),
+        **report,
         "reconnect_s": [room.zenoh.reconnect_initial_s, room.zenoh.reconnect_max_s],
         "scenarios": [r.to_json() for r in results],
-        "recording": recording,
-        "last_lines": last,
     }
 
 
@@ -673,7 +692,8 @@ def format_report(report: dict[str, Any]) -> str:
     for s in report["scenarios"]:
         d = {k: v for k, v in s["details"].items() if k != "processes_alive"}
         lines.append(f"{s['name']}: " + ", ".join(f"{k} {v}" for k, v in d.items()))
-    lines.append(f"recording: {report['recording']}")
+    if report.get("cameras"):
+        lines.append(f"recording: {report['recording']}")
     return "\n".join(lines)
 
 
@@ -698,6 +718,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--garbage", type=int, default=100_000, metavar="N",
                         help="malformed messages per key in the garbage scenario")  # fmt: skip
     parser.add_argument("--down-s", type=float, default=3.0, help="how long a node stays down")
+    parser.add_argument("--overload-s", type=float, default=30.0,
+                        help="how long the overload scenario lasts (s)")  # fmt: skip
+    parser.add_argument("--factor", type=int, default=10,
+                        help="overload: this many times the room's rate")  # fmt: skip
     parser.add_argument("--keep", type=Path, default=None, help="keep logs and recording here")
     parser.add_argument("--calibration-dir", type=Path, default=None,
                         help="the cameras' calibration files (default: the demo's)")  # fmt: skip
@@ -705,18 +729,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """``space bench faults [--json]``."""
+    from space.apps.bench.faults_load import LoadOptions
+
     if args.garbage < 1 or not (0 < args.down_s < 60):
         raise FaultBenchError("--garbage must be >= 1 and --down-s between 0 and 60")
+    if args.factor < 1 or not (0 < args.overload_s <= 3600):
+        raise FaultBenchError("--factor must be >= 1 and --overload-s between 0 and 3600")
     opts = FaultOptions(
         down_s=args.down_s,
         garbage_per_key=args.garbage,
         scenarios=tuple(args.scenario or SCENARIOS),
+        load=LoadOptions(overload_s=args.overload_s, factor=args.factor),
     )
+    in_room = any(s in ROOM_SCENARIOS for s in opts.scenarios)
     if args.keep is not None:
         shutil.rmtree(args.keep, ignore_errors=True)
         os.makedirs(args.keep)
     report = run_faults(
-        bench_room(args.calibration_dir),
+        bench_room(args.calibration_dir) if in_room else load_room(EXAMPLE_ROOM),
         opts,
         workdir=args.keep,
         progress=lambda s: print(s, file=sys.stderr),
