@@ -18,6 +18,14 @@ scene, a complete RRD stream with its footer) continued without a footer
 SIGINT/SIGTERM the recorder drains its queue and rewrites the file as one stream whose footer
 indexes every chunk; ``rerun rrd optimize`` does the same for a file left by a killed recorder.
 
+A full disk (or a file-size limit) does not stop the recorder: the file stays valid with
+everything written up to then (an append that fails is cut back to its last whole message),
+what comes meanwhile waits in memory (up to 64 MB, then newer messages are dropped and counted)
+and is written once there is room again. It says so in one line when the file gets stuck and
+in one when it writes again, and counts it in its stats (``disk_full``, ``unwritten_bytes``,
+``dropped_bytes``). A file that cannot be finalised at the end (still no room) is left valid as
+it is, with one line saying so.
+
 The recording also keeps the room configuration and the cameras' calibration files (static,
 under ``raw/config``), so ``space replay FILE.rrd`` can re-run fusion without them.
 """
@@ -39,7 +47,7 @@ from space.messages import room_key
 from space.runtime import sparse, stop_on_signals
 from space.security import add_credentials_argument, session_security
 from space.transport import Transport
-from space.viz import Recording, RoomLogger, Scene, Sinks, scene_from_room
+from space.viz import Recording, RoomLogger, Scene, Sinks, VizError, scene_from_room
 
 _STOP = object()
 
@@ -47,13 +55,44 @@ _STOP = object()
 @dataclass
 class RecorderStats:
     """Messages logged (``received``, and by kind), dropped because the queue was full,
-    unreadable ones and worker errors."""
+    unreadable ones and worker errors; the file: times it got stuck on a full disk, bytes
+    waiting for room and bytes dropped because too many waited."""
 
     received: int = 0
     dropped: int = 0
     bad: int = 0
     errors: int = 0
     kinds: dict[str, int] = field(default_factory=dict)
+    disk_full: int = 0
+    unwritten_bytes: int = 0
+    dropped_bytes: int = 0
+
+
+class FileWatch:
+    """Says in one line when the recording's file gets stuck on a full disk and in one when it
+    writes again; keeps the counts in ``stats``."""
+
+    def __init__(self, recording: Recording, stats: RecorderStats) -> None:
+        self.file = recording.file
+        self.stats = stats
+        self.stuck = False
+
+    def check(self) -> None:
+        file = self.file
+        if file is None:
+            return
+        self.stats.unwritten_bytes = file.unwritten_bytes
+        self.stats.dropped_bytes = file.dropped_bytes
+        if file.problem is not None and not self.stuck:
+            self.stuck = True
+            self.stats.disk_full += 1
+            print(f"space record: {file.path}: cannot write ({file.problem}); the file is "
+                  "valid up to here, keeping what comes in memory and writing it when there "
+                  "is room", file=sys.stderr, flush=True)  # fmt: skip
+        elif file.problem is None and self.stuck:
+            self.stuck = False
+            print(f"space record: {file.path}: writing again ({file.dropped_bytes} bytes "
+                  "dropped while it could not)", file=sys.stderr, flush=True)  # fmt: skip
 
 
 class Recorder:
@@ -109,7 +148,6 @@ class Recorder:
             if item is _STOP:
                 self.logger.flush()
                 return
-            self.stats.received += 1
             self._dequeued(len(item[1]))
             try:
                 self.logger.handle(*item)
@@ -117,6 +155,7 @@ class Recorder:
                 self.stats.errors += 1
                 if sparse(self.stats.errors):
                     print(f"space record: {item[0]}: {exc}", file=sys.stderr)
+            self.stats.received += 1  # counted once handled
 
     def start(self, transport: Transport) -> None:
         """Log the static scene and configuration, write them out (a file starts here), then
@@ -159,15 +198,22 @@ def main(
     every ``sinks.flush_s``; then drain, close and (``finalise``) give the file its footer."""
     recording = Recording(scene_from_room(room), sinks)
     recorder = Recorder(room, recording)
+    watch = FileWatch(recording, recorder.stats)
     try:
         recorder.start(transport)
         if on_ready is not None:
             on_ready(recording)
         while not stop_event.wait(sinks.flush_s):
             recording.flush()
+            watch.check()
     finally:
         stats = recorder.stop()
-        recording.close(finalise=finalise)
+        try:
+            recording.close(finalise=finalise)
+        except VizError as exc:  # no room to finalise: the file is valid as it is
+            print(f"space record: {exc}; the file is left valid as it was written",
+                  file=sys.stderr, flush=True)  # fmt: skip
+        watch.check()
     return stats
 
 
@@ -241,7 +287,12 @@ def run(args: argparse.Namespace) -> int:
     with stop_on_signals(stop_event), open_transport(room.zenoh, security) as transport:
         stats = main(room, transport, sinks, stop_event=stop_event, on_ready=ready)
     kinds = ", ".join(f"{k} {v}" for k, v in sorted(stats.kinds.items())) or "nothing"
-    print(f"recorded {stats.received} messages ({kinds}); dropped {stats.dropped}", flush=True)
+    full = ""
+    if stats.disk_full:
+        full = (f"; disk full {stats.disk_full} times, {stats.dropped_bytes} bytes dropped, "
+                f"{stats.unwritten_bytes} never written")  # fmt: skip
+    print(f"recorded {stats.received} messages ({kinds}); dropped {stats.dropped}{full}",
+          flush=True)  # fmt: skip
     return 0
 
 

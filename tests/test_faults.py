@@ -4,10 +4,14 @@ comes back by itself from a camera node, the router and the fusion node killed, 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import itertools
 import math
+import os
 import random
+import shutil
+import subprocess
 import threading
 from pathlib import Path
 
@@ -29,7 +33,7 @@ from space.fusion.step import camera_models
 from space.messages import MessageError, Position, decode, encode, observations_key
 from space.nodes.fusion import QUEUE_SIZE, FusionNode
 from space.nodes.inbox import Inbox
-from space.nodes.recorder import Recorder
+from space.nodes.recorder import FileWatch, Recorder
 from space.sources.clock import SimulatedClock
 from space.transport import LocalBus
 from space.viz import Recording, Sinks, read_raw, scene_from_room
@@ -288,3 +292,114 @@ def test_overload_and_a_clock_offset_over_real_processes(tmp_path: Path) -> None
     assert offset.details["fusion_dropped"].get("clock_offset", 0) > 0
     assert offset.recover_s is not None
     assert all("exit status 0" in line for line in over.details["last_lines"].values())
+
+
+# ----------------------------------------------------------------------------- disk full
+
+
+@contextlib.contextmanager
+def small_disk(folder: Path, size: str = "8m"):
+    """A tmpfs of ``size`` mounted on ``folder`` (root only), unmounted after."""
+    if os.geteuid() != 0 or shutil.which("mount") is None:
+        pytest.skip("a small tmpfs needs root and mount")
+    folder.mkdir()
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size},mode=0700", "tmpfs",
+                           str(folder)], capture_output=True, text=True)  # fmt: skip
+    if done.returncode:
+        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.strip()}")
+    try:
+        yield folder
+    finally:
+        subprocess.run(["umount", "-l", str(folder)], check=False)
+
+
+def fill(folder: Path) -> Path:
+    """Fill the file system of ``folder`` to the last byte; the filler file."""
+    filler = folder / "filler"
+    fd = os.open(filler, os.O_WRONLY | os.O_CREAT, 0o600)
+    try:
+        for block in (65536, 512, 1):
+            with contextlib.suppress(OSError):
+                while True:
+                    os.write(fd, b"\0" * block)
+    finally:
+        os.close(fd)
+    return filler
+
+
+def test_a_full_disk_leaves_the_file_valid_says_so_once_and_writing_goes_on_after(
+    synthetic_room, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    room = synthetic_room
+    traffic = [(k, encode(o)) for k, o, _ in synthetic_traffic(
+        room, camera_models(room), duration_s=1.2, seed=6)]  # fmt: skip
+    with small_disk(tmp_path / "disk") as disk:
+        rrd = disk / "full.rrd"
+        recording = Recording(scene_from_room(room), Sinks(rrd=rrd))
+        recorder = Recorder(room, recording)
+        watch = FileWatch(recording, recorder.stats)
+        bus = LocalBus()
+        recorder.start(bus)
+        parts = [traffic[:40], traffic[40:80], traffic[80:]]
+
+        def log_part(part, sent: list) -> None:
+            for key, payload in part:
+                bus.publish(key, payload)
+                sent.append(key)
+            assert wait_until(lambda: recorder.stats.received == len(sent), 30.0)
+            assert wait_until(lambda: recorder.logger.columns.rows == 0, 30.0)  # batch sent
+            recording.flush()
+            watch.check()
+
+        sent: list[str] = []
+        log_part(parts[0], sent)
+        assert recording.file.problem is None
+        written = rrd.stat().st_size
+        filler = fill(disk)
+        log_part(parts[1], sent)
+        assert recording.file.problem is not None and recorder.stats.disk_full == 1
+        assert rrd.stat().st_size == written  # cut back to what was whole
+        assert read_raw(rrd)  # valid, with what was written before
+        recording.flush()
+        watch.check()  # still stuck: nothing more said
+        filler.unlink()
+        log_part(parts[2], sent)
+        assert recording.file.problem is None and recording.file.unwritten_bytes == 0
+        recorder.stop()
+        recording.close(finalise=True)
+        kept = read_raw(rrd)
+    lines = [line for line in capsys.readouterr().err.splitlines() if "space record" in line]
+    assert len(lines) == 2 and "cannot write" in lines[0] and "writing again" in lines[1]
+    assert sorted(m.key for m in kept) == sorted(sent)  # nothing lost
+
+
+def test_past_its_bound_what_waits_for_room_is_dropped_and_counted(tmp_path: Path) -> None:
+    with small_disk(tmp_path / "disk", "1m") as disk:
+        from space.viz.writer import RrdAppender, stream_messages
+
+        appender = RrdAppender(disk / "a.rrd", pending_bytes=200_000)
+        head = _rrd_stream()
+        appender.write(head)
+        filler = fill(disk)
+        size = (disk / "a.rrd").stat().st_size
+        body = b"".join(stream_messages(head))
+        for _ in range(1 + 200_000 // max(1, len(body))):
+            appender.write(head)
+        assert appender.problem is not None and appender.unwritten_bytes <= 200_000
+        assert appender.dropped_bytes > 0 and (disk / "a.rrd").stat().st_size == size
+        filler.unlink()
+        appender.retry()
+        assert appender.problem is None and appender.unwritten_bytes == 0
+        appender.close()
+
+
+def _rrd_stream() -> bytes:
+    """One complete RRD stream from the SDK (a few points)."""
+    import numpy as np
+    import rerun as rr
+
+    stream = rr.RecordingStream("space-test")
+    out = rr.binary_stream(stream)
+    rr.log("points", rr.Points3D(np.random.default_rng(0).random((2000, 3))), recording=stream)
+    stream.flush()
+    return out.read(flush=True)

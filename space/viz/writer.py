@@ -10,10 +10,17 @@ with the recording). ``rerun rrd verify`` accepts such a file, readers take in b
 viewer and ``rerun.chunk.RrdReader``, which reads a file without a footer at its end by a scan),
 and a clean stop rewrites it as one stream with a footer indexing every chunk
 (:func:`finalise_rrd`).
+
+A full disk (or a file-size limit) does not end the recording: an append that fails is cut
+back to the file's last whole message (``ftruncate``), so the file stays valid with everything
+written before; what could not be written waits in memory, up to ``pending_bytes``, and is
+tried again at each later write, in order; past that bound, newer messages are dropped and
+counted (``dropped_bytes``). ``problem`` says why the file is stuck (None while it is not).
 """
 
 from __future__ import annotations
 
+import errno
 import os
 import struct
 import subprocess
@@ -62,9 +69,17 @@ class RrdAppender:
     writer was killed inside a write, which readers and ``rerun rrd verify`` take as the end.
     """
 
-    def __init__(self, path: str | os.PathLike[str]) -> None:
+    def __init__(
+        self, path: str | os.PathLike[str], *, pending_bytes: int = 64 * 1024 * 1024
+    ) -> None:
         self.path = Path(path)
         self.bytes_written = 0
+        self.pending_bytes = pending_bytes
+        self.problem: str | None = None
+        self.dropped_bytes = 0
+        self.failures = 0
+        self._pending: list[bytes] = []
+        self._pending_size = 0
         self._fd: int | None = None
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -77,8 +92,50 @@ class RrdAppender:
             return
         data = b"".join(stream_messages(stream))
         if data:
-            self._write_all(self._fd, data)
-            os.fsync(self._fd)
+            if self._pending_size + len(data) <= self.pending_bytes:
+                self._pending.append(data)
+                self._pending_size += len(data)
+            else:
+                self.dropped_bytes += len(data)
+        self.retry()
+
+    @property
+    def unwritten_bytes(self) -> int:
+        """Bytes waiting in memory for room on the disk."""
+        return self._pending_size
+
+    def retry(self) -> None:
+        """Append what waits, in order; on a full disk cut the file back to its last whole
+        message and keep it waiting (``problem`` says why)."""
+        if self._fd is None or not self._pending:
+            return
+        data = b"".join(self._pending)
+        size, written = os.fstat(self._fd).st_size, self.bytes_written
+        try:
+            self._append(self._fd, data)
+        except _NoRoom as exc:
+            self.failures += 1
+            self.problem = exc.reason
+            os.ftruncate(self._fd, size)  # the file ends with whole messages again
+            self.bytes_written = written
+            return
+        self._pending.clear()
+        self._pending_size = 0
+        self.problem = None
+
+    def _append(self, fd: int, data: bytes) -> None:
+        view = memoryview(data)
+        while view:
+            try:
+                done = os.write(fd, view)
+                if len(view) == done:
+                    os.fsync(fd)
+            except OSError as exc:
+                if exc.errno in (errno.ENOSPC, errno.EFBIG, errno.EDQUOT):
+                    raise _NoRoom(exc.strerror or str(exc)) from None
+                raise VizError(f"{self.path}: cannot write the recording: {exc.strerror}") from None
+            view = view[done:]
+            self.bytes_written += done
 
     def _start(self, head: bytes) -> None:
         stream_messages(head)  # a whole stream, or refuse it
@@ -109,6 +166,12 @@ class RrdAppender:
         if self._fd is not None:
             os.close(self._fd)
             self._fd = None
+
+
+class _NoRoom(Exception):
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
 
 
 def finalise_rrd(path: str | os.PathLike[str]) -> None:
