@@ -77,7 +77,11 @@ from space.transport import Transport, open_transport
 CAMERAS = ("cam0", "cam2")  # opposite corners: each sees every robot
 STARTUP_S = 120.0
 ROOM_SCENARIOS = ("camera_killed", "router_killed", "fusion_killed", "garbage")
-SYNTHETIC_SCENARIOS = ("overload", "clock_offset")  # space.apps.bench.faults_load
+SYNTHETIC_SCENARIOS = (
+    "overload",
+    "clock_offset",
+    "recorder_disk_full",
+)  # space.apps.bench.faults_load
 SCENARIOS = (*ROOM_SCENARIOS, *SYNTHETIC_SCENARIOS)
 
 

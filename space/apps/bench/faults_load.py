@@ -19,6 +19,12 @@ fusion node for the machine, so the figures are the fusion node's own.
   named it, what it dropped as ``clock_offset``, the positions' error against the truth
   before, during and after, and the time after the clock is right again until that camera's
   observations are fused again.
+- ``recorder_disk_full``: a recorder process writing onto a small tmpfs this bench mounts
+  (``disk_mb``; needs root and ``mount``, else the scenario says why it was skipped); after
+  ``baseline_s`` the tmpfs is filled to the last byte for ``fault_s``, then the filler is
+  removed. Figures: how long until the recorder said so (its one line), how many such lines,
+  how long after room came back until the file grew again, and the file read back after a clean
+  stop: valid, the messages in it against those published, before, during and after.
 """
 
 from __future__ import annotations
@@ -57,6 +63,7 @@ class LoadOptions:
     fault_s: float = 8.0
     offset_s: float = 0.5
     offset_camera: str = "cam0"
+    disk_mb: int = 16
 
 
 class SyntheticRoom:
@@ -273,7 +280,135 @@ def clock_offset(sr: SyntheticRoom, opts: LoadOptions) -> ScenarioResult:
     )  # fmt: skip
 
 
-LOAD_RUNNERS = {"overload": overload, "clock_offset": clock_offset}
+def recorder_disk_full(sr: SyntheticRoom, opts: LoadOptions) -> ScenarioResult:
+    """See the module notes."""
+    import contextlib
+    import os
+    import shutil
+    import subprocess
+
+    from space.viz import read_raw
+
+    def skipped(reason: str) -> ScenarioResult:
+        sr.publish_for(opts.baseline_s + opts.fault_s + opts.after_s)
+        return ScenarioResult("recorder_disk_full", True, None, 0, 0, None, None, None, None,
+                              {"skipped": reason})  # fmt: skip
+
+    if os.geteuid() != 0 or shutil.which("mount") is None:
+        return skipped("a small tmpfs needs root and mount")
+    disk = sr.fr.workdir / "small-disk"
+    disk.mkdir(exist_ok=True)
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={opts.disk_mb}m,mode=0700",
+                           "tmpfs", str(disk)], capture_output=True, text=True)  # fmt: skip
+    if done.returncode:
+        return skipped(f"cannot mount a tmpfs: {done.stderr.strip()}")
+    rrd = disk / "full.rrd"
+    try:
+        child = sr.fr.spawn("recorder", "space.nodes.recorder", "--rrd", str(rrd),
+                            "--flush-s", "0.5", ready_text="recording room")  # fmt: skip
+        if not child.ready.wait(120.0):
+            raise FaultBenchError(f"the recorder did not start: {child.error_line()}")
+        t0_ns, published = time.time_ns(), sr.published
+        sr.publish_for(opts.baseline_s)
+        fault_ns, fault = time.time_ns(), time.monotonic()
+        filler = _fill(disk)
+        said = _when(lambda: any("cannot write" in line for line in list(child.lines)))
+        sr.publish_for(opts.fault_s)
+        size_full = rrd.stat().st_size
+        filler.unlink()
+        back_ns, back = time.time_ns(), time.monotonic()
+        grew = _when(lambda: rrd.stat().st_size > size_full)
+        sr.publish_for(opts.after_s)
+        said_at, grown = said.result(10.0), grew.result(10.0)
+        end_ns, published = time.time_ns(), sr.published - published
+        child.stop()
+        child.wait(60)
+        lines = list(child.lines)
+        alive = {**sr.fr.survivors(), "recorder": True}
+        messages = read_raw(rrd)
+        valid = True
+    except Exception as exc:
+        lines, messages, valid = [f"{type(exc).__name__}: {exc}"], [], False
+        alive, said_at, grown = sr.fr.survivors(), None, None
+        t0_ns = fault_ns = back_ns = end_ns = published = 0
+        back = fault = time.monotonic()
+    finally:
+        with contextlib.suppress(Exception):
+            sr.fr.children["recorder"].stop()
+        subprocess.run(["umount", "-l", str(disk)], check=False)
+    phases = {"before": (t0_ns, fault_ns), "full": (fault_ns, back_ns), "after": (back_ns, end_ns)}
+    kept = {k: sum(1 for m in messages if a <= m.received_ns < b) for k, (a, b) in phases.items()}
+    observations = sum(1 for m in messages if m.key.endswith("/observations"))
+    return ScenarioResult(
+        name="recorder_disk_full", survived=all(alive.values()) and valid,
+        recover_s=None if grown is None else round(grown - back, 3),
+        lost=max(0, published - observations), sent=published,
+        error_during_mm=None, error_after_mm=None,
+        error_during_p50_mm=None, error_after_p50_mm=None,
+        details={
+            "processes_alive": alive, "disk_mb": opts.disk_mb, "file_valid": valid,
+            "said_after_s": None if said_at is None else round(said_at - fault, 3),
+            "lines_saying_so": sum(1 for line in lines if "cannot write" in line),
+            "lines_writing_again": sum(1 for line in lines if "writing again" in line),
+            "messages_kept": kept, "last_line": lines[-1] if lines else "",
+        },
+    )  # fmt: skip
+
+
+class _When:
+    """The monotonic time ``condition()`` first held, polled every 10 ms on a thread."""
+
+    def __init__(self, condition) -> None:
+        import threading
+
+        self.at: float | None = None
+        self._done = threading.Event()
+        self._condition = condition
+        threading.Thread(target=self._poll, daemon=True).start()
+
+    def _poll(self) -> None:
+        deadline = time.monotonic() + 120.0
+        while time.monotonic() < deadline:
+            try:
+                if self._condition():
+                    self.at = time.monotonic()
+                    break
+            except OSError:
+                pass
+            time.sleep(0.01)
+        self._done.set()
+
+    def result(self, timeout_s: float) -> float | None:
+        self._done.wait(timeout_s)
+        return self.at
+
+
+def _when(condition) -> _When:
+    return _When(condition)
+
+
+def _fill(folder: Path) -> Path:
+    """Fill ``folder``'s file system to the last byte; the filler file."""
+    import contextlib
+    import os
+
+    filler = folder / "filler"
+    fd = os.open(filler, os.O_WRONLY | os.O_CREAT, 0o600)
+    try:
+        for block in (1 << 20, 4096, 1):
+            with contextlib.suppress(OSError):
+                while True:
+                    os.write(fd, b"\0" * block)
+    finally:
+        os.close(fd)
+    return filler
+
+
+LOAD_RUNNERS = {
+    "overload": overload,
+    "clock_offset": clock_offset,
+    "recorder_disk_full": recorder_disk_full,
+}
 
 
 def run_load(
