@@ -23,11 +23,12 @@ estimates are in the status), or that the step refuses (``fusion_error``) is dro
 and logged the 1st, 10th, 100th, then every 1000th time per reason.
 
 Overload: :func:`main` gives the node a bounded input queue (:class:`~space.nodes.inbox.Inbox`,
-``QUEUE_SIZE`` observations) so that the transport's callback only queues and one worker
-thread fuses; when observations come faster than it fuses, the oldest waiting is dropped
-(``overload``), so memory stays flat and no position is older than the queue's few handling
-times. A node made without a queue (``queue_size=0``, as tests on the in-process bus do) fuses
-in the callback itself.
+``QUEUE_SIZE`` observations) so that the transport's callback only queues and one worker thread
+fuses; when observations come faster than it fuses, the oldest waiting is dropped
+(``overload``), and so is one that waited longer than ``MAX_QUEUE_WAIT_S`` (a machine too busy
+to give the node its share), so memory stays flat and no position waits for more than that. A
+node made without a queue (``queue_size=0``, as tests on the in-process bus do) fuses in the
+callback itself.
 
 ``space fusion --config ROOM.toml`` runs it (:func:`add_arguments`, :func:`run`); SIGINT and
 SIGTERM stop it cleanly within a second. With ``fusion.realtime_priority`` (or
@@ -75,6 +76,7 @@ from space.transport import Closeable, Transport
 log = logging.getLogger("space.fusion")
 MAX_OBSERVATION_BYTES = 256 * 1024
 QUEUE_SIZE = 32  # observations: at ~1 ms each, a position waits at most some 30 ms more
+MAX_QUEUE_WAIT_S = 0.1
 
 
 @dataclass
@@ -95,7 +97,8 @@ class FusionNode:
     observation timestamps are checked and status messages stamped (wall time by default).
     ``on_positions(observation, positions)`` is called after each fused observation
     (benches, viewers, tests). ``queue_size``: the bounded input queue's length (0: fuse in
-    the transport's callback).
+    the transport's callback); ``max_queue_wait_s``: an observation that waited longer in it is
+    dropped as overload (None: no bound).
     """
 
     def __init__(
@@ -106,6 +109,7 @@ class FusionNode:
         clock: Clock | None = None,
         on_positions: Callable[[Observation, list[Position]], None] | None = None,
         queue_size: int = 0,
+        max_queue_wait_s: float | None = MAX_QUEUE_WAIT_S,
     ) -> None:
         self.room = room
         self.params = room.fusion
@@ -128,7 +132,8 @@ class FusionNode:
         self._handles: list[Closeable] = []
         self.clock_offsets = ClockOffsets(stale_ns=round(self.params.camera_timeout_s * 1e9))
         self._max_offset_s = self.step.engine.tracker.config.max_lag_s
-        self._inbox: Inbox[tuple[str, bytes, int]] | None = None
+        self._max_wait_ns = None if max_queue_wait_s is None else round(max_queue_wait_s * 1e9)
+        self._inbox: Inbox[tuple[str, bytes, int, int]] | None = None
         if queue_size > 0:
             self._inbox = Inbox(queue_size, self._fuse_item, self._overloaded, name="fusion")
 
@@ -169,16 +174,21 @@ class FusionNode:
         observation, stamped with the node's clock on arrival."""
         now_ns = self.clock.now_ns()
         if self._inbox is not None:
-            self._inbox.put((key, payload, now_ns))
+            self._inbox.put((key, payload, now_ns, time.monotonic_ns()))
         else:
             self.fuse(key, payload, now_ns)
 
-    def _overloaded(self, item: tuple[str, bytes, int]) -> None:
+    def _overloaded(self, item: tuple[str, bytes, int, int]) -> None:
         assert self._inbox is not None
         self.drop("overload", item[0], f"input queue full ({self._inbox.capacity}), oldest dropped")
 
-    def _fuse_item(self, item: tuple[str, bytes, int]) -> None:
-        self.fuse(*item)
+    def _fuse_item(self, item: tuple[str, bytes, int, int]) -> None:
+        key, payload, now_ns, queued_ns = item
+        waited_ns = time.monotonic_ns() - queued_ns
+        if self._max_wait_ns is not None and waited_ns > self._max_wait_ns:
+            self.drop("overload", key, f"waited {waited_ns / 1e9:.3f} s in the input queue")
+            return
+        self.fuse(key, payload, now_ns)
 
     def fuse(self, key: str, payload: bytes, now_ns: int) -> None:
         """Check, fuse and publish one observation heard at ``now_ns`` (the node's clock)."""
@@ -329,6 +339,7 @@ def main(
     status_period_s: float | None = None,
     on_ready: Callable[[FusionNode], None] | None = None,
     queue_size: int = QUEUE_SIZE,
+    max_queue_wait_s: float | None = MAX_QUEUE_WAIT_S,
 ) -> FusionStats:
     """Run the fusion node of ``room`` on ``transport`` until ``stop_event`` is set; returns
     its counters.
@@ -336,10 +347,12 @@ def main(
     ``cameras`` defaults to the models in the cameras' calibration files. ``clock``: the
     room's clock (wall time by default). ``status_period_s`` defaults to the room's
     ``fusion.status_period_s``. ``on_ready(node)`` is called once subscribed. ``queue_size``:
-    the bounded input queue's length (0: fuse in the transport's callback).
+    the bounded input queue's length (0: fuse in the transport's callback); ``max_queue_wait_s``
+    the longest an observation may wait in it (None: no bound).
     """
     models = camera_models(room) if cameras is None else cameras
-    node = FusionNode(room, models, clock=clock, queue_size=queue_size)
+    node = FusionNode(room, models, clock=clock, queue_size=queue_size,
+                      max_queue_wait_s=max_queue_wait_s)  # fmt: skip
     stop = stop_event or threading.Event()
     period_s = status_period_s or room.fusion.status_period_s
     node.start(transport)

@@ -181,17 +181,19 @@ def test_the_inbox_is_bounded_drops_the_oldest_first_and_keeps_the_order() -> No
     assert inbox.idle()
 
 
+@pytest.mark.parametrize("max_wait_s", [60.0, 0.0])
 def test_an_overloaded_fusion_node_drops_the_oldest_as_overload_and_says_so_in_status(
-    synthetic_room,
+    synthetic_room, max_wait_s: float
 ) -> None:
     """The fusing thread is held while observations come: the queue stays bounded, what no
-    longer fits is counted, and the rest is fused in order once it goes on."""
+    longer fits is counted, and the rest is fused in order once it goes on; those that waited
+    longer than the node's bound are dropped too."""
     room = synthetic_room
     cameras = camera_models(room)
     traffic = list(synthetic_traffic(room, cameras, duration_s=2.0, seed=3))
     clock = SimulatedClock(traffic[0][1].timestamp_ns)
     gate = threading.Event()
-    node = FusionNode(room, cameras, clock=clock, queue_size=8)
+    node = FusionNode(room, cameras, clock=clock, queue_size=8, max_queue_wait_s=max_wait_s)
     fuse = node.fuse
 
     def held(key: str, payload: bytes, now_ns: int) -> None:
@@ -210,7 +212,11 @@ def test_an_overloaded_fusion_node_drops_the_oldest_as_overload_and_says_so_in_s
     wait_until(node.idle, 30.0)
     node.stop()
     assert node.stats.observations + node.stats.dropped["overload"] == 40
-    assert node.stats.observations >= 8 and node.status().queued == 0
+    assert node.status().queued == 0
+    if max_wait_s:
+        assert node.stats.observations >= 8
+    else:  # all but the one held waited too long
+        assert node.stats.observations <= 1
 
 
 # ----------------------------------------------------------------------------- clock offsets
@@ -279,12 +285,14 @@ def position_error_synthetic(room, pos: Position) -> float:
 
 
 @pytest.mark.slow
-def test_overload_and_a_clock_offset_over_real_processes(tmp_path: Path) -> None:
+def test_overload_a_clock_offset_and_a_full_disk_over_real_processes(tmp_path: Path) -> None:
     """The bench's synthetic scenarios, short: the node lives, counts what it drops as
-    overload, names the camera whose clock is off and fuses it again once it is right."""
+    overload, names the camera whose clock is off and fuses it again once it is right; the
+    recorder says once that its disk is full, writes again when it is not, its file valid."""
     opts = LoadOptions(baseline_s=3.0, overload_s=4.0, after_s=3.0, fault_s=4.0)
-    results = {r.name: r for r in run_load(("overload", "clock_offset"), opts, tmp_path)}
-    over, offset = results["overload"], results["clock_offset"]
+    names = ("overload", "clock_offset", "recorder_disk_full")
+    results = {r.name: r for r in run_load(names, opts, tmp_path)}
+    over, offset, disk = results["overload"], results["clock_offset"], results["recorder_disk_full"]
     assert over.survived and offset.survived
     assert over.details["latency_ms_overload"]["n"] > 0
     assert over.details["max_queued"] <= QUEUE_SIZE
@@ -292,6 +300,10 @@ def test_overload_and_a_clock_offset_over_real_processes(tmp_path: Path) -> None
     assert offset.details["fusion_dropped"].get("clock_offset", 0) > 0
     assert offset.recover_s is not None
     assert all("exit status 0" in line for line in over.details["last_lines"].values())
+    if "skipped" not in disk.details:  # needs root and mount
+        assert disk.survived and disk.details["file_valid"]
+        assert disk.details["lines_saying_so"] == 1 and disk.details["lines_writing_again"] == 1
+        assert disk.recover_s is not None and disk.details["messages_kept"]["after"] > 0
 
 
 # ----------------------------------------------------------------------------- disk full

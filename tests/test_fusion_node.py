@@ -264,7 +264,7 @@ def test_main_publishes_status_until_stopped_and_stops_within_a_second(synthetic
         result["stats"] = main(
             room, transport=bus, cameras=synthetic["cameras"], stop_event=stop, clock=clock,
             status_period_s=0.05, on_ready=lambda node: ready.set(),
-            queue_size=200,  # the burst below fits: nothing is dropped as overload
+            queue_size=200, max_queue_wait_s=None,  # the burst below is never overload
         )  # fmt: skip
 
     thread = threading.Thread(target=target)

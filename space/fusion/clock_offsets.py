@@ -4,12 +4,12 @@ An observation's delay is the fusion node's clock when it arrived minus its capt
 (the camera host's clock): the pipeline's latency plus the camera's clock offset. The latency
 is much the same for every camera of a room, so a camera whose delay differs from the others'
 has a clock off by the difference. Per camera, the delay is the median of its last ``window``
-observations (robust to a few late ones); the room's reference is the lower median of the
-cameras' delays, leaving out any camera whose delay is negative beyond ``tolerance_ns`` (its
-clock is ahead of the node's: a delay below zero cannot be latency). With two cameras that
-picks the one whose clock agrees with the node's. ``offset_s(camera)`` is the reference minus
-the camera's delay: positive for a clock ahead, negative for one behind. Cameras not heard for
-``stale_ns`` are left out of the reference.
+observations (robust to a few late ones; a clock that jumps is seen after half the window); the
+room's reference is the lower median of the cameras' delays, leaving out any camera whose delay
+is negative beyond ``tolerance_ns`` (its clock is ahead of the node's: a delay below zero
+cannot be latency). With two cameras that picks the one whose clock agrees with the node's.
+``offset_s(camera)`` is the reference minus the camera's delay: positive for a clock ahead,
+negative for one behind. Cameras not heard for ``stale_ns`` are left out of the reference.
 
 Pure bookkeeping on integers (ns); no I/O.
 """
@@ -26,7 +26,7 @@ class ClockOffsets:
     def __init__(
         self,
         *,
-        window: int = 32,
+        window: int = 15,
         min_samples: int = 8,
         tolerance_ns: int = 5_000_000,
         stale_ns: int = 2_000_000_000,
