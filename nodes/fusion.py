@@ -16,10 +16,11 @@ dropped unread: an observation of a hundred spots is some 30 kB), one that does 
 invalid_field, non_finite), from a camera the room does not have (``unknown_camera``), on
 another camera's key (``key_mismatch``) or room (``wrong_room``), stamped further than
 ``max_timestamp_skew_s`` in the past (``stale_timestamp``) or future (``future_timestamp``) of
-the node's clock, too late for the tracker (``late``), from a camera whose clock is off by more
-than the tracker's ``max_lag_s`` against the other cameras' (``clock_offset``, estimated by
+the node's clock, too late for the tracker (``late``), from a camera whose clock is ahead of the
+other cameras' by more than the tracker's ``max_lag_s`` (``clock_offset``, estimated by
 :class:`~space.fusion.clock_offsets.ClockOffsets` from when its observations arrive; the
-estimates are in the status), or that the step refuses (``fusion_error``) is dropped, counted
+estimates are in the status: a clock behind looks the same as a slow link, and what comes too
+late is dropped as ``late``), or that the step refuses (``fusion_error``) is dropped, counted
 and logged the 1st, 10th, 100th, then every 1000th time per reason.
 
 Overload: :func:`main` gives the node a bounded input queue (:class:`~space.nodes.inbox.Inbox`,
@@ -217,7 +218,7 @@ class FusionNode:
             return
         self.clock_offsets.add(obs.camera, now_ns, obs.timestamp_ns)
         offset_s = self.clock_offsets.offset_s(obs.camera, now_ns)
-        if offset_s is not None and abs(offset_s) > self._max_offset_s:
+        if offset_s is not None and offset_s > self._max_offset_s:
             self.drop("clock_offset", key, f"camera {obs.camera}'s clock {offset_s:+.3f} s off "
                       "the other cameras'")  # fmt: skip
             return

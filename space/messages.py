@@ -595,7 +595,7 @@ class FusionStatus(_Validated):
         "missing_cameras": "Configured cameras silent for longer than the camera timeout.",
         "clock_offsets_s": (
             "Per camera id, its clock's offset estimated from its observations against the "
-            "others' (s, positive: ahead of the node's clock); observations of a camera off by "
+            "others' (s, positive: ahead of the node's clock); observations of a camera ahead by "
             "more than the tracker's max_lag_s are dropped as clock_offset. Optional (null: "
             "not given)."
         ),

@@ -25,6 +25,7 @@ from space.apps.bench.faults import (
     sent_and_heard,
     wait_until,
 )
+from space.apps.bench import faults_link
 from space.apps.bench.faults_load import SYNTHETIC_START_S, LoadOptions, run_load
 from space.apps.bench.recorder import synthetic_traffic, write_synthetic_room
 from space.config import EXAMPLE_ROOM, load_room
@@ -415,3 +416,27 @@ def _rrd_stream() -> bytes:
     rr.log("points", rr.Points3D(np.random.default_rng(0).random((2000, 3))), recording=stream)
     stream.flush()
     return out.read(flush=True)
+
+
+# ----------------------------------------------------------------------------- a camera's link
+
+
+@pytest.mark.slow
+def test_a_camera_link_slowed_then_cut_leaves_the_room_running_and_the_camera_comes_back(
+    tmp_path: Path,
+) -> None:
+    reason = faults_link.why_not()
+    if reason is not None:
+        pytest.skip(reason)
+    opts = faults_link.LinkOptions(baseline_s=4.0, degraded_s=5.0, cut_s=3.0, after_s=8.0)
+    result = faults_link.link_degraded(tmp_path, opts)
+    d = result.details
+    assert result.survived, d["processes_alive"]
+    assert d["positions_of_others_while_cut"] > 0 and d["positions_with_it_while_cut"] == 0
+    assert d["named_missing_while_cut"]
+    dropped = {**d["dropped_degraded"], **d["dropped_cut"]}
+    assert set(dropped) <= {"late", "stale_timestamp", "clock_offset"} and dropped
+    assert result.recover_s is not None  # it came back by itself
+    assert all("exit status 0" in line for line in d["last_lines"].values()), d["last_lines"]
+    listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
+    assert "sp15-" not in listed  # the namespaces are removed

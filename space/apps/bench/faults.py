@@ -82,7 +82,7 @@ SYNTHETIC_SCENARIOS = (
     "clock_offset",
     "recorder_disk_full",
 )  # space.apps.bench.faults_load
-SCENARIOS = (*ROOM_SCENARIOS, *SYNTHETIC_SCENARIOS)
+SCENARIOS = (*ROOM_SCENARIOS, *SYNTHETIC_SCENARIOS, "link_degraded")  # the last: faults_link
 
 
 class FaultBenchError(SpaceError):
@@ -643,6 +643,11 @@ def run_faults(
 
             load = opts.load or LoadOptions()
             results += run_load(synthetic, load, workdir / "synthetic-room", progress)
+        if "link_degraded" in opts.scenarios:
+            from space.apps.bench.faults_link import link_degraded
+
+            progress("scenario link_degraded (network namespaces)")
+            results.append(link_degraded(workdir / "link"))
     return {
         **report,
         "reconnect_s": [room.zenoh.reconnect_initial_s, room.zenoh.reconnect_max_s],

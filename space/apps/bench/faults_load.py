@@ -134,12 +134,7 @@ class SyntheticRoom:
         return time.monotonic()
 
     def error_m(self, pos: Position) -> float:
-        """Distance (m) from a position to its robot's (the nearest robot's, unbound) truth."""
-        t_s = (pos.timestamp_ns - self.shift_ns) / 1e9 - SYNTHETIC_START_S
-        robots = {r.id: r for r in self.room.robots}
-        if pos.identity_bound and pos.robot in robots:
-            return math.dist(pos.position_m, robots[pos.robot].position_m(t_s))
-        return min(math.dist(pos.position_m, r.position_m(t_s)) for r in self.room.robots)
+        return synthetic_error_m(self.room, self.shift_ns, pos)
 
     def errors_mm(self, start: float, end: float) -> tuple[float | None, float | None]:
         """(median, RMS) error (mm) of the positions heard in [start, end)."""
@@ -171,6 +166,16 @@ class SyntheticRoom:
 
     def close(self) -> dict[str, str]:
         return self.fr.close()
+
+
+def synthetic_error_m(room: RoomConfig, shift_ns: int, pos: Position) -> float:
+    """Distance (m) from a position of traffic restamped by ``shift_ns`` to its robot's (the
+    nearest robot's, unbound) truth."""
+    t_s = (pos.timestamp_ns - shift_ns) / 1e9 - SYNTHETIC_START_S
+    robots = {r.id: r for r in room.robots}
+    if pos.identity_bound and pos.robot in robots:
+        return math.dist(pos.position_m, robots[pos.robot].position_m(t_s))
+    return min(math.dist(pos.position_m, r.position_m(t_s)) for r in room.robots)
 
 
 def percentiles(samples: list[float]) -> dict[str, float | int | None]:
