@@ -31,6 +31,11 @@ to give the node its share), so memory stays flat and no position waits for more
 node made without a queue (``queue_size=0``, as tests on the in-process bus do) fuses in the
 callback itself.
 
+With a snapshot file (``snapshot``, ``space fusion --snapshot FILE``) the node keeps which
+robot each track was across a restart (:mod:`space.nodes.fusion_snapshot`): written once per
+status period, read back and checked on start (a stale or malformed one is refused in one
+line), so tracks near where the robots were come back bound at once.
+
 ``space fusion --config ROOM.toml`` runs it (:func:`add_arguments`, :func:`run`); SIGINT and
 SIGTERM stop it cleanly within a second. With ``fusion.realtime_priority`` (or
 ``--realtime-priority``) above 0 its threads run under ``SCHED_FIFO`` (:mod:`space.realtime`),
@@ -67,6 +72,13 @@ from space.messages import (
     observations_key,
     position_key,
 )
+from space.nodes.fusion_snapshot import (
+    Restorer,
+    SnapshotError,
+    read_snapshot,
+    remembered_now,
+    write_snapshot,
+)
 from space.nodes.inbox import Inbox
 from space.realtime import check_priority, current_scheduling, use_realtime_priority
 from space.runtime import setup_logging, sparse
@@ -99,7 +111,8 @@ class FusionNode:
     ``on_positions(observation, positions)`` is called after each fused observation
     (benches, viewers, tests). ``queue_size``: the bounded input queue's length (0: fuse in
     the transport's callback); ``max_queue_wait_s``: an observation that waited longer in it is
-    dropped as overload (None: no bound).
+    dropped as overload (None: no bound). ``snapshot``: the identity snapshot file, read
+    now and written by :meth:`save_snapshot`.
     """
 
     def __init__(
@@ -111,6 +124,7 @@ class FusionNode:
         on_positions: Callable[[Observation, list[Position]], None] | None = None,
         queue_size: int = 0,
         max_queue_wait_s: float | None = MAX_QUEUE_WAIT_S,
+        snapshot: Path | None = None,
     ) -> None:
         self.room = room
         self.params = room.fusion
@@ -137,6 +151,16 @@ class FusionNode:
         self._inbox: Inbox[tuple[str, bytes, int, int]] | None = None
         if queue_size > 0:
             self._inbox = Inbox(queue_size, self._fuse_item, self._overloaded, name="fusion")
+        self.snapshot = snapshot
+        self.restorer: Restorer | None = None
+        if snapshot is not None and snapshot.exists():
+            try:
+                remembered = read_snapshot(snapshot, room, self._started_ns)
+            except SnapshotError as exc:
+                log.warning("identity snapshot refused: %s", exc)
+            else:
+                self.restorer = Restorer(remembered, self._started_ns)
+                log.info("identity snapshot: %s", ", ".join(sorted(remembered)) or "no robots")
 
     # --- wiring ------------------------------------------------------------------------------
 
@@ -233,6 +257,8 @@ class FusionNode:
                 log.debug("fusion step failed on %s", key, exc_info=exc)
                 self.drop("fusion_error", key, f"{type(exc).__name__}: {exc}")
                 return
+            if self.restorer is not None and self.restorer.active:
+                positions = self.restorer.apply(self.step.engine, positions, now_ns)
             if self.step.engine.tracker.dropped.get("late", 0) > late:
                 self.drop("late", key, f"more than {self.step.engine.tracker.config.max_lag_s} "
                           "s behind the newest observation")  # fmt: skip
@@ -319,6 +345,18 @@ class FusionNode:
             queued=0 if self._inbox is None else len(self._inbox),
         )
 
+    def save_snapshot(self) -> None:
+        """Write the identity snapshot (if the node has a file for it)."""
+        if self.snapshot is None:
+            return
+        with self._lock:
+            now_ns = self._now_ns()
+            robots = remembered_now(self.step.engine, now_ns)
+        try:
+            write_snapshot(self.snapshot, self.room.room, now_ns, robots)
+        except OSError as exc:
+            log.warning("identity snapshot not written: %s: %s", self.snapshot, exc.strerror)
+
     def publish_status(self) -> FusionStatus:
         """Publish (and return) the status message."""
         status = self.status()
@@ -341,6 +379,7 @@ def main(
     on_ready: Callable[[FusionNode], None] | None = None,
     queue_size: int = QUEUE_SIZE,
     max_queue_wait_s: float | None = MAX_QUEUE_WAIT_S,
+    snapshot: Path | None = None,
 ) -> FusionStats:
     """Run the fusion node of ``room`` on ``transport`` until ``stop_event`` is set; returns
     its counters.
@@ -349,11 +388,12 @@ def main(
     room's clock (wall time by default). ``status_period_s`` defaults to the room's
     ``fusion.status_period_s``. ``on_ready(node)`` is called once subscribed. ``queue_size``:
     the bounded input queue's length (0: fuse in the transport's callback); ``max_queue_wait_s``
-    the longest an observation may wait in it (None: no bound).
+    the longest an observation may wait in it (None: no bound). ``snapshot``: the identity
+    snapshot file (read on start, written every status period).
     """
     models = camera_models(room) if cameras is None else cameras
     node = FusionNode(room, models, clock=clock, queue_size=queue_size,
-                      max_queue_wait_s=max_queue_wait_s)  # fmt: skip
+                      max_queue_wait_s=max_queue_wait_s, snapshot=snapshot)  # fmt: skip
     stop = stop_event or threading.Event()
     period_s = status_period_s or room.fusion.status_period_s
     node.start(transport)
@@ -363,9 +403,11 @@ def main(
         node.publish_status()
         while not stop.wait(period_s):
             node.publish_status()
+            node.save_snapshot()
     finally:
         node.stop()
         node.publish_status()
+        node.save_snapshot()
     return node.stats
 
 
@@ -382,6 +424,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="SCHED_FIFO priority 1-99 for the node's threads, 0 normal scheduling "
         "(default: the room's fusion.realtime_priority)",
+    )
+    parser.add_argument(
+        "--snapshot",
+        type=Path,
+        default=None,
+        help="keep the robots' identities in this file across a restart",
     )
     add_credentials_argument(parser)
 
@@ -403,7 +451,8 @@ def run(args: argparse.Namespace) -> int:
     with stop_on_signals(stop), open_transport(room.zenoh, security) as transport:
         log.info("fusion of room %s: %d cameras, %d robots, %s scheduling", room.room,
                  len(cameras), len(room.robots), current_scheduling())  # fmt: skip
-        stats = main(room, transport=transport, cameras=cameras, stop_event=stop, on_ready=_settle)
+        stats = main(room, transport=transport, cameras=cameras, stop_event=stop,
+                     on_ready=_settle, snapshot=getattr(args, "snapshot", None))  # fmt: skip
     dropped = ", ".join(f"{k} {v}" for k, v in sorted(stats.dropped.items())) or "none"
     log.info(
         "fusion stopped: %d observations, %d positions, dropped: %s",

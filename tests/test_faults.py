@@ -7,6 +7,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import itertools
+import json
 import math
 import os
 import random
@@ -17,6 +18,7 @@ from pathlib import Path
 
 import pytest
 
+from space.apps.bench import faults_link
 from space.apps.bench.faults import (
     FaultOptions,
     garbage_keys,
@@ -25,7 +27,6 @@ from space.apps.bench.faults import (
     sent_and_heard,
     wait_until,
 )
-from space.apps.bench import faults_link
 from space.apps.bench.faults_load import SYNTHETIC_START_S, LoadOptions, run_load
 from space.apps.bench.recorder import synthetic_traffic, write_synthetic_room
 from space.config import EXAMPLE_ROOM, load_room
@@ -33,6 +34,7 @@ from space.fusion.clock_offsets import ClockOffsets
 from space.fusion.step import camera_models
 from space.messages import MessageError, Position, decode, encode, observations_key
 from space.nodes.fusion import QUEUE_SIZE, FusionNode
+from space.nodes.fusion_snapshot import SnapshotError, read_snapshot
 from space.nodes.inbox import Inbox
 from space.nodes.recorder import FileWatch, Recorder
 from space.sources.clock import SimulatedClock
@@ -435,8 +437,115 @@ def test_a_camera_link_slowed_then_cut_leaves_the_room_running_and_the_camera_co
     assert d["positions_of_others_while_cut"] > 0 and d["positions_with_it_while_cut"] == 0
     assert d["named_missing_while_cut"]
     dropped = {**d["dropped_degraded"], **d["dropped_cut"]}
-    assert set(dropped) <= {"late", "stale_timestamp", "clock_offset"} and dropped
+    # what waited in the camera's socket comes at once when the link is back: overload
+    assert set(dropped) <= {"late", "stale_timestamp", "clock_offset", "overload"} and dropped
     assert result.recover_s is not None  # it came back by itself
     assert all("exit status 0" in line for line in d["last_lines"].values()), d["last_lines"]
     listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
     assert "sp15-" not in listed  # the namespaces are removed
+
+
+# ----------------------------------------------------------------------------- identity snapshot
+
+
+def _feed(node: FusionNode, bus: LocalBus, clock: SimulatedClock, traffic) -> list[Position]:
+    out: list[Position] = []
+    handle = bus.subscribe("space/demo/robots/*/position", lambda k, p: out.append(decode(p)))
+    for key, obs, _ in traffic:
+        clock.sleep_until(obs.timestamp_ns)
+        bus.publish(key, encode(obs))
+    handle.close()
+    return out
+
+
+def test_a_restarted_fusion_node_binds_its_tracks_at_once_from_its_snapshot(
+    synthetic_room, tmp_path: Path
+) -> None:
+    room = synthetic_room
+    cameras = camera_models(room)
+    traffic = list(synthetic_traffic(room, cameras, duration_s=12.0, seed=8))
+    half = len(traffic) // 2
+    snapshot = tmp_path / "identities.json"
+    clock = SimulatedClock(traffic[0][1].timestamp_ns)
+    first, bus = FusionNode(room, cameras, clock=clock, snapshot=snapshot), LocalBus()
+    first.start(bus)
+    before = _feed(first, bus, clock, traffic[:half])
+    first.save_snapshot()
+    first.stop()
+    bound_before = {p.robot for p in before if p.identity_bound}
+    assert bound_before == {r.id for r in room.robots}
+    # restarted half a second later (what the cameras sent meanwhile is gone)
+    rest = [t for t in traffic[half:] if t[1].timestamp_ns > clock.now_ns() + 500_000_000]
+    clock.sleep_until(rest[0][1].timestamp_ns - 1)
+    second, bus = FusionNode(room, cameras, clock=clock, snapshot=snapshot), LocalBus()
+    assert second.restorer is not None and second.restorer.active
+    second.start(bus)
+    after = _feed(second, bus, clock, rest)
+    second.stop()
+    first_of_track: dict[int, Position] = {}
+    for p in after:
+        first_of_track.setdefault(p.track, p)
+    robots = {p.robot: p for p in first_of_track.values() if p.identity_bound}
+    assert set(robots) == bound_before  # each robot's track bound from its first position
+    assert sum(not p.identity_bound for p in after) <= 0.01 * len(after)  # a stray track
+    assert sorted(second.restorer.restored) == sorted(bound_before)
+    assert all(position_error_synthetic(room, p) < 0.05 for p in after if p.identity_bound)
+
+
+def test_a_fresh_node_without_a_snapshot_names_its_tracks_until_it_reads_the_codes(
+    synthetic_room,
+) -> None:
+    room = synthetic_room
+    cameras = camera_models(room)
+    traffic = list(synthetic_traffic(room, cameras, duration_s=3.0, seed=8))
+    clock = SimulatedClock(traffic[0][1].timestamp_ns)
+    node, bus = FusionNode(room, cameras, clock=clock), LocalBus()
+    node.start(bus)
+    positions = _feed(node, bus, clock, traffic)
+    assert positions and not positions[0].identity_bound  # the baseline the snapshot beats
+
+
+def _snapshot_text(room: str = "demo", age_s: float = 1.0, **robot) -> dict:
+    now = 10**18
+    entry = {"position_m": [1.0, 2.0, 0.3], "timestamp_ns": now - 2 * 10**9, **robot}
+    return {"schema": "space.fusion_snapshot/1", "room": room,
+            "written_ns": now - round(age_s * 1e9), "robots": {"alpha": entry}}  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("data", "says"),
+    [
+        (_snapshot_text(age_s=30.0), "stale"),
+        (_snapshot_text(age_s=-5.0), "stale"),
+        (_snapshot_text(room="other"), "of room 'other'"),
+        (
+            {**_snapshot_text(), "schema": "space.fusion_snapshot/9"},
+            "not a space.fusion_snapshot/1",
+        ),
+        ({**_snapshot_text(), "robots": {"zulu": {}}}, "robots.zulu: no such robot"),
+        (_snapshot_text(position_m=[1.0, "x", 0.0]), "position_m: must be 3 finite numbers"),
+        (_snapshot_text(timestamp_ns=10**19), "timestamp_ns"),
+        ("not json at all", "not JSON"),
+    ],
+)
+def test_a_stale_or_malformed_snapshot_is_refused_in_one_line_naming_the_file(
+    synthetic_room, tmp_path: Path, data, says: str
+) -> None:
+    path = tmp_path / "identities.json"
+    path.write_text(data if isinstance(data, str) else json.dumps(data), encoding="utf-8")
+    with pytest.raises(SnapshotError) as caught:
+        read_snapshot(path, synthetic_room, 10**18)
+    message = str(caught.value)
+    assert str(path) in message and says in message and "\n" not in message
+
+
+def test_a_node_refuses_a_stale_snapshot_and_decodes_as_usual(
+    synthetic_room, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    path = tmp_path / "identities.json"
+    path.write_text(json.dumps(_snapshot_text(age_s=60.0)), encoding="utf-8")
+    node = FusionNode(synthetic_room, camera_models(synthetic_room),
+                      clock=SimulatedClock(10**18), snapshot=path)  # fmt: skip
+    assert node.restorer is None
+    assert any("identity snapshot refused" in r.getMessage() and "stale" in r.getMessage()
+               for r in caplog.records)  # fmt: skip

@@ -226,6 +226,16 @@ class IdentityDecoder:
                         made.append((track_id, robot))
         return made
 
+    def bind(self, track_id: int, robot: str) -> bool:
+        """Bind a live track to ``robot`` without reading its code (identities restored from
+        a snapshot); False, and nothing changes, if the robot is unknown or already bound, or
+        the track is."""
+        if robot not in self._row or robot in self._track_of or track_id in self._bound:
+            return False
+        self._bound[track_id] = robot
+        self._track_of[robot] = track_id
+        return True
+
     def forget(self, track_id: int) -> None:
         """Drop a dead track's evidence and binding (its robot may bind again)."""
         self._evidence.pop(track_id, None)

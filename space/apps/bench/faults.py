@@ -260,7 +260,8 @@ class FaultRoom:
     def start_fusion(self) -> float:
         """Start the fusion node; the moment its first status was heard."""
         started = time.monotonic()
-        self.spawn("fusion", "space.nodes.fusion", "--log-level", "WARNING")
+        self.spawn("fusion", "space.nodes.fusion", "--log-level", "WARNING",
+                   "--snapshot", str(self.workdir / "fusion-snapshot.json"))  # fmt: skip
         ready = wait_until(lambda: self._status_after(started), STARTUP_S)
         if ready is None:
             raise FaultBenchError(f"the fusion node did not start: {self.error_of('fusion')}")

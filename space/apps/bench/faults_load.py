@@ -21,8 +21,8 @@ fusion node for the machine, so the figures are the fusion node's own.
   observations are fused again.
 - ``recorder_disk_full``: a recorder process writing onto a small tmpfs this bench mounts
   (``disk_mb``; needs root and ``mount``, else the scenario says why it was skipped); after
-  ``baseline_s`` the tmpfs is filled to the last byte for ``fault_s``, then the filler is
-  removed. Figures: how long until the recorder said so (its one line), how many such lines,
+  ``baseline_s`` the tmpfs is filled to the last byte for ``fault_s`` (longer if the
+  recorder has not yet had enough to write to find it full), then the filler is removed. Figures: how long until the recorder said so (its one line), how many such lines,
   how long after room came back until the file grew again, and the file read back after a clean
   stop: valid, the messages in it against those published, before, during and after.
 """
@@ -318,7 +318,11 @@ def recorder_disk_full(sr: SyntheticRoom, opts: LoadOptions) -> ScenarioResult:
         fault_ns, fault = time.time_ns(), time.monotonic()
         filler = _fill(disk)
         said = _when(lambda: any("cannot write" in line for line in list(child.lines)))
-        sr.publish_for(opts.fault_s)
+        # at least fault_s, and on until the recorder had something to write and said so
+        while time.monotonic() - fault < opts.fault_s or (
+            said.at is None and time.monotonic() - fault < opts.fault_s + 20.0
+        ):
+            sr.publish_for(0.5)
         size_full = rrd.stat().st_size
         filler.unlink()
         back_ns, back = time.time_ns(), time.monotonic()
