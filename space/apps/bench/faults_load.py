@@ -21,10 +21,11 @@ fusion node for the machine, so the figures are the fusion node's own.
   observations are fused again.
 - ``recorder_disk_full``: a recorder process writing onto a small tmpfs this bench mounts
   (``disk_mb``; needs root and ``mount``, else the scenario says why it was skipped); after
-  ``baseline_s`` the tmpfs is filled to the last byte for ``fault_s`` (longer if the
-  recorder has not yet had enough to write to find it full), then the filler is removed. Figures: how long until the recorder said so (its one line), how many such lines,
-  how long after room came back until the file grew again, and the file read back after a clean
-  stop: valid, the messages in it against those published, before, during and after.
+  ``baseline_s`` the tmpfs is filled to the last byte for ``fault_s`` (longer if the recorder
+  has not yet had enough to write to find it full), then the filler is removed. Figures: how
+  long until the recorder said so (its one line), how many such lines, how long after room came
+  back until the file grew again, and the file read back after a clean stop: valid, the
+  messages in it against those published, before, during and after.
 """
 
 from __future__ import annotations
