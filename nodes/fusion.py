@@ -198,6 +198,9 @@ class FusionNode:
         """The subscriber callback: queue (or, without a queue, check, fuse and publish) one
         observation, stamped with the node's clock on arrival."""
         now_ns = self.clock.now_ns()
+        if len(payload) > MAX_OBSERVATION_BYTES:  # never queued: the queue holds small ones
+            self.drop("too_large", key, f"{len(payload)} bytes")
+            return
         if self._inbox is not None:
             self._inbox.put((key, payload, now_ns, time.monotonic_ns()))
         else:
@@ -217,9 +220,6 @@ class FusionNode:
 
     def fuse(self, key: str, payload: bytes, now_ns: int) -> None:
         """Check, fuse and publish one observation heard at ``now_ns`` (the node's clock)."""
-        if len(payload) > MAX_OBSERVATION_BYTES:
-            self.drop("too_large", key, f"{len(payload)} bytes")
-            return
         try:
             obs = decode(payload, Observation)
         except MessageError as exc:

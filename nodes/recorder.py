@@ -4,7 +4,7 @@ Subscribes to everything published in the room (``space/<room>/**``) and logs it
 through ``space.viz``: to a file, to a running viewer, and/or serving the web viewer and a gRPC
 server on 127.0.0.1 (``--bind`` to open it wider). Zenoh's callbacks only queue what they
 hear; one worker thread draws it, so a slow sink never blocks the network. The queue is
-bounded, in messages and in bytes (``queue_bytes``, 64 MB: a flood of payloads of megabytes
+bounded, in messages and in bytes (``queue_bytes``, 16 MB: a flood of payloads of megabytes
 must not grow memory either): if logging falls behind, messages are dropped and counted rather
 than memory grown.
 
@@ -106,7 +106,7 @@ class Recorder:
         *,
         scene: Scene | None = None,
         queue_size: int = 20_000,
-        queue_bytes: int = 64 * 1024 * 1024,
+        queue_bytes: int = 16 * 1024 * 1024,
         clock_ns: Callable[[], int] = time.time_ns,
     ) -> None:
         self.room = room
