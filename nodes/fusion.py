@@ -72,6 +72,7 @@ from space.messages import (
     observations_key,
     position_key,
 )
+from space.nodes import heap
 from space.nodes.fusion_snapshot import (
     Restorer,
     SnapshotError,
@@ -397,6 +398,7 @@ def main(
     stop = stop_event or threading.Event()
     period_s = status_period_s or room.fusion.status_period_s
     node.start(transport)
+    trimmer = heap.Trimmer()  # a flood's freed memory back to the system (space.nodes.heap)
     try:
         if on_ready is not None:
             on_ready(node)
@@ -404,6 +406,7 @@ def main(
         while not stop.wait(period_s):
             node.publish_status()
             node.save_snapshot()
+            trimmer.maybe_trim()
     finally:
         node.stop()
         node.publish_status()

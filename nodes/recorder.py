@@ -44,6 +44,7 @@ from typing import Any
 
 from space.config import RoomConfig, load_room
 from space.messages import room_key
+from space.nodes import heap
 from space.runtime import sparse, stop_on_signals
 from space.security import add_credentials_argument, session_security
 from space.transport import Transport
@@ -199,6 +200,7 @@ def main(
     recording = Recording(scene_from_room(room), sinks)
     recorder = Recorder(room, recording)
     watch = FileWatch(recording, recorder.stats)
+    trimmer = heap.Trimmer()  # a flood's freed memory back to the system (space.nodes.heap)
     try:
         recorder.start(transport)
         if on_ready is not None:
@@ -206,6 +208,7 @@ def main(
         while not stop_event.wait(sinks.flush_s):
             recording.flush()
             watch.check()
+            trimmer.maybe_trim()
     finally:
         stats = recorder.stop()
         try:

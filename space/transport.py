@@ -260,6 +260,11 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
         conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
         conf.insert_json5("scouting/gossip/enabled", json.dumps(settings.gossip))
         conf.insert_json5("timestamping/enabled", "true")
+        if not settings.config_file:
+            # Zenoh would map a 16 MB shared-memory pool per session for messages over 3 kB
+            # (its transport optimisation): resident memory that a flood of large payloads
+            # fills and never gives back. Nodes talk over the router's links instead.
+            conf.insert_json5("transport/shared_memory/enabled", "false")
         if settings.connect_timeout_s is not None:
             timeout_ms = round(settings.connect_timeout_s * 1000)
             conf.insert_json5("connect/timeout_ms", json.dumps(timeout_ms))

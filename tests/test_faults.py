@@ -33,6 +33,7 @@ from space.config import EXAMPLE_ROOM, load_room
 from space.fusion.clock_offsets import ClockOffsets
 from space.fusion.step import camera_models
 from space.messages import MessageError, Position, decode, encode, observations_key
+from space.nodes import heap
 from space.nodes.fusion import QUEUE_SIZE, FusionNode
 from space.nodes.fusion_snapshot import SnapshotError, read_snapshot
 from space.nodes.inbox import Inbox
@@ -549,3 +550,24 @@ def test_a_node_refuses_a_stale_snapshot_and_decodes_as_usual(
     assert node.restorer is None
     assert any("identity snapshot refused" in r.getMessage() and "stale" in r.getMessage()
                for r in caplog.records)  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- memory
+
+
+def test_the_heap_is_trimmed_only_once_memory_grew_past_the_threshold() -> None:
+    trimmer = heap.Trimmer(threshold_mb=32.0)
+    assert not trimmer.maybe_trim()  # nothing grew
+    block = bytearray(64 * 1024 * 1024)
+    block[::4096] = b"\1" * len(block[::4096])  # touched: resident
+    assert trimmer.maybe_trim() and trimmer.trims == 1  # grew 64 MB past the mark
+    assert not trimmer.maybe_trim()  # the mark moved: not again until it grows again
+    del block
+
+
+def test_zenoh_sessions_map_no_shared_memory_pool() -> None:
+    from space.config import ZenohSettings
+    from space.transport import zenoh_config
+
+    conf = zenoh_config(ZenohSettings(mode="client", connect=("tcp/127.0.0.1:7447",)))
+    assert json.loads(conf.get_json("transport/shared_memory/enabled")) is False
