@@ -17,11 +17,11 @@ jitter and random loss): then the token bucket is the degradation, and the figur
 Figures: the fusion node's drops by reason during the degraded link and the cut (``lost``;
 ``sent`` is what cam0 published meanwhile, at the room's rate: the rest never arrived, dropped
 by the token bucket or by Zenoh's queue at the camera), the positions of the other cameras
-going on meanwhile, whether the status named cam0 missing, and the time from the link
-restored to the first position fused with cam0 again (the camera's socket first delivers what
-waited in it, dropped as stale). Needs root, ``ip`` and ``tc``; the scenario says why it was
-skipped otherwise. ``python -m space.apps.bench.faults_link publish|listen ...`` are the
-processes it runs in the namespaces.
+going on meanwhile, whether the status named cam0 missing, and the time from the link restored
+to the first position fused with cam0 again (the camera's socket first delivers what waited in
+it, dropped as stale), waiting up to ``BACK_WAIT_S`` past ``after_s`` for it. Needs root,
+``ip`` and ``tc``; the scenario says why it was skipped otherwise. ``python -m
+space.apps.bench.faults_link publish|listen ...`` are the processes it runs in the namespaces.
 """
 
 from __future__ import annotations
@@ -45,6 +45,7 @@ from space.processes import Child
 
 SUBNET = "10.203.0"
 PORT = 7447
+BACK_WAIT_S = 20.0
 
 
 @dataclass(frozen=True)
@@ -179,7 +180,7 @@ def link_degraded(workdir: Path, opts: LinkOptions = LinkOptions()) -> ScenarioR
                          "--out", str(heard), ready="ready")  # fmt: skip
         spawn("fusion", ns.room, "space.nodes.fusion", "--config", str(room_toml),
               "--log-level", "WARNING")  # fmt: skip
-        common = ["--shift-ns", str(shift_ns), "--duration-s", str(total_s + 2.0)]
+        common = ["--shift-ns", str(shift_ns), "--duration-s", str(total_s + BACK_WAIT_S + 2.0)]
         others = [c.id for c in room.cameras if c.id != opts.camera]
         spawn("publisher", ns.room, __name__, "publish", "--config", str(room_toml),
               "--cameras", ",".join(others), *common, ready="ready")  # fmt: skip
@@ -201,6 +202,9 @@ def link_degraded(workdir: Path, opts: LinkOptions = LinkOptions()) -> ScenarioR
         ns.restore()
         t_back = time.time_ns()
         time.sleep(opts.after_s)
+        deadline = time.monotonic() + BACK_WAIT_S  # on until the camera is back, or a while
+        while not _back(heard, t_back, opts.camera) and time.monotonic() < deadline:
+            time.sleep(0.5)
         t_end = time.time_ns()
         alive = {name: c.running() for name, c in children.items()}
         for name in ("publisher", "camera", "fusion", "listener", "router"):
@@ -256,6 +260,12 @@ def link_degraded(workdir: Path, opts: LinkOptions = LinkOptions()) -> ScenarioR
                          for t in (t_degraded, t_cut, t_back, t_end)],
         },
     )  # fmt: skip
+
+
+def _back(heard: Path, since_ns: int, camera: str) -> bool:
+    """Whether a position fused with ``camera`` was heard after ``since_ns``."""
+    positions, _ = _read_heard(heard)
+    return any(t >= since_ns and camera in p.cameras for t, p in positions)
 
 
 def _skipped(reason: str) -> ScenarioResult:
