@@ -38,7 +38,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from space.apps.bench.faults import FaultBenchError, ScenarioResult
+from space.apps.bench.faults_base import FaultBenchError, ScenarioResult
 from space.config import EXAMPLE_ROOM, ZenohSettings, dump_room, load_room
 from space.messages import FusionStatus, MessageError, Position, decode, encode
 from space.processes import Child

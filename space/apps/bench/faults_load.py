@@ -38,7 +38,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from space.apps.bench.faults import (
+from space.apps.bench.faults_base import (
     FaultBenchError,
     FaultRoom,
     ScenarioResult,
