@@ -198,8 +198,8 @@ def _measure_leg(
 
 # The parts of observation published -> position published, in order (see ``decompose``).
 STAGE_PARTS = (
-    ("queued", "waiting for the node's previous callback"),
-    ("transit", "Zenoh hop to the node's callback (wake-up, GIL)"),
+    ("queued", "waiting for the node's previous observation"),
+    ("transit", "Zenoh hop to the node's fusing thread (wake-up, GIL)"),
     ("decode", "decode and checks"),
     ("fuse", "fusion step (association, update, identity)"),
     ("publish", "first position encoded and put"),

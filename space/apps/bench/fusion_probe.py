@@ -2,8 +2,9 @@
 
 ``python -m space.apps.bench.fusion_probe STAGES.npy --config ROOM.toml ...`` runs the fusion
 node (``space fusion``, the same code, options and process) and records, for every
-observation its callback fused, the wall-clock times (``time.time_ns``, the clock the bench
-stamps its sends with) at which the callback started, the fusion step started (the message
+observation it fused, the wall-clock times (``time.time_ns``, the clock the bench stamps its
+sends with) at which its fusing started (``FusionNode.fuse``, on the node's fusing thread once
+the observation leaves its input queue; "callback" below), the fusion step started (the message
 decoded and checked) and ended, the positions began to be published, and the callback ended,
 with the garbage collector's pauses inside the callback; written to STAGES.npy
 (:data:`STAGES`, one row per observation) when the node stops. Recording costs a few clock
@@ -32,15 +33,15 @@ def install() -> list[tuple[int, ...]]:
 
     rows: list[tuple[int, ...]] = []
     local = threading.local()
-    on_observation, publish, step = (
-        fusion.FusionNode.on_observation,
+    fuse, publish, step = (
+        fusion.FusionNode.fuse,
         fusion.FusionNode._publish,
         FusionStep.__call__,
     )
 
-    def timed_observation(self, key: str, payload: bytes) -> None:
+    def timed_fuse(self, key: str, payload: bytes, now_ns: int) -> None:
         local.stages = stages = {"callback_ns": time.time_ns(), "gc_ns": 0}
-        on_observation(self, key, payload)
+        fuse(self, key, payload, now_ns)
         if "publish_ns" in stages:
             stages["done_ns"] = time.time_ns()
             rows.append(tuple(stages.get(name, 0) for name in STAGES))
@@ -75,7 +76,7 @@ def install() -> list[tuple[int, ...]]:
             if began is not None:
                 stages["gc_ns"] += time.time_ns() - began
 
-    fusion.FusionNode.on_observation = timed_observation
+    fusion.FusionNode.fuse = timed_fuse
     fusion.FusionNode._publish = timed_publish
     FusionStep.__call__ = timed_step
     gc.callbacks.append(on_gc)
