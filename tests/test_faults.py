@@ -20,6 +20,7 @@ import pytest
 
 from space.apps.bench import faults_link
 from space.apps.bench.faults import (
+    ROOM_SCENARIOS,
     FaultOptions,
     garbage_keys,
     garbage_payloads,
@@ -126,7 +127,8 @@ def test_the_recorder_keeps_the_head_of_each_garbage_message_and_counts_it(
 def test_the_room_comes_back_by_itself_from_each_fault(room_calibration, tmp_path: Path) -> None:
     """One room, the scenarios in turn. Recovery is asserted as behaviour (it happened, within
     the scenario's own wait), its time is the bench's figure."""
-    opts = FaultOptions(before_s=1.0, down_s=2.0, after_s=1.5, garbage_per_key=30)
+    opts = FaultOptions(before_s=1.0, down_s=2.0, after_s=1.5, garbage_per_key=30,
+                        scenarios=ROOM_SCENARIOS)  # fmt: skip
     report = run_faults(room_calibration, opts, workdir=tmp_path)
     by_name = {s["name"]: s for s in report["scenarios"]}
     assert list(by_name) == ["camera_killed", "router_killed", "fusion_killed", "garbage"]
