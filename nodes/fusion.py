@@ -26,8 +26,9 @@ and logged the 1st, 10th, 100th, then every 1000th time per reason.
 Overload: :func:`main` gives the node a bounded input queue (:class:`~space.nodes.inbox.Inbox`,
 ``QUEUE_SIZE`` observations) so that the transport's callback only queues and one worker thread
 fuses; when observations come faster than it fuses, the oldest waiting is dropped
-(``overload``), and so is one that waited longer than ``MAX_QUEUE_WAIT_S`` (a machine too busy
-to give the node its share), so memory stays flat and no position waits for more than that. A
+(``overload``), and so is one that waited longer than ``MAX_QUEUE_WAIT_S`` of the node's clock
+(a machine too busy to give the node its share), so memory stays flat and no position waits
+for more than that. A
 node made without a queue (``queue_size=0``, as tests on the in-process bus do) fuses in the
 callback itself.
 
@@ -149,7 +150,7 @@ class FusionNode:
         self.clock_offsets = ClockOffsets(stale_ns=round(self.params.camera_timeout_s * 1e9))
         self._max_offset_s = self.step.engine.tracker.config.max_lag_s
         self._max_wait_ns = None if max_queue_wait_s is None else round(max_queue_wait_s * 1e9)
-        self._inbox: Inbox[tuple[str, bytes, int, int]] | None = None
+        self._inbox: Inbox[tuple[str, bytes, int]] | None = None
         if queue_size > 0:
             self._inbox = Inbox(queue_size, self._fuse_item, self._overloaded, name="fusion")
         self.snapshot = snapshot
@@ -203,17 +204,19 @@ class FusionNode:
             self.drop("too_large", key, f"{len(payload)} bytes")
             return
         if self._inbox is not None:
-            self._inbox.put((key, payload, now_ns, time.monotonic_ns()))
+            self._inbox.put((key, payload, now_ns))
         else:
             self.fuse(key, payload, now_ns)
 
-    def _overloaded(self, item: tuple[str, bytes, int, int]) -> None:
+    def _overloaded(self, item: tuple[str, bytes, int]) -> None:
         assert self._inbox is not None
         self.drop("overload", item[0], f"input queue full ({self._inbox.capacity}), oldest dropped")
 
-    def _fuse_item(self, item: tuple[str, bytes, int, int]) -> None:
-        key, payload, now_ns, queued_ns = item
-        waited_ns = time.monotonic_ns() - queued_ns
+    def _fuse_item(self, item: tuple[str, bytes, int]) -> None:
+        key, payload, now_ns = item
+        # Waiting is measured on the node's clock: in simulated time (the demo) a loaded
+        # machine slows the clock as well as the fusing, and nothing is stale for waiting so.
+        waited_ns = self.clock.now_ns() - now_ns
         if self._max_wait_ns is not None and waited_ns > self._max_wait_ns:
             self.drop("overload", key, f"waited {waited_ns / 1e9:.3f} s in the input queue")
             return

@@ -214,6 +214,7 @@ def test_an_overloaded_fusion_node_drops_the_oldest_as_overload_and_says_so_in_s
         bus.publish(key, encode(obs))
     status = node.status()
     assert status.queued == 8 and status.dropped["overload"] >= 40 - 8 - 1
+    clock.sleep_until(clock.now_ns() + 10**9)  # those queued wait a second of the node's clock
     gate.set()
     wait_until(node.idle, 30.0)
     node.stop()
