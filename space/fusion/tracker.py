@@ -105,12 +105,19 @@ class TrackerConfig:
     time without updates before a track dies (must outlast an identity code's off slots).
     ``max_lag_s``: oldest out-of-sequence bracket applied. ``range_ignored_flags``: spot flags
     that make its range unusable (saturated; crowded: its ROI was cut short at a neighbour's,
-    and its light mixed with the neighbour's). ``pair_window_s``/``birth_gate_m``: rangeless
-    births need two cameras' rays this close in time and space. ``duplicate_probability``: χ²
-    quantile under which a tentative track coincides with an older one and is removed.
+    and its light mixed with the neighbour's). ``camera_window_s``: a track's estimate names
+    the cameras whose spots updated it, as resolved spots, this recently (about one and a
+    half bracket periods at 10 brackets/s): a blended spot's loose update, or an update older
+    than that, does not make a camera one of the estimate's. ``pair_window_s``/
+    ``birth_gate_m``: rangeless births need two cameras' rays this close in time and space.
+    ``duplicate_probability``: χ² quantile under which a tentative track coincides with an
+    older one and is removed.
     ``emitter_axis`` and ``emitter_pattern``: the IREDs' axis and P(θe) (None: cos^m, 60°
     half-angle).
-    ``resolve_px``: IREDs closer than this in one camera's image are unresolved there.
+    ``resolve_px``: IREDs predicted closer than this in one camera's image are unresolved
+    there, unless the bracket holds two spots near them at least ``separated_px`` apart: the
+    camera then measured them apart (centroid windows that share no light; a crowded spot's
+    range is still ignored).
     ``robust_loss``/``robust_loss_scale``: robust weighting of an update (one of
     :data:`LOSSES`): a spot whose innovation's Mahalanobis distance exceeds
     ``robust_loss_scale`` (σ) has its measurement variance inflated by the inverse of the
@@ -133,12 +140,14 @@ class TrackerConfig:
     track_timeout_s: float = FusionParams.track_timeout_s
     max_lag_s: float = 0.2
     range_ignored_flags: frozenset[str] = frozenset({"saturated", "crowded"})
+    camera_window_s: float = 0.15
     pair_window_s: float = 0.08
     birth_gate_m: float = FusionParams.birth_gate_m
     duplicate_probability: float = 0.99
     emitter_axis: tuple[float, float, float] = (0.0, 0.0, 1.0)
     emitter_pattern: Callable[[np.ndarray], np.ndarray] | None = None
     resolve_px: float = 15.0
+    separated_px: float = 11.0
     robust_loss: str = FusionParams.robust_loss
     robust_loss_scale: float = FusionParams.robust_loss_scale
     height_prior_sigma_m: float = FusionParams.height_prior_sigma_m
@@ -158,6 +167,8 @@ class TrackerConfig:
             "robust_loss_scale",
             "height_prior_sigma_m",
             "resolve_px",
+            "separated_px",
+            "camera_window_s",
         ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
@@ -189,7 +200,8 @@ class TrackerConfig:
 class TrackEstimate(NamedTuple):
     """One track's state at ``timestamp_ns``: position (3,) m, velocity (3,) m/s, their
     covariances (3, 3) m² and m²/s², whether confirmed, updates so far, its last update time
-    and the cameras that updated it within the timeout."""
+    and the cameras whose resolved spots updated it within ``camera_window_s`` (none while it
+    rests on predictions and blended spots)."""
 
     track_id: int
     timestamp_ns: int
@@ -299,6 +311,7 @@ class Tracker:
         self._q = ProcessNoise(np.array([config.process_noise_m_s2**2] * 2 + [vertical**2]))
         self._pattern = config.emitter_pattern or default_pattern()
         self._timeout_ns = int(config.track_timeout_s * 1e9)
+        self._camera_window_ns = int(config.camera_window_s * 1e9)
         self._oldest_ns = 2**62  # at most the oldest last update of a live track
         self._all_confirmed = True  # every live track confirmed
         self._manoeuvre_noise = process_noise(
@@ -534,7 +547,9 @@ class Tracker:
         if retro_s > 0:
             position = position - retro_s * tracks.x[:, 3:]
         bracket.h, J, visible = measure_rows(bracket.camera, position, self._axis, self._pattern)
-        bracket.unresolved = _blended(bracket.h, visible, self.config.resolve_px)
+        bracket.unresolved = _blended(
+            bracket.h, visible, self.config.resolve_px, bracket.spots, self.config.separated_px
+        )
         bracket.J = J
         bracket.HP = _times_covariance(J, tracks.P, retro_s)
         S = _innovation(bracket.HP, J, retro_s)
@@ -602,7 +617,15 @@ class Tracker:
         # Every track updated (the usual bracket): plain slicing instead of gathering.
         index = slice(None) if len(picked) == n_tracks else np.array(picked, dtype=np.int64)
         HP = bracket.HP[index] if HP is None else HP[picked_local]
-        self._correct(index, HP, S_inv, nu, bracket.camera.model.id, bracket.timestamp_ns)
+        self._correct(
+            index,
+            HP,
+            S_inv,
+            nu,
+            bracket.camera.model.id,
+            bracket.timestamp_ns,
+            [bracket.unresolved[t] for t in picked],
+        )
         for t, k in zip(picked, spots, strict=True):
             bracket.unassigned[cols[k]] = False
             bracket.taken[t] = cols[k]
@@ -784,10 +807,13 @@ class Tracker:
         keep = allowed[rows, cols]
         return rows[keep], cols[keep]
 
-    def _correct(self, rows, HP, S_inv, nu, camera_id: str, timestamp_ns: int) -> None:
+    def _correct(
+        self, rows, HP, S_inv, nu, camera_id: str, timestamp_ns: int, blended: list[bool]
+    ) -> None:
         """Kalman update of tracks ``rows`` (index array, or a slice of all in order) with
         innovations ``nu`` (k, 3) whose inverse covariances are ``S_inv`` (k, 3, 3); ``HP``
-        (k, 3, 6) is the measurement Jacobian times the tracks' covariance."""
+        (k, 3, 6) is the measurement Jacobian times the tracks' covariance. ``blended`` (k):
+        the updates from a blended spot, which do not make the camera one of the track's."""
         tracks = self._tracks
         gain = HP.transpose(0, 2, 1) @ S_inv
         tracks.x[rows] += (gain @ nu[:, :, None])[:, :, 0]
@@ -804,10 +830,12 @@ class Tracker:
         else:  # a late bracket: never move the last update back
             tracks.last_ns[rows] = np.maximum(tracks.last_ns[rows], timestamp_ns)
         track_cameras = self._track_cameras
-        for track_id in tracks.ids[rows].tolist():
+        for track_id, loose in zip(tracks.ids[rows].tolist(), blended, strict=True):
+            if loose:
+                continue
             cameras = track_cameras[track_id]
             new = camera_id not in cameras
-            cameras[camera_id] = timestamp_ns
+            cameras[camera_id] = max(timestamp_ns, cameras.get(camera_id, timestamp_ns))
             if new:  # kept in camera order, as estimates name them
                 track_cameras[track_id] = dict(sorted(cameras.items()))
 
@@ -901,7 +929,7 @@ class Tracker:
             F = transition(dt_s)
             x = x @ F.T
             P = F @ P @ F.T + (self._q(dt_s) if dt_s > 0 else 0.0)
-        horizon = self._timeout_ns
+        horizon = self._camera_window_ns
         out = []
         columns = zip(
             tracks.ids[rows].tolist(),
@@ -912,7 +940,7 @@ class Tracker:
         )
         for k, (track_id, confirmed, hits, last_ns) in enumerate(columns):
             cams = self._track_cameras[track_id]  # in camera order
-            if now_ns - min(cams.values()) <= horizon:
+            if cams and now_ns - min(cams.values()) <= horizon:
                 cameras = tuple(cams)
             else:
                 cameras = tuple(c for c, t in cams.items() if now_ns - t <= horizon)
@@ -971,10 +999,16 @@ def _innovation(HP: np.ndarray, J: np.ndarray, retro_s: float) -> np.ndarray:
 
 
 def _blended(
-    predicted: Sequence[Sequence[float]], visible: Sequence[bool], resolve_px: float
+    predicted: Sequence[Sequence[float]],
+    visible: Sequence[bool],
+    resolve_px: float,
+    spots: Sequence[Sequence[float]] = (),
+    separated_px: float = math.inf,
 ) -> list[bool]:
     """(T) bools: visible tracks whose predicted pixel (the first two of each of the T rows
-    ``predicted``) lies within ``resolve_px`` of another visible track's."""
+    ``predicted``) lies within ``resolve_px`` of another visible track's, unless the camera
+    saw the two apart: two of ``spots`` (rows starting u, v px) within ``resolve_px`` of either
+    prediction and at least ``separated_px`` from each other."""
     n = len(predicted)
     out = [False] * n
     if n < 2:
@@ -987,6 +1021,31 @@ def _blended(
         for j in range(i + 1, n):
             if visible[j]:
                 du, dv = predicted[j][0] - ui, predicted[j][1] - vi
-                if du * du + dv * dv < limit:
+                if du * du + dv * dv < limit and not _seen_apart(
+                    (ui, vi), predicted[j], spots, limit, separated_px
+                ):
                     out[i] = out[j] = True
     return out
+
+
+def _seen_apart(
+    a: Sequence[float],
+    b: Sequence[float],
+    spots: Sequence[Sequence[float]],
+    limit_px2: float,
+    separated_px: float,
+) -> bool:
+    """Whether two of ``spots`` lie within √``limit_px2`` of pixel ``a`` or ``b`` and at
+    least ``separated_px`` from each other."""
+    near = [
+        (s[0], s[1])
+        for s in spots
+        if min((s[0] - a[0]) ** 2 + (s[1] - a[1]) ** 2, (s[0] - b[0]) ** 2 + (s[1] - b[1]) ** 2)
+        < limit_px2
+    ]
+    apart2 = separated_px * separated_px
+    return any(
+        (near[k][0] - near[m][0]) ** 2 + (near[k][1] - near[m][1]) ** 2 >= apart2
+        for k in range(len(near))
+        for m in range(k + 1, len(near))
+    )

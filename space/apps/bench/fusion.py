@@ -16,8 +16,10 @@ cross twice per 20 s lap with their IREDs about 5 cm apart) is run two ways:
 
 Figures, each beside its baseline from the same run:
 
-- ``rmse_multi_m``: 3D RMS error of the published (bound) positions of a robot that two or more
-  cameras saw within the last ``seen_window_s`` (the truth says which spot is whose);
+- ``rmse_multi_m``: 3D RMS error of the published (bound) positions fused from two or more
+  cameras, as each position names them (the cameras whose resolved spots updated its track
+  within the tracker's ``camera_window_s``; a position resting on predictions and blended
+  spots names none and counts only among every bound position);
   ``rmse_multi_dlt_m``: linear (DLT) triangulation of the same observations: each
   bracket's spot of a robot with, from every other camera, that robot's spot nearest in time
   (within ``dlt_window_s``; the truth says which spot is whose, a favour to the baseline),
@@ -27,8 +29,8 @@ Figures, each beside its baseline from the same run:
   from that camera's spots before and after it (stronger baselines than the observations as
   they are, since the cameras are not synchronised);
 - ``max_multi_m``: the largest error of those positions (a coasting spike shows here);
-- ``rel_err_single_pct``: RMS of error / camera distance of the positions of a robot that only
-  one camera saw in that window;
+- ``rel_err_single_pct``: RMS of error / camera distance of the positions fused from one
+  camera;
 - ``seen_share``: per robot, the share of the brackets whose camera has its IRED in the image
   in which that camera saw its spot, alone or blended with a neighbour's (an IRED dark for its
   code's 0 bits is not seen then; current-level codes keep every IRED lit);

@@ -153,15 +153,12 @@ class Scorer:
         truth_at: TruthAt,
         *,
         dlt_window_s: float = 0.02,
-        seen_window_s: float = 0.15,
     ) -> None:
         self.step = step
         self.cameras = dict(cameras)
         self.centres_m = {k: np.asarray(v, dtype=np.float64) for k, v in centres_m.items()}
         self.truth_at = truth_at
         self.window_ns = round(dlt_window_s * 1e9)
-        self.seen_ns = round(seen_window_s * 1e9)
-        self._last_seen: dict[str, dict[str, int]] = {}  # robot -> camera -> time
         self.score = Score()
         self._labelled: dict[tuple[str, str], list[_Labelled]] = {}
         self._state: dict[str, bool] = {}  # name -> last unambiguous position was mislabelled
@@ -177,7 +174,6 @@ class Scorer:
                 self.score.seen[robot] += robot in seen
         for robot, index in labelled.items():
             s = obs.spots[index]
-            self._last_seen.setdefault(robot, {})[obs.camera] = obs.timestamp_ns
             self._labelled.setdefault((robot, obs.camera), []).append(
                 _Labelled(obs.timestamp_ns, np.array([s.u_px, s.v_px]), s.sigma_px,
                           s.distance_m, s.sigma_m)
@@ -201,15 +197,10 @@ class Scorer:
         distances = {r: float(np.linalg.norm(estimate - p)) for r, p in truth.items()}
         error = distances[pos.robot]
         score.all_sq_m2.append(error * error)
-        seeing = [
-            camera
-            for camera, t_ns in self._last_seen.get(pos.robot, {}).items()
-            if pos.timestamp_ns - t_ns <= self.seen_ns
-        ]
-        if len(seeing) >= 2:
+        if len(pos.cameras) >= 2:  # the cameras the position says it was fused from
             score.multi_sq_m2.append(error * error)
-        elif len(seeing) == 1:
-            range_m = float(np.linalg.norm(truth[pos.robot] - self.centres_m[seeing[0]]))
+        elif len(pos.cameras) == 1:
+            range_m = float(np.linalg.norm(truth[pos.robot] - self.centres_m[pos.cameras[0]]))
             score.single_rel.append(error / range_m)
         nearest = sorted(distances, key=distances.get)
         wrong = nearest[0] != pos.robot and error > SWAP_MIN_ERROR_M
