@@ -83,6 +83,24 @@ def test_scoring_sees_an_offset_and_a_swap_that_are_there(synthetic: dict) -> No
 
 
 @pytest.mark.slow
+def test_positions_are_counted_by_the_cameras_they_name(synthetic: dict) -> None:
+    clean = score(synthetic)
+    assert clean["multi_positions"] > 100
+
+    def named(cameras):
+        def wrap(obs, positions: list[Position]) -> list[Position]:
+            return [dataclasses.replace(p, cameras=cameras) for p in positions]
+
+        return wrap
+
+    one = score(synthetic, named(("cam0",)))
+    assert one["multi_positions"] == 0 and one["single_positions"] >= clean["multi_positions"]
+    none = score(synthetic, named(()))
+    assert none["multi_positions"] == none["single_positions"] == 0
+    assert none["bound_positions"] == clean["bound_positions"]
+
+
+@pytest.mark.slow
 def test_a_short_run_gives_every_figure_beside_its_baseline(tmp_path: Path) -> None:
     result = bench.run_fusion_bench(
         duration_s=6.0, single_s=4.0, latency_s=2.0, real_s=0.0, repeats=1, workdir=tmp_path

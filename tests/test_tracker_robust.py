@@ -129,3 +129,92 @@ def test_scalar_and_array_association_agree(monkeypatch):
     assert len(array) == len(scalar) > 100
     assert [a[:2] for a in array] == [s[:2] for s in scalar]
     np.testing.assert_allclose([a[2] for a in array], [s[2] for s in scalar], atol=1e-9)
+
+
+def _crossing(blend_px):
+    """r1 and r2 passing 6 cm apart, every camera's brackets; spots closer than ``blend_px``
+    in a camera are reported as one spot midway."""
+    trajectories = {
+        "r1": line((1.5, 2.53, 0.3), (4.5, 2.53, 0.3), 6.0, depart_s=1.0),
+        "r2": line((4.5, 2.47, 0.3), (1.5, 2.47, 0.3), 6.0, depart_s=1.0),
+    }
+    stream = brackets(
+        CAMERAS,
+        trajectories,
+        duration_s=8.0,
+        rng=np.random.default_rng(11),
+        noise=NoiseModel(sigma_px=0.1),
+        blend_px=blend_px,
+    )
+    return trajectories, stream
+
+
+def test_two_spots_a_camera_found_apart_update_their_tracks_as_resolved():
+    # Blobs only below 8 px: from 8 px up the cameras report both spots, closer than the
+    # tracker's resolve_px (15 px) to each other.
+    trajectories, stream = _crossing(blend_px=8.0)
+    seen, worst = {}, {}
+    for separated_px in (8.0, 1e9):  # 1e9: never taken as seen apart
+        tracker = Tracker(CAMERAS, TrackerConfig(separated_px=separated_px))
+        seen[separated_px], errors = 0, []
+        for b in stream:
+            for e in tracker.update(b.camera_id, b.timestamp_ns, b.spots):
+                if e.timestamp_ns * 1e-9 - START_S > 1.0:
+                    errors.append(
+                        min(
+                            np.linalg.norm(e.position_m - truth(trajectories, r, e.timestamp_ns))
+                            for r in trajectories
+                        )
+                    )
+            seen[separated_px] += len(tracker.last_association.seen)
+        worst[separated_px] = max(errors)
+    assert seen[8.0] > seen[1e9]  # the brackets with both spots count as seeing both tracks
+    assert worst[8.0] <= worst[1e9]
+
+
+def test_a_position_names_only_the_cameras_whose_resolved_spots_updated_it_lately():
+    window_ns = round(TrackerConfig().camera_window_s * 1e9)
+    # One robot, four cameras, then cam0 alone: its positions soon name cam0 only.
+    trajectories = {"r1": circle((3.0, 2.5), 1.0, 12.0, 0.3)}
+    stream = brackets(CAMERAS, trajectories, duration_s=3.0, rng=np.random.default_rng(5))
+    tracker = Tracker(CAMERAS)
+    named = []
+    for b in stream:
+        if b.timestamp_ns * 1e-9 - START_S > 2.0 and b.camera_id != CAMERAS[0].id:
+            continue
+        named += [
+            (b.timestamp_ns, e.cameras)
+            for e in tracker.update(b.camera_id, b.timestamp_ns, b.spots)
+        ]
+    switch_ns = round((START_S + 2.0) * 1e9)
+    assert all(len(c) == 4 for t, c in named if t < switch_ns and t > switch_ns - 10**9)
+    assert all(c == (CAMERAS[0].id,) for t, c in named if t > switch_ns + window_ns)
+    # Two crossing robots whose spots blend: a camera is named only while it has measured the
+    # robot's own spot (not a blob of both) within the window.
+    blend_px = 12.0
+    trajectories, stream = _crossing(blend_px)
+    models = {c.id: c for c in CAMERAS}
+    tracker = Tracker(CAMERAS)
+    clean: dict[tuple[str, str], list[int]] = {}
+    fewer = 0
+    for b in stream:
+        pixels = {
+            r: models[b.camera_id].project(
+                trajectories[r](np.array([b.timestamp_ns * 1e-9 - START_S]))
+            )[0][0]
+            for r in trajectories
+        }
+        blended = np.linalg.norm(pixels["r1"] - pixels["r2"]) < blend_px
+        for robot in b.truth_robot:
+            if not blended:
+                clean.setdefault((b.camera_id, robot), []).append(b.timestamp_ns)
+        for e in tracker.update(b.camera_id, b.timestamp_ns, b.spots):
+            robot = min(
+                trajectories,
+                key=lambda r: np.linalg.norm(e.position_m - truth(trajectories, r, e.timestamp_ns)),
+            )
+            for camera in e.cameras:
+                times = clean.get((camera, robot), [])
+                assert times and e.timestamp_ns - times[-1] <= window_ns, (camera, robot)
+            fewer += len(e.cameras) < 4
+    assert fewer  # the blends left some positions with fewer cameras
