@@ -69,8 +69,9 @@ def test_the_height_prior_holds_a_single_camera_track_near_its_height():
     assert errors[False] < 0.5 * errors[True]
 
 
-def test_ireds_blending_in_one_camera_do_not_drag_their_tracks():
-    # r1 and r2 pass 6 cm apart; where they blend in a camera it reports one spot midway.
+def _crossing(blend_px):
+    """r1 and r2 passing 6 cm apart, every camera's brackets; spots closer than ``blend_px``
+    in a camera are reported as one spot midway."""
     trajectories = {
         "r1": line((1.5, 2.53, 0.3), (4.5, 2.53, 0.3), 6.0, depart_s=1.0),
         "r2": line((4.5, 2.47, 0.3), (1.5, 2.47, 0.3), 6.0, depart_s=1.0),
@@ -81,8 +82,14 @@ def test_ireds_blending_in_one_camera_do_not_drag_their_tracks():
         duration_s=8.0,
         rng=np.random.default_rng(11),
         noise=NoiseModel(sigma_px=0.1),
-        blend_px=12.0,
+        blend_px=blend_px,
     )
+    return trajectories, stream
+
+
+def test_ireds_blending_in_one_camera_do_not_drag_their_tracks():
+    # r1 and r2 pass 6 cm apart; where they blend in a camera it reports one spot midway.
+    trajectories, stream = _crossing(blend_px=12.0)
     worst = {}
     for resolve_px in (1e-3, 15.0):
         tracker = Tracker(CAMERAS, TrackerConfig(resolve_px=resolve_px))
@@ -129,24 +136,6 @@ def test_scalar_and_array_association_agree(monkeypatch):
     assert len(array) == len(scalar) > 100
     assert [a[:2] for a in array] == [s[:2] for s in scalar]
     np.testing.assert_allclose([a[2] for a in array], [s[2] for s in scalar], atol=1e-9)
-
-
-def _crossing(blend_px):
-    """r1 and r2 passing 6 cm apart, every camera's brackets; spots closer than ``blend_px``
-    in a camera are reported as one spot midway."""
-    trajectories = {
-        "r1": line((1.5, 2.53, 0.3), (4.5, 2.53, 0.3), 6.0, depart_s=1.0),
-        "r2": line((4.5, 2.47, 0.3), (1.5, 2.47, 0.3), 6.0, depart_s=1.0),
-    }
-    stream = brackets(
-        CAMERAS,
-        trajectories,
-        duration_s=8.0,
-        rng=np.random.default_rng(11),
-        noise=NoiseModel(sigma_px=0.1),
-        blend_px=blend_px,
-    )
-    return trajectories, stream
 
 
 def test_two_spots_a_camera_found_apart_update_their_tracks_as_resolved():
