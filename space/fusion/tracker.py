@@ -15,9 +15,12 @@ associated to tracks by a χ² gate on the Mahalanobis distance in innovation sp
 gates overlap, optimal assignment (``scipy.optimize.linear_sum_assignment``) on d² + ln|S|.
 Spots left over get a second chance without their range (a range outlier) and then against
 confirmed tracks with a manoeuvre's process noise (hard braking). Two tracks whose IREDs this
-camera sees closer than ``resolve_px`` are unresolved there: their spots blend, so a spot they
-take updates them only loosely (pixel σ ``resolve_px``/2, no range) and says nothing about
-their identity codes; the cameras that see them apart carry them through a crossing. Still
+camera is predicted to see closer than ``resolve_px`` are unresolved there, unless the bracket
+holds two spots near them at least ``separated_px`` apart (the camera measured them apart):
+their spots blend, so a spot they take updates them only loosely (pixel σ ``resolve_px``/2, no
+range), says nothing about their identity codes and does not make the camera one of the
+estimate's ``cameras`` (those whose resolved spots updated the track within
+``camera_window_s``); the cameras that see them apart carry them through a crossing. Still
 unassigned spots give births: from one camera's bearing × range, or, without range, from two
 cameras' rays that meet.
 Tracks are tentative until ``confirm_updates`` updates and die ``track_timeout_s`` after their
