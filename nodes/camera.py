@@ -2,11 +2,12 @@
 
 ``main`` wires a :class:`~space.sources.base.FrameSource`, a
 :class:`~space.camera_step.CameraStep` built from the camera's calibration file and a
-:class:`~space.transport.Transport`: one ``space.observation/1`` per bracket on
-``space/<room>/cameras/<camera>/observations``, a ``space.camera_status/1`` about once a
-second (wall time) on ``.../status`` and, about once a second of capture time, a preview of
-the bracket's longest exposure (PNG, at most 320 px wide: :mod:`space.preview`) on
-``.../preview`` for viewers.
+:class:`~space.transport.Transport`: on ``space/<room>/cameras/<camera>/observations``, one
+``space.observation/1.2`` per frame as it is read out (the camera's ``observations = "frame"``,
+the default: :class:`~space.frame_step.FrameStep`) or one per bracket (``"bracket"``); a
+``space.camera_status/1`` about once a second (wall time) on ``.../status`` and, about once a
+second of capture time, a preview of the bracket's longest exposure (PNG, at most 320 px
+wide: :mod:`space.preview`) on ``.../preview`` for viewers.
 
 Before its first bracket the node waits, up to ``NodeOptions.subscriber_wait_s`` (wall time),
 until its transport reports a subscriber of its observations: a Zenoh session that has not yet
@@ -39,6 +40,7 @@ from space.camera_step import CameraStep, StepResult, make_step
 from space.config import RoomConfig, load_room
 from space.credentials import identity
 from space.errors import ConfigError, SpaceError
+from space.frame_step import FrameStep
 from space.messages import (
     CameraStatus,
     camera_status_key,
@@ -127,6 +129,7 @@ class _Node:
         self.step = step
         self.on_bracket = on_bracket
         self.stats = NodeStats()
+        self.frames = FrameStep(step) if self.camera.observations == "frame" else None
         self.obs_key = observations_key(room.room, camera_id)
         self.status_key = camera_status_key(room.room, camera_id)
         self.preview_key = preview_key(room.room, camera_id)
@@ -220,6 +223,9 @@ class _Node:
     # --- the loop ----------------------------------------------------------------------------
 
     def bracket(self) -> None:
+        if self.frames is not None:
+            self.frame_bracket(self.frames)
+            return
         captures = self.source.capture_bracket(self.step.exposures_s)
         self.stats.frames += len(captures)
         try:
@@ -241,6 +247,36 @@ class _Node:
         self.preview(captures)
         if self.on_bracket is not None:
             self.on_bracket(captures, result)
+
+    def frame_bracket(self, frames: FrameStep) -> None:
+        """One bracket, each frame published as it is read out (``observations = "frame"``).
+        A source that keeps a recorded bracket together hands its frames over at once; they
+        are then published one after another."""
+        sequence, exposures = frames.begin()
+        together = type(self.source).capture_bracket is not FrameSource.capture_bracket
+        pending = self.source.capture_bracket(exposures) if together else None
+        captures: list[Capture] = []
+        for index, exposure in enumerate(exposures):
+            capture = pending[index] if pending is not None else self.source.capture(exposure)
+            captures.append(capture)
+            self.stats.frames += 1
+            try:
+                check_image(
+                    capture.image,
+                    self.camera.resolution_px,
+                    f"{self.source.describe()} frame {index} of the bracket",
+                )
+                outcome = frames.frame(
+                    sequence, index, capture.image, capture.exposure_s, capture.timestamp_ns
+                )
+            except (SpaceError, ValueError) as exc:
+                raise _BadFrames(exc) from exc
+            if outcome.observation is not None:
+                self.transport.publish(self.obs_key, encode(outcome.observation))
+        self.stats.brackets += 1
+        self.preview(captures)
+        if outcome.bracket is not None and self.on_bracket is not None:
+            self.on_bracket(captures, outcome.bracket)
 
     def preview(self, captures: list[Capture]) -> None:
         """Publish the longest exposure as a preview when one is due (capture time)."""

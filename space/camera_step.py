@@ -52,12 +52,12 @@ from space.offaxis import Falloff
 from space.radiometry import DifferentialModel
 from space.response import InverseResponse
 from space.spots import (
+    NO_DISTANCE_FLAGS,
     BracketError,
     BracketSpots,
     MeasuredSpot,
     SpotSettings,
     measure_bracket,
-    spot_distance,
 )
 
 # Flags this step adds to those of space.spots.FLAGS.
@@ -100,6 +100,18 @@ class StepSettings:
     spots: SpotSettings = field(default_factory=SpotSettings)
     adapt: bool = True
     exposure_step_s: float = 1e-4
+
+
+@dataclass(frozen=True, eq=False)
+class Measured:
+    """Frames measured by :meth:`CameraStep.measure`: the spots as measured, as message spots
+    (same order), the instant their pixels are for, and the frames' span (start, length, ns)."""
+
+    bracket: BracketSpots
+    spots: tuple[Spot, ...]
+    timestamp_ns: int
+    start_ns: int
+    span_ns: int
 
 
 @dataclass(frozen=True, eq=False)
@@ -221,7 +233,15 @@ class CameraStep:
         limit = AMBIENT_SIGMAS * math.hypot(spot.sigma_border_slope, model.border_slope_sigma)
         return abs(spot.border_slope - model.border_slope_per_s) > limit
 
-    def _spot(self, spot: MeasuredSpot, ray: np.ndarray, theta_c: float) -> Spot:
+    def _spot(
+        self,
+        spot: MeasuredSpot,
+        ray: np.ndarray,
+        theta_c: float,
+        ranges: Sequence[tuple[float, float] | tuple[None, None]],
+    ) -> Spot:
+        """The message spot; ``ranges``: (distance, σ) at the assumed current, then at each
+        level (:meth:`_ranges`)."""
         flags = list(spot.flags)
         if self._background_changed(spot):
             flags.append(BACKGROUND_CHANGED)
@@ -230,16 +250,13 @@ class CameraStep:
             r0, r1, c0, c1 = spot.box
             sigma_px = 0.5 * max(r1 - r0, c1 - c0)
             flags.append(NO_CENTROID)
-        gain = 0.0
         if theta_c > self.falloff.max_theta_rad:
             flags.append(OUTSIDE_FALLOFF)
-        else:
-            gain = float(self.falloff(theta_c))
-        distance, sigma = self._distance(spot, self.current_ma, gain)
+        distance, sigma = ranges[0]
         if distance is None:
             flags.append(NO_ESTIMATE)
         levels = tuple(
-            LevelRange(level, *self._distance(spot, level, gain)) for level in self.levels_ma
+            LevelRange(level, *pair) for level, pair in zip(self.levels_ma, ranges[1:], strict=True)
         )
         return Spot(
             u_px=spot.u_px,
@@ -257,29 +274,55 @@ class CameraStep:
             levels=levels,
         )
 
-    def _distance(
-        self, spot: MeasuredSpot, current_ma: float, gain: float
-    ) -> tuple[float, float] | tuple[None, None]:
-        """Eq. 5 for ``spot`` at ``current_ma`` and off-axis ``gain``: (distance m, σ m), or
-        (None, None) without an estimate."""
-        if gain > 0:
-            estimate = spot_distance(spot, self.model, current_ma, gain=gain)
-            if bool(estimate.valid):
-                distance = _finite(float(estimate.distance_m))
-                sigma = _finite(float(estimate.sigma_m))
-                if distance is not None and sigma is not None:
-                    return distance, sigma
-        return None, None
+    def _ranges(
+        self, spots: Sequence[MeasuredSpot], thetas: np.ndarray
+    ) -> list[list[tuple[float, float] | tuple[None, None]]]:
+        """Eq. 5 for every spot (at its off-axis angle ``thetas`` (S,), rad) at the assumed
+        current and then at each level, in one evaluation: per spot, (distance m, σ m) or
+        (None, None) without an estimate (no usable slope, θc beyond the falloff)."""
+        currents = np.array([self.current_ma, *self.levels_ma])
+        inside = thetas <= self.falloff.max_theta_rad
+        gain = np.zeros(len(spots))
+        if inside.any():
+            gain[inside] = self.falloff(thetas[inside])
+        usable = np.array(
+            [
+                math.isfinite(s.slope) and not any(f in s.flags for f in NO_DISTANCE_FLAGS)
+                for s in spots
+            ]
+        )
+        slope = np.array([s.slope if u else 0.0 for s, u in zip(spots, usable, strict=True)])
+        sigma_slope = np.array(
+            [s.sigma_slope if u else 0.0 for s, u in zip(spots, usable, strict=True)]
+        )
+        estimate = self.model.distance_from_slope(
+            slope[:, None], currents[None, :], sigma_slope=sigma_slope[:, None], gain=gain[:, None]
+        )
+        ok = (
+            estimate.valid
+            & (usable & (gain > 0))[:, None]
+            & np.isfinite(estimate.distance_m)
+            & np.isfinite(estimate.sigma_m)
+        )
+        out = []
+        for row_ok, row_d, row_s in zip(
+            ok.tolist(), estimate.distance_m.tolist(), estimate.sigma_m.tolist(), strict=True
+        ):
+            pairs = zip(row_ok, row_d, row_s, strict=True)
+            out.append([(d, s) if good else (None, None) for good, d, s in pairs])
+        return out
 
-    def process(
+    def measure(
         self,
         frames: Sequence[np.ndarray],
         exposures_s: Sequence[float],
         timestamps_ns: Sequence[int],
-    ) -> StepResult:
-        """One bracket: ``frames`` (M, each (H, W) uint8/uint16) with the exposures actually
-        applied (s) and their mid-exposure timestamps (ns). Raises BracketError for frames of
-        the wrong size or type, or a bracket without its reference frame."""
+        at_ns: int | None = None,
+    ) -> Measured:
+        """Spots of ``frames`` (M, each (H, W) uint8/uint16, one a reference), with the
+        exposures actually applied (s) and their mid-exposure timestamps (ns), their pixels
+        for the instant ``at_ns`` (None: the middle of the frames' span). No state changes.
+        Raises BracketError for frames of the wrong size or type, or no reference frame."""
         self._check_size(frames)
         if len(timestamps_ns) != len(frames):
             raise BracketError(
@@ -288,7 +331,7 @@ class CameraStep:
         t = np.asarray(exposures_s, dtype=np.float64)
         start = min(ts - round(e * 5e8) for ts, e in zip(timestamps_ns, t, strict=True))
         end = max(ts + round(e * 5e8) for ts, e in zip(timestamps_ns, t, strict=True))
-        timestamp_ns = max((start + end) // 2, 0)
+        timestamp_ns = max((start + end) // 2, 0) if at_ns is None else int(at_ns)
         found = measure_bracket(
             frames,
             t,
@@ -301,28 +344,53 @@ class CameraStep:
             settings=self.settings.spots,
             frame_times_s=[(ts - timestamp_ns) * 1e-9 for ts in timestamps_ns],
         )
-        used_tn = tuple(float(x) for x in np.delete(t, found.reference_index))
-        adapted = self.adapted
         spots: tuple[Spot, ...] = ()
         if found.spots:
             pixels = np.array([[s.u_px, s.v_px] for s in found.spots])
-            rays = self.camera.rays_world(pixels)
-            thetas = self.camera.off_axis_angle(pixels)
-            spots = tuple(
-                self._spot(s, ray, float(th))
-                for s, ray, th in zip(found.spots, rays, thetas, strict=True)
-            )
-        observation = Observation(
+            spots = self.spots_at(found.spots, pixels)
+        return Measured(found, spots, timestamp_ns, max(start, 0), max(end - start, 0))
+
+    def spots_at(self, measured: Sequence[MeasuredSpot], pixels: np.ndarray) -> tuple[Spot, ...]:
+        """The message spots of ``measured`` at ``pixels`` (S, 2): rays, θc, σ, distances."""
+        rays = self.camera.rays_world(pixels)
+        thetas = np.asarray(self.camera.off_axis_angle(pixels), dtype=np.float64)
+        ranges = self._ranges(measured, thetas)
+        return tuple(
+            self._spot(s, ray, float(th), r)
+            for s, ray, th, r in zip(measured, rays, thetas, ranges, strict=True)
+        )
+
+    def process(
+        self,
+        frames: Sequence[np.ndarray],
+        exposures_s: Sequence[float],
+        timestamps_ns: Sequence[int],
+    ) -> StepResult:
+        """One bracket: ``frames`` (M, each (H, W) uint8/uint16) with the exposures actually
+        applied (s) and their mid-exposure timestamps (ns). Raises BracketError for frames of
+        the wrong size or type, or a bracket without its reference frame."""
+        measured = self.measure(frames, exposures_s, timestamps_ns)
+        return self.finish(measured.bracket, self.observation_of(measured))
+
+    def observation_of(self, measured: Measured) -> Observation:
+        """The bracket message of a bracket's measured frames."""
+        found = measured.bracket
+        t = found.exposures_s
+        return Observation(
             room=self.room_id,
             camera=self.camera_id,
             sequence=self.sequence,
-            timestamp_ns=timestamp_ns,
+            timestamp_ns=measured.timestamp_ns,
             reference_exposure_s=float(t[found.reference_index]),
-            exposures_s=used_tn,
-            adapted=adapted,
-            spots=spots,
-            span_ns=max(end - start, 0),
+            exposures_s=tuple(float(x) for x in np.delete(t, found.reference_index)),
+            adapted=self.adapted,
+            spots=measured.spots,
+            span_ns=measured.span_ns,
         )
+
+    def finish(self, found: BracketSpots, observation: Observation) -> StepResult:
+        """End a bracket whose spots are ``found`` and whose message is ``observation``: the
+        sequence moves on and the exposures follow the bracket's suggestion."""
         self.sequence += 1
         if self.settings.adapt:
             if not found.spots:

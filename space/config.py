@@ -210,15 +210,21 @@ class BracketConfig:
     rate_hz: float | None = None
 
 
+OBSERVATION_MODES = ("frame", "bracket")
+
+
 @dataclass(frozen=True)
 class CameraConfig:
-    """A camera of the room: its frame source, calibration file, bracket and image size."""
+    """A camera of the room: its frame source, calibration file, bracket and image size, and
+    what its node publishes: ``observations = "frame"`` one observation per frame as it is
+    read out (``space.observation/1.2``), ``"bracket"`` one per bracket."""
 
     id: str
     source: Source
     calibration: Path
     bracket: BracketConfig = BracketConfig()
     resolution_px: tuple[int, int] = (1280, 1024)
+    observations: str = "frame"
 
 
 def _as_time(time_s: float | np.ndarray) -> np.ndarray:
@@ -670,8 +676,9 @@ def _read_camera(t: _Table, base: Path, size_m: tuple[float, float, float]) -> C
     )
     bracket = _read_bracket(t.table("bracket"), _readout_s(source))
     resolution = t.get("resolution_px", array(positive(integer), 2), (1280, 1024))
+    observations = t.get("observations", one_of(OBSERVATION_MODES), "frame")
     t.done()
-    return CameraConfig(camera_id, source, Path(calibration), bracket, resolution)
+    return CameraConfig(camera_id, source, Path(calibration), bracket, resolution, observations)
 
 
 def _read_trajectory(t: _Table) -> Trajectory:

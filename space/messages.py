@@ -353,7 +353,10 @@ class Spot(_Validated):
     flags (see SPOT_FLAGS; other lower-case names are allowed).
 
     Added in 1.1, optional: ``sigma_slope`` the slope's σ (None: not given), and ``levels``
-    the range at each current level of the room's level codes (empty for on/off codes)."""
+    the range at each current level of the room's level codes (empty for on/off codes).
+    Added in 1.2, optional: ``range_frames`` the frames of the bracket (indices in capture
+    order) that the distance, slope and levels were formed from (empty: not given, or no
+    radiometry in this message)."""
 
     u_px: float
     v_px: float
@@ -368,6 +371,7 @@ class Spot(_Validated):
     flags: tuple[str, ...] = ()
     sigma_slope: float | None = None
     levels: tuple[LevelRange, ...] = ()
+    range_frames: tuple[int, ...] = ()
 
     _docs: ClassVar[dict[str, str]] = {
         "u_px": "Sub-pixel column of the spot centre in the (distorted) image, px.",
@@ -392,6 +396,11 @@ class Spot(_Validated):
             "Since 1.1, optional: for a room whose robots use current-level identity codes, the "
             "range had the IRED been driven at each of the room's levels (empty otherwise)."
         ),
+        "range_frames": (
+            "Since 1.2, optional: indices (capture order, from 0) of the bracket's frames the "
+            "distance, slope and levels were formed from; empty when not given or when this "
+            "message carries no radiometry (a per-frame message of the reference frame)."
+        ),
     }
     _checks: ClassVar[dict[str, _Check]] = {
         "u_px": _float,
@@ -407,6 +416,7 @@ class Spot(_Validated):
         "flags": _list(_flag),
         "sigma_slope": _optional(_non_negative_float),
         "levels": _objects(LevelRange, "an array of level ranges"),
+        "range_frames": _list(_uint),
     }
 
     def _check_consistency(self) -> None:
@@ -422,7 +432,16 @@ class Observation(_Validated):
     mid-bracket; ``exposures_s``: the t_n used (``adapted``: they were changed because spots
     saturated or were too dim). Added in 1.1, optional: ``span_ns`` the bracket's length,
     from the start of its first exposure to the end of its last (``timestamp_ns`` is its
-    middle; None: not given)."""
+    middle; None: not given).
+
+    Added in 1.2, optional: per-frame observations. ``frame_index`` (None: the message is a
+    whole bracket's, as in 1.1) is this frame's place in its bracket ``sequence`` (capture
+    order, from 0) of ``frame_count`` frames; ``timestamp_ns`` is then the frame's own
+    mid-exposure time, the spots' pixels and rays are the frame's, and their radiometry (where
+    there is some) is formed from the frames each spot's ``range_frames`` names.
+    ``frame_exposure_s`` is the frame's exposure; ``span_start_ns`` the start of the first
+    exposure the message's numbers used (``span_ns`` then runs from there to the end of this
+    frame's exposure; None: the span is centred on ``timestamp_ns``, as for a bracket)."""
 
     room: str
     camera: str
@@ -433,7 +452,11 @@ class Observation(_Validated):
     adapted: bool
     spots: tuple[Spot, ...]
     span_ns: int | None = None
-    schema: str = field(default="space.observation/1.1", init=False)
+    frame_index: int | None = None
+    frame_count: int | None = None
+    frame_exposure_s: float | None = None
+    span_start_ns: int | None = None
+    schema: str = field(default="space.observation/1.2", init=False)
 
     _description: ClassVar[str] = (
         "What one camera saw in one exposure bracket. Published on {observations}. SI units; "
@@ -453,6 +476,17 @@ class Observation(_Validated):
             "Since 1.1, optional: the bracket's length, from the start of its first exposure to "
             "the end of its last, ns (timestamp_ns is its middle)."
         ),
+        "frame_index": (
+            "Since 1.2, optional: this message holds one frame, the frame_index-th (from 0, "
+            "capture order) of bracket `sequence`; timestamp_ns is then that frame's "
+            "mid-exposure time. null or absent: the message is a whole bracket's."
+        ),
+        "frame_count": "Since 1.2, optional: frames in the bracket of a per-frame message.",
+        "frame_exposure_s": "Since 1.2, optional: the exposure of a per-frame message's frame, s.",
+        "span_start_ns": (
+            "Since 1.2, optional: start of the first exposure whose frame the message's numbers "
+            "used, ns; span_ns runs from there. null: the span is centred on timestamp_ns."
+        ),
     }
     _checks: ClassVar[dict[str, _Check]] = {
         "room": _id,
@@ -464,7 +498,38 @@ class Observation(_Validated):
         "adapted": _bool,
         "spots": _objects(Spot, "an array of spots"),
         "span_ns": _optional(_uint),
+        "frame_index": _optional(_uint),
+        "frame_count": _optional(_uint),
+        "frame_exposure_s": _optional(_positive_float),
+        "span_start_ns": _optional(_uint),
     }
+
+    def _check_consistency(self) -> None:
+        if self.frame_index is None:
+            if self.frame_count is not None or self.frame_exposure_s is not None:
+                raise MessageError("invalid_field", "is given only with frame_index", "frame_count")
+            return
+        if self.frame_count is None or self.frame_index >= self.frame_count:
+            raise MessageError(
+                "invalid_field",
+                f"a per-frame message needs frame_count above frame_index {self.frame_index}",
+                "frame_count",
+            )
+
+    @property
+    def per_frame(self) -> bool:
+        """Whether this message holds one frame (1.2) rather than a whole bracket."""
+        return self.frame_index is not None
+
+    @property
+    def span_bounds_ns(self) -> tuple[int, int] | None:
+        """(start, end) of the exposures the message's numbers used, ns; None: not given."""
+        if self.span_ns is None:
+            return None
+        start = self.span_start_ns
+        if start is None:
+            start = self.timestamp_ns - self.span_ns // 2
+        return start, start + self.span_ns
 
 
 @dataclass(frozen=True)

@@ -995,3 +995,48 @@ def spot_distance(
     return model.distance_from_slope(
         spot.slope, current_ma, sigma_slope=spot.sigma_slope, gain=gain
     )
+
+
+@dataclass(frozen=True)
+class FrameCentroid:
+    """One spot found in one frame alone: sub-pixel centroid (OpenCV convention) and its σ
+    per axis (px), the brightest raw grey level, and the centroid window's half-size (px)."""
+
+    u_px: float
+    v_px: float
+    sigma_px: float
+    peak_grey: int
+    radius_px: int
+
+
+def measure_frame(
+    frame: np.ndarray,
+    response: InverseResponse,
+    *,
+    max_spots: int = 16,
+    min_signal: float = 0.03,
+    settings: SpotSettings | None = None,
+) -> tuple[FrameCentroid, ...]:
+    """Every spot of one raw grey frame (H, W), brightest first: detection and centroid as
+    :func:`measure_bracket` does them on its longest exposure, without radiometry (a frame
+    alone has no ΔE_r). ``min_signal``: as there, a fraction of full scale (scale it down
+    for a short exposure)."""
+    s = settings or SpotSettings()
+    if not isinstance(frame, np.ndarray) or frame.ndim != 2 or frame.size == 0:
+        raise BracketError(
+            f"frame: expected a grey (H, W) array, got {getattr(frame, 'shape', '?')}"
+        )
+    table = response.inverse
+    bg_grey, noise_grey = background_level(frame)
+    threshold = bg_grey + max(s.noise_sigmas * noise_grey, min_signal * response.saturation_level)
+    bg_linear = float(table[min(round(bg_grey), table.size - 1)])
+    found: list[FrameCentroid] = []
+    for peak in find_peaks(frame, table, threshold, bg_linear, max_spots, s):
+        c, _ = _measure_centroid([frame], response, peak, 0, bg_linear, 4, s)
+        if not math.isfinite(c.sigma_px):
+            continue
+        if all(math.hypot(c.u_px - o.u_px, c.v_px - o.v_px) >= s.min_separation_px for o in found):
+            found.append(
+                FrameCentroid(c.u_px, c.v_px, c.sigma_px, int(frame[peak[1], peak[0]]), c.radius_px)
+            )
+    return tuple(found)

@@ -100,6 +100,12 @@ class FlakySource(FrameSource):
         return captures
 
 
+def bracketed(room):
+    """``room`` with every camera publishing one observation per bracket."""
+    cameras = tuple(replace(c, observations="bracket") for c in room.cameras)
+    return replace(room, cameras=cameras)
+
+
 def sim_source(room, camera_id="cam0", start_ns=10**9):
     clock = SimulatedClock(start_ns)
     return SimFrameSource(room, camera_id, clock=clock), clock
@@ -107,7 +113,7 @@ def sim_source(room, camera_id="cam0", start_ns=10**9):
 
 @pytest.mark.slow
 def test_node_publishes_one_observation_per_bracket_and_status(room_calibration):
-    room = room_calibration
+    room = bracketed(room_calibration)
     bus = LocalBus()
     got = Recorder(bus, room.room, "cam0")
     source, clock = sim_source(room)
@@ -133,11 +139,34 @@ def test_node_publishes_one_observation_per_bracket_and_status(room_calibration)
 
 
 @pytest.mark.slow
+def test_node_publishes_every_frame_as_it_is_read_out(room_calibration):
+    """Per-frame observations (the default): one per frame, in capture order, each at its
+    frame's time; the bracket callback once per bracket, the status counting both."""
+    room = room_calibration
+    bus = LocalBus()
+    got = Recorder(bus, room.room, "cam0")
+    source, clock = sim_source(room)
+    seen = []
+    options = replace(FAST, max_brackets=2)
+    stats = main(room, "cam0", source=source, transport=bus, clock=clock, options=options,
+                 on_bracket=lambda c, r: seen.append(c))  # fmt: skip
+    assert [(o.sequence, o.frame_index) for o in got.observations] == [
+        (b, i) for b in range(2) for i in range(4)
+    ]
+    assert stats.brackets == 2 and stats.frames == 8 and stats.errors == 0
+    stamps = [c.timestamp_ns for captures in seen for c in captures]
+    assert [o.timestamp_ns for o in got.observations] == stamps
+    assert all(o.spots for o in got.observations)
+    assert all(s.distance_m is None for s in got.observations[0].spots)
+    assert all(s.range_frames == (0, 1, 2, 3) for s in got.observations[3].spots)
+
+
+@pytest.mark.slow
 def test_previews_are_downscaled_longest_exposures_at_the_configured_rate(room_calibration):
     """Two previews a second of capture time at ten brackets a second: the first bracket's,
     then one on each half-second after it; each decodes to the longest exposure reduced to
     320 x 256 by blocks, every block its brightest pixel (the spots stay visible)."""
-    room = room_calibration
+    room = bracketed(room_calibration)
     bus = LocalBus()
     got = Recorder(bus, room.room, "cam0")
     previews: list[tuple[int, np.ndarray]] = []  # (bracket sequence, decoded image)
@@ -168,7 +197,7 @@ def test_previews_are_downscaled_longest_exposures_at_the_configured_rate(room_c
 
 @pytest.mark.slow
 def test_no_previews_at_rate_zero(room_calibration):
-    room = room_calibration
+    room = bracketed(room_calibration)
     bus = LocalBus()
     sent = []
     bus.subscribe(preview_key(room.room, "cam1"), lambda k, p: sent.append(p))
@@ -182,7 +211,7 @@ def test_no_previews_at_rate_zero(room_calibration):
 
 @pytest.mark.slow
 def test_failing_source_is_retried_with_backoff_and_the_status_says_so(room_calibration):
-    room = room_calibration
+    room = bracketed(room_calibration)
     bus = LocalBus()
     got = Recorder(bus, room.room, "cam1")
     inner, clock = sim_source(room, "cam1")
@@ -203,7 +232,7 @@ def test_failing_source_is_retried_with_backoff_and_the_status_says_so(room_cali
 
 @pytest.mark.slow
 def test_wrong_frames_are_named_and_the_node_recovers(room_calibration):
-    room = room_calibration
+    room = bracketed(room_calibration)
     bus = LocalBus()
     got = Recorder(bus, room.room, "cam2")
     inner, clock = sim_source(room, "cam2")
@@ -219,7 +248,7 @@ def test_wrong_frames_are_named_and_the_node_recovers(room_calibration):
 
 @pytest.mark.slow
 def test_stop_event_ends_a_node_that_never_gets_a_camera(room_calibration):
-    room = room_calibration
+    room = bracketed(room_calibration)
     bus = LocalBus()
     got = Recorder(bus, room.room, "cam3")
     inner, clock = sim_source(room, "cam3")
@@ -245,7 +274,7 @@ def test_stop_event_ends_a_node_that_never_gets_a_camera(room_calibration):
 def test_stop_during_a_frame_ends_the_node_at_once_without_an_error(room_calibration):
     """A simulated camera waiting on a room clock that does not move: the stop request ends
     the wait, the half-made bracket is dropped and the node stops cleanly."""
-    room = room_calibration
+    room = bracketed(room_calibration)
     bus = LocalBus()
     got = Recorder(bus, room.room, "cam0")
     stop = threading.Event()
@@ -266,7 +295,7 @@ def test_stop_during_a_frame_ends_the_node_at_once_without_an_error(room_calibra
 def test_a_node_on_the_shared_clock_stops_within_a_second(room_calibration, capsys):
     """``space.nodes.simtime camera``: a frame waits for a room time no one grants (the room's
     conductor gone); the stop request ends that wait instead of the clock's grace of 2 s."""
-    room = room_calibration
+    room = bracketed(room_calibration)
     bus = LocalBus()
     got = Recorder(bus, room.room, "cam0")
     waits: list[ClockWait] = []
@@ -298,7 +327,7 @@ def test_a_node_on_the_shared_clock_stops_within_a_second(room_calibration, caps
 def test_folder_replay_gives_the_observations_of_the_live_run(room_calibration, tmp_path):
     """Recorded brackets replay through the same path: the same spots as when captured; a
     gap in the recording is one named error; the end of the recording stops the node."""
-    room = room_calibration
+    room = bracketed(room_calibration)
     live_bus = LocalBus()
     live = Recorder(live_bus, room.room, "cam0")
     source, clock = sim_source(room)
@@ -333,7 +362,7 @@ def test_folder_replay_gives_the_observations_of_the_live_run(room_calibration, 
 
 @pytest.mark.slow
 def test_a_node_nobody_listens_to_warns_once_and_runs(room_calibration, caplog):
-    room = room_calibration
+    room = bracketed(room_calibration)
     bus = LocalBus()
     statuses: list[bytes] = []
     bus.subscribe(camera_status_key(room.room, "cam1"), lambda k, p: statuses.append(p))
@@ -375,7 +404,7 @@ def test_sigint_and_sigterm_set_the_stop_event_instead_of_raising():
 def test_the_first_observation_waits_for_a_subscriber_on_zenoh(room_calibration):
     """A subscriber that comes while the node waits gets its first observation, sequence 0
     (without the wait it is published, to nobody, as soon as its frames are rendered)."""
-    room = room_calibration
+    room = bracketed(room_calibration)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     client = ZenohSettings(mode="client", connect=(endpoint,))
     sequences: list[int] = []
@@ -405,7 +434,7 @@ def test_the_first_observation_waits_for_a_subscriber_on_zenoh(room_calibration)
 
 @pytest.mark.slow
 def test_a_stop_ends_the_wait_for_a_subscriber(room_calibration, caplog):
-    room = room_calibration
+    room = bracketed(room_calibration)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     stop = threading.Event()
     with (
@@ -429,7 +458,7 @@ def test_a_stop_ends_the_wait_for_a_subscriber(room_calibration, caplog):
 
 @pytest.mark.slow
 def test_node_process_on_loopback_zenoh_publishes_schema_valid_messages(room_calibration, tmp_path):
-    room = room_calibration
+    room = bracketed(room_calibration)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     client = ZenohSettings(mode="client", connect=(endpoint,), connect_timeout_s=10.0)
     config = dump_room(replace(room, zenoh=client), tmp_path / "room.toml")
