@@ -20,8 +20,10 @@ the node's clock, too late for the tracker (``late``), from a camera whose clock
 other cameras' by more than the tracker's ``max_lag_s`` (``clock_offset``, estimated by
 :class:`~space.fusion.clock_offsets.ClockOffsets` from when its observations arrive; the
 estimates are in the status: a clock behind looks the same as a slow link, and what comes too
-late is dropped as ``late``), or that the step refuses (``fusion_error``) is dropped, counted
-and logged the 1st, 10th, 100th, then every 1000th time per reason.
+late is dropped as ``late``), covering frames of its camera already applied
+(``repeated_frame``, ``out_of_order``, ``mixed_cycle``:
+:class:`~space.fusion.step.CameraOrder`), or that the step refuses (``fusion_error``) is
+dropped, counted and logged the 1st, 10th, 100th, then every 1000th time per reason.
 
 Overload: :func:`main` gives the node a bounded input queue (:class:`~space.nodes.inbox.Inbox`,
 ``QUEUE_SIZE`` observations) so that the transport's callback only queues and one worker thread
@@ -255,11 +257,16 @@ class FusionNode:
             last = self._last_capture_ns.get(obs.camera, 0)
             self._last_capture_ns[obs.camera] = max(last, obs.timestamp_ns)
             late = self.step.engine.tracker.dropped.get("late", 0)
+            refused = self.step.refused.copy()
             try:
                 positions = self.step(obs)
             except Exception as exc:  # the node never ends on one observation
                 log.debug("fusion step failed on %s", key, exc_info=exc)
                 self.drop("fusion_error", key, f"{type(exc).__name__}: {exc}")
+                return
+            if self.step.refused != refused:
+                reason = next(iter(self.step.refused - refused))
+                self.drop(reason, key, f"frames of camera {obs.camera!r} already applied")
                 return
             if self.restorer is not None and self.restorer.active:
                 positions = self.restorer.apply(self.step.engine, positions, now_ns)

@@ -134,14 +134,21 @@ def columns(path: Path, entity: str) -> dict[str, list]:
     return out
 
 
-@pytest.fixture()
-def logged(tmp_path: Path) -> dict:
+def room_logger(tmp_path: Path, name: str):
+    """The synthetic example room, its scene, a recording to ``name`` and a logger that has
+    logged the scene: (room, scene, rrd path, recording, logger)."""
     room = write_synthetic_room(load_room(EXAMPLE), tmp_path)
     scene = scene_from_room(room)
-    rrd = tmp_path / "viz.rrd"
+    rrd = tmp_path / name
     recording = Recording(scene, Sinks(rrd=rrd))
     logger = RoomLogger(recording.stream, scene)
     logger.log_scene()
+    return room, scene, rrd, recording, logger
+
+
+@pytest.fixture()
+def logged(tmp_path: Path) -> dict:
+    room, scene, rrd, recording, logger = room_logger(tmp_path, "viz.rrd")
     logger.log_config(room)
     cam0 = scene.cameras[0].model
     target = np.array([3.0, 2.5, 0.3])
@@ -336,3 +343,23 @@ def test_only_complete_rrd_streams_are_appended(tmp_path: Path) -> None:
         with pytest.raises(VizError, match="RRD"):
             appender.write(stream)
     assert not path.exists()
+
+
+def test_per_frame_observations_are_drawn_each_at_its_frame_time(tmp_path: Path) -> None:
+    """A camera publishing per-frame observations (1.2): each frame's spots at its own capture
+    time, a reference frame's without a range."""
+    _, _, rrd, recording, logger = room_logger(tmp_path, "frames.rrd")
+    t0 = 5_000_000_000
+    whole = observation("demo", "cam0", t0, [(600.0, 500.0)])
+    bare = dataclasses.replace(whole.spots[0], distance_m=None, sigma_m=None)
+    for index, (t, spot) in enumerate([(t0, bare), (t0 + 16_500_000, whole.spots[0])]):
+        frame = dataclasses.replace(
+            whole, timestamp_ns=t, spots=(spot,), frame_index=index, frame_count=4,
+            frame_exposure_s=0.002 if index == 0 else 0.009, span_ns=2_000_000,
+        )  # fmt: skip
+        logger.handle(observations_key("demo", "cam0"), encode(frame), 10 + index)
+    logger.flush()
+    recording.close(finalise=False)
+    spots = columns(rrd, "/world/cameras/cam0/spots")
+    assert spots[CAPTURE_TIMELINE] == [t0, t0 + 16_500_000]
+    assert spots["Boxes2D:labels"] == [["no range"], ["3.00 m"]]

@@ -263,7 +263,10 @@ def _restamped(payload: bytes, shift_ns: int) -> bytes:
         return payload
     if not hasattr(msg, "timestamp_ns"):
         return payload
-    return encode(dataclasses.replace(msg, timestamp_ns=msg.timestamp_ns + shift_ns))
+    moved = {"timestamp_ns": msg.timestamp_ns + shift_ns}
+    if getattr(msg, "span_start_ns", None) is not None:  # a per-frame observation's span
+        moved["span_start_ns"] = msg.span_start_ns + shift_ns
+    return encode(dataclasses.replace(msg, **moved))
 
 
 # ----------------------------------------------------------------------------- command

@@ -93,10 +93,16 @@ class Fusion:
         timestamp_ns: int,
         spots: Sequence[Spot],
         span_ns: int | None = None,
+        *,
+        span_start_ns: int | None = None,
     ) -> list[RobotEstimate]:
-        """Apply one bracket (``span_ns``: its length, if known); returns the confirmed
-        tracks it updated, named."""
-        clear = self.levels_clear(timestamp_ns, span_ns) if self.levels else True
+        """Apply one bracket or frame (``span_ns``: the length of the exposures its numbers
+        used, if known, starting at ``span_start_ns``, None: centred on ``timestamp_ns``);
+        returns the confirmed tracks it updated, named."""
+        centre_ns = timestamp_ns
+        if span_ns is not None and span_start_ns is not None:
+            centre_ns = span_start_ns + span_ns // 2
+        clear = self.levels_clear(centre_ns, span_ns) if self.levels else True
         estimates = self.tracker.update(camera_id, timestamp_ns, spots, levels_clear=clear)
         self.identity.observe(self.tracker.last_association)
         return [self._named(e) for e in estimates]

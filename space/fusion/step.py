@@ -9,10 +9,16 @@ simulated-time runner, replay and the benches all run this one step.
 In a room whose robots use current-level identity codes the step checks, when it is made, that
 the cameras' calibrations can tell the levels apart (:func:`space.levels.check_levels`), and
 hands the tracker each spot's range at every level and each bracket's span.
+
+Cameras publish per-frame observations (``space.observation/1.2``) or one per bracket; the step
+takes both, each at its own capture time (a per-frame message of a reference frame gives
+bearings only), and refuses, counted, any message covering frames already applied
+(:class:`CameraOrder`).
 """
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import fields
 
@@ -70,18 +76,24 @@ def spots_of(obs: Observation, levels_ma: Sequence[float] = ()) -> list[Spot]:
     """An observation's spots as the tracker takes them: distorted pixel and σ, and the
     on-axis-equivalent radiometric range and σ where the camera gave one; with the room's
     current levels ``levels_ma``, the range and σ at each level (None where the spot has none
-    at that level; a spot without levels keeps its one range)."""
-    return [
-        Spot(
-            np.array([s.u_px, s.v_px]),
-            s.sigma_px,
-            s.distance_m,
-            s.sigma_m,
-            s.flags,
-            _level_ranges(s.levels, levels_ma) if levels_ma and s.levels else (),
+    at that level; a spot without levels keeps its one range).
+
+    A per-frame observation's range is taken only where it is its bracket's full estimate (its
+    ``range_frames`` every frame of the bracket); a t_n frame's range against the reference
+    shares its light with the full estimate that follows, so fusing both would count the same
+    frames twice (the rendered chain's single-camera error: 0.51 % with them, 0.34 % without,
+    the bracket pipeline's 0.44 % on the same frames). Those spots are bearings here."""
+    count = obs.frame_count
+    out = []
+    for s in obs.spots:
+        if count is not None and len(s.range_frames) < count:  # a partial range: a bearing
+            out.append(Spot(np.array([s.u_px, s.v_px]), s.sigma_px, None, None, s.flags))
+            continue
+        levels = _level_ranges(s.levels, levels_ma) if levels_ma and s.levels else ()
+        out.append(
+            Spot(np.array([s.u_px, s.v_px]), s.sigma_px, s.distance_m, s.sigma_m, s.flags, levels)
         )
-        for s in obs.spots
-    ]
+    return out
 
 
 def _level_ranges(levels, levels_ma: Sequence[float]) -> tuple[tuple[float, float] | None, ...]:
@@ -92,6 +104,44 @@ def _level_ranges(levels, levels_ma: Sequence[float]) -> tuple[tuple[float, floa
         ok = match is not None and match.distance_m is not None and match.sigma_m is not None
         out.append((match.distance_m, max(match.sigma_m, 1e-9)) if ok else None)
     return tuple(out)
+
+
+ORDER_REASONS = ("repeated_frame", "out_of_order", "mixed_cycle")
+
+
+class CameraOrder:
+    """Which observations of each camera may still be applied: never one whose frames were
+    already applied, in another message or another form.
+
+    Each camera's messages cover frames: a per-frame message (``frame_index`` set) its own
+    frame at ``timestamp_ns``; a bracket message every frame of its span. A message is
+    admitted only if all it covers lies after what that camera's admitted messages covered:
+    a per-frame message after the last one admitted, a bracket message whose span starts
+    after it. Otherwise it is refused: ``repeated_frame`` (the same frame again),
+    ``out_of_order`` (an earlier frame of the same form) or ``mixed_cycle`` (a bracket
+    message over frames already applied one by one, or a frame of a bracket already applied
+    whole: a camera that switched between per-frame and bracket messages). Nothing of a
+    refused message reaches the tracker, so no position mixes a bracket with its own frames.
+    """
+
+    def __init__(self) -> None:
+        self._last: dict[str, tuple[int, int, bool]] = {}  # camera -> (time, end, per frame)
+
+    def admit(self, obs: Observation) -> str | None:
+        """None when ``obs`` may be applied (and it is then taken as applied), else why not."""
+        per_frame = obs.per_frame
+        bounds = obs.span_bounds_ns
+        start = obs.timestamp_ns if per_frame or bounds is None else bounds[0]
+        end = obs.timestamp_ns if per_frame or bounds is None else max(bounds[1], start)
+        last = self._last.get(obs.camera)
+        if last is not None:
+            last_time, last_end, last_per_frame = last
+            if start <= last_end:
+                if per_frame != last_per_frame:
+                    return "mixed_cycle"
+                return "repeated_frame" if obs.timestamp_ns == last_time else "out_of_order"
+        self._last[obs.camera] = (obs.timestamp_ns, end, per_frame)
+        return None
 
 
 class FusionStep:
@@ -132,14 +182,27 @@ class FusionStep:
             else None,
             levels=bool(self.levels_ma),
         )
+        self.order = CameraOrder()
+        self.refused: Counter[str] = Counter()
 
     def __call__(self, obs: Observation) -> list[Position]:
+        """The positions ``obs`` updates; [] for an observation refused by the order rules
+        (counted in :attr:`refused`, see :class:`CameraOrder`)."""
         if obs.room != self.room:
             raise FusionError(f"fusion: observation from room {obs.room!r}, not {self.room!r}")
         if obs.camera not in self.cameras:
             raise FusionError(f"fusion: unknown camera {obs.camera!r}")
+        refusal = self.order.admit(obs)
+        if refusal is not None:
+            self.refused[refusal] += 1
+            return []
+        bounds = obs.span_bounds_ns
         estimates = self.engine.update(
-            obs.camera, obs.timestamp_ns, spots_of(obs, self.levels_ma), obs.span_ns
+            obs.camera,
+            obs.timestamp_ns,
+            spots_of(obs, self.levels_ma),
+            obs.span_ns,
+            span_start_ns=None if bounds is None else bounds[0],
         )
         return [
             Position(
