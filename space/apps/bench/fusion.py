@@ -181,6 +181,35 @@ def run_fusion_bench(
     }
 
 
+def pipelines_lines(real: dict[str, Any]) -> list[str]:
+    """The per-frame and the bracket pipeline on the same rendered frames, side by side."""
+    pipes = real.get("pipelines") or {}
+    if set(pipes) != {"frame", "bracket"}:
+        return []
+
+    def lat(p: dict[str, Any], key: str) -> str:
+        v = p[key]
+        return f"{_fmt(v['p50_ms'], digits=1)} / {_fmt(v['p99_ms'], digits=1)} ms"
+
+    rows = [
+        ("positions per s per camera", lambda p: f"{p['positions_per_s_per_camera']:.1f}"),
+        ("3D RMS, >= 2 cameras", lambda p: f"{_fmt(p['rmse_multi_m'], 1e3)} mm"),
+        ("1 camera, error / range", lambda p: f"{_fmt(p['rel_err_single_pct'])} %"),
+        ("identity swaps", lambda p: str(p["identity_swaps"])),
+        ("capture -> published p50/p99", lambda p: lat(p, "latency_published")),
+        ("  sensor + fusion only", lambda p: lat(p, "latency_published_sensor_and_fusion")),
+        ("  sensor (mid-exposure -> read out)", lambda p: lat(p["latency_parts"], "sensor")),
+        ("  camera step (measured here)", lambda p: lat(p["latency_parts"], "camera_step")),
+        ("  fusion step (measured here)", lambda p: lat(p["latency_parts"], "fusion_step")),
+    ]
+    ratio = real["comparison"]["positions_ratio"]
+    out = [f"  pipelines on the same frames (per-frame: {_fmt(ratio)}x the positions):"]
+    out.append(f"    {'':36} {'per-frame':>20} {'bracket':>20}")
+    for name, cell in rows:
+        out.append(f"    {name:36} {cell(pipes['frame']):>20} {cell(pipes['bracket']):>20}")
+    return out
+
+
 def _fmt(value: float | None, scale: float = 1.0, digits: int = 2) -> str:
     return "-" if value is None else f"{value * scale:.{digits}f}"
 
@@ -232,6 +261,7 @@ def format_fusion_bench(result: dict[str, Any]) -> str:
             real,
         )
         lines.append(f"  spot flags             {real['spot_flags']}")
+        lines += pipelines_lines(real)
     accuracy(
         f"synthetic observations (projected IREDs with 0.1 px and 1 % range noise; "
         f"{s['duration_s']:g} s all cameras + {s['single_s']:g} s one camera at a time):",

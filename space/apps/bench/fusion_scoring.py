@@ -319,9 +319,11 @@ def score_frames(
     centres_m: Mapping[str, np.ndarray],
     truth_at: TruthAt,
     frames: Iterable[Frame],
+    *,
+    step: Callable[[Observation], list[Position]] | None = None,
 ) -> dict[str, Any]:
-    """Score the room's fusion step (the node's) on ``frames`` in capture-time order."""
-    scorer = Scorer(FusionStep(room, cameras), cameras, centres_m, truth_at)
+    """Score the room's fusion step (the node's; or ``step``) on ``frames`` in their order."""
+    scorer = Scorer(step or FusionStep(room, cameras), cameras, centres_m, truth_at)
     for frame in frames:
         scorer.feed(frame)
     scorer.baseline()
