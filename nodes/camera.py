@@ -3,8 +3,8 @@
 ``main`` wires a :class:`~space.sources.base.FrameSource`, a
 :class:`~space.camera_step.CameraStep` built from the camera's calibration file and a
 :class:`~space.transport.Transport`: on ``space/<room>/cameras/<camera>/observations``, one
-``space.observation/1.2`` per frame as it is read out (the camera's ``observations = "frame"``,
-the default: :class:`~space.frame_step.FrameStep`) or one per bracket (``"bracket"``); a
+``space.observation/1.2`` per frame as it is read out (the camera's ``observations = "frame"``:
+:class:`~space.frame_step.FrameStep`) or one per bracket (``"bracket"``, the default); a
 ``space.camera_status/1`` about once a second (wall time) on ``.../status`` and, about once a
 second of capture time, a preview of the bracket's longest exposure (PNG, at most 320 px
 wide: :mod:`space.preview`) on ``.../preview`` for viewers.

@@ -217,14 +217,14 @@ OBSERVATION_MODES = ("frame", "bracket")
 class CameraConfig:
     """A camera of the room: its frame source, calibration file, bracket and image size, and
     what its node publishes: ``observations = "frame"`` one observation per frame as it is
-    read out (``space.observation/1.2``), ``"bracket"`` one per bracket."""
+    read out (``space.observation/1.2``), ``"bracket"`` one per bracket (the default)."""
 
     id: str
     source: Source
     calibration: Path
     bracket: BracketConfig = BracketConfig()
     resolution_px: tuple[int, int] = (1280, 1024)
-    observations: str = "frame"
+    observations: str = "bracket"
 
 
 def _as_time(time_s: float | np.ndarray) -> np.ndarray:
@@ -676,7 +676,7 @@ def _read_camera(t: _Table, base: Path, size_m: tuple[float, float, float]) -> C
     )
     bracket = _read_bracket(t.table("bracket"), _readout_s(source))
     resolution = t.get("resolution_px", array(positive(integer), 2), (1280, 1024))
-    observations = t.get("observations", one_of(OBSERVATION_MODES), "frame")
+    observations = t.get("observations", one_of(OBSERVATION_MODES), "bracket")
     t.done()
     return CameraConfig(camera_id, source, Path(calibration), bracket, resolution, observations)
 

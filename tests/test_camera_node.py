@@ -100,9 +100,10 @@ class FlakySource(FrameSource):
         return captures
 
 
-def bracketed(room):
-    """``room`` with every camera publishing one observation per bracket."""
-    cameras = tuple(replace(c, observations="bracket") for c in room.cameras)
+def bracketed(room, observations: str = "bracket"):
+    """``room`` with every camera publishing ``observations`` ("bracket": one observation per
+    bracket; "frame": one per frame)."""
+    cameras = tuple(replace(c, observations=observations) for c in room.cameras)
     return replace(room, cameras=cameras)
 
 
@@ -140,9 +141,9 @@ def test_node_publishes_one_observation_per_bracket_and_status(room_calibration)
 
 @pytest.mark.slow
 def test_node_publishes_every_frame_as_it_is_read_out(room_calibration):
-    """Per-frame observations (the default): one per frame, in capture order, each at its
-    frame's time; the bracket callback once per bracket, the status counting both."""
-    room = room_calibration
+    """Per-frame observations: one per frame, in capture order, each at its frame's time; the
+    bracket callback once per bracket, the status counting both."""
+    room = bracketed(room_calibration, "frame")
     bus = LocalBus()
     got = Recorder(bus, room.room, "cam0")
     source, clock = sim_source(room)

@@ -121,3 +121,20 @@ def test_the_fusion_node_counts_what_it_refuses_and_goes_on(tmp_path):
         bus.publish(k, encode(o))
     assert node.stats.observations > fused
     node.stop()
+
+
+def test_a_camera_says_what_it_publishes(tmp_path):
+    from pathlib import Path
+
+    from space.config import load_room
+    from space.errors import ConfigError
+
+    example = (Path(__file__).resolve().parents[1] / "deploy" / "room.example.toml").read_text()
+    first = "resolution_px = [1280, 1024]\n"
+    path = tmp_path / "room.toml"
+    path.write_text(example.replace(first, first + 'observations = "frame"\n', 1))
+    room = load_room(path)
+    assert [c.observations for c in room.cameras] == ["frame", "bracket", "bracket", "bracket"]
+    path.write_text(example.replace(first, first + 'observations = "frames"\n', 1))
+    with pytest.raises(ConfigError, match="observations"):
+        load_room(path)
