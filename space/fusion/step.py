@@ -187,12 +187,17 @@ class FusionStep:
 
     def __call__(self, obs: Observation) -> list[Position]:
         """The positions ``obs`` updates; [] for an observation refused by the order rules
-        (counted in :attr:`refused`, see :class:`CameraOrder`)."""
+        (counted in :attr:`refused`, see :class:`CameraOrder`) or too late for the tracker
+        (which counts it)."""
         if obs.room != self.room:
             raise FusionError(f"fusion: observation from room {obs.room!r}, not {self.room!r}")
         if obs.camera not in self.cameras:
             raise FusionError(f"fusion: unknown camera {obs.camera!r}")
-        refusal = self.order.admit(obs)
+        tracker = self.engine.tracker
+        late = tracker.time_ns is not None and (
+            (tracker.time_ns - obs.timestamp_ns) * 1e-9 > tracker.config.max_lag_s
+        )  # the tracker drops it, counted as late
+        refusal = None if late else self.order.admit(obs)
         if refusal is not None:
             self.refused[refusal] += 1
             return []
