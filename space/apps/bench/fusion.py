@@ -182,8 +182,18 @@ def run_fusion_bench(
 
 
 def pipelines_lines(real: dict[str, Any]) -> list[str]:
-    """The per-frame and the bracket pipeline on the same rendered frames, side by side."""
-    pipes = real.get("pipelines") or {}
+    """The per-frame and the bracket pipeline on the same rendered frames, side by side: with
+    the camera steps' measured times, and with every message on time."""
+    out = []
+    for key, title in (
+        ("pipelines", "camera steps' times as measured here"),
+        ("pipelines_on_time", "each message published as its last frame is read out"),
+    ):
+        out += _pipeline_table(real.get(key) or {}, title)
+    return out
+
+
+def _pipeline_table(pipes: dict[str, Any], title: str) -> list[str]:
     if set(pipes) != {"frame", "bracket"}:
         return []
 
@@ -202,8 +212,9 @@ def pipelines_lines(real: dict[str, Any]) -> list[str]:
         ("  camera step (measured here)", lambda p: lat(p["latency_parts"], "camera_step")),
         ("  fusion step (measured here)", lambda p: lat(p["latency_parts"], "fusion_step")),
     ]
-    ratio = real["comparison"]["positions_ratio"]
-    out = [f"  pipelines on the same frames (per-frame: {_fmt(ratio)}x the positions):"]
+    frame, bracket = (pipes[n]["positions_per_s_per_camera"] for n in ("frame", "bracket"))
+    ratio = frame / bracket if bracket else None
+    out = [f"  pipelines on the same frames, {title} (per-frame: {_fmt(ratio)}x the positions):"]
     out.append(f"    {'':36} {'per-frame':>20} {'bracket':>20}")
     for name, cell in rows:
         out.append(f"    {name:36} {cell(pipes['frame']):>20} {cell(pipes['bracket']):>20}")

@@ -143,7 +143,10 @@ def run_real_chain(
     """Accuracy and timing of the whole chain: rendered frames -> camera steps -> fusion,
     through the per-frame and the bracket pipelines on the same frames. The top level holds
     the figures of the pipeline the room's cameras are configured for (``observations``),
-    ``pipelines`` both, ``comparison`` the per-frame pipeline's against the bracket's."""
+    ``pipelines`` both with the camera steps' times measured here (on a machine loaded by
+    other work a step can take many times its own time, and four messages a bracket then
+    queue), ``pipelines_on_time`` both with every message published as its last frame is read
+    out, ``comparison`` the per-frame pipeline's against the bracket's."""
     calibrated = calibrated_room(room, workdir / "real")
     start_ns = 2_000 * 10**9
     jobs = [
@@ -158,6 +161,14 @@ def run_real_chain(
         name: score_timed(calibrated, [t for got in per_camera for t in got[name]], duration_s)
         for name in PIPELINES
     }
+    on_time = {  # each message published as its frame is read out: no camera step's time
+        name: score_timed(
+            calibrated,
+            [Timed(t.frame, t.ready_ns, 0, t.ready_ns) for got in per_camera for t in got[name]],
+            duration_s,
+        )
+        for name in PIPELINES
+    }
     chosen = calibrated.cameras[0].observations if calibrated.cameras else "frame"
     frame, bracket = pipelines["frame"], pipelines["bracket"]
     comparison = {
@@ -168,8 +179,12 @@ def run_real_chain(
         "latency_published_p99_ms": {n: p["latency_published"]["p99_ms"]
                                      for n, p in pipelines.items()},
     }  # fmt: skip
+    comparison["positions_ratio_on_time"] = _ratio(
+        on_time["frame"]["positions_per_s_per_camera"],
+        on_time["bracket"]["positions_per_s_per_camera"],
+    )
     return {**pipelines[chosen], "pipeline": chosen, "pipelines": pipelines,
-            "comparison": comparison}  # fmt: skip
+            "pipelines_on_time": on_time, "comparison": comparison}  # fmt: skip
 
 
 def _ratio(a: float | None, b: float | None) -> float | None:
