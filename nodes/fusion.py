@@ -338,6 +338,8 @@ class FusionNode:
                 dropped = dict(self.stats.dropped)
             positions = self.stats.positions - mark_pos
             offsets = self.clock_offsets.offsets_s(now_ns)
+            ratios = self.step.range_check.ratios()
+            samples = self.step.range_check.samples()
         missing = tuple(
             cam.id
             for cam in self.room.cameras
@@ -354,6 +356,8 @@ class FusionNode:
             missing_cameras=missing,
             clock_offsets_s={c: round(o, 4) for c, o in offsets.items()},
             queued=0 if self._inbox is None else len(self._inbox),
+            range_ratios={c: round(r, 5) for c, r in ratios.items()},
+            range_samples=samples,
         )
 
     def save_snapshot(self) -> None:

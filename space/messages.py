@@ -642,6 +642,8 @@ class FusionStatus(_Validated):
     missing_cameras: tuple[str, ...]
     clock_offsets_s: Mapping[str, float] | None = None
     queued: int = 0
+    range_ratios: Mapping[str, float] | None = None
+    range_samples: Mapping[str, int] | None = None
     schema: str = field(default="space.fusion_status/1", init=False)
 
     _description: ClassVar[str] = (
@@ -665,6 +667,15 @@ class FusionStatus(_Validated):
             "not given)."
         ),
         "queued": "Observations waiting in the node's bounded input queue. Optional (0).",
+        "range_ratios": (
+            "Per camera id, the median over its last 200 samples of its radiometric range over "
+            "the range the position two or more cameras solved predicts for it (1.0: "
+            "consistent; 1.03: ranges 3 % long, its radiometry wants refitting). Optional "
+            "(null: not given)."
+        ),
+        "range_samples": (
+            "Per camera id, the samples range_ratios took since start. Optional (null)."
+        ),
     }
     _checks: ClassVar[dict[str, _Check]] = {
         "room": _id,
@@ -677,6 +688,8 @@ class FusionStatus(_Validated):
         "missing_cameras": _list(_id),
         "clock_offsets_s": _optional(validate.mapping(_float, "an object of seconds")),
         "queued": _uint,
+        "range_ratios": _optional(validate.mapping(_positive_float, "an object of ratios")),
+        "range_samples": _optional(_count_map),
     }
 
 

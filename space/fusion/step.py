@@ -29,6 +29,8 @@ from space.config import FusionParams, RobotConfig, RoomConfig
 from space.fusion.engine import Fusion
 from space.fusion.errors import FusionError
 from space.fusion.identity import IdentityConfig
+from space.fusion.range_check import RangeCheck
+from space.fusion.range_model import predict_range
 from space.fusion.tracker import Spot, TrackerConfig
 from space.geometry import CameraModel
 from space.levels import CURRENT_TOLERANCE_MA, check_levels, room_levels_ma
@@ -148,7 +150,9 @@ class FusionStep:
     """Observation messages in, position messages out: the fusion engine for one room.
 
     ``cameras``: camera id -> calibrated model (see :func:`camera_models`). Observations from
-    other cameras or rooms are refused with a FusionError naming them.
+    other cameras or rooms are refused with a FusionError naming them. :attr:`range_check`
+    compares each camera's ranges with the positions other cameras' bearings fix (see
+    :meth:`_check_ranges`).
     """
 
     def __init__(
@@ -184,6 +188,7 @@ class FusionStep:
         )
         self.order = CameraOrder()
         self.refused: Counter[str] = Counter()
+        self.range_check = RangeCheck()
 
     def __call__(self, obs: Observation) -> list[Position]:
         """The positions ``obs`` updates; [] for an observation refused by the order rules
@@ -209,6 +214,7 @@ class FusionStep:
             obs.span_ns,
             span_start_ns=None if bounds is None else bounds[0],
         )
+        self._check_ranges(obs, estimates)
         return [
             Position(
                 room=self.room,
@@ -224,3 +230,24 @@ class FusionStep:
             )
             for e in estimates
         ]
+
+    def _check_ranges(self, obs: Observation, estimates: Sequence) -> None:
+        """A range-check sample per updated track whose position two or more cameras solved
+        and that this camera's range updated: that range against the range the position,
+        taken back to the capture time, predicts for the camera."""
+        association = self.engine.tracker.last_association
+        if association is None or not association.ranges or not estimates:
+            return
+        ranges = dict(association.ranges)
+        config = self.engine.tracker.config
+        axis = np.asarray(config.emitter_axis, dtype=np.float64)
+        axis = axis / np.linalg.norm(axis)
+        centre = self.cameras[obs.camera].centre_m
+        for e in estimates:
+            range_m = ranges.get(e.track_id)
+            if range_m is None or not set(e.cameras) - {obs.camera}:
+                continue
+            back_s = (e.timestamp_ns - obs.timestamp_ns) * 1e-9
+            point = np.asarray(e.position_m) - np.asarray(e.velocity_m_s) * back_s
+            geometric, _ = predict_range(point[None, :], centre, axis, config.emitter_pattern)
+            self.range_check.add(obs.camera, range_m, float(geometric[0]))

@@ -224,7 +224,9 @@ class Association(NamedTuple):
     tracks that ``died`` (timed out or merged) while processing it. ``levels``: with
     current-level codes, per seen track whose spot carried level ranges, (track id, level
     index the geometry decided or -1, ln of the spot's range at the first level, ln of the
-    ratio of its ranges at the first and second levels)."""
+    ratio of its ranges at the first and second levels). ``ranges``: per seen track whose spot's
+    radiometric range updated it (at a level the tracker chose, with level ranges), (track id,
+    that range m)."""
 
     camera_id: str
     timestamp_ns: int
@@ -233,6 +235,7 @@ class Association(NamedTuple):
     born: tuple[int, ...]
     died: tuple[int, ...]
     levels: tuple[tuple[int, int, float, float], ...] = ()
+    ranges: tuple[tuple[int, float], ...] = ()
 
 
 @dataclass
@@ -412,11 +415,17 @@ class Tracker:
                 and (entry := bracket.level_spots.get(spot)) is not None
                 and entry[0] == int(tracks.ids[row])
             )
+        ranges = tuple(
+            (int(tracks.ids[row]), r)
+            for row, k in bracket.taken.items()
+            if not bracket.unresolved[row]
+            and (r := _used_range(spots[k], bracket.spots[k])) is not None
+        )
         born = self._births(bracket)
         if born or not all_confirmed:
             died += self._prune_duplicates()
         self.last_association = Association(
-            camera_id, timestamp_ns, tuple(seen), expected, tuple(born), tuple(died), levels
+            camera_id, timestamp_ns, tuple(seen), expected, tuple(born), tuple(died), levels, ranges
         )
         return result
 
@@ -962,6 +971,17 @@ class Tracker:
                 )
             )
         return out
+
+
+def _used_range(spot: Spot, row: tuple) -> float | None:
+    """The radiometric range (m) a measurement row offered, if it was the spot's own range or
+    one level's (not the wide range covering every level, nor an ignored one)."""
+    if not row[6]:
+        return None
+    if not spot.level_ranges:
+        return row[2]
+    valid = [lr[0] for lr in spot.level_ranges if lr is not None]
+    return row[2] if len(valid) > 1 and row[2] in valid else None
 
 
 def _any_level(
