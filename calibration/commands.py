@@ -627,7 +627,37 @@ def add_check_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-sim", action="store_true", help="no simulated points")
     p.add_argument("--emitter", type=Path, default=None, help="emitter TOML for ranges")
     p.add_argument("--half-angle-deg", type=float, default=60.0)
-    p.add_argument("--json", action="store_true")  # fmt: skip
+    p.add_argument("--json", action="store_true")
+    p.add_argument(
+        "--live",
+        action="store_true",
+        help="instead: read the running room's fusion status and say which camera's "
+        "radiometry wants refitting",
+    )
+    p.add_argument("--timeout-s", type=float, default=5.0, help="--live: wait this long")
+    p.add_argument(
+        "--tolerance", type=float, default=0.02, help="--live: |range ratio - 1| a camera may show"
+    )
+    p.add_argument("--client", default=None, help="--live, secure room: client identity")
+
+
+def run_live_check(args: argparse.Namespace) -> int:
+    from space.calibration.live_check import verdicts
+    from space.client import next_fusion_status
+    from space.config import load_room
+
+    if not args.tolerance > 0 or not args.timeout_s > 0:
+        raise CalibrationError("check --live: --tolerance and --timeout-s must be positive")
+    room = load_room(args.config)
+    status = next_fusion_status(room, timeout_s=args.timeout_s, client=args.client)
+    if status is None:
+        raise CalibrationError(
+            f"check --live: no fusion status of room {room.room!r} heard in {args.timeout_s} s "
+            "(is its fusion node running?)"
+        )
+    found = verdicts(status, [c.id for c in room.cameras], tolerance=args.tolerance)
+    _say(*(v.line() for v in found))
+    return 0 if all(v.state == "ok" for v in found) else 1
 
 
 def run_check(args: argparse.Namespace) -> int:
@@ -635,6 +665,8 @@ def run_check(args: argparse.Namespace) -> int:
     from space.config import load_room
     from space.frames import read_frame_folder
 
+    if args.live:
+        return run_live_check(args)
     room = load_room(args.config)
     frames = read_frame_folder(args.frames) if args.frames else None
     report = check_room(

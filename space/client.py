@@ -39,7 +39,15 @@ from typing import Self
 from space.config import ID_PATTERN, RoomConfig, ZenohSettings, load_room
 from space.credentials import identity
 from space.errors import ConfigError
-from space.messages import MessageError, Position, all_positions_key, decode, position_key
+from space.messages import (
+    FusionStatus,
+    MessageError,
+    Position,
+    all_positions_key,
+    decode,
+    fusion_status_key,
+    position_key,
+)
 from space.security import SessionSecurity, session_security
 from space.transport import Transport, open_transport
 
@@ -52,6 +60,7 @@ __all__ = [
     "Position",
     "PositionStream",
     "latest_positions",
+    "next_fusion_status",
     "positions_key",
     "subscribe_positions",
 ]
@@ -248,3 +257,37 @@ def latest_positions(
         if before is None or pos.timestamp_ns > before.timestamp_ns:
             out[pos.robot] = pos
     return dict(sorted(out.items()))
+
+
+def next_fusion_status(
+    room_or_config: RoomOrConfig,
+    *,
+    transport: Transport | None = None,
+    zenoh: ZenohSettings | None = None,
+    timeout_s: float = 5.0,
+    client: str | None = None,
+    credentials: Path | None = None,
+) -> FusionStatus | None:
+    """The next status the room's fusion node publishes (``space.fusion_status/1``), or None
+    when none arrives within ``timeout_s``. Messages that do not decode are skipped."""
+    room, settings, security = _room_and_settings(room_or_config, zenoh, client, credentials)
+    heard: queue.Queue[FusionStatus] = queue.Queue(maxsize=1)
+
+    def on_sample(_key: str, payload: bytes) -> None:
+        try:
+            heard.put_nowait(decode(payload, FusionStatus))
+        except (MessageError, queue.Full):
+            pass
+
+    session = transport if transport is not None else open_transport(settings, security)
+    try:
+        handle = session.subscribe(fusion_status_key(room), on_sample)
+        try:
+            return heard.get(timeout=max(timeout_s, 0.0))
+        except queue.Empty:
+            return None
+        finally:
+            handle.close()
+    finally:
+        if transport is None:
+            session.close()

@@ -129,7 +129,8 @@ ROOM_CALIBRATION_COMMANDS = {
     "extrinsics": "camera poses: surveyed IRED points, tags, detections, or a wand-free session",
     "falloff": "the camera's off-axis falloff V(θc) from IRED captures across the image",
     "emitter": "an IRED's radiation pattern P(θe) from captures at several angles",
-    "check": "what is missing, stale or inconsistent in a room's calibration files",
+    "check": "what is missing, stale or inconsistent in a room's calibration files (--live: "
+    "which camera of the running room needs its radiometry refitted)",
     "room": "calibrate every camera of a room (with --sim, from simulated sessions)",
 }
 
