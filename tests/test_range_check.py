@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from cli_support import run_space
 
+from space.apps.bench.ranges import scaled
 from space.apps.bench.recorder import synthetic_traffic, write_synthetic_room
 from space.calibration.live_check import verdicts
 from space.config import ZenohSettings, dump_room, load_room
@@ -93,25 +94,6 @@ def test_old_status_messages_without_ratios_still_decode() -> None:
     assert verdicts(status, ["cam0"])[0].state == "few"
 
 
-def _scaled(obs, factor: float):
-    """``obs`` with every range (its own and each level's) times ``factor``."""
-
-    def times(value):
-        return None if value is None else value * factor
-
-    spots = tuple(
-        dataclasses.replace(
-            s,
-            distance_m=times(s.distance_m),
-            levels=tuple(
-                dataclasses.replace(lr, distance_m=times(lr.distance_m)) for lr in s.levels
-            ),
-        )
-        for s in obs.spots
-    )
-    return dataclasses.replace(obs, spots=spots)
-
-
 @pytest.fixture(scope="module")
 def long_camera_status(tmp_path_factory: pytest.TempPathFactory) -> FusionStatus:
     """The status a fusion node publishes after 6 s of the example room's synthetic traffic
@@ -125,7 +107,7 @@ def long_camera_status(tmp_path_factory: pytest.TempPathFactory) -> FusionStatus
     bus.subscribe(fusion_status_key(room.room), lambda _k, p: heard.append(p))
     for key, obs, _ in synthetic_traffic(room, cameras, duration_s=6.0, seed=5):
         clock.sleep_until(obs.timestamp_ns)
-        bus.publish(key, encode(_scaled(obs, 1.04) if obs.camera == LONG else obs))
+        bus.publish(key, encode(scaled(obs, 1.04) if obs.camera == LONG else obs))
     node.publish_status()
     node.stop()
     assert heard, "no status published"

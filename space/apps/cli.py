@@ -216,6 +216,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
         ("faults", "faults injected into a room of real processes"),
         ("ros2", "Zenoh position -> ROS 2 subscriber latency and losses"),
         ("solver", "batch point solver against solve_point and a numpy DLT, us per point"),
+        ("ranges", "the fusion's range check on a camera whose ranges are scaled"),
     ):
         p = bench.add_parser(name, help=summary)
         if words[:2] == ["bench", name]:
