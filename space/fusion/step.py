@@ -242,12 +242,21 @@ class FusionStep:
         config = self.engine.tracker.config
         axis = np.asarray(config.emitter_axis, dtype=np.float64)
         axis = axis / np.linalg.norm(axis)
+        used = [
+            (ranges[e.track_id], e)
+            for e in estimates
+            if e.track_id in ranges and set(e.cameras) - {obs.camera}
+        ]
+        if not used:
+            return
+        points = np.array(
+            [
+                np.asarray(e.position_m)
+                - np.asarray(e.velocity_m_s) * ((e.timestamp_ns - obs.timestamp_ns) * 1e-9)
+                for _, e in used
+            ]
+        )
         centre = self.cameras[obs.camera].centre_m
-        for e in estimates:
-            range_m = ranges.get(e.track_id)
-            if range_m is None or not set(e.cameras) - {obs.camera}:
-                continue
-            back_s = (e.timestamp_ns - obs.timestamp_ns) * 1e-9
-            point = np.asarray(e.position_m) - np.asarray(e.velocity_m_s) * back_s
-            geometric, _ = predict_range(point[None, :], centre, axis, config.emitter_pattern)
-            self.range_check.add(obs.camera, range_m, float(geometric[0]))
+        geometric, _ = predict_range(points, centre, axis, config.emitter_pattern)
+        for (range_m, _), predicted in zip(used, geometric.tolist(), strict=True):
+            self.range_check.add(obs.camera, range_m, predicted)
