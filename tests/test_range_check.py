@@ -143,6 +143,9 @@ def test_calibrate_check_live_names_the_camera_and_exits_1_or_2_without_status(
         assert silent.returncode == 2
         assert silent.stdout == "" and len(silent.stderr.strip().splitlines()) == 1
         assert "no fusion status of room 'demo'" in silent.stderr
+        bad = run_space("calibrate", "check", "--config", str(config), "--live",
+                        "--tolerance", "-1")  # fmt: skip
+        assert bad.returncode == 2 and "--tolerance" in bad.stderr
 
         def publish() -> None:  # the node publishes its status periodically
             while not done.wait(0.05):
