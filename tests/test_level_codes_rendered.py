@@ -20,8 +20,18 @@ def test_one_camera_alone_binds_every_robot_from_its_brightness_changes(room_cal
     room = room_calibration
     camera = room.cameras[0].id
     # Every camera "live" for 0 s, then each alone for SECONDS: only the first is rendered.
-    frames = _render_camera((str(room.path), camera, 2_000 * 10**9, 0.0, 4 * SECONDS, 0.0))
-    assert len(frames) >= 25
+    rendered = _render_camera((str(room.path), camera, 2_000 * 10**9, 0.0, 4 * SECONDS, 0.0))
+    # The bracket pipeline's messages (the cameras' default), one per bracket.
+    for pipeline in ("bracket",):
+        frames = [timed.frame for timed in rendered[pipeline]]
+        assert len(frames) >= 25, pipeline
+        bound_at = _bind_from(room, camera, frames)
+        assert sorted(bound_at) == sorted(r.id for r in room.robots), pipeline
+        assert max(bound_at.values()) < 2 * 1.6, (pipeline, bound_at)
+
+
+def _bind_from(room, camera: str, frames) -> dict[str, float]:
+    """Fuse one camera's messages; when each robot was first bound (s from the first)."""
     step = FusionStep(room, camera_models(room))
     truth_at = robot_truth(room, 0.0)
     start_ns = frames[0].obs.timestamp_ns
@@ -38,5 +48,4 @@ def test_one_camera_alone_binds_every_robot_from_its_brightness_changes(room_cal
             assert min(distances, key=distances.get) == p.robot, (p.robot, distances)
             bound_at.setdefault(p.robot, (p.timestamp_ns - start_ns) / 1e9)
     print(f"bound at {bound_at} s from {camera} alone; {positions} bound positions")
-    assert sorted(bound_at) == sorted(r.id for r in room.robots)
-    assert max(bound_at.values()) < 2 * 1.6
+    return bound_at
