@@ -3,7 +3,7 @@ projections, degenerate surveys, and the survey file."""
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from space.calibration.extrinsics import pose_from_points, read_survey
@@ -17,7 +17,11 @@ GRID = np.array([(x, y, z) for x in (1.5, 3.0, 4.5) for y in (1.0, 2.5, 4.0) for
 
 
 def _camera(position, target=(3.0, 2.5, 0.0)) -> CameraModel:
-    return CameraModel("c", K, Pose.look_at(np.asarray(position), np.asarray(target)))
+    position, target = np.asarray(position), np.asarray(target)
+    # a camera looking (nearly) straight down has its image "up" along the room's y
+    steep = np.hypot(*(target - position)[:2]) < 1e-3 * abs(target[2] - position[2])
+    up = (0.0, 1.0, 0.0) if steep else (0.0, 0.0, 1.0)
+    return CameraModel("c", K, Pose.look_at(position, target, up))
 
 
 @settings(max_examples=15, deadline=None)
@@ -25,6 +29,7 @@ def _camera(position, target=(3.0, 2.5, 0.0)) -> CameraModel:
     x=st.floats(0.1, 5.9), y=st.floats(0.1, 4.9), z=st.floats(2.2, 2.9),
     tx=st.floats(2.0, 4.0), ty=st.floats(1.5, 3.5),
 )  # fmt: skip
+@example(x=2.0, y=2.0, z=2.5, tx=2.0, ty=2.0)  # straight down, as a ceiling camera
 def test_exact_projections_give_back_the_pose(x, y, z, tx, ty):
     cam = _camera((x, y, z), (tx, ty, 0.0))
     pixels, visible = cam.project(GRID)
