@@ -4,16 +4,26 @@
 folder, with every camera's calibration file written beside it by the simulated calibration
 procedures (:func:`space.calibration.room.calibrate_room_sim`): the nodes then run on calibrated,
 not true, parameters. Computed once per test session.
+
+Property tests draw their examples from a seed fixed per test (``derandomize``), so a run of
+the suite and the next run of the same code try the same cases; set ``HYPOTHESIS_PROFILE=
+explore`` to search afresh.
 """
 
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
 
 from space.config import RoomConfig, load_room
+
+settings.register_profile("fixed", derandomize=True)
+settings.register_profile("explore", derandomize=False)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "fixed"))
 
 EXAMPLE_ROOM = Path(__file__).resolve().parents[1] / "deploy" / "room.example.toml"
 
