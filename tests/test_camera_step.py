@@ -51,12 +51,7 @@ def world_camera(room, camera_id: str, seed: int) -> SimCamera:
 
 def render(sim: SimCamera, emitters, exposures_s=BRACKET_S, start_ns: int = 10**12):
     """One bracket of frames, one after another from ``start_ns``."""
-    frames, t_ns = [], start_ns
-    for exposure in exposures_s:
-        mid = t_ns + round(sim.applied_exposure_s(exposure) * 5e8)
-        frames.append(sim.capture(emitters, exposure, mid, full_frame=False))
-        t_ns += round(sim.frame_time_s(exposure) * 1e9)
-    return frames
+    return sim.capture_bracket(emitters, exposures_s, start_ns, full_frame=False)
 
 
 def process(step: CameraStep, frames):

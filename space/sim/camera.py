@@ -128,6 +128,22 @@ class SimCamera:
         return self.applied_exposure_s(exposure_s) + self.profile.sensor.readout_s
 
     # --- capture ---------------------------------------------------------------------------
+    def capture_bracket(
+        self,
+        emitters: Sequence[Emitter],
+        exposures_s: Sequence[float],
+        start_ns: int,
+        *,
+        full_frame: bool = True,
+    ) -> list[SimFrame]:
+        """One frame per exposure, one after another from ``start_ns``, each stamped at its
+        mid-exposure."""
+        frames, t_ns = [], start_ns
+        for exposure in exposures_s:
+            mid_ns = t_ns + round(self.applied_exposure_s(exposure) * 5e8)
+            frames.append(self.capture(emitters, exposure, mid_ns, full_frame=full_frame))
+            t_ns += round(self.frame_time_s(exposure) * 1e9)
+        return frames
 
     def capture(
         self,

@@ -45,15 +45,6 @@ def _sim_camera(room: RoomConfig, camera_id: str, seed: int) -> SimCamera:
     return SimCamera(source.profile, seed, pose.R_world_from_cam, pose.t_world_from_cam, camera_id)
 
 
-def _render(sim: SimCamera, emitters, exposures_s, start_ns: int):
-    frames, t_ns = [], start_ns
-    for exposure in exposures_s:
-        mid = t_ns + round(sim.applied_exposure_s(exposure) * 5e8)
-        frames.append(sim.capture(emitters, exposure, mid, full_frame=False))
-        t_ns += round(sim.frame_time_s(exposure) * 1e9)
-    return frames
-
-
 def field_errors(
     rooms: dict[str, RoomConfig], *, places: int = 8, repeats: int = 3, seed: int = FIELD_SEED
 ) -> dict[str, dict[str, float]]:
@@ -83,7 +74,9 @@ def field_errors(
             steps = {n: CameraStep(cam.id, first.room, calibs[n], cam.bracket, 5.0) for n in names}
             got = 0
             for _ in range(3 * repeats):
-                frames = _render(sim, [emitter], steps[names[0]].exposures_s, t_ns)
+                frames = sim.capture_bracket(
+                    [emitter], steps[names[0]].exposures_s, t_ns, full_frame=False
+                )
                 t_ns += 10**8
                 truth = frames[0].truth[0]
                 images = [f.image for f in frames]
