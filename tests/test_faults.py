@@ -28,7 +28,12 @@ from space.apps.bench.faults import (
     sent_and_heard,
     wait_until,
 )
-from space.apps.bench.faults_load import SYNTHETIC_START_S, LoadOptions, run_load
+from space.apps.bench.faults_load import (
+    SYNTHETIC_START_S,
+    LoadOptions,
+    fill_file_system,
+    run_load,
+)
 from space.apps.bench.recorder import synthetic_traffic, write_synthetic_room
 from space.config import EXAMPLE_ROOM, load_room
 from space.fusion.clock_offsets import ClockOffsets
@@ -332,20 +337,6 @@ def small_disk(folder: Path, size: str = "8m"):
         subprocess.run(["umount", "-l", str(folder)], check=False)
 
 
-def fill(folder: Path) -> Path:
-    """Fill the file system of ``folder`` to the last byte; the filler file."""
-    filler = folder / "filler"
-    fd = os.open(filler, os.O_WRONLY | os.O_CREAT, 0o600)
-    try:
-        for block in (65536, 512, 1):
-            with contextlib.suppress(OSError):
-                while True:
-                    os.write(fd, b"\0" * block)
-    finally:
-        os.close(fd)
-    return filler
-
-
 def test_a_full_disk_leaves_the_file_valid_says_so_once_and_writing_goes_on_after(
     synthetic_room, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -374,7 +365,7 @@ def test_a_full_disk_leaves_the_file_valid_says_so_once_and_writing_goes_on_afte
         log_part(parts[0], sent)
         assert recording.file.problem is None
         written = rrd.stat().st_size
-        filler = fill(disk)
+        filler = fill_file_system(disk)
         log_part(parts[1], sent)
         assert recording.file.problem is not None and recorder.stats.disk_full == 1
         assert rrd.stat().st_size == written  # cut back to what was whole
@@ -399,7 +390,7 @@ def test_past_its_bound_what_waits_for_room_is_dropped_and_counted(tmp_path: Pat
         appender = RrdAppender(disk / "a.rrd", pending_bytes=200_000)
         head = _rrd_stream()
         appender.write(head)
-        filler = fill(disk)
+        filler = fill_file_system(disk)
         size = (disk / "a.rrd").stat().st_size
         body = b"".join(stream_messages(head))
         for _ in range(1 + 200_000 // max(1, len(body))):

@@ -317,7 +317,7 @@ def recorder_disk_full(sr: SyntheticRoom, opts: LoadOptions) -> ScenarioResult:
         t0_ns, published = time.time_ns(), sr.published
         sr.publish_for(opts.baseline_s)
         fault_ns, fault = time.time_ns(), time.monotonic()
-        filler = _fill(disk)
+        filler = fill_file_system(disk)
         said = _when(lambda: any("cannot write" in line for line in list(child.lines)))
         # at least fault_s, and on until the recorder had something to write and said so
         while time.monotonic() - fault < opts.fault_s or (
@@ -397,7 +397,7 @@ def _when(condition) -> _When:
     return _When(condition)
 
 
-def _fill(folder: Path) -> Path:
+def fill_file_system(folder: Path) -> Path:
     """Fill ``folder``'s file system to the last byte; the filler file."""
     import contextlib
     import os
