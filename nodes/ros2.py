@@ -336,17 +336,23 @@ def main(
 # ----------------------------------------------------------------------------- command line
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The options of ``space ros2`` (each overrides the room's ``[ros2]`` section)."""
-    parser.add_argument("--config", type=Path, required=True, help="room configuration TOML")
+def add_topic_arguments(parser: argparse.ArgumentParser, verb: str) -> None:
+    """``--prefix``, ``--frame-id``, ``--odometry``: how positions become ROS 2 topics (shared
+    by ``space ros2`` and ``space export --mcap``; ``verb``: what is done with Odometry)."""
     parser.add_argument("--prefix", default=None, help="topic namespace (default /space/<room>)")
     parser.add_argument("--frame-id", default=None, help="header frame id (default map)")
     parser.add_argument(
         "--odometry",
         action=argparse.BooleanOptionalAction,
         default=None,
-        help="also publish nav_msgs/Odometry on /<prefix>/<robot>/odom",
+        help=f"also {verb} nav_msgs/Odometry on /<prefix>/<robot>/odom",
     )
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``space ros2`` (each overrides the room's ``[ros2]`` section)."""
+    parser.add_argument("--config", type=Path, required=True, help="room configuration TOML")
+    add_topic_arguments(parser, "publish")
     parser.add_argument("--reliability", choices=ROS2_RELIABILITY, default=None)
     parser.add_argument("--durability", choices=ROS2_DURABILITY, default=None)
     parser.add_argument("--depth", type=int, default=None, help="QoS history depth (keep last)")

@@ -29,6 +29,7 @@ from pathlib import Path
 from space.config import Ros2Settings, ros2_overrides, ros2_settings
 from space.errors import ConfigError, SpaceError
 from space.messages import MessageError, Position, decode
+from space.nodes.ros2 import add_topic_arguments
 from space.rosmsg import RobotNamer, default_prefix, odom_topic, pose_topic
 from space.rosmsg import ros_pose as to_ros_pose
 
@@ -157,14 +158,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("recording", type=Path, help="a recording (.rrd) of the room")
     parser.add_argument("--mcap", type=Path, default=None, help="MCAP file to write (ROS 2)")
     parser.add_argument("--csv", type=Path, default=None, help="CSV file to write")
-    parser.add_argument("--prefix", default=None, help="topic namespace (default /space/<room>)")
-    parser.add_argument("--frame-id", default=None, help="header frame id (default map)")
-    parser.add_argument(
-        "--odometry",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="also write nav_msgs/Odometry on /<prefix>/<robot>/odom",
-    )
+    add_topic_arguments(parser, "write")
 
 
 def run(args: argparse.Namespace) -> int:
