@@ -8,6 +8,7 @@ running rmw_zenoh."""
 
 from __future__ import annotations
 
+import re
 import threading
 import time
 from pathlib import Path
@@ -154,7 +155,8 @@ def test_the_node_on_the_rmw_zenoh_wire_puts_what_the_document_describes(tmp_pat
     nodes = [t for t in tokens if "/NN/" in t]
     assert len(nodes) == 1 and nodes[0].endswith("/NN/%/%/space_demo")
     session_id = nodes[0].split("/")[2]
-    assert len(session_id) == 32 and int(session_id, 16) >= 0
+    # Zenoh prints its 128-bit id in hex without leading zeros, as rmw_zenoh writes it.
+    assert re.fullmatch(r"[0-9a-f]{1,32}", session_id) and not session_id.startswith("0")
     pubs = {t.split("/")[9]: t for t in tokens if "/MP/" in t}
     assert set(pubs) == {f"%space%demo%{r}%{k}" for r in ("alpha", "bravo", "charlie")
                          for k in ("pose", "odom")}  # fmt: skip
