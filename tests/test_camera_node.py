@@ -393,12 +393,15 @@ def test_a_node_nobody_listens_to_warns_once_and_runs(room_calibration, caplog):
 
 
 def test_sigint_and_sigterm_set_the_stop_event_instead_of_raising():
+    # What was there before comes back (a process started in the background by a shell
+    # without job control begins with SIGINT ignored, not with Python's handler).
+    before = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
     for sig in (signal.SIGINT, signal.SIGTERM):
         stop = threading.Event()
         with stop_on_signals(stop):
             os.kill(os.getpid(), sig)
-            assert stop.wait(1)
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+            assert stop.wait(10)
+    assert {sig: signal.getsignal(sig) for sig in before} == before
 
 
 @pytest.mark.slow
