@@ -45,6 +45,11 @@ Figures, each beside its baseline from the same run:
   machine's clock as the observation's send time); ``latency_received_p50_ms``/``_p99_ms``:
   to the position's arrival at this process, one hop through the router further. Beside both
   a relay process that republishes each observation unchanged (the transport's floor).
+- ``latency_capture_received``: per pipeline of the rendered chain (per-frame and bracket, the
+  same frames), capture -> position received p50/p99: the rendered messages published in real
+  time over Zenoh, each at its frame's readout end plus the camera step's time, to a fusion
+  node process and a subscriber here; the parts it is made of (sensor, camera step, waiting,
+  hops, the node) beside it (``fusion_received``; ``--received-s``, ``--step-time``).
 
 Rooms: ``--config`` takes a room TOML or a shipped room by name (``fusion_synthetic.ROOMS``):
 ``example`` (the default, above) and ``hall`` (``space/rooms/hall.toml``: 20 x 15 x 4 m, 16
@@ -68,7 +73,13 @@ from pathlib import Path
 from typing import Any
 
 from space.apps.bench.fusion_latency import STAGE_PARTS, relay_main, run_latency
-from space.apps.bench.fusion_rendered import calibrated_room, run_real_chain, score_rendered
+from space.apps.bench.fusion_received import PARTS
+from space.apps.bench.fusion_rendered import (
+    PIPELINES,
+    calibrated_room,
+    run_real_chain,
+    score_rendered,
+)
 from space.apps.bench.fusion_scoring import Frame, Scorer, robot_truth, single_windows
 from space.apps.bench.fusion_synthetic import (
     SYNTHETIC_START_S,
@@ -120,10 +131,14 @@ def run_fusion_bench(
     seed: int = 2024,
     repeats: int = 3,
     workdir: str | Path | None = None,
+    received_s: float = 20.0,
+    step_time: str = "cpu",
 ) -> dict[str, Any]:
     """Run every part of the bench (see the module notes); ``real_s`` 0 skips the real chain,
-    ``latency_s`` 0 the Zenoh part. ``workdir`` keeps the calibration and configurations (and
-    reuses a calibration already there). Returns the figures as a JSON-ready dict."""
+    ``latency_s`` 0 the Zenoh part, ``received_s`` 0 the rendered chain's over Zenoh;
+    ``step_time``: the camera step's time the rendered messages are published after (cpu,
+    wall). ``workdir`` keeps the calibration and configurations (and reuses a calibration
+    already there). Returns the figures as a JSON-ready dict."""
     room = load_room(config)
     with tempfile.TemporaryDirectory(prefix="space-bench-fusion-") as tmp:
         work = Path(workdir) if workdir is not None else Path(tmp)
@@ -140,7 +155,15 @@ def run_fusion_bench(
             else None
         )
         real = (
-            run_real_chain(room, work, real_s=real_s, single_s=real_single_s, workers=workers)
+            run_real_chain(
+                room,
+                work,
+                real_s=real_s,
+                single_s=real_single_s,
+                workers=workers,
+                received_s=received_s,
+                step_time=step_time,
+            )
             if real_s > 0
             else None
         )
@@ -164,6 +187,7 @@ def run_fusion_bench(
         "latency_p99_ms": node.get("p99_ms"),
         "latency_received_p50_ms": node.get("received", {}).get("p50_ms"),
         "latency_received_p99_ms": node.get("received", {}).get("p99_ms"),
+        "latency_capture_received": _capture_received(real),
         "accuracy_source": "rendered" if real is not None else "synthetic",
         "settings": {
             "duration_s": duration_s,
@@ -171,6 +195,8 @@ def run_fusion_bench(
             "latency_s": latency_s,
             "real_s": real_s,
             "real_single_s": real_single_s,
+            "received_s": received_s,
+            "step_time": step_time,
             "seed": seed,
         },
         "synthetic": synthetic,
@@ -179,6 +205,52 @@ def run_fusion_bench(
         "latency": latency,
         "targets": TARGETS,
     }
+
+
+def _capture_received(real: dict[str, Any] | None) -> dict[str, Any] | None:
+    """Per pipeline, capture -> position received p50 and p99 (ms) over Zenoh."""
+    received = (real or {}).get("received") or {}
+    return {
+        name: {k: received[name]["received"][k] for k in ("p50_ms", "p99_ms")}
+        for name in PIPELINES
+        if name in received
+    } or None
+
+
+def received_lines(received: dict[str, Any] | None) -> list[str]:
+    """Capture -> position received of both pipelines over Zenoh, with the parts it is made
+    of (p50 / p99 / mean over the top 1 % of the total)."""
+    if not received or set(PIPELINES) - set(received):
+        return []
+    pipes = {name: received[name] for name in PIPELINES}
+    out = [
+        "  capture -> position received over Zenoh (each message published at its frame's "
+        f"readout + the camera step's {received['step_time']} time; a fusion node process; "
+        f"{received['scheduling']}):",
+        f"    {'':46} {'per-frame':>20} {'bracket':>20}",
+    ]
+
+    def row(name: str, cell) -> None:
+        out.append(f"    {name:46} {cell(pipes['frame']):>20} {cell(pipes['bracket']):>20}")
+
+    def lat(r: dict[str, Any]) -> str:
+        return f"{_fmt(r['p50_ms'], digits=1)} / {_fmt(r['p99_ms'], digits=1)} ms"
+
+    row("capture -> received p50 / p99", lambda p: lat(p["received"]))
+    row("capture -> position put p50 / p99", lambda p: lat(p["published"]))
+    row("positions (not split into parts)", lambda p: f"{p['positions']} ({p['unsplit']})")
+    out.append("    its parts, ms: p50 / p99 / mean in the top 1 %")
+    for name, title in (*PARTS, ("total", "total")):
+        row(
+            f"  {title}",
+            lambda p, n=name: (
+                "/".join(f"{p['parts'][n][k]:.1f}" for k in ("p50_ms", "p99_ms", "tail_mean_ms"))
+                if n in p["parts"]
+                else "-"
+            ),
+        )
+    out.append("    target, per-frame: capture -> received p50 <= 20 ms, p99 <= 30 ms")
+    return out
 
 
 def pipelines_lines(real: dict[str, Any]) -> list[str]:
@@ -273,6 +345,7 @@ def format_fusion_bench(result: dict[str, Any]) -> str:
         )
         lines.append(f"  spot flags             {real['spot_flags']}")
         lines += pipelines_lines(real)
+        lines += received_lines(real.get("received"))
     accuracy(
         f"synthetic observations (projected IREDs with 0.1 px and 1 % range noise; "
         f"{s['duration_s']:g} s all cameras + {s['single_s']:g} s one camera at a time):",
@@ -357,6 +430,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--real-single-s", type=float, default=20.0, help="rendered, one camera at a time"
     )
+    parser.add_argument(
+        "--received-s",
+        type=float,
+        default=20.0,
+        help="rendered messages published in real time over Zenoh to a fusion node, capture "
+        "-> position received; 0 skips it",
+    )
+    parser.add_argument(
+        "--step-time",
+        choices=("cpu", "wall"),
+        default="cpu",
+        help="the camera step's time each rendered message is published after: its CPU time "
+        "(default) or its wall time as measured while rendering",
+    )
     parser.add_argument("--workers", type=int, default=2, help="processes rendering frames")
     parser.add_argument("--seed", type=int, default=2024)
     parser.add_argument("--workdir", type=Path, default=None, help="keep (and reuse) files here")
@@ -374,6 +461,8 @@ def run(args: argparse.Namespace) -> int:
         workers=args.workers,
         seed=args.seed,
         workdir=args.workdir,
+        received_s=args.received_s,
+        step_time=args.step_time,
     )
     print(json.dumps(result) if args.json else format_fusion_bench(result))
     return 0

@@ -57,12 +57,14 @@ class Timed:
     out at ``ready_ns`` (the source's clock, the room's time), the camera step took
     ``compute_ns`` (wall time, measured) to turn it into the message, which the camera node
     published at ``published_ns``: after its readout and after the message before it (one
-    step at a time, the camera reading out the next frames meanwhile)."""
+    step at a time, the camera reading out the next frames meanwhile). ``cpu_ns``: the step's
+    CPU time on it (its own cost, without the time other work on the machine took)."""
 
     frame: Frame
     ready_ns: int
     compute_ns: int
     published_ns: int
+    cpu_ns: int = 0
 
 
 def _truth_px(truth) -> dict[str, np.ndarray]:
@@ -96,9 +98,9 @@ def _render_camera(args: tuple[str, str, int, float, float, float]) -> dict[str,
     out: dict[str, list[Timed]] = {"frame": [], "bracket": []}
     busy = {"frame": 0, "bracket": 0}  # when each pipeline's step is free again
 
-    def timed(name: str, frame: Frame, ready_ns: int, took_ns: int) -> None:
+    def timed(name: str, frame: Frame, ready_ns: int, took_ns: int, cpu_ns: int) -> None:
         busy[name] = max(busy[name], ready_ns) + took_ns
-        out[name].append(Timed(frame, ready_ns, took_ns, busy[name]))
+        out[name].append(Timed(frame, ready_ns, took_ns, busy[name], cpu_ns))
 
     while next_ns < end_ns:
         clock.sleep_until(next_ns)
@@ -111,25 +113,25 @@ def _render_camera(args: tuple[str, str, int, float, float, float]) -> dict[str,
             capture = source.capture(exposure)
             ready_ns = clock.now_ns()  # the frame's readout is over
             captures.append(capture)
-            began = time.perf_counter_ns()
+            began, cpu = time.perf_counter_ns(), time.process_time_ns()
             outcome = frames.frame(
                 sequence, index, capture.image, capture.exposure_s, capture.timestamp_ns
             )
-            took = time.perf_counter_ns() - began
+            took, cpu = time.perf_counter_ns() - began, time.process_time_ns() - cpu
             if outcome.observation is not None:
                 truth = _truth_px(capture.truth)
-                timed("frame", Frame(outcome.observation, truth), ready_ns, took)
+                timed("frame", Frame(outcome.observation, truth), ready_ns, took, cpu)
         next_ns = max(next_ns, clock.now_ns())
-        began = time.perf_counter_ns()
+        began, cpu = time.perf_counter_ns(), time.process_time_ns()
         result = step.process(
             [c.image for c in captures],
             [c.exposure_s for c in captures],
             [c.timestamp_ns for c in captures],
         )
-        took = time.perf_counter_ns() - began
+        took, cpu = time.perf_counter_ns() - began, time.process_time_ns() - cpu
         obs = result.observation
         middle = min(captures, key=lambda c: abs(c.timestamp_ns - obs.timestamp_ns)).truth
-        timed("bracket", Frame(obs, _truth_px(middle)), clock.now_ns(), took)
+        timed("bracket", Frame(obs, _truth_px(middle)), clock.now_ns(), took, cpu)
     source.close()
     return out
 
@@ -138,7 +140,14 @@ PIPELINES = ("frame", "bracket")
 
 
 def run_real_chain(
-    room: RoomConfig, workdir: Path, *, real_s: float, single_s: float, workers: int = 2
+    room: RoomConfig,
+    workdir: Path,
+    *,
+    real_s: float,
+    single_s: float,
+    workers: int = 2,
+    received_s: float = 0.0,
+    step_time: str = "cpu",
 ) -> dict[str, Any]:
     """Accuracy and timing of the whole chain: rendered frames -> camera steps -> fusion,
     through the per-frame and the bracket pipelines on the same frames. The top level holds
@@ -146,7 +155,11 @@ def run_real_chain(
     ``pipelines`` both with the camera steps' times measured here (on a machine loaded by
     other work a step can take many times its own time, and four messages a bracket then
     queue), ``pipelines_on_time`` both with every message published as its last frame is read
-    out, ``comparison`` the per-frame pipeline's against the bracket's."""
+    out, ``comparison`` the per-frame pipeline's against the bracket's; ``received`` (when
+    ``received_s`` > 0) both pipelines' first ``received_s`` of messages published in real
+    time over Zenoh to a fusion node process and a subscriber
+    (:func:`space.apps.bench.fusion_received.run_received`, the camera step's ``step_time``).
+    """
     calibrated = calibrated_room(room, workdir / "real")
     start_ns = 2_000 * 10**9
     jobs = [
@@ -183,8 +196,17 @@ def run_real_chain(
         on_time["frame"]["positions_per_s_per_camera"],
         on_time["bracket"]["positions_per_s_per_camera"],
     )
+    received = None
+    if received_s > 0:
+        from space.apps.bench.fusion_received import run_received
+
+        by_pipeline = {name: [got[name] for got in per_camera] for name in PIPELINES}
+        received = run_received(
+            calibrated, workdir, by_pipeline, duration_s=received_s, step_time=step_time
+        )
     return {**pipelines[chosen], "pipeline": chosen, "pipelines": pipelines,
-            "pipelines_on_time": on_time, "comparison": comparison}  # fmt: skip
+            "pipelines_on_time": on_time, "comparison": comparison,
+            "received": received}  # fmt: skip
 
 
 def _ratio(a: float | None, b: float | None) -> float | None:
