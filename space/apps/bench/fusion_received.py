@@ -27,6 +27,7 @@ measured while rendering, which on a machine shared with other work holds their 
 from __future__ import annotations
 
 import dataclasses
+import gc
 import math
 import threading
 import time
@@ -199,6 +200,12 @@ def _measure(
     proc = _spawn(list(argv))
     period_ns = code_period_ns(room)
     sent: list[int] = []
+    # This process stands in for the camera nodes (small processes) and holds every rendered
+    # message: a collection of its heap would hold up publishing and the subscriber for tens
+    # of milliseconds, which no camera node does. Collected once here, then off for the leg.
+    gc.collect()
+    gc.freeze()
+    gc.disable()
     try:
         if not ready.wait(30):
             detail = proc.stderr.read() if proc.poll() is not None else "no answer"
@@ -215,6 +222,8 @@ def _measure(
             bus.publish(s.key, encode(obs))
         time.sleep(0.3)
     finally:
+        gc.enable()
+        gc.unfreeze()
         code = _end(proc)
         for handle in handles:
             handle.close()
