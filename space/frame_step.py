@@ -38,7 +38,7 @@ from scipy.optimize import linear_sum_assignment
 
 from space.camera_step import CameraStep, StepResult
 from space.messages import Observation, Spot
-from space.spots import FrameCentroid, measure_frame
+from space.spots import BracketSpots, FrameCentroid, measure_frame
 
 FRAME_DROPS = ("stale_frame", "incomplete_bracket", "no_reference")
 _RELATIVE = 0.1  # a frame within this of t_r is the reference
@@ -135,7 +135,11 @@ class FrameStep:
         measured = self.step.measure(
             [f[1] for f in used], [f[2] for f in used], [f[3] for f in used]
         )
-        spots = self._with_ranges(self._found(image), measured.spots, tuple(f[0] for f in used))
+        # The bracket's detection ran on this frame when it is the longest of those used: the
+        # frame's own centroids start from its peaks instead of searching the frame again.
+        detected = measured.bracket if used[measured.bracket.detection_index] is entry else None
+        found = self._found(image, detected)
+        spots = self._with_ranges(found, measured.spots, tuple(f[0] for f in used))
         observation = self._message(cycle, entry, spots, measured.start_ns, measured.span_ns)
         bracket = None
         if last:
@@ -144,7 +148,9 @@ class FrameStep:
             self.step.sequence += 1  # a bracket short of a frame gives no full estimate
         return FrameOutcome(observation, bracket)
 
-    def _found(self, image: np.ndarray) -> tuple[FrameCentroid, ...]:
+    def _found(
+        self, image: np.ndarray, detected: BracketSpots | None = None
+    ) -> tuple[FrameCentroid, ...]:
         step = self.step
         return measure_frame(
             image,
@@ -152,6 +158,7 @@ class FrameStep:
             max_spots=step.settings.max_spots,
             min_signal=step.settings.min_signal,
             settings=step.settings.spots,
+            detected=detected,
         )
 
     def _with_ranges(

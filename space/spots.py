@@ -211,7 +211,8 @@ class BracketSpots:
     bracket to use next (t_r unchanged, the t_n scaled), equal to ``exposures_s`` when no
     change is needed; ``suggestion``: ``""``, ``"shorter"`` (a spot saturates or would) or
     ``"longer"`` (every spot is dim). ``detection_index``: the frame spots were found on (the
-    longest exposure).
+    longest exposure); ``peaks``: the brightest pixels (u, v) detection found there, brightest
+    first (:func:`measure_frame` of that frame can start from them instead of detecting again).
     """
 
     spots: tuple[MeasuredSpot, ...]
@@ -223,6 +224,7 @@ class BracketSpots:
     suggested_exposures_s: tuple[float, ...]
     suggestion: str = ""
     detection_index: int = -1
+    peaks: tuple[tuple[int, int], ...] = ()
 
     @property
     def adapted(self) -> bool:
@@ -980,6 +982,7 @@ def measure_bracket(
         suggested_exposures_s=suggested,
         suggestion=reason,
         detection_index=detect,
+        peaks=tuple(peaks),
     )
 
 
@@ -1016,22 +1019,32 @@ def measure_frame(
     max_spots: int = 16,
     min_signal: float = 0.03,
     settings: SpotSettings | None = None,
+    detected: BracketSpots | None = None,
 ) -> tuple[FrameCentroid, ...]:
     """Every spot of one raw grey frame (H, W), brightest first: detection and centroid as
     :func:`measure_bracket` does them on its longest exposure, without radiometry (a frame
     alone has no ΔE_r). ``min_signal``: as there, a fraction of full scale (scale it down
-    for a short exposure)."""
+    for a short exposure). ``detected``: a bracket measured with this frame as its detection
+    frame (the same ``max_spots``, ``min_signal`` and ``settings``); its background and peaks
+    are then this frame's, and the frame is not searched again."""
     s = settings or SpotSettings()
     if not isinstance(frame, np.ndarray) or frame.ndim != 2 or frame.size == 0:
         raise BracketError(
             f"frame: expected a grey (H, W) array, got {getattr(frame, 'shape', '?')}"
         )
     table = response.inverse
-    bg_grey, noise_grey = background_level(frame)
-    threshold = bg_grey + max(s.noise_sigmas * noise_grey, min_signal * response.saturation_level)
-    bg_linear = float(table[min(round(bg_grey), table.size - 1)])
+    if detected is None:
+        bg_grey, noise_grey = background_level(frame)
+        threshold = bg_grey + max(
+            s.noise_sigmas * noise_grey, min_signal * response.saturation_level
+        )
+        bg_linear = float(table[min(round(bg_grey), table.size - 1)])
+        peaks = find_peaks(frame, table, threshold, bg_linear, max_spots, s)
+    else:
+        bg_linear = float(table[min(round(detected.background_grey), table.size - 1)])
+        peaks = detected.peaks
     found: list[FrameCentroid] = []
-    for peak in find_peaks(frame, table, threshold, bg_linear, max_spots, s):
+    for peak in peaks:
         c, _ = _measure_centroid([frame], response, peak, 0, bg_linear, 4, s)
         if not math.isfinite(c.sigma_px):
             continue

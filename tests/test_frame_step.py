@@ -136,3 +136,24 @@ def test_a_bracket_that_lost_its_reference_gives_bearings_only(room_calibration,
     after = feed(frames, captures[2])
     assert after[-1].observation.sequence == outcomes[0].observation.sequence + 1
     assert any(s.distance_m is not None for s in after[1].observation.spots)
+
+
+def test_a_frame_its_bracket_was_detected_on_is_not_searched_again(room_calibration, captures):
+    """The bracket's detection frame (its longest exposure) gives the same spots from the
+    bracket's peaks as from a search of its own."""
+    from space.spots import measure_frame
+
+    step = make_step(room_calibration, "cam1", adapt=False)
+    bracket = captures[0]
+    measured = step.measure(
+        [c.image for c in bracket], [c.exposure_s for c in bracket],
+        [c.timestamp_ns for c in bracket],
+    ).bracket  # fmt: skip
+    image = bracket[measured.detection_index].image
+    options = dict(
+        max_spots=step.settings.max_spots, min_signal=step.settings.min_signal,
+        settings=step.settings.spots,
+    )  # fmt: skip
+    searched = measure_frame(image, step.response, **options)
+    assert len(searched) == len(measured.peaks) >= 3
+    assert measure_frame(image, step.response, detected=measured, **options) == searched
