@@ -15,9 +15,10 @@ Each position's latency is split into parts that add up to it (:data:`PARTS`): t
 camera's previous step, the publisher being late, the hop to the fusion node and its work up
 to the position's put (the Zenoh timestamp of the position), and the hop to the subscriber.
 Each part's p50, p99 and its mean over the positions in the total's top 1 % say where the tail
-comes from. A position whose capture time is not that of a message published (a node
-answering one camera's message with a position whose newest frame is another's) is counted,
-not split.
+comes from. A position carries the newest frame its track applied, so a position answering
+one camera's message may carry another camera's frame published a little earlier: its node
+part then runs from that message's publication. A position whose capture time is that of no
+message published is counted, not split.
 
 The camera step's time is its CPU time (``time.process_time_ns`` in the rendering process:
 what the step costs on a core of its own) unless ``step_time="wall"`` (its wall time as

@@ -8,7 +8,8 @@ for accuracy, positions per second per camera and the latency from capture to po
 published: the sensor's part from the simulated clock (a frame's mid-exposure to the end of
 its readout), the camera step's and the fusion step's as measured here (wall time). A
 simulated camera cannot render in real time on a small machine, so this is the pipeline's
-latency without the transport; ``space bench fusion``'s Zenoh part measures that leg.
+latency without the transport; :mod:`space.apps.bench.fusion_received` publishes the same
+messages in real time over Zenoh to a fusion node process for capture -> position received.
 """
 
 from __future__ import annotations
