@@ -21,8 +21,9 @@ def test_one_camera_alone_binds_every_robot_from_its_brightness_changes(room_cal
     camera = room.cameras[0].id
     # Every camera "live" for 0 s, then each alone for SECONDS: only the first is rendered.
     rendered = _render_camera((str(room.path), camera, 2_000 * 10**9, 0.0, 4 * SECONDS, 0.0))
-    # The bracket pipeline's messages (the cameras' default), one per bracket.
-    for pipeline in ("bracket",):
+    # Both pipelines' messages: one per bracket, and one per frame (bearings from every frame,
+    # a range from the bracket's last).
+    for pipeline in ("bracket", "frame"):
         frames = [timed.frame for timed in rendered[pipeline]]
         assert len(frames) >= 25, pipeline
         bound_at = _bind_from(room, camera, frames)

@@ -287,3 +287,34 @@ def test_rangeless_births_of_two_robots_at_once():
     assert truth, "nothing to check"
     for robot in truth.values():
         assert min(np.linalg.norm(e.position_m - robot) for e in estimates) < 0.01
+
+
+def _along_ray_variance(tracker, centre_m):
+    (estimate,) = tracker.estimates(include_tentative=True)
+    ray = estimate.position_m - centre_m
+    ray /= np.linalg.norm(ray)
+    return float(ray @ estimate.covariance_m2 @ ray)
+
+
+def test_pixels_alone_never_make_a_one_camera_track_surer_of_its_distance():
+    """A pixel says nothing along its own ray: a track only one camera sees, born from a loose
+    range, keeps its variance along that ray through rangeless frames (its sideways motion
+    between them is no distance; the filter's linearisation alone took the σ from 2.1 m to
+    0.13 m in one frame here), and a range narrows it again."""
+    trajectories = {"r1": circle((3.0, 2.5), 1.2, 6.0, 0.3)}
+    stream = brackets(CAMERAS[:1], trajectories, duration_s=1.0, rng=np.random.default_rng(7))
+    tracker = Tracker(CAMERAS)
+    centre = CAMERAS[0].centre_m
+    first = stream[0]
+    loose = [Spot(s.pixel_px, s.sigma_px, s.range_m, 0.2 * s.range_m) for s in first.spots]
+    tracker.update(first.camera_id, first.timestamp_ns, loose)
+    variances = [_along_ray_variance(tracker, centre)]
+    for bracket in stream[1:10]:
+        bearings = [Spot(s.pixel_px, s.sigma_px) for s in bracket.spots]
+        tracker.update(bracket.camera_id, bracket.timestamp_ns, bearings)
+        variances.append(_along_ray_variance(tracker, centre))
+    assert all(b >= 0.95 * a for a, b in itertools.pairwise(variances)), variances
+    assert variances[-1] >= 0.9 * variances[0]
+    ranged = stream[10]
+    tracker.update(ranged.camera_id, ranged.timestamp_ns, ranged.spots)
+    assert _along_ray_variance(tracker, centre) < 0.01 * variances[-1]

@@ -629,6 +629,11 @@ class Tracker:
         # Every track updated (the usual bracket): plain slicing instead of gathering.
         index = slice(None) if len(picked) == n_tracks else np.array(picked, dtype=np.int64)
         HP = bracket.HP[index] if HP is None else HP[picked_local]
+        ranged = [
+            with_range and bracket.spots[cols[k]][6] and not bracket.unresolved[t]
+            for t, k in zip(picked, spots, strict=True)
+        ]
+        along = self._lone_bearings(bracket, picked, ranged)
         self._correct(
             index,
             HP,
@@ -638,6 +643,8 @@ class Tracker:
             bracket.timestamp_ns,
             [bracket.unresolved[t] for t in picked],
         )
+        if along:
+            self._keep_along_rays(bracket, *along)
         for t, k in zip(picked, spots, strict=True):
             bracket.unassigned[cols[k]] = False
             bracket.taken[t] = cols[k]
@@ -850,6 +857,52 @@ class Tracker:
             cameras[camera_id] = max(timestamp_ns, cameras.get(camera_id, timestamp_ns))
             if new:  # kept in camera order, as estimates name them
                 track_cameras[track_id] = dict(sorted(cameras.items()))
+
+    def _lone_bearings(
+        self, bracket: _Bracket, picked: list[int], ranged: list[bool]
+    ) -> tuple[list[int], np.ndarray] | None:
+        """The rows of ``picked`` about to take a pixel without a range from this camera while
+        no other camera updated them within ``camera_window_s``, with their position
+        variance along their ray from this camera before the update; None when there are
+        none (see :meth:`_keep_along_rays`)."""
+        camera_id, now_ns = bracket.camera.model.id, bracket.timestamp_ns
+        horizon, track_cameras = self._camera_window_ns, self._track_cameras
+        ids = self._tracks.ids
+        lone = [
+            t
+            for t, with_range in zip(picked, ranged, strict=True)
+            if not with_range
+            and all(
+                c == camera_id or now_ns - seen_ns > horizon
+                for c, seen_ns in track_cameras[int(ids[t])].items()
+            )
+        ]
+        if not lone:
+            return None
+        rays = self._rays_to(bracket, lone)
+        P = self._tracks.P[lone, :3, :3]
+        return lone, np.einsum("ki,kij,kj->k", rays, P, rays)
+
+    def _rays_to(self, bracket: _Bracket, rows: list[int]) -> np.ndarray:
+        """(k, 3) unit rays from the bracket's camera to tracks ``rows``."""
+        offset = self._tracks.x[rows, :3] - bracket.camera.centre_m
+        return offset / np.linalg.norm(offset, axis=1, keepdims=True)
+
+    def _keep_along_rays(self, bracket: _Bracket, rows: list[int], before: np.ndarray) -> None:
+        """A pixel says nothing along its own ray: after a rangeless update of tracks only
+        this camera sees (:meth:`_lone_bearings`), their position variance along the ray is
+        restored to ``before`` (k,) where the update shrank it. The filter's linearisation
+        would otherwise read a distance from a track's own sideways motion between frames
+        (a one-camera track's range σ fell from 1.1 m to 0.14 m in one rangeless frame), and
+        such a track's distance must rest on its radiometric ranges alone."""
+        rays = self._rays_to(bracket, rows)
+        P = self._tracks.P[rows]
+        after = np.einsum("ki,kij,kj->k", rays, P[:, :3, :3], rays)
+        lost = np.clip(before - after, 0.0, None)
+        if not lost.any():
+            return
+        P[:, :3, :3] += lost[:, None, None] * rays[:, :, None] * rays[:, None, :]
+        self._tracks.P[rows] = P
 
     def _hold_height(self, rows: list[int]) -> None:
         """Pull tracks ``rows`` whose height σ exceeds ``height_prior_sigma_m`` back to their prior
