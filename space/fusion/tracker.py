@@ -24,7 +24,9 @@ estimate's ``cameras`` (those whose resolved spots updated the track within
 unassigned spots give births: from one camera's bearing × range, or, without range, from two
 cameras' rays that meet.
 Tracks are tentative until ``confirm_updates`` updates and die ``track_timeout_s`` after their
-last; a tentative track indistinguishable from an older one is removed.
+last; a tentative track indistinguishable from an older one is removed. A pixel says nothing
+along its own ray: a rangeless spot of a track no other camera sees keeps the track's variance
+along that camera's ray (its distance rests on radiometric ranges alone).
 
 Current-level identity codes: a spot may carry its range at each of the room's drive-current
 levels (``Spot.level_ranges``) instead of one. Before association each such spot is matched to
