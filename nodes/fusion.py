@@ -464,6 +464,7 @@ def run(args: argparse.Namespace) -> int:
     security = session_security(room, "fusion", getattr(args, "credentials", None))
     cameras = camera_models(room)
     use_priority(room.fusion.realtime_priority if priority is None else priority)
+    heap.fix_mmap_threshold()  # a flood's large payloads must not stay in the heap
     stop = threading.Event()
     with stop_on_signals(stop), open_transport(room.zenoh, security) as transport:
         log.info("fusion of room %s: %d cameras, %d robots, %s scheduling", room.room,
@@ -493,8 +494,9 @@ def use_priority(priority: int) -> None:
 def _settle(_node: FusionNode) -> None:
     """Leave what start-up made (modules, the room, the cameras) out of garbage collection:
     a full collection scanning it all pauses the callback thread for milliseconds, which
-    would be the tail of the observation -> position latency."""
-    gc.collect()
+    would be the tail of the observation -> position latency. Frozen as it is, without a
+    collection first: one found nothing to free here (the collections during the imports had)
+    and took 0.16 s, while the first observations waited for it."""
     gc.freeze()
 
 

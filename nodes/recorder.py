@@ -4,9 +4,17 @@ Subscribes to everything published in the room (``space/<room>/**``) and logs it
 through ``space.viz``: to a file, to a running viewer, and/or serving the web viewer and a gRPC
 server on 127.0.0.1 (``--bind`` to open it wider). Zenoh's callbacks only queue what they
 hear; one worker thread draws it, so a slow sink never blocks the network. The queue is
-bounded, in messages and in bytes (``queue_bytes``, 16 MB: a flood of payloads of megabytes
-must not grow memory either): if logging falls behind, messages are dropped and counted rather
-than memory grown.
+bounded, in messages (``queue_size``, 5000: some seconds of a room's traffic) and in bytes
+(``queue_bytes``, 8 MB: a flood of payloads of megabytes must not grow memory either): if
+logging falls behind, messages are dropped and counted rather than memory grown. A message
+larger than ``MAX_MESSAGE_BYTES`` (1 MB; the room's largest, a preview, is some tens of kB) is
+never queued whole: only its head, to be counted as unreadable (``too_large``).
+
+Unreadable messages (garbage on a room key) are counted by reason (``bad_reasons``) and a
+bounded, rate-limited sample of them is kept in the recording, raw (their first 4 kB) with a
+line in its status log saying why; once a second a line says how many more were counted and
+not kept (:class:`space.viz.logger.RoomLogger`). A flood of them thus costs neither disk nor
+memory.
 
 Flushing: every ``--flush-s`` seconds (1 s by default) what was logged is appended to the file
 with one write and an fsync. The file is valid at every moment: a recorder killed with SIGKILL
@@ -49,19 +57,24 @@ from space.runtime import sparse, stop_on_signals
 from space.security import add_credentials_argument, session_security
 from space.transport import Transport
 from space.viz import Recording, RoomLogger, Scene, Sinks, VizError, scene_from_room
+from space.viz.logger import BAD_KEEP_BYTES
 
 _STOP = object()
+MAX_MESSAGE_BYTES = 1024 * 1024
 
 
 @dataclass
 class RecorderStats:
     """Messages logged (``received``, and by kind), dropped because the queue was full,
-    unreadable ones and worker errors; the file: times it got stuck on a full disk, bytes
-    waiting for room and bytes dropped because too many waited."""
+    unreadable ones (``bad``: by reason, and how many of them the recording keeps) and worker
+    errors; the file: times it got stuck on a full disk, bytes waiting for room and bytes
+    dropped because too many waited."""
 
     received: int = 0
     dropped: int = 0
     bad: int = 0
+    bad_kept: int = 0
+    bad_reasons: dict[str, int] = field(default_factory=dict)
     errors: int = 0
     kinds: dict[str, int] = field(default_factory=dict)
     disk_full: int = 0
@@ -106,8 +119,8 @@ class Recorder:
         recording: Recording,
         *,
         scene: Scene | None = None,
-        queue_size: int = 20_000,
-        queue_bytes: int = 16 * 1024 * 1024,
+        queue_size: int = 5_000,
+        queue_bytes: int = 8 * 1024 * 1024,
         clock_ns: Callable[[], int] = time.time_ns,
     ) -> None:
         self.room = room
@@ -123,6 +136,9 @@ class Recorder:
         self._worker = threading.Thread(target=self._work, name="recorder", daemon=True)
 
     def _on_sample(self, key: str, payload: bytes) -> None:
+        length = len(payload)
+        if length > MAX_MESSAGE_BYTES:  # only its head waits, to be counted as unreadable
+            payload = payload[:BAD_KEEP_BYTES]
         size = len(payload)
         with self._bytes_lock:
             if self._queued_bytes + size > self._queue_bytes:
@@ -130,7 +146,7 @@ class Recorder:
                 return
             self._queued_bytes += size
         try:
-            self._queue.put_nowait((key, payload, self._clock_ns()))
+            self._queue.put_nowait((key, payload, self._clock_ns(), length))
         except queue.Full:
             self._dequeued(size)
             self.stats.dropped += 1
@@ -147,11 +163,12 @@ class Recorder:
                 self.logger.flush()
                 continue
             if item is _STOP:
-                self.logger.flush()
+                self.logger.flush(final=True)
                 return
-            self._dequeued(len(item[1]))
+            key, payload, received_ns, length = item
+            self._dequeued(len(payload))
             try:
-                self.logger.handle(*item)
+                self.logger.handle(key, payload, received_ns, length)
             except Exception as exc:  # a drawing bug must not stop the recording
                 self.stats.errors += 1
                 if sparse(self.stats.errors):
@@ -182,6 +199,8 @@ class Recorder:
             self._queue.put(_STOP)
             self._worker.join()
         self.stats.bad = self.logger.bad
+        self.stats.bad_kept = self.logger.bad_kept
+        self.stats.bad_reasons = dict(self.logger.bad_reasons)
         self.stats.kinds = dict(self.logger.counts)
         return self.stats
 
@@ -287,6 +306,7 @@ def run(args: argparse.Namespace) -> int:
             flush=True,
         )
 
+    heap.fix_mmap_threshold()  # a flood's large payloads must not stay in the heap
     with stop_on_signals(stop_event), open_transport(room.zenoh, security) as transport:
         stats = main(room, transport, sinks, stop_event=stop_event, on_ready=ready)
     kinds = ", ".join(f"{k} {v}" for k, v in sorted(stats.kinds.items())) or "nothing"
@@ -294,7 +314,11 @@ def run(args: argparse.Namespace) -> int:
     if stats.disk_full:
         full = (f"; disk full {stats.disk_full} times, {stats.dropped_bytes} bytes dropped, "
                 f"{stats.unwritten_bytes} never written")  # fmt: skip
-    print(f"recorded {stats.received} messages ({kinds}); dropped {stats.dropped}{full}",
+    bad = ""
+    if stats.bad:
+        reasons = ", ".join(f"{k} {v}" for k, v in sorted(stats.bad_reasons.items()))
+        bad = f"; unreadable {stats.bad} ({reasons}), {stats.bad_kept} of them kept"
+    print(f"recorded {stats.received} messages ({kinds}); dropped {stats.dropped}{bad}{full}",
           flush=True)  # fmt: skip
     return 0
 

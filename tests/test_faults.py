@@ -10,13 +10,17 @@ import itertools
 import json
 import math
 import os
+import platform
 import random
+import re
 import shutil
 import subprocess
+import sys
 import threading
 from pathlib import Path
 
 import pytest
+from test_viz import columns
 
 from space.apps.bench import faults_link
 from space.apps.bench.faults import (
@@ -47,7 +51,7 @@ from space.nodes.recorder import FileWatch, Recorder
 from space.sources.clock import SimulatedClock
 from space.transport import LocalBus
 from space.viz import Recording, Sinks, read_raw, scene_from_room
-from space.viz.logger import BAD_KEEP_BYTES
+from space.viz.logger import BAD_KEEP_BYTES, BAD_SAMPLE_BURST, BadSample
 
 
 def test_sent_counts_each_camera_run_by_its_sequence_numbers_and_gaps_are_lost() -> None:
@@ -98,14 +102,15 @@ def test_the_fusion_node_counts_every_garbage_message_by_its_reason(synthetic_ro
     assert node.status().dropped == node.stats.dropped
 
 
-def test_the_recorder_keeps_the_head_of_each_garbage_message_and_counts_it(
+def test_the_recorder_counts_every_garbage_message_by_reason_and_keeps_a_bounded_sample(
     synthetic_room, tmp_path: Path
 ) -> None:
     room = synthetic_room
     bus = LocalBus()
     rrd = tmp_path / "garbage.rrd"
     recording = Recording(scene_from_room(room), Sinks(rrd=rrd))
-    recorder = Recorder(room, recording)
+    # a queue that holds all of it: what a full one drops is another test's
+    recorder = Recorder(room, recording, queue_size=10_000, queue_bytes=1 << 30)
     recorder.start(bus)
     payloads = garbage_payloads(random.Random(3))
     keys = garbage_keys(room)
@@ -115,14 +120,32 @@ def test_the_recorder_keeps_the_head_of_each_garbage_message_and_counts_it(
             payload = next(payloads)[1]
             sent.append((key, payload))
             bus.publish(key, payload)
-    bus.publish(keys[0], b"x" * 5_000_000)
+    bus.publish(keys[0], b"x" * 5_000_000)  # never queued whole: its head, as too_large
     sent.append((keys[0], b"x" * 5_000_000))
     stats = recorder.stop()
     recording.close(finalise=True)
     assert stats.received == len(sent) and stats.bad == len(sent) and stats.dropped == 0
+    assert sum(stats.bad_reasons.values()) == len(sent) and stats.bad_reasons["too_large"] == 1
+    assert {"malformed_json", "invalid_field", "non_finite"} <= set(stats.bad_reasons)
+    # the sample: the first BAD_SAMPLE_BURST as they came, then a few a second (this loop
+    # takes well under the seconds a few more would need; the bound holds however long)
     kept = read_raw(rrd)
+    assert len(kept) == stats.bad_kept and BAD_SAMPLE_BURST <= len(kept) < len(sent)
     head = [(k, p[:BAD_KEEP_BYTES].decode("utf-8", "replace").encode()) for k, p in sent]
-    assert [(m.key, m.payload) for m in kept] == head  # kept as text, as every raw message
+    assert [(m.key, m.payload) for m in kept][:BAD_SAMPLE_BURST] == head[:BAD_SAMPLE_BURST]
+    lines = [row[0] for row in columns(rrd, "/logs/bad")["TextLog:text"]]
+    summaries = [line for line in lines if "counted, not kept" in line]
+    assert len(lines) == len(kept) + len(summaries) and summaries  # the rest said in lines
+    unkept = sum(int(n) for line in summaries for n in re.findall(r"[a-z_]+ (\d+)[,)]", line))
+    assert unkept == len(sent) - len(kept)
+
+
+def test_the_bad_message_sample_is_a_token_bucket() -> None:
+    sample = BadSample(burst=3, per_s=2.0)
+    t = sample.at
+    assert [sample.take(t) for _ in range(4)] == [True, True, True, False]
+    assert sample.take(t + 0.4) is False and sample.take(t + 0.5) is True  # 2 a second
+    assert [sample.take(t + 100.0) for _ in range(4)] == [True, True, True, False]  # burst cap
 
 
 # ----------------------------------------------------------------------------- real processes
@@ -141,7 +164,14 @@ def test_the_room_comes_back_by_itself_from_each_fault(room_calibration, tmp_pat
         assert s["survived"], (name, s["details"]["processes_alive"])
         assert s["recover_s"] is not None and s["recover_s"] >= 0, name
         assert 0 <= s["lost"] <= s["sent"], name
+    for name in ("camera_killed", "router_killed", "fusion_killed"):  # a node restarted
+        s = by_name[name]
+        moments = [t for t in s["details"]["startup_s"].values() if t is not None]
+        assert 0 < s["details"]["startup_s"]["up"] == min(moments), name  # up first, then
+        assert s["recover_from_spawn_s"] == s["details"]["startup_s"]["first_position"], name
+        assert s["recover_from_spawn_s"] >= s["recover_s"], name
     camera = by_name["camera_killed"]["details"]
+    assert camera["startup_s"]["up"] <= camera["startup_s"]["first_observation"]
     assert camera["missing_in_status_after_s"] is not None  # named missing, then back
     fusion = by_name["fusion_killed"]
     assert fusion["details"]["query_answered_after_s"] is not None
@@ -557,6 +587,36 @@ def test_the_heap_is_trimmed_only_once_memory_grew_past_the_threshold() -> None:
     assert trimmer.maybe_trim() and trimmer.trims == 1  # grew 64 MB past the mark
     assert not trimmer.maybe_trim()  # the mark moved: not again until it grows again
     del block
+
+
+_AFTER_A_LARGE_BLOCK = """
+import sys
+from space.nodes import heap
+if sys.argv[1] == "fixed":
+    assert heap.fix_mmap_threshold()
+big = bytearray(4 << 20); big[::4096] = b"1" * len(big[::4096]); del big
+before = heap.resident_bytes()
+blocks, kept = [], []
+for _ in range(40):  # 300 kB payloads, each followed by a small allocation that stays
+    block = bytearray(300 << 10); block[::4096] = b"1" * len(block[::4096]); blocks.append(block)
+    kept.append(bytearray(2000))
+del blocks
+print((heap.resident_bytes() - before) / 2**20)
+"""
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="mallopt is glibc's")
+def test_with_the_threshold_fixed_freed_payloads_leave_the_heap_after_a_large_one() -> None:
+    """glibc raises its mmap threshold to a freed 4 MB block's size, after which 12 MB of
+    300 kB payloads stay resident once freed; with the threshold fixed they are given back."""
+
+    def kept_mb(mode: str) -> float:
+        run = subprocess.run([sys.executable, "-c", _AFTER_A_LARGE_BLOCK, mode],
+                             capture_output=True, text=True, check=True)  # fmt: skip
+        return float(run.stdout)
+
+    assert kept_mb("default") > 8.0
+    assert kept_mb("fixed") < 2.0
 
 
 def test_zenoh_sessions_map_no_shared_memory_pool() -> None:

@@ -42,6 +42,9 @@ from space.viz.names import (
 from space.viz.scene import Scene
 
 BAD_KEEP_BYTES = 4096  # of a message that cannot be read, this much is kept raw
+BAD_SAMPLE_BURST = 20  # messages that cannot be read: at most this many kept at once,
+BAD_SAMPLE_PER_S = 2.0  # and this many a second after that; the rest only counted
+BAD_SUMMARY_S = 1.0  # how often a line says how many were counted and not kept
 _MAX_LATENCY_NS = 60 * 10**9  # beyond this the recorder's and the cameras' clocks differ
 _TRAIL_PERIOD_NS = 200_000_000  # trails are redrawn at most 5 times per (capture) second
 _TRUTH_GAP_NS = 200_000_000  # truth is interpolated between samples at most this far apart
@@ -75,6 +78,26 @@ def _png_size(data: bytes) -> tuple[int, int] | None:
     return struct.unpack(">II", data[16:24])
 
 
+class BadSample:
+    """Which unreadable messages are kept: a token bucket of ``burst`` refilled at ``per_s``
+    (wall time), so a flood keeps a bounded sample and the rest is counted by reason."""
+
+    def __init__(self, burst: int = BAD_SAMPLE_BURST, per_s: float = BAD_SAMPLE_PER_S) -> None:
+        self.burst = burst
+        self.per_s = per_s
+        self.tokens = float(burst)
+        self.at = time.monotonic()
+
+    def take(self, now: float) -> bool:
+        """Whether a message seen at ``now`` (``time.monotonic``) is kept."""
+        self.tokens = min(float(self.burst), self.tokens + (now - self.at) * self.per_s)
+        self.at = now
+        if self.tokens < 1.0:
+            return False
+        self.tokens -= 1.0
+        return True
+
+
 @dataclass
 class _Robot:
     name: str
@@ -89,9 +112,12 @@ class RoomLogger:
     """Draws a room's messages into a Rerun recording stream and keeps them raw.
 
     ``handle(key, payload, received_ns)`` takes any message heard in the room (JSON messages,
-    PNG previews, truth) and returns its kind; a message it cannot read is kept raw, noted in
-    the status log and counted in ``bad`` (kept raw up to its first ``BAD_KEEP_BYTES``, with
-    its full length in the log: a flood of garbage must not fill the disk). Rows are sent in
+    PNG previews, truth) and returns its kind. A message it cannot read is counted in ``bad``
+    and by its reason in ``bad_reasons``; a bounded sample of them (:class:`BadSample`: the
+    first ``BAD_SAMPLE_BURST``, then ``BAD_SAMPLE_PER_S`` a second) is kept raw, up to its
+    first ``BAD_KEEP_BYTES``, with a line in the status log giving its full length and why
+    (``bad_kept``), and once a second a line says how many were counted and not kept, by
+    reason: a flood of garbage must fill neither the disk nor memory. Rows are sent in
     batches: when ``batch_s`` (wall time) has passed since the last batch, when ``batch_rows``
     are waiting, and on :meth:`flush` (call it before closing the recording). Not thread-safe:
     call it from one thread. ``trail_s``: length of the trails; ``stale_s``: a robot not
@@ -124,6 +150,11 @@ class RoomLogger:
         self.styled: set[str] = set()
         self.counts: dict[str, int] = {}
         self.bad = 0
+        self.bad_kept = 0
+        self.bad_reasons: dict[str, int] = {}
+        self.bad_sample = BadSample()
+        self._unkept: dict[str, int] = {}  # not kept since the last summary line, by reason
+        self._summary_at = time.monotonic()
         self.sequence = 0
         self.latest_ns = 0
         self.columns = Columns(stream)
@@ -153,8 +184,11 @@ class RoomLogger:
             self.styled.add(entity)
             self.rec.log(entity, style(), static=True)
 
-    def flush(self) -> None:
-        """Send every batched row to the recording stream."""
+    def flush(self, *, final: bool = False) -> None:
+        """Send every batched row to the recording stream (and, once a second or when
+        ``final``, the line on unreadable messages counted and not kept)."""
+        if self._unkept and (final or time.monotonic() - self._summary_at >= BAD_SUMMARY_S):
+            self._summarise_unkept()
         self.columns.send()
         self._sent_at = time.monotonic()
 
@@ -242,24 +276,54 @@ class RoomLogger:
 
     # --- messages
 
-    def handle(self, key: str, payload: bytes, received_ns: int) -> str:
-        """Log one message heard on ``key`` at ``received_ns`` (recorder clock, ns)."""
+    def handle(self, key: str, payload: bytes, received_ns: int, length: int | None = None) -> str:
+        """Log one message heard on ``key`` at ``received_ns`` (recorder clock, ns).
+        ``length``: the message's length where ``payload`` is only its head (one too large to
+        take whole, counted unreadable as ``too_large``)."""
         self.sequence += 1
         payload = bytes(payload)
         try:
+            if length is not None and length > len(payload):
+                raise MessageError("too_large", f"{length} bytes, too large to record")
             kind = self._dispatch(key, payload, received_ns)
         except MessageError as exc:
-            self.bad += 1
             kind = "bad"
-            self._raw(key, payload[:BAD_KEEP_BYTES], received_ns, None)
-            self._set_time(None)
-            size = f" ({len(payload)} bytes)" if len(payload) > BAD_KEEP_BYTES else ""
-            detail = str(exc)[:300]
-            self.rec.log("logs/bad", rr.TextLog(f"{key}{size}: {detail}", level="WARN"))
+            self._bad(key, payload, received_ns, exc, length)
         self.counts[kind] = self.counts.get(kind, 0) + 1
         if self.columns.rows >= self.batch_rows or time.monotonic() - self._sent_at >= self.batch_s:
             self.flush()
         return kind
+
+    def _bad(
+        self, key: str, head: bytes, received_ns: int, exc: MessageError, size: int | None = None
+    ) -> None:
+        """Count an unreadable message (``head``: it or its first bytes, ``size``: its length if
+        longer) by reason; keep it raw with a status line if the sample has room."""
+        self.bad += 1
+        reason = exc.reason
+        self.bad_reasons[reason] = self.bad_reasons.get(reason, 0) + 1
+        now = time.monotonic()
+        if not self.bad_sample.take(now):
+            self._unkept[reason] = self._unkept.get(reason, 0) + 1
+            if now - self._summary_at >= BAD_SUMMARY_S:
+                self._summarise_unkept()
+            return
+        self.bad_kept += 1
+        self._raw(key, head[:BAD_KEEP_BYTES], received_ns, None)
+        self._set_time(None)
+        length = len(head) if size is None else size
+        note = f" ({length} bytes)" if length > BAD_KEEP_BYTES else ""
+        detail = str(exc)[:300]
+        self.rec.log("logs/bad", rr.TextLog(f"{key}{note}: {detail}", level="WARN"))
+
+    def _summarise_unkept(self) -> None:
+        unkept, self._unkept = self._unkept, {}
+        self._summary_at = time.monotonic()
+        reasons = ", ".join(f"{r} {n}" for r, n in sorted(unkept.items()))
+        self._set_time(None)
+        text = (f"{sum(unkept.values())} more unreadable messages counted, not kept ({reasons}); "
+                f"{self.bad_kept} of {self.bad} kept so far")  # fmt: skip
+        self.rec.log("logs/bad", rr.TextLog(text, level="WARN"))
 
     def _dispatch(self, key: str, payload: bytes, received_ns: int) -> str:
         info = parse_key(key)

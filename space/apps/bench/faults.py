@@ -6,18 +6,28 @@ simulated room in wall time, the fusion node, the recorder, and this process's o
 a subscriber of observations, positions and the fusion status. Then each scenario injects one
 fault, undoes it, and measures, all in wall time (``time.monotonic``):
 
+A restarted node is *back* when it is up, that is when it reports itself: the router its
+ready line, a camera node its first status message (sent once its Zenoh session is connected,
+a subscriber of its observations known and its frame source open, before its first bracket),
+the fusion node its first status (sent once it is subscribed and its queryable declared).
+Recovery is reported from then (``recover_s``) and from the moment the process was spawned
+(``recover_from_spawn_s``: the interpreter's start and imports, the configuration and
+calibration files, the session, as well); ``startup_s`` has the moments in between, from the
+spawn.
+
 - ``camera_killed``: a camera node SIGKILLed and, ``down_s`` later, started again. Recovery:
-  from the restarted node's first observation heard to the first position fused with it.
-  Also when the fusion status named it missing (from the kill), and the positions the other
-  cameras kept giving meanwhile.
+  from the restarted node's up to the first position fused with its observations (its first
+  bracket captured, processed, published and fused). Also when the fusion status named it
+  missing (from the kill), and the positions the other cameras kept giving meanwhile.
 - ``router_killed``: the router SIGKILLed and started again on the same port ``down_s``
   later. Recovery: from the new router's ready line to the first position heard (every node
   is a Zenoh client and reconnects by itself, with the [zenoh] ``reconnect_*`` backoff). The
   recording is read back afterwards: positions before and after are in it, and its largest
   gap between observations is the outage.
 - ``fusion_killed``: the fusion node SIGKILLed and started again ``down_s`` later.
-  Recovery: from the new node's first status message to its first position; also when the
-  positions queryable answered again and when an identity was bound again.
+  Recovery: from the new node's up to its first position (a new track needs the tracker's
+  ``confirm_updates`` updates; its identity comes back at once from the node's snapshot);
+  also when the positions queryable answered again and when an identity was bound again.
 - ``garbage``: ``count`` malformed messages on every key the fusion node and the recorder
   subscribe to (random bytes, truncated JSON, wrong types, NaN and infinities, huge arrays,
   deep nesting, a few payloads of several MB). Both must live on; the fusion node's dropped
@@ -55,6 +65,7 @@ from typing import Any
 from space.apps.bench.faults_base import (
     FaultBenchError,
     FaultRoom,
+    Restart,
     ScenarioResult,
     rss_mb,
     wait_until,
@@ -155,11 +166,14 @@ def _result(
     name: str,
     window: tuple[float, float, float],
     recovered: float | None,
-    back: float,
+    back: float | Restart,
     lost_while: tuple[float, float] | None = None,
     **details: Any,
 ) -> ScenarioResult:
-    """The common figures: ``window`` = (fault, back, end of the after window)."""
+    """The common figures: ``window`` = (fault, back, end of the after window); ``back``: when
+    the fault was undone, or the restarted node (recovery from its up, and from its spawn)."""
+    restart = back if isinstance(back, Restart) else None
+    back = back.up if isinstance(back, Restart) else back
     fault, _, end = window
     with fr.heard.lock:
         observations = list(fr.heard.observations)
@@ -175,6 +189,8 @@ def _result(
         name=name,
         survived=all(alive.values()),
         recover_s=None if recovered is None else round(recovered - back, 3),
+        recover_from_spawn_s=None if recovered is None or restart is None
+        else round(recovered - restart.spawned, 3),
         lost=sent - len(heard) + unseen,
         sent=sent,
         error_during_mm=rms_mm(fr.room, during),
@@ -182,7 +198,7 @@ def _result(
         error_during_p50_mm=median_mm(fr.room, during),
         error_after_p50_mm=median_mm(fr.room, after),
         details={"processes_alive": alive, **details},
-    )
+    )  # fmt: skip
 
 
 def camera_killed(fr: FaultRoom, opts: FaultOptions) -> ScenarioResult:
@@ -199,14 +215,17 @@ def camera_killed(fr: FaultRoom, opts: FaultOptions) -> ScenarioResult:
     time.sleep(max(0.0, opts.down_s - (time.monotonic() - fault)))
     during = fr.heard.positions_between(fault, time.monotonic())
     back = fr.start_camera(camera)
+    observed = fr.first_observation(camera, back.spawned)
     recovered = wait_until(
-        lambda: fr.heard.first_position_after(back, lambda p: camera in p.cameras), 10.0
+        lambda: fr.heard.first_position_after(back.up, lambda p: camera in p.cameras), 10.0
     )
-    end = (recovered or back) + opts.after_s
+    end = (recovered or back.up) + opts.after_s
     time.sleep(max(0.0, end - time.monotonic()))
     return _result(
-        fr, "camera_killed", (fault, back, end), recovered, back,
+        fr, "camera_killed", (fault, back.up, end), recovered, back,
         camera=camera,
+        startup_s=_since(back.spawned, up=back.up, first_observation=observed,
+                         first_position=recovered),
         missing_in_status_after_s=None if missing_at is None else round(missing_at - fault, 3),
         camera_timeout_s=fr.room.fusion.camera_timeout_s,
         positions_while_down=len(during),
@@ -220,12 +239,14 @@ def router_killed(fr: FaultRoom, opts: FaultOptions) -> ScenarioResult:
     fault = fr.kill("router")
     time.sleep(opts.down_s)
     back = fr.start_router()
-    recovered = wait_until(lambda: fr.heard.first_position_after(back), 20.0)
-    end = (recovered or back) + opts.after_s
+    recovered = wait_until(lambda: fr.heard.first_position_after(back.up), 20.0)
+    end = (recovered or back.up) + opts.after_s
     time.sleep(max(0.0, end - time.monotonic()))
     return _result(
-        fr, "router_killed", (fault, back, end), recovered, back, down_s=round(back - fault, 3)
-    )
+        fr, "router_killed", (fault, back.up, end), recovered, back,
+        down_s=round(back.up - fault, 3),
+        startup_s=_since(back.spawned, up=back.up, first_position=recovered),
+    )  # fmt: skip
 
 
 def fusion_killed(fr: FaultRoom, opts: FaultOptions) -> ScenarioResult:
@@ -234,7 +255,8 @@ def fusion_killed(fr: FaultRoom, opts: FaultOptions) -> ScenarioResult:
     time.sleep(opts.before_s)
     fault = fr.kill("fusion")
     time.sleep(opts.down_s)
-    back = fr.start_fusion()
+    restart = fr.start_fusion()
+    back = restart.up
     recovered = wait_until(lambda: fr.heard.first_position_after(back), 20.0)
     answered = None
     while answered is None and time.monotonic() < back + 20.0:
@@ -247,10 +269,17 @@ def fusion_killed(fr: FaultRoom, opts: FaultOptions) -> ScenarioResult:
     end = max(recovered or back, answered or back) + opts.after_s
     time.sleep(max(0.0, end - time.monotonic()))
     return _result(
-        fr, "fusion_killed", (fault, back, end), recovered, back, lost_while=(fault, back),
+        fr, "fusion_killed", (fault, back, end), recovered, restart, lost_while=(fault, back),
         query_answered_after_s=None if answered is None else round(answered - back, 3),
         identity_bound_after_s=None if bound is None else round(bound - back, 3),
+        startup_s=_since(restart.spawned, up=back, first_position=recovered,
+                         identity_bound=bound, query_answered=answered),
     )  # fmt: skip
+
+
+def _since(start: float, **moments: float | None) -> dict[str, float | None]:
+    """Each moment (``time.monotonic``) as seconds after ``start``."""
+    return {k: None if t is None else round(t - start, 3) for k, t in moments.items()}
 
 
 # --- garbage
@@ -438,9 +467,9 @@ def _fmt(value: float | None, scale: str = "{:.2f}") -> str:
 def format_report(report: dict[str, Any]) -> str:
     """The table the bench prints (errors: median / RMS, mm)."""
     lines = [
-        f"{'scenario':<15} {'survived':>8} {'recover s':>9} {'lost/sent':>11} "
+        f"{'scenario':<15} {'survived':>8} {'recover s':>9} {'from spawn':>10} {'lost/sent':>11} "
         f"{'error during mm':>17} {'error after mm':>17}",
-        "-" * 82,
+        "-" * 93,
     ]
     for s in report["scenarios"]:
         lost = f"{s['lost']}/{s['sent']}"
@@ -450,9 +479,12 @@ def format_report(report: dict[str, Any]) -> str:
         after = f"{_fmt(s['error_after_p50_mm'], '{:.1f}')} / {_fmt(s['error_after_mm'], '{:.0f}')}"
         lines.append(
             f"{s['name']:<15} {'yes' if s['survived'] else 'NO':>8} {_fmt(s['recover_s']):>9} "
-            f"{lost:>11} {during:>17} {after:>17}"
+            f"{_fmt(s.get('recover_from_spawn_s')):>10} {lost:>11} {during:>17} {after:>17}"
         )
-    lines.append("(errors against the simulated truth: median / RMS)")
+    lines.append(
+        "(recovery from the node's up, and from its spawn; errors against the "
+        "simulated truth: median / RMS)"
+    )
     for s in report["scenarios"]:
         d = {k: v for k, v in s["details"].items() if k != "processes_alive"}
         lines.append(f"{s['name']}: " + ", ".join(f"{k} {v}" for k, v in d.items()))

@@ -18,10 +18,12 @@ from typing import Any
 from space.config import RoomConfig, ZenohSettings, dump_room, load_room
 from space.errors import SpaceError
 from space.messages import (
+    CameraStatus,
     FusionStatus,
     MessageError,
     Observation,
     Position,
+    all_camera_status_key,
     all_observations_key,
     all_positions_key,
     decode,
@@ -49,33 +51,31 @@ class Heard:
     observations: list[tuple[float, str, int, int]] = field(default_factory=list)
     positions: list[tuple[float, Position]] = field(default_factory=list)
     statuses: list[tuple[float, FusionStatus]] = field(default_factory=list)
+    camera_statuses: list[tuple[float, str]] = field(default_factory=list)
+
+    def _keep(self, payload: bytes, kind: type, into: list, item: Callable[[Any], Any]) -> None:
+        """Append ``(arrival, item(message))`` to ``into`` if ``payload`` decodes as ``kind``
+        (the garbage scenario's own messages do not)."""
+        now = time.monotonic()
+        try:
+            message = decode(payload, kind)
+        except MessageError:
+            return
+        with self.lock:
+            into.append((now, *item(message)))
 
     def on_observation(self, key: str, payload: bytes) -> None:
-        now = time.monotonic()
-        try:
-            obs = decode(payload, Observation)
-        except MessageError:
-            return  # the garbage scenario's own messages
-        with self.lock:
-            self.observations.append((now, obs.camera, obs.sequence, obs.timestamp_ns))
+        self._keep(payload, Observation, self.observations,
+                   lambda o: (o.camera, o.sequence, o.timestamp_ns))  # fmt: skip
 
     def on_position(self, key: str, payload: bytes) -> None:
-        now = time.monotonic()
-        try:
-            pos = decode(payload, Position)
-        except MessageError:
-            return
-        with self.lock:
-            self.positions.append((now, pos))
+        self._keep(payload, Position, self.positions, lambda p: (p,))
 
     def on_status(self, key: str, payload: bytes) -> None:
-        now = time.monotonic()
-        try:
-            status = decode(payload, FusionStatus)
-        except MessageError:
-            return
-        with self.lock:
-            self.statuses.append((now, status))
+        self._keep(payload, FusionStatus, self.statuses, lambda s: (s,))
+
+    def on_camera_status(self, key: str, payload: bytes) -> None:
+        self._keep(payload, CameraStatus, self.camera_statuses, lambda s: (s.camera,))
 
     def positions_between(self, start: float, end: float) -> list[Position]:
         with self.lock:
@@ -144,22 +144,23 @@ class FaultRoom:
         self.children[name] = child
         return child
 
-    def start_router(self) -> float:
-        """Start the router; the moment it said it listens."""
+    def start_router(self) -> Restart:
+        """Start the router; up when it said it listens."""
+        spawned = time.monotonic()
         router = self.spawn("router", "space.nodes.router", ready_text="router of room")
         if not router.ready.wait(STARTUP_S):
             raise FaultBenchError(f"the router did not start: {router.error_line()}")
-        return time.monotonic()
+        return Restart(spawned, time.monotonic())
 
-    def start_fusion(self) -> float:
-        """Start the fusion node; the moment its first status was heard."""
-        started = time.monotonic()
+    def start_fusion(self) -> Restart:
+        """Start the fusion node; up when its first status was heard."""
+        spawned = time.monotonic()
         self.spawn("fusion", "space.nodes.fusion", "--log-level", "WARNING",
                    "--snapshot", str(self.workdir / "fusion-snapshot.json"))  # fmt: skip
-        ready = wait_until(lambda: self._status_after(started), STARTUP_S)
+        ready = wait_until(lambda: self._status_after(spawned), STARTUP_S)
         if ready is None:
             raise FaultBenchError(f"the fusion node did not start: {self.error_of('fusion')}")
-        return ready
+        return Restart(spawned, ready)
 
     def _status_after(self, start: float) -> float | None:
         with self.heard.lock:
@@ -171,14 +172,18 @@ class FaultRoom:
         if not recorder.ready.wait(STARTUP_S):
             raise FaultBenchError(f"the recorder did not start: {recorder.error_line()}")
 
-    def start_camera(self, camera: str) -> float:
-        """Start a camera node; the moment its first observation was heard."""
-        started = time.monotonic()
+    def start_camera(self, camera: str) -> Restart:
+        """Start a camera node; up when its first status was heard (returned once its first
+        observation was heard too)."""
+        spawned = time.monotonic()
         self.spawn(camera, "space.nodes.camera", "--camera", camera, "--log-level", "WARNING")
-        ready = wait_until(lambda: self.first_observation(camera, started), STARTUP_S)
-        if ready is None:
+        heard = wait_until(lambda: self.first_observation(camera, spawned), STARTUP_S)
+        if heard is None:
             raise FaultBenchError(f"camera {camera} did not start: {self.error_of(camera)}")
-        return ready
+        with self.heard.lock:
+            up = next((t for t, c in self.heard.camera_statuses
+                       if c == camera and t >= spawned), heard)  # fmt: skip
+        return Restart(spawned, min(up, heard))
 
     def first_observation(self, camera: str, start: float) -> float | None:
         with self.heard.lock:
@@ -210,6 +215,7 @@ class FaultRoom:
         self._handles = [
             transport.subscribe(all_positions_key(room), self.heard.on_position),
             transport.subscribe(fusion_status_key(room), self.heard.on_status),
+            transport.subscribe(all_camera_status_key(room), self.heard.on_camera_status),
         ]
         if observations:
             self._handles.append(
@@ -256,6 +262,17 @@ class FaultRoom:
         self.close()
 
 
+@dataclass(frozen=True)
+class Restart:
+    """A node started (again): when it was spawned and when it was up, i.e. reported itself
+    (``time.monotonic``): the router its ready line, a camera its first status (its session
+    connected, a subscriber of its observations known, its source open), the fusion node its
+    first status (subscribed, its queryable declared)."""
+
+    spawned: float
+    up: float
+
+
 @dataclass
 class ScenarioResult:
     """One scenario's figures (see the module notes); ``details`` are its own."""
@@ -270,6 +287,7 @@ class ScenarioResult:
     error_during_p50_mm: float | None
     error_after_p50_mm: float | None
     details: dict[str, Any] = field(default_factory=dict)
+    recover_from_spawn_s: float | None = None  # a node restarted: from its spawn, not its up
 
     def to_json(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
