@@ -6,8 +6,9 @@ use again. Measured on the garbage flood of ``space bench faults`` (malformed me
 4 MB on every key), in one process: Python's own objects (``tracemalloc``) grew 4.5 MB, the
 main heap 36 MB, of which ``malloc_trim`` gave back 21 MB. ``malloc_trim`` walks the whole
 heap holding the allocator's lock (8-30 ms measured at some 200 MB resident), so
-:class:`Trimmer` calls it only once resident memory has grown ``threshold_mb`` since the last
-time: a room running normally never pays for it.
+:class:`Trimmer` calls it only once resident memory has grown ``threshold_mb`` (4 MB) since the
+last time, and once more a second after that (what the rest of a flood freed): a room running
+normally never pays for it.
 
 Most of what stayed was not in the main heap but in the arenas glibc gives each thread (Zenoh's
 receiving threads make the payloads' Python bytes): glibc serves an allocation of 128 kB or more
@@ -27,6 +28,7 @@ import ctypes
 import ctypes.util
 import functools
 import os
+import time
 
 M_MMAP_THRESHOLD = -3  # glibc's malloc.h
 MMAP_THRESHOLD_BYTES = 128 * 1024  # glibc's initial threshold
@@ -64,18 +66,25 @@ def resident_bytes() -> int:
 
 
 class Trimmer:
-    """:func:`trim` once resident memory grew ``threshold_mb`` past its mark (the last trim)."""
+    """:func:`trim` once resident memory grew ``threshold_mb`` past its mark (the last trim), and
+    once more ``again_s`` (wall time) after such a trim: one made in the middle of a flood
+    leaves what the rest of the flood frees, and a node that went quiet then gives it back."""
 
-    def __init__(self, threshold_mb: float = 4.0) -> None:
+    def __init__(self, threshold_mb: float = 4.0, again_s: float = 1.0) -> None:
         self.threshold = round(threshold_mb * 1024 * 1024)
+        self.again_s = again_s
         self.mark = resident_bytes()
         self.trims = 0
+        self._again_at: float | None = None
 
     def maybe_trim(self) -> bool:
-        """Trim if memory grew past the mark; whether it did."""
-        if resident_bytes() - self.mark < self.threshold:
+        """Trim if memory grew past the mark, or a trim's follow-up is due; whether it did."""
+        grown = resident_bytes() - self.mark >= self.threshold
+        follow_up = self._again_at is not None and time.monotonic() >= self._again_at
+        if not (grown or follow_up):
             return False
         trim()
         self.trims += 1
         self.mark = resident_bytes()
+        self._again_at = time.monotonic() + self.again_s if grown else None
         return True

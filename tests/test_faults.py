@@ -580,13 +580,14 @@ def test_a_node_refuses_a_stale_snapshot_and_decodes_as_usual(
 
 
 def test_the_heap_is_trimmed_only_once_memory_grew_past_the_threshold() -> None:
-    trimmer = heap.Trimmer(threshold_mb=32.0)
+    trimmer = heap.Trimmer(threshold_mb=32.0, again_s=0.0)
     assert not trimmer.maybe_trim()  # nothing grew
     block = bytearray(64 * 1024 * 1024)
     block[::4096] = b"\1" * len(block[::4096])  # touched: resident
     assert trimmer.maybe_trim() and trimmer.trims == 1  # grew 64 MB past the mark
-    assert not trimmer.maybe_trim()  # the mark moved: not again until it grows again
     del block
+    assert trimmer.maybe_trim() and trimmer.trims == 2  # its follow-up (again_s after)
+    assert not trimmer.maybe_trim()  # the mark moved: not again until it grows again
 
 
 _AFTER_A_LARGE_BLOCK = """
