@@ -2,14 +2,22 @@
 
 A restarted fusion node would otherwise name its tracks ``track-<n>`` until it has read each
 robot's identity code afresh (a whole code period). With ``space fusion --snapshot FILE`` the
-node writes, once per status period, every bound robot's last position and capture time
-(``space.fusion_snapshot/1``, JSON, written beside and renamed into place so a kill never leaves
-half a file). On start it reads the file back and checks it: this room, known robots, finite
-positions, written at most ``MAX_AGE_S`` before the node's clock (and not after it). A file
-that fails is refused in one line naming it and why, and the node decodes identities as
-usual. What it accepts is remembered for ``MAX_AGE_S``: a new confirmed track within reach of
-a remembered robot's last position (``MARGIN_M`` plus ``MAX_SPEED_M_S`` times the time since)
-is bound to it at once, the nearest first, each robot once, never one the decoder has bound.
+node writes, once per status period, every bound robot's last position, velocity and capture
+time (``space.fusion_snapshot/1``, JSON, written beside and renamed into place so a kill never
+leaves half a file; a file without velocities, as first written, is read with none). On start
+it reads the file back and checks it: this room, known robots, finite numbers, written at most
+``MAX_AGE_S`` before the node's clock (and not after it). A file that fails is refused in one
+line naming it and why, and the node decodes identities as usual.
+
+What it accepts is remembered for ``MAX_AGE_S``. A robot is predicted from its last position
+and velocity to a new track's capture time, within a reach of ``MARGIN_M`` plus
+½ ``MAX_ACCELERATION_M_S2`` t², t the time since (how far a robot that accelerates no harder
+can have strayed from that straight line). A new confirmed track is bound to a remembered
+robot at once only when the pairing is unambiguous: the track is within that robot's reach and
+no other remembered robot's, and no other live unbound track is within that robot's reach.
+Anything else (robots that were close, or a gap long enough that the reaches overlap) is left
+to the identity codes, so a snapshot never swaps two robots; robots the decoder has bound are
+never rebound.
 """
 
 from __future__ import annotations
@@ -28,8 +36,8 @@ from space.messages import Position
 
 SCHEMA = "space.fusion_snapshot/1"
 MAX_AGE_S = 10.0
-MAX_SPEED_M_S = 2.0
-MARGIN_M = 0.3
+MAX_ACCELERATION_M_S2 = 2.0
+MARGIN_M = 0.1
 
 
 class SnapshotError(SpaceError):
@@ -38,11 +46,23 @@ class SnapshotError(SpaceError):
 
 @dataclass(frozen=True)
 class Remembered:
-    """A robot's last fused position (m, room frame) and its capture time (ns, room clock)."""
+    """A robot's last fused position (m, room frame), its capture time (ns, room clock) and
+    its velocity (m/s, room frame; zero where the file had none)."""
 
     robot: str
     position_m: tuple[float, float, float]
     timestamp_ns: int
+    velocity_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def predicted_m(self, timestamp_ns: int) -> tuple[float, float, float]:
+        """Where the robot is at ``timestamp_ns`` had it kept its velocity (m)."""
+        dt_s = max(0.0, (timestamp_ns - self.timestamp_ns) / 1e9)
+        return tuple(p + v * dt_s for p, v in zip(self.position_m, self.velocity_m_s, strict=True))
+
+    def reach_m(self, timestamp_ns: int) -> float:
+        """How far from :meth:`predicted_m` the robot can be at ``timestamp_ns`` (m)."""
+        dt_s = max(0.0, (timestamp_ns - self.timestamp_ns) / 1e9)
+        return MARGIN_M + 0.5 * MAX_ACCELERATION_M_S2 * dt_s * dt_s
 
 
 def write_snapshot(path: Path, room: str, now_ns: int, robots: list[Remembered]) -> None:
@@ -52,7 +72,11 @@ def write_snapshot(path: Path, room: str, now_ns: int, robots: list[Remembered])
         "room": room,
         "written_ns": now_ns,
         "robots": {
-            r.robot: {"position_m": list(r.position_m), "timestamp_ns": r.timestamp_ns}
+            r.robot: {
+                "position_m": list(r.position_m),
+                "velocity_m_s": list(r.velocity_m_s),
+                "timestamp_ns": r.timestamp_ns,
+            }
             for r in robots
         },
     }
@@ -94,15 +118,19 @@ def read_snapshot(path: Path, room: RoomConfig, now_ns: int) -> dict[str, Rememb
         if not isinstance(entry, dict):
             raise SnapshotError(f"{where}: must be an object")
         position, stamp = entry.get("position_m"), entry.get("timestamp_ns")
-        if not (
-            isinstance(position, list)
-            and len(position) == 3
-            and all(type(v) in (int, float) and math.isfinite(v) for v in position)
-        ):
-            raise SnapshotError(f"{where}.position_m: must be 3 finite numbers")
+        velocity = entry.get("velocity_m_s", [0.0, 0.0, 0.0])
+        for name, value in (("position_m", position), ("velocity_m_s", velocity)):
+            if not (
+                isinstance(value, list)
+                and len(value) == 3
+                and all(type(v) in (int, float) and math.isfinite(v) for v in value)
+            ):
+                raise SnapshotError(f"{where}.{name}: must be 3 finite numbers")
         if type(stamp) is not int or stamp > written:
             raise SnapshotError(f"{where}.timestamp_ns: must be an integer, not after written_ns")
-        out[robot] = Remembered(robot, tuple(float(v) for v in position), stamp)
+        out[robot] = Remembered(
+            robot, tuple(float(v) for v in position), stamp, tuple(float(v) for v in velocity)
+        )
     return out
 
 
@@ -123,23 +151,24 @@ class Restorer:
         if now_ns > self.until_ns:
             self.remembered.clear()
             return positions
-        candidates = []
         for pos in positions:
             if pos.identity_bound:
                 self.remembered.pop(pos.robot, None)  # the decoder found it itself
-                continue
-            for robot, r in self.remembered.items():
-                reach_m = MARGIN_M + MAX_SPEED_M_S * max(
-                    0.0, (pos.timestamp_ns - r.timestamp_ns) / 1e9
-                )
-                distance_m = math.dist(pos.position_m, r.position_m)
-                if distance_m <= reach_m:
-                    candidates.append((distance_m, pos.track, robot))
+        if not self.remembered or all(p.identity_bound for p in positions):
+            return positions
+        near = {  # (track, robot): every live unbound track within a remembered robot's reach
+            (e.track_id, robot)
+            for e in engine.estimates(now_ns)
+            if e.robot_id is None
+            for robot, r in self.remembered.items()
+            if math.dist(e.position_m, r.predicted_m(e.timestamp_ns)) <= r.reach_m(e.timestamp_ns)
+        }
         bound: dict[int, str] = {}
-        for _, track, robot in sorted(candidates):
-            if track in bound or robot not in self.remembered:
-                continue
-            if engine.identity.bind(track, robot):
+        for track, robot in sorted(near):
+            alone = all(t == track for t, r in near if r == robot) and all(
+                r == robot for t, r in near if t == track
+            )
+            if alone and engine.identity.bind(track, robot):
                 bound[track] = robot
                 del self.remembered[robot]
                 self.restored.append(robot)
@@ -154,7 +183,12 @@ class Restorer:
 def remembered_now(engine: Fusion, now_ns: int) -> list[Remembered]:
     """Every bound track's robot, last position and capture time."""
     return [
-        Remembered(e.robot_id, tuple(float(v) for v in e.position_m), e.timestamp_ns)
+        Remembered(
+            e.robot_id,
+            tuple(float(v) for v in e.position_m),
+            e.timestamp_ns,
+            tuple(float(v) for v in e.velocity_m_s),
+        )
         for e in engine.estimates(now_ns)
         if e.robot_id is not None
     ]

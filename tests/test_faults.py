@@ -483,13 +483,15 @@ def _feed(node: FusionNode, bus: LocalBus, clock: SimulatedClock, traffic) -> li
     return out
 
 
-def test_a_restarted_fusion_node_binds_its_tracks_at_once_from_its_snapshot(
-    synthetic_room, tmp_path: Path
-) -> None:
-    room = synthetic_room
+def _restart(room, tmp_path: Path, gap_s: float, edit=None):
+    """Run a fusion node with a snapshot over 6 s of traffic, stop it, restart it ``gap_s``
+    later (what the cameras sent meanwhile is gone) with the snapshot, ``edit``ed if given,
+    and run it over the rest: (robots bound before, positions after, the restarted node)."""
     cameras = camera_models(room)
-    traffic = list(synthetic_traffic(room, cameras, duration_s=12.0, seed=8))
-    half = len(traffic) // 2
+    traffic = list(synthetic_traffic(room, cameras, duration_s=12.0 + gap_s, seed=8))
+    half = next(
+        i for i, t in enumerate(traffic) if t[1].timestamp_ns > traffic[0][1].timestamp_ns + 6e9
+    )
     snapshot = tmp_path / "identities.json"
     clock = SimulatedClock(traffic[0][1].timestamp_ns)
     first, bus = FusionNode(room, cameras, clock=clock, snapshot=snapshot), LocalBus()
@@ -497,23 +499,63 @@ def test_a_restarted_fusion_node_binds_its_tracks_at_once_from_its_snapshot(
     before = _feed(first, bus, clock, traffic[:half])
     first.save_snapshot()
     first.stop()
-    bound_before = {p.robot for p in before if p.identity_bound}
-    assert bound_before == {r.id for r in room.robots}
-    # restarted half a second later (what the cameras sent meanwhile is gone)
-    rest = [t for t in traffic[half:] if t[1].timestamp_ns > clock.now_ns() + 500_000_000]
+    if edit is not None:
+        snapshot.write_text(json.dumps(edit(json.loads(snapshot.read_text()))), encoding="utf-8")
+    rest = [t for t in traffic[half:] if t[1].timestamp_ns > clock.now_ns() + gap_s * 1e9]
     clock.sleep_until(rest[0][1].timestamp_ns - 1)
     second, bus = FusionNode(room, cameras, clock=clock, snapshot=snapshot), LocalBus()
     assert second.restorer is not None and second.restorer.active
     second.start(bus)
     after = _feed(second, bus, clock, rest)
     second.stop()
-    first_of_track: dict[int, Position] = {}
-    for p in after:
-        first_of_track.setdefault(p.track, p)
-    robots = {p.robot: p for p in first_of_track.values() if p.identity_bound}
-    assert set(robots) == bound_before  # each robot's track bound from its first position
+    return {p.robot for p in before if p.identity_bound}, after, second
+
+
+def _first_of_each_track(positions: list[Position]) -> list[Position]:
+    first: dict[int, Position] = {}
+    for p in positions:
+        first.setdefault(p.track, p)
+    return list(first.values())
+
+
+def test_a_restarted_fusion_node_binds_its_tracks_at_once_from_its_snapshot(
+    synthetic_room, tmp_path: Path
+) -> None:
+    room = synthetic_room
+    bound_before, after, second = _restart(room, tmp_path, 0.5)
+    assert bound_before == {r.id for r in room.robots}
+    robots = {p.robot for p in _first_of_each_track(after) if p.identity_bound}
+    assert robots == bound_before  # each robot's track bound from its first position
     assert sum(not p.identity_bound for p in after) <= 0.01 * len(after)  # a stray track
     assert sorted(second.restorer.restored) == sorted(bound_before)
+    assert all(position_error_synthetic(room, p) < 0.05 for p in after if p.identity_bound)
+
+
+def test_a_snapshot_never_binds_a_track_two_remembered_robots_could_be(
+    synthetic_room, tmp_path: Path
+) -> None:
+    """Robots remembered close together, or a gap long enough for any robot to be anywhere:
+    those tracks are left to the identity codes, and no position is ever another robot's."""
+    room = synthetic_room
+
+    def together(data: dict) -> dict:  # alpha and bravo remembered at their midpoint
+        a, b = data["robots"]["alpha"], data["robots"]["bravo"]
+        middle = [(x + y) / 2 for x, y in zip(a["position_m"], b["position_m"], strict=True)]
+        for entry in (a, b):
+            entry["position_m"], entry["velocity_m_s"] = middle, [0.0, 0.0, 0.0]
+        return data
+
+    _, after, second = _restart(room, tmp_path, 0.5, together)
+    assert second.restorer.restored == ["charlie"]
+    firsts = {p.robot for p in _first_of_each_track(after) if p.identity_bound}
+    assert firsts == {"charlie"}  # alpha's and bravo's tracks waited for their codes
+    assert {p.robot for p in after if p.identity_bound} == {"alpha", "bravo", "charlie"}
+    assert all(position_error_synthetic(room, p) < 0.05 for p in after if p.identity_bound)
+
+    (tmp_path / "long").mkdir()
+    _, after, second = _restart(room, tmp_path / "long", 6.0)
+    assert second.restorer.restored == []
+    assert {p.robot for p in after if p.identity_bound} == {"alpha", "bravo", "charlie"}
     assert all(position_error_synthetic(room, p) < 0.05 for p in after if p.identity_bound)
 
 
