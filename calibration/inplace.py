@@ -14,7 +14,8 @@ IRED's axis) and the k's per camera. The drive current ``Pe`` must take two or m
 during the session, or k1 and k3 (and k5 and k6) cannot be told apart.
 
 1. **Geometry.** :func:`space.calibration.wand.calibrate_wand` without ranges: poses, IRED
-   positions and refined intrinsics, the scale from the floor marks or a known length.
+   positions and refined intrinsics, the scale from the floor marks or a known length, the
+   solution then placed on the marks by their best similarity (rigid with a known length).
 2. **Joint fit.** Every camera's k's and falloff polynomial (θ², θ⁴, θ⁶) and the shared ``m``
    by nonlinear least squares over all sightings' slopes (relative weights, a robust loss).
 3. **Per camera, as the bench and sweep give them.** The falloff refitted to the sightings'
@@ -48,7 +49,8 @@ from space.offaxis import EmitterPattern
 from space.radiometry import DifferentialFit, fit_differential
 
 POLY_ORDER = 3  # θ², θ⁴, θ⁶ in the joint fit and the final polynomial
-MAX_SIGMA_REL = 0.05  # sightings whose slope is less certain carry next to nothing
+MAX_SIGMA_REL = 0.25  # only broken slopes are cut: the fits weight the others by their σ
+BA_MAX_NFEV = 300  # a wave's full bundle adjustment converges in a few hundred evaluations
 MAX_THETA_E_DEG = 80.0
 MIN_SHARED_BRACKETS = 12
 MIN_SAMPLES = 40  # usable sightings per camera
@@ -414,13 +416,14 @@ def calibrate_in_place(
     geometry = calibrate_wand(
         _geometric(observations), _wand_cameras(cameras, None), floor_marks,
         emitter=emitter, ired_axis=ired_axis, scale=scale, known_distance=known_distance,
+        max_nfev=BA_MAX_NFEV,
     )  # fmt: skip
     result = _radiometry(observations, geometry, ired_axis, emitter.m, reference_exposure_s)
     for _ in range(rounds):
         geometry = calibrate_wand(
             observations, _wand_cameras(cameras, result), floor_marks,
             emitter=result.emitter, ired_axis=ired_axis, scale=scale,
-            known_distance=known_distance,
+            known_distance=known_distance, max_nfev=BA_MAX_NFEV,
         )  # fmt: skip
         result = _radiometry(
             observations, geometry, ired_axis, result.emitter.m, reference_exposure_s

@@ -460,7 +460,12 @@ def _full_sparsity(p: _Problem, f: _Full, free_mask: np.ndarray):
 
 
 def _adjust_full(
-    params: np.ndarray, p: _Problem, f: _Full, ranges: np.ndarray, range_weight: np.ndarray
+    params: np.ndarray,
+    p: _Problem,
+    f: _Full,
+    ranges: np.ndarray,
+    range_weight: np.ndarray,
+    max_nfev: int = 100,
 ):
     """Poses, intrinsics and points together; the floor-mark rows hold the room frame."""
     free_mask = np.ones(params.size, dtype=bool)
@@ -475,7 +480,7 @@ def _adjust_full(
         method="trf",
         xtol=1e-10,
         ftol=1e-10,
-        max_nfev=100,
+        max_nfev=max_nfev,
     )
     out = params.copy()
     out[free_mask] = result.x
@@ -650,6 +655,7 @@ def calibrate_wand(
     floor_sigma_m: float = 0.001,
     known_distance: tuple[str, str, float] | None = None,
     distance_sigma_m: float = 0.001,
+    max_nfev: int = 100,
 ) -> WandResult:
     """Camera poses in the room from a wand-free session's spot observations (one IRED, one
     position per bracket, seen by several cameras), their calibrations and the surveyed floor
@@ -661,7 +667,8 @@ def calibrate_wand(
     the marks fix the frame as for ``"radiometric"`` and ``known_distance`` (two names that
     brackets give in ``point_column``, their distance in m, known to ``distance_sigma_m``)
     sets the scale. Without radiometric ranges (detections made by another tool) the scale
-    must be ``"floor"`` or ``"distance"``."""
+    must be ``"floor"`` or ``"distance"``. ``max_nfev``: evaluations each full adjustment may
+    take (a long session's adjustment needs more to converge)."""
     if scale not in SCALES:
         raise CalibrationError(f"wand: scale must be one of {', '.join(SCALES)}, got {scale!r}")
     if (scale == "distance") != (known_distance is not None):
@@ -733,11 +740,15 @@ def calibrate_wand(
                 "IRED lit and unsaturated in the cameras' brackets"
             )
         refined, result, free_mask = _adjust_full(
-            _join(params, intr, n_cams), p, full, ranges, range_weight
+            _join(params, intr, n_cams), p, full, ranges, range_weight, max_nfev
         )
         params, intr = _split(refined, n_cams)
         p = _renormalise(p, kept, intr)
     s_floor, _, _ = align(params, True)
+    # The frame rows weigh the survey's σ against pixels known to a hundredth of one, so the
+    # adjustment leaves the seven freedoms of the frame barely converged: the marks' best fit
+    # (a similarity when they set the scale, otherwise rigid) places the solution exactly.
+    params = _transform(params, n_cams, *align(params, scale == "floor"))
     ranges, _ = _gains_and_ranges(p, params, kept, cameras, emitter, up)
     floor_pts = params[6 * n_cams :].reshape(-1, 3)[mark_idx]
     floor_rms = float(np.sqrt(np.mean(np.sum((floor_pts - mark_xyz) ** 2, axis=1))))

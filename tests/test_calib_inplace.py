@@ -20,9 +20,10 @@ import pytest
 from space.apps.cli import main as cli_main
 from space.calibfile import CameraCalibration, read_calibration, write_calibration
 from space.calibration.emitter import read_emitter
-from space.calibration.inplace import Sightings, _check_spread
+from space.calibration.inplace import BA_MAX_NFEV, Sightings, _check_spread
 from space.calibration.inplace_room import fit_observations, fit_room_in_place, observe_wave_sim
-from space.calibration.room import ROOM_SETTINGS, pose_errors
+from space.calibration.observe import SpotObservation
+from space.calibration.room import ROOM_SETTINGS, SIM_EMITTER, pose_errors
 from space.calibration.sim_sessions import (
     floor_marks,
     render_wand_session,
@@ -31,6 +32,7 @@ from space.calibration.sim_sessions import (
     write_survey,
 )
 from space.calibration.truthfiles import true_falloff
+from space.calibration.wand import WandCamera, _similarity, calibrate_wand
 from space.config import load_room
 from space.errors import CalibrationError
 from space.sim import SimCamera
@@ -107,6 +109,52 @@ def test_the_files_hold_everything_the_nodes_need(inplace):
     emitter = read_emitter(run.emitter_path)
     assert emitter.source == "calibrated" and emitter.pattern.m == pytest.approx(1.0, abs=0.02)
     assert all(p.stat().st_size > 0 for p in run.reports)
+
+
+def _projected_wave(room, positions: int, noise_px: float) -> list[SpotObservation]:
+    """A wave's pixels without slopes: the IRED projected through each camera's true pose
+    and lens, with centroid noise (no rendering)."""
+    rng = np.random.default_rng(12)
+    stops = [("", p) for p in wave_path(room, positions, rng)]
+    stops += list(floor_marks(room).items())
+    lens = SimCamera("room", 5).true_intrinsics
+    out = []
+    for bracket, (name, p) in enumerate(stops):
+        for cam in room.cameras:
+            x = true_pose(cam).to_cam(p[None])[0]
+            if x[2] <= 0:
+                continue
+            u, v = lens.project_normalised(x[None, :2] / x[2])[0]
+            u, v = (u, v) + noise_px * rng.standard_normal(2)
+            if 20 < u < lens.width - 20 and 20 < v < lens.height - 20:
+                nan = math.nan
+                out.append(SpotObservation(cam.id, bracket, bracket, 5.0, u, v, noise_px, nan,
+                                           nan, (), extra={"point": name}))  # fmt: skip
+    return out
+
+
+def test_the_floor_marks_place_the_wave_geometry_exactly():
+    """The adjustment's frame rows are soft (the survey's 1 mm against pixels known to a
+    hundredth of one): the solution is then moved onto the marks by their best similarity,
+    so nothing of the frame is left to the optimiser's convergence."""
+    room = load_room(EXAMPLE)
+    observations = _projected_wave(room, 120, noise_px=0.01)
+    lens = SimCamera("room", 5).true_intrinsics
+    cameras = {c.id: WandCamera(lens, None) for c in room.cameras}
+    marks = floor_marks(room)
+    result = calibrate_wand(observations, cameras, marks, emitter=SIM_EMITTER, scale="floor",
+                            max_nfev=BA_MAX_NFEV)  # fmt: skip
+    index = {int(b): i for i, b in enumerate(result.brackets)}
+    named = {o.bracket: o.extra["point"] for o in observations if o.extra["point"]}
+    solved = np.array([result.points_m[index[b]] for b in named])
+    surveyed = np.array([marks[n] for n in named.values()])
+    s, R, t = _similarity(solved, surveyed, True)
+    assert s == pytest.approx(1.0, abs=1e-9)
+    assert np.allclose(R, np.eye(3), atol=1e-9) and np.allclose(t, 0.0, atol=1e-9)
+    assert result.floor_rms_m < 1e-4
+    for cam in room.cameras:
+        centre_m, angle_deg = pose_errors(result.poses[cam.id].pose, true_pose(cam))
+        assert centre_m < 1e-3 and angle_deg < 0.01, cam.id
 
 
 # ------------------------------------------------------------------------------ bad input
