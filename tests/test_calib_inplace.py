@@ -248,3 +248,35 @@ def test_too_narrow_a_spread_names_what_is_missing(args, words):
 def test_a_camera_at_one_current_only_is_named():
     with pytest.raises(CalibrationError, match="camera cam0 saw the IRED at one drive current"):
         _check_spread(_sightings((1.5, 6.0), (1.0, 45.0), (25.0, 75.0), current_ma=(5.0,)))
+
+
+def test_the_bench_splits_the_files_error_into_frame_and_shape(tmp_path):
+    """The in-place bench's noise-free figure: true files have none; every camera moved by
+    the same 1 mm is a misplaced frame (all of it explained by a rigid transform); one camera
+    moved alone is the cameras' shape."""
+    from space.apps.bench.calibration_inplace import geometry_errors
+
+    lens = SimCamera("room", 5).true_intrinsics
+
+    def room_with(name: str, shift_m) -> object:
+        room = _room_copy(tmp_path / name)
+        for cam, shift in zip(room.cameras, shift_m, strict=True):
+            pose = true_pose(cam)
+            moved = type(pose)(pose.R_world_from_cam, pose.t_world_from_cam + np.asarray(shift))
+            write_calibration(cam.calibration, CameraCalibration(
+                camera=cam.id, intrinsics=lens, extrinsics=moved,
+            ))  # fmt: skip
+        return room
+
+    mm = 1e-3
+    got = geometry_errors({
+        "true": room_with("true", [(0, 0, 0)] * 4),
+        "frame": room_with("frame", [(mm, 0, 0)] * 4),
+        "shape": room_with("shape", [(mm, 0, 0)] + [(0, 0, 0)] * 3),
+    }, samples=20)  # fmt: skip
+    assert got["true"]["rms_mm"] < 1e-6
+    assert got["frame"]["rms_mm"] == pytest.approx(1.0, rel=1e-3)
+    assert got["frame"]["after_rigid_mm"] < 1e-6 and got["frame"]["centre_max_mm"] == (
+        pytest.approx(1.0)
+    )
+    assert 0.01 < got["shape"]["after_similarity_mm"] <= got["shape"]["rms_mm"] < 1.0

@@ -12,6 +12,10 @@ points, the in-place path one wave with two current levels), then:
 - **falloff**: V(θc) of both against the lens's (the truth only this bench reads);
 - **fused**: the example room's robots, the same rendered frames through both rooms' camera
   steps and fusion (:func:`space.apps.bench.calibration.run_fused`);
+- **geometry**: the files' own share of the fused error, without noise: the robots' IREDs
+  along their paths projected through the true cameras and triangulated with each room's
+  files, and what of that error the best rigid or similarity transform explains (a room
+  frame placed or scaled wrongly) and what remains (the cameras' shape);
 - the wave a person performs (positions, minutes, current levels), the emitter's fitted
   exponent and CPU seconds of each path.
 """
@@ -30,8 +34,12 @@ import numpy as np
 
 from space.calibfile import CameraCalibration, read_calibration
 from space.calibration.inplace_room import WAVE_POSITIONS, WAVE_S
+from space.calibration.room import pose_errors
+from space.calibration.sim_sessions import true_pose
+from space.calibration.wand import _similarity
 from space.camera_step import CameraStep
 from space.config import EXAMPLE_ROOM, RoomConfig, load_room
+from space.fusion.dlt import triangulate_normalised
 from space.geometry import Pose
 from space.sim import Emitter, SimCamera
 
@@ -107,6 +115,54 @@ def field_errors(
     return out
 
 
+def geometry_errors(
+    rooms: dict[str, RoomConfig], *, samples: int = 200
+) -> dict[str, dict[str, float]]:
+    """Per room: the 3D error (mm) of its files alone where the robots go, without noise. Each
+    robot's IRED at ``samples`` times over its path's period is projected through every true
+    camera and lens and triangulated (DLT) with the room's files; the RMS, what is left after
+    the best rigid and the best similarity transform onto the truth, and the largest camera
+    centre (mm) and orientation (mdeg) errors."""
+    first = next(iter(rooms.values()))
+    points = []
+    for robot in first.robots:
+        period_s = robot.trajectory.period_s if robot.trajectory else 1.0
+        points.append(robot.position_m(np.linspace(0.0, period_s, samples, endpoint=False)))
+    truth = np.concatenate(points)
+    seen = {}
+    for index, cam in enumerate(first.cameras):
+        x = true_pose(cam).to_cam(truth)
+        seen[cam.id] = _sim_camera(first, cam.id, index).true_intrinsics.project_normalised(
+            x[:, :2] / x[:, 2:3]
+        )
+    out = {}
+    for name, room in rooms.items():
+        calibs = {c.id: read_calibration(c.calibration) for c in room.cameras}
+        R = np.stack([calibs[c].extrinsics.R_cam_from_world for c in seen])
+        t = np.stack([calibs[c].extrinsics.t_cam_from_world for c in seen])
+        solved = np.array([
+            triangulate_normalised(R, t, np.concatenate(
+                [calibs[c].intrinsics.normalise(seen[c][i : i + 1]) for c in seen]
+            ))
+            for i in range(len(truth))
+        ])  # fmt: skip
+        rms = {}
+        for key, scaled in (("rigid", False), ("similarity", True)):
+            s, Rs, ts = _similarity(solved, truth, scaled)
+            rms[key] = 1e3 * float(
+                np.sqrt(np.mean(np.sum((s * solved @ Rs.T + ts - truth) ** 2, 1)))
+            )
+        poses = [pose_errors(calibs[c.id].extrinsics, true_pose(c)) for c in room.cameras]
+        out[name] = {
+            "rms_mm": 1e3 * float(np.sqrt(np.mean(np.sum((solved - truth) ** 2, axis=1)))),
+            "after_rigid_mm": rms["rigid"],
+            "after_similarity_mm": rms["similarity"],
+            "centre_max_mm": 1e3 * max(p[0] for p in poses),
+            "rotation_max_mdeg": 1e3 * max(p[1] for p in poses),
+        }
+    return out
+
+
 def _copy_room(source: Path, folder: Path) -> RoomConfig:
     folder.mkdir(parents=True, exist_ok=True)
     config = folder / "room.toml"
@@ -166,6 +222,7 @@ def run_inplace_bench(
             for name, r in rooms.items()
         }
         field = field_errors(rooms, places=places, repeats=repeats)
+        geometry = geometry_errors(rooms)
         fused = None
         if fused_s > 0:
             fused = run_fused(bench, inplace, real_s=fused_s, workers=workers)
@@ -195,6 +252,7 @@ def run_inplace_bench(
             "ratio_field": field["inplace"]["rms_pct"] / field["bench"]["rms_pct"],
             "falloff_err_pct": falloff,
             "fused": fused,
+            "geometry": geometry,
             "ranges_rms_pct": {
                 c: 100 * float(np.sqrt(np.mean(x.range_residual_rel**2)))
                 for c, x in r.cameras.items()
@@ -245,4 +303,11 @@ def format_inplace(result: dict[str, Any]) -> str:
             b_text, i_text = ("-" if v is None else f"{scale * v:.3f}" for v in (b, i))
             ratio = "-" if r is None else f"{r:.2f}"
             lines.append(f"  {title:32s} {b_text:>8s} {i_text:>8s} {ratio:>6s}")
+    lines.append("the files alone where the robots go, no noise (mm; camera errors: largest):")
+    for name, g in result["geometry"].items():
+        lines.append(
+            f"  {name:8s} {g['rms_mm']:.3f} mm, after the best rigid transform "
+            f"{g['after_rigid_mm']:.3f}, after the best similarity {g['after_similarity_mm']:.3f}"
+            f"; centres {g['centre_max_mm']:.2f} mm, orientations {g['rotation_max_mdeg']:.0f} mdeg"
+        )
     return "\n".join(lines)
