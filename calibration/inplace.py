@@ -50,7 +50,7 @@ from space.radiometry import DifferentialFit, fit_differential
 
 POLY_ORDER = 3  # θ², θ⁴, θ⁶ in the joint fit and the final polynomial
 MAX_SIGMA_REL = 0.25  # only broken slopes are cut: the fits weight the others by their σ
-BA_MAX_NFEV = 300  # a wave's full bundle adjustment converges in a few hundred evaluations
+BA_MAX_NFEV = 300  # a wave's full adjustment is far from converged at the default 100
 MAX_THETA_E_DEG = 80.0
 MIN_SHARED_BRACKETS = 12
 MIN_SAMPLES = 40  # usable sightings per camera
