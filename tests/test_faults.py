@@ -43,7 +43,6 @@ from space.config import EXAMPLE_ROOM, load_room
 from space.fusion.clock_offsets import ClockOffsets
 from space.fusion.step import camera_models
 from space.messages import MessageError, Position, decode, encode, observations_key
-from space.nodes import heap
 from space.nodes.fusion import QUEUE_SIZE, FusionNode
 from space.nodes.fusion_snapshot import SnapshotError, read_snapshot
 from space.nodes.inbox import Inbox
@@ -621,15 +620,23 @@ def test_a_node_refuses_a_stale_snapshot_and_decodes_as_usual(
 # ----------------------------------------------------------------------------- memory
 
 
+_TRIMS = """
+from space.nodes import heap
+trimmer = heap.Trimmer(threshold_mb=32.0, again_s=0.0)
+assert not trimmer.maybe_trim()  # nothing grew
+block = bytearray(64 * 1024 * 1024)
+block[::4096] = b"\\1" * len(block[::4096])  # touched: resident
+assert trimmer.maybe_trim() and trimmer.trims == 1  # grew 64 MB past the mark
+del block
+assert trimmer.maybe_trim() and trimmer.trims == 2  # its follow-up (again_s after)
+assert not trimmer.maybe_trim()  # the mark moved: not again until it grows again
+"""
+
+
 def test_the_heap_is_trimmed_only_once_memory_grew_past_the_threshold() -> None:
-    trimmer = heap.Trimmer(threshold_mb=32.0, again_s=0.0)
-    assert not trimmer.maybe_trim()  # nothing grew
-    block = bytearray(64 * 1024 * 1024)
-    block[::4096] = b"\1" * len(block[::4096])  # touched: resident
-    assert trimmer.maybe_trim() and trimmer.trims == 1  # grew 64 MB past the mark
-    del block
-    assert trimmer.maybe_trim() and trimmer.trims == 2  # its follow-up (again_s after)
-    assert not trimmer.maybe_trim()  # the mark moved: not again until it grows again
+    # In a process of its own: the suite's process has other threads allocating and freeing.
+    run = subprocess.run([sys.executable, "-c", _TRIMS], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
 
 
 _AFTER_A_LARGE_BLOCK = """
