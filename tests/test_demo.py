@@ -111,7 +111,18 @@ def test_coverage_counts_each_slice_by_its_best_position() -> None:
     stamps = np.array([0, 50, 150, 350]) * 1_000_000
     cams = np.array([1, 2, 1, 1])
     assert coverage(stamps, cams, 0, 400_000_000, 0.1) == (0.25, 0.5)
-    assert latency_ms({5: 1_000_000}, [(5, 3_000_000), (6, 9)]).tolist() == [2.0]
+    assert latency_ms({5: 1_000_000}, [(0, 5, 3_000_000), (0, 6, 9)]).tolist() == [2.0]
+
+
+def test_latency_times_each_track_by_the_position_that_answered_the_observation() -> None:
+    heard = {5: 1_000_000, 7: 2_000_000}
+    positions = [
+        (0, 5, 3_000_000),  # track 0 on the observation stamped 5
+        (1, 5, 4_000_000),  # track 1 on the same observation
+        (0, 7, 5_000_000),  # track 0 on the observation stamped 7
+        (1, 5, 60_000_000),  # track 1 on a later, older frame: its time stayed 5, left out
+    ]
+    assert latency_ms(heard, positions).tolist() == [2.0, 3.0, 3.0]
 
 
 def test_truth_messages_carry_every_robot_where_its_trajectory_says(example) -> None:

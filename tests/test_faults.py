@@ -55,17 +55,32 @@ from space.viz.logger import BAD_KEEP_BYTES, BAD_SAMPLE_BURST, BadSample
 
 def test_sent_counts_each_camera_run_by_its_sequence_numbers_and_gaps_are_lost() -> None:
     heard = [
-        (0.5, "cam0", 7, 0),  # before the window: the run's next number is 8
-        (1.0, "cam0", 9, 0),  # 8 never heard
-        (1.1, "cam0", 10, 0),
-        (2.0, "cam0", 0, 0),  # restarted: counts from 0 again
-        (2.1, "cam0", 2, 0),  # 1 never heard
-        (1.5, "cam2", 40, 0),
-        (1.6, "cam2", 41, 0),
-        (9.0, "cam2", 50, 0),  # after the window
+        (0.5, "cam0", 7, 0, 1),  # before the window: the run's next number is 8
+        (1.0, "cam0", 9, 0, 1),  # 8 never heard
+        (1.1, "cam0", 10, 0, 1),
+        (2.0, "cam0", 0, 0, 1),  # restarted: counts from 0 again
+        (2.1, "cam0", 2, 0, 1),  # 1 never heard
+        (1.5, "cam2", 40, 0, 1),
+        (1.6, "cam2", 41, 0, 1),
+        (9.0, "cam2", 50, 0, 1),  # after the window
     ]
     sent, inside = sent_and_heard(heard, 1.0, 5.0)
     assert sent == 3 + 3 + 2 and len(inside) == 6
+
+
+def test_a_per_frame_camera_counts_every_frame_of_a_bracket_and_a_restart_by_its_frames() -> None:
+    heard = [
+        (0.9, "cam1", 3, 3, 4),  # before the window: the run's next is bracket 4, frame 0
+        (1.0, "cam1", 4, 1, 4),  # frame 0 of bracket 4 never heard
+        (1.1, "cam1", 4, 2, 4),
+        (1.2, "cam1", 4, 3, 4),
+        (1.3, "cam1", 5, 1, 4),  # frame 0 of bracket 5 never heard
+        (2.0, "cam1", 0, 0, 4),  # restarted: bracket 0 again, a new run
+        (2.1, "cam1", 0, 1, 4),
+        (2.2, "cam1", 0, 3, 4),  # frame 2 never heard
+    ]
+    sent, inside = sent_and_heard(heard, 1.0, 5.0)
+    assert sent == 6 + 4 and len(inside) == 7
 
 
 def test_every_kind_of_garbage_is_refused_by_the_decoder() -> None:

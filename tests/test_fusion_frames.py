@@ -130,11 +130,15 @@ def test_a_camera_says_what_it_publishes(tmp_path):
     from space.errors import ConfigError
 
     example = (Path(__file__).resolve().parents[1] / "deploy" / "room.example.toml").read_text()
-    first = "resolution_px = [1280, 1024]\n"
+    first = 'observations = "frame"\n'
     path = tmp_path / "room.toml"
-    path.write_text(example.replace(first, first + 'observations = "frame"\n', 1))
+    path.write_text(example)
+    assert [c.observations for c in load_room(path).cameras] == ["frame"] * 4
+    path.write_text(example.replace(first, 'observations = "bracket"\n', 1))
     room = load_room(path)
-    assert [c.observations for c in room.cameras] == ["frame", "bracket", "bracket", "bracket"]
-    path.write_text(example.replace(first, first + 'observations = "frames"\n', 1))
+    assert [c.observations for c in room.cameras] == ["bracket", "frame", "frame", "frame"]
+    path.write_text(example.replace(first, "", 1))  # a camera that does not say: bracket
+    assert load_room(path).cameras[0].observations == "bracket"
+    path.write_text(example.replace(first, 'observations = "frames"\n', 1))
     with pytest.raises(ConfigError, match="observations"):
         load_room(path)

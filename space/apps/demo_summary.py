@@ -11,9 +11,9 @@ cameras and from 1), when its identity was first bound, and how many bound posit
 the share of the run's time in which the robot's track (also before it was identified: a
 track keeps its number when bound) had a position fused from ≥ 2 cameras, and from exactly 1;
 time is cut into ``bin_s`` slices, each counted by the most cameras of any position in it (an
-IRED switched off by its identity code is not seen). Latency: from the arrival of the
-observation stamped with a position's time to the arrival of that position, both heard by
-one subscriber; beside it, the scheduling each node reported (``SCHED_FIFO 10``, ``normal``).
+IRED switched off by its identity code is not seen). Latency: from the arrival of an
+observation to the arrival of the position its fusion published on it (a track's first position
+stamped with the observation's time), both heard by one subscriber; beside it, the scheduling each node reported (``SCHED_FIFO 10``, ``normal``).
 """
 
 from __future__ import annotations
@@ -148,15 +148,22 @@ def coverage(
 
 
 def latency_ms(
-    observation_arrivals_ns: Mapping[int, int], position_arrivals: Iterable[tuple[int, int]]
+    observation_arrivals_ns: Mapping[int, int],
+    position_arrivals: Iterable[tuple[int, int, int]],
 ) -> np.ndarray:
-    """Latencies (ms) of positions given as (timestamp_ns, arrival_ns), each from the first
-    arrival of an observation stamped ``timestamp_ns`` (positions without one are left out)."""
-    out = [
-        (arrived - observation_arrivals_ns[stamp]) / 1e6
-        for stamp, arrived in position_arrivals
-        if stamp in observation_arrivals_ns
-    ]
+    """Latencies (ms) of the positions that answered an observation, from positions given as
+    (track, timestamp_ns, arrival_ns) in arrival order: a track's first position stamped
+    ``timestamp_ns`` is the one its fusion published on that observation, timed from the
+    observation's first arrival. A later position of the track with the same stamp answered a
+    later message that did not move the track's time (a per-frame observation older than the
+    newest frame applied) and is left out, as are positions with no observation so stamped."""
+    seen: set[tuple[int, int]] = set()
+    out = []
+    for track, stamp, arrived in position_arrivals:
+        if (track, stamp) in seen or stamp not in observation_arrivals_ns:
+            continue
+        seen.add((track, stamp))
+        out.append((arrived - observation_arrivals_ns[stamp]) / 1e6)
     return np.asarray(out, dtype=np.float64)
 
 
@@ -208,7 +215,9 @@ def summarise(
             bound_after_s=None if first is None else max(0.0, (int(first) - start_ns) / 1e9),
             misidentified=int(np.sum((nearest != i) & (errors > swap_m))),
         )
-    lat = latency_ms(observation_arrivals_ns, [(p.timestamp_ns, a) for a, p in positions])
+    lat = latency_ms(
+        observation_arrivals_ns, [(p.track, p.timestamp_ns, a) for a, p in sorted(positions, key=lambda x: x[0])]
+    )
     return Summary(
         robots=summaries,
         latency_p50_ms=float(np.percentile(lat, 50)) if lat.size else math.nan,

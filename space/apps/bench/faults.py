@@ -116,19 +116,26 @@ def median_mm(room: RoomConfig, positions: list[Position]) -> float | None:
 
 
 def sent_and_heard(
-    observations: list[tuple[float, str, int, int]], start: float, end: float
-) -> tuple[int, list[tuple[float, str, int, int]]]:
-    """Observations published in [start, end) by the cameras' sequence numbers (a restarted
-    node counts from 0 again), and those of them heard."""
+    observations: list[tuple[float, str, int, int, int]], start: float, end: float
+) -> tuple[int, list[tuple[float, str, int, int, int]]]:
+    """Observations published in [start, end), and those of them heard. Each item is
+    ``(arrival, camera, sequence, frame_index, frame_count)`` (a bracket message: frame 0 of 1).
+    A camera's messages are numbered ``sequence * frame_count + frame_index`` (a per-frame
+    camera publishes every frame of every bracket); a number not above the one before starts
+    a new run (a restarted node counts from 0 again), and a gap within a run was lost."""
     sent = 0
     heard = []
-    by_camera: dict[str, list[tuple[float, str, int, int]]] = {}
+    by_camera: dict[str, list[tuple[float, str, int, int, int]]] = {}
     for item in observations:
         by_camera.setdefault(item[1], []).append(item)
+
+    def number(item: tuple[float, str, int, int, int]) -> int:
+        return item[2] * item[4] + item[3]
+
     for items in by_camera.values():
-        runs: list[list[tuple[float, str, int, int]]] = []
+        runs: list[list[tuple[float, str, int, int, int]]] = []
         for item in items:
-            if not runs or item[2] <= runs[-1][-1][2]:
+            if not runs or number(item) <= number(runs[-1][-1]):
                 runs.append([])
             runs[-1].append(item)
         for run in runs:
@@ -137,8 +144,8 @@ def sent_and_heard(
                 continue
             # the first of a run inside the window may follow others published before it
             before = [i for i in run if i[0] < start]
-            first = before[-1][2] + 1 if before else inside[0][2]
-            sent += inside[-1][2] - first + 1
+            first = number(before[-1]) + 1 if before else number(inside[0])
+            sent += number(inside[-1]) - first + 1
             heard.extend(inside)
     return sent, heard
 

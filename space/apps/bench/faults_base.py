@@ -48,7 +48,7 @@ class Heard:
     """Everything this process's subscriber heard, with its arrival (``time.monotonic``)."""
 
     lock: threading.Lock = field(default_factory=threading.Lock)
-    observations: list[tuple[float, str, int, int]] = field(default_factory=list)
+    observations: list[tuple[float, str, int, int, int]] = field(default_factory=list)
     positions: list[tuple[float, Position]] = field(default_factory=list)
     statuses: list[tuple[float, FusionStatus]] = field(default_factory=list)
     camera_statuses: list[tuple[float, str]] = field(default_factory=list)
@@ -66,7 +66,8 @@ class Heard:
 
     def on_observation(self, key: str, payload: bytes) -> None:
         self._keep(payload, Observation, self.observations,
-                   lambda o: (o.camera, o.sequence, o.timestamp_ns))  # fmt: skip
+                   lambda o: (o.camera, o.sequence, o.frame_index or 0,
+                              o.frame_count or 1))  # fmt: skip
 
     def on_position(self, key: str, payload: bytes) -> None:
         self._keep(payload, Position, self.positions, lambda p: (p,))
