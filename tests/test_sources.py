@@ -23,6 +23,7 @@ from hypothesis import strategies as st
 
 from space.camera_step import make_step
 from space.config import FolderSource, OpenCVSource, PylonSource, ZenohSettings, load_room
+from space.frame_step import FrameStep
 from space.frames import FrameFolderWriter
 from space.messages import Spot
 from space.sources import SimulatedClock, SourceError, SourceExhausted, WallClock, make_source
@@ -326,21 +327,22 @@ if len(sys.argv) > 5:  # the camera node on the emulated camera, reopened: frame
     bus = LocalBus()
     published = []
     bus.subscribe("space/**", lambda key, payload: published.append(json.loads(payload)))
-    brackets = []
-    grab = source.capture_bracket
+    grabbed = []
+    grab = source.capture
 
-    def recorded(exposures_s):
-        got = grab(exposures_s)
-        brackets.append(got)
+    def recorded(exposure_s):  # every frame the node grabs, bracket or frame by frame
+        got = grab(exposure_s)
+        grabbed.append(got)
         return got
 
-    source.capture_bracket = recorded
+    source.capture = recorded
     stats = main(room, "cam0", source=source, transport=bus, options=NodeOptions(max_brackets=2),
                  step=make_step(room, "cam0", adapt=False))
     out["observations"] = [m for m in published if m["schema"].startswith("space.observation")]
     out["errors"] = stats.errors
     out["statuses"] = [m for m in published if "last_error" in m]
     out["brackets"] = []
+    brackets = [grabbed[i:i + len(exposures)] for i in range(0, len(grabbed), len(exposures))]
     for b, bracket in enumerate(brackets):
         for i, c in enumerate(bracket):
             np.save(f"{folder}/../node{b}-{i}.npy", c.image)
@@ -353,7 +355,8 @@ print(json.dumps(out))
 def test_pylon_emulated_camera_delivers_rendered_frames_through_the_sdk(room_calibration, tmp_path):
     """The emulated Basler camera serves a rendered bracket from a folder (in file order);
     exposure, software trigger, grab/retrieve and timestamps go through the real SDK, and a
-    camera node on it publishes what the step finds in the rendered frames."""
+    camera node on it publishes, frame by frame, what the frame step finds in the rendered
+    frames."""
     pytest.importorskip("pypylon")
     room = room_calibration
     clock = SimulatedClock(0)
@@ -393,33 +396,45 @@ def test_pylon_emulated_camera_delivers_rendered_frames_through_the_sdk(room_cal
     assert out["exposures"] == pytest.approx([0.002, 0.009, 0.010, 0.011], abs=1e-12)
     stamps = out["timestamps"]
     assert before < stamps[0] < stamps[1] < stamps[2] < stamps[3] < out["again"] < after
-    assert out["errors"] == 0 and len(out["observations"]) == 2, out["statuses"][-1]["last_error"]
     assert len(out["brackets"]) == 2
-    seen = 0
-    for b, (published, bracket) in enumerate(
-        zip(out["observations"], out["brackets"], strict=True)
-    ):
-        assert before < published["timestamp_ns"] < after
+    # the example room's cameras publish each frame as it is read out: four messages a bracket
+    frames_per_bracket = [len(bracket) for bracket in out["brackets"]]
+    assert out["errors"] == 0 and len(out["observations"]) == sum(frames_per_bracket), out[
+        "statuses"
+    ][-1]["last_error"]
+    # Each frame's own time places its centroids, so the frame step is run on the frames and
+    # times the node grabbed, bracket after bracket as the node ran it.
+    frames = FrameStep(make_step(room, "cam0", adapt=False))
+    expected = []
+    for b, bracket in enumerate(out["brackets"]):
         images = [np.load(tmp_path / f"node{b}-{i}.npy") for i in range(len(bracket))]
         # the emulation serves the folder in file order, bracket after bracket
         for i, image in enumerate(images):
             np.testing.assert_array_equal(
                 image, rendered[(b * len(images) + i) % len(rendered)].image
             )
-        # Each bracket's own frame times place its centroids (a line through the frames'
-        # centroids), so the step is run on the frames and times the node grabbed.
-        step = make_step(room, "cam0", adapt=False)
-        expected = step.process(
-            images, [e for e, _ in bracket], [t for _, t in bracket]
-        ).observation
+        sequence, _ = frames.begin()
+        for i, (image, (exposure_s, stamp_ns)) in enumerate(zip(images, bracket, strict=True)):
+            expected.append(frames.frame(sequence, i, image, exposure_s, stamp_ns).observation)
+    seen = ranged = 0
+    for published, want in zip(out["observations"], expected, strict=True):
+        assert before < published["timestamp_ns"] < after
+        assert (published["frame_index"], published["timestamp_ns"]) == (
+            want.frame_index,
+            want.timestamp_ns,
+        )
         spots = [Spot(**spot) for spot in published["spots"]]
-        assert len(spots) == len(expected.spots)
-        for got, want in zip(spots, expected.spots, strict=True):
-            assert math.hypot(got.u_px - want.u_px, got.v_px - want.v_px) < 1e-6
-            assert got.distance_m == pytest.approx(want.distance_m, rel=1e-9)
-            assert got.flags == want.flags
+        assert len(spots) == len(want.spots)
+        for got, spot in zip(spots, want.spots, strict=True):
+            assert math.hypot(got.u_px - spot.u_px, got.v_px - spot.v_px) < 1e-6
+            if spot.distance_m is None:  # a bearing only: no radiometric distance from this frame
+                assert got.distance_m is None
+            else:
+                assert got.distance_m == pytest.approx(spot.distance_m, rel=1e-9)
+                ranged += 1
+            assert got.flags == spot.flags
         seen += len(spots)
-    assert seen
+    assert seen and ranged
 
 
 @pytest.mark.slow
