@@ -175,13 +175,14 @@ def leftovers(marker: str) -> list[str]:
     return [cmdline for _, cmdline in marked(marker)]
 
 
-def observations_of(rrd: Path) -> dict[tuple[str, int], dict]:
-    """The observation messages a recording kept, by (camera, sequence)."""
+def observations_of(rrd: Path) -> dict[tuple[str, int, int | None], dict]:
+    """The observation messages a recording kept, by (camera, sequence, frame_index) (None:
+    a bracket message)."""
     from space.viz import read_raw
 
     out = {}
     for msg in read_raw(rrd):
         if msg.key.endswith("/observations"):
             data = json.loads(msg.payload)
-            out[data["camera"], data["sequence"]] = data
+            out[data["camera"], data["sequence"], data.get("frame_index")] = data
     return out

@@ -219,11 +219,13 @@ def test_demo_runs_the_room_to_its_summary_and_recording(
                    "/world/truth/alpha/position", "/plots/error_mm/alpha"):  # fmt: skip
         assert entity in entities
     # What the demo heard is in the recording, but for the brackets in flight when the nodes
-    # stopped: a camera's last one may reach the demo's listener and not the recorder, or
-    # the other way round.
+    # stopped: a camera's last one (its frames, each a message) may reach the demo's listener
+    # and not the recorder, or the other way round.
     observations = observations_of(run.rrd)
+    assert all(o.get("frame_index") is not None for o in observations.values())  # per frame
+    frames = max(o["frame_count"] for o in observations.values())
     heard = sum(summary["observations"].values())
-    assert abs(len(observations) - heard) <= len(summary["observations"]), (
+    assert abs(len(observations) - heard) <= frames * len(summary["observations"]), (
         len(observations),
         heard,
     )
