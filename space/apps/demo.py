@@ -418,7 +418,7 @@ class DemoRun:
     def status_line(self, listener: Listener, sim_ns: int, wall_s: float) -> str:
         sim_s = sim_ns / 1e9
         with listener.lock:
-            brackets = " ".join(f"{c} {n}" for c, n in listener.observations.items())
+            heard = " ".join(f"{c} {n}" for c, n in listener.observations.items())
             positions = len(listener.positions)
             bound = ", ".join(sorted(listener.bound)) or "none yet"
         if wall_s > 1.0 and sim_s > 0:
@@ -428,7 +428,7 @@ class DemoRun:
         else:
             pace = "starting"
         return (
-            f"room time {sim_s:5.1f}/{self.opts.seconds:g} s ({pace}) | brackets {brackets} | "
+            f"room time {sim_s:5.1f}/{self.opts.seconds:g} s ({pace}) | observations {heard} | "
             f"positions {positions} | identified: {bound}"
         )
 
