@@ -12,8 +12,9 @@ the share of the run's time in which the robot's track (also before it was ident
 track keeps its number when bound) had a position fused from ≥ 2 cameras, and from exactly 1;
 time is cut into ``bin_s`` slices, each counted by the most cameras of any position in it (an
 IRED switched off by its identity code is not seen). Latency: from the arrival of an
-observation to the arrival of the position its fusion published on it (a track's first position
-stamped with the observation's time), both heard by one subscriber; beside it, the scheduling each node reported (``SCHED_FIFO 10``, ``normal``).
+observation to the arrival of the position its fusion published on it (a track's first
+position stamped with the observation's time), both heard by one subscriber; beside it, the
+scheduling each node reported (``SCHED_FIFO 10``, ``normal``).
 """
 
 from __future__ import annotations
@@ -216,7 +217,8 @@ def summarise(
             misidentified=int(np.sum((nearest != i) & (errors > swap_m))),
         )
     lat = latency_ms(
-        observation_arrivals_ns, [(p.track, p.timestamp_ns, a) for a, p in sorted(positions, key=lambda x: x[0])]
+        observation_arrivals_ns,
+        [(p.track, p.timestamp_ns, a) for a, p in sorted(positions, key=lambda x: x[0])],
     )
     return Summary(
         robots=summaries,
