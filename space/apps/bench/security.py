@@ -39,7 +39,7 @@ import tempfile
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -102,6 +102,7 @@ from space.transport import Transport, TransportError, open_transport
 
 CLIENT = "bench"
 MARK = b"bench-security "
+PROBE = b"bench-security-probe"
 SETTLE_S = 0.5  # declarations reach the router and the sessions that need them
 WARMUP_S = 1.0  # latency counts from this far into a leg's traffic
 MATCH_S = 10.0  # how long a publisher may wait to hear of its subscribers (a loaded machine)
@@ -245,16 +246,34 @@ def _forgeries(room: RoomConfig) -> list[tuple[str, str, str]]:
     return out
 
 
-def _heard(transport: Transport, key: str) -> Callable[[], int]:
-    """Count marked messages on ``key`` heard by ``transport``."""
-    heard = [0]
+class _Heard:
+    """Counts marked messages on ``key`` heard by ``transport``; ``probed`` is set when a
+    probe (not counted) arrives, which shows the route to this subscriber is in place."""
 
-    def on_message(k: str, payload: bytes) -> None:
+    def __init__(self, transport: Transport, key: str) -> None:
+        self.count = 0
+        self.probed = threading.Event()
+        transport.subscribe(key, self._on_message)
+
+    def _on_message(self, key: str, payload: bytes) -> None:
         if payload.startswith(MARK):
-            heard[0] += 1
+            self.count += 1
+        elif payload == PROBE:
+            self.probed.set()
 
-    transport.subscribe(key, on_message)
-    return lambda: heard[0]
+    def __call__(self) -> int:
+        return self.count
+
+
+def _until_routed(publisher: Transport, key: str, listener: _Heard) -> None:
+    """Probe ``key`` until ``listener`` hears one: a subscription just declared reaches the
+    router some time after other subscribers of the key are already known to the publisher."""
+    deadline = time.monotonic() + MATCH_S
+    while not listener.probed.is_set():
+        if time.monotonic() > deadline:
+            raise SpaceError(f"bench security: no route from the publisher of {key} in {MATCH_S} s")
+        publisher.publish(key, PROBE)
+        listener.probed.wait(0.2)
 
 
 def run_messages(room: RoomConfig, sessions: dict[str, Transport], counter: Tally,
@@ -263,7 +282,7 @@ def run_messages(room: RoomConfig, sessions: dict[str, Transport], counter: Tall
     r = room.room
     out: dict[str, dict[str, int]] = {}
     forged = _forgeries(room)
-    grant_heard = _heard(sessions[identity("camera", room.camera_ids[1])], clock_grant_key(r))
+    grant_heard = _Heard(sessions[identity("camera", room.camera_ids[1])], clock_grant_key(r))
     forged.append(("camera_on_clock_grant", identity("camera", room.camera_ids[0]),
                    clock_grant_key(r)))  # fmt: skip
     time.sleep(SETTLE_S)
@@ -293,23 +312,24 @@ def run_legitimate(room: RoomConfig, sessions: dict[str, Transport], counter: Ta
     r = room.room
     cam = room.camera_ids[0]
     as_cam, client = identity("camera", cam), identity("client", CLIENT)
-    fusion_obs = _heard(sessions["fusion"], observations_key(r, cam))
-    fusion_status = _heard(sessions["fusion"], camera_status_key(r, cam))
-    client_pos = _heard(sessions[client], position_key(r, "alpha"))
-    camera_grant = _heard(sessions[as_cam], clock_grant_key(r))
-    sim_wait = _heard(sessions["sim"], clock_wait_key(r, cam))
+    fusion_obs = _Heard(sessions["fusion"], observations_key(r, cam))
+    fusion_status = _Heard(sessions["fusion"], camera_status_key(r, cam))
+    client_pos = _Heard(sessions[client], position_key(r, "alpha"))
+    camera_grant = _Heard(sessions[as_cam], clock_grant_key(r))
+    sim_wait = _Heard(sessions["sim"], clock_wait_key(r, cam))
     answer = [(position_key(r, "alpha"), MARK + b"answer")]
     sessions["fusion"].declare_queryable(all_positions_key(r), lambda selector: answer)
     flows = {
-        "camera_observations": (as_cam, observations_key(r, cam)),
-        "camera_status": (as_cam, camera_status_key(r, cam)),
-        "fusion_positions": ("fusion", position_key(r, "alpha")),
-        "clock_grant": ("sim", clock_grant_key(r)),
-        "clock_wait": (as_cam, clock_wait_key(r, cam)),
+        "camera_observations": (as_cam, observations_key(r, cam), fusion_obs),
+        "camera_status": (as_cam, camera_status_key(r, cam), fusion_status),
+        "fusion_positions": ("fusion", position_key(r, "alpha"), client_pos),
+        "clock_grant": ("sim", clock_grant_key(r), camera_grant),
+        "clock_wait": (as_cam, clock_wait_key(r, cam), sim_wait),
     }
-    for label, (who, key) in flows.items():
+    for label, (who, key, listener) in flows.items():
         if not sessions[who].wait_for_subscribers(key, MATCH_S):
             raise SpaceError(f"bench security: {who} heard of no subscriber of {key}")
+        _until_routed(sessions[who], key, listener)
         for _ in range(attempts):
             sessions[who].publish(key, MARK + label.encode())
     deadline = time.monotonic() + MATCH_S  # the queryable's declaration reaches the router
