@@ -593,6 +593,16 @@ def _snapshot_text(room: str = "demo", age_s: float = 1.0, **robot) -> dict:
             "written_ns": now - round(age_s * 1e9), "robots": {"alpha": entry}}  # fmt: skip
 
 
+def test_a_snapshot_written_without_velocities_is_read_with_none(
+    synthetic_room, tmp_path: Path
+) -> None:
+    path = tmp_path / "old.json"
+    path.write_text(json.dumps(_snapshot_text()), encoding="utf-8")
+    alpha = read_snapshot(path, synthetic_room, 10**18)["alpha"]
+    assert alpha.velocity_m_s == (0.0, 0.0, 0.0) and alpha.position_m == (1.0, 2.0, 0.3)
+    assert alpha.predicted_m(alpha.timestamp_ns + 10**9) == alpha.position_m
+
+
 @pytest.mark.parametrize(
     ("data", "says"),
     [
@@ -605,6 +615,7 @@ def _snapshot_text(room: str = "demo", age_s: float = 1.0, **robot) -> dict:
         ),
         ({**_snapshot_text(), "robots": {"zulu": {}}}, "robots.zulu: no such robot"),
         (_snapshot_text(position_m=[1.0, "x", 0.0]), "position_m: must be 3 finite numbers"),
+        (_snapshot_text(velocity_m_s=[0.1, 0.2]), "velocity_m_s: must be 3 finite numbers"),
         (_snapshot_text(timestamp_ns=10**19), "timestamp_ns"),
         ("not json at all", "not JSON"),
     ],
