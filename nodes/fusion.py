@@ -8,7 +8,8 @@ positions). Every position the step gives is published at once on
 per key by the transport); a queryable on ``space/<room>/robots/*/position`` answers the latest
 position of every live robot or track, and ``space/<room>/fusion/status``
 (``space.fusion_status/1``) reports rates, live tracks, dropped messages by reason, each
-camera's last capture time and the cameras gone silent, once per ``status_period_s``.
+camera's last capture time and the cameras gone silent, once per ``status_period_s`` and at
+once when a camera has been silent for ``camera_timeout_s``.
 
 Bad input never ends the node: a message larger than ``MAX_OBSERVATION_BYTES`` (``too_large``,
 dropped unread: an observation of a hundred spots is some 30 kB), one that does not decode (its
@@ -94,6 +95,7 @@ log = logging.getLogger("space.fusion")
 MAX_OBSERVATION_BYTES = 256 * 1024
 QUEUE_SIZE = 32  # observations: at ~1 ms each, a position waits at most some 30 ms more
 MAX_QUEUE_WAIT_S = 0.1
+MISSING_MARGIN_S = 0.005  # a status this long after a camera's timeout expires names it
 
 
 @dataclass
@@ -340,11 +342,7 @@ class FusionNode:
             offsets = self.clock_offsets.offsets_s(now_ns)
             ratios = self.step.range_check.ratios()
             samples = self.step.range_check.samples()
-        missing = tuple(
-            cam.id
-            for cam in self.room.cameras
-            if now_ns - heard.get(cam.id, self._started_ns) > timeout_ns
-        )
+        missing = self._missing(heard, now_ns, timeout_ns)
         return FusionStatus(
             room=self.room.room,
             timestamp_ns=max(now_ns, 0),
@@ -359,6 +357,33 @@ class FusionNode:
             range_ratios={c: round(r, 5) for c, r in ratios.items()},
             range_samples=samples,
         )
+
+    def _missing(self, heard: Mapping[str, int], now_ns: int, timeout_ns: int) -> tuple[str, ...]:
+        return tuple(
+            cam.id
+            for cam in self.room.cameras
+            if now_ns - heard.get(cam.id, self._started_ns) > timeout_ns
+        )
+
+    def missing_cameras(self) -> tuple[str, ...]:
+        """The cameras not heard for more than ``camera_timeout_s`` (as the status says)."""
+        with self._lock:
+            heard = dict(self._last_heard_ns)
+        timeout_ns = round(self.params.camera_timeout_s * 1e9)
+        return self._missing(heard, self.clock.now_ns(), timeout_ns)
+
+    def next_missing_ns(self) -> int | None:
+        """When (the node's clock, ns) the next camera still heard will have been silent for
+        ``camera_timeout_s``; None when every camera is missing already."""
+        timeout_ns = round(self.params.camera_timeout_s * 1e9)
+        now_ns = self.clock.now_ns()
+        with self._lock:
+            expiries = [
+                self._last_heard_ns.get(cam.id, self._started_ns) + timeout_ns
+                for cam in self.room.cameras
+            ]
+        pending = [t for t in expiries if t >= now_ns]
+        return min(pending) if pending else None
 
     def save_snapshot(self) -> None:
         """Write the identity snapshot (if the node has a file for it)."""
@@ -416,16 +441,32 @@ def main(
     try:
         if on_ready is not None:
             on_ready(node)
-        node.publish_status()
-        while not stop.wait(period_s):
-            node.publish_status()
-            node.save_snapshot()
-            trimmer.maybe_trim()
+        missing = node.publish_status().missing_cameras
+        next_status_s = time.monotonic() + period_s
+        while not stop.wait(_status_wait_s(node, next_status_s)):
+            if time.monotonic() >= next_status_s:
+                next_status_s = max(next_status_s + period_s, time.monotonic() + 0.5 * period_s)
+                missing = node.publish_status().missing_cameras
+                node.save_snapshot()
+                trimmer.maybe_trim()
+            elif node.missing_cameras() != missing:
+                missing = node.publish_status().missing_cameras
     finally:
         node.stop()
         node.publish_status()
         node.save_snapshot()
     return node.stats
+
+
+def _status_wait_s(node: FusionNode, next_status_s: float) -> float:
+    """Seconds until the next periodic status, or until a camera goes silent for its
+    ``camera_timeout_s`` if sooner (a camera that went silent is in a status at once, not up
+    to a status period later)."""
+    wait_s = next_status_s - time.monotonic()
+    expiry_ns = node.next_missing_ns()
+    if expiry_ns is not None:
+        wait_s = min(wait_s, (expiry_ns - node.clock.now_ns()) / 1e9 + MISSING_MARGIN_S)
+    return max(wait_s, 0.0)
 
 
 # ----------------------------------------------------------------------------- command line

@@ -288,6 +288,45 @@ def test_main_publishes_status_until_stopped_and_stops_within_a_second(synthetic
     assert len(statuses) == count
 
 
+def test_main_names_a_silent_camera_at_its_timeout_not_at_the_next_status(synthetic) -> None:
+    room = synthetic["room"]
+    bus = LocalBus()
+    statuses: list[tuple[float, FusionStatus]] = []
+    bus.subscribe(
+        fusion_status_key("demo"), lambda k, p: statuses.append((time.monotonic(), decode(p)))
+    )
+    stop, ready = threading.Event(), threading.Event()
+    clock = SimulatedClock(START_NS)
+    thread = threading.Thread(
+        target=main,
+        args=(room,),
+        kwargs=dict(transport=bus, cameras=synthetic["cameras"], stop_event=stop, clock=clock,
+                    status_period_s=600.0, on_ready=lambda node: ready.set(), queue_size=0),
+    )  # fmt: skip
+    thread.start()
+    try:
+        assert ready.wait(5)
+        traffic = synthetic["traffic"]
+        half = len(traffic) // 2
+        for key, obs, _ in traffic:
+            if obs.camera == "cam2" and obs.timestamp_ns > traffic[half][1].timestamp_ns:
+                continue
+            clock.sleep_until(obs.timestamp_ns)
+            bus.publish(key, encode(obs))
+        last_cam2_ns = max(o.timestamp_ns for _, o, _ in traffic[:half] if o.camera == "cam2")
+        assert clock.now_ns() > last_cam2_ns + round(room.fusion.camera_timeout_s * 1e9)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not any(s.missing_cameras for _, s in statuses):
+            time.sleep(0.02)
+    finally:
+        stopped = time.monotonic()
+        stop.set()
+        thread.join(5)
+    named = [s for t, s in statuses if s.missing_cameras and t < stopped]
+    assert named and named[0].missing_cameras == ("cam2",)  # long before a 600 s period
+    assert statuses[0][1].missing_cameras == ()
+
+
 # ----------------------------------------------------------------------------- end to end
 
 
