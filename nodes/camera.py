@@ -311,6 +311,7 @@ class _Node:
                 if not self.opened:
                     try:
                         self.source.open()
+                        self.source.prepare(self.step.exposures_s)
                     except Exception as exc:
                         self.failed(exc, "retrying")
                         continue

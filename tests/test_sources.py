@@ -86,6 +86,19 @@ def test_sim_frames_follow_the_simulated_clock_and_the_robots(room):
             assert peak < background + 15
 
 
+def test_a_prepared_sim_source_has_every_exposure_s_background_before_its_first_frame(room):
+    source = SimFrameSource(room, "cam0", clock=SimulatedClock(10**9))
+    with pytest.raises(SourceError, match="prepare before open"):
+        source.prepare(BRACKET_S)
+    with source:
+        source.prepare(BRACKET_S)
+        tiles = dict(source._sim._tiles)
+        assert len(tiles) == len(BRACKET_S)
+        captures = source.capture_bracket(BRACKET_S)
+        assert source._sim._tiles.keys() == tiles.keys()  # no frame rendered a tile of its own
+    assert [c.exposure_s for c in captures] == pytest.approx(BRACKET_S)
+
+
 def test_sim_identity_codes_switch_ireds_between_brackets(room):
     """On/off codes: over one code length of brackets every robot is seen off at least once
     and on mostly."""

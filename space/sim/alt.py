@@ -147,6 +147,15 @@ class AltSimCamera:
     def frame_time_s(self, exposure_s: float) -> float:
         return self.applied_exposure_s(exposure_s) + self.profile.frame_overhead_s
 
+    def prepare(self, exposures_s: Sequence[float], *, ambient_scale: float = 1.0) -> None:
+        """Render the fast path's background tile of each exposure now, so that the first
+        frames at them come at the camera's frame rate."""
+        p = self.profile
+        scale = check_ambient(ambient_scale)
+        for exposure in exposures_s:
+            integration = max(self.applied_exposure_s(exposure) + p.exposure_lag_s, 0.0)
+            self._tile(integration * (p.dark_e_per_s + scale * p.ambient_e_per_s))
+
     # --- physics ---------------------------------------------------------------------------
 
     def _junction_c(self, emitter: Emitter, time_s: float) -> float:

@@ -127,6 +127,14 @@ class SimCamera:
         """Time from one frame's start to the next's at this exposure (s)."""
         return self.applied_exposure_s(exposure_s) + self.profile.sensor.readout_s
 
+    def prepare(self, exposures_s: Sequence[float], *, ambient_scale: float = 1.0) -> None:
+        """Render the fast path's background tile of each exposure now (some 0.2 s each, once),
+        so that the first frames at them come at the camera's frame rate."""
+        scale = check_ambient(ambient_scale)
+        for exposure in exposures_s:
+            applied = self.applied_exposure_s(exposure)
+            self._tile(max(applied + self.profile.sensor.exposure_offset_s, 0.0), scale)
+
     # --- capture ---------------------------------------------------------------------------
     def capture_bracket(
         self,

@@ -68,6 +68,11 @@ class FrameSource(ABC):
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+    def prepare(self, exposures_s: Sequence[float]) -> None:
+        """Get ready to deliver frames at these exposures (s) at the camera's rate, once open
+        (a simulated camera renders its background tiles); a camera needs nothing by default."""
+        return None
+
     @abstractmethod
     def describe(self) -> str:
         """One line saying what the source is (for status messages and errors)."""

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import threading
 import zlib
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -127,6 +128,12 @@ class SimFrameSource(FrameSource):
             )
         self._sim = sim
         self._open = True
+
+    def prepare(self, exposures_s: Sequence[float]) -> None:
+        if self._sim is None or not self._open:
+            raise SourceError(f"{self.describe()}: prepare before open")
+        if not self.full_frame:
+            self._sim.prepare(exposures_s, ambient_scale=self.ambient_scale)
 
     def close(self) -> None:
         # The simulated camera is kept: opened again, it is the same unit, its noise goes on.
