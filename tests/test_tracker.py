@@ -145,6 +145,30 @@ def test_crossing_robots_keep_their_tracks():
     assert {r[1] for r in near_crossing} >= {"r1", "r2"}
 
 
+def _crossing_errors_m(config: TrackerConfig) -> float:
+    """The largest error of two robots passing 5 cm apart, seen at 100 frames a second by
+    every camera, whose spots blend within 8 px and are pulled together within 15 px."""
+    trajectories = {
+        "r1": line((1.5, 2.525, 0.3), (4.5, 2.525, 0.3), 6.0, depart_s=2.0),
+        "r2": line((4.5, 2.475, 0.3), (1.5, 2.475, 0.3), 6.0, depart_s=2.0),
+    }
+    stream = brackets(
+        CAMERAS, trajectories, duration_s=8.0, rng=np.random.default_rng(7),
+        noise=NoiseModel(sigma_px=0.03), rate_hz=100.0, blend_px=8.0, crowd_px=15.0,
+        crowd_pull_px=2.0,
+    )  # fmt: skip
+    rows = run(Tracker(CAMERAS, config), stream, trajectories)
+    assert {r[1] for r in rows} == {"r1", "r2"}
+    return max(r[2] for r in rows)
+
+
+def test_crowded_and_blended_spots_do_not_drag_crossing_tracks_together():
+    # Spots 11-15 px apart are two spots, but their centroids are pulled toward each other;
+    # taken at frame rate with their small σ they would bend both tracks by centimetres.
+    assert _crossing_errors_m(TrackerConfig()) < 0.0025
+    assert _crossing_errors_m(TrackerConfig(separated_px=11.0)) > 0.0035
+
+
 def test_a_dead_stop_keeps_its_track():
     """Full speed to standstill between two brackets: the manoeuvre gate keeps the track."""
     trajectories = {"r1": line((1.5, 2.0, 0.3), (4.5, 2.5, 0.3), 4.0, depart_s=1.0, smooth=False)}

@@ -194,6 +194,8 @@ def brackets(
     start_s: float = 1000.0,
     merge_px: float = 4.0,
     blend_px: float = 0.0,
+    crowd_px: float = 0.0,
+    crowd_pull_px: float = 0.0,
 ) -> list[Bracket]:
     """Every camera's brackets over ``duration_s``, in capture-time order.
 
@@ -203,7 +205,10 @@ def brackets(
     it on or off at random (the frames straddle the switch). Spots of two robots closer than
     ``merge_px`` in a camera are both dropped (they would blend into one blob); those closer
     than ``blend_px`` (if larger) are reported as one spot midway, as a blob of two IREDs
-    measures. ``cycle_s``: the codes' slot length, by default the room's
+    measures; those closer than ``crowd_px`` (if larger) are flagged ``crowded`` and each is
+    pulled toward the other by ``crowd_pull_px`` × (1 − gap / ``crowd_px``), as a centroid
+    window cut at the midline still takes some of the neighbour's light. ``cycle_s``: the
+    codes' slot length, by default the room's
     (``identity_cycle_ns``), which the identity decoder also takes by default.
     """
     out = []
@@ -224,14 +229,21 @@ def brackets(
                     on &= rng.random(len(names)) < 0.5
             keep = visible & on & (rng.random(len(names)) >= noise.miss_probability)
             pixels = pixels.copy()
+            crowded = np.zeros(len(names), dtype=bool)
             for i, j in np.argwhere(np.triu(np.ones((len(names),) * 2, dtype=bool), 1)):
                 if visible[i] and visible[j]:
-                    gap = np.linalg.norm(pixels[i] - pixels[j])
+                    offset = pixels[j] - pixels[i]
+                    gap = np.linalg.norm(offset)
                     if gap < merge_px:
                         keep[i] = keep[j] = False
                     elif gap < blend_px and keep[i] and keep[j]:
                         pixels[i] = 0.5 * (pixels[i] + pixels[j])
                         keep[j] = False
+                    elif gap < crowd_px and keep[i] and keep[j]:
+                        pull = crowd_pull_px * (1.0 - gap / crowd_px) * offset / gap
+                        pixels[i] += pull
+                        pixels[j] -= pull
+                        crowded[i] = crowded[j] = True
             order = rng.permutation(np.nonzero(keep)[0])
             spots = tuple(
                 Spot(
@@ -239,6 +251,7 @@ def brackets(
                     noise.sigma_px,
                     float(ranges[i]),
                     noise.range_sigma_fraction * float(ranges[i]),
+                    ("crowded",) if crowded[i] else (),
                 )
                 for i in order
             )

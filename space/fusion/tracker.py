@@ -121,8 +121,10 @@ class TrackerConfig:
     half-angle).
     ``resolve_px``: IREDs predicted closer than this in one camera's image are unresolved
     there, unless the bracket holds two spots near them at least ``separated_px`` apart: the
-    camera then measured them apart (centroid windows that share no light; a crowded spot's
-    range is still ignored).
+    camera then measured them apart (a crowded spot's range is still ignored). Closer than
+    15 px the two centroid windows still share light: in the rendered room such centroids
+    are pulled up to 1.8 px toward each other at 11-15 px, up to 5 px at 8-11 px, against
+    0.03 px apart, so ``separated_px`` is ``resolve_px``.
     ``robust_loss``/``robust_loss_scale``: robust weighting of an update (one of
     :data:`LOSSES`): a spot whose innovation's Mahalanobis distance exceeds
     ``robust_loss_scale`` (σ) has its measurement variance inflated by the inverse of the
@@ -152,7 +154,7 @@ class TrackerConfig:
     emitter_axis: tuple[float, float, float] = (0.0, 0.0, 1.0)
     emitter_pattern: Callable[[np.ndarray], np.ndarray] | None = None
     resolve_px: float = 15.0
-    separated_px: float = 11.0
+    separated_px: float = 15.0
     robust_loss: str = FusionParams.robust_loss
     robust_loss_scale: float = FusionParams.robust_loss_scale
     height_prior_sigma_m: float = FusionParams.height_prior_sigma_m
@@ -636,6 +638,9 @@ class Tracker:
             for t, k in zip(picked, spots, strict=True)
         ]
         along = self._lone_bearings(bracket, picked, ranged)
+        blended = [bracket.unresolved[t] for t in picked]
+        if any(blended):
+            S_inv = self._without_blends_known_better(S, picked_local, blended, S_inv)
         self._correct(
             index,
             HP,
@@ -643,7 +648,7 @@ class Tracker:
             nu,
             bracket.camera.model.id,
             bracket.timestamp_ns,
-            [bracket.unresolved[t] for t in picked],
+            blended,
         )
         if along:
             self._keep_along_rays(bracket, *along)
@@ -652,6 +657,26 @@ class Tracker:
             bracket.taken[t] = cols[k]
         bracket.left -= len(spots)
         return picked
+
+    def _without_blends_known_better(
+        self, S: np.ndarray, picked_local: list[int], blended: list[bool], S_inv: np.ndarray
+    ) -> np.ndarray:
+        """``S_inv`` with the updates from a blended spot left out (zero gain) for tracks whose
+        predicted pixel is already known to within the blend's loose σ (``resolve_px``/2): a
+        blend's centroid lies somewhere between the IREDs that make it, so at frame rate its
+        updates would pull both tracks toward their midpoint; the track then coasts, still
+        seen, until the cameras part them or its own uncertainty outgrows the blend's."""
+        loose = (0.5 * self.config.resolve_px) ** 2
+        skip = [
+            k
+            for k, (t, b) in enumerate(zip(picked_local, blended, strict=True))
+            if b and max(S[t, 0, 0], S[t, 1, 1]) < loose
+        ]
+        if not skip:
+            return S_inv
+        S_inv = S_inv.copy()
+        S_inv[skip] = 0.0
+        return S_inv
 
     def _associate_arrays(self, bracket, rows, S, cols, with_range):
         """:meth:`_associate` on the bracket's spots ``cols`` and tracks ``rows`` (lists);
