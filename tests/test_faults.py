@@ -352,10 +352,12 @@ def test_overload_a_clock_offset_and_a_full_disk_over_real_processes(tmp_path: P
     assert over.survived and offset.survived
     assert over.details["latency_ms_overload"]["n"] > 0
     assert over.details["max_queued"] <= QUEUE_SIZE
+    assert "repeated_frame" not in over.details["fusion_dropped"]  # distinct observations
     assert offset.details["estimated_offset_s"] == pytest.approx(0.5, abs=0.05)
     assert offset.details["fusion_dropped"].get("clock_offset", 0) > 0
     assert offset.recover_s is not None
-    assert all("exit status 0" in line for line in over.details["last_lines"].values())
+    last = over.details["last_lines"]
+    assert all("exit status 0" in line for line in last.values()), last
     if "skipped" not in disk.details:  # needs root and mount
         assert disk.survived and disk.details["file_valid"]
         assert disk.details["lines_saying_so"] == 1 and disk.details["lines_writing_again"] == 1

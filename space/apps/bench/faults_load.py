@@ -8,8 +8,10 @@ of identity code periods, as ``space replay --publish`` does. No renderer compet
 fusion node for the machine, so the figures are the fusion node's own.
 
 - ``overload``: ``baseline_s`` at the room's rate, then ``overload_s`` at ``factor`` times it
-  (each observation published ``factor`` times: every copy is a valid observation the node
-  must check and fuse), then ``after_s`` at the room's rate again. Figures: the positions'
+  (the cameras' traffic is made at ``factor`` times the room's rate, of which the room's rate
+  publishes every ``factor``-th frame and the overload every one: each a distinct, valid
+  observation the node must check and fuse, as ``factor`` times the cameras or their frame
+  rate would give), then ``after_s`` at the room's rate again. Figures: the positions'
   latency (wall clock on arrival here minus their capture time) at the room's rate and under
   overload, what the node dropped as ``overload`` (from its status), its longest input queue
   seen in the status, and its resident memory at the start and end of the overload.
@@ -70,7 +72,7 @@ class LoadOptions:
 class SyntheticRoom:
     """The router and fusion node of the synthetic room, and its traffic (see the notes)."""
 
-    def __init__(self, workdir: Path, duration_s: float) -> None:
+    def __init__(self, workdir: Path, duration_s: float, factor: int = 1) -> None:
         from space.apps.bench.recorder import synthetic_traffic, write_synthetic_room
         from space.apps.replay import code_period_ns
         from space.fusion.step import camera_models
@@ -80,8 +82,10 @@ class SyntheticRoom:
         self.fr = FaultRoom(room, workdir, cameras=room.camera_ids)
         self.room: RoomConfig = self.fr.room
         traffic = synthetic_traffic(room, camera_models(room), duration_s=duration_s,
-                                    rate_hz=ROOM_RATE_HZ, start_s=SYNTHETIC_START_S)  # fmt: skip
+                                    rate_hz=ROOM_RATE_HZ * factor,
+                                    start_s=SYNTHETIC_START_S)  # fmt: skip
         self.traffic = [(key, obs) for key, obs, _ in traffic]
+        self.factor = factor
         self.period_ns = code_period_ns(self.room)
         self.shift_ns = 0
         self._next = 0
@@ -102,12 +106,13 @@ class SyntheticRoom:
             self.shift_ns += self.period_ns
 
     def publish_for(
-        self, duration_s: float, *, copies: int = 1, offset_ns: dict[str, int] | None = None
+        self, duration_s: float, *, dense: bool = False, offset_ns: dict[str, int] | None = None
     ) -> float:
         """Publish the traffic at its capture times' pace for ``duration_s`` of capture time,
-        each observation ``copies`` times, a camera's stamps moved by ``offset_ns[camera]``;
-        returns the monotonic time at the end. An observation whose capture time is already
-        more than ``LAG_S`` past is skipped (counted in ``skipped``), never sent in a burst."""
+        at the room's rate (every ``factor``-th observation of a camera) or, ``dense``, all of
+        it, a camera's stamps moved by ``offset_ns[camera]``; returns the monotonic time at the
+        end. An observation whose capture time is already more than ``LAG_S`` past is skipped
+        (counted in ``skipped``), never sent in a burst."""
         assert self.fr.transport is not None
         offset_ns = offset_ns or {}
         end_ns = None
@@ -119,6 +124,8 @@ class SyntheticRoom:
             if capture_ns >= end_ns:
                 break
             self._next += 1
+            if not dense and obs.sequence % self.factor:
+                continue
             wait_s = (capture_ns - time.time_ns()) / 1e9
             if wait_s < -LAG_S:
                 self.skipped += 1
@@ -126,10 +133,8 @@ class SyntheticRoom:
             if wait_s > 0:
                 time.sleep(wait_s)
             stamped = capture_ns + offset_ns.get(obs.camera, 0)
-            payload = encode(dataclasses.replace(obs, timestamp_ns=stamped))
-            for _ in range(copies):
-                self.fr.transport.publish(key, payload)
-            self.published += copies
+            self.fr.transport.publish(key, encode(dataclasses.replace(obs, timestamp_ns=stamped)))
+            self.published += 1
         if end_ns is None:
             raise FaultBenchError("the synthetic traffic ran out")
         return time.monotonic()
@@ -202,7 +207,7 @@ def overload(sr: SyntheticRoom, opts: LoadOptions) -> ScenarioResult:
     dropped_before = sr.last_dropped()
     rss_before = rss_mb(pid)
     sent_before = sr.published
-    back = sr.publish_for(opts.overload_s, copies=opts.factor)
+    back = sr.publish_for(opts.overload_s, dense=True)
     rss_after = rss_mb(pid)
     sent = sr.published - sent_before
     # the first position after the overload whose wait is back within the room's figures
@@ -429,8 +434,10 @@ def run_load(
     for name in names:
         duration_s += opts.baseline_s + opts.after_s
         duration_s += opts.overload_s if name == "overload" else opts.fault_s
-    progress(f"synthetic traffic: {duration_s:.0f} s of four cameras at {ROOM_RATE_HZ:g} Hz")
-    sr = SyntheticRoom(workdir, duration_s)
+    factor = opts.factor if "overload" in names else 1
+    progress(f"synthetic traffic: {duration_s:.0f} s of four cameras at {ROOM_RATE_HZ:g} Hz"
+             + (f" and {factor} times that" if factor > 1 else ""))  # fmt: skip
+    sr = SyntheticRoom(workdir, duration_s, factor)
     results = []
     try:
         sr.start()
