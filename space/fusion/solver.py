@@ -29,7 +29,13 @@ from scipy.stats import chi2
 
 from space.fusion.dlt import triangulate_dlt, triangulate_normalised
 from space.fusion.errors import FusionError
-from space.fusion.range_model import distance_from_range, predict_range
+from space.fusion.range_model import (
+    _MIN_COS,
+    _pattern_of_cos,
+    default_pattern,
+    distance_from_range,
+    predict_range,
+)
 from space.geometry import CameraModel, project_cam_points
 
 __all__ = [
@@ -543,93 +549,226 @@ class _Batch:
         single = np.any(self.use_range[rows] & mask, axis=1) | self.has_height[rows]
         return (distinct >= 2) | ((distinct == 1) & single)
 
-    def per_slot(self, points: np.ndarray, rows: np.ndarray, jacobian: bool):
-        """Normalised residuals at ``points`` (n, 3) of the points ``rows`` (n,) through every
-        slot: pixel (n, M, 2), range (n, M) and, if asked, gradients (n, M, 2, 3), (n, M, 3)."""
-        n, m = rows.size, len(self.cams)
-        cam = (self.R @ (points[:, None, :] - self.centre[None])[:, :, :, None])[:, :, :, 0]
-        f = np.broadcast_to(self.f, (n, m, 4)).reshape(-1, 4)
-        dist = np.broadcast_to(self.dist, (n, m, 5)).reshape(-1, 5)
-        pixels, jac = project_cam_points(
-            cam.reshape(-1, 3), f[:, 0], f[:, 1], f[:, 2], f[:, 3], dist, jacobian=jacobian
+    def chi2(self, points: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel χ² (n, M) (inf where no observation) and range χ² (n, M) (0 where none)."""
+        seen = _Gathered(self, rows, self.present[rows])
+        res_px, res_range, _, _ = seen.residuals(points, jacobian=False)
+        pixel = seen.scatter(np.sum(res_px**2, axis=0), np.inf)
+        ranged = np.take_along_axis(self.has_range[rows], seen.slots, axis=1)
+        return pixel, seen.scatter(np.where(ranged, res_range**2, 0.0), 0.0)
+
+    def table(self, points: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """Normalised residuals [u, v, range] (n, M, 3), NaN where a slot has no observation
+        or no range."""
+        seen = _Gathered(self, rows, self.present[rows])
+        res_px, res_range, _, _ = seen.residuals(points, jacobian=False)
+        ranged = np.take_along_axis(self.has_range[rows], seen.slots, axis=1)
+        values = np.stack([*res_px, np.where(ranged, res_range, np.nan)], axis=2)
+        return seen.scatter(values, np.nan)
+
+
+def _range_planes(delta: np.ndarray, axis: np.ndarray, pattern, jacobian: bool):
+    """``predict_range`` with each coordinate a plane: ``delta`` (3, ...) IRED − camera
+    centre in m, ``axis`` (3,) the IRED's unit axis. Returns the range (...) and, if asked,
+    its gradient in the IRED's position (3, ...) (else None)."""
+    pattern = default_pattern() if pattern is None else pattern
+    distance = np.maximum(np.sqrt(delta[0] ** 2 + delta[1] ** 2 + delta[2] ** 2), 1e-9)
+    unit = -delta / distance  # towards the camera
+    cos_raw = unit[0] * axis[0] + unit[1] * axis[1] + unit[2] * axis[2]
+    clamped = cos_raw < _MIN_COS
+    cos_theta = np.where(clamped, _MIN_COS, cos_raw)
+    intensity, slope = _pattern_of_cos(pattern, cos_theta)
+    intensity = np.maximum(intensity, 1e-12)
+    scale = 1.0 / np.sqrt(intensity)
+    range_m = distance * scale
+    if not jacobian:
+        return range_m, None
+    # d(cos θ)/d(C − X) = (axis − cos θ · unit) / d; zero where clamped.
+    factor = np.where(clamped, 0.0, 0.5 * range_m * slope / intensity / distance)
+    gradient = np.empty(delta.shape)
+    for i in range(3):
+        gradient[i] = factor * (axis[i] - cos_theta * unit[i]) - unit[i] * scale
+    return range_m, gradient
+
+
+class _Gathered:
+    """The observations of n points in the slots of ``mask`` (n, M), packed to the left into
+    (n, K) columns (K the most any of them has; ``valid`` (n, K) False in the padding), each
+    quantity a contiguous (n, K) plane of ``data`` (C, n, K), so that the work grows with the
+    observations there are, not with every slot of the room, and runs on whole planes."""
+
+    # Planes of ``data``: R_cam_from_world row by row, the camera centre, fx fy cx cy, the
+    # distortion, the pixel, σ_px, the range and its σ, and the masks as 0/1.
+    _R, _CENTRE, _F, _DIST, _PIXEL, _SIGMA, _RANGE, _SIGMA_RANGE, _VALID, _RANGED = (
+        slice(0, 9), slice(9, 12), slice(12, 16), slice(16, 21), slice(21, 23), 23, 24, 25, 26,
+        27,
+    )  # fmt: skip
+
+    def __init__(self, batch: _Batch, rows: np.ndarray, mask: np.ndarray) -> None:
+        self.batch = batch
+        width = max(int(mask.sum(axis=1).max(initial=0)), 1)
+        self.rows = rows
+        self.slots = np.argsort(~mask, axis=1, kind="stable")[:, :width]  # (n, K)
+        self.valid = np.take_along_axis(mask, self.slots, axis=1)
+        at = (rows[:, None], self.slots)
+        per_slot = np.concatenate(
+            [batch.R.reshape(-1, 9), batch.centre, batch.f, batch.dist], axis=1
+        ).T  # (21, M)
+        self.data = np.concatenate(
+            [
+                per_slot[:, self.slots],
+                np.moveaxis(batch.pixel[at], -1, 0),
+                np.stack(
+                    [
+                        batch.sigma[at],
+                        batch.range[at],
+                        batch.sigma_range[at],
+                        self.valid,
+                        batch.use_range[at] & self.valid,
+                    ]
+                ),
+            ]
         )
-        sigma = self.sigma[rows]
-        res_px = (pixels.reshape(n, m, 2) - self.pixel[rows]) / sigma[:, :, None]
-        flat_points = np.broadcast_to(points[:, None, :], (n, m, 3)).reshape(-1, 3)
-        flat_centres = np.broadcast_to(self.centre, (n, m, 3)).reshape(-1, 3)
-        predicted, d_range = predict_range(flat_points, flat_centres, self.axis, self.pattern)
-        res_range = (predicted.reshape(n, m) - self.range[rows]) / self.sigma_range[rows]
+        self.has_height = batch.has_height[rows]
+        self.height = batch.height[rows]
+
+    def take(self, which: np.ndarray) -> _Gathered:
+        """The points ``which`` (indices into these n) alone."""
+        part = object.__new__(_Gathered)
+        part.batch = self.batch
+        for name in ("rows", "slots", "valid", "has_height", "height"):
+            setattr(part, name, getattr(self, name)[which])
+        part.data = np.take(self.data, which, axis=1)
+        return part
+
+    def scatter(self, values: np.ndarray, fill: float) -> np.ndarray:
+        """(n, K, ...) values back into their slots: (n, M, ...), ``fill`` elsewhere."""
+        n = self.rows.size
+        out = np.full((n, len(self.batch.cams), *values.shape[2:]), fill)
+        point = np.broadcast_to(np.arange(n)[:, None], self.slots.shape)
+        out[point[self.valid], self.slots[self.valid]] = values[self.valid]
+        return out
+
+    def residuals(self, points: np.ndarray, jacobian: bool):
+        """Normalised residuals at ``points`` (n, 3): pixel (2, n, K), range (n, K) and, if
+        asked, their gradients (2, 3, n, K) and (3, n, K), each component a plane."""
+        data = self.data
+        n, width = self.valid.shape
+        R = data[self._R]  # (9, n, K): R_cam_from_world row by row
+        centre = data[self._CENTRE]
+        delta = points.T[:, :, None] - centre
+        cam = np.empty((3, n, width))
+        for i in range(3):
+            cam[i] = R[3 * i] * delta[0] + R[3 * i + 1] * delta[1] + R[3 * i + 2] * delta[2]
+        f = data[self._F].reshape(4, -1)
+        pixels, jac = project_cam_points(
+            cam.reshape(3, -1).T, f[0], f[1], f[2], f[3], data[self._DIST].reshape(5, -1).T,
+            jacobian=jacobian,
+        )  # fmt: skip
+        sigma = data[self._SIGMA]
+        res_px = (pixels.T.reshape(2, n, width) - data[self._PIXEL]) / sigma
+        predicted, d_range = _range_planes(delta, self.batch.axis, self.batch.pattern, jacobian)
+        sigma_range = data[self._SIGMA_RANGE]
+        res_range = (predicted - data[self._RANGE]) / sigma_range
         if not jacobian:
             return res_px, res_range, None, None
-        jac_px = jac.reshape(n, m, 2, 3) @ self.R
-        jac_px = jac_px / sigma[:, :, None, None]
-        jac_range = d_range.reshape(n, m, 3) / self.sigma_range[rows][:, :, None]
+        jac_cam = np.ascontiguousarray(jac.reshape(-1, 6).T).reshape(6, n, width)
+        jac_px = np.empty((2, 3, n, width))
+        for a in range(2):
+            row = jac_cam[3 * a : 3 * a + 3] / sigma
+            for j in range(3):  # d(pixel)/d(world) = d(pixel)/d(cam) · R_cam_from_world
+                jac_px[a, j] = row[0] * R[j] + row[1] * R[3 + j] + row[2] * R[6 + j]
+        jac_range = d_range / sigma_range
         return res_px, res_range, jac_px, jac_range
 
-    def stacked(self, points, rows, inliers):
-        """Every point's residuals (n, K) and Jacobian (n, K, 3), K = 3M + 1, zero where a
-        residual is not used (outside ``inliers`` (n, M), an unused range, no height prior)."""
-        res_px, res_range, jac_px, jac_range = self.per_slot(points, rows, jacobian=True)
-        ranged = self.use_range[rows] & inliers
-        n = rows.size
+    def stacked(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Every point's residuals (n, 3K + 1) and their gradients (3, n, 3K + 1), zero where
+        a residual is not used (padding, an unused range, no height prior)."""
+        res_px, res_range, jac_px, jac_range = self.residuals(points, jacobian=True)
+        valid, ranged = self.data[self._VALID], self.data[self._RANGED]
+        sigma_height = self.batch.sigma_height
+        height = self.has_height / sigma_height
         res = np.concatenate(
             [
-                (res_px * inliers[:, :, None]).reshape(n, -1),
-                np.where(ranged, res_range, 0.0),
-                np.where(
-                    self.has_height[rows],
-                    (points[:, 2] - self.height[rows]) / self.sigma_height,
-                    0.0,
-                )[:, None],
+                res_px[0] * valid,
+                res_px[1] * valid,
+                res_range * ranged,
+                ((points[:, 2] - self.height) * height)[:, None],
             ],
             axis=1,
         )
-        height_jac = np.zeros((n, 1, 3))
-        height_jac[:, 0, 2] = np.where(self.has_height[rows], 1.0 / self.sigma_height, 0.0)
+        height_jac = np.zeros((3, points.shape[0], 1))
+        height_jac[2, :, 0] = height
         jac = np.concatenate(
-            [
-                (jac_px * inliers[:, :, None, None]).reshape(n, -1, 3),
-                jac_range * ranged[:, :, None],
-                height_jac,
-            ],
-            axis=1,
+            [jac_px[0] * valid, jac_px[1] * valid, jac_range * ranged, height_jac], axis=2
         )
         return res, jac
 
-    def chi2(self, points: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Pixel χ² (n, M) (inf where no observation) and range χ² (n, M) (0 where none)."""
-        res_px, res_range, _, _ = self.per_slot(points, rows, jacobian=False)
-        pixel = np.where(self.present[rows], np.sum(res_px**2, axis=2), np.inf)
-        return pixel, np.where(self.has_range[rows], res_range**2, 0.0)
+
+_CHUNK_POINTS = 100000
 
 
 def _fit(batch, points, rows, inliers, loss, scale, *, tolerance=1e-12, max_iterations=100):
     """Robust least squares of each point ``rows`` from ``points`` (n, 3) on its ``inliers``
     (n, M): damped Gauss-Newton on the robust cost with scipy's loss scaling (the same
-    stationary point ``least_squares`` finds). Returns the points, the scaled Jacobians
-    (n, K, 3), the costs (n,) and whether each converged (n,)."""
+    stationary point ``least_squares`` finds). Returns the points, the information JᵀJ of
+    the loss-scaled Jacobians (n, 3, 3), the costs (n,) and whether each converged (n,).
 
-    def evaluate(x, which):
-        res, jac = batch.stacked(x, rows[which], inliers[which])
+    The points go through in chunks of ``_CHUNK_POINTS``: each point's fit is its own, and a
+    chunk's arrays stay in the processor's cache where all n points' would not."""
+    parts = [
+        _fit_chunk(batch, points[k : k + _CHUNK_POINTS], rows[k : k + _CHUNK_POINTS],
+                   inliers[k : k + _CHUNK_POINTS], loss, scale, tolerance, max_iterations)
+        for k in range(0, rows.size, _CHUNK_POINTS)
+    ]  # fmt: skip
+    if not parts:
+        return points.copy(), np.zeros((0, 3, 3)), np.zeros(0), np.zeros(0, dtype=bool)
+    return tuple(np.concatenate(values) for values in zip(*parts, strict=True))
+
+
+def _fit_chunk(batch, points, rows, inliers, loss, scale, tolerance, max_iterations):
+    """``_fit`` of a few points at once."""
+    active = {"which": np.arange(rows.size), "gathered": _Gathered(batch, rows, inliers)}
+
+    def evaluate(trial, which):
+        """Cost, gradient and information at ``trial`` of the points ``which`` (sorted). The
+        gathered points are narrowed only when fewer than half remain; the others in them are
+        evaluated where they are and left out."""
+        if which.size < 0.5 * active["which"].size:
+            where = np.searchsorted(active["which"], which)
+            active["gathered"] = active["gathered"].take(where)
+            active["which"] = which
+        at = active["which"]
+        if at.size == which.size:
+            res, jac = active["gathered"].stacked(trial)
+        else:
+            where = np.searchsorted(at, which)
+            points = x[at]
+            points[where] = trial
+            res, jac = active["gathered"].stacked(points)
+            res, jac = res[where], jac[:, where]
         z = (res / scale) ** 2
         with np.errstate(over="ignore"):  # far starts: ρ''(z) underflows to 0 as it should
             rho0, rho1, rho2 = _rho(loss, z)
         cost = 0.5 * scale**2 * rho0.sum(axis=1)
-        grad = ((rho1 * res)[:, None, :] @ jac)[:, 0]
+        grad = (jac * (rho1 * res)).sum(axis=2).T
         weight = np.maximum(rho1 + 2.0 * rho2 * z, _EPS) if loss != "linear" else rho1
-        scaled = jac * np.sqrt(weight)[:, :, None]
-        return cost, grad, scaled
+        scaled = jac * np.sqrt(weight)
+        information = np.empty((res.shape[0], 3, 3))
+        for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)):
+            information[:, i, j] = information[:, j, i] = (scaled[i] * scaled[j]).sum(axis=1)
+        return cost, grad, information
 
     x = points.copy()
     n = x.shape[0]
-    cost, grad, scaled = evaluate(x, np.arange(n))
+    cost, grad, information = evaluate(x.copy(), np.arange(n))
     damping = np.zeros(n)
     converged = np.zeros(n, dtype=bool)
     for _ in range(max_iterations):
         todo = np.nonzero(~converged)[0]
         if todo.size == 0:
             break
-        hessian = np.swapaxes(scaled[todo], 1, 2) @ scaled[todo]
+        hessian = information[todo]
         diagonal = np.einsum("nii->ni", hessian)
         lifted = hessian + (damping[todo, None] * np.maximum(diagonal, 1e-12))[:, :, None] * np.eye(
             3
@@ -639,25 +778,25 @@ def _fit(batch, points, rows, inliers, loss, scale, *, tolerance=1e-12, max_iter
         except np.linalg.LinAlgError:  # a singular system: the least-norm step
             step = -(np.linalg.pinv(lifted) @ grad[todo][:, :, None])[:, :, 0]
         trial = x[todo] + step
-        t_cost, t_grad, t_scaled = evaluate(trial, todo)
+        t_cost, t_grad, t_information = evaluate(trial, todo)
         better = np.isfinite(t_cost) & (t_cost <= cost[todo])
         good = todo[better]
         small = np.linalg.norm(step, axis=1) <= tolerance * (
             tolerance + np.linalg.norm(x[todo], axis=1)
         )
         flat = np.abs(cost[todo] - t_cost) <= tolerance * np.maximum(cost[todo], 1e-300)
-        x[good], cost[good], grad[good], scaled[good] = (
+        x[good], cost[good], grad[good], information[good] = (
             trial[better],
             t_cost[better],
             t_grad[better],
-            t_scaled[better],
+            t_information[better],
         )
         damping[good] = np.where(damping[good] > 0, damping[good] / 10.0, 0.0)
         bad = todo[~better]
         damping[bad] = np.where(damping[bad] > 0, damping[bad] * 10.0, 1e-6)
         converged[todo[(better & (small | flat)) | (~better & small)]] = True
         converged[todo[damping[todo] > 1e12]] = True
-    return x, scaled, cost, converged
+    return x, information, cost, converged
 
 
 def _as_per_point(value, shape: tuple[int, ...], what: str) -> np.ndarray:
@@ -966,7 +1105,7 @@ def _solve_batch(batch, rows, start, inliers, loss, scale, limits, out, messages
     n = rows.size
     point = start.copy()
     use_range = batch.has_range[rows].copy()
-    scaled = np.zeros((n, 3 * len(batch.cams) + 1, 3))
+    information = np.zeros((n, 3, 3))
     cost = np.zeros(n)
     converged = np.zeros(n, dtype=bool)
     live = np.ones(n, dtype=bool)
@@ -976,7 +1115,7 @@ def _solve_batch(batch, rows, start, inliers, loss, scale, limits, out, messages
             break
         batch.use_range[rows[todo]] = use_range[todo]
         x, s, c, conv = _fit(batch, point[todo], rows[todo], inliers[todo], loss, scale)
-        point[todo], scaled[todo], cost[todo], converged[todo] = x, s, c, conv
+        point[todo], information[todo], cost[todo], converged[todo] = x, s, c, conv
         pixel_chi2, range_chi2 = batch.chi2(x, rows[todo])
         updated = pixel_chi2 < limits[2]
         keep = (batch.cameras_in(updated) < 2) & (batch.cameras_in(inliers[todo]) >= 2)
@@ -993,13 +1132,12 @@ def _solve_batch(batch, rows, start, inliers, loss, scale, limits, out, messages
         inliers[todo[~stop]] = updated[~stop]
         live[todo[stop]] = False
     batch.use_range[rows] = use_range
-    _finish(batch, rows, point, scaled, cost, converged, inliers, use_range, out, messages)
+    _finish(batch, rows, point, information, cost, converged, inliers, use_range, out, messages)
 
 
-def _finish(batch, rows, point, scaled, cost, converged, inliers, use_range, out, messages):
-    """``solve_point``'s solution of each point ``rows``: covariance from the scaled Jacobian,
-    the residual table and why a solution is not trustworthy."""
-    information = np.swapaxes(scaled, 1, 2) @ scaled
+def _finish(batch, rows, point, information, cost, converged, inliers, use_range, out, messages):
+    """``solve_point``'s solution of each point ``rows``: covariance from the information of
+    the loss-scaled Jacobian, the residual table and why a solution is not trustworthy."""
     unconstrained = np.linalg.cond(information) > 1e14
     covariance = np.full(information.shape, np.inf)
     if np.any(~unconstrained):
@@ -1007,11 +1145,7 @@ def _finish(batch, rows, point, scaled, cost, converged, inliers, use_range, out
         covariance[~unconstrained] = 0.5 * (inverse + np.swapaxes(inverse, 1, 2))
     depth = np.einsum("mj,nmj->nm", batch.R[:, 2], point[:, None, :] - batch.centre[None])
     behind = inliers & (depth <= 0)
-    res_px, res_range, _, _ = batch.per_slot(point, rows, jacobian=False)
-    table = np.concatenate(
-        [res_px, np.where(batch.has_range[rows], res_range, np.nan)[:, :, None]], axis=2
-    )
-    table[~batch.present[rows]] = np.nan
+    table = batch.table(point, rows)
     out["position"][rows] = point
     out["covariance"][rows] = covariance
     out["residuals"][rows] = table
