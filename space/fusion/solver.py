@@ -529,7 +529,8 @@ class _Batch:
         self.range = np.where(self.has_range, ranges, 1.0)
         self.sigma_range = np.where(self.has_range, sigma_ranges, 1.0)
         self.use_range = self.has_range.copy()
-        self.axis, self.pattern = axis, pattern
+        self.axis = axis
+        self.pattern = default_pattern() if pattern is None else pattern
         self.has_height = np.isfinite(height)  # (P,)
         self.height = np.where(self.has_height, height, 0.0)
         self.sigma_height = sh
@@ -681,13 +682,13 @@ class _Gathered:
         jac_range = d_range / sigma_range
         return res_px, res_range, jac_px, jac_range
 
-    def stacked(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Every point's residuals (n, 3K + 1) and their gradients (3, n, 3K + 1), zero where
-        a residual is not used (padding, an unused range, no height prior)."""
-        res_px, res_range, jac_px, jac_range = self.residuals(points, jacobian=True)
+    def stacked(self, points: np.ndarray, jacobian: bool = True):
+        """Every point's residuals (n, 3K + 1) and, if asked, their gradients (3, n, 3K + 1)
+        (else None), zero where a residual is not used (padding, an unused range, no height
+        prior)."""
+        res_px, res_range, jac_px, jac_range = self.residuals(points, jacobian)
         valid, ranged = self.data[self._VALID], self.data[self._RANGED]
-        sigma_height = self.batch.sigma_height
-        height = self.has_height / sigma_height
+        height = self.has_height / self.batch.sigma_height
         res = np.concatenate(
             [
                 res_px[0] * valid,
@@ -697,6 +698,8 @@ class _Gathered:
             ],
             axis=1,
         )
+        if not jacobian:
+            return res, None
         height_jac = np.zeros((3, points.shape[0], 1))
         height_jac[2, :, 0] = height
         jac = np.concatenate(
@@ -705,7 +708,7 @@ class _Gathered:
         return res, jac
 
 
-_CHUNK_POINTS = 100000
+_CHUNK_POINTS = 2048
 
 
 def _fit(batch, points, rows, inliers, loss, scale, *, tolerance=1e-12, max_iterations=100):
@@ -727,30 +730,21 @@ def _fit(batch, points, rows, inliers, loss, scale, *, tolerance=1e-12, max_iter
 
 
 def _fit_chunk(batch, points, rows, inliers, loss, scale, tolerance, max_iterations):
-    """``_fit`` of a few points at once."""
-    active = {"which": np.arange(rows.size), "gathered": _Gathered(batch, rows, inliers)}
+    """``_fit`` of a few points at once. A trial step's cost is evaluated alone; the gradient
+    and the information only where the step is taken (most trials of a robust fit from a far
+    start are not)."""
+    gathered = _Gathered(batch, rows, inliers)
+    at = np.arange(rows.size)  # the points in ``gathered``
 
-    def evaluate(trial, which):
-        """Cost, gradient and information at ``trial`` of the points ``which`` (sorted). The
-        gathered points are narrowed only when fewer than half remain; the others in them are
-        evaluated where they are and left out."""
-        if which.size < 0.5 * active["which"].size:
-            where = np.searchsorted(active["which"], which)
-            active["gathered"] = active["gathered"].take(where)
-            active["which"] = which
-        at = active["which"]
-        if at.size == which.size:
-            res, jac = active["gathered"].stacked(trial)
-        else:
-            where = np.searchsorted(at, which)
-            points = x[at]
-            points[where] = trial
-            res, jac = active["gathered"].stacked(points)
-            res, jac = res[where], jac[:, where]
+    def robust(res: np.ndarray):
         z = (res / scale) ** 2
         with np.errstate(over="ignore"):  # far starts: ρ''(z) underflows to 0 as it should
-            rho0, rho1, rho2 = _rho(loss, z)
-        cost = 0.5 * scale**2 * rho0.sum(axis=1)
+            rho = _rho(loss, z)
+        return 0.5 * scale**2 * rho[0].sum(axis=1), z, rho
+
+    def evaluate(part: _Gathered, trial: np.ndarray):
+        res, jac = part.stacked(trial)
+        cost, z, (_, rho1, rho2) = robust(res)
         grad = (jac * (rho1 * res)).sum(axis=2).T
         weight = np.maximum(rho1 + 2.0 * rho2 * z, _EPS) if loss != "linear" else rho1
         scaled = jac * np.sqrt(weight)
@@ -761,42 +755,59 @@ def _fit_chunk(batch, points, rows, inliers, loss, scale, tolerance, max_iterati
 
     x = points.copy()
     n = x.shape[0]
-    cost, grad, information = evaluate(x.copy(), np.arange(n))
+    cost, grad, information = evaluate(gathered, x)
     damping = np.zeros(n)
     converged = np.zeros(n, dtype=bool)
     for _ in range(max_iterations):
         todo = np.nonzero(~converged)[0]
         if todo.size == 0:
             break
-        hessian = information[todo]
-        diagonal = np.einsum("nii->ni", hessian)
-        lifted = hessian + (damping[todo, None] * np.maximum(diagonal, 1e-12))[:, :, None] * np.eye(
-            3
-        )
-        try:
-            step = -np.linalg.solve(lifted, grad[todo][:, :, None])[:, :, 0]
-        except np.linalg.LinAlgError:  # a singular system: the least-norm step
-            step = -(np.linalg.pinv(lifted) @ grad[todo][:, :, None])[:, :, 0]
+        if todo.size < at.size:
+            gathered, at = gathered.take(np.searchsorted(at, todo)), todo
+        step = _damped_step(information[todo], grad[todo], damping[todo])
         trial = x[todo] + step
-        t_cost, t_grad, t_information = evaluate(trial, todo)
+        t_cost = robust(gathered.stacked(trial, jacobian=False)[0])[0]
         better = np.isfinite(t_cost) & (t_cost <= cost[todo])
         good = todo[better]
         small = np.linalg.norm(step, axis=1) <= tolerance * (
             tolerance + np.linalg.norm(x[todo], axis=1)
         )
         flat = np.abs(cost[todo] - t_cost) <= tolerance * np.maximum(cost[todo], 1e-300)
-        x[good], cost[good], grad[good], information[good] = (
-            trial[better],
-            t_cost[better],
-            t_grad[better],
-            t_information[better],
-        )
+        if good.size:
+            part = gathered if good.size == todo.size else gathered.take(np.nonzero(better)[0])
+            x[good] = trial[better]
+            cost[good], grad[good], information[good] = evaluate(part, x[good])
         damping[good] = np.where(damping[good] > 0, damping[good] / 10.0, 0.0)
         bad = todo[~better]
         damping[bad] = np.where(damping[bad] > 0, damping[bad] * 10.0, 1e-6)
         converged[todo[(better & (small | flat)) | (~better & small)]] = True
         converged[todo[damping[todo] > 1e12]] = True
     return x, information, cost, converged
+
+
+def _damped_step(hessian: np.ndarray, grad: np.ndarray, damping: np.ndarray) -> np.ndarray:
+    """Levenberg-Marquardt steps −(H + λ·diag(H))⁻¹ g of n points at once: ``hessian``
+    (n, 3, 3), ``grad`` (n, 3), ``damping`` λ (n,). The 3 × 3 systems are solved by their
+    adjugate, a plane per entry (far cheaper than a batched LAPACK solve of tiny matrices);
+    a singular one gets the least-norm step."""
+    lifted = hessian.copy()
+    diagonal = np.einsum("nii->ni", lifted)
+    diagonal += damping[:, None] * np.maximum(diagonal, 1e-12)
+    (a, b, c), (d, e, f), (g, h, i) = np.moveaxis(lifted, 0, -1)
+    cofactor = np.stack(
+        [
+            [e * i - f * h, c * h - b * i, b * f - c * e],
+            [f * g - d * i, a * i - c * g, c * d - a * f],
+            [d * h - e * g, b * g - a * h, a * e - b * d],
+        ]
+    )  # (3, 3, n): the adjugate
+    determinant = a * cofactor[0, 0] + b * cofactor[1, 0] + c * cofactor[2, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        step = -np.einsum("ijn,nj->ni", cofactor, grad) / determinant[:, None]
+    singular = ~np.all(np.isfinite(step), axis=1) | (determinant == 0.0)
+    if np.any(singular):
+        step[singular] = -(np.linalg.pinv(lifted[singular]) @ grad[singular][:, :, None])[:, :, 0]
+    return step
 
 
 def _as_per_point(value, shape: tuple[int, ...], what: str) -> np.ndarray:
