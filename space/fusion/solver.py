@@ -519,6 +519,8 @@ class _Batch:
         self.cams = list(cameras)
         self.R = np.stack([c.pose.R_cam_from_world for c in self.cams])  # (M, 3, 3)
         self.centre = np.stack([c.centre_m for c in self.cams])  # (M, 3)
+        t = -(self.R @ self.centre[:, :, None])
+        self.projection = np.concatenate([self.R, t], axis=2)  # (M, 3, 4) [R | t]
         k = [c.intrinsics for c in self.cams]
         self.f = np.array([[i.fx, i.fy, i.cx, i.cy] for i in k])
         self.dist = np.stack([i.distortion for i in k])
@@ -717,22 +719,26 @@ def _fit(batch, points, rows, inliers, loss, scale, *, tolerance=1e-12, max_iter
     stationary point ``least_squares`` finds). Returns the points, the information JᵀJ of
     the loss-scaled Jacobians (n, 3, 3), the costs (n,) and whether each converged (n,).
 
-    The points go through in chunks of ``_CHUNK_POINTS``: each point's fit is its own, and a
-    chunk's arrays stay in the processor's cache where all n points' would not."""
+    The points go through in chunks of ``_CHUNK_POINTS``, those with as many observations
+    together (a chunk's planes are as wide as its most-observed point): each point's fit is
+    its own, and a chunk's arrays stay in the processor's cache where all n points' would
+    not."""
+    order = np.argsort(inliers.sum(axis=1), kind="stable")
     parts = [
-        _fit_chunk(batch, points[k : k + _CHUNK_POINTS], rows[k : k + _CHUNK_POINTS],
-                   inliers[k : k + _CHUNK_POINTS], loss, scale, tolerance, max_iterations)
-        for k in range(0, rows.size, _CHUNK_POINTS)
+        _fit_chunk(batch, points[chunk], rows[chunk], inliers[chunk], loss, scale, tolerance,
+                   max_iterations)
+        for chunk in np.array_split(order, -(-rows.size // _CHUNK_POINTS))
     ]  # fmt: skip
     if not parts:
         return points.copy(), np.zeros((0, 3, 3)), np.zeros(0), np.zeros(0, dtype=bool)
-    return tuple(np.concatenate(values) for values in zip(*parts, strict=True))
+    back = np.argsort(order)
+    return tuple(np.concatenate(values)[back] for values in zip(*parts, strict=True))
 
 
 def _fit_chunk(batch, points, rows, inliers, loss, scale, tolerance, max_iterations):
-    """``_fit`` of a few points at once. A trial step's cost is evaluated alone; the gradient
-    and the information only where the step is taken (most trials of a robust fit from a far
-    start are not)."""
+    """``_fit`` of a few points at once. Unless most of the last trial steps were taken, a
+    trial's cost is evaluated alone and the gradient and the information only where the step
+    is taken (most trials of a robust fit from a far start are not)."""
     gathered = _Gathered(batch, rows, inliers)
     at = np.arange(rows.size)  # the points in ``gathered``
 
@@ -758,6 +764,7 @@ def _fit_chunk(batch, points, rows, inliers, loss, scale, tolerance, max_iterati
     cost, grad, information = evaluate(gathered, x)
     damping = np.zeros(n)
     converged = np.zeros(n, dtype=bool)
+    taken = 0.0  # the share of the last trial steps that were taken
     for _ in range(max_iterations):
         todo = np.nonzero(~converged)[0]
         if todo.size == 0:
@@ -766,16 +773,24 @@ def _fit_chunk(batch, points, rows, inliers, loss, scale, tolerance, max_iterati
             gathered, at = gathered.take(np.searchsorted(at, todo)), todo
         step = _damped_step(information[todo], grad[todo], damping[todo])
         trial = x[todo] + step
-        t_cost = robust(gathered.stacked(trial, jacobian=False)[0])[0]
+        full = taken > 0.5  # most steps were taken last time: the Jacobian at every trial
+        if full:
+            t_cost, t_grad, t_information = evaluate(gathered, trial)
+        else:
+            t_cost = robust(gathered.stacked(trial, jacobian=False)[0])[0]
         better = np.isfinite(t_cost) & (t_cost <= cost[todo])
         good = todo[better]
+        taken = good.size / todo.size
         small = np.linalg.norm(step, axis=1) <= tolerance * (
             tolerance + np.linalg.norm(x[todo], axis=1)
         )
         flat = np.abs(cost[todo] - t_cost) <= tolerance * np.maximum(cost[todo], 1e-300)
-        if good.size:
+        x[good] = trial[better]
+        if full:
+            cost[good], grad[good] = t_cost[better], t_grad[better]
+            information[good] = t_information[better]
+        elif good.size:
             part = gathered if good.size == todo.size else gathered.take(np.nonzero(better)[0])
-            x[good] = trial[better]
             cost[good], grad[good], information[good] = evaluate(part, x[good])
         damping[good] = np.where(damping[good] > 0, damping[good] / 10.0, 0.0)
         bad = todo[~better]
@@ -850,8 +865,7 @@ def _normalised(batch: _Batch, rows: np.ndarray) -> np.ndarray:
 def _dlt(batch: _Batch, mask: np.ndarray, normalised: np.ndarray) -> np.ndarray:
     """DLT of each point from its slots in ``mask`` (n, M) (``triangulate_normalised``);
     (n, 3), NaN where the rays are parallel."""
-    t = -(batch.R @ batch.centre[:, :, None])[:, :, 0]
-    projection = np.concatenate([batch.R, t[:, :, None]], axis=2)  # (M, 3, 4)
+    projection = batch.projection
     x, y = normalised[:, :, 0:1], normalised[:, :, 1:2]
     weight = mask[:, :, None]
     system = np.concatenate(
@@ -859,6 +873,25 @@ def _dlt(batch: _Batch, mask: np.ndarray, normalised: np.ndarray) -> np.ndarray:
          (y * projection[:, 2] - projection[:, 1]) * weight],
         axis=1,
     )  # fmt: skip
+    return _null_point(system)
+
+
+def _dlt_slots(batch: _Batch, slots: np.ndarray, normalised: np.ndarray) -> np.ndarray:
+    """DLT of each point from the slots ``slots`` (n, k) alone, ``normalised`` (n, k, 2)
+    their undistorted normalised coordinates; (n, 3), NaN where the rays are parallel."""
+    projection = batch.projection[slots]  # (n, k, 3, 4)
+    x, y = normalised[:, :, 0:1], normalised[:, :, 1:2]
+    system = np.concatenate(
+        [x * projection[:, :, 2] - projection[:, :, 0],
+         y * projection[:, :, 2] - projection[:, :, 1]],
+        axis=1,
+    )  # fmt: skip
+    return _null_point(system)
+
+
+def _null_point(system: np.ndarray) -> np.ndarray:
+    """The points (n, 3) whose homogeneous coordinates are the null vectors of ``system``
+    (n, rows, 4) in least squares; NaN where that point is at infinity."""
     homogeneous = np.linalg.eigh(np.swapaxes(system, 1, 2) @ system)[1][:, :, 0]
     finite = np.abs(homogeneous[:, 3]) >= 1e-12 * np.linalg.norm(homogeneous[:, :3], axis=1)
     return (
@@ -938,16 +971,17 @@ def _search(batch: _Batch, rows: np.ndarray, normalised: np.ndarray, limits):
     n, m = rows.size, len(batch.cams)
     present = batch.present[rows]
     group = np.argmax(batch.groups, axis=1)
-    owner, starts = [], []
-    for i, j in itertools.combinations(range(m), 2):
-        both = np.nonzero(present[:, i] & present[:, j])[0] if group[i] != group[j] else []
-        if len(both):
-            mask = np.zeros((len(both), m), dtype=bool)
-            mask[:, [i, j]] = True
-            point = _dlt(batch, mask, normalised[both])
-            finite = np.all(np.isfinite(point), axis=1)
-            owner.append(both[finite])
-            starts.append(point[finite])
+    pairs = np.array(
+        [(i, j) for i, j in itertools.combinations(range(m), 2) if group[i] != group[j]],
+        dtype=np.intp,
+    ).reshape(-1, 2)
+    # Every point's pairs of observations from two cameras, pair by pair (solve_point's order
+    # for each point).
+    pair, which = np.nonzero((present[:, pairs[:, 0]] & present[:, pairs[:, 1]]).T)
+    slots = pairs[pair]
+    point = _dlt_slots(batch, slots, normalised[which[:, None], slots])
+    finite = np.all(np.isfinite(point), axis=1)
+    owner, starts = [which[finite]], [point[finite]]
     has = np.zeros(n, dtype=bool)
     for k in owner:
         has[k] = True
