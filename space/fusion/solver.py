@@ -475,7 +475,9 @@ class PointSolutions:
     no range); ``inliers`` (P, M) and ``ranges_used`` (P, M) bool; ``cost`` (P,); ``ok`` (P,)
     whether each solution is trustworthy (as ``PointSolution.ok``), ``message`` (P,) why not;
     ``solved`` (P,) False where the observations do not fix a point (``message`` says why:
-    what ``solve_point`` raises on them); ``cameras`` the slots' camera ids (M,).
+    what ``solve_point`` raises on them); ``cameras`` the slots' camera ids (M,);
+    ``searched`` (P,) which points' start came from the search over camera pairs (the DLT
+    of all their observations left a pixel outside its gate).
     """
 
     position_m: np.ndarray
@@ -489,6 +491,7 @@ class PointSolutions:
     message: tuple[str, ...]
     cameras: tuple[str, ...]
     present: np.ndarray
+    searched: np.ndarray | None = None
 
     def __len__(self) -> int:
         return self.position_m.shape[0]
@@ -924,8 +927,8 @@ def _starts(batch: _Batch, rows: np.ndarray, limits) -> tuple[np.ndarray, np.nda
     """``solve_point``'s starting point and inlier mask for each point ``rows``: the DLT of
     every observation refined, if every pixel agrees with it (or two cameras); one camera's
     only observation's bearing × range (or the ray meeting the height-prior plane); else the
-    best-supported candidate of ``_search``. Returns the points (n, 3), the inliers (n, M) and
-    whether no start exists at all (n,)."""
+    best-supported candidate of ``_search``. Returns the points (n, 3), the inliers (n, M),
+    whether no start exists at all (n,) and which points went to the search (n,)."""
     n = rows.size
     present = batch.present[rows]
     distinct = batch.cameras_in(present)
@@ -954,12 +957,13 @@ def _starts(batch: _Batch, rows: np.ndarray, limits) -> tuple[np.ndarray, np.nda
         points[single[ok]] = start[ok]
         found[single] = ok
         none[single[~ok]] = True
-    rest = np.nonzero(~found & ~none)[0]
+    searched = ~found & ~none
+    rest = np.nonzero(searched)[0]
     if rest.size:
         points[rest], inliers[rest], none[rest] = _search(
             batch, rows[rest], normalised[rest], limits
         )
-    return points, inliers, none
+    return points, inliers, none, searched
 
 
 def _search(batch: _Batch, rows: np.ndarray, normalised: np.ndarray, limits):
@@ -1108,8 +1112,9 @@ def solve_points(
         if not np.all(np.isfinite(start)):
             raise FusionError("solve_points: initial_m is not finite")
         inliers, none = present[rows], np.zeros(rows.size, dtype=bool)
+        searched = none
     else:
-        start, inliers, none = _starts(batch, rows, limits)
+        start, inliers, none, searched = _starts(batch, rows, limits)
     for i in rows[none]:
         messages[i] = "observations do not fix a 3D point (no usable pair or range)"
         solved[i] = False
@@ -1130,6 +1135,7 @@ def solve_points(
         message=tuple(messages),
         cameras=tuple(c.id for c in cams),
         present=present,
+        searched=np.isin(np.arange(p), rows[searched]),
     )
 
 

@@ -4,7 +4,8 @@ Random IRED positions in the room (the example room's by default; ``--config`` a
 each seen by every camera of the room's synthetic set (``space.apps.bench.fusion_synthetic``)
 that has it in view, with 0.1 px pixel noise and 1 % range noise; every fifth point seen by one
 camera only (bearing x range), every seventh with one camera's pixel 25 px off (an outlier).
-Timed in the same run, each the median over ``repeats`` rounds, in µs per point:
+Timed in the same run, each the median over ``repeats`` rounds (in each round every solver
+runs once, in turn), in µs per point:
 
 - ``solve_point`` one point at a time (on ``reference_points`` of them: it is slow);
 - ``solve_points`` on all the points at once;
@@ -78,13 +79,17 @@ def _dlt_batch(cameras: list, pixels: np.ndarray) -> np.ndarray:
     return homogeneous[:, :3] / homogeneous[:, 3:]
 
 
-def _median_us(run: Callable[[], None], count: int, repeats: int) -> float:
-    times = []
+def _median_us(runs: dict[str, tuple[Callable[[], None], int]], repeats: int) -> dict[str, float]:
+    """Median µs per point of each run (its function, its point count) over ``repeats``
+    rounds, the runs taking turns within each round: a machine whose load changes during
+    the bench slows them alike, so their ratios hold where their absolute times do not."""
+    times: dict[str, list[float]] = {name: [] for name in runs}
     for _ in range(repeats):
-        start = time.perf_counter()
-        run()
-        times.append((time.perf_counter() - start) / count)
-    return 1e6 * float(np.median(times))
+        for name, (run, count) in runs.items():
+            start = time.perf_counter()
+            run()
+            times[name].append((time.perf_counter() - start) / count)
+    return {name: 1e6 * float(np.median(values)) for name, values in times.items()}
 
 
 def run_solver_bench(
@@ -123,12 +128,15 @@ def run_solver_bench(
         except FusionError:
             continue
         worst = max(worst, float(np.max(np.abs(expected - result.position_m[i]))))
-    figures = {
-        "solve_point_us": _median_us(one_by_one, len(reference), repeats),
-        "solve_points_us": _median_us(batch, len(lists), repeats),
-        "dlt_us": _median_us(dlt_one_by_one, len(multi), repeats),
-        "dlt_batched_us": _median_us(lambda: _dlt_batch(cameras, pixels), len(multi), repeats),
-    }
+    figures = _median_us(
+        {
+            "solve_point_us": (one_by_one, len(reference)),
+            "solve_points_us": (batch, len(lists)),
+            "dlt_us": (dlt_one_by_one, len(multi)),
+            "dlt_batched_us": (lambda: _dlt_batch(cameras, pixels), len(multi)),
+        },
+        repeats,
+    )
     return {
         "room": room.room,
         "cameras": len(cameras),
@@ -139,6 +147,7 @@ def run_solver_bench(
         "mean_cameras_per_point": float(np.mean([len(o) for o in lists])),
         "max_difference_m": worst,
         "not_solved": int(np.sum(~result.solved)),
+        "searched_points": int(np.sum(result.searched)),
         **figures,
         "speedup_over_solve_point": figures["solve_point_us"] / figures["solve_points_us"],
         "dlt_over_solve_points": figures["dlt_us"] / figures["solve_points_us"],
@@ -163,7 +172,8 @@ def format_solver_bench(r: dict[str, Any]) -> str:
             f"  baseline: DLT batched (numpy)  {r['dlt_batched_us']:10.1f} us/point   "
             f"{r['dlt_batched_over_solve_points']:.2f}x solve_points' time",
             f"  largest difference solve_points - solve_point: {r['max_difference_m']:.2e} m; "
-            f"points not solved: {r['not_solved']}",
+            f"points not solved: {r['not_solved']}; points whose start came from the search "
+            f"over camera pairs: {r['searched_points']}",
         ]
     )
 
