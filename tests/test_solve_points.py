@@ -63,8 +63,8 @@ def assert_same(reference, batch, index, tolerance_m=1e-9):
     np.testing.assert_allclose(got.residuals, reference.residuals, rtol=1e-5, atol=1e-6)
 
 
-def compare(lists, heights, tolerance_m=1e-9, **kwargs):
-    batch = solve_points(CAMERAS, *stack_observations(CAMERAS, lists), height_prior_m=heights,
+def compare(lists, heights, tolerance_m=1e-9, cameras=CAMERAS, **kwargs):
+    batch = solve_points(cameras, *stack_observations(cameras, lists), height_prior_m=heights,
                          **kwargs)  # fmt: skip
     initial = kwargs.pop("initial_m", None)
     for i, obs in enumerate(lists):
@@ -97,6 +97,47 @@ def test_same_solutions_as_solve_point(loss, tolerance_m):
     assert batch.solved.sum() >= 40
     # The outliers were found as solve_point finds them.
     assert not np.all(batch.inliers[batch.present])
+
+
+def hall_points(seed: int, count: int):
+    """(cameras, observation lists) in the shipped hall (16 cameras on the walls and the
+    ceiling): points seen by many cameras, some by one only, some with one camera's pixel
+    25 px off, some with two cameras' pixels off, some without ranges."""
+    from space.apps.bench.fusion_synthetic import room_path, synthetic_cameras
+    from space.config import load_room
+
+    room = load_room(room_path("hall"))
+    cameras = list(synthetic_cameras(room).values())
+    rng = np.random.default_rng(seed)
+    low = np.array([0.1 * room.size_m[0], 0.1 * room.size_m[1], 0.1])
+    high = np.array([0.9 * room.size_m[0], 0.9 * room.size_m[1], 1.0])
+    lists = []
+    while len(lists) < count:
+        k = len(lists)
+        ranged = k % 5 != 4 or k % 4 == 1  # one camera needs its range
+        obs = observe_point(cameras, rng.uniform(low, high), rng, with_range=ranged)
+        if len(obs) < 5:
+            continue
+        if k % 4 == 1:
+            obs = obs[:1]
+        elif k % 4 in (2, 3):
+            for i in range(k % 4 - 1):  # one outlier, or two on different cameras
+                o = obs[2 * i]
+                obs[2 * i] = PointObservation(o.camera, o.pixel_px + (25.0, -18.0), o.sigma_px,
+                                              o.range_m, o.sigma_range_m)  # fmt: skip
+        lists.append(obs)
+    return cameras, lists
+
+
+def test_same_solutions_in_the_hall():
+    cameras, lists = hall_points(3, 32)
+    batch = compare(lists, np.full(len(lists), np.nan), cameras=cameras)
+    assert batch.solved.all()
+    assert batch.searched.sum() >= 12  # the outliers send their points to the pair search
+    for i in range(2, len(lists), 4):  # each outlier found, its point's other pixels kept
+        slots = np.nonzero(batch.present[i])[0]
+        assert not batch.inliers[i, slots[0]] and batch.inliers[i, slots[1]]
+    assert batch.message.count("") == len(lists)
 
 
 def test_same_solutions_with_options():
