@@ -16,6 +16,7 @@ from space.geometry import CameraModel, Pose
 
 CAMERAS = room_cameras()
 LOW, HIGH = np.array([0.5, 0.5, 0.1]), np.array([5.5, 4.5, 1.0])
+OFF_PX = np.array([25.0, -18.0])  # an outlier's pixel error
 
 
 def mixed_points(seed: int, count: int):
@@ -123,7 +124,7 @@ def hall_points(seed: int, count: int):
         elif k % 4 in (2, 3):
             for i in range(k % 4 - 1):  # one outlier, or two on different cameras
                 o = obs[2 * i]
-                obs[2 * i] = PointObservation(o.camera, o.pixel_px + (25.0, -18.0), o.sigma_px,
+                obs[2 * i] = PointObservation(o.camera, o.pixel_px + OFF_PX, o.sigma_px,
                                               o.range_m, o.sigma_range_m)  # fmt: skip
         lists.append(obs)
     return cameras, lists

@@ -444,26 +444,31 @@ def _solution(
 _EPS = np.finfo(np.float64).eps
 
 
-def _rho(loss: str, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """scipy's robust loss ρ(z), ρ'(z), ρ''(z) of squared scaled residuals ``z`` (any shape)."""
+def _rho(loss: str, z: np.ndarray, derivatives: bool = True):
+    """scipy's robust loss ρ(z), ρ'(z), ρ''(z) of squared scaled residuals ``z`` (any shape);
+    ρ alone (and None, None) without ``derivatives``."""
     if loss == "linear":
-        return z, np.ones_like(z), np.zeros_like(z)
+        return (z, np.ones_like(z), np.zeros_like(z)) if derivatives else (z, None, None)
     if loss == "huber":
         inside = z <= 1.0
         root = np.sqrt(np.where(inside, 1.0, z))
+        value = np.where(inside, z, 2.0 * root - 1.0)
+        if not derivatives:
+            return value, None, None
         return (
-            np.where(inside, z, 2.0 * root - 1.0),
+            value,
             np.where(inside, 1.0, 1.0 / root),
             np.where(inside, 0.0, -0.5 / (root * root * root)),
         )
+    t = 1.0 + (z if loss != "arctan" else z * z)
     if loss == "soft_l1":
-        t = 1.0 + z
-        return 2.0 * (np.sqrt(t) - 1.0), t**-0.5, -0.5 * t**-1.5
+        value = 2.0 * (np.sqrt(t) - 1.0)
+        return (value, t**-0.5, -0.5 * t**-1.5) if derivatives else (value, None, None)
     if loss == "cauchy":
-        t = 1.0 + z
-        return np.log1p(z), 1.0 / t, -1.0 / (t * t)
-    t = 1.0 + z * z  # arctan
-    return np.arctan(z), 1.0 / t, -2.0 * z / (t * t)
+        value = np.log1p(z)
+        return (value, 1.0 / t, -1.0 / (t * t)) if derivatives else (value, None, None)
+    value = np.arctan(z)  # arctan
+    return (value, 1.0 / t, -2.0 * z / (t * t)) if derivatives else (value, None, None)
 
 
 @dataclass(frozen=True, eq=False)
@@ -745,10 +750,10 @@ def _fit_chunk(batch, points, rows, inliers, loss, scale, tolerance, max_iterati
     gathered = _Gathered(batch, rows, inliers)
     at = np.arange(rows.size)  # the points in ``gathered``
 
-    def robust(res: np.ndarray):
+    def robust(res: np.ndarray, derivatives: bool = True):
         z = (res / scale) ** 2
         with np.errstate(over="ignore"):  # far starts: ρ''(z) underflows to 0 as it should
-            rho = _rho(loss, z)
+            rho = _rho(loss, z, derivatives)
         return 0.5 * scale**2 * rho[0].sum(axis=1), z, rho
 
     def evaluate(part: _Gathered, trial: np.ndarray):
@@ -780,7 +785,7 @@ def _fit_chunk(batch, points, rows, inliers, loss, scale, tolerance, max_iterati
         if full:
             t_cost, t_grad, t_information = evaluate(gathered, trial)
         else:
-            t_cost = robust(gathered.stacked(trial, jacobian=False)[0])[0]
+            t_cost = robust(gathered.stacked(trial, jacobian=False)[0], derivatives=False)[0]
         better = np.isfinite(t_cost) & (t_cost <= cost[todo])
         good = todo[better]
         taken = good.size / todo.size
