@@ -539,6 +539,14 @@ class _Batch:
         self.range = np.where(self.has_range, ranges, 1.0)
         self.sigma_range = np.where(self.has_range, sigma_ranges, 1.0)
         self.use_range = self.has_range.copy()
+        # _Gathered's planes: per slot R row by row, the centre, fx fy cx cy and the
+        # distortion (21, M); per point and slot the pixel, σ_px, the range and its σ (5, P·M).
+        self.slot_planes = np.concatenate(
+            [self.R.reshape(-1, 9), self.centre, self.f, self.dist], axis=1
+        ).T.copy()
+        self.point_planes = np.stack(
+            [*np.moveaxis(self.pixel, -1, 0), self.sigma, self.range, self.sigma_range]
+        ).reshape(5, -1)
         self.axis = axis
         self.pattern = default_pattern() if pattern is None else pattern
         self.has_height = np.isfinite(height)  # (P,)
@@ -617,29 +625,22 @@ class _Gathered:
 
     def __init__(self, batch: _Batch, rows: np.ndarray, mask: np.ndarray) -> None:
         self.batch = batch
-        width = max(int(mask.sum(axis=1).max(initial=0)), 1)
+        count = mask.sum(axis=1)
+        width = max(int(count.max(initial=0)), 1)
         self.rows = rows
-        self.slots = np.argsort(~mask, axis=1, kind="stable")[:, :width]  # (n, K)
-        self.valid = np.take_along_axis(mask, self.slots, axis=1)
-        at = (rows[:, None], self.slots)
-        per_slot = np.concatenate(
-            [batch.R.reshape(-1, 9), batch.centre, batch.f, batch.dist], axis=1
-        ).T  # (21, M)
-        self.data = np.concatenate(
-            [
-                per_slot[:, self.slots],
-                np.moveaxis(batch.pixel[at], -1, 0),
-                np.stack(
-                    [
-                        batch.sigma[at],
-                        batch.range[at],
-                        batch.sigma_range[at],
-                        self.valid,
-                        batch.use_range[at] & self.valid,
-                    ]
-                ),
-            ]
-        )
+        point, slot = np.nonzero(mask)  # point by point, slots in order
+        column = np.arange(point.size) - np.repeat(np.cumsum(count) - count, count)
+        self.slots = np.zeros((rows.size, width), dtype=np.intp)  # (n, K); slot 0 in padding
+        self.valid = np.zeros((rows.size, width), dtype=bool)
+        self.slots[point, column] = slot
+        self.valid[point, column] = True
+        flat = (rows[:, None] * len(batch.cams) + self.slots).reshape(-1)
+        self.data = np.empty((28, *self.slots.shape))
+        planes = self.data.reshape(28, -1)
+        np.take(batch.slot_planes, self.slots.reshape(-1), axis=1, out=planes[:21])
+        np.take(batch.point_planes, flat, axis=1, out=planes[21:26])
+        planes[26] = self.valid.reshape(-1)
+        planes[27] = batch.use_range.reshape(-1)[flat] & self.valid.reshape(-1)
         self.has_height = batch.has_height[rows]
         self.height = batch.height[rows]
 
@@ -1008,9 +1009,11 @@ def _search(batch: _Batch, rows: np.ndarray, normalised: np.ndarray, limits):
     if not any(len(k) for k in owner):
         return points, inliers, ~has
     owner_all = np.concatenate(owner)
+    # solve_point's least_squares stops at 10 evaluations of the residuals: the start's and
+    # those of 9 trial steps.
     refined, _, _, _ = _fit(
         batch, np.concatenate(starts), rows[owner_all], present[owner_all], "cauchy", 1.0,
-        max_iterations=10,
+        max_iterations=9,
     )  # fmt: skip
     pixel_chi2, range_chi2 = batch.chi2(refined, rows[owner_all])
     inside = pixel_chi2 < limits[2] * _START_GATE_FACTOR
@@ -1064,9 +1067,10 @@ def solve_points(
     (``solved`` False, NaN position, ``message`` what ``solve_point`` raises); unusable
     arguments raise FusionError. Where the DLT of every observation does not explain every
     pixel (an outlier among three or more cameras), the start comes from ``solve_point``'s
-    search over camera pairs; its candidates are refined here to convergence, where
-    ``solve_point`` stops after 10 evaluations, so with a loss that is not convex in the
-    residual (arctan, and cauchy at times) such a point can end in another local minimum.
+    search over camera pairs; its candidates are refined here by damped Gauss-Newton for as
+    many evaluations as ``solve_point``'s trust region takes at most (10), along another path,
+    so with a loss that is not convex in the residual (arctan, and cauchy at times) such a
+    point can end in another local minimum.
     """
     if loss not in _LOSSES:
         raise FusionError(f"solve_points: loss {loss!r} is not one of {', '.join(_LOSSES)}")
