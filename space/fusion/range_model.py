@@ -48,6 +48,17 @@ def _pattern_of_cos(
     return value, slope
 
 
+def pattern_terms(cos_raw: np.ndarray, pattern: Callable[[np.ndarray], np.ndarray]):
+    """The emitter pattern's terms of the range at cos θe ``cos_raw`` (any shape): cos θe
+    clamped where the pattern carries no usable light, where it was clamped, P (floored),
+    dP/d(cos θ) and the range's scale 1/sqrt(P)."""
+    clamped = cos_raw < _MIN_COS
+    cos_theta = np.where(clamped, _MIN_COS, cos_raw)
+    intensity, slope = _pattern_of_cos(pattern, cos_theta)
+    intensity = np.maximum(intensity, 1e-12)
+    return cos_theta, clamped, intensity, slope, 1.0 / np.sqrt(intensity)
+
+
 def predict_range(
     points_m: np.ndarray,
     centres_m: np.ndarray,
@@ -65,12 +76,7 @@ def predict_range(
     distance = np.sqrt(np.einsum("ij,ij->i", to_camera, to_camera))
     distance = np.maximum(distance, 1e-9)
     unit = to_camera / distance[:, None]
-    cos_raw = unit @ emitter_axis
-    clamped = cos_raw < _MIN_COS
-    cos_theta = np.where(clamped, _MIN_COS, cos_raw)
-    intensity, slope = _pattern_of_cos(pattern, cos_theta)
-    intensity = np.maximum(intensity, 1e-12)
-    scale = 1.0 / np.sqrt(intensity)
+    cos_theta, clamped, intensity, slope, scale = pattern_terms(unit @ emitter_axis, pattern)
     range_m = distance * scale
     # d(cos θ)/d(C − X) = (axis − cos θ · unit) / d; zero where clamped.
     dcos = (emitter_axis[None, :] - cos_theta[:, None] * unit) / distance[:, None]

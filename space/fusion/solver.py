@@ -30,10 +30,9 @@ from scipy.stats import chi2
 from space.fusion.dlt import triangulate_dlt, triangulate_normalised
 from space.fusion.errors import FusionError
 from space.fusion.range_model import (
-    _MIN_COS,
-    _pattern_of_cos,
     default_pattern,
     distance_from_range,
+    pattern_terms,
     predict_range,
 )
 from space.geometry import CameraModel, project_cam_points
@@ -594,11 +593,7 @@ def _range_planes(delta: np.ndarray, axis: np.ndarray, pattern, jacobian: bool):
     distance = np.maximum(np.sqrt(delta[0] ** 2 + delta[1] ** 2 + delta[2] ** 2), 1e-9)
     unit = -delta / distance  # towards the camera
     cos_raw = unit[0] * axis[0] + unit[1] * axis[1] + unit[2] * axis[2]
-    clamped = cos_raw < _MIN_COS
-    cos_theta = np.where(clamped, _MIN_COS, cos_raw)
-    intensity, slope = _pattern_of_cos(pattern, cos_theta)
-    intensity = np.maximum(intensity, 1e-12)
-    scale = 1.0 / np.sqrt(intensity)
+    cos_theta, clamped, intensity, slope, scale = pattern_terms(cos_raw, pattern)
     range_m = distance * scale
     if not jacobian:
         return range_m, None
