@@ -627,6 +627,78 @@ class Position(_Validated):
             raise MessageError("invalid_field", "a bound robot has its own id", "robot")
 
 
+def fused_position(
+    room: str,
+    robot: str,
+    track: int,
+    timestamp_ns: int,
+    position_m: list[float],
+    covariance_m2: list[list[float]],
+    velocity_m_s: list[float],
+    cameras: tuple[str, ...],
+    identity_bound: bool,
+    velocity_covariance_m2_s2: list[list[float]] | None = None,
+) -> Position:
+    """A :class:`Position` from the fusion's own numbers (as numpy's ``tolist`` gives them:
+    3 floats, 3 rows of 3), the same message the constructor makes, checked in one pass:
+    known ids, non-negative integers, a name that agrees with the binding and finite floats of
+    the right shapes. Anything else goes through the constructor, whose checks then say what
+    is wrong. A fifth of the constructor's time: the fusion node makes hundreds a second."""
+    rows = covariance_m2 if velocity_covariance_m2_s2 is None else (
+        *covariance_m2, *velocity_covariance_m2_s2)  # fmt: skip
+    values = [*position_m, *velocity_m_s, *(v for row in rows for v in row)]
+    total = sum(values) if all(type(v) is float for v in values) else math.nan
+    ok = (
+        total - total == 0.0  # every value finite (and their sum: huge ones take the long way)
+        and len(position_m) == len(velocity_m_s) == len(covariance_m2) == 3
+        and all(len(row) == 3 for row in rows)
+        and len(rows) in (3, 6)
+        and type(track) is int
+        and type(timestamp_ns) is int
+        and track >= 0
+        and timestamp_ns >= 0
+        and type(identity_bound) is bool
+        and type(cameras) is tuple
+        and type(robot) is str
+        and (
+            robot == f"{TRACK_PREFIX}{track}"
+            if not identity_bound
+            else not robot.startswith(TRACK_PREFIX)
+        )
+    )
+    if ok:
+        try:
+            for name in (room, robot, *cameras):
+                _id(name)
+        except validate.Invalid:
+            ok = False
+    if not ok:
+        return Position(room=room, robot=robot, track=track, timestamp_ns=timestamp_ns,
+                        position_m=position_m, covariance_m2=covariance_m2,
+                        velocity_m_s=velocity_m_s, cameras=cameras, identity_bound=identity_bound,
+                        velocity_covariance_m2_s2=velocity_covariance_m2_s2)  # fmt: skip
+    msg = object.__new__(Position)
+    msg.__dict__.update(
+        room=room,
+        robot=robot,
+        track=track,
+        timestamp_ns=timestamp_ns,
+        position_m=tuple(position_m),
+        covariance_m2=tuple(map(tuple, covariance_m2)),
+        velocity_m_s=tuple(velocity_m_s),
+        cameras=cameras,
+        identity_bound=identity_bound,
+        velocity_covariance_m2_s2=None
+        if velocity_covariance_m2_s2 is None
+        else tuple(map(tuple, velocity_covariance_m2_s2)),
+        schema=_POSITION_SCHEMA,
+    )
+    return msg
+
+
+_POSITION_SCHEMA = Position.__dataclass_fields__["schema"].default
+
+
 @dataclass(frozen=True)
 class FusionStatus(_Validated):
     """Health of the fusion node: rates over the last status period, live tracks, dropped

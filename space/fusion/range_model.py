@@ -12,7 +12,8 @@ callables θ (rad) -> relative intensity (P(0) = 1) taking numpy arrays.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import math
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -83,6 +84,34 @@ def predict_range(
     dcos[clamped] = 0.0
     d_range_d_vector = unit * scale[:, None] - (0.5 * range_m * slope / intensity)[:, None] * dcos
     return range_m, -d_range_d_vector
+
+
+def predict_ranges(
+    points_m: Sequence[Sequence[float]],
+    centre_m: Sequence[float],
+    emitter_axis: Sequence[float],
+    pattern: Callable[[np.ndarray], np.ndarray] | None,
+) -> list[float]:
+    """The ranges of :func:`predict_range` (without their gradient) for a few points, all seen
+    by one camera, given and returned as Python floats: ``points_m`` N rows (x, y, z) m,
+    ``centre_m`` (3) the camera centre, ``emitter_axis`` (3) unit. With the cos^m pattern the
+    same arithmetic runs in plain floats (numpy's per-call cost dominates a handful of
+    points); other patterns go through :func:`predict_range`."""
+    pattern = default_pattern() if pattern is None else pattern
+    if not isinstance(pattern, EmitterPattern):
+        points = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
+        centre = np.asarray(centre_m, dtype=np.float64)
+        return predict_range(points, centre, np.asarray(emitter_axis), pattern)[0].tolist()
+    cx, cy, cz = centre_m
+    ex, ey, ez = emitter_axis
+    m = pattern.m
+    out = []
+    for x, y, z in points_m:
+        dx, dy, dz = cx - x, cy - y, cz - z
+        distance = max(math.sqrt(dx * dx + dy * dy + dz * dz), 1e-9)
+        cos_theta = max((dx * ex + dy * ey + dz * ez) / distance, _MIN_COS)
+        out.append(distance / math.sqrt(max(cos_theta**m, 1e-12)))
+    return out
 
 
 def distance_from_range(

@@ -30,11 +30,11 @@ from space.fusion.engine import Fusion
 from space.fusion.errors import FusionError
 from space.fusion.identity import IdentityConfig
 from space.fusion.range_check import RangeCheck
-from space.fusion.range_model import predict_range
+from space.fusion.range_model import predict_ranges
 from space.fusion.tracker import Spot, TrackerConfig
 from space.geometry import CameraModel
 from space.levels import CURRENT_TOLERANCE_MA, check_levels, room_levels_ma
-from space.messages import Observation, Position
+from space.messages import Observation, Position, fused_position
 
 
 def camera_models(room: RoomConfig) -> dict[str, CameraModel]:
@@ -189,6 +189,9 @@ class FusionStep:
         self.order = CameraOrder()
         self.refused: Counter[str] = Counter()
         self.range_check = RangeCheck()
+        axis = np.asarray(self.engine.tracker.config.emitter_axis, dtype=np.float64)
+        self._axis = tuple((axis / np.linalg.norm(axis)).tolist())
+        self._centres = {c: tuple(m.centre_m.tolist()) for c, m in self.cameras.items()}
 
     def __call__(self, obs: Observation) -> list[Position]:
         """The positions ``obs`` updates; [] for an observation refused by the order rules
@@ -214,49 +217,48 @@ class FusionStep:
             obs.span_ns,
             span_start_ns=None if bounds is None else bounds[0],
         )
-        self._check_ranges(obs, estimates)
-        return [
-            Position(
-                room=self.room,
-                robot=e.name,
-                track=e.track_id,
-                timestamp_ns=e.timestamp_ns,
-                position_m=e.position_m,
-                covariance_m2=e.covariance_m2,
-                velocity_m_s=e.velocity_m_s,
-                cameras=e.cameras,
-                identity_bound=e.bound,
-                velocity_covariance_m2_s2=e.velocity_covariance_m2_s2,
+        positions = [
+            fused_position(
+                self.room,
+                e.name,
+                e.track_id,
+                e.timestamp_ns,
+                e.position_m.tolist(),
+                e.covariance_m2.tolist(),
+                e.velocity_m_s.tolist(),
+                e.cameras,
+                e.bound,
+                None
+                if e.velocity_covariance_m2_s2 is None
+                else e.velocity_covariance_m2_s2.tolist(),
             )
             for e in estimates
         ]
+        self._check_ranges(obs, positions)
+        return positions
 
-    def _check_ranges(self, obs: Observation, estimates: Sequence) -> None:
+    def _check_ranges(self, obs: Observation, positions: Sequence[Position]) -> None:
         """A range-check sample per updated track whose position two or more cameras solved
         and that this camera's range updated: that range against the range the position,
         taken back to the capture time, predicts for the camera."""
         association = self.engine.tracker.last_association
-        if association is None or not association.ranges or not estimates:
+        if association is None or not association.ranges or not positions:
             return
         ranges = dict(association.ranges)
-        config = self.engine.tracker.config
-        axis = np.asarray(config.emitter_axis, dtype=np.float64)
-        axis = axis / np.linalg.norm(axis)
-        used = [
-            (ranges[e.track_id], e)
-            for e in estimates
-            if e.track_id in ranges and set(e.cameras) - {obs.camera}
-        ]
+        camera = obs.camera
+        used, points = [], []
+        for p in positions:
+            range_m = ranges.get(p.track)
+            if range_m is None or not any(c != camera for c in p.cameras):
+                continue
+            back_s = (p.timestamp_ns - obs.timestamp_ns) * 1e-9
+            (x, y, z), (vx, vy, vz) = p.position_m, p.velocity_m_s
+            used.append(range_m)
+            points.append((x - vx * back_s, y - vy * back_s, z - vz * back_s))
         if not used:
             return
-        points = np.array(
-            [
-                np.asarray(e.position_m)
-                - np.asarray(e.velocity_m_s) * ((e.timestamp_ns - obs.timestamp_ns) * 1e-9)
-                for _, e in used
-            ]
-        )
-        centre = self.cameras[obs.camera].centre_m
-        geometric, _ = predict_range(points, centre, axis, config.emitter_pattern)
-        for (range_m, _), predicted in zip(used, geometric.tolist(), strict=True):
-            self.range_check.add(obs.camera, range_m, predicted)
+        config = self.engine.tracker.config
+        centre = self._centres[camera]
+        geometric = predict_ranges(points, centre, self._axis, config.emitter_pattern)
+        for range_m, predicted in zip(used, geometric, strict=True):
+            self.range_check.add(camera, range_m, predicted)

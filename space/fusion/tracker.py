@@ -718,24 +718,39 @@ class Tracker:
         the inverse innovation covariance (k, 3, 3) and the innovation (k, 3). Pairs with an
         ``unresolved`` track (T,) take the blended spot's loose pixel and no range.
 
-        A room's few tracks and spots go through :meth:`_associate_scalar` instead, the same
-        in plain floats (numpy's per-call cost dominates arrays this small)."""
+        Each pair's innovation covariance S + diag(R) is symmetric 3 × 3: its adjugate and
+        determinant are formed entry by entry over all pairs at once (a stacked LAPACK
+        inverse of these tiny matrices costs several times more), and the inverse is built
+        only for the pairs picked. A room's few tracks and spots go through
+        :meth:`_associate_scalar` instead, the same in plain floats (numpy's per-call cost
+        dominates arrays this small)."""
         nu = z[None, :, :] - h[:, None, :]
         nu[..., 2] *= ranged
+        n_tracks = h.shape[0]
         if unresolved.any():
-            R = np.repeat(variance[None], h.shape[0], axis=0)  # (T, S, 3)
+            R = np.repeat(variance[None], n_tracks, axis=0)  # (T, S, 3)
             loose = (0.5 * self.config.resolve_px) ** 2
             R[unresolved, :, :2] = np.maximum(R[unresolved, :, :2], loose)
             R[unresolved, :, 2] = _UNRANGED_VARIANCE
             nu[unresolved, :, 2] = 0.0
-            S_all = S[:, None] + R[..., None] * _EYE3
             pair_ranged = ranged[None, :] & ~unresolved[:, None]
         else:
-            R = None
-            S_all = S[:, None] + (variance[:, :, None] * _EYE3)[None]
+            R = np.broadcast_to(variance[None], (n_tracks, *variance.shape))
             pair_ranged = ranged[None, :]
-        S_inv = np.linalg.inv(S_all)
-        d2 = np.einsum("tsi,tsij,tsj->ts", nu, S_inv, nu)
+        flat = S.reshape(n_tracks, 9)
+        a = flat[:, 0:1] + R[..., 0]
+        d = flat[:, 4:5] + R[..., 1]
+        f = flat[:, 8:9] + R[..., 2]
+        b, c, e = flat[:, 1], flat[:, 2], flat[:, 5]  # (T,): the same for every spot
+        i00, i01, i02, i11, i12, i22, det = _adjugate3(a, b[:, None], c[:, None], d, e[:, None], f)
+        x, y, w = nu[..., 0], nu[..., 1], nu[..., 2]
+        q = (
+            i00 * x * x
+            + i11 * y * y
+            + i22 * w * w
+            + 2.0 * (i01 * x * y + i02 * x * w + i12 * y * w)
+        )
+        d2 = q / np.where(det > 0, det, np.nan)  # NaN, outside every gate, where not definite
         allowed = d2 < np.where(pair_ranged, self._gate[3], self._gate[2])
         if self._known_off is not None:
             off = np.asarray(self._known_off(track_ids, timestamp_ns), dtype=bool)
@@ -746,18 +761,19 @@ class Tracker:
         if len(set(rows.tolist())) == rows.size == len(set(cols.tolist())):
             pass  # disjoint gates: nothing to choose
         else:
-            rows, cols = self._best_pairs(S_all, d2, allowed, pair_ranged)
-        S_inv = S_inv[rows, cols]
+            rows, cols = _best_pairs(det, d2, allowed, pair_ranged)
+        adjugate = np.stack((i00, i01, i02, i01, i11, i12, i02, i12, i22), axis=-1)[rows, cols]
+        S_inv = (adjugate / det[rows, cols, None]).reshape(-1, 3, 3)
         if self._weight is not None and float(d2[rows, cols].max()) > self._loss_scale2:
-            z = d2[rows, cols] / self._loss_scale2
-            weight = self._weight(z)
+            weight = self._weight(d2[rows, cols] / self._loss_scale2)
             loose = weight < 1.0
             if loose.any():
-                k, c = rows[loose], cols[loose]
-                measured = variance[c] if R is None else R[k, c]
-                inflate = (1.0 / weight[loose] - 1.0)[:, None] * measured
-                S_inv = S_inv.copy()
-                S_inv[loose] = np.linalg.inv(S_all[k, c] + inflate[:, :, None] * _EYE3)
+                k, s = rows[loose], cols[loose]
+                grow = (1.0 / weight[loose] - 1.0)[:, None] * R[k, s]  # (n, 3)
+                S_inv[loose] = _inverse3(
+                    a[k, s] + grow[:, 0], b[k], c[k], d[k, s] + grow[:, 1], e[k],
+                    f[k, s] + grow[:, 2],
+                )  # fmt: skip
         return rows, cols, S_inv, nu[rows, cols]
 
     def _associate_scalar(self, bracket, rows, S, cols, with_range, track_ids):
@@ -836,22 +852,6 @@ class Tracker:
         picked = [t for t, _ in keys]
         spots = [k for _, k in keys]
         return picked, spots, np.array(inverses).reshape(-1, 3, 3), np.array(innovations)
-
-    @staticmethod
-    def _best_pairs(S_all, d2, allowed, ranged) -> tuple[np.ndarray, np.ndarray]:
-        """Optimal one-to-one assignment within the gates, cost d² + ln|S|: the log-determinant
-        penalises loose tracks (tentative, long coasting) against tight ones. Rangeless spots
-        carry the loose range variance in S, whose logarithm is taken back out; ``ranged``
-        per pair, (T, S) or (1, S)."""
-        logdet = np.linalg.slogdet(S_all)[1] - np.where(ranged, 0.0, _LOG_UNRANGED)  # (T, S)
-        cost = np.where(allowed, d2 + logdet, 1e9)
-        if cost.shape[0] == 1 or cost.shape[1] == 1:
-            flat = int(cost.argmin())
-            rows, cols = np.array([flat // cost.shape[1]]), np.array([flat % cost.shape[1]])
-        else:
-            rows, cols = linear_sum_assignment(cost)
-        keep = allowed[rows, cols]
-        return rows[keep], cols[keep]
 
     def _correct(
         self, rows, HP, S_inv, nu, camera_id: str, timestamp_ns: int, blended: list[bool]
@@ -1084,6 +1084,30 @@ def _adjugate3(a: float, b: float, c: float, d: float, e: float, f: float) -> tu
     adjugate over the determinant."""
     i00, i01, i02 = d * f - e * e, c * e - b * f, b * e - c * d
     return i00, i01, i02, a * f - c * c, b * c - a * e, a * d - b * b, a * i00 + b * i01 + c * i02
+
+
+def _best_pairs(det, d2, allowed, ranged) -> tuple[np.ndarray, np.ndarray]:
+    """Optimal one-to-one assignment within the gates, cost d² + ln|S| (``det`` (T, S) the
+    pairs' |S|): the log-determinant penalises loose tracks (tentative, long coasting) against
+    tight ones. Rangeless spots carry the loose range variance in S, whose logarithm is taken
+    back out; ``ranged`` per pair, (T, S) or (1, S)."""
+    logdet = np.log(np.where(allowed, det, 1.0)) - np.where(ranged, 0.0, _LOG_UNRANGED)
+    cost = np.where(allowed, d2 + logdet, 1e9)
+    if cost.shape[0] == 1 or cost.shape[1] == 1:
+        flat = int(cost.argmin())
+        rows, cols = np.array([flat // cost.shape[1]]), np.array([flat % cost.shape[1]])
+    else:
+        rows, cols = linear_sum_assignment(cost)
+    keep = allowed[rows, cols]
+    return rows[keep], cols[keep]
+
+
+def _inverse3(a, b, c, d, e, f) -> np.ndarray:
+    """(n, 3, 3) inverses of the symmetric matrices [[a, b, c], [b, d, e], [c, e, f]] (each
+    entry (n,)), from their adjugates."""
+    i00, i01, i02, i11, i12, i22, det = _adjugate3(a, b, c, d, e, f)
+    adjugate = np.stack((i00, i01, i02, i01, i11, i12, i02, i12, i22), axis=-1)
+    return (adjugate / det[:, None]).reshape(-1, 3, 3)
 
 
 def _times_covariance(J: np.ndarray, P: np.ndarray, retro_s: float) -> np.ndarray:

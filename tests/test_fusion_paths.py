@@ -1,0 +1,89 @@
+"""The fusion node's fast paths give exactly what the general ones give: positions built from
+the fusion's own numbers (:func:`space.messages.fused_position`) and ranges predicted in plain
+floats (:func:`space.fusion.range_model.predict_ranges`)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from space.fusion.range_model import predict_range, predict_ranges
+from space.messages import MessageError, Position, decode, encode, fused_position
+from space.offaxis import EmitterPattern
+
+COV = [[1e-6, 2e-7, 0.0], [2e-7, 2e-6, 1e-8], [0.0, 1e-8, 3e-6]]
+ARGS = dict(
+    room="hall",
+    robot="alpha",
+    track=7,
+    timestamp_ns=1_700_000_000_000_000_000,
+    position_m=[1.5, 2.25, 0.3],
+    covariance_m2=COV,
+    velocity_m_s=[0.1, -0.2, 0.0],
+    cameras=("cam00", "cam03"),
+    identity_bound=True,
+    velocity_covariance_m2_s2=[[1e-3, 0.0, 0.0], [0.0, 1e-3, 0.0], [0.0, 0.0, 1e-4]],
+)
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [{}, {"velocity_covariance_m2_s2": None}, {"robot": "track-7", "identity_bound": False}],
+)
+def test_a_fused_position_is_the_message_the_constructor_makes(changes):
+    args = {**ARGS, **changes}
+    fast, slow = fused_position(**args), Position(**args)
+    assert fast == slow
+    assert encode(fast) == encode(slow)
+    assert decode(encode(fast), Position) == slow
+    assert type(fast.position_m) is tuple and type(fast.covariance_m2[0]) is tuple
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {"position_m": [1.0, math.nan, 0.3]},
+        {"covariance_m2": [[math.inf, 0, 0], [0, 1, 0], [0, 0, 1]]},
+        {"velocity_m_s": [0.1, 0.2]},
+        {"robot": "track-7"},  # bound, yet named as a track
+        {"identity_bound": False},  # unbound, yet named as a robot
+        {"track": -1},
+        {"cameras": ("cam 0",)},
+        {"room": ""},
+    ],
+)
+def test_a_fused_position_refuses_what_the_constructor_refuses_the_same_way(changes):
+    args = {**ARGS, **changes}
+    with pytest.raises(MessageError) as slow:
+        Position(**args)
+    with pytest.raises(MessageError) as fast:
+        fused_position(**args)
+    assert (fast.value.reason, fast.value.field, str(fast.value)) == (
+        slow.value.reason,
+        slow.value.field,
+        str(slow.value),
+    )
+
+
+@pytest.mark.parametrize("pattern", [EmitterPattern(1.0), EmitterPattern(2.7), None])
+def test_ranges_in_plain_floats_are_the_arrays_ones(pattern):
+    rng = np.random.default_rng(3)
+    points = rng.uniform([0, 0, 0], [20, 15, 4], (40, 3))
+    points[0] = [5.0, 5.0, 4.5]  # above the IRED's horizon: the clamped angle
+    centre, axis = np.array([10.0, 0.2, 3.8]), np.array([0.0, 0.0, 1.0])
+    expected, _ = predict_range(points, centre, axis, pattern)
+    got = predict_ranges(points.tolist(), centre.tolist(), axis.tolist(), pattern)
+    np.testing.assert_allclose(got, expected, rtol=1e-13)
+
+
+def test_ranges_of_another_pattern_go_through_the_arrays():
+    def pattern(theta):
+        return np.cos(theta) ** 3
+
+    points = np.array([[1.0, 2.0, 0.3], [4.0, 1.0, 0.2]])
+    centre, axis = np.array([0.0, 0.0, 3.0]), np.array([0.0, 0.0, 1.0])
+    expected, _ = predict_range(points, centre, axis, pattern)
+    got = predict_ranges(points.tolist(), centre.tolist(), axis.tolist(), pattern)
+    assert got == expected.tolist()
