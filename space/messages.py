@@ -35,7 +35,7 @@ import functools
 import json
 import math
 import re
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import MISSING, dataclass, field, fields
 from importlib import resources
 from pathlib import Path
@@ -292,13 +292,19 @@ def _def_name(cls: type) -> str:
     return re.sub(r"(?<!^)([A-Z])", r"_\1", cls.__name__).lower()
 
 
-def _objects(cls: type, what: str) -> _Check:
-    """Check of an array of nested ``cls`` objects (given as such or as JSON objects)."""
+def _objects(cls: type, what: str, fast: Callable[[Any], Any] | None = None) -> _Check:
+    """Check of an array of nested ``cls`` objects (given as such or as JSON objects);
+    ``fast``: a reader of a JSON object in the usual form that gives the same object, or None
+    for any other (which the field-by-field checks then read)."""
 
     def check(value: Any) -> tuple:
         value = validate.plain(value)
         if not isinstance(value, list | tuple):
             raise validate.Invalid(f"expected {what}, got {validate.describe(value)}")
+        if fast is not None:
+            out = [fast(item) for item in value]
+            if None not in out:
+                return tuple(out)
         out = []
         for index, item in enumerate(value):
             try:
@@ -426,6 +432,109 @@ class Spot(_Validated):
             )
 
 
+def _finite(value: Any) -> bool:
+    return type(value) is float and value - value == 0.0  # inf - inf and NaN are NaN
+
+
+def _range_pair(distance: Any, sigma: Any) -> bool:
+    """A distance (> 0) and its σ (>= 0), finite floats, or both null."""
+    if distance is None:
+        return sigma is None
+    return _finite(distance) and _finite(sigma) and distance > 0 and sigma >= 0
+
+
+def _fast_level(data: Any) -> LevelRange | None:
+    """A LevelRange from its JSON object in the form camera nodes write (finite floats or
+    nulls), checked in one pass; None for anything else."""
+    if type(data) is not dict:
+        return None
+    current = data.get("current_ma")
+    distance, sigma = data.get("distance_m", MISSING), data.get("sigma_m", MISSING)
+    if not (_finite(current) and current > 0 and _range_pair(distance, sigma)):
+        return None
+    msg = object.__new__(LevelRange)
+    msg.__dict__.update(current_ma=current, distance_m=distance, sigma_m=sigma)
+    return msg
+
+
+def _fast_spot(data: Any) -> Spot | None:
+    """A Spot from its JSON object in the form camera nodes write (floats where numbers are,
+    a unit ray, no flags or valid ones, level ranges of that form, frame indices), checked in
+    one pass, the same Spot the field-by-field checks make; None for anything else, which
+    those checks then read (and say what is wrong). Decoding an observation's spots was most
+    of the fusion node's decode time."""
+    if type(data) is not dict:
+        return None
+    get = data.get
+    u, v, slope = get("u_px"), get("v_px"), get("slope")
+    sigma_px, theta, residual = get("sigma_px"), get("theta_c_rad"), get("slope_residual")
+    current, ray = get("current_ma"), get("ray_world")
+    if not (
+        type(u) is float
+        and type(v) is float
+        and type(slope) is float
+        and type(sigma_px) is float
+        and type(theta) is float
+        and type(residual) is float
+        and type(current) is float
+        and type(ray) is list
+        and len(ray) == 3
+    ):
+        return None
+    a, b, c = ray
+    if not (type(a) is float and type(b) is float and type(c) is float):
+        return None
+    total = u + v + slope + sigma_px + theta + residual + current + a + b + c
+    if not (
+        total - total == 0.0  # all finite (a sum that overflows takes the long way)
+        and sigma_px >= 0
+        and theta >= 0
+        and residual >= 0
+        and current >= 0
+        and abs(math.sqrt(a * a + b * b + c * c) - 1.0) <= _UNIT_TOLERANCE
+    ):
+        return None
+    distance, sigma = get("distance_m", MISSING), get("sigma_m", MISSING)
+    sigma_slope = get("sigma_slope")
+    if not _range_pair(distance, sigma) or not (
+        sigma_slope is None or (_finite(sigma_slope) and sigma_slope >= 0)
+    ):
+        return None
+    flags, levels, frames = get("flags", ()), get("levels", ()), get("range_frames", ())
+    if flags:
+        if type(flags) is not list or not all(type(f) is str and _FLAG.fullmatch(f) for f in flags):
+            return None
+        flags = tuple(flags)
+    if levels:
+        if type(levels) is not list:
+            return None
+        levels = tuple([_fast_level(item) for item in levels])
+        if None in levels:
+            return None
+    if frames:
+        if type(frames) is not list or not all(type(i) is int and i >= 0 for i in frames):
+            return None
+        frames = tuple(frames)
+    msg = object.__new__(Spot)
+    msg.__dict__.update(
+        u_px=u,
+        v_px=v,
+        sigma_px=sigma_px,
+        ray_world=(a, b, c),
+        theta_c_rad=theta,
+        slope=slope,
+        slope_residual=residual,
+        distance_m=distance,
+        sigma_m=sigma,
+        current_ma=current,
+        flags=tuple(flags),
+        sigma_slope=sigma_slope,
+        levels=tuple(levels),
+        range_frames=tuple(frames),
+    )
+    return msg
+
+
 @dataclass(frozen=True)
 class Observation(_Validated):
     """What one camera saw in one exposure bracket. ``timestamp_ns``: capture time at
@@ -496,7 +605,7 @@ class Observation(_Validated):
         "reference_exposure_s": _positive_float,
         "exposures_s": _exposures,
         "adapted": _bool,
-        "spots": _objects(Spot, "an array of spots"),
+        "spots": _objects(Spot, "an array of spots", _fast_spot),
         "span_ns": _optional(_uint),
         "frame_index": _optional(_uint),
         "frame_count": _optional(_uint),

@@ -4,6 +4,7 @@ floats (:func:`space.fusion.range_model.predict_ranges`)."""
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -87,3 +88,102 @@ def test_ranges_of_another_pattern_go_through_the_arrays():
     expected, _ = predict_range(points, centre, axis, pattern)
     got = predict_ranges(points.tolist(), centre.tolist(), axis.tolist(), pattern)
     assert got == expected.tolist()
+
+
+SPOT = {
+    "u_px": 631.59,
+    "v_px": 243.34,
+    "sigma_px": 0.1,
+    "ray_world": [-0.6, 0.0, -0.8],
+    "theta_c_rad": 0.28,
+    "slope": 120.5,
+    "slope_residual": 0.25,
+    "distance_m": 3.9,
+    "sigma_m": 0.039,
+    "current_ma": 5.0,
+    "flags": [],
+    "sigma_slope": None,
+    "levels": [
+        {"current_ma": 5.0, "distance_m": 4.66, "sigma_m": 0.0466},
+        {"current_ma": 3.5, "distance_m": None, "sigma_m": None},
+    ],
+    "range_frames": [0, 1, 2, 3],
+}
+
+
+def _observation(**spot_changes) -> dict:
+    spot = {k: v for k, v in {**SPOT, **spot_changes}.items() if v is not _ABSENT}
+    return {
+        "schema": "space.observation/1.2",
+        "room": "hall",
+        "camera": "cam14",
+        "sequence": 6,
+        "timestamp_ns": 1000249080524,
+        "reference_exposure_s": 0.002,
+        "exposures_s": [0.009, 0.01, 0.011],
+        "adapted": False,
+        "spots": [spot, dict(SPOT, u_px=12.5)],
+    }
+
+
+_ABSENT = object()
+
+
+def _both_ways(obj: dict):
+    """decode's answer for ``obj`` with the one-pass spot reader and without it."""
+    import space.messages as messages
+
+    payload = json.dumps(obj).encode()
+    answers = []
+    for reader in (messages._fast_spot, lambda data: None):
+        check = messages._objects(messages.Spot, "an array of spots", reader)
+        checks = {**messages.Observation._checks, "spots": check}
+        with pytest.MonkeyPatch.context() as patch:
+            patch.setattr(messages.Observation, "_checks", checks)
+            try:
+                answers.append(decode(payload, messages.Observation))
+            except MessageError as error:
+                answers.append((error.reason, error.field, str(error)))
+    return answers
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {},
+        {"flags": ["saturated", "crowded"]},
+        {"sigma_slope": 3.5, "levels": [], "range_frames": []},
+        {"distance_m": None, "sigma_m": None},
+        {"flags": _ABSENT, "levels": _ABSENT, "range_frames": _ABSENT, "sigma_slope": _ABSENT},
+        {"slope": 0, "current_ma": 5},  # integers: the long way, to the same floats
+        {"range_frames": [0.0, 1.0]},
+        {"extra_field_of_a_later_version": [1, 2]},
+        # refused, with the same error either way
+        {"u_px": float("nan")},
+        {"ray_world": [1.0, 0.0, 0.1]},
+        {"ray_world": [1.0, 0.0]},
+        {"sigma_px": -0.1},
+        {"distance_m": 0.0},
+        {"distance_m": 3.0, "sigma_m": None},
+        {"flags": ["Bad flag"]},
+        {"levels": [{"current_ma": 0.0, "distance_m": 1.0, "sigma_m": 0.1}]},
+        {"levels": [{"current_ma": 5.0, "distance_m": 1.0}]},
+        {"range_frames": [-1]},
+        {"range_frames": [True]},
+        {"theta_c_rad": "0.3"},
+        {"current_ma": _ABSENT},
+    ],
+)
+def test_spots_read_in_one_pass_are_those_the_field_checks_read(changes):
+    fast, slow = _both_ways(_observation(**changes))
+    assert fast == slow
+
+
+def test_the_usual_spot_is_read_in_one_pass():
+    import space.messages as messages
+
+    for spot in (SPOT, dict(SPOT, flags=["saturated"], distance_m=None, sigma_m=None)):
+        fast = messages._fast_spot(json.loads(json.dumps(spot)))
+        assert fast is not None
+        assert fast == messages._build(messages.Spot, spot)
+    assert messages._fast_spot(dict(SPOT, slope=0)) is None  # an integer: the field checks
