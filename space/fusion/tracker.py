@@ -619,9 +619,12 @@ class Tracker:
             cols = list(range(len(bracket.spots)))
         else:
             cols = [k for k, free in enumerate(bracket.unassigned) if free]
-        if len(rows) * len(cols) <= _SCALAR_MAX_PAIRS:
+        near, pairs = None, len(rows) * len(cols)
+        if pairs > _SCALAR_MAX_PAIRS:
+            near, pairs = self._near_pairs(bracket, rows, S, cols)
+        if pairs <= _SCALAR_MAX_PAIRS:
             picked_local, spots, S_inv, nu = self._associate_scalar(
-                bracket, rows, S, cols, with_range, tracks.ids if first else tracks.ids[rows]
+                bracket, rows, S, cols, with_range, tracks.ids if first else tracks.ids[rows], near
             )
         else:
             picked_local, spots, S_inv, nu = self._associate_arrays(
@@ -776,12 +779,44 @@ class Tracker:
                 )  # fmt: skip
         return rows, cols, S_inv, nu[rows, cols]
 
-    def _associate_scalar(self, bracket, rows, S, cols, with_range, track_ids):
+    def _near_pairs(self, bracket, rows, S, cols) -> tuple[dict[int, list[int]], int]:
+        """The pairs of tracks ``rows`` and spots ``cols`` (lists) that may lie inside a gate,
+        as local track index -> local spot indices, and how many: the others are so far apart in pixels
+        that they cannot. A pair's χ² (pixel and range) is at least its pixel part's, which
+        is at least |Δpixel|² over the trace of the pixel block of S + R (the block's largest
+        eigenvalue is at most its trace), so a pair with |Δpixel|² ≥ gate · trace (the wider
+        gate, an unresolved track's loose pixel variance on both axes, a margin for rounding)
+        is outside every gate. In a hall most pairs are, and are never looked at again."""
+        z, variance, _ = bracket.arrays()
+        h = bracket.h_array()
+        all_rows, all_cols = len(rows) == h.shape[0], len(cols) == z.shape[0]
+        if not all_rows:
+            h = h[rows]  # (S is already the rows')
+        if not all_cols:
+            z, variance = z[cols], variance[cols]
+        du = z[None, :, 0] - h[:, 0, None]
+        dv = z[None, :, 1] - h[:, 1, None]
+        trace = (variance[:, 0] + variance[:, 1])[None, :] + (S[:, 0, 0] + S[:, 1, 1])[:, None]
+        unresolved = np.array(bracket.unresolved, dtype=bool)
+        if unresolved.any():
+            loose = 2 * (0.5 * self.config.resolve_px) ** 2
+            trace = (
+                trace + np.where(unresolved if all_rows else unresolved[rows], loose, 0.0)[:, None]
+            )
+        limit = max(self._gate[2], self._gate[3]) * (1.0 + 1e-9)
+        t, k = np.nonzero(du * du + dv * dv < limit * trace)
+        near: dict[int, list[int]] = {}
+        for track, spot in zip(t.tolist(), k.tolist(), strict=True):
+            near.setdefault(track, []).append(spot)
+        return near, t.size
+
+    def _associate_scalar(self, bracket, rows, S, cols, with_range, track_ids, near=None):
         """:meth:`_associate` for a few pairs, in plain floats: the bracket's spots ``cols``
         and tracks ``rows`` (lists, ``track_ids`` their ids), without the spots' ranges
-        unless ``with_range``. The innovation covariance of each pair is S + diag(R),
-        inverted in closed form (it is symmetric 3 × 3). Returns the picked pairs' local
-        track and spot indices as lists."""
+        unless ``with_range``; ``near``: only these pairs, local track index -> local spot
+        indices (None: every pair; see :meth:`_near_pairs`). The innovation covariance of
+        each pair is S + diag(R), inverted in closed form (it is symmetric 3 × 3). Returns
+        the picked pairs' local track and spot indices as lists."""
         n_tracks, n_spots = len(rows), len(cols)
         loose = (0.5 * self.config.resolve_px) ** 2
         S_rows = S.reshape(n_tracks, 9).tolist()
@@ -794,13 +829,14 @@ class Tracker:
         )
         gate2, gate3 = self._gate[2], self._gate[3]
         pairs = {}  # (t, s) -> (d2, inverse entries a..f, det, innovation, R, ranged)
-        for t in range(n_tracks):
+        every_spot = range(n_spots)
+        for t in range(n_tracks) if near is None else near:
             if off[t]:
                 continue
             s00, s01, s02, _, s11, s12, _, _, s22 = S_rows[t]
             hu, hv, hr = predicted[rows[t]]
             blended = unresolved[rows[t]]
-            for k in range(n_spots):
+            for k in every_spot if near is None else near[t]:
                 zu, zv, zr, ru, rv, rr, pair_ranged = spot_rows[k]
                 if not with_range:
                     rr, pair_ranged = _UNRANGED_VARIANCE, False
