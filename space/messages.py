@@ -1076,10 +1076,12 @@ def to_json_object(msg: Message) -> dict[str, Any]:
 def _wire_object(msg: _Validated) -> dict[str, Any]:
     """``msg`` as orjson serialises it: ``schema`` first, mappings as dicts; tuples and nested
     messages (dataclasses of finite numbers, strings and tuples) are left to orjson."""
+    values = msg.__dict__
     obj = {"schema": msg.schema}
     for name in _wire_fields(type(msg)):
-        value = getattr(msg, name)
-        obj[name] = dict(value) if isinstance(value, Mapping) else value
+        value = values[name]
+        # A message's mappings are its checks' read-only views (validate.mapping).
+        obj[name] = dict(value) if type(value) is MappingProxyType else value
     return obj
 
 

@@ -781,12 +781,13 @@ class Tracker:
 
     def _near_pairs(self, bracket, rows, S, cols) -> tuple[dict[int, list[int]], int]:
         """The pairs of tracks ``rows`` and spots ``cols`` (lists) that may lie inside a gate,
-        as local track index -> local spot indices, and how many: the others are so far apart in pixels
-        that they cannot. A pair's χ² (pixel and range) is at least its pixel part's, which
-        is at least |Δpixel|² over the trace of the pixel block of S + R (the block's largest
-        eigenvalue is at most its trace), so a pair with |Δpixel|² ≥ gate · trace (the wider
-        gate, an unresolved track's loose pixel variance on both axes, a margin for rounding)
-        is outside every gate. In a hall most pairs are, and are never looked at again."""
+        as local track index -> local spot indices, and how many: the others are so far
+        apart in pixels that they cannot. A pair's χ² (pixel and range) is at least its pixel
+        part's, which is at least |Δpixel|² over the trace of the pixel block of S + R (the
+        block's largest eigenvalue is at most its trace), so a pair with |Δpixel|² ≥ gate ·
+        trace (the wider gate, an unresolved track's loose pixel variance on both axes, a
+        margin for rounding) is outside every gate. In a hall most pairs are, and are never
+        looked at again."""
         z, variance, _ = bracket.arrays()
         h = bracket.h_array()
         all_rows, all_cols = len(rows) == h.shape[0], len(cols) == z.shape[0]
