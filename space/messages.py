@@ -753,14 +753,17 @@ def fused_position(
     known ids, non-negative integers, a name that agrees with the binding and finite floats of
     the right shapes. Anything else goes through the constructor, whose checks then say what
     is wrong. A fifth of the constructor's time: the fusion node makes hundreds a second."""
-    rows = covariance_m2 if velocity_covariance_m2_s2 is None else (
-        *covariance_m2, *velocity_covariance_m2_s2)  # fmt: skip
-    values = [*position_m, *velocity_m_s, *(v for row in rows for v in row)]
-    total = sum(values) if all(type(v) is float for v in values) else math.nan
+    rows = list(covariance_m2)
+    if velocity_covariance_m2_s2 is not None:
+        rows += velocity_covariance_m2_s2
+    values = [*position_m, *velocity_m_s]
+    for row in rows:
+        values += row
     ok = (
-        total - total == 0.0  # every value finite (and their sum: huge ones take the long way)
+        {*map(type, values)} == _FLOAT  # floats, and finite (as is their sum, or the long way)
+        and (total := sum(values)) - total == 0.0
         and len(position_m) == len(velocity_m_s) == len(covariance_m2) == 3
-        and all(len(row) == 3 for row in rows)
+        and {*map(len, rows)} == _THREE
         and len(rows) in (3, 6)
         and type(track) is int
         and type(timestamp_ns) is int
@@ -806,6 +809,7 @@ def fused_position(
 
 
 _POSITION_SCHEMA = Position.__dataclass_fields__["schema"].default
+_FLOAT, _THREE = {float}, {3}
 
 
 @dataclass(frozen=True)
