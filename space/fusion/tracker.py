@@ -48,7 +48,7 @@ from typing import NamedTuple
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
-from scipy.stats import chi2
+from scipy.special import chdtr, chdtri  # χ² CDF, inverse survival (not scipy.stats: slow)
 
 from space.config import FusionParams
 from space.fusion.births import Births
@@ -327,9 +327,11 @@ class Tracker:
         self._manoeuvre_noise = process_noise(
             config.manoeuvre_window_s, config.manoeuvre_accel_m_s2**2
         )
-        gate_probability = float(chi2.cdf(config.gate_chi2, 2))
-        self._gate = {2: chi2.ppf(gate_probability, 2), 3: chi2.ppf(gate_probability, 3)}
-        self._duplicate = chi2.ppf(config.duplicate_probability, 3)
+        outside = 1.0 - float(chdtr(2, config.gate_chi2))  # χ² quantiles, as chi2.ppf takes them
+        self._gate = {2: float(chdtri(2, outside)), 3: float(chdtri(3, outside))}
+        self._duplicate = float(chdtri(3, 1.0 - config.duplicate_probability))
+        # |Δpixel|² beyond this times the pixel block's trace: outside every gate (_near_pairs)
+        self._far = max(self._gate[2], self._gate[3]) * (1.0 + 1e-9)
         self._tracks = TrackStates()
         self._track_cameras: dict[int, dict[str, int]] = {}
         self._birth = Births(
@@ -804,8 +806,7 @@ class Tracker:
             trace = (
                 trace + np.where(unresolved if all_rows else unresolved[rows], loose, 0.0)[:, None]
             )
-        limit = max(self._gate[2], self._gate[3]) * (1.0 + 1e-9)
-        t, k = np.nonzero(du * du + dv * dv < limit * trace)
+        t, k = np.nonzero(du * du + dv * dv < self._far * trace)
         near: dict[int, list[int]] = {}
         for track, spot in zip(t.tolist(), k.tolist(), strict=True):
             near.setdefault(track, []).append(spot)
@@ -829,6 +830,7 @@ class Tracker:
             else [False] * n_tracks
         )
         gate2, gate3 = self._gate[2], self._gate[3]
+        far = self._far
         pairs = {}  # (t, s) -> (d2, inverse entries a..f, det, innovation, R, ranged)
         every_spot = range(n_spots)
         for t in range(n_tracks) if near is None else near:
@@ -849,6 +851,8 @@ class Tracker:
                         False,
                     )
                 x, y = zu - hu, zv - hv
+                if x * x + y * y >= far * (s00 + ru + s11 + rv):
+                    continue  # outside every gate (see _near_pairs)
                 w = zr - hr if pair_ranged else 0.0
                 ia, ib, ic, idd, ie, iff, det = _adjugate3(
                     s00 + ru, s01, s02, s11 + rv, s12, s22 + rr
