@@ -778,9 +778,10 @@ def fused_position(
             else not robot.startswith(TRACK_PREFIX)
         )
     )
-    if ok:
+    names = (room, robot, *cameras)
+    if ok and not validate.known_identifiers(names):
         try:
-            for name in (room, robot, *cameras):
+            for name in names:
                 _id(name)
         except validate.Invalid:
             ok = False

@@ -155,6 +155,7 @@ def matching(pattern: re.Pattern[str], what: str) -> Check:
 
 _KNOWN_IDS: set[str] = set()  # a room's few ids recur in every message: each is matched once
 _KNOWN_IDS_MAX = 4096
+_STR = {str}
 _id_pattern = matching(
     ID_PATTERN,
     "a valid id (letters, digits, '_', '.', '-'; starting with a letter or digit; at most 64 "
@@ -173,6 +174,12 @@ def identifier(value: Any) -> str:
 
 
 with_schema(identifier, {"$ref": "#/$defs/id"}, {"id": json_schema(_id_pattern)})
+
+
+def known_identifiers(values: tuple[Any, ...]) -> bool:
+    """Whether every one of ``values`` is a string :func:`identifier` already accepted (a
+    room's ids recur in every message: one set look-up for them all)."""
+    return {*map(type, values)} == _STR and _KNOWN_IDS.issuperset(values)
 
 
 def one_of(choices: Sequence[str]) -> Check:

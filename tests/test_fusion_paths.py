@@ -187,3 +187,8 @@ def test_the_usual_spot_is_read_in_one_pass():
         assert fast is not None
         assert fast == messages._build(messages.Spot, spot)
     assert messages._fast_spot(dict(SPOT, slope=0)) is None  # an integer: the field checks
+
+
+def test_a_fused_position_with_an_unhashable_camera_is_refused_in_one_line():
+    with pytest.raises(MessageError, match="cameras"):
+        fused_position(**{**ARGS, "cameras": (["cam0"],)})
