@@ -99,12 +99,17 @@ def spots_of(obs: Observation, levels_ma: Sequence[float] = ()) -> list[Spot]:
 
 
 def _level_ranges(levels, levels_ma: Sequence[float]) -> tuple[tuple[float, float] | None, ...]:
-    by_current = [(lr.current_ma, lr) for lr in levels]
+    """Per room level, the (range, σ) of the first of ``levels`` at that current (None: none
+    there, or no estimate at it)."""
     out: list[tuple[float, float] | None] = []
     for level in levels_ma:
-        match = next((lr for c, lr in by_current if abs(c - level) <= CURRENT_TOLERANCE_MA), None)
-        ok = match is not None and match.distance_m is not None and match.sigma_m is not None
-        out.append((match.distance_m, max(match.sigma_m, 1e-9)) if ok else None)
+        range_at = None
+        for lr in levels:
+            if abs(lr.current_ma - level) <= CURRENT_TOLERANCE_MA:
+                if lr.distance_m is not None and lr.sigma_m is not None:
+                    range_at = (lr.distance_m, max(lr.sigma_m, 1e-9))
+                break
+        out.append(range_at)
     return tuple(out)
 
 
