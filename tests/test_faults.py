@@ -352,7 +352,8 @@ def test_overload_a_clock_offset_and_a_full_disk_over_real_processes(tmp_path: P
     assert over.survived and offset.survived
     assert over.details["latency_ms_overload"]["n"] > 0
     assert over.details["max_queued"] <= QUEUE_SIZE
-    assert "repeated_frame" not in over.details["fusion_dropped"]  # distinct observations
+    refused = set(over.details["fusion_dropped"]) & {"repeated_frame", "out_of_order"}
+    assert not refused  # distinct observations, each after the camera's last
     assert offset.details["estimated_offset_s"] == pytest.approx(0.5, abs=0.05)
     assert offset.details["fusion_dropped"].get("clock_offset", 0) > 0
     assert offset.recover_s is not None

@@ -73,7 +73,11 @@ class SyntheticRoom:
     """The router and fusion node of the synthetic room, and its traffic (see the notes)."""
 
     def __init__(self, workdir: Path, duration_s: float, factor: int = 1) -> None:
-        from space.apps.bench.recorder import synthetic_traffic, write_synthetic_room
+        from space.apps.bench.recorder import (
+            SYNTHETIC_SPAN_NS,
+            synthetic_traffic,
+            write_synthetic_room,
+        )
         from space.apps.replay import code_period_ns
         from space.fusion.step import camera_models
 
@@ -81,9 +85,11 @@ class SyntheticRoom:
         room = write_synthetic_room(load_room(EXAMPLE_ROOM), workdir / "synthetic")
         self.fr = FaultRoom(room, workdir, cameras=room.camera_ids)
         self.room: RoomConfig = self.fr.room
+        rate_hz = ROOM_RATE_HZ * factor
+        span_ns = min(SYNTHETIC_SPAN_NS, round(0.5e9 / rate_hz))  # brackets never overlap
         traffic = synthetic_traffic(room, camera_models(room), duration_s=duration_s,
-                                    rate_hz=ROOM_RATE_HZ * factor,
-                                    start_s=SYNTHETIC_START_S)  # fmt: skip
+                                    rate_hz=rate_hz, start_s=SYNTHETIC_START_S,
+                                    span_ns=span_ns)  # fmt: skip
         self.traffic = [(key, obs) for key, obs, _ in traffic]
         self.factor = factor
         self.period_ns = code_period_ns(self.room)

@@ -65,13 +65,15 @@ def synthetic_traffic(
     seed: int = 0,
     rate_hz: float = 25.0,
     start_s: float = 1000.0,
+    span_ns: int = SYNTHETIC_SPAN_NS,
 ) -> Iterator[tuple[str, Observation, dict[str, np.ndarray]]]:
     """Observations of the room's robots driving on their configured trajectories, seen by
     ``cameras`` (projected, with pixel and range noise; no images), in capture-time order:
     (key, observation, true IRED positions at its capture time). With current-level codes
     the IREDs never go dark and each spot carries its range at each level: the range at the
     level of the robot's bit then, scaled by sqrt(level / that level) for the other (eq. 5
-    with k3 = 0)."""
+    with k3 = 0). ``span_ns``: each bracket's span (its frames), shorter than the period
+    between a camera's brackets."""
     rng = np.random.default_rng(seed)
     robots = {r.id: r for r in room.robots if r.trajectory is not None}
     trajectories = {name: (lambda t, r=r: r.position_m(t)) for name, r in robots.items()}
@@ -121,7 +123,7 @@ def synthetic_traffic(
             exposures_s=(0.009, 0.010, 0.011),
             adapted=False,
             spots=tuple(spots),
-            span_ns=SYNTHETIC_SPAN_NS,
+            span_ns=span_ns,
         )
         t_s = bracket.timestamp_ns / 1e9 - start_s
         truth = {name: robot.position_m(t_s) for name, robot in robots.items()}
