@@ -22,7 +22,11 @@ during the session, or k1 and k3 (and k5 and k6) cannot be told apart.
    implied transmissions by :func:`space.calibration.offaxis.fit_falloff` (a polynomial, or
    the stop model where the lens clips), then the k's, their covariance and residual scatter
    by :func:`space.radiometry.fit_differential` on each sighting's on-axis-equivalent
-   distance ``d / sqrt(V P)``.
+   distance ``d / sqrt(V P)``. The k's and ``m`` use sightings up to θe 80°; the falloff also
+   those up to 86°: the image's corners beyond 45°, where the lens's stop starts to clip,
+   see only the upper walls beside each camera, where the upward IRED is seen at θe 80–86°
+   (dim, so each weighs little; ``P`` there is the fitted ``cos^m``, whose relative error is
+   ``σ_m · |ln cos θe|``, 0.3 % at 86° for σ_m 0.001).
 4. **Jointly with the poses.** The bundle adjustment is run again with the fitted ranges as
    residuals, and steps 2–3 on its geometry.
 
@@ -51,7 +55,8 @@ from space.radiometry import DifferentialFit, fit_differential
 POLY_ORDER = 3  # θ², θ⁴, θ⁶ in the joint fit and the final polynomial
 MAX_SIGMA_REL = 0.25  # only broken slopes are cut: the fits weight the others by their σ
 BA_MAX_NFEV = 300  # a wave's full adjustment is far from converged at the default 100
-MAX_THETA_E_DEG = 80.0
+MAX_THETA_E_DEG = 80.0  # the k's and m: P(θe) is steep and dim beyond
+FALLOFF_MAX_THETA_E_DEG = 86.0  # V(θc): the image corners past 45° see only the upper walls
 MIN_SHARED_BRACKETS = 12
 MIN_SAMPLES = 40  # usable sightings per camera
 MIN_DISTANCE_RATIO = 1.6  # farthest over nearest sighting, per camera
@@ -317,22 +322,25 @@ def joint_fit(s: Sightings, m0: float) -> tuple[np.ndarray, float, float]:
 
 
 def _camera_result(
-    s: Sightings, c: int, params: np.ndarray, intrinsics: Intrinsics, t_r: float
+    s: Sightings, wide: Sightings, c: int, params: np.ndarray, intrinsics: Intrinsics, t_r: float
 ) -> CameraRadiometry:
+    """One camera's falloff from ``wide`` (sightings to θe 86°), then its k's from ``s``."""
     n = len(s.cameras)
-    sel = s.of(c)
     k = params[: 4 * n].reshape(n, 4)[c]
     m = params[-1]
-    p, d = s.current_ma[sel], s.distance_m[sel]
-    pattern = np.cos(s.theta_e_rad[sel]) ** m
-    signal = s.slope[sel] - (k[2] * p + k[3])
+    on = wide.of(c)
+    p, d = wide.current_ma[on], wide.distance_m[on]
+    pattern = np.cos(wide.theta_e_rad[on]) ** m
+    signal = wide.slope[on] - (k[2] * p + k[3])
     implied = signal * d**2 / ((k[0] * p + k[1]) * pattern)  # V(θc) of each sighting
-    sigma = s.sigma_slope[sel] * d**2 / ((k[0] * p + k[1]) * pattern)
+    sigma = wide.sigma_slope[on] * d**2 / ((k[0] * p + k[1]) * pattern)
     falloff = fit_falloff(
-        s.theta_c_rad[sel], implied, sigma, order=POLY_ORDER,
+        wide.theta_c_rad[on], implied, sigma, order=POLY_ORDER,
         table_to_rad=image_max_theta_rad(intrinsics),
     )  # fmt: skip
-    gain = falloff.falloff(s.theta_c_rad[sel]) * pattern
+    sel = s.of(c)
+    p, d = s.current_ma[sel], s.distance_m[sel]
+    gain = falloff.falloff(s.theta_c_rad[sel]) * np.cos(s.theta_e_rad[sel]) ** m
     fit = _fit_k(s, sel, d / np.sqrt(gain), t_r)
     est = dataclasses.replace(fit.model, covariance=np.zeros((4, 4))).distance_from_slope(
         s.slope[sel], p, gain=gain
@@ -344,7 +352,7 @@ def _camera_result(
         falloff=falloff,
         currents_ma=tuple(float(x) for x in np.unique(np.round(p, 3))),
         distances_m=(float(d.min()), float(d.max())),
-        theta_c_max_rad=float(s.theta_c_rad[sel].max()),
+        theta_c_max_rad=float(wide.theta_c_rad[on].max()),
         range_residual_rel=residual[np.isfinite(residual)],
     )
 
@@ -363,6 +371,12 @@ def _wand_cameras(
     return out
 
 
+def _subset(s: Sightings, keep: np.ndarray) -> Sightings:
+    return dataclasses.replace(s, **{
+        f.name: getattr(s, f.name)[keep] for f in dataclasses.fields(s) if f.name != "cameras"
+    })  # fmt: skip
+
+
 def _radiometry(
     observations: Sequence[SpotObservation],
     geometry: WandResult,
@@ -370,20 +384,17 @@ def _radiometry(
     m0: float,
     reference_exposure_s: float,
 ) -> InPlaceResult:
-    s = sightings_from(observations, geometry, geometry.intrinsics, ired_axis)
-    keep = (s.sigma_slope <= MAX_SIGMA_REL * s.slope) & (
-        s.theta_e_rad <= math.radians(MAX_THETA_E_DEG)
-    )
-    s = dataclasses.replace(s, **{
-        f.name: getattr(s, f.name)[keep] for f in dataclasses.fields(s) if f.name != "cameras"
-    })  # fmt: skip
+    every = sightings_from(observations, geometry, geometry.intrinsics, ired_axis)
+    usable = every.sigma_slope <= MAX_SIGMA_REL * every.slope
+    wide = _subset(every, usable & (every.theta_e_rad <= math.radians(FALLOFF_MAX_THETA_E_DEG)))
+    s = _subset(every, usable & (every.theta_e_rad <= math.radians(MAX_THETA_E_DEG)))
     _check_spread(s)
     params, sigma_m, rms = joint_fit(s, m0)
     m = float(params[-1])
     if not m > 0:
         raise CalibrationError(f"in-place: the emitter's exponent m came out {m:.3g}, not > 0")
     per_camera = {
-        name: _camera_result(s, c, params, geometry.intrinsics[name], reference_exposure_s)
+        name: _camera_result(s, wide, c, params, geometry.intrinsics[name], reference_exposure_s)
         for c, name in enumerate(s.cameras)
     }
     return InPlaceResult(per_camera, EmitterPattern(m), sigma_m, geometry, s, rms)

@@ -54,8 +54,8 @@ from space.frames import FrameFolder
 from space.offaxis import EmitterPattern
 from space.sim.sessions import render_response_stack
 
-WAVE_POSITIONS = 1500  # every bracket of 10 brackets/s: a 2.5 minute wave
-WAVE_S = 150.0  # how long the person waves
+WAVE_POSITIONS = 1800  # every bracket of 10 brackets/s: a 3 minute wave
+WAVE_S = 180.0  # how long the person waves (walls, walls held high, lanes)
 WAVE_LEVELS_MA = (5.0, 3.0)
 WAVE_SEED_OFFSET = 900  # the wave's noise differs from every other session of the same seed
 EMITTER_FILE = "emitter.toml"

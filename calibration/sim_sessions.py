@@ -649,27 +649,43 @@ def wand_path(room: RoomConfig, samples: int, rng: np.random.Generator) -> np.nd
     return np.stack([x, y, z], axis=1)
 
 
-def wave_path(room: RoomConfig, samples: int, rng: np.random.Generator, margin_m: float = 0.3):
+def wave_path(
+    room: RoomConfig,
+    samples: int,
+    rng: np.random.Generator,
+    margin_m: float = 0.3,
+    high_share: float = 0.3,
+):
     """(samples, 3) m IRED positions of one wave through the whole room: a person walks once
-    round along the walls (``margin_m`` from them), then back and forth across the middle in
-    four lanes, waving the IRED on a pole between 0.15 and 2.25 m; the walls bring the spot
-    to the image's edges, where the falloff bends."""
+    round along the walls (``margin_m`` from them) waving the IRED on a pole between 0.15 and
+    2.25 m, walks round once more holding it up high (2.2–2.6 m, ``high_share`` of the
+    positions), then back and forth across the middle in four lanes, waving it again. The
+    walls bring the spot to the image's edges, where the falloff bends; held high along the
+    walls, the IRED reaches the image corners beyond 45°, which see only the upper walls
+    beside each camera."""
     sx, sy, _ = room.size_m
     m = margin_m
     corners = np.array([[m, m], [sx - m, m], [sx - m, sy - m], [m, sy - m], [m, m]])
     along = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(corners, axis=0), axis=1))]
-    first = samples // 2
-    s = np.linspace(0.0, along[-1], first, endpoint=False)
+    high = round(high_share * samples)
+    first = (samples - high) * 4 // 7
+    s = np.r_[
+        np.linspace(0.0, along[-1], first, endpoint=False),
+        np.linspace(0.0, along[-1], high, endpoint=False),
+    ]
     walls = np.column_stack(
         [np.interp(s, along, corners[:, 0]), np.interp(s, along, corners[:, 1])]
     )
     lanes = 4
-    u = np.linspace(0.0, lanes, samples - first, endpoint=False)
+    u = np.linspace(0.0, lanes, samples - first - high, endpoint=False)
     lane, f = np.floor(u), u - np.floor(u)
     x = m + (sx - 2 * m) * np.where(lane % 2 == 0, f, 1.0 - f)
     y = m + (sy - 2 * m) * (lane + 0.5) / lanes
     xy = np.vstack([walls, np.column_stack([x, y])]) + 0.05 * rng.standard_normal((samples, 2))
-    z = 1.2 + 1.05 * np.sin(2 * np.pi * np.arange(samples) / 9.0)
+    i = np.arange(samples)
+    z = 1.2 + 1.05 * np.sin(2 * np.pi * i / 9.0)
+    held = (i >= first) & (i < first + high)
+    z[held] = 2.4 + 0.2 * np.sin(2 * np.pi * i[held] / 7.0)
     return np.column_stack([xy, z + 0.03 * rng.standard_normal(samples)])
 
 

@@ -285,11 +285,18 @@ def format_inplace(result: dict[str, Any]) -> str:
             f"{x['max_pct']:.2f} %  ({x['brackets']} brackets)"
         )
     lines.append(f"  ratio in place / bench: {result['ratio_field']:.2f}")
-    lines.append("falloff against the lens's (%), per camera, at 10/20/30/40/45°:")
-    for name, cams in result["falloff_err_pct"].items():
-        for cam, e in cams.items():
+    lines.append(
+        "falloff against the lens's (%) at 10/20/30/40/45°, per camera: the bench's sweep | "
+        "in place"
+    )
+    errors = result["falloff_err_pct"]
+    for cam in errors["bench"]:
+        cells = []
+        for name in ("bench", "inplace"):
+            e = errors[name][cam]
             values = " ".join(f"{e[a]:+.2f}" for a in ("10", "20", "30", "40", "45"))
-            lines.append(f"  {name:8s} {cam}: {values}  (calibrated to {e['max_deg']:.1f}°)")
+            cells.append(f"{values} (to {e['max_deg']:.1f}°)")
+        lines.append(f"  {cam}: {cells[0]} | {cells[1]}")
     fused = result["fused"]
     if fused is not None:
         lines.append("fused, the same frames (bench files | in-place files | ratio):")
