@@ -377,14 +377,11 @@ def _subset(s: Sightings, keep: np.ndarray) -> Sightings:
     })  # fmt: skip
 
 
-def _radiometry(
-    observations: Sequence[SpotObservation],
-    geometry: WandResult,
-    ired_axis: Sequence[float],
-    m0: float,
-    reference_exposure_s: float,
-) -> InPlaceResult:
-    every = sightings_from(observations, geometry, geometry.intrinsics, ired_axis)
+def fit_sightings(
+    every: Sightings, intrinsics: Mapping[str, Intrinsics], m0: float, reference_exposure_s: float
+) -> tuple[dict[str, CameraRadiometry], float, float, Sightings, float]:
+    """Steps 2–3 on ``every`` sighting: per camera radiometry, ``m`` and its σ, the sightings
+    the k's and ``m`` used (θe ≤ 80°; the falloff also those to 86°), the joint fit's RMS."""
     usable = every.sigma_slope <= MAX_SIGMA_REL * every.slope
     wide = _subset(every, usable & (every.theta_e_rad <= math.radians(FALLOFF_MAX_THETA_E_DEG)))
     s = _subset(every, usable & (every.theta_e_rad <= math.radians(MAX_THETA_E_DEG)))
@@ -394,9 +391,23 @@ def _radiometry(
     if not m > 0:
         raise CalibrationError(f"in-place: the emitter's exponent m came out {m:.3g}, not > 0")
     per_camera = {
-        name: _camera_result(s, wide, c, params, geometry.intrinsics[name], reference_exposure_s)
+        name: _camera_result(s, wide, c, params, intrinsics[name], reference_exposure_s)
         for c, name in enumerate(s.cameras)
     }
+    return per_camera, m, sigma_m, s, rms
+
+
+def _radiometry(
+    observations: Sequence[SpotObservation],
+    geometry: WandResult,
+    ired_axis: Sequence[float],
+    m0: float,
+    reference_exposure_s: float,
+) -> InPlaceResult:
+    every = sightings_from(observations, geometry, geometry.intrinsics, ired_axis)
+    per_camera, m, sigma_m, s, rms = fit_sightings(
+        every, geometry.intrinsics, m0, reference_exposure_s
+    )
     return InPlaceResult(per_camera, EmitterPattern(m), sigma_m, geometry, s, rms)
 
 

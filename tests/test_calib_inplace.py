@@ -20,9 +20,10 @@ import pytest
 from space.apps.cli import main as cli_main
 from space.calibfile import CameraCalibration, read_calibration, write_calibration
 from space.calibration.emitter import read_emitter
-from space.calibration.inplace import Sightings, _check_spread
+from space.calibration.inplace import Sightings, _check_spread, fit_sightings
 from space.calibration.inplace_room import fit_observations, fit_room_in_place, observe_wave_sim
 from space.calibration.observe import SpotObservation
+from space.calibration.offaxis import stop_falloff
 from space.calibration.room import ROOM_SETTINGS, SIM_EMITTER, pose_errors
 from space.calibration.sim_sessions import (
     floor_marks,
@@ -279,3 +280,38 @@ def test_the_bench_splits_the_files_error_into_frame_and_shape(tmp_path):
         pytest.approx(1.0)
     )
     assert 0.01 < got["shape"]["after_similarity_mm"] <= got["shape"]["rms_mm"] < 1.0
+
+
+def _corner_session(rng: np.random.Generator) -> Sightings:
+    """One camera's sightings of a lens whose stop starts to clip at 44.7°: most within 44.5°
+    at θe 25–78°, and 80 past 45° at θe 81–86° (dim: the upper walls beside the camera)."""
+    n, corner = 600, 80
+    theta_c = np.radians(np.r_[rng.uniform(0.0, 44.5, n), rng.uniform(45.0, 48.0, corner)])
+    theta_e = np.radians(np.r_[rng.uniform(25.0, 78.0, n), rng.uniform(81.0, 86.0, corner)])
+    d = np.r_[rng.uniform(1.5, 6.0, n), rng.uniform(4.0, 5.0, corner)]
+    current = np.where(rng.random(n + corner) < 0.5, 3.0, 5.0)
+    k1, k3, k5, k6 = 100.0, -20.0, 0.05, 0.1
+    v = stop_falloff(np.array([-0.25, 0.0, 5.714, 4.762]), theta_c)
+    slope = v * np.cos(theta_e) * (k1 * current + k3) / d**2 + k5 * current + k6
+    sigma = 0.003 * slope + 0.06
+    return Sightings(
+        cameras=("cam0",), camera=np.zeros(slope.size, int),
+        slope=slope + sigma * rng.standard_normal(slope.size), sigma_slope=sigma,
+        current_ma=current, distance_m=d, theta_c_rad=theta_c, theta_e_rad=theta_e,
+        bracket=np.arange(slope.size),
+    )  # fmt: skip
+
+
+def test_the_falloff_takes_the_dim_corner_sightings_the_ks_and_m_leave_out():
+    every = _corner_session(np.random.default_rng(20))
+    intrinsics = {"cam0": SimCamera("room").true_intrinsics}
+    cameras, m, _, used, _ = fit_sightings(every, intrinsics, 1.2, 0.0)
+    assert m == pytest.approx(1.0, abs=0.01)
+    assert np.degrees(used.theta_e_rad.max()) <= 80.0  # the k's and m: θe ≤ 80°
+    fit = cameras["cam0"].falloff
+    assert fit.model == "stop" and np.degrees(fit.theta_rad.max()) > 47.0
+    truth = np.array([-0.25, 0.0, 5.714, 4.762])
+    for angle_deg in (30.0, 40.0, 45.0, 46.0):
+        theta = math.radians(angle_deg)
+        error = float(fit.falloff(theta)) / float(stop_falloff(truth, np.array(theta))) - 1
+        assert abs(error) < 0.01, (angle_deg, error)
