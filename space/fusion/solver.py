@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import least_squares
-from scipy.stats import chi2
+from scipy.special import chdtri  # χ² inverse survival (scipy.stats takes 0.3 s to import)
 
 from space.fusion.dlt import triangulate_dlt, triangulate_normalised
 from space.fusion.errors import FusionError
@@ -346,7 +346,7 @@ def solve_point(
             f"camera {ids[0]!r}: one camera without range_m or a height prior does not fix a "
             "3D point"
         )
-    limits = {dof: chi2.ppf(gate_probability, dof) for dof in (1, 2)}
+    limits = {dof: float(chdtri(dof, 1.0 - gate_probability)) for dof in (1, 2)}
 
     if initial_m is not None:
         point = np.asarray(initial_m, dtype=np.float64).reshape(3)
@@ -1100,7 +1100,7 @@ def solve_points(
     batch = _Batch(cams, pixels, sigma, ranges, sigma_ranges, axis, emitter_pattern, height,
                    sigma_height_m)  # fmt: skip
     p = shape[0]
-    limits = {dof: chi2.ppf(gate_probability, dof) for dof in (1, 2)}
+    limits = {dof: float(chdtri(dof, 1.0 - gate_probability)) for dof in (1, 2)}
     messages = [""] * p
     solved = batch.constrained(np.arange(p), present)
     for i in np.nonzero(~solved)[0]:
