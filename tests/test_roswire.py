@@ -124,16 +124,25 @@ def test_the_node_on_the_rmw_zenoh_wire_puts_what_the_document_describes(tmp_pat
         # the node and a pose and an odometry publisher for each of the room's three robots
         assert wait_for(lambda: len(liveliness_keys(listener, "@ros2_lv/3/**")) >= 7)
         tokens = liveliness_keys(listener, "@ros2_lv/3/**")
+        # the node's session knows the listener's subscription before the counted messages
+        for topic, kind in (("pose", roswire.POSE_TYPE), ("odom", roswire.ODOM_TYPE)):
+            key = roswire.topic_key(3, f"/space/demo/alpha/{topic}", kind)
+            assert node_session.wait_for_subscribers(key, 10)
         sent = [position("alpha", 1_800_000_000_000_000_000 + i * 33_000_000) for i in range(5)]
         sent.insert(2, position("track-7"))
         publisher = open_transport(room.zenoh)
         assert publisher.wait_for_subscribers(position_key("demo", "alpha"), 5)
         before_ns = time.time_ns()
-        for pos in sent:
+        stats = result["bridge"].stats
+        for i, pos in enumerate(sent):  # one at a time: a burst's last put can be dropped
             publisher.publish(position_key(pos.room, pos.robot), encode(pos))
+            assert wait_for(lambda i=i: stats.received + stats.bad > i, 10), stats
         publisher.publish(position_key("demo", "alpha"), b'{"schema": "space.position/1"')
-        assert wait_for(lambda: len(samples) >= 10, 10)
-        assert wait_for(lambda: result["bridge"].stats.bad == 1, 10)
+        assert wait_for(lambda: len(samples) >= 10, 10), (
+            [k for k, _, _ in samples],
+            result["bridge"].stats,
+        )
+        assert wait_for(lambda: result["bridge"].stats.bad == 1, 10), result["bridge"].stats
         after_ns = time.time_ns()
         publisher.close()
     finally:

@@ -144,7 +144,11 @@ def test_the_secure_demo_gives_the_same_positions_as_the_plain_one(
         "secure: mutual TLS only, the router's access control for 5 identities (keys made "
         "for this run only)"
     ]
-    assert summary["observations"] == before["observations"]
+    # The same observations heard, but for a camera's first or last one, which can go out
+    # before the demo's own listener is known to its session or after the listener stopped.
+    assert summary["observations"].keys() == before["observations"].keys()
+    for camera, count in before["observations"].items():
+        assert abs(summary["observations"][camera] - count) <= 1, summary["observations"]
     alpha, alpha_before = summary["robots"]["alpha"], before["robots"]["alpha"]
     assert alpha["identity_bound"] and alpha["misidentified"] == 0
     assert alpha["samples"] == pytest.approx(alpha_before["samples"], abs=5)
