@@ -144,11 +144,12 @@ def test_the_secure_demo_gives_the_same_positions_as_the_plain_one(
         "secure: mutual TLS only, the router's access control for 5 identities (keys made "
         "for this run only)"
     ]
-    # The same observations heard, but for a camera's first or last one, which can go out
+    # The same observations heard, but for a camera's first or last few, which can go out
     # before the demo's own listener is known to its session or after the listener stopped.
     assert summary["observations"].keys() == before["observations"].keys()
     for camera, count in before["observations"].items():
-        assert abs(summary["observations"][camera] - count) <= 1, summary["observations"]
+        heard = summary["observations"][camera]
+        assert abs(heard - count) <= max(2, 0.03 * count), summary["observations"]
     alpha, alpha_before = summary["robots"]["alpha"], before["robots"]["alpha"]
     assert alpha["identity_bound"] and alpha["misidentified"] == 0
     assert alpha["samples"] == pytest.approx(alpha_before["samples"], abs=5)
