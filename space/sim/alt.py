@@ -147,13 +147,16 @@ class AltSimCamera:
     def frame_time_s(self, exposure_s: float) -> float:
         return self.applied_exposure_s(exposure_s) + self.profile.frame_overhead_s
 
+    def _integration_s(self, applied_s: float) -> float:
+        return max(applied_s + self.profile.exposure_lag_s, 0.0)
+
     def prepare(self, exposures_s: Sequence[float], *, ambient_scale: float = 1.0) -> None:
         """Render the fast path's background tile of each exposure now, so that the first
         frames at them come at the camera's frame rate."""
         p = self.profile
         scale = check_ambient(ambient_scale)
         for exposure in exposures_s:
-            integration = max(self.applied_exposure_s(exposure) + p.exposure_lag_s, 0.0)
+            integration = self._integration_s(self.applied_exposure_s(exposure))
             self._tile(integration * (p.dark_e_per_s + scale * p.ambient_e_per_s))
 
     # --- physics ---------------------------------------------------------------------------
@@ -300,7 +303,7 @@ class AltSimCamera:
     ) -> SimFrame:
         p = self.profile
         applied = self.applied_exposure_s(exposure_s)
-        integration = max(applied + p.exposure_lag_s, 0.0)
+        integration = self._integration_s(applied)
         scale = check_ambient(ambient_scale)
         background = integration * (p.dark_e_per_s + scale * p.ambient_e_per_s)
         truths = [self._spot(e, integration, timestamp_ns * 1e-9) for e in check_emitters(emitters)]
@@ -357,7 +360,7 @@ class AltSimCamera:
         signal = check_scene(signal_e_per_s, (p.rows, p.columns))
         scale = check_ambient(ambient_scale)
         applied = self.applied_exposure_s(exposure_s)
-        integration = max(applied + p.exposure_lag_s, 0.0)
+        integration = self._integration_s(applied)
         background = integration * (p.dark_e_per_s + scale * p.ambient_e_per_s)
         mean = signal * integration
         light = self._rng.poisson(mean) if p.photon_noise else mean

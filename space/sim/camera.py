@@ -123,6 +123,10 @@ class SimCamera:
         step = self.profile.sensor.exposure_step_s
         return max(round(check_exposure(exposure_s) / step), 1) * step
 
+    def _integration_s(self, applied_s: float) -> float:
+        """The time the sensor integrates for an applied exposure (s)."""
+        return max(applied_s + self.profile.sensor.exposure_offset_s, 0.0)
+
     def frame_time_s(self, exposure_s: float) -> float:
         """Time from one frame's start to the next's at this exposure (s)."""
         return self.applied_exposure_s(exposure_s) + self.profile.sensor.readout_s
@@ -132,8 +136,7 @@ class SimCamera:
         so that the first frames at them come at the camera's frame rate."""
         scale = check_ambient(ambient_scale)
         for exposure in exposures_s:
-            applied = self.applied_exposure_s(exposure)
-            self._tile(max(applied + self.profile.sensor.exposure_offset_s, 0.0), scale)
+            self._tile(self._integration_s(self.applied_exposure_s(exposure)), scale)
 
     # --- capture ---------------------------------------------------------------------------
     def capture_bracket(
@@ -164,7 +167,7 @@ class SimCamera:
     ) -> SimFrame:
         """One frame of ``emitters`` at ``exposure_s``; ``ambient_scale`` scales ambient light."""
         applied = self.applied_exposure_s(exposure_s)
-        integration = max(applied + self.profile.sensor.exposure_offset_s, 0.0)
+        integration = self._integration_s(applied)
         scale = check_ambient(ambient_scale)
         truths, spots = [], []
         for emitter in check_emitters(emitters):
@@ -207,7 +210,7 @@ class SimCamera:
         signal = check_scene(signal_e_per_s, (s.height_px, s.width_px)).astype(np.float32)
         scale = check_ambient(ambient_scale)
         applied = self.applied_exposure_s(exposure_s)
-        integration = max(applied + s.exposure_offset_s, 0.0)
+        integration = self._integration_s(applied)
         light = signal if self._prnu is None else signal * self._prnu
         mean = self._background_mean(integration, scale, 0, s.height_px)
         mean += np.float32(integration) * light
