@@ -116,6 +116,12 @@ def test_a_short_run_gives_every_figure_beside_its_baseline(tmp_path: Path) -> N
     throughput = result["throughput"]
     assert result["observations_per_s"] == throughput["tracker_per_cpu_s"] > 0
     assert throughput["node_path_per_cpu_s"] > 0 and throughput["codec_per_cpu_s"] > 0
+    # The node path's parts one observation at a time, hot: each a share of the whole path.
+    hot = throughput["hot"]
+    per_observation_ms = 1e3 * throughput["spots"] / throughput["node_path_per_wall_s"]
+    per_observation_ms /= throughput["brackets"]
+    assert set(hot) == {"decode_p50_ms", "fuse_p50_ms", "publish_p50_ms"}
+    assert all(0 < v < 3 * per_observation_ms for v in hot.values())
     latency = result["latency"]
     for leg in ("node", "relay"):
         assert latency[leg]["samples"] > 50 and latency[leg]["exit_code"] == 0

@@ -1,12 +1,15 @@
 """The fusion bench's throughput: spots per CPU second, pinned to one core, through the
 tracker's association and update, the whole node path (decode, fuse, name, encode) and JSON
-decode + encode alone.
+decode + encode alone; and the node path's parts per observation, run back to back in a loop
+("hot": the interpreter's and the CPU's caches full of them), the floor of the same parts'
+times inside the running node, where observations come apart and other processes run between.
 """
 
 from __future__ import annotations
 
 import math
 import os
+import statistics
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -71,10 +74,28 @@ def run_throughput(
         for payload in payloads:
             encode(decode(payload, Observation))
 
+    def hot_parts() -> dict[str, float]:
+        step, clock = FusionStep(room, cameras), time.perf_counter_ns
+        parts: dict[str, list[int]] = {"decode": [], "fuse": [], "publish": []}
+        for payload in payloads:
+            t0 = clock()
+            obs = decode(payload, Observation)
+            t1 = clock()
+            positions = step(obs)
+            t2 = clock()
+            if positions:
+                encode(positions[0])
+                parts["publish"].append(clock() - t2)
+            parts["decode"].append(t1 - t0)
+            parts["fuse"].append(t2 - t1)
+        return {f"{k}_p50_ms": statistics.median(v) / 1e6 for k, v in parts.items() if v}
+
     out: dict[str, Any] = {"spots": count, "brackets": len(observations)}
     with _OneCore():
         for name, work in (("tracker", tracker), ("node_path", node_path), ("codec", codec)):
             cpu, wall = _timed(work, repeats)
             out[f"{name}_per_cpu_s"] = count / cpu
             out[f"{name}_per_wall_s"] = count / wall
+        hot_parts()  # a first pass fills the caches
+        out["hot"] = hot_parts()
     return out
