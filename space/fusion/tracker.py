@@ -332,6 +332,7 @@ class Tracker:
         self._duplicate = float(chdtri(3, 1.0 - config.duplicate_probability))
         # |Δpixel|² beyond this times the pixel block's trace: outside every gate (_near_pairs)
         self._far = max(self._gate[2], self._gate[3]) * (1.0 + 1e-9)
+        self._blend_px2 = (0.5 * config.resolve_px) ** 2  # a blended spot's loose σ², per axis
         self._tracks = TrackStates()
         self._track_cameras: dict[int, dict[str, int]] = {}
         self._birth = Births(
@@ -671,7 +672,7 @@ class Tracker:
         blend's centroid lies somewhere between the IREDs that make it, so at frame rate its
         updates would pull both tracks toward their midpoint; the track then coasts, still
         seen, until the cameras part them or its own uncertainty outgrows the blend's."""
-        loose = (0.5 * self.config.resolve_px) ** 2
+        loose = self._blend_px2
         skip = [
             k
             for k, (t, b) in enumerate(zip(picked_local, blended, strict=True))
@@ -734,7 +735,7 @@ class Tracker:
         n_tracks = h.shape[0]
         if unresolved.any():
             R = np.repeat(variance[None], n_tracks, axis=0)  # (T, S, 3)
-            loose = (0.5 * self.config.resolve_px) ** 2
+            loose = self._blend_px2
             R[unresolved, :, :2] = np.maximum(R[unresolved, :, :2], loose)
             R[unresolved, :, 2] = _UNRANGED_VARIANCE
             nu[unresolved, :, 2] = 0.0
@@ -802,7 +803,7 @@ class Tracker:
         trace = (variance[:, 0] + variance[:, 1])[None, :] + (S[:, 0, 0] + S[:, 1, 1])[:, None]
         unresolved = np.array(bracket.unresolved, dtype=bool)
         if unresolved.any():
-            loose = 2 * (0.5 * self.config.resolve_px) ** 2
+            loose = 2 * self._blend_px2
             trace = (
                 trace + np.where(unresolved if all_rows else unresolved[rows], loose, 0.0)[:, None]
             )
@@ -820,7 +821,7 @@ class Tracker:
         each pair is S + diag(R), inverted in closed form (it is symmetric 3 × 3). Returns
         the picked pairs' local track and spot indices as lists."""
         n_tracks, n_spots = len(rows), len(cols)
-        loose = (0.5 * self.config.resolve_px) ** 2
+        loose = self._blend_px2
         S_rows = S.reshape(n_tracks, 9).tolist()
         predicted, unresolved = bracket.h, bracket.unresolved
         spot_rows = [bracket.spots[k] for k in cols]
