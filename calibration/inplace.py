@@ -53,6 +53,7 @@ from space.offaxis import EmitterPattern
 from space.radiometry import DifferentialFit, fit_differential
 
 POLY_ORDER = 3  # θ², θ⁴, θ⁶ in the joint fit and the final polynomial
+FALLOFF_MODEL = "natural"  # cos θc · pupil growth · stop: few sightings past the bend
 MAX_SIGMA_REL = 0.25  # only broken slopes are cut: the fits weight the others by their σ
 BA_MAX_NFEV = 300  # a wave's full adjustment is far from converged at the default 100
 MAX_THETA_E_DEG = 80.0  # the k's and m: P(θe) is steep and dim beyond
@@ -335,7 +336,7 @@ def _camera_result(
     implied = signal * d**2 / ((k[0] * p + k[1]) * pattern)  # V(θc) of each sighting
     sigma = wide.sigma_slope[on] * d**2 / ((k[0] * p + k[1]) * pattern)
     falloff = fit_falloff(
-        wide.theta_c_rad[on], implied, sigma, order=POLY_ORDER,
+        wide.theta_c_rad[on], implied, sigma, order=POLY_ORDER, model=FALLOFF_MODEL,
         table_to_rad=image_max_theta_rad(intrinsics),
     )  # fmt: skip
     sel = s.of(c)

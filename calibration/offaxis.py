@@ -13,8 +13,17 @@
     ``C(δ tan θ; ρ)``, times ``1 + a1 θ² + a2 θ⁴``; nonlinear least squares from several
     starts.
 
-  The stop model is kept when its BIC is lower and at least ``MIN_CLIPPED_SPOTS`` spots lie
-  past the angle where it starts to clip; otherwise the polynomial. A stop fit is stored as
+  - **natural** (for sightings gathered in place, sparse and dim where the stop clips): the
+    point source's natural vignetting ``cos θc`` times a pupil growing off axis,
+    ``1 + b sin² θc``, times the stop's ``C(δ tan θ; ρ)``: three shape numbers, so the few
+    sightings past the bend set only where and how steeply the stop clips, and the smooth
+    part cannot bend to meet them. Its covariance gives σ of V at every angle; the falloff
+    is calibrated (``max_theta_rad``) only as far as that σ stays within
+    ``MAX_SIGMA_FALLOFF``, and the fit says so when it stops short of the last sighting.
+
+  With ``auto``, the stop model is kept when its BIC is lower and at least
+  ``MIN_CLIPPED_SPOTS`` spots lie past the angle where it starts to clip; otherwise the
+  polynomial. A stop fit is stored as
   a table of V every ``TABLE_STEP_DEG`` (:class:`space.offaxis.Falloff`), from the axis to
   the image's corner when the intrinsics are known (the stop's shape carried on past the
   last spot, for reports: distances are given only up to the last spot's θc,
@@ -42,12 +51,14 @@ from space.geometry import Intrinsics
 from space.offaxis import EmitterPattern, Falloff
 
 FALLOFF_ORDER = 6
-FALLOFF_MODELS = ("auto", "polynomial", "stop")
+FALLOFF_MODELS = ("auto", "polynomial", "stop", "natural")
 MIN_FALLOFF_SPOTS = 8
 MIN_CLIPPED_SPOTS = 3  # a stop fit is kept only if this many spots lie past its onset
 TABLE_STEP_DEG = 0.25
 STOP_ONSETS_DEG = (30.0, 40.0, 46.0, 52.0)  # starts of the stop fit
 STOP_RADII = (2.0, 6.0)
+SIGMA_REPORT_DEG = (30.0, 40.0, 45.0)
+MAX_SIGMA_FALLOFF = 0.005  # the natural fit is calibrated while σ of V stays within this
 UNUSABLE_FLAGS = ("border", "clipped", "no_estimate", "inconsistent", "low_signal", "saturated")
 
 
@@ -56,7 +67,9 @@ class FalloffFit:
     """``falloff`` V(θc) fitted to ``theta_rad`` (N,) and the relative transmissions
     ``relative`` (N,) = slope / s0; ``rms_rel``: RMS relative residual; ``left_out``: why
     brackets were not used; ``model``: ``"polynomial"`` or ``"stop"``; ``stop``: the stop's
-    ``radius`` ρ and ``distance`` δ (pupil radii) and where it starts to clip, ``onset_deg``."""
+    ``radius`` ρ and ``distance`` δ (pupil radii) and where it starts to clip, ``onset_deg``;
+    ``sigma_rel`` (K,): a natural fit's relative σ of V at its table's angles; ``note``: why
+    it is calibrated less far than its sightings reach (empty when it is not)."""
 
     falloff: Falloff
     theta_rad: np.ndarray = field(repr=False)
@@ -66,9 +79,17 @@ class FalloffFit:
     left_out: tuple[str, ...] = ()
     model: str = "polynomial"
     stop: dict[str, float] = field(default_factory=dict)
+    sigma_rel: np.ndarray | None = field(default=None, repr=False)
+    note: str = ""
+
+    def sigma_at(self, theta_rad: np.ndarray | float) -> np.ndarray:
+        """Relative σ of V at ``theta_rad`` (a natural fit's; NaN for the other models)."""
+        if self.sigma_rel is None:
+            return np.full(np.shape(theta_rad), math.nan)
+        return np.interp(np.abs(theta_rad), self.falloff.table_theta_rad, self.sigma_rel)
 
     def info(self) -> dict[str, object]:
-        return {
+        out: dict[str, object] = {
             "method": "pan-tilt sweep",
             "fit": self.model,
             "spots": int(self.theta_rad.size),
@@ -76,6 +97,13 @@ class FalloffFit:
             "theta_max_deg": float(np.degrees(self.theta_rad.max())),
             **{f"stop_{k}": v for k, v in self.stop.items()},
         }
+        if self.sigma_rel is not None:
+            out["calibrated_to_deg"] = math.degrees(self.falloff.max_theta_rad)
+            for a in SIGMA_REPORT_DEG:
+                out[f"sigma_{a:g}deg_pct"] = 100 * float(self.sigma_at(math.radians(a)))
+        if self.note:
+            out["note"] = self.note
+        return out
 
 
 def circle_overlap(radius: float, offset: np.ndarray) -> np.ndarray:
@@ -101,21 +129,68 @@ def stop_falloff(params: np.ndarray, theta_rad: np.ndarray) -> np.ndarray:
     return (1.0 + a1 * t2 + a2 * t2 * t2) * circle_overlap(radius, distance * np.tan(theta_rad))
 
 
-def _fit_stop(theta: np.ndarray, y: np.ndarray, weight: np.ndarray) -> tuple[np.ndarray, float]:
-    """(s0, a1, a2, ρ, δ) and the weighted residual sum of squares of the best start."""
-    s0 = float(np.max(y))
-    best = None
+def natural_falloff(params: np.ndarray, theta_rad: np.ndarray) -> np.ndarray:
+    """The natural model's V at ``theta_rad`` (any shape); ``params`` (b, ρ, δ): natural
+    vignetting ``cos θ``, the pupil's growth ``1 + b sin² θ`` and the stop's share."""
+    b, radius, distance = params
+    theta = np.asarray(theta_rad, dtype=np.float64)
+    smooth = np.cos(theta) * (1.0 + b * np.sin(theta) ** 2)
+    return smooth * circle_overlap(radius, distance * np.tan(theta))
+
+
+def _starts(s0: float, smooth: Sequence[float]):
+    """Starting points of the stop fits: every onset and radius."""
     for onset in np.radians(STOP_ONSETS_DEG):
         for radius in STOP_RADII:
-            start = [s0, -0.3, 0.0, radius, (radius - 1.0) / math.tan(onset)]
-            fit = least_squares(
-                lambda p: (p[0] * stop_falloff(p[1:], theta) - y) * weight,
-                start,
-                bounds=([0.0, -10.0, -10.0, 1.0 + 1e-6, 1e-3], [np.inf, 10.0, 10.0, 1e3, 1e3]),
-                x_scale="jac",
-            )
-            if best is None or fit.cost < best.cost:
-                best = fit
+            yield [s0, *smooth, radius, (radius - 1.0) / math.tan(onset)]
+
+
+def _fit_natural(theta: np.ndarray, y: np.ndarray, weight: np.ndarray):
+    """The best of the starts: (s0, b, ρ, δ) fitted, its ``least_squares`` result."""
+    best = None
+    for start in _starts(float(np.max(y)), [0.0]):
+        fit = least_squares(
+            lambda p: (p[0] * natural_falloff(p[1:], theta) - y) * weight,
+            start,
+            bounds=([0.0, -10.0, 1.0 + 1e-6, 1e-3], [np.inf, 10.0, 1e3, 1e3]),
+            x_scale="jac",
+        )
+        if best is None or fit.cost < best.cost:
+            best = fit
+    return best
+
+
+def _natural_sigma(fit, grid: np.ndarray) -> np.ndarray:
+    """Relative σ (K,) of the natural V at ``grid`` from the fit's covariance (scaled by
+    its reduced χ²), propagated by central differences."""
+    J = fit.jac
+    dof = max(J.shape[0] - J.shape[1], 1)
+    cov = max(2.0 * float(fit.cost) / dof, 1.0) * np.linalg.pinv(J.T @ J)
+    p = fit.x[1:]
+    value = natural_falloff(p, grid)
+    grad = np.empty((grid.size, p.size))
+    for i in range(p.size):
+        h = 1e-6 * max(abs(p[i]), 1.0)
+        up, down = p.copy(), p.copy()
+        up[i] += h
+        down[i] -= h
+        grad[:, i] = (natural_falloff(up, grid) - natural_falloff(down, grid)) / (2 * h)
+    var = np.einsum("ki,ij,kj->k", grad, cov[1:, 1:], grad)
+    return np.sqrt(np.maximum(var, 0.0)) / np.maximum(value, 1e-12)
+
+
+def _fit_stop(theta: np.ndarray, y: np.ndarray, weight: np.ndarray) -> tuple[np.ndarray, float]:
+    """(s0, a1, a2, ρ, δ) and the weighted residual sum of squares of the best start."""
+    best = None
+    for start in _starts(float(np.max(y)), [-0.3, 0.0]):
+        fit = least_squares(
+            lambda p: (p[0] * stop_falloff(p[1:], theta) - y) * weight,
+            start,
+            bounds=([0.0, -10.0, -10.0, 1.0 + 1e-6, 1e-3], [np.inf, 10.0, 10.0, 1e3, 1e3]),
+            x_scale="jac",
+        )
+        if best is None or fit.cost < best.cost:
+            best = fit
     return best.x, 2.0 * float(best.cost)
 
 
@@ -134,8 +209,9 @@ def fit_falloff(
 ) -> FalloffFit:
     """V(θ) from slopes (N,) measured at off-axis angles ``theta_rad`` (N,) of one IRED at a
     fixed distance and emitter angle. ``model``: ``"polynomial"`` (of ``order`` in θ²),
-    ``"stop"`` or ``"auto"`` (the lower BIC); ``table_to_rad``: a stop fit's table reaches
-    this far (the image's largest θc; default the last spot's)."""
+    ``"stop"``, ``"auto"`` (the lower BIC) or ``"natural"`` (calibrated as far as its σ
+    allows); ``table_to_rad``: a stop or natural fit's table reaches this far (the image's
+    largest θc; default the last spot's)."""
     if model not in FALLOFF_MODELS:
         raise CalibrationError(f"falloff: model must be one of {FALLOFF_MODELS}, got {model!r}")
     theta = np.asarray(theta_rad, dtype=np.float64).reshape(-1)
@@ -164,6 +240,8 @@ def fit_falloff(
         raise CalibrationError("falloff: the on-axis slope came out non-positive")
     top = float(theta.max())
     polynomial = Falloff(coef[1:] / s0, top)
+    if model == "natural":
+        return _natural_result(theta, y, sigma, weight, polynomial, table_to_rad)
     chosen, stop = polynomial, {}
     if model != "polynomial":
         params, rss_stop = _fit_stop(theta, y, weight)
@@ -185,6 +263,49 @@ def fit_falloff(
     rms = float(np.sqrt(np.mean((relative - chosen(theta)) ** 2)))
     name = "stop" if stop else "polynomial"
     return FalloffFit(chosen, theta, relative, sigma / s0, rms, model=name, stop=stop)
+
+
+def _natural_result(
+    theta: np.ndarray,
+    y: np.ndarray,
+    sigma: np.ndarray,
+    weight: np.ndarray,
+    polynomial: Falloff,
+    table_to_rad: float | None,
+) -> FalloffFit:
+    """The natural fit as a table to ``table_to_rad``, calibrated up to the last angle
+    where σ of V is within ``MAX_SIGMA_FALLOFF`` (never past the last spot)."""
+    fit = _fit_natural(theta, y, weight)
+    s0, params = float(fit.x[0]), fit.x[1:]
+    top = float(theta.max())
+    end = max(top, table_to_rad or top)
+    grid = np.unique(np.r_[np.radians(np.arange(0.0, np.degrees(end), TABLE_STEP_DEG)), top, end])
+    value = np.maximum(natural_falloff(params, grid), 0.0)
+    sigma_rel = _natural_sigma(fit, grid)
+    over = np.nonzero((grid <= top) & (sigma_rel > MAX_SIGMA_FALLOFF))[0]
+    calibrated = top if over.size == 0 else float(grid[max(over[0] - 1, 0)])
+    note = ""
+    if calibrated < top:
+        beyond = int(np.sum(theta > calibrated))
+        note = (
+            f"falloff calibrated to {math.degrees(calibrated):.1f}° only: past it σ of V "
+            f"exceeds {100 * MAX_SIGMA_FALLOFF:g} % ({beyond} sightings beyond, out to "
+            f"{math.degrees(top):.1f}°); bring the IRED into the image's corners"
+        )
+    chosen = Falloff(polynomial.coefficients, calibrated, grid, value / value[0])
+    radius, distance = float(params[1]), float(params[2])
+    stop = {
+        "pupil_growth": float(params[0]),
+        "radius": radius,
+        "distance": distance,
+        "onset_deg": math.degrees(math.atan((radius - 1.0) / distance)),
+    }
+    relative = y / s0
+    rms = float(np.sqrt(np.mean((relative - chosen(theta)) ** 2)))
+    return FalloffFit(
+        chosen, theta, relative, sigma / s0, rms, model="natural", stop=stop,
+        sigma_rel=sigma_rel, note=note,
+    )  # fmt: skip
 
 
 def image_max_theta_rad(intrinsics: Intrinsics) -> float:

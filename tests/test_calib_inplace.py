@@ -23,7 +23,7 @@ from space.calibration.emitter import read_emitter
 from space.calibration.inplace import Sightings, _check_spread, fit_sightings
 from space.calibration.inplace_room import fit_observations, fit_room_in_place, observe_wave_sim
 from space.calibration.observe import SpotObservation
-from space.calibration.offaxis import stop_falloff
+from space.calibration.offaxis import natural_falloff
 from space.calibration.room import ROOM_SETTINGS, SIM_EMITTER, pose_errors
 from space.calibration.sim_sessions import (
     floor_marks,
@@ -291,7 +291,7 @@ def _corner_session(rng: np.random.Generator) -> Sightings:
     d = np.r_[rng.uniform(1.5, 6.0, n), rng.uniform(4.0, 5.0, corner)]
     current = np.where(rng.random(n + corner) < 0.5, 3.0, 5.0)
     k1, k3, k5, k6 = 100.0, -20.0, 0.05, 0.1
-    v = stop_falloff(np.array([-0.25, 0.0, 5.714, 4.762]), theta_c)
+    v = natural_falloff(np.array([0.25, 5.714, 4.762]), theta_c)  # the room lens's shape
     slope = v * np.cos(theta_e) * (k1 * current + k3) / d**2 + k5 * current + k6
     sigma = 0.003 * slope + 0.06
     return Sightings(
@@ -309,9 +309,9 @@ def test_the_falloff_takes_the_dim_corner_sightings_the_ks_and_m_leave_out():
     assert m == pytest.approx(1.0, abs=0.01)
     assert np.degrees(used.theta_e_rad.max()) <= 80.0  # the k's and m: θe ≤ 80°
     fit = cameras["cam0"].falloff
-    assert fit.model == "stop" and np.degrees(fit.theta_rad.max()) > 47.0
-    truth = np.array([-0.25, 0.0, 5.714, 4.762])
+    assert fit.model == "natural" and np.degrees(fit.theta_rad.max()) > 47.0
+    truth = np.array([0.25, 5.714, 4.762])
     for angle_deg in (30.0, 40.0, 45.0, 46.0):
         theta = math.radians(angle_deg)
-        error = float(fit.falloff(theta)) / float(stop_falloff(truth, np.array(theta))) - 1
+        error = float(fit.falloff(theta)) / float(natural_falloff(truth, np.array(theta))) - 1
         assert abs(error) < 0.01, (angle_deg, error)
