@@ -138,7 +138,9 @@ def _summary(run, cpu_s: float, say) -> int:
             f"scatter {100 * k.rel_model_sigma:.2f} %, ranges {100 * info['range_rms_rel']:.2f} "
             f"% rms over {c.distances_m[0]:.1f}-{c.distances_m[1]:.1f} m at "
             f"{'/'.join(f'{x:g}' for x in c.currents_ma)} mA; falloff ({c.falloff.model}) to "
-            f"{np.degrees(c.theta_c_max_rad):.0f}° -> {path}")  # fmt: skip
+            f"{np.degrees(c.falloff.falloff.max_theta_rad):.0f}° -> {path}")  # fmt: skip
+        if c.falloff.note:
+            say(f"  {camera}: {c.falloff.note}")
     for report in run.reports:
         say(f"  report: {report}")
     say(f"  {cpu_s:.0f} s CPU in all, the fit {run.fit_cpu_s:.0f} s")
