@@ -655,7 +655,6 @@ def wave_path(
     rng: np.random.Generator,
     margin_m: float = 0.3,
     high_share: float = 0.3,
-    beside_share: float = 0.12,
 ):
     """(samples, 3) m IRED positions of one wave through the whole room: a person walks once
     round along the walls (``margin_m`` from them) waving the IRED on a pole between 0.15 and
@@ -663,12 +662,7 @@ def wave_path(
     positions), then back and forth across the middle in four lanes, waving it again. The
     walls bring the spot to the image's edges, where the falloff bends; held high along the
     walls, the IRED reaches the image corners beyond 45°, which see only the upper walls
-    beside each camera. Last (``beside_share``), at each camera the IRED is swept over the
-    two walls beside it, against them, 0.45–1 m along from the camera and 0.55–0.95 m below
-    it: there the image's corners past 45° see it bright and near, pointing up towards the
-    camera (θe 35–50°), where the high walk gives only dim sightings at θe 80–86°."""
-    beside = _beside_cameras(room, round(beside_share * samples), rng)
-    samples -= len(beside)
+    beside each camera."""
     sx, sy, _ = room.size_m
     m = margin_m
     corners = np.array([[m, m], [sx - m, m], [sx - m, sy - m], [m, sy - m], [m, m]])
@@ -692,61 +686,7 @@ def wave_path(
     z = 1.2 + 1.05 * np.sin(2 * np.pi * i / 9.0)
     held = (i >= first) & (i < first + high)
     z[held] = 2.4 + 0.2 * np.sin(2 * np.pi * i[held] / 7.0)
-    return np.vstack([np.column_stack([xy, z + 0.03 * rng.standard_normal(samples)]), beside])
-
-
-BESIDE_OFF_WALL_M = (0.03, 0.12)  # from the wall
-BESIDE_ALONG_M = (0.3, 1.4)  # from the camera, along the wall
-BESIDE_BELOW_M = (0.3, 1.2)  # below the camera
-BESIDE_THETA_DEG = 44.5  # the spot held in the image's corner: beyond this θc
-BESIDE_BORDER_PX = 12.0  # and this far inside the image
-
-
-def _beside_cameras(room: RoomConfig, samples: int, rng: np.random.Generator) -> np.ndarray:
-    """(samples, 3) m: at each simulated camera in turn, the IRED moved over the two walls
-    beside it (:data:`BESIDE_ALONG_M` along them from the camera, :data:`BESIDE_BELOW_M`
-    below it, :data:`BESIDE_OFF_WALL_M` off the wall) where the person, watching that
-    camera's preview, sees the spot in the image's corner (θc beyond
-    :data:`BESIDE_THETA_DEG`); what the person sees, not what the fit is told."""
-    cams = [c for c in room.cameras if isinstance(c.source, SimSource)]
-    if samples <= 0 or not cams:
-        return np.zeros((0, 3))
-    size = np.asarray(room.size_m, dtype=np.float64)
-    out = []
-    for cam, share in zip(cams, np.array_split(np.arange(samples), len(cams)), strict=True):
-        centre = np.asarray(cam.source.position_m, dtype=np.float64)
-        candidates = []
-        for axis in (0, 1):  # the walls across x and across y nearest the camera
-            n = 400
-            p = np.empty((n, 3))
-            near = centre[axis] < size[axis] / 2
-            off = rng.uniform(*BESIDE_OFF_WALL_M, n)
-            p[:, axis] = off if near else size[axis] - off
-            other = 1 - axis
-            away = 1.0 if centre[other] < size[other] / 2 else -1.0
-            p[:, other] = centre[other] + away * rng.uniform(*BESIDE_ALONG_M, n)
-            p[:, 2] = centre[2] - rng.uniform(*BESIDE_BELOW_M, n)
-            candidates.append(p)
-        p = np.vstack(candidates)
-        x = true_pose(cam).to_cam(p)
-        ahead = x[:, 2] > 0.05
-        xy = x[:, :2] / np.where(ahead, x[:, 2], 1.0)[:, None]
-        k = room_camera(cam, 0).true_intrinsics
-        px = k.project_normalised(xy)
-        b = BESIDE_BORDER_PX
-        seen = (
-            ahead
-            & (np.degrees(np.arctan(np.hypot(xy[:, 0], xy[:, 1]))) > BESIDE_THETA_DEG)
-            & (px[:, 0] > b) & (px[:, 0] < k.width - 1 - b)
-            & (px[:, 1] > b) & (px[:, 1] < k.height - 1 - b)
-        )  # fmt: skip
-        chosen = p[seen]
-        if chosen.size == 0:
-            continue
-        order = np.argsort(chosen[:, 2])  # swept from low to high
-        chosen = chosen[order[np.linspace(0, len(order) - 1, share.size).round().astype(int)]]
-        out.append(chosen)
-    return np.vstack(out) if out else np.zeros((0, 3))
+    return np.column_stack([xy, z + 0.03 * rng.standard_normal(samples)])
 
 
 def current_levels(stops: int, levels_ma: Sequence[float], every: int = 10) -> np.ndarray:
