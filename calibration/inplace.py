@@ -45,7 +45,12 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from space.calibration.observe import SpotObservation
-from space.calibration.offaxis import UNUSABLE_FLAGS, FalloffFit, fit_falloff, image_max_theta_rad
+from space.calibration.offaxis import (
+    UNUSABLE_FLAGS,
+    FalloffFit,
+    fit_natural_falloffs,
+    image_max_theta_rad,
+)
 from space.calibration.wand import WandCamera, WandResult, calibrate_wand
 from space.errors import CalibrationError
 from space.geometry import Intrinsics
@@ -53,7 +58,8 @@ from space.offaxis import EmitterPattern
 from space.radiometry import DifferentialFit, fit_differential
 
 POLY_ORDER = 3  # θ², θ⁴, θ⁶ in the joint fit and the final polynomial
-FALLOFF_MODEL = "natural"  # cos θc · pupil growth · stop: few sightings past the bend
+SAME_LENS_FOCAL_REL = 0.02  # cameras within this of each other's fx, fy share a lens
+SAME_LENS_K1 = 0.03  # and within this of each other's radial distortion k1
 MAX_SIGMA_REL = 0.25  # only broken slopes are cut: the fits weight the others by their σ
 BA_MAX_NFEV = 300  # a wave's full adjustment is far from converged at the default 100
 MAX_THETA_E_DEG = 80.0  # the k's and m: P(θe) is steep and dim beyond
@@ -322,23 +328,63 @@ def joint_fit(s: Sightings, m0: float) -> tuple[np.ndarray, float, float]:
 # ------------------------------------------------------------------------------ per camera
 
 
-def _camera_result(
-    s: Sightings, wide: Sightings, c: int, params: np.ndarray, intrinsics: Intrinsics, t_r: float
-) -> CameraRadiometry:
-    """One camera's falloff from ``wide`` (sightings to θe 86°), then its k's from ``s``."""
-    n = len(s.cameras)
+def _implied(wide: Sightings, c: int, params: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Camera ``c``'s sightings in ``wide`` (to θe 86°) as the falloff fit takes them: θc,
+    each one's implied transmission V(θc) and its σ, from the joint fit's k's and m."""
+    n = len(wide.cameras)
     k = params[: 4 * n].reshape(n, 4)[c]
     m = params[-1]
     on = wide.of(c)
     p, d = wide.current_ma[on], wide.distance_m[on]
     pattern = np.cos(wide.theta_e_rad[on]) ** m
     signal = wide.slope[on] - (k[2] * p + k[3])
-    implied = signal * d**2 / ((k[0] * p + k[1]) * pattern)  # V(θc) of each sighting
-    sigma = wide.sigma_slope[on] * d**2 / ((k[0] * p + k[1]) * pattern)
-    falloff = fit_falloff(
-        wide.theta_c_rad[on], implied, sigma, order=POLY_ORDER, model=FALLOFF_MODEL,
-        table_to_rad=image_max_theta_rad(intrinsics),
-    )  # fmt: skip
+    scale = d**2 / ((k[0] * p + k[1]) * pattern)
+    return wide.theta_c_rad[on], signal * scale, wide.sigma_slope[on] * scale
+
+
+def lens_groups(intrinsics: Sequence[Intrinsics]) -> list[list[int]]:
+    """Cameras that carry the same lens, by index: the same image size, focal lengths
+    within ``SAME_LENS_FOCAL_REL`` and radial distortion k1 within ``SAME_LENS_K1`` of the
+    group's first camera. Their falloffs share the stop."""
+    groups: list[list[int]] = []
+    for i, k in enumerate(intrinsics):
+        for g in groups:
+            first = intrinsics[g[0]]
+            if (
+                (k.width, k.height) == (first.width, first.height)
+                and abs(k.fx / first.fx - 1) <= SAME_LENS_FOCAL_REL
+                and abs(k.fy / first.fy - 1) <= SAME_LENS_FOCAL_REL
+                and abs(k.distortion[0] - first.distortion[0]) <= SAME_LENS_K1
+            ):
+                g.append(i)
+                break
+        else:
+            groups.append([i])
+    return groups
+
+
+def _falloffs(
+    wide: Sightings, params: np.ndarray, intrinsics: Mapping[str, Intrinsics]
+) -> list[FalloffFit]:
+    """Every camera's natural falloff, the stop shared within each lens group."""
+    names = wide.cameras
+    samples = [_implied(wide, c, params) for c in range(len(names))]
+    out: list[FalloffFit | None] = [None] * len(names)
+    for group in lens_groups([intrinsics[n] for n in names]):
+        fits = fit_natural_falloffs(
+            [samples[c] for c in group], order=POLY_ORDER,
+            table_to_rad=[image_max_theta_rad(intrinsics[names[c]]) for c in group],
+        )  # fmt: skip
+        for c, fit in zip(group, fits, strict=True):
+            out[c] = fit
+    return out
+
+
+def _camera_result(
+    s: Sightings, c: int, params: np.ndarray, falloff: FalloffFit, t_r: float
+) -> CameraRadiometry:
+    """One camera's k's from ``s`` (to θe 80°) with its fitted ``falloff``."""
+    m = params[-1]
     sel = s.of(c)
     p, d = s.current_ma[sel], s.distance_m[sel]
     gain = falloff.falloff(s.theta_c_rad[sel]) * np.cos(s.theta_e_rad[sel]) ** m
@@ -353,7 +399,7 @@ def _camera_result(
         falloff=falloff,
         currents_ma=tuple(float(x) for x in np.unique(np.round(p, 3))),
         distances_m=(float(d.min()), float(d.max())),
-        theta_c_max_rad=float(wide.theta_c_rad[on].max()),
+        theta_c_max_rad=float(falloff.theta_rad.max()),
         range_residual_rel=residual[np.isfinite(residual)],
     )
 
@@ -391,8 +437,9 @@ def fit_sightings(
     m = float(params[-1])
     if not m > 0:
         raise CalibrationError(f"in-place: the emitter's exponent m came out {m:.3g}, not > 0")
+    falloffs = _falloffs(wide, params, intrinsics)
     per_camera = {
-        name: _camera_result(s, wide, c, params, intrinsics[name], reference_exposure_s)
+        name: _camera_result(s, c, params, falloffs[c], reference_exposure_s)
         for c, name in enumerate(s.cameras)
     }
     return per_camera, m, sigma_m, s, rms

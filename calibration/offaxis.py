@@ -59,6 +59,7 @@ STOP_ONSETS_DEG = (30.0, 40.0, 46.0, 52.0)  # starts of the stop fit
 STOP_RADII = (2.0, 6.0)
 SIGMA_REPORT_DEG = (30.0, 40.0, 45.0)
 MAX_SIGMA_FALLOFF = 0.005  # the natural fit is calibrated while σ of V stays within this
+WANTED_THETA_DEG = 45.0  # a natural fit calibrated less far says how to record more
 UNUSABLE_FLAGS = ("border", "clipped", "no_estimate", "inconsistent", "low_signal", "saturated")
 
 
@@ -145,28 +146,39 @@ def _starts(s0: float, smooth: Sequence[float]):
             yield [s0, *smooth, radius, (radius - 1.0) / math.tan(onset)]
 
 
-def _fit_natural(theta: np.ndarray, y: np.ndarray, weight: np.ndarray):
-    """The best of the starts: (s0, b, ρ, δ) fitted, its ``least_squares`` result."""
+def _fit_natural(thetas: Sequence[np.ndarray], ys: Sequence[np.ndarray],
+                 weights: Sequence[np.ndarray]):  # fmt: skip
+    """One natural fit over cameras that share a lens: each camera its own s0 and pupil
+    growth b, the stop's (ρ, δ) shared. Parameters (s0_0, b_0, …, s0_n, b_n, ρ, δ); the
+    best start's ``least_squares`` result."""
+    n = len(thetas)
+
+    def residuals(p: np.ndarray) -> np.ndarray:
+        return np.concatenate([
+            (p[2 * c] * natural_falloff([p[2 * c + 1], *p[-2:]], thetas[c]) - ys[c]) * weights[c]
+            for c in range(n)
+        ])  # fmt: skip
+
+    lower = [0.0, -10.0] * n + [1.0 + 1e-6, 1e-3]
+    upper = [np.inf, 10.0] * n + [1e3, 1e3]
     best = None
-    for start in _starts(float(np.max(y)), [0.0]):
-        fit = least_squares(
-            lambda p: (p[0] * natural_falloff(p[1:], theta) - y) * weight,
-            start,
-            bounds=([0.0, -10.0, 1.0 + 1e-6, 1e-3], [np.inf, 10.0, 1e3, 1e3]),
-            x_scale="jac",
-        )
+    for start in _starts(0.0, []):
+        s0b = np.ravel([[float(np.max(y)), 0.0] for y in ys])
+        fit = least_squares(residuals, np.r_[s0b, start[1:]], bounds=(lower, upper),
+                            x_scale="jac")  # fmt: skip
         if best is None or fit.cost < best.cost:
             best = fit
     return best
 
 
-def _natural_sigma(fit, grid: np.ndarray) -> np.ndarray:
-    """Relative σ (K,) of the natural V at ``grid`` from the fit's covariance (scaled by
-    its reduced χ²), propagated by central differences."""
+def _natural_sigma(fit, camera: int, grid: np.ndarray) -> np.ndarray:
+    """Relative σ (K,) of ``camera``'s natural V at ``grid`` from the fit's covariance
+    (scaled by its reduced χ² when over 1), propagated by central differences."""
     J = fit.jac
     dof = max(J.shape[0] - J.shape[1], 1)
     cov = max(2.0 * float(fit.cost) / dof, 1.0) * np.linalg.pinv(J.T @ J)
-    p = fit.x[1:]
+    index = [2 * camera + 1, fit.x.size - 2, fit.x.size - 1]
+    p = fit.x[index]
     value = natural_falloff(p, grid)
     grad = np.empty((grid.size, p.size))
     for i in range(p.size):
@@ -175,7 +187,7 @@ def _natural_sigma(fit, grid: np.ndarray) -> np.ndarray:
         up[i] += h
         down[i] -= h
         grad[:, i] = (natural_falloff(up, grid) - natural_falloff(down, grid)) / (2 * h)
-    var = np.einsum("ki,ij,kj->k", grad, cov[1:, 1:], grad)
+    var = np.einsum("ki,ij,kj->k", grad, cov[np.ix_(index, index)], grad)
     return np.sqrt(np.maximum(var, 0.0)) / np.maximum(value, 1e-12)
 
 
@@ -214,6 +226,38 @@ def fit_falloff(
     largest θc; default the last spot's)."""
     if model not in FALLOFF_MODELS:
         raise CalibrationError(f"falloff: model must be one of {FALLOFF_MODELS}, got {model!r}")
+    if model == "natural":
+        return fit_natural_falloffs([(theta_rad, slope, sigma_slope)], order=order,
+                                    table_to_rad=[table_to_rad])[0]  # fmt: skip
+    theta, y, sigma, weight, polynomial, A, coef = _prepared(theta_rad, slope, sigma_slope, order)
+    s0 = float(coef[0])
+    top = float(theta.max())
+    chosen, stop = polynomial, {}
+    if model != "polynomial":
+        params, rss_stop = _fit_stop(theta, y, weight)
+        rss_poly = float(np.sum(((A @ coef - y) * weight) ** 2))
+        n = theta.size
+        radius, distance = float(params[3]), float(params[4])
+        onset = math.atan((radius - 1.0) / distance)
+        clipped = int(np.sum(theta > onset))  # spots that see the stop
+        better = rss_stop < rss_poly and _bic(rss_stop, n, 5) < _bic(rss_poly, n, order + 1)
+        if model == "stop" or (better and clipped >= MIN_CLIPPED_SPOTS):
+            s0 = float(params[0])
+            end = max(top, table_to_rad or top)
+            grid = np.radians(np.arange(0.0, np.degrees(end), TABLE_STEP_DEG))
+            grid = np.unique(np.r_[grid, top, end])
+            value = np.maximum(stop_falloff(params[1:], grid), 0.0)
+            chosen = Falloff(polynomial.coefficients, top, grid, value / value[0])
+            stop = {"radius": radius, "distance": distance, "onset_deg": math.degrees(onset)}
+    relative = y / s0
+    rms = float(np.sqrt(np.mean((relative - chosen(theta)) ** 2)))
+    name = "stop" if stop else "polynomial"
+    return FalloffFit(chosen, theta, relative, sigma / s0, rms, model=name, stop=stop)
+
+
+def _prepared(theta_rad, slope, sigma_slope, order: int):
+    """The checked angles, slopes, σ and weights (N,) each, and the polynomial fit: the
+    falloff, its design matrix and coefficients (s0, s0·a_i)."""
     theta = np.asarray(theta_rad, dtype=np.float64).reshape(-1)
     y = np.asarray(slope, dtype=np.float64).reshape(-1)
     if theta.size != y.size:
@@ -238,74 +282,64 @@ def fit_falloff(
     s0 = float(coef[0])
     if not s0 > 0:
         raise CalibrationError("falloff: the on-axis slope came out non-positive")
-    top = float(theta.max())
-    polynomial = Falloff(coef[1:] / s0, top)
-    if model == "natural":
-        return _natural_result(theta, y, sigma, weight, polynomial, table_to_rad)
-    chosen, stop = polynomial, {}
-    if model != "polynomial":
-        params, rss_stop = _fit_stop(theta, y, weight)
-        rss_poly = float(np.sum(((A @ coef - y) * weight) ** 2))
-        n = theta.size
-        radius, distance = float(params[3]), float(params[4])
-        onset = math.atan((radius - 1.0) / distance)
-        clipped = int(np.sum(theta > onset))  # spots that see the stop
-        better = rss_stop < rss_poly and _bic(rss_stop, n, 5) < _bic(rss_poly, n, order + 1)
-        if model == "stop" or (better and clipped >= MIN_CLIPPED_SPOTS):
-            s0 = float(params[0])
-            end = max(top, table_to_rad or top)
-            grid = np.radians(np.arange(0.0, np.degrees(end), TABLE_STEP_DEG))
-            grid = np.unique(np.r_[grid, top, end])
-            value = np.maximum(stop_falloff(params[1:], grid), 0.0)
-            chosen = Falloff(polynomial.coefficients, top, grid, value / value[0])
-            stop = {"radius": radius, "distance": distance, "onset_deg": math.degrees(onset)}
-    relative = y / s0
-    rms = float(np.sqrt(np.mean((relative - chosen(theta)) ** 2)))
-    name = "stop" if stop else "polynomial"
-    return FalloffFit(chosen, theta, relative, sigma / s0, rms, model=name, stop=stop)
+    polynomial = Falloff(coef[1:] / s0, float(theta.max()))
+    return theta, y, sigma, weight, polynomial, A, coef
 
 
-def _natural_result(
-    theta: np.ndarray,
-    y: np.ndarray,
-    sigma: np.ndarray,
-    weight: np.ndarray,
-    polynomial: Falloff,
-    table_to_rad: float | None,
-) -> FalloffFit:
-    """The natural fit as a table to ``table_to_rad``, calibrated up to the last angle
-    where σ of V is within ``MAX_SIGMA_FALLOFF`` (never past the last spot)."""
-    fit = _fit_natural(theta, y, weight)
-    s0, params = float(fit.x[0]), fit.x[1:]
-    top = float(theta.max())
-    end = max(top, table_to_rad or top)
-    grid = np.unique(np.r_[np.radians(np.arange(0.0, np.degrees(end), TABLE_STEP_DEG)), top, end])
-    value = np.maximum(natural_falloff(params, grid), 0.0)
-    sigma_rel = _natural_sigma(fit, grid)
-    over = np.nonzero((grid <= top) & (sigma_rel > MAX_SIGMA_FALLOFF))[0]
-    calibrated = top if over.size == 0 else float(grid[max(over[0] - 1, 0)])
-    note = ""
-    if calibrated < top:
-        beyond = int(np.sum(theta > calibrated))
-        note = (
-            f"falloff calibrated to {math.degrees(calibrated):.1f}° only: past it σ of V "
-            f"exceeds {100 * MAX_SIGMA_FALLOFF:g} % ({beyond} sightings beyond, out to "
-            f"{math.degrees(top):.1f}°); bring the IRED into the image's corners"
-        )
-    chosen = Falloff(polynomial.coefficients, calibrated, grid, value / value[0])
-    radius, distance = float(params[1]), float(params[2])
-    stop = {
-        "pupil_growth": float(params[0]),
+def fit_natural_falloffs(
+    samples: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray | None]],
+    *,
+    order: int = FALLOFF_ORDER,
+    table_to_rad: Sequence[float | None] | None = None,
+) -> list[FalloffFit]:
+    """The natural model fitted to several cameras that share a lens, ``samples`` (angles,
+    slopes, σ) per camera as :func:`fit_falloff` takes them: each its own on-axis slope and
+    pupil growth, the stop shared (a lens's stop is where its barrel holds it, so the
+    cameras' sightings past the bend pool). Each fit is calibrated up to the last angle
+    where its σ of V is within ``MAX_SIGMA_FALLOFF`` (never past its last spot), its table
+    reaching ``table_to_rad`` (per camera; default its last spot's)."""
+    prepared = [_prepared(t, y, s, order) for t, y, s in samples]
+    ends = list(table_to_rad) if table_to_rad is not None else [None] * len(prepared)
+    fit = _fit_natural([p[0] for p in prepared], [p[1] for p in prepared],
+                       [p[3] for p in prepared])  # fmt: skip
+    radius, distance = (float(x) for x in fit.x[-2:])
+    shared = {
         "radius": radius,
         "distance": distance,
         "onset_deg": math.degrees(math.atan((radius - 1.0) / distance)),
+        "cameras_sharing": len(prepared),
     }
-    relative = y / s0
-    rms = float(np.sqrt(np.mean((relative - chosen(theta)) ** 2)))
-    return FalloffFit(
-        chosen, theta, relative, sigma / s0, rms, model="natural", stop=stop,
-        sigma_rel=sigma_rel, note=note,
-    )  # fmt: skip
+    out = []
+    for c, (theta, y, sigma, _, polynomial, _, _) in enumerate(prepared):
+        s0, b = float(fit.x[2 * c]), float(fit.x[2 * c + 1])
+        top = float(theta.max())
+        end = max(top, ends[c] or top)
+        grid = np.radians(np.arange(0.0, np.degrees(end), TABLE_STEP_DEG))
+        grid = np.unique(np.r_[grid, top, end])
+        value = np.maximum(natural_falloff([b, radius, distance], grid), 0.0)
+        sigma_rel = _natural_sigma(fit, c, grid)
+        over = np.nonzero((grid <= top) & (sigma_rel > MAX_SIGMA_FALLOFF))[0]
+        calibrated = top if over.size == 0 else float(grid[max(over[0] - 1, 0)])
+        note = ""
+        if calibrated < top:
+            note = (
+                f"falloff calibrated to {math.degrees(calibrated):.1f}°, where σ of V reaches "
+                f"{100 * MAX_SIGMA_FALLOFF:g} % ({int(np.sum(theta > calibrated))} sightings "
+                f"beyond, out to {math.degrees(top):.1f}°)"
+            )
+            if calibrated < math.radians(WANTED_THETA_DEG):
+                note += (
+                    f": short of {WANTED_THETA_DEG:g}°, spots past it get no distance; bring "
+                    "the IRED into the image's corners (along the walls, held high)"
+                )
+        chosen = Falloff(polynomial.coefficients, calibrated, grid, value / value[0])
+        relative = y / s0
+        rms = float(np.sqrt(np.mean((relative - chosen(theta)) ** 2)))
+        out.append(FalloffFit(
+            chosen, theta, relative, sigma / s0, rms, model="natural",
+            stop={"pupil_growth": b, **shared}, sigma_rel=sigma_rel, note=note,
+        ))  # fmt: skip
+    return out
 
 
 def image_max_theta_rad(intrinsics: Intrinsics) -> float:

@@ -48,7 +48,7 @@ def test_a_few_dim_corner_sightings_stop_it_short_and_say_so():
     calibrated = math.degrees(fit.falloff.max_theta_rad)
     assert calibrated < math.degrees(theta.max())
     assert fit.sigma_at(fit.falloff.max_theta_rad + math.radians(1.0)) > MAX_SIGMA_FALLOFF
-    assert "bring the IRED into the image's corners" in fit.note
+    assert calibrated < 45.0 and "bring the IRED into the image's corners" in fit.note
     assert f"{calibrated:.1f}°" in fit.note and "\n" not in fit.note
     assert fit.info()["note"] == fit.note
     for angle in (10.0, 30.0, 40.0):  # what it is calibrated for still holds
