@@ -59,6 +59,8 @@ STOP_ONSETS_DEG = (30.0, 40.0, 46.0, 52.0)  # starts of the stop fit
 STOP_RADII = (2.0, 6.0)
 SIGMA_REPORT_DEG = (30.0, 40.0, 45.0)
 MAX_SIGMA_FALLOFF = 0.005  # the natural fit is calibrated while σ of V stays within this
+SIGMA_DRAWS = 400  # parameter sets drawn for σ of a natural V
+SIGMA_SEED = 20_262  # their fixed stream: the same fit, the same σ
 WANTED_THETA_DEG = 45.0  # a natural fit calibrated less far says how to record more
 UNUSABLE_FLAGS = ("border", "clipped", "no_estimate", "inconsistent", "low_signal", "saturated")
 
@@ -172,23 +174,24 @@ def _fit_natural(thetas: Sequence[np.ndarray], ys: Sequence[np.ndarray],
 
 
 def _natural_sigma(fit, camera: int, grid: np.ndarray) -> np.ndarray:
-    """Relative σ (K,) of ``camera``'s natural V at ``grid`` from the fit's covariance
-    (scaled by its reduced χ² when over 1), propagated by central differences."""
+    """Relative σ (K,) of ``camera``'s natural V at ``grid``: half the 16–84 % spread of V
+    over ``SIGMA_DRAWS`` parameter sets drawn from the fit's covariance (scaled by its
+    reduced χ² when over 1). Drawn, not linearised: near the stop's onset V depends on it
+    as a 3/2 power, so a linear σ just before the fitted onset would say nothing of it."""
     J = fit.jac
     dof = max(J.shape[0] - J.shape[1], 1)
     cov = max(2.0 * float(fit.cost) / dof, 1.0) * np.linalg.pinv(J.T @ J)
     index = [2 * camera + 1, fit.x.size - 2, fit.x.size - 1]
     p = fit.x[index]
+    draws = np.random.default_rng(SIGMA_SEED).multivariate_normal(
+        p, cov[np.ix_(index, index)], SIGMA_DRAWS, method="eigh"
+    )
+    draws[:, 1] = np.maximum(draws[:, 1], 1.0 + 1e-6)  # a stop wider than the pupil
+    draws[:, 2] = np.maximum(draws[:, 2], 1e-3)
     value = natural_falloff(p, grid)
-    grad = np.empty((grid.size, p.size))
-    for i in range(p.size):
-        h = 1e-6 * max(abs(p[i]), 1.0)
-        up, down = p.copy(), p.copy()
-        up[i] += h
-        down[i] -= h
-        grad[:, i] = (natural_falloff(up, grid) - natural_falloff(down, grid)) / (2 * h)
-    var = np.einsum("ki,ij,kj->k", grad, cov[np.ix_(index, index)], grad)
-    return np.sqrt(np.maximum(var, 0.0)) / np.maximum(value, 1e-12)
+    drawn = np.stack([natural_falloff(d, grid) for d in draws])
+    low, high = np.percentile(drawn, [15.87, 84.13], axis=0)
+    return 0.5 * (high - low) / np.maximum(value, 1e-12)
 
 
 def _fit_stop(theta: np.ndarray, y: np.ndarray, weight: np.ndarray) -> tuple[np.ndarray, float]:

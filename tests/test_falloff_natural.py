@@ -4,12 +4,20 @@ stops short (saying so in one line) when too few sightings reach the image's cor
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
-from space.calibration.offaxis import MAX_SIGMA_FALLOFF, fit_falloff, natural_falloff
+from space.calibration.inplace import lens_groups
+from space.calibration.offaxis import (
+    MAX_SIGMA_FALLOFF,
+    fit_falloff,
+    fit_natural_falloffs,
+    natural_falloff,
+)
+from space.sim import SimCamera
 
 LENS = np.array([0.25, 5.714, 4.762])  # the room lens: pupil growth, stop radius and distance
 
@@ -74,3 +82,28 @@ def test_the_sweep_keeps_its_own_models():
     fit = fit_falloff(theta, slope, sigma)  # auto: the pan-tilt sweep's choice
     assert fit.model in ("stop", "polynomial") and fit.sigma_rel is None
     assert np.isnan(fit.sigma_at(0.5)) and "calibrated_to_deg" not in fit.info()
+
+
+def test_cameras_with_one_lens_pool_their_corner_sightings():
+    rng = np.random.default_rng(7)
+    alone = []
+    samples = [_transmissions(rng, 400, 12, 0.06) for _ in range(4)]
+    for theta, slope, sigma in samples:
+        alone.append(fit_falloff(theta, slope, sigma, model="natural"))
+    shared = fit_natural_falloffs(samples)
+    assert all(f.stop["cameras_sharing"] == 4 for f in shared)
+    assert len({f.stop["onset_deg"] for f in shared}) == 1  # one stop
+    at = math.radians(45.0)
+    for a, s in zip(alone, shared, strict=True):
+        assert s.sigma_at(at) < a.sigma_at(at)
+        assert s.falloff.max_theta_rad >= a.falloff.max_theta_rad
+        assert abs(_error(s, 45.0)) < 0.01
+
+
+def test_lens_groups_by_image_size_focal_length_and_distortion():
+    base = SimCamera("room").true_intrinsics
+    other = dataclasses.replace(base, fx=base.fx * 1.005, fy=base.fy * 1.004)
+    wide = dataclasses.replace(base, fx=base.fx * 0.8, fy=base.fy * 0.8)
+    bent = dataclasses.replace(base, distortion=base.distortion + [0.1, 0, 0, 0, 0])
+    small = dataclasses.replace(base, width=640, height=480)
+    assert lens_groups([base, other, wide, bent, other, small]) == [[0, 1, 4], [2], [3], [5]]
