@@ -253,6 +253,15 @@ def run_inplace_bench(
             "falloff_err_pct": falloff,
             "fused": fused,
             "geometry": geometry,
+            "falloff_fit": {
+                c: {
+                    "sigma_45_pct": x.falloff.info().get("sigma_45deg_pct", math.nan),
+                    "onset_deg": x.falloff.stop.get("onset_deg", math.nan),
+                    "cameras_sharing": x.falloff.stop.get("cameras_sharing", 1),
+                    "note": x.falloff.note,
+                }
+                for c, x in r.cameras.items()
+            },
             "ranges_rms_pct": {
                 c: 100 * float(np.sqrt(np.mean(x.range_residual_rel**2)))
                 for c, x in r.cameras.items()
@@ -296,7 +305,11 @@ def format_inplace(result: dict[str, Any]) -> str:
             e = errors[name][cam]
             values = " ".join(f"{e[a]:+.2f}" for a in ("10", "20", "30", "40", "45"))
             cells.append(f"{values} (to {e['max_deg']:.1f}°)")
-        lines.append(f"  {cam}: {cells[0]} | {cells[1]}")
+        fit = result["falloff_fit"][cam]
+        lines.append(
+            f"  {cam}: {cells[0]} | {cells[1]}, σ at 45° {fit['sigma_45_pct']:.2f} %, stop "
+            f"onset {fit['onset_deg']:.2f}° (shared by {fit['cameras_sharing']})"
+        )
     fused = result["fused"]
     if fused is not None:
         lines.append("fused, the same frames (bench files | in-place files | ratio):")
