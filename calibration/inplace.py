@@ -19,14 +19,17 @@ during the session, or k1 and k3 (and k5 and k6) cannot be told apart.
 2. **Joint fit.** Every camera's k's and falloff polynomial (θ², θ⁴, θ⁶) and the shared ``m``
    by nonlinear least squares over all sightings' slopes (relative weights, a robust loss).
 3. **Per camera, as the bench and sweep give them.** The falloff refitted to the sightings'
-   implied transmissions by :func:`space.calibration.offaxis.fit_falloff` (a polynomial, or
-   the stop model where the lens clips), then the k's, their covariance and residual scatter
+   implied transmissions by :func:`space.calibration.offaxis.fit_natural_falloffs`: the
+   natural model (``cos θc``, a pupil growing off axis, a stop clipping the beam), the stop
+   shared by the cameras that carry the same lens (:func:`lens_groups`: a stop sits where
+   the lens's barrel holds it, and each camera alone sees too few sightings past its bend),
+   calibrated as far as its σ allows. Then the k's, their covariance and residual scatter
    by :func:`space.radiometry.fit_differential` on each sighting's on-axis-equivalent
    distance ``d / sqrt(V P)``. The k's and ``m`` use sightings up to θe 80°; the falloff also
    those up to 86°: the image's corners beyond 45°, where the lens's stop starts to clip,
    see only the upper walls beside each camera, where the upward IRED is seen at θe 80–86°
    (dim, so each weighs little; ``P`` there is the fitted ``cos^m``, whose relative error is
-   ``σ_m · |ln cos θe|``, 0.3 % at 86° for σ_m 0.001).
+   ``σ_m · |ln cos θe|``, 0.3 % at 86° for σ_m 0.001, and which all cameras share).
 4. **Jointly with the poses.** The bundle adjustment is run again with the fitted ranges as
    residuals, and steps 2–3 on its geometry.
 
