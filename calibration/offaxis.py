@@ -17,9 +17,11 @@
     point source's natural vignetting ``cos θc`` times a pupil growing off axis,
     ``1 + b sin² θc``, times the stop's ``C(δ tan θ; ρ)``: three shape numbers, so the few
     sightings past the bend set only where and how steeply the stop clips, and the smooth
-    part cannot bend to meet them. Its covariance gives σ of V at every angle; the falloff
-    is calibrated (``max_theta_rad``) only as far as that σ stays within
-    ``MAX_SIGMA_FALLOFF``, and the fit says so when it stops short of the last sighting.
+    part cannot bend to meet them. Cameras that carry the same lens may share the stop in
+    one fit (:func:`fit_natural_falloffs`), each keeping its own pupil growth. Parameter
+    sets drawn from its covariance give σ of V at every angle; the falloff is calibrated
+    (``max_theta_rad``) only as far as that σ stays within ``MAX_SIGMA_FALLOFF``, and the
+    fit says so in a note when it stops short of the last sighting.
 
   With ``auto``, the stop model is kept when its BIC is lower and at least
   ``MIN_CLIPPED_SPOTS`` spots lie past the angle where it starts to clip; otherwise the
