@@ -104,6 +104,6 @@ def test_lens_groups_by_image_size_focal_length_and_distortion():
     base = SimCamera("room").true_intrinsics
     other = dataclasses.replace(base, fx=base.fx * 1.005, fy=base.fy * 1.004)
     wide = dataclasses.replace(base, fx=base.fx * 0.8, fy=base.fy * 0.8)
-    bent = dataclasses.replace(base, distortion=base.distortion + [0.1, 0, 0, 0, 0])
+    bent = dataclasses.replace(base, distortion=base.distortion + np.array([0.1, 0, 0, 0, 0]))
     small = dataclasses.replace(base, width=640, height=480)
     assert lens_groups([base, other, wide, bent, other, small]) == [[0, 1, 4], [2], [3], [5]]
