@@ -272,6 +272,7 @@ class CameraStep:
             flags=tuple(dict.fromkeys(flags)),
             sigma_slope=_finite(spot.sigma_slope) if self.levels_ma else None,
             levels=levels,
+            model_sigma_px=self.model_sigma_px,
         )
 
     def _ranges(

@@ -12,11 +12,16 @@ centroid is a bearing at that frame's own time. :class:`FrameStep` wraps a
   with that frame's pixels; the bracket's own observation comes with it
   (:attr:`FrameOutcome.bracket`, the same as the bracket step's on those frames).
 
-Pixels are always the frame's own centroids. The radiometry is measured as the bracket step
-measures it, its ROIs placed for the middle of the frames used (a moving spot's light then
-lies inside the ROI in each of them), and each of the frame's spots takes the radiometry of
-the spot it is (one to one, within ``MATCH_PX``: a robot moves a few pixels in half a
-bracket); a spot without one is a bearing only.
+Pixels are always the frame's own centroids. A pixel's σ is the centroid's own (its window's
+background noise and its shot noise, which grows as 1/√light: :class:`~space.frame_noise.ShotNoise`
+learns the sensor's from the brackets' t_n frames) combined with the calibration's reprojection
+RMS, which each spot also gives apart (``model_sigma_px``): that error is the camera model's at
+that place, common to the frames of a bracket, so a consumer counts it once per bracket
+(:func:`space.fusion.measurement.frame_sigma_px`), not once per frame. The radiometry is
+measured as the bracket step measures it, its ROIs placed for the middle of the frames used
+(a moving spot's light then lies inside the ROI in each of them), and each of the frame's
+spots takes the radiometry of the spot it is (one to one, within ``MATCH_PX``: a robot moves a
+few pixels in half a bracket); a spot without one is a bearing only.
 
 Bad input has defined outcomes, each counted in :attr:`FrameStep.counts` and none an error:
 a frame of an earlier bracket than the present one, or of the present one at or before the
@@ -37,6 +42,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from space.camera_step import CameraStep, StepResult
+from space.frame_noise import ShotNoise
 from space.messages import Observation, Spot
 from space.spots import BracketSpots, FrameCentroid, measure_frame
 
@@ -61,6 +67,7 @@ class _Cycle:
     exposures_s: tuple[float, ...]
     frames: list[tuple[int, np.ndarray, float, int]] = field(default_factory=list)
     reference: int | None = None  # position in ``frames`` of the latest reference frame
+    centroids: list[tuple[int, tuple[FrameCentroid, ...]]] = field(default_factory=list)
 
     @property
     def count(self) -> int:
@@ -81,6 +88,7 @@ class FrameStep:
     def __init__(self, step: CameraStep) -> None:
         self.step = step
         self.counts: Counter[str] = Counter()
+        self.noise = ShotNoise()
         self._cycle: _Cycle | None = None
 
     def begin(self) -> tuple[int, tuple[float, ...]]:
@@ -127,6 +135,7 @@ class FrameStep:
             observation = self._bearings(cycle, entry)
             if index == cycle.count - 1:
                 self.step.sequence += 1
+                self._learn(cycle)
             return FrameOutcome(observation)
         last = index == cycle.count - 1 and len(cycle.frames) == cycle.count
         used = cycle.frames if last else [cycle.frames[cycle.reference], entry]
@@ -139,6 +148,7 @@ class FrameStep:
         # frame's own centroids start from its peaks instead of searching the frame again.
         detected = measured.bracket if used[measured.bracket.detection_index] is entry else None
         found = self._found(image, detected)
+        cycle.centroids.append((entry[3], found))
         spots = self._with_ranges(found, measured.spots, tuple(f[0] for f in used))
         observation = self._message(cycle, entry, spots, measured.start_ns, measured.span_ns)
         bracket = None
@@ -146,7 +156,13 @@ class FrameStep:
             bracket = self.step.finish(measured.bracket, self.step.observation_of(measured))
         elif index == cycle.count - 1:
             self.step.sequence += 1  # a bracket short of a frame gives no full estimate
+        if index == cycle.count - 1:
+            self._learn(cycle)
         return FrameOutcome(observation, bracket)
+
+    def _learn(self, cycle: _Cycle) -> None:
+        """The shot noise from the bracket's t_n frames (the next brackets' σ use it)."""
+        self.noise.add_bracket(cycle.centroids, self.step.response.saturation_level)
 
     def _found(
         self, image: np.ndarray, detected: BracketSpots | None = None
@@ -188,6 +204,8 @@ class FrameStep:
         """The spots of one frame alone: pixels, σ and rays, no radiometry."""
         _, image, exposure_s, timestamp_ns = entry
         found = self._found(image)
+        if not self._is_reference(exposure_s):
+            cycle.centroids.append((timestamp_ns, found))
         spots = self._bare_spots(found) if found else ()
         half = round(exposure_s * 5e8)
         return self._message(cycle, entry, spots, max(timestamp_ns - half, 0), 2 * half)
@@ -205,7 +223,7 @@ class FrameStep:
                 Spot(
                     u_px=c.u_px,
                     v_px=c.v_px,
-                    sigma_px=math.hypot(c.sigma_px, step.model_sigma_px),
+                    sigma_px=math.hypot(self.noise.sigma_px(c), step.model_sigma_px),
                     ray_world=tuple(float(x) for x in ray),
                     theta_c_rad=float(theta),
                     slope=0.0,
@@ -214,6 +232,7 @@ class FrameStep:
                     sigma_m=None,
                     current_ma=step.current_ma,
                     flags=flags,
+                    model_sigma_px=step.model_sigma_px,
                 )
             )
         return tuple(out)

@@ -362,7 +362,11 @@ class Spot(_Validated):
     the range at each current level of the room's level codes (empty for on/off codes).
     Added in 1.2, optional: ``range_frames`` the frames of the bracket (indices in capture
     order) that the distance, slope and levels were formed from (empty: not given, or no
-    radiometry in this message)."""
+    radiometry in this message).
+    Added in 1.3, optional: ``model_sigma_px`` the part of ``sigma_px`` that is the camera
+    model's (the calibration's reprojection RMS): an error of the camera at that place, common
+    to its frames and brackets there, not independent from message to message as the
+    centroid's own noise is (None: not given)."""
 
     u_px: float
     v_px: float
@@ -378,11 +382,15 @@ class Spot(_Validated):
     sigma_slope: float | None = None
     levels: tuple[LevelRange, ...] = ()
     range_frames: tuple[int, ...] = ()
+    model_sigma_px: float | None = None
 
     _docs: ClassVar[dict[str, str]] = {
         "u_px": "Sub-pixel column of the spot centre in the (distorted) image, px.",
         "v_px": "Sub-pixel row of the spot centre, px.",
-        "sigma_px": "Standard deviation of the centre, px.",
+        "sigma_px": (
+            "Standard deviation of the centre, px: the centroid's own noise and the camera "
+            "model's error (model_sigma_px) together."
+        ),
         "ray_world": "Unit direction from the camera centre towards the spot, room frame (Z up).",
         "theta_c_rad": "Angle between the ray and the optical axis, rad.",
         "slope": "Fitted slope of accumulated irradiance E_r against exposure, linear units per s.",
@@ -407,6 +415,12 @@ class Spot(_Validated):
             "distance, slope and levels were formed from; empty when not given or when this "
             "message carries no radiometry (a per-frame message of the reference frame)."
         ),
+        "model_sigma_px": (
+            "Since 1.3, optional: the part of sigma_px that is the camera model's error (the "
+            "calibration's reprojection RMS), px; sigma_px is its root sum of squares with the "
+            "centroid's own noise. It is common to the camera's frames of one place, not "
+            "independent from frame to frame; null: not given."
+        ),
     }
     _checks: ClassVar[dict[str, _Check]] = {
         "u_px": _float,
@@ -423,6 +437,7 @@ class Spot(_Validated):
         "sigma_slope": _optional(_non_negative_float),
         "levels": _objects(LevelRange, "an array of level ranges"),
         "range_frames": _list(_uint),
+        "model_sigma_px": _optional(_non_negative_float),
     }
 
     def _check_consistency(self) -> None:
@@ -495,9 +510,10 @@ def _fast_spot(data: Any) -> Spot | None:
     ):
         return None
     distance, sigma = get("distance_m", MISSING), get("sigma_m", MISSING)
-    sigma_slope = get("sigma_slope")
+    sigma_slope, model_sigma = get("sigma_slope"), get("model_sigma_px")
     if not _range_pair(distance, sigma) or not (
-        sigma_slope is None or (_finite(sigma_slope) and sigma_slope >= 0)
+        (sigma_slope is None or (_finite(sigma_slope) and sigma_slope >= 0))
+        and (model_sigma is None or (_finite(model_sigma) and model_sigma >= 0))
     ):
         return None
     flags, levels, frames = get("flags", ()), get("levels", ()), get("range_frames", ())
@@ -531,6 +547,7 @@ def _fast_spot(data: Any) -> Spot | None:
         sigma_slope=sigma_slope,
         levels=tuple(levels),
         range_frames=tuple(frames),
+        model_sigma_px=model_sigma,
     )
     return msg
 
@@ -550,7 +567,10 @@ class Observation(_Validated):
     there is some) is formed from the frames each spot's ``range_frames`` names.
     ``frame_exposure_s`` is the frame's exposure; ``span_start_ns`` the start of the first
     exposure the message's numbers used (``span_ns`` then runs from there to the end of this
-    frame's exposure; None: the span is centred on ``timestamp_ns``, as for a bracket)."""
+    frame's exposure; None: the span is centred on ``timestamp_ns``, as for a bracket).
+
+    Added in 1.3, optional: each spot's ``model_sigma_px``, the camera model's part of its
+    ``sigma_px``."""
 
     room: str
     camera: str
@@ -565,7 +585,7 @@ class Observation(_Validated):
     frame_count: int | None = None
     frame_exposure_s: float | None = None
     span_start_ns: int | None = None
-    schema: str = field(default="space.observation/1.2", init=False)
+    schema: str = field(default="space.observation/1.3", init=False)
 
     _description: ClassVar[str] = (
         "What one camera saw in one exposure bracket. Published on {observations}. SI units; "

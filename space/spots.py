@@ -409,6 +409,7 @@ class _Centroid:
     centre_px: tuple[int, int]  # (u, v) of the window's centre pixel, where the ROI is centred
     peak_linear: np.ndarray  # (M,) brightest linear value in the window per frame
     window_saturated: np.ndarray  # (M,) saturated pixels in the window per frame
+    shot_px2: float = 0.0  # centroid variance per axis per unit of shot-noise variance (px²/linear)
 
 
 def _radius(raw: np.ndarray, table: np.ndarray, bg_linear: float, settings: SpotSettings) -> int:
@@ -464,7 +465,12 @@ def _centroid_in(
     weighted mean of the frames, which lies at their weighted mean time.
 
     Returns (u, v, sigma_px, peak linear value per frame (M,), saturated pixels per frame
-    (M,)); sigma is NaN when no pixel rises above the threshold.
+    (M,), shot); sigma is NaN when no pixel rises above the threshold. ``shot`` (px² per
+    linear unit): Σ w (x − u)² / (Σ w)² per axis over the weights w, the centroid's variance
+    per axis for a pixel variance of one linear unit per linear unit of signal (shot noise,
+    whose variance grows with the light): times the sensor's variance per unit of light it
+    is the shot noise ``sigma_px`` leaves out, which grows as 1/light, so that a frame with a
+    fifth of the light has √5 times the shot-limited σ.
     """
     r0, c0 = box[0], box[2]
     h, w, m = raw.shape
@@ -495,12 +501,16 @@ def _centroid_in(
     use = list(range(k)) if chosen is None or times_s is None else np.flatnonzero(chosen).tolist()
     big = sum(totals[i] for i in use)
     if big <= 0:
-        return c0 + 0.5 * (w - 1), r0 + 0.5 * (h - 1), math.nan, peak, nsat
+        return c0 + 0.5 * (w - 1), r0 + 0.5 * (h - 1), math.nan, peak, nsat, 0.0
     u, v = sum(ufs[i] for i in use) / big, sum(vfs[i] for i in use) / big
     # Σ over pixels above threshold (counted per frame) of the squared distance to (u, v).
     n1, sc, sr, scc, srr = (sum(counts[j][i] for i in use) for j in range(5))
     spread = (srr - 2 * v * sr + v * v * n1) + (scc - 2 * u * sc + u * u * n1)
     var = sum(noise2[i] for i in use) / len(use) * spread / (2 * big**2)
+    # The same for weights w: Σ w (x − u)², halved per axis, over (Σ w)².
+    wcc, wrr = (grid[3:5] @ wts).tolist()
+    moment = sum(wrr[i] + wcc[i] for i in use) - (u * u + v * v) * big
+    shot = max(moment, 0.0) / (2 * big**2)
     frames = [
         (i, totals[i], ufs[i] / totals[i], vfs[i] / totals[i]) for i in range(k) if totals[i] > 0
     ]
@@ -527,7 +537,7 @@ def _centroid_in(
             (fw / big) ** 2 * ((uc - uc0) ** 2 + (vc - vc0) ** 2) for _, fw, uc, vc in chosen_frames
         )
         var = max(var, scatter / 2 * n / (n - 1))
-    return c0 + u - du, r0 + v - dv, math.sqrt(var), peak, nsat
+    return c0 + u - du, r0 + v - dv, math.sqrt(var), peak, nsat, shot
 
 
 @functools.lru_cache(maxsize=8)
@@ -605,13 +615,13 @@ def _measure_centroid(
         box = _window(shape, cu, cv, radius)
         if not patch.holds(box):
             patch = _Patch.cut(frames, _window(shape, cu, cv, half))
-        u, v, sigma, peak_linear, nsat = _centroid_in(
+        u, v, sigma, peak_linear, nsat, shot = _centroid_in(
             patch.view(box), response, box, settings.centroid_threshold_sigmas, times_s
         )
         if not math.isfinite(sigma) or (abs(round(u) - cu) <= 1 and abs(round(v) - cv) <= 1):
             break
         cu, cv = round(u), round(v)
-    return _Centroid(u, v, sigma, radius, (cu, cv), peak_linear, nsat), patch
+    return _Centroid(u, v, sigma, radius, (cu, cv), peak_linear, nsat, shot), patch
 
 
 # --- E_r over the ROI -----------------------------------------------------------------------
@@ -1003,13 +1013,17 @@ def spot_distance(
 @dataclass(frozen=True)
 class FrameCentroid:
     """One spot found in one frame alone: sub-pixel centroid (OpenCV convention) and its σ
-    per axis (px), the brightest raw grey level, and the centroid window's half-size (px)."""
+    per axis (px), the brightest raw grey level, and the centroid window's half-size (px).
+    ``sigma_px`` is the background-limited σ; ``shot_px2`` the centroid's variance per axis
+    (px²) per linear unit of the sensor's shot-noise variance per unit of light, which grows
+    as 1/light (see :class:`space.frame_noise.ShotNoise`, which learns that variance)."""
 
     u_px: float
     v_px: float
     sigma_px: float
     peak_grey: int
     radius_px: int
+    shot_px2: float = 0.0
 
 
 def measure_frame(
@@ -1050,6 +1064,13 @@ def measure_frame(
             continue
         if all(math.hypot(c.u_px - o.u_px, c.v_px - o.v_px) >= s.min_separation_px for o in found):
             found.append(
-                FrameCentroid(c.u_px, c.v_px, c.sigma_px, int(frame[peak[1], peak[0]]), c.radius_px)
+                FrameCentroid(
+                    c.u_px,
+                    c.v_px,
+                    c.sigma_px,
+                    int(frame[peak[1], peak[0]]),
+                    c.radius_px,
+                    c.shot_px2,
+                )
             )
     return tuple(found)

@@ -60,6 +60,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
             "space.spots",
             "space.bracket",
             "space.camera_step",
+            "space.frame_noise",
             "space.frame_step",
             "space.measure",
             "space.preview",

@@ -171,7 +171,7 @@ def observation(spots) -> Observation:
 def test_observations_carry_level_ranges_and_old_readers_still_match():
     levels = (LevelRange(5.0, 4.0, 0.01), LevelRange(3.5, 3.3, 0.01))
     obs = observation([level_spot(sigma_slope=0.02, levels=levels)])
-    assert obs.schema == "space.observation/1.2"
+    assert obs.schema == "space.observation/1.3"
     back = decode(encode(obs), Observation)
     assert back.spots[0].levels == levels and back.span_ns == 70
     jsonschema.validate(

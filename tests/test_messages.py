@@ -302,7 +302,7 @@ def test_encoded_messages_validate_against_the_shipped_schema(msg: object) -> No
 
 def test_wire_format_is_plain_json_with_schema_first() -> None:
     obj = wire(observation())
-    assert next(iter(obj)) == "schema" and obj["schema"] == "space.observation/1.2"
+    assert next(iter(obj)) == "schema" and obj["schema"] == "space.observation/1.3"
     assert obj["timestamp_ns"] == 1_700_000_000_123_456_789
     assert obj["spots"][1]["distance_m"] is None
     assert obj["spots"][0]["ray_world"] == [0.0, 0.6, -0.8]
@@ -395,7 +395,7 @@ def test_invalid_fields_are_named_with_their_path() -> None:
     obj = wire(observation())
     obj["spots"][1]["ray_world"] = [0.0, 1.0]
     with pytest.raises(
-        MessageError, match=r"space\.observation/1\.2: spots\[1\]\.ray_world: expected 3 numbers"
+        MessageError, match=r"space\.observation/1\.3: spots\[1\]\.ray_world: expected 3 numbers"
     ):
         decode(json.dumps(obj).encode())
     obj["spots"][1]["ray_world"] = [0.0, 2.0, 0.0]

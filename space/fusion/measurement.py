@@ -63,6 +63,18 @@ class CameraView:
         )
 
 
+def frame_sigma_px(sigma_px: float, model_sigma_px: float | None, frames: int | None) -> float:
+    """A spot's pixel σ (px) for a filter that takes each message as independent: ``sigma_px``
+    holds the centroid's own noise and the camera model's error ``model_sigma_px`` (None: not
+    given). The model's error is common to the ``frames`` per-frame messages of one bracket
+    (None: a bracket's message), so its variance is counted once per bracket: each frame
+    carries ``frames`` times it, and a bracket's frames together weigh the model's error as
+    one bracket message does, while their independent centroid noise still averages down."""
+    if not model_sigma_px or not frames or frames <= 1:
+        return sigma_px
+    return math.sqrt(sigma_px * sigma_px + (frames - 1) * model_sigma_px * model_sigma_px)
+
+
 def measure(
     view: CameraView,
     positions_m: np.ndarray,

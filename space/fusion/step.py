@@ -29,6 +29,7 @@ from space.config import FusionParams, RobotConfig, RoomConfig
 from space.fusion.engine import Fusion
 from space.fusion.errors import FusionError
 from space.fusion.identity import IdentityConfig
+from space.fusion.measurement import frame_sigma_px
 from space.fusion.range_check import RangeCheck
 from space.fusion.range_model import predict_ranges
 from space.fusion.tracker import Spot, TrackerConfig
@@ -84,16 +85,19 @@ def spots_of(obs: Observation, levels_ma: Sequence[float] = ()) -> list[Spot]:
     ``range_frames`` every frame of the bracket); a t_n frame's range against the reference
     shares its light with the full estimate that follows, so fusing both would count the same
     frames twice (the rendered chain's single-camera error: 0.51 % with them, 0.34 % without,
-    the bracket pipeline's 0.44 % on the same frames). Those spots are bearings here."""
+    the bracket pipeline's 0.44 % on the same frames). Those spots are bearings here. A
+    per-frame spot's pixel σ counts the camera model's error once per bracket
+    (:func:`~space.fusion.measurement.frame_sigma_px`)."""
     count = obs.frame_count
     out = []
     for s in obs.spots:
+        sigma = frame_sigma_px(s.sigma_px, s.model_sigma_px, count)
         if count is not None and len(s.range_frames) < count:  # a partial range: a bearing
-            out.append(Spot(np.array([s.u_px, s.v_px]), s.sigma_px, None, None, s.flags))
+            out.append(Spot(np.array([s.u_px, s.v_px]), sigma, None, None, s.flags))
             continue
         levels = _level_ranges(s.levels, levels_ma) if levels_ma and s.levels else ()
         out.append(
-            Spot(np.array([s.u_px, s.v_px]), s.sigma_px, s.distance_m, s.sigma_m, s.flags, levels)
+            Spot(np.array([s.u_px, s.v_px]), sigma, s.distance_m, s.sigma_m, s.flags, levels)
         )
     return out
 
