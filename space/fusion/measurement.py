@@ -20,6 +20,7 @@ import numpy as np
 
 from space.fusion.range_model import default_pattern, predict_range
 from space.geometry import CameraModel, project_cam_points
+from space.messages import Observation
 from space.offaxis import EmitterPattern
 
 _SCALAR_MAX_TRACKS = 12
@@ -63,16 +64,34 @@ class CameraView:
         )
 
 
-def frame_sigma_px(sigma_px: float, model_sigma_px: float | None, frames: int | None) -> float:
-    """A spot's pixel σ (px) for a filter that takes each message as independent: ``sigma_px``
-    holds the centroid's own noise and the camera model's error ``model_sigma_px`` (None: not
-    given). The model's error is common to the ``frames`` per-frame messages of one bracket
-    (None: a bracket's message), so its variance is counted once per bracket: each frame
-    carries ``frames`` times it, and a bracket's frames together weigh the model's error as
-    one bracket message does, while their independent centroid noise still averages down."""
-    if not model_sigma_px or not frames or frames <= 1:
+def light_share(obs: Observation) -> float | None:
+    """A per-frame message's frame's share of its bracket's light: its exposure over the sum
+    of the bracket's (t_r and every t_n); 1/frame_count where the exposure is not given. None
+    for a bracket's message."""
+    if obs.frame_index is None or not obs.frame_count:
+        return None
+    total = obs.reference_exposure_s + sum(obs.exposures_s)
+    if obs.frame_exposure_s is None or len(obs.exposures_s) + 1 != obs.frame_count:
+        return 1.0 / obs.frame_count
+    return min(obs.frame_exposure_s / total, 1.0)
+
+
+def frame_sigma_px(sigma_px: float, model_sigma_px: float | None, share: float | None) -> float:
+    """A spot's pixel σ (px) for a filter that takes each message as independent.
+
+    ``sigma_px`` holds the centroid's own noise σ_c and the camera model's error m
+    (``model_sigma_px``; None: not given, σ as it is); ``share`` is the frame's share of its
+    bracket's light (:func:`light_share`; None: a bracket's message, σ as it is). The model's
+    error is common to a bracket's frames: counted in each frame as if independent, it would
+    be counted once per frame. Each frame carries it instead in inverse proportion to its
+    share of the light, σ² = σ_c² + m² / share. As a centroid's variance goes as 1/light
+    (shot noise), the frames are then weighted by their light, as a fit of their common pixel
+    would weight them, and a bracket's frames together give that fit's variance,
+    m² + 1 / Σ 1/σ_c², the model's error once: a bracket message's."""
+    if not model_sigma_px or share is None or not 0.0 < share < 1.0:
         return sigma_px
-    return math.sqrt(sigma_px * sigma_px + (frames - 1) * model_sigma_px * model_sigma_px)
+    m2 = model_sigma_px * model_sigma_px
+    return math.sqrt(sigma_px * sigma_px + m2 * (1.0 / share - 1.0))
 
 
 def measure(

@@ -29,7 +29,7 @@ from space.config import FusionParams, RobotConfig, RoomConfig
 from space.fusion.engine import Fusion
 from space.fusion.errors import FusionError
 from space.fusion.identity import IdentityConfig
-from space.fusion.measurement import frame_sigma_px
+from space.fusion.measurement import frame_sigma_px, light_share
 from space.fusion.range_check import RangeCheck
 from space.fusion.range_model import predict_ranges
 from space.fusion.tracker import Spot, TrackerConfig
@@ -86,12 +86,13 @@ def spots_of(obs: Observation, levels_ma: Sequence[float] = ()) -> list[Spot]:
     shares its light with the full estimate that follows, so fusing both would count the same
     frames twice (the rendered chain's single-camera error: 0.51 % with them, 0.34 % without,
     the bracket pipeline's 0.44 % on the same frames). Those spots are bearings here. A
-    per-frame spot's pixel σ counts the camera model's error once per bracket
+    per-frame spot's pixel σ counts the camera model's error once per bracket, each frame's
+    part in inverse proportion to its share of the bracket's light
     (:func:`~space.fusion.measurement.frame_sigma_px`)."""
-    count = obs.frame_count
+    count, share = obs.frame_count, light_share(obs)
     out = []
     for s in obs.spots:
-        sigma = frame_sigma_px(s.sigma_px, s.model_sigma_px, count)
+        sigma = frame_sigma_px(s.sigma_px, s.model_sigma_px, share)
         if count is not None and len(s.range_frames) < count:  # a partial range: a bearing
             out.append(Spot(np.array([s.u_px, s.v_px]), sigma, None, None, s.flags))
             continue
