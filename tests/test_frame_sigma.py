@@ -63,7 +63,8 @@ def test_a_frame_sigma_follows_its_light():
     assert shot_ratio == pytest.approx(math.sqrt(light_ratio), rel=0.1)
     late = slice(50, None)  # once the shot noise is learned
     sigma_r, sigma_n = (float(np.median(reported[i][late])) for i in (0, 2))
-    assert math.sqrt(light_ratio) * 0.9 < sigma_r / sigma_n < light_ratio
+    # About √5 (the fusion weighs a bracket's frames by their light, as 1/σ² weighs them).
+    assert sigma_r / sigma_n == pytest.approx(math.sqrt(light_ratio), rel=0.2)
     for i, value in ((0, sigma_r), (2, sigma_n)):
         scatter = float(np.sqrt(np.mean(np.square(errors[i][100:]))))
         assert value == pytest.approx(scatter, rel=0.25), i

@@ -67,6 +67,7 @@ def test_every_frame_gives_an_observation_at_its_own_time(room_calibration, capt
                 wanted = () if index == 0 else ((0, index) if index < 3 else (0, 1, 2, 3))
                 assert spot.range_frames == wanted
                 assert spot.distance_m is None or index > 0
+                assert spot.model_sigma_px == frames.step.model_sigma_px > 0
             assert index == 0 or any(s.distance_m is not None for s in obs.spots)
             start, end = obs.span_bounds_ns
             assert end == capture.timestamp_ns + round(capture.exposure_s * 5e8)
