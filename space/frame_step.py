@@ -68,6 +68,8 @@ class _Cycle:
     frames: list[tuple[int, np.ndarray, float, int]] = field(default_factory=list)
     reference: int | None = None  # position in ``frames`` of the latest reference frame
     centroids: list[tuple[int, tuple[FrameCentroid, ...]]] = field(default_factory=list)
+    centroid_exposures_s: list[float] = field(default_factory=list)  # those frames' exposures
+    reference_centroids: tuple[float, tuple[FrameCentroid, ...]] | None = None
 
     @property
     def count(self) -> int:
@@ -149,7 +151,10 @@ class FrameStep:
         detected = measured.bracket if used[measured.bracket.detection_index] is entry else None
         found = self._found(image, detected)
         cycle.centroids.append((entry[3], found))
-        spots = self._with_ranges(found, measured.spots, tuple(f[0] for f in used))
+        cycle.centroid_exposures_s.append(entry[2])
+        spots = self._with_ranges(
+            self._bare_spots(found, cycle, entry[2]), measured.spots, tuple(f[0] for f in used)
+        )
         observation = self._message(cycle, entry, spots, measured.start_ns, measured.span_ns)
         bracket = None
         if last:
@@ -162,7 +167,12 @@ class FrameStep:
 
     def _learn(self, cycle: _Cycle) -> None:
         """The shot noise from the bracket's t_n frames (the next brackets' σ use it)."""
-        self.noise.add_bracket(cycle.centroids, self.step.response.saturation_level)
+        self.noise.add_bracket(
+            cycle.centroids,
+            self.step.response.saturation_level,
+            cycle.reference_centroids,
+            cycle.centroid_exposures_s,
+        )
 
     def _found(
         self, image: np.ndarray, detected: BracketSpots | None = None
@@ -178,12 +188,12 @@ class FrameStep:
         )
 
     def _with_ranges(
-        self, found: tuple[FrameCentroid, ...], ranged: tuple[Spot, ...], frames: tuple[int, ...]
+        self, bare: tuple[Spot, ...], ranged: tuple[Spot, ...], frames: tuple[int, ...]
     ) -> tuple[Spot, ...]:
-        """The frame's spots, each with the radiometry of the ranged spot (pixels at the
-        frames' middle) it is, one to one within ``MATCH_PX``, its radiometry from ``frames``;
-        the others bearings only."""
-        spots = list(self._bare_spots(found)) if found else []
+        """The frame's spots ``bare`` (bearings), each with the radiometry of the ranged spot
+        (pixels at the frames' middle) it is, one to one within ``MATCH_PX``, its radiometry
+        from ``frames``; the others bearings only."""
+        spots = list(bare)
         if not spots or not ranged:
             return tuple(spots)
         here = np.array([[s.u_px, s.v_px] for s in spots])
@@ -196,7 +206,7 @@ class FrameStep:
                 spots[i] = dataclasses.replace(
                     r, u_px=spots[i].u_px, v_px=spots[i].v_px, sigma_px=spots[i].sigma_px,
                     ray_world=spots[i].ray_world, theta_c_rad=spots[i].theta_c_rad,
-                    range_frames=frames,
+                    range_frames=frames, information_share=spots[i].information_share,
                 )  # fmt: skip
         return tuple(spots)
 
@@ -204,14 +214,23 @@ class FrameStep:
         """The spots of one frame alone: pixels, σ and rays, no radiometry."""
         _, image, exposure_s, timestamp_ns = entry
         found = self._found(image)
-        if not self._is_reference(exposure_s):
+        if self._is_reference(exposure_s):
+            cycle.reference_centroids = (exposure_s, found)
+        else:
             cycle.centroids.append((timestamp_ns, found))
-        spots = self._bare_spots(found) if found else ()
+            cycle.centroid_exposures_s.append(exposure_s)
+        spots = self._bare_spots(found, cycle, exposure_s)
         half = round(exposure_s * 5e8)
         return self._message(cycle, entry, spots, max(timestamp_ns - half, 0), 2 * half)
 
-    def _bare_spots(self, found: tuple[FrameCentroid, ...]) -> tuple[Spot, ...]:
-        step = self.step
+    def _bare_spots(
+        self, found: tuple[FrameCentroid, ...], cycle: _Cycle, exposure_s: float
+    ) -> tuple[Spot, ...]:
+        """The frame's centroids (its exposure ``exposure_s``) as bearings: pixel, σ, ray."""
+        if not found:
+            return ()
+        step, noise = self.step, self.noise
+        share = noise.information_share(exposure_s, cycle.exposures_s)
         pixels = np.array([[c.u_px, c.v_px] for c in found])
         rays = step.camera.rays_world(pixels)
         thetas = step.camera.off_axis_angle(pixels)
@@ -223,7 +242,7 @@ class FrameStep:
                 Spot(
                     u_px=c.u_px,
                     v_px=c.v_px,
-                    sigma_px=math.hypot(self.noise.sigma_px(c), step.model_sigma_px),
+                    sigma_px=math.hypot(noise.sigma_px(c), step.model_sigma_px),
                     ray_world=tuple(float(x) for x in ray),
                     theta_c_rad=float(theta),
                     slope=0.0,
@@ -233,6 +252,7 @@ class FrameStep:
                     current_ma=step.current_ma,
                     flags=flags,
                     model_sigma_px=step.model_sigma_px,
+                    information_share=share,
                 )
             )
         return tuple(out)

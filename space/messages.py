@@ -366,7 +366,9 @@ class Spot(_Validated):
     Added in 1.3, optional: ``model_sigma_px`` the part of ``sigma_px`` that is the camera
     model's (the calibration's reprojection RMS): an error of the camera at that place, common
     to its frames and brackets there, not independent from message to message as the
-    centroid's own noise is (None: not given)."""
+    centroid's own noise is (None: not given); and, in a per-frame message,
+    ``information_share`` this frame's share of what its bracket's frames together say of the
+    spot's pixel (its centroid's 1/σ² over the sum of theirs; None: not given)."""
 
     u_px: float
     v_px: float
@@ -383,6 +385,7 @@ class Spot(_Validated):
     levels: tuple[LevelRange, ...] = ()
     range_frames: tuple[int, ...] = ()
     model_sigma_px: float | None = None
+    information_share: float | None = None
 
     _docs: ClassVar[dict[str, str]] = {
         "u_px": "Sub-pixel column of the spot centre in the (distorted) image, px.",
@@ -421,6 +424,14 @@ class Spot(_Validated):
             "centroid's own noise. It is common to the camera's frames of one place, not "
             "independent from frame to frame; null: not given."
         ),
+        "information_share": (
+            "Since 1.3, optional, per-frame messages: this frame's share (0-1] of what its "
+            "bracket's frames together say of the spot's pixel, its centroid's 1/sigma^2 over "
+            "the sum of the bracket's frames' (as the camera's frames' noise goes with their "
+            "exposure); a filter that takes each frame as independent counts model_sigma_px "
+            "once per bracket by giving the frame model_sigma_px^2 / information_share. null: "
+            "not given."
+        ),
     }
     _checks: ClassVar[dict[str, _Check]] = {
         "u_px": _float,
@@ -438,6 +449,7 @@ class Spot(_Validated):
         "levels": _objects(LevelRange, "an array of level ranges"),
         "range_frames": _list(_uint),
         "model_sigma_px": _optional(_non_negative_float),
+        "information_share": _optional(_positive_float),
     }
 
     def _check_consistency(self) -> None:
@@ -511,9 +523,11 @@ def _fast_spot(data: Any) -> Spot | None:
         return None
     distance, sigma = get("distance_m", MISSING), get("sigma_m", MISSING)
     sigma_slope, model_sigma = get("sigma_slope"), get("model_sigma_px")
+    share = get("information_share")
     if not _range_pair(distance, sigma) or not (
         (sigma_slope is None or (_finite(sigma_slope) and sigma_slope >= 0))
         and (model_sigma is None or (_finite(model_sigma) and model_sigma >= 0))
+        and (share is None or (_finite(share) and share > 0))
     ):
         return None
     flags, levels, frames = get("flags", ()), get("levels", ()), get("range_frames", ())
@@ -548,6 +562,7 @@ def _fast_spot(data: Any) -> Spot | None:
         levels=tuple(levels),
         range_frames=tuple(frames),
         model_sigma_px=model_sigma,
+        information_share=share,
     )
     return msg
 
@@ -570,7 +585,7 @@ class Observation(_Validated):
     frame's exposure; None: the span is centred on ``timestamp_ns``, as for a bracket).
 
     Added in 1.3, optional: each spot's ``model_sigma_px``, the camera model's part of its
-    ``sigma_px``."""
+    ``sigma_px``, and in a per-frame message its ``information_share``."""
 
     room: str
     camera: str

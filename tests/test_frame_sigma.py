@@ -56,7 +56,12 @@ def test_a_frame_sigma_follows_its_light():
             errors[i] += [c.u_px - u, c.v_px - v]
             reported[i].append(noise.sigma_px(c))
             shots[i].append(c.shot_px2)
-        noise.add_bracket([(i * FRAME_NS, found[i]) for i in (1, 2, 3)], 2**CAMERA.bits - 1)
+        noise.add_bracket(
+            [(i * FRAME_NS, found[i]) for i in (1, 2, 3)],
+            2**CAMERA.bits - 1,
+            (BRACKET_S[0], found[0]),
+            BRACKET_S[1:],
+        )
     assert noise.samples == 150 and noise.variance_per_light > 0
     light_ratio = BRACKET_S[2] / BRACKET_S[0]
     shot_ratio = math.sqrt(np.median(shots[0]) / np.median(shots[2]))
@@ -68,6 +73,14 @@ def test_a_frame_sigma_follows_its_light():
     for i, value in ((0, sigma_r), (2, sigma_n)):
         scatter = float(np.sqrt(np.mean(np.square(errors[i][100:]))))
         assert value == pytest.approx(scatter, rel=0.25), i
+    # How the variance goes with the exposure (t^-p), as the centroids' scatter says, and each
+    # frame's share of the bracket's information on the pixel with it.
+    scatter_r, scatter_n = (float(np.sqrt(np.mean(np.square(errors[i][100:])))) for i in (0, 2))
+    measured_p = 2 * math.log(scatter_r / scatter_n) / math.log(light_ratio)
+    assert noise.exponent == pytest.approx(measured_p, abs=0.25)
+    shares = [noise.information_share(t, BRACKET_S) for t in BRACKET_S]
+    assert sum(shares) == pytest.approx(1.0)
+    assert shares[0] / shares[2] == pytest.approx((scatter_n / scatter_r) ** 2, rel=0.35)
     # Before it is learned, a frame's σ is its border's alone, short of its scatter.
     assert np.median(reported[2][:10]) < 0.8 * sigma_n
 

@@ -87,12 +87,14 @@ def spots_of(obs: Observation, levels_ma: Sequence[float] = ()) -> list[Spot]:
     frames twice (the rendered chain's single-camera error: 0.51 % with them, 0.34 % without,
     the bracket pipeline's 0.44 % on the same frames). Those spots are bearings here. A
     per-frame spot's pixel σ counts the camera model's error once per bracket, each frame's
-    part in inverse proportion to its share of the bracket's light
-    (:func:`~space.fusion.measurement.frame_sigma_px`)."""
+    part in inverse proportion to its share of the bracket's information on the pixel (the
+    spot's ``information_share``; where not given, its share of the bracket's light:
+    :func:`~space.fusion.measurement.frame_sigma_px`)."""
     count, share = obs.frame_count, light_share(obs)
     out = []
     for s in obs.spots:
-        sigma = frame_sigma_px(s.sigma_px, s.model_sigma_px, share)
+        own = s.information_share
+        sigma = frame_sigma_px(s.sigma_px, s.model_sigma_px, share if own is None else own)
         if count is not None and len(s.range_frames) < count:  # a partial range: a bearing
             out.append(Spot(np.array([s.u_px, s.v_px]), sigma, None, None, s.flags))
             continue
