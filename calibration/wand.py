@@ -57,6 +57,13 @@ MIN_SHARED = 12  # sightings a camera must share with the others
 MIN_FLOOR_MARKS = 3
 RANSAC_THRESHOLD_PX = 1.0
 ROBUST_SCALE = 3.0  # Huber transition, in normalised residual units
+# Each step of the sparse adjustments is solved by LSMR. At its default tolerances (1e-6) the
+# steps of a wave's badly scaled system (pixels to a hundredth, marks to a millimetre) are so
+# inexact that the adjustment crawls and stops at its evaluation limit far from the minimum:
+# on a 720-position wave the files alone were 3x worse than the converged solution's. With
+# the radiometric scale the default stays: converged, the ranges pull the scale away from the
+# marks' (0.25 % on a 60-position session), and the unconverged run keeps the marks' start.
+LSMR_OPTIONS = {"atol": 1e-12, "btol": 1e-12}
 SCALES = ("radiometric", "floor", "distance")
 
 
@@ -225,8 +232,10 @@ def _adjust(
     ranges: np.ndarray | None = None,
     range_weight: np.ndarray | None = None,
     baseline: tuple[int, float] | None = None,
+    tr_options: Mapping[str, float] | None = None,
 ):
-    """Bundle adjustment holding camera 0 fixed; returns (params, least_squares result)."""
+    """Bundle adjustment holding camera 0 fixed; returns (params, least_squares result).
+    ``tr_options``: the LSMR step solver's (:data:`LSMR_OPTIONS`), default scipy's."""
     n_cams = len(p.cameras)
     free_mask = np.ones(params.size, dtype=bool)
     free_mask[:6] = False
@@ -241,6 +250,7 @@ def _adjust(
         f_scale=ROBUST_SCALE,
         x_scale="jac",
         method="trf",
+        tr_options=dict(tr_options or {}),
         xtol=1e-10,
         ftol=1e-10,
         max_nfev=200,
@@ -466,8 +476,10 @@ def _adjust_full(
     ranges: np.ndarray,
     range_weight: np.ndarray,
     max_nfev: int = 100,
+    tr_options: Mapping[str, float] | None = None,
 ):
-    """Poses, intrinsics and points together; the floor-mark rows hold the room frame."""
+    """Poses, intrinsics and points together; the floor-mark rows hold the room frame.
+    ``tr_options`` as :func:`_adjust` takes them."""
     free_mask = np.ones(params.size, dtype=bool)
     result = least_squares(
         _full_residuals,
@@ -478,6 +490,7 @@ def _adjust_full(
         f_scale=ROBUST_SCALE,
         x_scale="jac",
         method="trf",
+        tr_options=dict(tr_options or {}),
         xtol=1e-10,
         ftol=1e-10,
         max_nfev=max_nfev,
@@ -701,7 +714,8 @@ def calibrate_wand(
     carried = ~np.isin(p.brackets, mark_brackets)
     _check_line(params[6 * n_cams :].reshape(-1, 3)[carried], "wand")
     b = int(np.argmax([np.linalg.norm(params[6 * c + 3 : 6 * c + 6]) for c in range(n_cams)]))
-    params, _, _ = _adjust(params, p, baseline=(b, 1.0))
+    solver = LSMR_OPTIONS if scale != "radiometric" else None
+    params, _, _ = _adjust(params, p, baseline=(b, 1.0), tr_options=solver)
 
     point_of = {int(br): i for i, br in enumerate(p.brackets)}
     mark_idx = [point_of[br] for br in mark_brackets]
@@ -740,7 +754,7 @@ def calibrate_wand(
                 "IRED lit and unsaturated in the cameras' brackets"
             )
         refined, result, free_mask = _adjust_full(
-            _join(params, intr, n_cams), p, full, ranges, range_weight, max_nfev
+            _join(params, intr, n_cams), p, full, ranges, range_weight, max_nfev, solver
         )
         params, intr = _split(refined, n_cams)
         p = _renormalise(p, kept, intr)
