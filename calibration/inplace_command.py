@@ -141,9 +141,6 @@ def _summary(run, cpu_s: float, say) -> int:
             f"{np.degrees(c.falloff.falloff.max_theta_rad):.0f}° -> {path}")  # fmt: skip
         if c.falloff.note:
             say(f"  {camera}: {c.falloff.note}")
-    if not r.geometry.converged:
-        say("  warning: the wand adjustment stopped at its evaluation limit before converging; "
-            "the poses may be off by more than their σ")  # fmt: skip
     for report in run.reports:
         say(f"  report: {report}")
     say(f"  {cpu_s:.0f} s CPU in all, the fit {run.fit_cpu_s:.0f} s")
