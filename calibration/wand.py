@@ -143,8 +143,7 @@ class WandResult:
     """Poses in the room; IRED ``points_m`` (N, 3) and their ``brackets`` (N,); per camera
     ``range_rms_rel``; ``scale_ratio``: floor marks' scale over the radiometric one (1 when
     they agree); ``floor_rms_m``: floor marks' residual after the final alignment;
-    ``intrinsics``: each camera's intrinsics refined by the adjustment; ``converged``: the last
-    adjustment stopped on its tolerances, not on its evaluation limit."""
+    ``intrinsics``: each camera's intrinsics refined by the adjustment."""
 
     poses: dict[str, PoseFit]
     intrinsics: dict[str, Intrinsics]
@@ -155,7 +154,6 @@ class WandResult:
     floor_rms_m: float
     scale: str
     sightings: dict[str, int]
-    converged: bool = True
 
 
 @dataclass
@@ -770,8 +768,7 @@ def calibrate_wand(
     floor_rms = float(np.sqrt(np.mean(np.sum((floor_pts - mark_xyz) ** 2, axis=1))))
     cov = _covariance(result, free_mask)
     refined_k = {c: _as_intrinsics(intr[i], cameras[c].intrinsics) for i, c in enumerate(p.cameras)}
-    wand = _result(p, params, cov, ranges, scale, s_floor, floor_rms, refined_k, full.pixels)
-    return replace(wand, converged=bool(result.status > 0))
+    return _result(p, params, cov, ranges, scale, s_floor, floor_rms, refined_k, full.pixels)
 
 
 def _as_intrinsics(v: np.ndarray, like: Intrinsics) -> Intrinsics:

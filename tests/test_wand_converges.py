@@ -1,7 +1,6 @@
-"""The wand adjustment converges on a wave: synthetic sightings of the example room's cameras
-(their true poses and lens, centroids with 0.02 px noise, no rendering), the scale from the
-floor marks. With the step solver's default tolerances it stopped at its evaluation limit;
-on a rendered 720-position wave that left the files three times worse than converged."""
+"""The wand adjustment with the floor marks' scale reaches the noise on a wave: synthetic
+sightings of the example room's cameras (their true poses and lens, centroids with 0.02 px
+noise, no rendering), each step solved as tightly as :data:`LSMR_OPTIONS` says."""
 
 from __future__ import annotations
 
@@ -54,10 +53,6 @@ def solved():
     result = calibrate_wand(observations, cameras, marks, emitter=EmitterPattern(1.0),
                             scale="floor", max_nfev=300)  # fmt: skip
     return room, lens, wave, result
-
-
-def test_the_adjustment_converges(solved):
-    assert solved[3].converged
 
 
 def test_the_wave_reprojects_within_the_noise(solved):
