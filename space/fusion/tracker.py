@@ -768,8 +768,7 @@ class Tracker:
             pass  # disjoint gates: nothing to choose
         else:
             rows, cols = _best_pairs(det, d2, allowed, pair_ranged)
-        adjugate = np.stack((i00, i01, i02, i01, i11, i12, i02, i12, i22), axis=-1)[rows, cols]
-        S_inv = (adjugate / det[rows, cols, None]).reshape(-1, 3, 3)
+        S_inv = _from_adjugate(*(x[rows, cols] for x in (i00, i01, i02, i11, i12, i22, det)))
         if self._weight is not None and float(d2[rows, cols].max()) > self._loss_scale2:
             weight = self._weight(d2[rows, cols] / self._loss_scale2)
             loose = weight < 1.0
@@ -1147,7 +1146,12 @@ def _best_pairs(det, d2, allowed, ranged) -> tuple[np.ndarray, np.ndarray]:
 def _inverse3(a, b, c, d, e, f) -> np.ndarray:
     """(n, 3, 3) inverses of the symmetric matrices [[a, b, c], [b, d, e], [c, e, f]] (each
     entry (n,)), from their adjugates."""
-    i00, i01, i02, i11, i12, i22, det = _adjugate3(a, b, c, d, e, f)
+    return _from_adjugate(*_adjugate3(a, b, c, d, e, f))
+
+
+def _from_adjugate(i00, i01, i02, i11, i12, i22, det) -> np.ndarray:
+    """(n, 3, 3) inverses of symmetric 3 × 3 matrices from their adjugates' six distinct
+    entries and determinants (each (n,))."""
     adjugate = np.stack((i00, i01, i02, i01, i11, i12, i02, i12, i22), axis=-1)
     return (adjugate / det[:, None]).reshape(-1, 3, 3)
 
