@@ -150,6 +150,19 @@ def _starts(s0: float, smooth: Sequence[float]):
             yield [s0, *smooth, radius, (radius - 1.0) / math.tan(onset)]
 
 
+def _onset_rad(radius: float, distance: float) -> float:
+    """Where a stop of ``radius`` at ``distance`` (pupil radii) starts to clip the beam."""
+    return math.atan((radius - 1.0) / distance)
+
+
+def _table_grid(top_rad: float, table_to_rad: float | None) -> np.ndarray:
+    """The angles (rad) of a fitted V's table: every ``TABLE_STEP_DEG`` from the axis to
+    ``table_to_rad`` (not short of ``top_rad``, the last spot's), with both ends."""
+    end = max(top_rad, table_to_rad or top_rad)
+    grid = np.radians(np.arange(0.0, np.degrees(end), TABLE_STEP_DEG))
+    return np.unique(np.r_[grid, top_rad, end])
+
+
 def _fit_natural(thetas: Sequence[np.ndarray], ys: Sequence[np.ndarray],
                  weights: Sequence[np.ndarray]):  # fmt: skip
     """One natural fit over cameras that share a lens: each camera its own s0 and pupil
@@ -165,9 +178,9 @@ def _fit_natural(thetas: Sequence[np.ndarray], ys: Sequence[np.ndarray],
 
     lower = [0.0, -10.0] * n + [1.0 + 1e-6, 1e-3]
     upper = [np.inf, 10.0] * n + [1e3, 1e3]
+    s0b = np.ravel([[float(np.max(y)), 0.0] for y in ys])  # each camera's s0 and b
     best = None
     for start in _starts(0.0, []):
-        s0b = np.ravel([[float(np.max(y)), 0.0] for y in ys])
         fit = least_squares(residuals, np.r_[s0b, start[1:]], bounds=(lower, upper),
                             x_scale="jac")  # fmt: skip
         if best is None or fit.cost < best.cost:
@@ -243,14 +256,12 @@ def fit_falloff(
         rss_poly = float(np.sum(((A @ coef - y) * weight) ** 2))
         n = theta.size
         radius, distance = float(params[3]), float(params[4])
-        onset = math.atan((radius - 1.0) / distance)
+        onset = _onset_rad(radius, distance)
         clipped = int(np.sum(theta > onset))  # spots that see the stop
         better = rss_stop < rss_poly and _bic(rss_stop, n, 5) < _bic(rss_poly, n, order + 1)
         if model == "stop" or (better and clipped >= MIN_CLIPPED_SPOTS):
             s0 = float(params[0])
-            end = max(top, table_to_rad or top)
-            grid = np.radians(np.arange(0.0, np.degrees(end), TABLE_STEP_DEG))
-            grid = np.unique(np.r_[grid, top, end])
+            grid = _table_grid(top, table_to_rad)
             value = np.maximum(stop_falloff(params[1:], grid), 0.0)
             chosen = Falloff(polynomial.coefficients, top, grid, value / value[0])
             stop = {"radius": radius, "distance": distance, "onset_deg": math.degrees(onset)}
@@ -311,16 +322,14 @@ def fit_natural_falloffs(
     shared = {
         "radius": radius,
         "distance": distance,
-        "onset_deg": math.degrees(math.atan((radius - 1.0) / distance)),
+        "onset_deg": math.degrees(_onset_rad(radius, distance)),
         "cameras_sharing": len(prepared),
     }
     out = []
     for c, (theta, y, sigma, _, polynomial, _, _) in enumerate(prepared):
         s0, b = float(fit.x[2 * c]), float(fit.x[2 * c + 1])
         top = float(theta.max())
-        end = max(top, ends[c] or top)
-        grid = np.radians(np.arange(0.0, np.degrees(end), TABLE_STEP_DEG))
-        grid = np.unique(np.r_[grid, top, end])
+        grid = _table_grid(top, ends[c])
         value = np.maximum(natural_falloff([b, radius, distance], grid), 0.0)
         sigma_rel = _natural_sigma(fit, c, grid)
         over = np.nonzero((grid <= top) & (sigma_rel > MAX_SIGMA_FALLOFF))[0]
