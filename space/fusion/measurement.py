@@ -81,7 +81,8 @@ def frame_sigma_px(sigma_px: float, model_sigma_px: float | None, share: float |
 
     ``sigma_px`` holds the centroid's own noise σ_c and the camera model's error m
     (``model_sigma_px``; None: not given, σ as it is); ``share`` is the frame's share of its
-    bracket's light (:func:`light_share`; None: a bracket's message, σ as it is). The model's
+    bracket's information on the pixel (the spot's ``information_share``, or where not given
+    its share of the light, :func:`light_share`; None: a bracket's message, σ as it is). The model's
     error is common to a bracket's frames: counted in each frame as if independent, it would
     be counted once per frame. Each frame carries it instead in inverse proportion to its
     share of the light, σ² = σ_c² + m² / share. As a centroid's variance goes as 1/light
