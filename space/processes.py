@@ -14,6 +14,7 @@ import collections
 import contextlib
 import ctypes
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -22,9 +23,44 @@ import time
 from pathlib import Path
 from typing import TextIO
 
+_EPHEMERAL = Path("/proc/sys/net/ipv4/ip_local_port_range")
+_handed_out: set[int] = set()
+
+
+def _ephemeral_range() -> tuple[int, int]:
+    try:
+        low, high = (int(v) for v in _EPHEMERAL.read_text().split())
+    except (OSError, ValueError):
+        return 32768, 60999
+    return low, high
+
+
+def _bindable(host: str, port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        try:
+            sock.bind((host, port))
+        except OSError:
+            return False
+    return True
+
 
 def free_port(host: str = "127.0.0.1") -> int:
-    """A TCP port nothing listens on at ``host`` now."""
+    """A TCP port nothing listens on at ``host`` now, below the system's ephemeral range.
+
+    A port the kernel hands out for ``bind(host, 0)`` comes from the ephemeral range, which
+    is also where every outgoing connection takes its source port: between this call and
+    the server's own bind any connection on the machine may take it. Below the range only
+    listeners bind, so the port stays free for whoever asked; it is not handed out twice
+    by one process.
+    """
+    low, _ = _ephemeral_range()
+    rng = random.Random()
+    start = 20000 if low > 21000 else 1024
+    for _ in range(200):
+        port = rng.randrange(start, low) if low > start else 0
+        if port and port not in _handed_out and _bindable(host, port):
+            _handed_out.add(port)
+            return port
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
         sock.bind((host, 0))
         return sock.getsockname()[1]

@@ -221,3 +221,26 @@ def test_serve_binds_the_viewer_and_grpc_server_to_loopback_by_default(tmp_path:
     finally:
         recording.close()
     assert wait_for(lambda: not listening_addresses(web_port), 10)
+
+
+def test_a_served_viewer_whose_port_is_taken_says_why_and_stops(tmp_path: Path) -> None:
+    import socket
+
+    from space.viz import VizError
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", free_port()))
+        taken.listen()
+        port = taken.getsockname()[1]
+        sinks = Sinks(serve=True, grpc_port=port, web_port=free_port())
+        with pytest.raises(
+            VizError, match=rf"gRPC 127\.0\.0\.1:{port}, .*: [Aa]ddress already in use"
+        ):
+            Recording(Scene("demo", (6.0, 5.0, 3.0), (), ()), sinks)
+
+
+def test_free_ports_are_below_the_ephemeral_range_and_differ() -> None:
+    low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    ports = [free_port() for _ in range(50)]
+    assert len(set(ports)) == 50
+    assert all(1024 <= p < low for p in ports)

@@ -4,14 +4,17 @@ web viewer and gRPC server (bound to this machine by default).
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
+import re
 import socket
 import subprocess
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 from urllib.parse import quote
 
 import rerun as rr
@@ -49,18 +52,57 @@ class Sinks:
             raise VizError(f"recording: flush period must be > 0 s, got {self.flush_s}")
 
 
-def _wait_for_port(host: str, port: int, proc: subprocess.Popen, timeout_s: float) -> None:
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+
+
+def _drain(stream: IO[bytes], tail: collections.deque) -> None:
+    """Keep the last lines a server writes, so its pipe never fills while it runs."""
+    for raw in iter(stream.readline, b""):
+        line = _ANSI.sub("", raw.decode(errors="replace")).strip()
+        if line:
+            tail.append(line)
+    stream.close()
+
+
+def _reason(tail: collections.deque) -> str:
+    """The server's last line, without its time and log target: why it stopped."""
+    if not tail:
+        return ""
+    line = tail[-1]
+    return (
+        line.split(": ", 1)[1] if (" WARN " in line or " ERROR " in line) and ": " in line else line
+    )
+
+
+def _wait_for_ports(
+    host: str,
+    ports: dict[str, int],
+    proc: subprocess.Popen,
+    tail: collections.deque,
+    timeout_s: float,
+) -> None:
+    """Until the server listens on every one of ``ports`` (name: port); an error naming them
+    all, with the server's reason, if it exits first (one taken port stops it)."""
     deadline = time.monotonic() + timeout_s
     probe = "127.0.0.1" if host in ("0.0.0.0", "") else "::1" if host == "::" else host
+    where = ", ".join(f"{name} {host}:{port}" for name, port in ports.items())
+    waiting = list(ports.values())
     while time.monotonic() < deadline:
         if proc.poll() is not None:
-            raise VizError(f"the viewer server exited (code {proc.returncode}) on {host}:{port}")
+            reason = _reason(tail)
+            raise VizError(
+                f"the viewer server ({where}) exited (code {proc.returncode})"
+                + (f": {reason}" if reason else "")
+            )
+        if not waiting:
+            return
         try:
-            with socket.create_connection((probe, port), timeout=0.2):
-                return
+            with socket.create_connection((probe, waiting[0]), timeout=0.2):
+                waiting.pop(0)
+                continue
         except OSError:
             time.sleep(0.05)
-    raise VizError(f"the viewer server did not listen on {host}:{port} within {timeout_s} s")
+    raise VizError(f"the viewer server ({where}) did not listen within {timeout_s} s")
 
 
 class Recording:
@@ -122,9 +164,14 @@ class Recording:
             stderr=subprocess.PIPE,
             env=quiet_env(),
         )
+        tail: collections.deque = collections.deque(maxlen=20)
+        assert self.server.stderr is not None
+        threading.Thread(target=_drain, args=(self.server.stderr, tail), daemon=True).start()
         try:
-            _wait_for_port(s.bind, s.grpc_port, self.server, 20.0)
-            _wait_for_port(s.bind, s.web_port, self.server, 20.0)
+            # A second process can bind a port between our choosing it and the server's bind,
+            # so the server's own reason is part of the error.
+            ports = {"gRPC": s.grpc_port, "web viewer": s.web_port}
+            _wait_for_ports(s.bind, ports, self.server, tail, 20.0)
         except VizError:
             self._stop_server()
             raise
