@@ -48,7 +48,11 @@ def test_a_ros_subscriber_receives_every_bound_position_of_the_demo_room(
     bound = [p for p in positions if p.identity_bound]
     assert bound and len(bound) < len(positions)  # the run's first positions are unbound tracks
 
-    room = loopback_room(tmp_path, ros2='frame_id = "room"\nodometry = true\n')
+    # A reliable writer that keeps the last 10 (ROS's usual depth) drops, by design, what a
+    # reader falls behind by more than that: some 65 ms of this room's ~150 positions a second,
+    # which a loaded machine's listener here can lag. Kept as deep as the listener's history.
+    ros2 = 'frame_id = "room"\nodometry = true\ndepth = 1000\n'
+    room = loopback_room(tmp_path, ros2=ros2)
     robots = sorted({p.robot for p in bound})
     topics = [f"/space/demo/{r}/{k}" for r in robots for k in ("pose", "odom")]
     router = open_transport(ZenohSettings(mode="router", listen=room.zenoh.connect))
