@@ -174,7 +174,12 @@ class FusionNode:
         """Subscribe to the room's observations and declare the positions queryable."""
         self._transport = transport
         self._handles = [
-            transport.subscribe(all_observations_key(self.room.room), self.on_observation),
+            # With an input queue the callback only queues: it runs on the receiving thread.
+            transport.subscribe(
+                all_observations_key(self.room.room),
+                self.on_observation,
+                inline=self._inbox is not None,
+            ),
             transport.declare_queryable(all_positions_key(self.room.room), self.answer),
         ]
 

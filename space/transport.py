@@ -69,7 +69,11 @@ class Transport(Protocol):
 
     def publish(self, key: str, payload: bytes) -> None: ...
 
-    def subscribe(self, key_expr: str, callback: Callback) -> Closeable: ...
+    def subscribe(self, key_expr: str, callback: Callback, *, inline: bool = False) -> Closeable:
+        """Call ``callback(key, payload)`` for each message on ``key_expr``; ``inline``: on
+        the thread that receives it (the callback must return at once: hand the message to a
+        thread of its own), not on a thread of the subscriber's own."""
+        ...
 
     def subscribe_timed(self, key_expr: str, callback: TimedCallback) -> Closeable: ...
 
@@ -207,7 +211,7 @@ class LocalBus(_Base):
 
         return _Handle(remove)
 
-    def subscribe(self, key_expr: str, callback: Callback) -> _Handle:
+    def subscribe(self, key_expr: str, callback: Callback, *, inline: bool = False) -> _Handle:
         return self.subscribe_timed(key_expr, lambda key, payload, _: callback(key, payload))
 
     def subscribe_timed(self, key_expr: str, callback: TimedCallback) -> _Handle:
@@ -422,11 +426,11 @@ class ZenohTransport(_Base):
         self._handles.append(handle)
         return handle
 
-    def subscribe(self, key_expr: str, callback: Callback) -> _Handle:
+    def subscribe(self, key_expr: str, callback: Callback, *, inline: bool = False) -> _Handle:
         def deliver(sample: zenoh.Sample) -> None:
             callback(str(sample.key_expr), sample.payload.to_bytes())
 
-        return self._subscribe(key_expr, deliver)
+        return self._subscribe(key_expr, deliver, inline=inline)
 
     def subscribe_timed(self, key_expr: str, callback: TimedCallback) -> _Handle:
         def deliver(sample: zenoh.Sample) -> None:
@@ -436,7 +440,9 @@ class ZenohTransport(_Base):
 
         return self._subscribe(key_expr, deliver)
 
-    def _subscribe(self, key_expr: str, deliver: Callable[[zenoh.Sample], None]) -> _Handle:
+    def _subscribe(
+        self, key_expr: str, deliver: Callable[[zenoh.Sample], None], *, inline: bool = False
+    ) -> _Handle:
         guard = _Guard(self, f"subscriber callback on {key_expr}")
 
         def on_sample(sample: zenoh.Sample) -> None:
@@ -446,7 +452,10 @@ class ZenohTransport(_Base):
                 guard.failed(exc)
 
         ke = as_key_expr(key_expr)
-        return self._keep(self.session.declare_subscriber(ke, on_sample))
+        # Zenoh's Python binding runs a callback on a thread of its own, fed from the network
+        # thread, unless told otherwise ("indirect"): one thread hop more per message.
+        handler = zenoh.handlers.Callback(on_sample, indirect=not inline)
+        return self._keep(self.session.declare_subscriber(ke, handler))
 
     def declare_queryable(self, key_expr: str, handler: Handler) -> _Handle:
         guard = _Guard(self, f"queryable handler on {key_expr}")

@@ -76,12 +76,23 @@ def test_the_decomposition_adds_up_to_the_latency() -> None:
     firsts = {1: (9 * ms, 13 * ms + ms // 10), 2: (12 * ms, 16 * ms + ms // 2)}
     out = decompose(stages, firsts)
     assert out["samples"] == 2
-    parts = ("queued", "transit", "decode", "fuse", "publish")
+    parts = ("transit", "queued", "handoff", "decode", "fuse", "publish")
+    # without the time the callback heard it: all of the wait is the node's
     assert out["queued"]["tail_mean_ms"] == pytest.approx(2.0)  # 12 -> 14 ms, the first's end
     assert out["transit"]["tail_mean_ms"] == pytest.approx(0.0)
+    assert out["handoff"]["p50_ms"] == pytest.approx(0.5)  # the first's 9 -> 10 ms, 1 and 0
     assert sum(out[p]["tail_mean_ms"] for p in parts) == pytest.approx(out["total"]["tail_mean_ms"])
     assert out["gc"]["pauses"] == 1 and out["gc"]["tail_mean_ms"] == pytest.approx(0.5)
     assert decompose(np.zeros((0, 7), dtype=np.int64), {}) == {"samples": 0}
+
+    # heard by the callback at 9.5 and 12.4 ms: the hop, then the wait for the first's end
+    heard = np.array([[9 * ms + ms // 2], [12 * ms + 4 * ms // 10]], dtype=np.int64)
+    out = decompose(np.hstack([stages, heard]), firsts)
+    assert out["transit"]["tail_mean_ms"] == pytest.approx(0.4)
+    assert out["queued"]["tail_mean_ms"] == pytest.approx(1.6)  # 12.4 -> 14 ms
+    assert out["handoff"]["tail_mean_ms"] == pytest.approx(0.0)
+    assert out["handoff"]["p50_ms"] == pytest.approx(0.25)  # the first's 9.5 -> 10 ms, 0
+    assert sum(out[p]["tail_mean_ms"] for p in parts) == pytest.approx(out["total"]["tail_mean_ms"])
 
 
 @pytest.mark.slow
@@ -97,7 +108,7 @@ def test_the_fusion_bench_runs_in_the_hall(tmp_path: Path) -> None:
         assert latency[leg]["samples"] > 50 and latency[leg]["exit_code"] == 0
     stages = latency["node"]["stages"]
     assert stages["samples"] > 50
-    for part in ("queued", "transit", "decode", "fuse", "publish"):
+    for part in ("transit", "queued", "handoff", "decode", "fuse", "publish"):
         assert stages[part]["p50_ms"] >= 0
     text = bench.format_fusion_bench(result)
     assert "room hall (16 cameras, 12 robots)" in text and "where the node's time goes" in text

@@ -468,3 +468,40 @@ def test_subscriber_sees_only_its_room(procs: list[Proc]) -> None:
             )
         )
         assert set(got) == {observations_key("t", "cam1")}
+
+
+def test_an_inline_subscriber_is_called_on_the_receiving_thread_in_order() -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with (
+        open_transport(ZenohSettings(mode="peer", listen=(endpoint,))) as a,
+        open_transport(ZenohSettings(mode="peer", connect=(endpoint,))) as b,
+    ):
+        threads: dict[str, set[str]] = {"inline": set(), "own": set()}
+        got: dict[str, list[int]] = {"inline": [], "own": []}
+
+        def on(kind: str) -> Callable[[str, bytes], None]:
+            def callback(key: str, payload: bytes) -> None:
+                if payload == b"boom":
+                    raise RuntimeError("callback failure")
+                threads[kind].add(type(threading.current_thread()).__name__)
+                got[kind].append(int(payload))
+
+            return callback
+
+        b.subscribe("space/t/**", on("inline"), inline=True)
+        b.subscribe("space/t/**", on("own"))
+        i = 0
+
+        def publish_until_received() -> bool:
+            nonlocal i
+            i += 1
+            a.publish("space/t/a", b"boom")
+            a.publish("space/t/a", str(i).encode())
+            return len(got["inline"]) >= 20 and len(got["own"]) >= 20
+
+        assert wait_for(publish_until_received)
+        for numbers in got.values():
+            assert numbers == list(range(numbers[0], numbers[0] + len(numbers)))
+        # Zenoh's own receiving thread is not one Python started; the binding's is
+        assert threads == {"inline": {"_DummyThread"}, "own": {"Thread"}}
+        assert b.callback_errors >= 2

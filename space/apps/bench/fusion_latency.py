@@ -60,7 +60,10 @@ def relay_main(endpoint: str, room: str, priority: int = 0) -> None:
     ):
         out = relay_key(room)
         transport.publish(out, RELAY_HELLO)  # declare the publisher before the first observation
-        transport.subscribe(all_observations_key(room), lambda k, p: transport.publish(out, p))
+        # On Zenoh's receiving thread, as the fusion node's queue is fed: the transport's floor.
+        transport.subscribe(
+            all_observations_key(room), lambda k, p: transport.publish(out, p), inline=True
+        )
         print("ready", flush=True)
         stop.wait()
 
@@ -198,8 +201,9 @@ def _measure_leg(
 
 # The parts of observation published -> position published, in order (see ``decompose``).
 STAGE_PARTS = (
+    ("transit", "Zenoh hop to the node's callback"),
     ("queued", "waiting for the node's previous observation"),
-    ("transit", "Zenoh hop to the node's fusing thread (wake-up, GIL)"),
+    ("handoff", "input queue to the fusing thread (wake-up, GIL)"),
     ("decode", "decode and checks"),
     ("fuse", "fusion step (association, update, identity)"),
     ("publish", "first position encoded and put"),
@@ -211,12 +215,13 @@ def decompose(stages: np.ndarray, firsts: dict[int, tuple[int, int]]) -> dict[st
 
     ``stages``: the fusion probe's rows (``space.apps.bench.fusion_probe.STAGES``);
     ``firsts``: timestamp_ns -> (wall ns the bench sent it, Zenoh timestamp of its first
-    position). ``queued`` is the part of the time from the send to the callback's start during
-    which the node was still running the callback before it (one observation at a time: the
-    node's lock and the interpreter's), ``transit`` the rest. Returns per part p50 and p99
-    (ms) and its mean over the observations in the total's top 1 % (where the tail comes
-    from), the garbage collector's pauses inside callbacks and ``busy_share``, the share of
-    the time the node spent in callbacks (what makes an observation wait for another)."""
+    position). ``transit`` runs from the send to the node's transport callback, ``queued`` is
+    the part of the time from there to the fusing thread's start during which the node was
+    still fusing the observation before it (one observation at a time), ``handoff`` the rest.
+    Returns per part p50 and p99 (ms) and its mean over the observations in the total's top
+    1 % (where the tail comes from), the garbage collector's pauses inside callbacks and
+    ``busy_share``, the share of the time the node spent fusing (what makes an observation
+    wait for another)."""
     if stages.size == 0 or not firsts:
         return {"samples": 0}
     stages = stages[np.argsort(stages[:, 1])]
@@ -225,12 +230,14 @@ def decompose(stages: np.ndarray, firsts: dict[int, tuple[int, int]]) -> dict[st
     pairs = np.array([firsts[int(stages[i, 0])] for i in rows], dtype=np.int64)
     s = stages[rows]
     sent, put = pairs[:, 0], pairs[:, 1]
-    waited = np.clip(previous_done[rows] - sent, 0, None)
-    arrival = np.maximum(s[:, 1] - sent, 0)
-    waited = np.minimum(waited, arrival)
+    start = np.maximum(s[:, 1], sent)
+    heard = np.clip(s[:, 7], sent, start) if s.shape[1] > 7 else sent
+    queued = np.clip(previous_done[rows] - heard, 0, None)
+    queued = np.minimum(queued, start - heard)
     parts = {
-        "queued": waited,
-        "transit": arrival - waited,
+        "transit": heard - sent,
+        "queued": queued,
+        "handoff": start - heard - queued,
         "decode": s[:, 2] - s[:, 1],
         "fuse": s[:, 3] - s[:, 2],
         "publish": put - s[:, 3],

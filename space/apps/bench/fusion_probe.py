@@ -6,7 +6,8 @@ observation it fused, the wall-clock times (``time.time_ns``, the clock the benc
 sends with) at which its fusing started (``FusionNode.fuse``, on the node's fusing thread once
 the observation leaves its input queue; "callback" below), the fusion step started (the message
 decoded and checked) and ended, the positions began to be published, and the callback ended,
-with the garbage collector's pauses inside the callback; written to STAGES.npy
+with the garbage collector's pauses inside the callback, and the time the transport's callback
+heard it (``FusionNode.on_observation``, which queues it); written to STAGES.npy
 (:data:`STAGES`, one row per observation) when the node stops. Recording costs a few clock
 reads per observation.
 """
@@ -22,7 +23,10 @@ from pathlib import Path
 import numpy as np
 
 # Columns of the recorded array: the observation's timestamp_ns, then wall-clock ns.
-STAGES = ("timestamp_ns", "callback_ns", "step_ns", "stepped_ns", "publish_ns", "done_ns", "gc_ns")
+STAGES = (
+    "timestamp_ns", "callback_ns", "step_ns", "stepped_ns", "publish_ns", "done_ns", "gc_ns",
+    "heard_ns",
+)  # fmt: skip
 
 
 def install() -> list[tuple[int, ...]]:
@@ -33,14 +37,21 @@ def install() -> list[tuple[int, ...]]:
 
     rows: list[tuple[int, ...]] = []
     local = threading.local()
-    fuse, publish, step = (
+    heard: dict[int, int] = {}  # id of a payload waiting in the input queue -> when it came
+    fuse, publish, step, on_observation = (
         fusion.FusionNode.fuse,
         fusion.FusionNode._publish,
         FusionStep.__call__,
+        fusion.FusionNode.on_observation,
     )
 
+    def timed_on_observation(self, key: str, payload: bytes) -> None:
+        heard[id(payload)] = time.time_ns()
+        on_observation(self, key, payload)
+
     def timed_fuse(self, key: str, payload: bytes, now_ns: int) -> None:
-        local.stages = stages = {"callback_ns": time.time_ns(), "gc_ns": 0}
+        came_ns = heard.pop(id(payload), 0)
+        local.stages = stages = {"callback_ns": time.time_ns(), "gc_ns": 0, "heard_ns": came_ns}
         fuse(self, key, payload, now_ns)
         if "publish_ns" in stages:
             stages["done_ns"] = time.time_ns()
@@ -77,6 +88,7 @@ def install() -> list[tuple[int, ...]]:
                 stages["gc_ns"] += time.time_ns() - began
 
     fusion.FusionNode.fuse = timed_fuse
+    fusion.FusionNode.on_observation = timed_on_observation
     fusion.FusionNode._publish = timed_publish
     FusionStep.__call__ = timed_step
     gc.callbacks.append(on_gc)
