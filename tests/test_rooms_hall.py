@@ -130,3 +130,20 @@ def test_the_tracker_reads_level_spots_before_new_tracks_renumber_its_rows(tmp_p
     for _, obs in traffic:
         tracker.update(obs.camera, obs.timestamp_ns, spots_of(obs, step.levels_ma))
     assert len(tracker.estimates()) >= 10
+
+
+def test_legs_in_turns_are_pooled_and_each_turn_is_kept() -> None:
+    from space.apps.bench.fusion_latency import _pooled, _Turn, turn_count
+
+    assert (turn_count(20, 4), turn_count(10, 4), turn_count(2, 4), turn_count(20, 0)) == (
+        4, 2, 1, 1,
+    )  # fmt: skip
+    ms = 1e-3
+    first = _Turn([1 * ms, 2 * ms], [2 * ms, 3 * ms], 0, 0, 3, {}, {"late": 1}, None)
+    second = _Turn([3 * ms], [4 * ms], 1, -15, 2, {}, {"late": 2, "overload": 1}, None)
+    out = _pooled([first, second])
+    assert out["samples"] == 3 and out["max_ms"] == pytest.approx(3.0)
+    assert out["p50_ms"] == pytest.approx(2.0) and out["received"]["samples"] == 3
+    assert (out["published"], out["unstamped"], out["exit_code"]) == (5, 1, -15)
+    assert out["dropped"] == {"late": 3, "overload": 1}
+    assert "stages" not in out

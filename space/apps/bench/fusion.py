@@ -44,7 +44,10 @@ Figures, each beside its baseline from the same run:
   Zenoh timestamp the node's session gives the position's sample as it puts it (the same
   machine's clock as the observation's send time); ``latency_received_p50_ms``/``_p99_ms``:
   to the position's arrival at this process, one hop through the router further. Beside both
-  a relay process that republishes each observation unchanged (the transport's floor).
+  a relay process that republishes each observation unchanged (the transport's floor). The
+  node and the relay take turns (``--latency-turns``, 4 by default, the relay first in every
+  other turn), so both see the same spells of a machine whose speed moves; the figures are
+  over every turn's samples, ``latency.turn_p99_ratios`` each turn's ratio of p99s.
 - ``latency_capture_received``: per pipeline of the rendered chain (per-frame and bracket, the
   same frames), capture -> position received p50/p99: the rendered messages published in real
   time over Zenoh, each at its frame's readout end plus the camera step's time, to a fusion
@@ -55,8 +58,9 @@ Rooms: ``--config`` takes a room TOML or a shipped room by name (``fusion_synthe
 ``example`` (the default, above) and ``hall`` (``space/rooms/hall.toml``: 20 x 15 x 4 m, 16
 cameras on the walls and the ceiling, 12 robots; synthetic observations only, ``--real-s 0``).
 The latency part's node runs under ``fusion_probe``'s stopwatch, and the bench splits its
-latency into waiting for the node's previous callback, the Zenoh hop, decode, the fusion step
-and the first put (``fusion_latency.decompose``).
+latency into the Zenoh hop to the node's callback, waiting for the node's previous
+observation, the hand-off to its fusing thread, decode, the fusion step and the first put
+(``fusion_latency.decompose``).
 
 Each part is a module of its own: ``fusion_scoring`` (the scorer and its baselines),
 ``fusion_synthetic``, ``fusion_rendered``, ``fusion_throughput`` and ``fusion_latency`` (with
@@ -67,6 +71,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import sys
 import tempfile
 from pathlib import Path
@@ -133,9 +138,11 @@ def run_fusion_bench(
     workdir: str | Path | None = None,
     received_s: float = 20.0,
     step_time: str = "cpu",
+    latency_turns: int = 4,
 ) -> dict[str, Any]:
     """Run every part of the bench (see the module notes); ``real_s`` 0 skips the real chain,
-    ``latency_s`` 0 the Zenoh part, ``received_s`` 0 the rendered chain's over Zenoh;
+    ``latency_s`` 0 the Zenoh part (in ``latency_turns`` turns of each leg), ``received_s`` 0
+    the rendered chain's over Zenoh;
     ``step_time``: the camera step's time the rendered messages are published after (cpu,
     wall). ``workdir`` keeps the calibration and configurations (and reuses a calibration
     already there). Returns the figures as a JSON-ready dict."""
@@ -150,7 +157,7 @@ def run_fusion_bench(
         all_cameras = [t for t in traffic if t[1].timestamp_ns - first <= duration_s * 1e9]
         throughput = run_throughput(synth_room, all_cameras[: 25 * 4 * 20], repeats=repeats)
         latency = (
-            run_latency(synth_room, work, all_cameras, duration_s=latency_s)
+            run_latency(synth_room, work, all_cameras, duration_s=latency_s, turns=latency_turns)
             if latency_s > 0
             else None
         )
@@ -410,6 +417,14 @@ def format_fusion_bench(result: dict[str, Any]) -> str:
             node_p99, relay_p99 = latency["node"]["p99_ms"], latency["relay"]["p99_ms"]
             ratio = node_p99 / relay_p99 if node_p99 and relay_p99 else None
             lines.append(f"    ratio of p99s, node / relay: {_fmt(ratio)}   target <= 1.5")
+            each = latency.get("turn_p99_ratios") or []
+            if len(each) > 1:
+                known = [r for r in each if r is not None]
+                lines.append(
+                    f"    the legs took {len(each)} turns, relay and node in alternate order; each "
+                    f"turn's ratio {', '.join(_fmt(r) for r in each)} (median "
+                    f"{_fmt(statistics.median(known) if known else None)})"
+                )
         if "dropped" in latency["node"]:
             lines.append(f"  node dropped           {latency['node']['dropped'] or 'nothing'}")
         lines.append("    target: observation published -> position published p99 <= 2 ms")
@@ -432,6 +447,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration-s", type=float, default=60.0, help="synthetic, all cameras")
     parser.add_argument("--single-s", type=float, default=20.0, help="synthetic, one at a time")
     parser.add_argument("--latency-s", type=float, default=20.0, help="Zenoh part; 0 skips it")
+    parser.add_argument(
+        "--latency-turns",
+        type=int,
+        default=4,
+        help="the Zenoh part's node and relay take turns this many times each (4 s a turn "
+        "at least)",
+    )
     parser.add_argument(
         "--real-s", type=float, default=60.0, help="rendered frames, every camera; 0 skips them"
     )
@@ -471,6 +493,7 @@ def run(args: argparse.Namespace) -> int:
         workdir=args.workdir,
         received_s=args.received_s,
         step_time=args.step_time,
+        latency_turns=args.latency_turns,
     )
     print(json.dumps(result) if args.json else format_fusion_bench(result))
     return 0

@@ -37,6 +37,7 @@ from space.realtime import current_scheduling, realtime_priority, use_realtime_p
 
 RELAY_HELLO = b"{}"
 LATENCY_PRIORITY = 10  # SCHED_FIFO priority of the latency part's processes and sessions
+MIN_TURN_S = 4.0  # the shortest turn of a leg (its first second is warm-up)
 
 
 def relay_key(room: str) -> str:
@@ -138,7 +139,7 @@ def _measure_leg(
     traffic: Sequence[tuple[str, Observation]],
     period_ns: int,
     warm_ns: int,
-) -> dict[str, Any]:
+) -> _Turn:
     sent: dict[int, tuple[int, int]] = {}
     got: list[tuple[bytes, int, int | None]] = []
     statuses: list[bytes] = []
@@ -185,17 +186,58 @@ def _measure_leg(
                 else:
                     published.append((published_ns - sent_wall_ns) / 1e9)
                     firsts[timestamp_ns] = (sent_wall_ns, published_ns)
-    out = {
-        **_percentiles_ms(published),
-        "received": _percentiles_ms(received),
-        "unstamped": unstamped,
-        "exit_code": code,
-        "published": len(sent),
+    return _Turn(
+        published, received, unstamped, code, len(sent), firsts,
+        dict(decode(statuses[-1]).dropped) if statuses else None,
+        np.load(leg.stages) if leg.stages is not None and leg.stages.exists() else None,
+    )  # fmt: skip
+
+
+@dataclass
+class _Turn:
+    """One leg's run over one turn's traffic: its latencies (s), what it was sent, the first
+    positions' (send, put) wall times by timestamp_ns, its drops and its probe's stages."""
+
+    published: list[float]
+    received: list[float]
+    unstamped: int
+    exit_code: int
+    sent: int
+    firsts: dict[int, tuple[int, int]]
+    dropped: dict[str, int] | None
+    stages: np.ndarray | None
+
+
+def turn_count(duration_s: float, turns: int) -> int:
+    """How many turns each leg takes: ``turns``, fewer where a turn would be shorter than
+    ``MIN_TURN_S``, at least one."""
+    return max(1, min(turns, int(duration_s // MIN_TURN_S)))
+
+
+def _ratio(a: float | int | None, b: float | int | None) -> float | None:
+    return float(a) / float(b) if a and b else None
+
+
+def _pooled(turns: Sequence[_Turn]) -> dict[str, Any]:
+    """One leg's figures over all its turns."""
+    out: dict[str, Any] = {
+        **_percentiles_ms([v for t in turns for v in t.published]),
+        "received": _percentiles_ms([v for t in turns for v in t.received]),
+        "unstamped": sum(t.unstamped for t in turns),
+        "exit_code": next((t.exit_code for t in turns if t.exit_code != 0), 0),
+        "published": sum(t.sent for t in turns),
     }
-    if statuses:
-        out["dropped"] = dict(decode(statuses[-1]).dropped)
-    if leg.stages is not None and leg.stages.exists():
-        out["stages"] = decompose(np.load(leg.stages), firsts)
+    drops = [t.dropped for t in turns if t.dropped is not None]
+    if drops:
+        total: dict[str, int] = {}
+        for d in drops:
+            for reason, count in d.items():
+                total[reason] = total.get(reason, 0) + count
+        out["dropped"] = total
+    stages = [t.stages for t in turns if t.stages is not None and t.stages.size]
+    if stages:
+        firsts = {k: v for t in turns for k, v in t.firsts.items()}
+        out["stages"] = decompose(np.concatenate(stages), firsts)
     return out
 
 
@@ -268,9 +310,16 @@ def run_latency(
     duration_s: float,
     warmup_s: float = 1.0,
     priority: int = LATENCY_PRIORITY,
+    turns: int = 1,
 ) -> dict[str, Any]:
     """End-to-end latency over Zenoh on loopback with the fusion node in its own process, and
     the relay baseline the same way; ``traffic`` of the synthetic room, ``duration_s`` of it.
+
+    ``turns``: the two legs take turns, each on ``duration_s / turns`` of the traffic (the
+    first ``warmup_s`` of every turn unscored; each turn at least ``MIN_TURN_S``, so fewer
+    turns if need be), the relay first in every other turn: where the machine's speed moves
+    within minutes, both legs then see the same spells of it. The figures are over every
+    turn's samples together, and each turn's ratio of p99s is given too.
 
     Both processes, and this one's Zenoh sessions (the router, the publisher of observations
     and the subscriber), run under ``SCHED_FIFO`` at ``priority`` as a deployment would run
@@ -289,8 +338,10 @@ def run_latency(
         config = dump_room(
             dataclasses.replace(room, zenoh=client, fusion=fusion), workdir / "latency-room.toml"
         )
+        turns = turn_count(duration_s, turns)
+        turn_s = duration_s / turns
         first = traffic[0][1].timestamp_ns
-        chosen = [(k, o) for k, o in traffic if o.timestamp_ns - first <= duration_s * 1e9]
+        chosen = [(k, o) for k, o in traffic if o.timestamp_ns - first <= turn_s * 1e9]
         warm_ns = first + round(warmup_s * 1e9)
         stages = workdir / "node-stages.npy"
         stages.unlink(missing_ok=True)
@@ -325,6 +376,18 @@ def run_latency(
             open_transport(ZenohSettings(mode="router", listen=(endpoint,))),
             open_transport(ZenohSettings(mode="client", connect=(endpoint,))) as bus,
         ):
-            for name, leg in legs.items():
-                out[name] = _measure_leg(bus, leg, chosen, code_period_ns(room), warm_ns)
+            runs: dict[str, list[_Turn]] = {name: [] for name in legs}
+            for turn in range(turns):
+                for name in ("node", "relay") if turn % 2 == 0 else ("relay", "node"):
+                    stages.unlink(missing_ok=True)
+                    runs[name].append(
+                        _measure_leg(bus, legs[name], chosen, code_period_ns(room), warm_ns)
+                    )
+        for name, leg_runs in runs.items():
+            out[name] = _pooled(leg_runs)
+        out["turns"] = turns
+        out["turn_p99_ratios"] = [
+            _ratio(_percentiles_ms(n.published)["p99_ms"], _percentiles_ms(r.published)["p99_ms"])
+            for n, r in zip(runs["node"], runs["relay"], strict=True)
+        ]
     return out
