@@ -55,20 +55,32 @@ class Sinks:
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
 
 
-def _drain(stream: IO[bytes], tail: collections.deque) -> None:
-    """Keep the last lines a server writes, so its pipe never fills while it runs."""
-    for raw in iter(stream.readline, b""):
-        line = _ANSI.sub("", raw.decode(errors="replace")).strip()
-        if line:
-            tail.append(line)
-    stream.close()
+class _Tail:
+    """The last lines a server writes, read by a thread of its own so that its pipe never
+    fills while it runs; ``ended`` once the server closed it (exited)."""
+
+    def __init__(self, stream: IO[bytes], lines: int = 20) -> None:
+        self.lines: collections.deque[str] = collections.deque(maxlen=lines)
+        self.ended = threading.Event()
+        threading.Thread(target=self._read, args=(stream,), daemon=True).start()
+
+    def _read(self, stream: IO[bytes]) -> None:
+        try:
+            for raw in iter(stream.readline, b""):
+                line = _ANSI.sub("", raw.decode(errors="replace")).strip()
+                if line:
+                    self.lines.append(line)
+        finally:
+            stream.close()
+            self.ended.set()
 
 
-def _reason(tail: collections.deque) -> str:
+def _reason(tail: _Tail) -> str:
     """The server's last line, without its time and log target: why it stopped."""
-    if not tail:
+    tail.ended.wait(2.0)  # what it wrote before it exited, read to the end
+    if not tail.lines:
         return ""
-    line = tail[-1]
+    line = tail.lines[-1]
     return (
         line.split(": ", 1)[1] if (" WARN " in line or " ERROR " in line) and ": " in line else line
     )
@@ -78,7 +90,7 @@ def _wait_for_ports(
     host: str,
     ports: dict[str, int],
     proc: subprocess.Popen,
-    tail: collections.deque,
+    tail: _Tail,
     timeout_s: float,
 ) -> None:
     """Until the server listens on every one of ``ports`` (name: port); an error naming them
@@ -164,9 +176,8 @@ class Recording:
             stderr=subprocess.PIPE,
             env=quiet_env(),
         )
-        tail: collections.deque = collections.deque(maxlen=20)
         assert self.server.stderr is not None
-        threading.Thread(target=_drain, args=(self.server.stderr, tail), daemon=True).start()
+        tail = _Tail(self.server.stderr)
         try:
             # A second process can bind a port between our choosing it and the server's bind,
             # so the server's own reason is part of the error.
