@@ -54,11 +54,11 @@ def free_port(host: str = "127.0.0.1") -> int:
     by one process.
     """
     low, _ = _ephemeral_range()
-    rng = random.Random()
     start = 20000 if low > 21000 else 1024
-    for _ in range(200):
-        port = rng.randrange(start, low) if low > start else 0
-        if port and port not in _handed_out and _bindable(host, port):
+    rng = random.Random()  # seeded here: forked processes must not draw the same ports
+    for _ in range(200 if low > start else 0):
+        port = rng.randrange(start, low)
+        if port not in _handed_out and _bindable(host, port):
             _handed_out.add(port)
             return port
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import contextlib
+import itertools
 import os
 import selectors
 import subprocess
@@ -176,6 +177,19 @@ def wait_for(predicate: Callable[[], object], timeout_s: float = 5.0) -> bool:
     return predicate()
 
 
+def publish_numbers_until(publisher: ZenohTransport, key: str, done: Callable[[], bool]) -> bool:
+    """Publish ``b"boom"`` (which the callbacks raise on) and then the next number, 1, 2, ...,
+    on ``key`` until ``done()`` (within ``wait_for``'s time)."""
+    numbers = itertools.count(1)
+
+    def publish_pair() -> bool:
+        publisher.publish(key, b"boom")
+        publisher.publish(key, str(next(numbers)).encode())
+        return done()
+
+    return wait_for(publish_pair)
+
+
 def test_zenoh_peers_on_loopback_deliver_count_callback_errors_and_answer_queries() -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with (
@@ -192,16 +206,7 @@ def test_zenoh_peers_on_loopback_deliver_count_callback_errors_and_answer_querie
         b.subscribe("space/t/**", on_sample)
         a.declare_queryable("space/t/robots/*/position", lambda s: [(s.split("?")[0], b"{}")])
         assert wait_for(lambda: b.get("space/t/robots/x/position", 0.5) != [])
-        i = 0
-
-        def publish_until_received() -> bool:
-            nonlocal i
-            i += 1
-            a.publish("space/t/a", b"boom")
-            a.publish("space/t/a", str(i).encode())
-            return len(got) >= 3
-
-        assert wait_for(publish_until_received)
+        assert publish_numbers_until(a, "space/t/a", lambda: len(got) >= 3)
         numbers = [int(p) for _, p in got]
         assert numbers == list(range(numbers[0], numbers[0] + len(numbers)))
         assert {k for k, _ in got} == {"space/t/a"}
@@ -490,16 +495,9 @@ def test_an_inline_subscriber_is_called_on_the_receiving_thread_in_order() -> No
 
         b.subscribe("space/t/**", on("inline"), inline=True)
         b.subscribe("space/t/**", on("own"))
-        i = 0
-
-        def publish_until_received() -> bool:
-            nonlocal i
-            i += 1
-            a.publish("space/t/a", b"boom")
-            a.publish("space/t/a", str(i).encode())
-            return len(got["inline"]) >= 20 and len(got["own"]) >= 20
-
-        assert wait_for(publish_until_received)
+        assert publish_numbers_until(
+            a, "space/t/a", lambda: len(got["inline"]) >= 20 and len(got["own"]) >= 20
+        )
         for numbers in got.values():
             assert numbers == list(range(numbers[0], numbers[0] + len(numbers)))
         # Zenoh's own receiving thread is not one Python started; the binding's is

@@ -414,9 +414,9 @@ def format_fusion_bench(result: dict[str, Any]) -> str:
                 f"    garbage collection inside callbacks: {g['pauses']} pauses, longest "
                 f"{g['max_ms']:.3f} ms, {g['tail_mean_ms']:.3f} ms on average in the top 1 %"
             )
-            node_p99, relay_p99 = latency["node"]["p99_ms"], latency["relay"]["p99_ms"]
-            ratio = node_p99 / relay_p99 if node_p99 and relay_p99 else None
-            lines.append(f"    ratio of p99s, node / relay: {_fmt(ratio)}   target <= 1.5")
+            lines.append(
+                f"    ratio of p99s, node / relay: {_fmt(latency['p99_ratio'])}   target <= 1.5"
+            )
             each = latency.get("turn_p99_ratios") or []
             if len(each) > 1:
                 known = [r for r in each if r is not None]

@@ -152,6 +152,8 @@ def _measure_leg(
     def on_output(key: str, payload: bytes, published_ns: int | None) -> None:
         got.append((payload, time.perf_counter_ns(), published_ns))
 
+    if leg.stages is not None:
+        leg.stages.unlink(missing_ok=True)  # a previous turn's
     handles = [bus.subscribe_timed(leg.output_key, on_output)]
     if leg.status_key is not None:
         handles.append(bus.subscribe(leg.status_key, on_status))
@@ -214,8 +216,9 @@ def turn_count(duration_s: float, turns: int) -> int:
     return max(1, min(turns, int(duration_s // MIN_TURN_S)))
 
 
-def _ratio(a: float | int | None, b: float | int | None) -> float | None:
-    return float(a) / float(b) if a and b else None
+def ratio(a: float | None, b: float | None) -> float | None:
+    """``a / b``, or None where either is missing (or ``b`` is 0)."""
+    return a / b if a is not None and b else None
 
 
 def _pooled(turns: Sequence[_Turn]) -> dict[str, Any]:
@@ -344,7 +347,6 @@ def run_latency(
         chosen = [(k, o) for k, o in traffic if o.timestamp_ns - first <= turn_s * 1e9]
         warm_ns = first + round(warmup_s * 1e9)
         stages = workdir / "node-stages.npy"
-        stages.unlink(missing_ok=True)
         legs = {
             "node": _Leg(
                 (
@@ -379,15 +381,15 @@ def run_latency(
             runs: dict[str, list[_Turn]] = {name: [] for name in legs}
             for turn in range(turns):
                 for name in ("node", "relay") if turn % 2 == 0 else ("relay", "node"):
-                    stages.unlink(missing_ok=True)
                     runs[name].append(
                         _measure_leg(bus, legs[name], chosen, code_period_ns(room), warm_ns)
                     )
         for name, leg_runs in runs.items():
             out[name] = _pooled(leg_runs)
+        out["p99_ratio"] = ratio(out["node"]["p99_ms"], out["relay"]["p99_ms"])
         out["turns"] = turns
         out["turn_p99_ratios"] = [
-            _ratio(_percentiles_ms(n.published)["p99_ms"], _percentiles_ms(r.published)["p99_ms"])
+            ratio(_percentiles_ms(n.published)["p99_ms"], _percentiles_ms(r.published)["p99_ms"])
             for n, r in zip(runs["node"], runs["relay"], strict=True)
         ]
     return out

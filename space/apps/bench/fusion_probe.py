@@ -7,9 +7,9 @@ sends with) at which its fusing started (``FusionNode.fuse``, on the node's fusi
 the observation leaves its input queue; "callback" below), the fusion step started (the message
 decoded and checked) and ended, the positions began to be published, and the callback ended,
 with the garbage collector's pauses inside the callback, and the time the transport's callback
-heard it (``FusionNode.on_observation``, which queues it); written to STAGES.npy
-(:data:`STAGES`, one row per observation) when the node stops. Recording costs a few clock
-reads per observation.
+heard it (the node's own arrival stamp, which ``FusionNode.on_observation`` queues with it);
+written to STAGES.npy (:data:`STAGES`, one row per observation) when the node stops.
+Recording costs a few clock reads per observation.
 """
 
 from __future__ import annotations
@@ -37,21 +37,15 @@ def install() -> list[tuple[int, ...]]:
 
     rows: list[tuple[int, ...]] = []
     local = threading.local()
-    heard: dict[int, int] = {}  # id of a payload waiting in the input queue -> when it came
-    fuse, publish, step, on_observation = (
+    fuse, publish, step = (
         fusion.FusionNode.fuse,
         fusion.FusionNode._publish,
         FusionStep.__call__,
-        fusion.FusionNode.on_observation,
     )
 
-    def timed_on_observation(self, key: str, payload: bytes) -> None:
-        heard[id(payload)] = time.time_ns()
-        on_observation(self, key, payload)
-
     def timed_fuse(self, key: str, payload: bytes, now_ns: int) -> None:
-        came_ns = heard.pop(id(payload), 0)
-        local.stages = stages = {"callback_ns": time.time_ns(), "gc_ns": 0, "heard_ns": came_ns}
+        # now_ns: the node's clock (wall time in ``space fusion``) as its callback heard it
+        local.stages = stages = {"callback_ns": time.time_ns(), "gc_ns": 0, "heard_ns": now_ns}
         fuse(self, key, payload, now_ns)
         if "publish_ns" in stages:
             stages["done_ns"] = time.time_ns()
@@ -88,7 +82,6 @@ def install() -> list[tuple[int, ...]]:
                 stages["gc_ns"] += time.time_ns() - began
 
     fusion.FusionNode.fuse = timed_fuse
-    fusion.FusionNode.on_observation = timed_on_observation
     fusion.FusionNode._publish = timed_publish
     FusionStep.__call__ = timed_step
     gc.callbacks.append(on_gc)

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from space.apps.bench.fusion_latency import _percentiles_ms
+from space.apps.bench.fusion_latency import _percentiles_ms, ratio
 from space.apps.bench.fusion_scoring import Frame, robot_truth, score_frames, single_windows
 from space.config import RoomConfig, dump_room, load_room
 from space.fusion.step import FusionStep, camera_models
@@ -186,14 +186,14 @@ def run_real_chain(
     chosen = calibrated.cameras[0].observations if calibrated.cameras else "frame"
     frame, bracket = pipelines["frame"], pipelines["bracket"]
     comparison = {
-        "positions_ratio": _ratio(frame["positions_per_s_per_camera"],
+        "positions_ratio": ratio(frame["positions_per_s_per_camera"],
                                   bracket["positions_per_s_per_camera"]),
         "latency_published_p50_ms": {n: p["latency_published"]["p50_ms"]
                                      for n, p in pipelines.items()},
         "latency_published_p99_ms": {n: p["latency_published"]["p99_ms"]
                                      for n, p in pipelines.items()},
     }  # fmt: skip
-    comparison["positions_ratio_on_time"] = _ratio(
+    comparison["positions_ratio_on_time"] = ratio(
         on_time["frame"]["positions_per_s_per_camera"],
         on_time["bracket"]["positions_per_s_per_camera"],
     )
@@ -208,10 +208,6 @@ def run_real_chain(
     return {**pipelines[chosen], "pipeline": chosen, "pipelines": pipelines,
             "pipelines_on_time": on_time, "comparison": comparison,
             "received": received}  # fmt: skip
-
-
-def _ratio(a: float | None, b: float | None) -> float | None:
-    return a / b if a is not None and b else None
 
 
 def score_timed(room: RoomConfig, timed: Iterable[Timed], duration_s: float) -> dict[str, Any]:
