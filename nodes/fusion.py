@@ -27,13 +27,14 @@ late is dropped as ``late``), covering frames of its camera already applied
 dropped, counted and logged the 1st, 10th, 100th, then every 1000th time per reason.
 
 Overload: :func:`main` gives the node a bounded input queue (:class:`~space.nodes.inbox.Inbox`,
-``QUEUE_SIZE`` observations) so that the transport's callback only queues and one worker thread
-fuses; when observations come faster than it fuses, the oldest waiting is dropped
-(``overload``), and so is one that waited longer than ``MAX_QUEUE_WAIT_S`` of the node's clock
-(a machine too busy to give the node its share), so memory stays flat and no position waits
-for more than that. A
-node made without a queue (``queue_size=0``, as tests on the in-process bus do) fuses in the
-callback itself.
+``QUEUE_SIZE`` observations). An observation heard while the node is idle is fused at once on
+the receiving thread (no wake-up of another thread on its way: :meth:`Inbox.offer`); one heard
+while another is being fused, or at once after one (it was waiting in the network), is queued
+for the node's worker thread. When observations come faster than it fuses, the oldest waiting
+is dropped (``overload``), and so is one that waited longer than ``MAX_QUEUE_WAIT_S`` of the
+node's clock (a machine too busy to give the node its share), so memory stays flat and no
+position waits for more than that. A node made without a queue (``queue_size=0``, as tests on
+the in-process bus do) fuses every observation in the callback itself.
 
 With a snapshot file (``snapshot``, ``space fusion --snapshot FILE``) the node keeps which
 robot each track was across a restart (:mod:`space.nodes.fusion_snapshot`): written once per
@@ -116,9 +117,9 @@ class FusionNode:
     observation timestamps are checked and status messages stamped (wall time by default).
     ``on_positions(observation, positions)`` is called after each fused observation
     (benches, viewers, tests). ``queue_size``: the bounded input queue's length (0: fuse in
-    the transport's callback); ``max_queue_wait_s``: an observation that waited longer in it is
-    dropped as overload (None: no bound). ``snapshot``: the identity snapshot file, read
-    now and written by :meth:`save_snapshot`.
+    the transport's callback, always; else only while idle); ``max_queue_wait_s``: an
+    observation that waited longer in it is dropped as overload (None: no bound).
+    ``snapshot``: the identity snapshot file, read now and written by :meth:`save_snapshot`.
     """
 
     def __init__(
@@ -174,7 +175,8 @@ class FusionNode:
         """Subscribe to the room's observations and declare the positions queryable."""
         self._transport = transport
         self._handles = [
-            # With an input queue the callback only queues: it runs on the receiving thread.
+            # With an input queue the callback fuses only when the node is idle, else queues:
+            # it runs on the receiving thread.
             transport.subscribe(
                 all_observations_key(self.room.room),
                 self.on_observation,
@@ -213,7 +215,7 @@ class FusionNode:
             self.drop("too_large", key, f"{len(payload)} bytes")
             return
         if self._inbox is not None:
-            self._inbox.put((key, payload, now_ns))
+            self._inbox.offer((key, payload, now_ns))
         else:
             self.fuse(key, payload, now_ns)
 

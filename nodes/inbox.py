@@ -7,6 +7,15 @@ messages: when one more comes while it is full, the oldest waiting is dropped (i
 stalest, and the newest is what a live room needs) and ``on_drop`` is told, so the node counts
 it. Memory is bounded by ``capacity`` messages, and the time a message waits by ``capacity``
 handling times.
+
+Handing a message to the worker wakes a sleeping thread, often on another CPU: on a virtual
+machine that wake-up alone can take longer than handling the message, and the message's bytes
+are then read cold on that CPU. :meth:`Inbox.offer` handles the message on the calling (the
+receiving) thread instead when nothing is waiting or being handled and the caller is not
+draining a backlog of its own (its previous message ended at least ``min_gap_s`` before this
+one came: a message that was waiting in the network's buffers comes at once after it). Whatever
+the caller hears while it handles one waits in the network for that one handling only; a
+backlog goes to the worker as before, bounded and counted.
 """
 
 from __future__ import annotations
@@ -14,15 +23,19 @@ from __future__ import annotations
 import collections
 import logging
 import threading
+import time
 from collections.abc import Callable
 from typing import Generic, TypeVar
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
+MIN_GAP_S = 100e-6  # a message heard sooner after the caller's previous one was waiting
 
 
 class Inbox(Generic[T]):
     """``put(item)`` from any thread; ``handle(item)`` runs on the worker thread, oldest first.
+    ``offer(item)`` handles it on the calling thread instead when that keeps the order and the
+    caller is not behind (see the module notes).
 
     ``on_drop(item)`` is called (on the putting thread) for each item dropped because the inbox
     was full. ``close()`` handles what is still waiting, then ends the worker.
@@ -35,6 +48,7 @@ class Inbox(Generic[T]):
         on_drop: Callable[[T], None],
         *,
         name: str = "inbox",
+        min_gap_s: float = MIN_GAP_S,
     ) -> None:
         if capacity < 1:
             raise ValueError(f"an inbox holds at least 1 item, not {capacity}")
@@ -44,8 +58,11 @@ class Inbox(Generic[T]):
         self._items: collections.deque[T] = collections.deque()
         self._ready = threading.Condition(threading.Lock())
         self._closed = False
-        self._busy = False
+        self._busy = False  # an item is being handled, by the worker or a caller of offer
+        self._min_gap_ns = round(min_gap_s * 1e9)
+        self._offered_end_ns = -(2**62)  # when the last item handled by a caller ended
         self.high_water = 0
+        self.handled_by_callers = 0
         self._worker = threading.Thread(target=self._work, name=name, daemon=True)
         self._worker.start()
 
@@ -67,6 +84,34 @@ class Inbox(Generic[T]):
         if dropped is not None:
             self._on_drop(dropped)
 
+    def offer(self, item: T) -> None:
+        """Handle ``item`` now, on this thread, when nothing is waiting or being handled and
+        this thread's previous item ended at least ``min_gap_s`` ago; else :meth:`put` it."""
+        with self._ready:
+            now_ns = time.monotonic_ns()
+            run = (
+                not self._closed
+                and not self._busy
+                and not self._items
+                and now_ns - self._offered_end_ns >= self._min_gap_ns
+            )
+            if run:
+                self._busy = True
+        if not run:
+            self.put(item)
+            return
+        try:
+            self._handle(item)
+        except Exception:  # the handler counts its own failures
+            log.exception("inbox handler failed")
+        finally:
+            with self._ready:
+                self._busy = False
+                self.handled_by_callers += 1
+                self._offered_end_ns = time.monotonic_ns()
+                if self._items or self._closed:
+                    self._ready.notify()
+
     def idle(self) -> bool:
         """Nothing waiting and nothing being handled."""
         with self._ready:
@@ -75,11 +120,10 @@ class Inbox(Generic[T]):
     def _work(self) -> None:
         while True:
             with self._ready:
-                while not self._items and not self._closed:
-                    self._busy = False
+                # A caller of offer may be handling one: the next waits for it, in order.
+                while self._busy or (not self._items and not self._closed):
                     self._ready.wait()
                 if not self._items:
-                    self._busy = False
                     return
                 item = self._items.popleft()
                 self._busy = True
@@ -87,6 +131,9 @@ class Inbox(Generic[T]):
                 self._handle(item)
             except Exception:  # the handler counts its own failures; the worker lives on
                 log.exception("inbox handler failed")
+            finally:
+                with self._ready:
+                    self._busy = False
 
     def close(self, timeout_s: float = 10.0) -> None:
         """Handle what is waiting, then end the worker (idempotent)."""

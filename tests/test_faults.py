@@ -236,11 +236,60 @@ def test_the_inbox_is_bounded_drops_the_oldest_first_and_keeps_the_order() -> No
     assert inbox.idle()
 
 
+def test_an_idle_inbox_handles_an_offered_item_here_and_a_busy_one_queues_it() -> None:
+    gate = threading.Event()
+    handled: list[tuple[int, str]] = []
+    running = threading.Semaphore(1)  # never two items handled at once
+    inbox = Inbox(8, lambda item: None, lambda item: None, min_gap_s=0.0)
+
+    def handle(item: int) -> None:
+        assert running.acquire(blocking=False), "two items handled at once"
+        try:
+            if item == 0:
+                gate.wait(10)
+            handled.append((item, threading.current_thread().name))
+        finally:
+            running.release()
+
+    inbox._handle = handle
+    first = threading.Thread(target=inbox.offer, args=(0,), name="receiver")
+    first.start()
+    wait_until(lambda: not inbox.idle(), 10.0)
+    for item in range(1, 6):
+        inbox.offer(item)  # the node is busy: queued for the worker, which waits its turn
+    assert len(inbox) == 5
+    gate.set()
+    first.join(10)
+    wait_until(inbox.idle, 10.0)
+    inbox.offer(6)  # idle again: handled here
+    inbox.close()
+    assert [item for item, _ in handled] == list(range(7))
+    threads = [name for _, name in handled]
+    assert threads[0] == "receiver" and threads[-1] == threading.current_thread().name
+    assert set(threads[1:6]) == {"inbox"} and inbox.handled_by_callers == 2
+
+
+def test_an_item_offered_at_once_after_the_callers_previous_one_goes_to_the_worker() -> None:
+    """It was waiting in the network while the caller handled the one before: a backlog,
+    which the worker drains while the caller goes on hearing."""
+    threads: list[str] = []
+    dropped: list[int] = []
+    inbox = Inbox(8, lambda item: threads.append(threading.current_thread().name), dropped.append,
+                  name="worker", min_gap_s=60.0)  # fmt: skip
+    inbox.offer(0)
+    inbox.offer(1)
+    wait_until(inbox.idle, 10.0)
+    inbox.close()
+    inbox.offer(2)  # closed: dropped, told
+    assert threads == [threading.current_thread().name, "worker"] and dropped == [2]
+
+
 @pytest.mark.parametrize("max_wait_s", [60.0, 0.0])
 def test_an_overloaded_fusion_node_drops_the_oldest_as_overload_and_says_so_in_status(
     synthetic_room, max_wait_s: float
 ) -> None:
-    """The fusing thread is held while observations come: the queue stays bounded, what no
+    """The node is held fusing one observation (heard while idle, so fused on the thread
+    that heard it) while observations come on another: the queue stays bounded, what no
     longer fits is counted, and the rest is fused in order once it goes on; those that waited
     longer than the node's bound are dropped too."""
     room = synthetic_room
@@ -258,13 +307,19 @@ def test_an_overloaded_fusion_node_drops_the_oldest_as_overload_and_says_so_in_s
     node.fuse = held  # type: ignore[method-assign]
     bus = LocalBus()
     node.start(bus)
-    for key, obs, _ in traffic[:40]:
+    (key, obs, _), rest = traffic[0], traffic[1:40]
+    clock.sleep_until(obs.timestamp_ns)
+    first = threading.Thread(target=bus.publish, args=(key, encode(obs)))
+    first.start()  # held in the node, on this thread
+    wait_until(lambda: not node.idle(), 10.0)
+    for key, obs, _ in rest:
         clock.sleep_until(obs.timestamp_ns)
         bus.publish(key, encode(obs))
     status = node.status()
     assert status.queued == 8 and status.dropped["overload"] >= 40 - 8 - 1
     clock.sleep_until(clock.now_ns() + 10**9)  # those queued wait a second of the node's clock
     gate.set()
+    first.join(10)
     wait_until(node.idle, 30.0)
     node.stop()
     assert node.stats.observations + node.stats.dropped["overload"] == 40
