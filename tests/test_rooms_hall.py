@@ -85,14 +85,29 @@ def test_the_decomposition_adds_up_to_the_latency() -> None:
     assert out["gc"]["pauses"] == 1 and out["gc"]["tail_mean_ms"] == pytest.approx(0.5)
     assert decompose(np.zeros((0, 7), dtype=np.int64), {}) == {"samples": 0}
 
-    # heard by the callback at 9.5 and 12.4 ms: the hop, then the wait for the first's end
+    # heard by the callback at 9.5 and 12.4 ms: the first's hop; the second's 0.4 ms hop
+    # passed while the node fused the first, so all its 2 ms to the first's end are waiting
     heard = np.array([[9 * ms + ms // 2], [12 * ms + 4 * ms // 10]], dtype=np.int64)
     out = decompose(np.hstack([stages, heard]), firsts)
-    assert out["transit"]["tail_mean_ms"] == pytest.approx(0.4)
-    assert out["queued"]["tail_mean_ms"] == pytest.approx(1.6)  # 12.4 -> 14 ms
-    assert out["handoff"]["tail_mean_ms"] == pytest.approx(0.0)
+    assert out["transit"]["p50_ms"] == pytest.approx(0.25)  # the first's 0.5, 0
+    assert out["queued"]["tail_mean_ms"] == pytest.approx(2.0)  # 12 -> 14 ms
+    assert out["transit"]["tail_mean_ms"] == out["handoff"]["tail_mean_ms"] == 0.0
     assert out["handoff"]["p50_ms"] == pytest.approx(0.25)  # the first's 9.5 -> 10 ms, 0
     assert sum(out[p]["tail_mean_ms"] for p in parts) == pytest.approx(out["total"]["tail_mean_ms"])
+
+    # the second heard at 14.2 ms, once the receiving thread had fused the first (in the
+    # network till then), and fused at once: 2 ms waiting, 0.2 ms hop
+    stages[1, 1:6] += ms // 5
+    heard[1, 0] = 14 * ms + ms // 5
+    out = decompose(np.hstack([stages, heard]), {**firsts, 2: (12 * ms, 16 * ms + 7 * ms // 10)})
+    assert out["queued"]["tail_mean_ms"] == pytest.approx(2.0)
+    assert out["transit"]["tail_mean_ms"] == pytest.approx(0.2)
+    assert sum(out[p]["tail_mean_ms"] for p in parts) == pytest.approx(out["total"]["tail_mean_ms"])
+    # busy 4 + 3 ms: over the rows' own 7.2 ms, or over a longer time the node ran
+    assert out["busy_share"] == pytest.approx(7 / 7.2)
+    assert decompose(np.hstack([stages, heard]), firsts, span_ns=70 * ms)["busy_share"] == (
+        pytest.approx(0.1)
+    )
 
 
 @pytest.mark.slow

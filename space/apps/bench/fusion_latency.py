@@ -240,7 +240,9 @@ def _pooled(turns: Sequence[_Turn]) -> dict[str, Any]:
     stages = [t.stages for t in turns if t.stages is not None and t.stages.size]
     if stages:
         firsts = {k: v for t in turns for k, v in t.firsts.items()}
-        out["stages"] = decompose(np.concatenate(stages), firsts)
+        # the node's busy share over its own turns, not the relay's between them
+        span_ns = sum(int(st[:, 5].max() - st[:, 1].min()) for st in stages)
+        out["stages"] = decompose(np.concatenate(stages), firsts, span_ns)
     return out
 
 
@@ -248,25 +250,29 @@ def _pooled(turns: Sequence[_Turn]) -> dict[str, Any]:
 STAGE_PARTS = (
     ("transit", "Zenoh hop to the node's callback"),
     ("queued", "waiting for the node's previous observation"),
-    ("handoff", "input queue to the fusing thread (wake-up, GIL)"),
+    ("handoff", "callback to fusing (queue hand-off, wake-up, GIL)"),
     ("decode", "decode and checks"),
     ("fuse", "fusion step (association, update, identity)"),
     ("publish", "first position encoded and put"),
 )
 
 
-def decompose(stages: np.ndarray, firsts: dict[int, tuple[int, int]]) -> dict[str, Any]:
+def decompose(
+    stages: np.ndarray, firsts: dict[int, tuple[int, int]], span_ns: int | None = None
+) -> dict[str, Any]:
     """Split each observation's latency to its first position into ``STAGE_PARTS``.
 
     ``stages``: the fusion probe's rows (``space.apps.bench.fusion_probe.STAGES``);
     ``firsts``: timestamp_ns -> (wall ns the bench sent it, Zenoh timestamp of its first
-    position). ``transit`` runs from the send to the node's transport callback, ``queued`` is
-    the part of the time from there to the fusing thread's start during which the node was
-    still fusing the observation before it (one observation at a time), ``handoff`` the rest.
-    Returns per part p50 and p99 (ms) and its mean over the observations in the total's top
-    1 % (where the tail comes from), the garbage collector's pauses inside callbacks and
-    ``busy_share``, the share of the time the node spent fusing (what makes an observation
-    wait for another)."""
+    position). ``queued`` is the part of the time from the send to the fusing's start during
+    which the node was still fusing the observation before it (one observation at a time):
+    waiting in its input queue, or in the network while the receiving thread fused the one
+    before; ``transit`` the rest of the time to the node's transport callback, ``handoff`` the
+    rest to the fusing's start. Returns per part p50 and p99 (ms) and its mean over the
+    observations in the total's top 1 % (where the tail comes from), the garbage collector's
+    pauses inside callbacks and ``busy_share``, the share of the time the node spent fusing
+    (what makes an observation wait for another) over ``span_ns`` (the time the node ran;
+    None: from the first row's start to the last row's end)."""
     if stages.size == 0 or not firsts:
         return {"samples": 0}
     stages = stages[np.argsort(stages[:, 1])]
@@ -277,19 +283,22 @@ def decompose(stages: np.ndarray, firsts: dict[int, tuple[int, int]]) -> dict[st
     sent, put = pairs[:, 0], pairs[:, 1]
     start = np.maximum(s[:, 1], sent)
     heard = np.clip(s[:, 7], sent, start) if s.shape[1] > 7 else sent
-    queued = np.clip(previous_done[rows] - heard, 0, None)
-    queued = np.minimum(queued, start - heard)
+    queued = np.clip(previous_done[rows] - sent, 0, None)
+    queued = np.minimum(queued, start - sent)
+    transit = np.clip(heard - sent - queued, 0, None)
     parts = {
-        "transit": heard - sent,
+        "transit": transit,
         "queued": queued,
-        "handoff": start - heard - queued,
+        "handoff": start - sent - queued - transit,
         "decode": s[:, 2] - s[:, 1],
         "fuse": s[:, 3] - s[:, 2],
         "publish": put - s[:, 3],
     }
     total = put - sent
     tail = total >= np.percentile(total, 99)
-    span_ns = max(int(stages[-1, 5] - stages[0, 1]), 1)
+    if span_ns is None:
+        span_ns = int(stages[-1, 5] - stages[0, 1])
+    span_ns = max(span_ns, 1)
     busy = float(np.sum(stages[:, 5] - stages[:, 1])) / span_ns
     out: dict[str, Any] = {"samples": len(rows), "busy_share": busy}
     for name, values in {**parts, "total": total}.items():
