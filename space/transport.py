@@ -373,10 +373,14 @@ class ZenohTransport(_Base):
             publisher = self._publishers.get(key)
             if publisher is None:
                 ke = as_key_expr(key)
-                # Express: sent at once, never held back to fill a batch (latency over
-                # throughput; the messages are small and few hundred a second).
+                # Zenoh's batching, not express: it holds a message only while the link's
+                # queue is busy. An express message takes a batch to itself, and the queue
+                # holds a few: in bursts of six (a hall observation's positions; 1000 bursts,
+                # 2.5 ms apart, to a subscriber in another process) each express put took
+                # three times as long (p50 76-94 us, against 23-32), 49 and 1255 of the 6000
+                # were dropped (none batched), and none arrived sooner.
                 publisher = self.session.declare_publisher(
-                    ke, encoding=zenoh.Encoding.APPLICATION_JSON, express=True
+                    ke, encoding=zenoh.Encoding.APPLICATION_JSON
                 )
                 self._publishers[key] = publisher
             return publisher

@@ -503,3 +503,48 @@ def test_an_inline_subscriber_is_called_on_the_receiving_thread_in_order() -> No
         # Zenoh's own receiving thread is not one Python started; the binding's is
         assert threads == {"inline": {"_DummyThread"}, "own": {"Thread"}}
         assert b.callback_errors >= 2
+
+
+COUNTER = """
+import sys, threading
+from space.config import ZenohSettings
+from space.transport import open_transport
+count = 0
+def on_sample(key, payload):
+    global count
+    count += 1
+with open_transport(ZenohSettings(mode="client", connect=(sys.argv[1],))) as bus:
+    bus.subscribe("space/t/robots/*/position", on_sample, inline=True)
+    print("ready", flush=True)
+    for line in sys.stdin:  # one line: how many so far
+        print(count, flush=True)
+"""
+
+
+@pytest.mark.slow
+def test_bursts_of_a_hundred_messages_all_reach_a_subscriber_in_another_process(
+    procs: list[Proc],
+) -> None:
+    """The fusion node publishes an observation's positions at once. Express publishers (a
+    batch to each message, of the few the link's queue holds) delivered 41-45 % of such
+    bursts; batched ones deliver every message."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with open_transport(ZenohSettings(mode="router", listen=(endpoint,))):
+        counter = Proc(COUNTER, endpoint)
+        procs.append(counter)
+        assert counter.line() == "ready"
+        keys = [position_key("t", f"r{i:03d}") for i in range(100)]
+        with open_transport(ZenohSettings(mode="client", connect=(endpoint,))) as bus:
+            assert all(bus.wait_for_subscribers(key, 10.0) for key in keys)
+            for _ in range(20):
+                for key in keys:
+                    bus.publish(key, b"x" * 600)
+                time.sleep(0.01)
+
+            def count() -> int:
+                counter.popen.stdin.write("\n")
+                counter.popen.stdin.flush()
+                return int(counter.line())
+
+            assert wait_for(lambda: count() >= 2000, 10.0)
+            assert count() == 2000
