@@ -162,3 +162,29 @@ def test_legs_in_turns_are_pooled_and_each_turn_is_kept() -> None:
     assert (out["published"], out["unstamped"], out["exit_code"]) == (5, 1, -15)
     assert out["dropped"] == {"late": 3, "overload": 1}
     assert "stages" not in out
+    assert out["cpu"] is None  # no CPU times: nothing said of the machine
+
+    # CPU times (user nice system idle iowait irq softirq steal) around each turn
+    first.cpu = ((0,) * 8, (10, 0, 10, 30, 0, 0, 0, 50))
+    second.cpu = ((0,) * 8, (30, 0, 0, 70, 0, 0, 0, 0))
+    cpu = _pooled([first, second])["cpu"]
+    assert cpu == pytest.approx({"steal": 0.25, "idle": 0.5, "busy": 0.25})
+
+
+def test_the_machine_s_cpu_times_are_read_from_the_kernel_s_counters(tmp_path: Path) -> None:
+    from space.apps.bench.cpu_times import cpu_shares, cpu_times
+
+    stat = tmp_path / "stat"
+    stat.write_text("cpu  100 5 50 800 10 0 5 30 0 0\ncpu0 50 2 25 400 5 0 2 15 0 0\n")
+    assert cpu_times(stat) == (100, 5, 50, 800, 10, 0, 5, 30)
+    later = (200, 5, 70, 1000, 10, 0, 5, 130)  # 100 user, 20 system, 200 idle, 100 steal
+    assert cpu_shares([(cpu_times(stat), later)]) == pytest.approx(
+        {"steal": 100 / 420, "idle": 200 / 420, "busy": 120 / 420}
+    )
+    for text in ("", "intr 1 2 3\n", "cpu  1 2 x 4 5 6 7 8\n", "cpu  1 2 3\n"):
+        stat.write_text(text)
+        assert cpu_times(stat) is None, text
+    assert cpu_times(tmp_path / "absent") is None
+    assert cpu_shares([(None, later)]) is None and cpu_shares([]) is None
+    now = cpu_times()  # this machine's, where it has them
+    assert now is None or (len(now) == 8 and all(v >= 0 for v in now))

@@ -425,6 +425,18 @@ def format_fusion_bench(result: dict[str, Any]) -> str:
                     f"turn's ratio {', '.join(_fmt(r) for r in each)} (median "
                     f"{_fmt(statistics.median(known) if known else None)})"
                 )
+        cpu = {name: latency[name].get("cpu") for name in ("node", "relay")}
+        if all(cpu.values()):
+            lines.append(
+                "  the machine's CPU time while the legs ran (steal: taken by the hypervisor; "
+                "busy: used here):"
+            )
+            for name, who in (("node", "the node's turns"), ("relay", "the relay's turns")):
+                c = cpu[name]
+                lines.append(
+                    f"    {who:24s} steal {100 * c['steal']:3.0f} %  idle "
+                    f"{100 * c['idle']:3.0f} %  busy {100 * c['busy']:3.0f} %"
+                )
         if "dropped" in latency["node"]:
             lines.append(f"  node dropped           {latency['node']['dropped'] or 'nothing'}")
         lines.append("    target: observation published -> position published p99 <= 2 ms")

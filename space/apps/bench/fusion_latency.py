@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from space.apps.bench.cpu_times import cpu_shares, cpu_times
 from space.apps.replay import code_period_ns
 from space.config import RoomConfig, ZenohSettings, dump_room
 from space.errors import SpaceError
@@ -165,7 +166,9 @@ def _measure_leg(
         if not ready.wait(30):
             detail = proc.stderr.read() if proc.poll() is not None else "no answer"
             raise SpaceError(f"bench fusion: {' '.join(leg.argv)} did not start: {detail}")
+        before = cpu_times()
         _publish_paced(bus, traffic, period_ns, sent)
+        cpu = (before, cpu_times())
         time.sleep(0.2)
     finally:
         code = _end(proc)
@@ -192,13 +195,15 @@ def _measure_leg(
         published, received, unstamped, code, len(sent), firsts,
         dict(decode(statuses[-1]).dropped) if statuses else None,
         np.load(leg.stages) if leg.stages is not None and leg.stages.exists() else None,
+        cpu,
     )  # fmt: skip
 
 
 @dataclass
 class _Turn:
     """One leg's run over one turn's traffic: its latencies (s), what it was sent, the first
-    positions' (send, put) wall times by timestamp_ns, its drops and its probe's stages."""
+    positions' (send, put) wall times by timestamp_ns, its drops, its probe's stages and the
+    machine's CPU times before and after its traffic."""
 
     published: list[float]
     received: list[float]
@@ -208,6 +213,7 @@ class _Turn:
     firsts: dict[int, tuple[int, int]]
     dropped: dict[str, int] | None
     stages: np.ndarray | None
+    cpu: tuple[tuple[int, ...] | None, tuple[int, ...] | None] = (None, None)  # cpu_times
 
 
 def turn_count(duration_s: float, turns: int) -> int:
@@ -229,6 +235,7 @@ def _pooled(turns: Sequence[_Turn]) -> dict[str, Any]:
         "unstamped": sum(t.unstamped for t in turns),
         "exit_code": next((t.exit_code for t in turns if t.exit_code != 0), 0),
         "published": sum(t.sent for t in turns),
+        "cpu": cpu_shares([t.cpu for t in turns]),
     }
     drops = [t.dropped for t in turns if t.dropped is not None]
     if drops:
@@ -400,5 +407,9 @@ def run_latency(
         out["turn_p99_ratios"] = [
             ratio(_percentiles_ms(n.published)["p99_ms"], _percentiles_ms(r.published)["p99_ms"])
             for n, r in zip(runs["node"], runs["relay"], strict=True)
+        ]
+        out["turn_steal"] = [
+            [None if (c := cpu_shares([t.cpu])) is None else c["steal"] for t in runs[name]]
+            for name in ("node", "relay")
         ]
     return out
