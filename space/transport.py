@@ -378,7 +378,8 @@ class ZenohTransport(_Base):
                 # holds a few: in bursts of six (a hall observation's positions; 1000 bursts,
                 # 2.5 ms apart, to a subscriber in another process) each express put took
                 # three times as long (p50 76-94 us, against 23-32), 49 and 1255 of the 6000
-                # were dropped (none batched), and none arrived sooner.
+                # were dropped (none batched), and on a quiet machine none arrived sooner
+                # (the first of six at p50 0.80 and 0.83 ms, against 0.69 and 0.83).
                 publisher = self.session.declare_publisher(
                     ke, encoding=zenoh.Encoding.APPLICATION_JSON
                 )
