@@ -267,8 +267,11 @@ class FusionNode:
             self._last_capture_ns[obs.camera] = max(last, obs.timestamp_ns)
             late = self.step.engine.tracker.dropped.get("late", 0)
             refused = self.step.refused.copy()
+            # Each position is put as soon as the step makes it, unless a restored identity
+            # snapshot may still rename them (then all are put once renamed).
+            restoring = self.restorer is not None and self.restorer.active
             try:
-                positions = self.step(obs)
+                positions = self.step(obs, None if restoring else self._publish_one)
             except Exception as exc:  # the node never ends on one observation
                 log.debug("fusion step failed on %s", key, exc_info=exc)
                 self.drop("fusion_error", key, f"{type(exc).__name__}: {exc}")
@@ -277,35 +280,37 @@ class FusionNode:
                 reason = next(iter(self.step.refused - refused))
                 self.drop(reason, key, f"frames of camera {obs.camera!r} already applied")
                 return
-            if self.restorer is not None and self.restorer.active:
-                positions = self.restorer.apply(self.step.engine, positions, now_ns)
             if self.step.engine.tracker.dropped.get("late", 0) > late:
                 self.drop("late", key, f"more than {self.step.engine.tracker.config.max_lag_s} "
                           "s behind the newest observation")  # fmt: skip
                 return
             self.stats.observations += 1
-            self._publish(positions)
+            if restoring:
+                assert self.restorer is not None
+                positions = self.restorer.apply(self.step.engine, positions, now_ns)
+                for position in positions:
+                    self._publish_one(position)
         if self.on_positions is not None:
             self.on_positions(obs, positions)
 
-    def _publish(self, positions: list[Position]) -> None:
+    def _publish_one(self, pos: Position) -> None:
+        """Encode one position, keep it as its robot's latest and put it on its key."""
+        key = self._position_keys.get(pos.robot)
+        if key is None:
+            key = self._position_keys[pos.robot] = position_key(self.room.room, pos.robot)
+        payload = encode(pos)
+        self._latest[pos.robot] = payload
         transport = self._transport
-        for pos in positions:
-            key = self._position_keys.get(pos.robot)
-            if key is None:
-                key = self._position_keys[pos.robot] = position_key(self.room.room, pos.robot)
-            payload = encode(pos)
-            self._latest[pos.robot] = payload
-            if transport is None:
-                continue
-            try:
-                transport.publish(key, payload)
-            except Exception as exc:  # the network may be down; the node goes on
-                self.stats.publish_errors += 1
-                if sparse(self.stats.publish_errors):
-                    log.warning("position not published on %s: %s", key, exc)
-                continue
-            self.stats.positions += 1
+        if transport is None:
+            return
+        try:
+            transport.publish(key, payload)
+        except Exception as exc:  # the network may be down; the node goes on
+            self.stats.publish_errors += 1
+            if sparse(self.stats.publish_errors):
+                log.warning("position not published on %s: %s", key, exc)
+            return
+        self.stats.positions += 1
 
     # --- queries and status ------------------------------------------------------------------
 

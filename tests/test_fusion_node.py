@@ -142,6 +142,27 @@ def test_replaying_the_observations_through_the_step_reproduces_the_published_po
         assert math.dist(a.position_m, b.position_m) < 1e-3
 
 
+def test_the_step_hands_each_position_on_as_soon_as_it_is_made(synthetic: dict) -> None:
+    """A node puts each position before the step makes the next and before its range check:
+    the positions handed on are those returned, in order, and the range check has not yet
+    taken the observation's samples when any of them is."""
+    step = FusionStep(synthetic["room"], synthetic["cameras"])
+    handed, checked_after = [], 0
+    for _, obs, _ in synthetic["traffic"]:
+        before = sum(step.range_check.samples().values())
+        seen: list[tuple[Position, int]] = []
+
+        def publish(pos: Position, seen=seen) -> None:
+            seen.append((pos, sum(step.range_check.samples().values())))
+
+        returned = step(obs, publish)
+        assert [pos for pos, _ in seen] == returned
+        assert all(count == before for _, count in seen)
+        checked_after += sum(step.range_check.samples().values()) > before and bool(seen)
+        handed += returned
+    assert len(handed) > 1000 and checked_after > 100  # the range check did run after them
+
+
 def _observation_json(obs: Observation) -> dict:
     return json.loads(encode(obs))
 

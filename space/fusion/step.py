@@ -19,7 +19,7 @@ bearings only), and refuses, counted, any message covering frames already applie
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import fields
 
 import numpy as np
@@ -205,10 +205,14 @@ class FusionStep:
         self._axis = tuple((axis / np.linalg.norm(axis)).tolist())
         self._centres = {c: tuple(m.centre_m.tolist()) for c, m in self.cameras.items()}
 
-    def __call__(self, obs: Observation) -> list[Position]:
+    def __call__(
+        self, obs: Observation, publish: Callable[[Position], None] | None = None
+    ) -> list[Position]:
         """The positions ``obs`` updates; [] for an observation refused by the order rules
         (counted in :attr:`refused`, see :class:`CameraOrder`) or too late for the tracker
-        (which counts it)."""
+        (which counts it). ``publish``: called with each position as soon as it is made,
+        before the next is made and before the range check, so that a node puts the first
+        on the network without waiting for the rest of the step."""
         if obs.room != self.room:
             raise FusionError(f"fusion: observation from room {obs.room!r}, not {self.room!r}")
         if obs.camera not in self.cameras:
@@ -229,8 +233,9 @@ class FusionStep:
             obs.span_ns,
             span_start_ns=None if bounds is None else bounds[0],
         )
-        positions = [
-            fused_position(
+        positions = []
+        for e in estimates:
+            position = fused_position(
                 self.room,
                 e.name,
                 e.track_id,
@@ -244,8 +249,9 @@ class FusionStep:
                 if e.velocity_covariance_m2_s2 is None
                 else e.velocity_covariance_m2_s2.tolist(),
             )
-            for e in estimates
-        ]
+            positions.append(position)
+            if publish is not None:
+                publish(position)
         self._check_ranges(obs, positions)
         return positions
 

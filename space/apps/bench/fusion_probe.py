@@ -5,7 +5,9 @@ node (``space fusion``, the same code, options and process) and records, for eve
 observation it fused, the wall-clock times (``time.time_ns``, the clock the bench stamps its
 sends with) at which its fusing started (``FusionNode.fuse``, on the node's fusing thread once
 the observation leaves its input queue; "callback" below), the fusion step started (the message
-decoded and checked) and ended, the positions began to be published, and the callback ended,
+decoded and checked), the step made its first position (which the node then encodes and puts
+at once, before the step makes the rest: "stepped" and "publish" below are that moment), and
+the callback ended,
 with the garbage collector's pauses inside the callback, and the time the transport's callback
 heard it (the node's own arrival stamp, which ``FusionNode.on_observation`` queues with it);
 written to STAGES.npy (:data:`STAGES`, one row per observation) when the node stops.
@@ -39,7 +41,7 @@ def install() -> list[tuple[int, ...]]:
     local = threading.local()
     fuse, publish, step = (
         fusion.FusionNode.fuse,
-        fusion.FusionNode._publish,
+        fusion.FusionNode._publish_one,
         FusionStep.__call__,
     )
 
@@ -52,21 +54,23 @@ def install() -> list[tuple[int, ...]]:
             rows.append(tuple(stages.get(name, 0) for name in STAGES))
         local.stages = None
 
-    def timed_step(self, observation):
+    def timed_step(self, observation, publish=None):
         stages = getattr(local, "stages", None)
         if stages is not None:
             stages["timestamp_ns"] = observation.timestamp_ns
             stages["step_ns"] = time.time_ns()
-        out = step(self, observation)
-        if stages is not None:
+        out = step(self, observation, publish)
+        if stages is not None and "stepped_ns" not in stages:
             stages["stepped_ns"] = time.time_ns()
         return out
 
-    def timed_publish(self, positions) -> None:
+    def timed_publish(self, position) -> None:
         stages = getattr(local, "stages", None)
-        if stages is not None and positions:
-            stages["publish_ns"] = time.time_ns()
-        publish(self, positions)
+        if stages is not None and "publish_ns" not in stages:
+            now = time.time_ns()
+            stages.setdefault("stepped_ns", now)  # the step's first position (or its end)
+            stages["publish_ns"] = now
+        publish(self, position)
 
     collecting: dict[int, int] = {}
 
@@ -82,7 +86,7 @@ def install() -> list[tuple[int, ...]]:
                 stages["gc_ns"] += time.time_ns() - began
 
     fusion.FusionNode.fuse = timed_fuse
-    fusion.FusionNode._publish = timed_publish
+    fusion.FusionNode._publish_one = timed_publish
     FusionStep.__call__ = timed_step
     gc.callbacks.append(on_gc)
     return rows

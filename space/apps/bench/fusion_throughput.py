@@ -17,7 +17,7 @@ from typing import Any
 from space.config import RoomConfig
 from space.fusion.step import FusionStep, camera_models, spots_of
 from space.fusion.tracker import Tracker
-from space.messages import Observation, decode, encode
+from space.messages import Observation, Position, decode, encode
 
 
 class _OneCore:
@@ -77,17 +77,26 @@ def run_throughput(
     def hot_parts() -> dict[str, float]:
         step, clock = FusionStep(room, cameras), time.perf_counter_ns
         parts: dict[str, list[int]] = {"decode": [], "fuse": [], "publish": []}
+        marks: list[int] = []  # the first position's making and its encoding's end
+
+        def publish(position: Position) -> None:
+            if marks:
+                encode(position)
+            else:
+                marks.append(clock())
+                encode(position)
+                marks.append(clock())
+
         for payload in payloads:
             t0 = clock()
             obs = decode(payload, Observation)
             t1 = clock()
-            positions = step(obs)
-            t2 = clock()
-            if positions:
-                encode(positions[0])
-                parts["publish"].append(clock() - t2)
+            marks.clear()
+            step(obs, publish)  # each position as the node puts it: as soon as it is made
             parts["decode"].append(t1 - t0)
-            parts["fuse"].append(t2 - t1)
+            if marks:
+                parts["fuse"].append(marks[0] - t1)
+                parts["publish"].append(marks[1] - marks[0])
         return {f"{k}_p50_ms": statistics.median(v) / 1e6 for k, v in parts.items() if v}
 
     out: dict[str, Any] = {"spots": count, "brackets": len(observations)}
