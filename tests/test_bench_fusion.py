@@ -122,6 +122,10 @@ def test_a_short_run_gives_every_figure_beside_its_baseline(tmp_path: Path) -> N
     per_observation_ms /= throughput["brackets"]
     assert set(hot) == {"decode_p50_ms", "fuse_p50_ms", "publish_p50_ms"}
     assert all(0 < v < 3 * per_observation_ms for v in hot.values())
+    # The same parts, each observation after the node's idle time: never cheaper than hot.
+    paused = throughput["after_pause"]
+    assert paused.pop("pause_s") == 0.01 and set(paused) == set(hot)
+    assert sum(paused.values()) > 0.8 * sum(hot.values())
     latency = result["latency"]
     for leg in ("node", "relay"):
         assert latency[leg]["samples"] > 50 and latency[leg]["exit_code"] == 0

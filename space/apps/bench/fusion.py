@@ -393,17 +393,25 @@ def format_fusion_bench(result: dict[str, Any]) -> str:
                 f"{stages['samples']} observations):"
             )
             hot = result["throughput"].get("hot", {})
-            lines.append(f"    {'part':48s}   p50 ms   p99 ms   mean in the top 1 %   hot p50 ms")
+            paused = result["throughput"].get("after_pause", {})
+            pause_ms = 1e3 * paused.get("pause_s", 0.0)
+            lines.append(
+                f"    {'part':48s}   p50 ms   p99 ms   mean in the top 1 %   hot p50 ms   "
+                f"after {pause_ms:.0f} ms idle"
+            )
             for name, title in (*STAGE_PARTS, ("total", "total")):
                 r = stages[name]
                 figures = f"{r['p50_ms']:8.3f} {r['p99_ms']:8.3f} {r['tail_mean_ms']:8.3f}"
                 if f"{name}_p50_ms" in hot:
                     figures += f"{'':13s}{hot[f'{name}_p50_ms']:8.3f}"
+                    if f"{name}_p50_ms" in paused:
+                        figures += f"{'':6s}{paused[f'{name}_p50_ms']:8.3f}"
                 lines.append(f"    {title:48s} {figures}")
             if hot:
                 lines.append(
                     "    (hot: the same parts back to back in a loop, the bench's throughput "
-                    "traffic; the node's own above)"
+                    "traffic; after idle: the same, each observation after a pause, in which "
+                    "the machine's other work takes the CPU's caches; the node's own above)"
                 )
             lines.append(
                 f"    the node's callbacks were running {100 * stages['busy_share']:.0f} % of "

@@ -259,7 +259,7 @@ STAGE_PARTS = (
     ("queued", "waiting for the node's previous observation"),
     ("handoff", "callback to fusing (queue hand-off, wake-up, GIL)"),
     ("decode", "decode and checks"),
-    ("fuse", "fusion step to its first position (association, update, identity)"),
+    ("fuse", "fusion step to its first position"),
     ("publish", "first position encoded and put"),
 )
 

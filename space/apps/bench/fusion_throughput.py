@@ -2,7 +2,8 @@
 tracker's association and update, the whole node path (decode, fuse, name, encode) and JSON
 decode + encode alone; and the node path's parts per observation, run back to back in a loop
 ("hot": the interpreter's and the CPU's caches full of them), the floor of the same parts'
-times inside the running node, where observations come apart and other processes run between.
+times inside the running node, where observations come apart and other processes run between;
+and the same parts each after a pause as long as the node's idle time between observations.
 """
 
 from __future__ import annotations
@@ -18,6 +19,9 @@ from space.config import RoomConfig
 from space.fusion.step import FusionStep, camera_models, spots_of
 from space.fusion.tracker import Tracker
 from space.messages import Observation, Position, decode, encode
+
+PAUSE_S = 0.01  # the example room's node idles some 10 ms between observations
+PAUSED_OBSERVATIONS = 300
 
 
 class _OneCore:
@@ -74,8 +78,12 @@ def run_throughput(
         for payload in payloads:
             encode(decode(payload, Observation))
 
-    def hot_parts() -> dict[str, float]:
+    def hot_parts(pause_s: float = 0.0, timed: int | None = None) -> dict[str, float]:
+        """Per part, the p50 (ms) over the observations; with ``pause_s``, only ``timed`` of
+        them, spread over the traffic, each after a pause of ``pause_s`` (the node's idle
+        time between observations) and the others untimed, without one."""
         step, clock = FusionStep(room, cameras), time.perf_counter_ns
+        stride = 1 if not pause_s or not timed else max(1, len(payloads) // timed)
         parts: dict[str, list[int]] = {"decode": [], "fuse": [], "publish": []}
         marks: list[int] = []  # the first position's making and its encoding's end
 
@@ -87,12 +95,17 @@ def run_throughput(
                 encode(position)
                 marks.append(clock())
 
-        for payload in payloads:
+        for index, payload in enumerate(payloads):
+            timing = index % stride == 0
+            if pause_s and timing:
+                time.sleep(pause_s)
             t0 = clock()
             obs = decode(payload, Observation)
             t1 = clock()
             marks.clear()
             step(obs, publish)  # each position as the node puts it: as soon as it is made
+            if not timing:
+                continue
             parts["decode"].append(t1 - t0)
             if marks:
                 parts["fuse"].append(marks[0] - t1)
@@ -107,4 +120,7 @@ def run_throughput(
             out[f"{name}_per_wall_s"] = count / wall
         hot_parts()  # a first pass fills the caches
         out["hot"] = hot_parts()
+        # What the same parts cost after the node's idle time between observations, in which
+        # the machine's other work takes the CPU's caches and branch predictors from them.
+        out["after_pause"] = {"pause_s": PAUSE_S, **hot_parts(PAUSE_S, PAUSED_OBSERVATIONS)}
     return out
