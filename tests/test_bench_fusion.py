@@ -127,10 +127,15 @@ def test_a_short_run_gives_every_figure_beside_its_baseline(tmp_path: Path) -> N
     assert paused.pop("pause_s") == 0.01 and set(paused) == set(hot)
     assert sum(paused.values()) > 0.8 * sum(hot.values())
     latency = result["latency"]
-    for leg in ("node", "relay"):
+    for leg in ("node", "relay", "floor"):
         assert latency[leg]["samples"] > 50 and latency[leg]["exit_code"] == 0
         assert 0 < latency[leg]["p50_ms"] <= latency[leg]["p99_ms"] <= latency[leg]["max_ms"]
-    for leg in ("node", "relay"):
+    # The floor is the node without its fusion step: its step a small part of the node's.
+    floor_step_ms = latency["floor"]["stages"]["fuse"]["p50_ms"]
+    assert floor_step_ms < 0.5 * latency["node"]["stages"]["fuse"]["p50_ms"]
+    assert latency["floor_p99_ratio"] == latency["floor"]["p99_ms"] / latency["relay"]["p99_ms"]
+    assert latency["floor"]["dropped"] == {}
+    for leg in ("node", "relay", "floor"):
         received = latency[leg]["received"]
         assert latency[leg]["unstamped"] == 0 and received["samples"] == latency[leg]["samples"]
         # A position is published before it is received one hop further.
@@ -142,7 +147,8 @@ def test_a_short_run_gives_every_figure_beside_its_baseline(tmp_path: Path) -> N
     )
     assert result["real_chain"] is None
     text = bench.format_fusion_bench(result)
-    for words in ("DLT", "1 camera", "identity swaps", "association + update", "relay", "p99"):
+    for words in ("DLT", "1 camera", "identity swaps", "association + update", "relay", "p99",
+                  "floor / relay"):  # fmt: skip
         assert words in text
 
 

@@ -44,10 +44,13 @@ Figures, each beside its baseline from the same run:
   Zenoh timestamp the node's session gives the position's sample as it puts it (the same
   machine's clock as the observation's send time); ``latency_received_p50_ms``/``_p99_ms``:
   to the position's arrival at this process, one hop through the router further. Beside both
-  a relay process that republishes each observation unchanged (the transport's floor). The
-  node and the relay take turns (``--latency-turns``, 4 by default, the relay first in every
-  other turn), so both see the same spells of a machine whose speed moves; the figures are
-  over every turn's samples, ``latency.turn_p99_ratios`` each turn's ratio of p99s.
+  a relay process that republishes each observation unchanged (the transport's floor), and
+  the node's floor: the same node with its fusion step left out, which receives, decodes and
+  checks every observation and puts one position made from it (``latency.floor``,
+  ``latency.floor_p99_ratio``: what a node that reads its messages costs before any fusion).
+  The legs take turns (``--latency-turns``, 4 by default: node, relay, floor, then the other
+  way round), so all see the same spells of a machine whose speed moves; the figures are over
+  every turn's samples, ``latency.turn_p99_ratios`` each turn's ratio of p99s.
 - ``latency_capture_received``: per pipeline of the rendered chain (per-frame and bracket, the
   same frames), capture -> position received p50/p99: the rendered messages published in real
   time over Zenoh, each at its frame's readout end plus the camera step's time, to a fusion
@@ -379,7 +382,13 @@ def format_fusion_bench(result: dict[str, Any]) -> str:
             ("received", "observation published -> position received here (one hop further)"),
         ):
             lines.append(f"  {title}")
-            for name, who in (("node", "through the fusion node"), ("relay", "baseline: relay")):
+            for name, who in (
+                ("node", "through the fusion node"),
+                ("relay", "baseline: relay"),
+                ("floor", "floor: node, no fusion"),
+            ):
+                if name not in latency:
+                    continue
                 r = latency[name] if part is None else latency[name][part]
                 lines.append(
                     f"    {who:24s} p50 {_fmt(r['p50_ms'], digits=3)} ms  p99 "
@@ -429,18 +438,26 @@ def format_fusion_bench(result: dict[str, Any]) -> str:
             if len(each) > 1:
                 known = [r for r in each if r is not None]
                 lines.append(
-                    f"    the legs took {len(each)} turns, relay and node in alternate order; each "
-                    f"turn's ratio {', '.join(_fmt(r) for r in each)} (median "
+                    f"    the legs took {len(each)} turns, node, relay and floor in alternate "
+                    f"order; each turn's ratio {', '.join(_fmt(r) for r in each)} (median "
                     f"{_fmt(statistics.median(known) if known else None)})"
                 )
-        cpu = {name: latency[name].get("cpu") for name in ("node", "relay")}
+            if latency.get("floor_p99_ratio") is not None:
+                floors = latency.get("floor_turn_p99_ratios") or []
+                lines.append(
+                    f"    ratio of p99s, floor / relay: {_fmt(latency['floor_p99_ratio'])} (the "
+                    "node without its fusion step: decode, checks, one position put; each turn "
+                    f"{', '.join(_fmt(r) for r in floors)})"
+                )
+        legs = [n for n in ("node", "relay", "floor") if n in latency]
+        cpu = {name: latency[name].get("cpu") for name in legs}
         if all(cpu.values()):
             lines.append(
                 "  the machine's CPU time while the legs ran (steal: taken by the hypervisor; "
                 "busy: used here):"
             )
-            for name, who in (("node", "the node's turns"), ("relay", "the relay's turns")):
-                c = cpu[name]
+            for name in legs:
+                c, who = cpu[name], f"the {name}'s turns"
                 lines.append(
                     f"    {who:24s} steal {100 * c['steal']:3.0f} %  idle "
                     f"{100 * c['idle']:3.0f} %  busy {100 * c['busy']:3.0f} %"

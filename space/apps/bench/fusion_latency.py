@@ -1,6 +1,8 @@
 """The fusion bench's latency: observations published in real time over Zenoh on loopback (a
 router and clients) to the fusion node in its own process, timed to its positions, beside a
-relay process that republishes each observation unchanged (the transport's floor).
+relay process that republishes each observation unchanged (the transport's floor) and the node
+without its fusion step, which decodes and checks each observation and puts one position made
+from it (the floor of a node that reads its messages: ``fusion_probe --floor``).
 """
 
 from __future__ import annotations
@@ -332,13 +334,14 @@ def run_latency(
     turns: int = 1,
 ) -> dict[str, Any]:
     """End-to-end latency over Zenoh on loopback with the fusion node in its own process, and
-    the relay baseline the same way; ``traffic`` of the synthetic room, ``duration_s`` of it.
+    the relay baseline and the node's floor (the node without its fusion step) the same way;
+    ``traffic`` of the synthetic room, ``duration_s`` of it.
 
-    ``turns``: the two legs take turns, each on ``duration_s / turns`` of the traffic (the
+    ``turns``: the three legs take turns, each on ``duration_s / turns`` of the traffic (the
     first ``warmup_s`` of every turn unscored; each turn at least ``MIN_TURN_S``, so fewer
-    turns if need be), the relay first in every other turn: where the machine's speed moves
-    within minutes, both legs then see the same spells of it. The figures are over every
-    turn's samples together, and each turn's ratio of p99s is given too.
+    turns if need be), node, relay, floor and then the other way round: where the machine's
+    speed moves within minutes, the legs then see the same spells of it. The figures are over
+    every turn's samples together, and each turn's ratio of p99s to the relay's is given too.
 
     Both processes, and this one's Zenoh sessions (the router, the publisher of observations
     and the subscriber), run under ``SCHED_FIFO`` at ``priority`` as a deployment would run
@@ -362,29 +365,23 @@ def run_latency(
         first = traffic[0][1].timestamp_ns
         chosen = [(k, o) for k, o in traffic if o.timestamp_ns - first <= turn_s * 1e9]
         warm_ns = first + round(warmup_s * 1e9)
-        stages = workdir / "node-stages.npy"
+
+        def probe(stages: Path, *mode: str) -> _Leg:
+            """The fusion node under the probe's stopwatch (``--floor``: without its step)."""
+            argv = ("-m", "space.apps.bench.fusion_probe", *mode, str(stages), "--config",
+                    str(config), "--log-level", "WARNING")  # fmt: skip
+            return _Leg(argv, all_positions_key(room.room), Position,
+                        fusion_status_key(room.room), stages)  # fmt: skip
+
         legs = {
-            "node": _Leg(
-                (
-                    "-m",
-                    "space.apps.bench.fusion_probe",
-                    str(stages),
-                    "--config",
-                    str(config),
-                    "--log-level",
-                    "WARNING",
-                ),
-                all_positions_key(room.room),
-                Position,
-                fusion_status_key(room.room),
-                stages,
-            ),
+            "node": probe(workdir / "node-stages.npy"),
             "relay": _Leg(
                 ("-m", "space.apps.bench.fusion", "--relay", endpoint, room.room, str(priority)),
                 relay_key(room.room),
                 Observation,
                 None,
             ),
+            "floor": probe(workdir / "floor-stages.npy", "--floor"),
         }
         out: dict[str, Any] = {
             "endpoint": "loopback tcp, router + clients, no multicast scouting",
@@ -395,14 +392,16 @@ def run_latency(
             open_transport(ZenohSettings(mode="client", connect=(endpoint,))) as bus,
         ):
             runs: dict[str, list[_Turn]] = {name: [] for name in legs}
+            order = ("node", "relay", "floor")
             for turn in range(turns):
-                for name in ("node", "relay") if turn % 2 == 0 else ("relay", "node"):
+                for name in order if turn % 2 == 0 else order[::-1]:
                     runs[name].append(
                         _measure_leg(bus, legs[name], chosen, code_period_ns(room), warm_ns)
                     )
         for name, leg_runs in runs.items():
             out[name] = _pooled(leg_runs)
         out["p99_ratio"] = ratio(out["node"]["p99_ms"], out["relay"]["p99_ms"])
+        out["floor_p99_ratio"] = ratio(out["floor"]["p99_ms"], out["relay"]["p99_ms"])
         out["turns"] = turns
         out["turn_p99_ratios"] = [
             ratio(_percentiles_ms(n.published)["p99_ms"], _percentiles_ms(r.published)["p99_ms"])
@@ -411,5 +410,9 @@ def run_latency(
         out["turn_steal"] = [
             [None if (c := cpu_shares([t.cpu])) is None else c["steal"] for t in runs[name]]
             for name in ("node", "relay")
+        ]
+        out["floor_turn_p99_ratios"] = [
+            ratio(_percentiles_ms(f.published)["p99_ms"], _percentiles_ms(r.published)["p99_ms"])
+            for f, r in zip(runs["floor"], runs["relay"], strict=True)
         ]
     return out

@@ -12,6 +12,12 @@ with the garbage collector's pauses inside the callback, and the time the transp
 heard it (the node's own arrival stamp, which ``FusionNode.on_observation`` queues with it);
 written to STAGES.npy (:data:`STAGES`, one row per observation) when the node stops.
 Recording costs a few clock reads per observation.
+
+``python -m space.apps.bench.fusion_probe --floor STAGES.npy ...`` runs the same node with the
+fusion step left out (:func:`floor_step`): every observation is received, decoded and checked
+as the node does, and one position is made from it, encoded and put. What that costs beside
+the relay is the floor of a node that reads its messages in this language, below which the
+fusion's own work cannot bring the node.
 """
 
 from __future__ import annotations
@@ -31,9 +37,27 @@ STAGES = (
 )  # fmt: skip
 
 
-def install() -> list[tuple[int, ...]]:
+FLOOR_COVARIANCE_M2 = [[1e-6, 0.0, 0.0], [0.0, 1e-6, 0.0], [0.0, 0.0, 1e-6]]
+
+
+def floor_step(step, observation, publish=None) -> list:
+    """In place of ``FusionStep.__call__``: one unbound position at the observation's camera
+    centre, at its capture time, handed to ``publish`` and returned; no fusion."""
+    from space.messages import fused_position
+
+    centre = list(step.cameras[observation.camera].centre_m.tolist())
+    position = fused_position(
+        step.room, "track-1", 1, observation.timestamp_ns, centre, FLOOR_COVARIANCE_M2,
+        [0.0, 0.0, 0.0], (observation.camera,), False,
+    )  # fmt: skip
+    if publish is not None:
+        publish(position)
+    return [position]
+
+
+def install(*, floor: bool = False) -> list[tuple[int, ...]]:
     """Wrap the fusion node's callback, step and publishing with clock reads; returns the
-    list the rows are appended to."""
+    list the rows are appended to. ``floor``: the step replaced by :func:`floor_step`."""
     from space.fusion.step import FusionStep
     from space.nodes import fusion
 
@@ -42,7 +66,7 @@ def install() -> list[tuple[int, ...]]:
     fuse, publish, step = (
         fusion.FusionNode.fuse,
         fusion.FusionNode._publish_one,
-        FusionStep.__call__,
+        floor_step if floor else FusionStep.__call__,
     )
 
     def timed_fuse(self, key: str, payload: bytes, now_ns: int) -> None:
@@ -93,9 +117,12 @@ def install() -> list[tuple[int, ...]]:
 
 
 def main(argv: list[str]) -> int:
-    """Run the fusion node with ``argv[1:]``, then write the stages to ``argv[0]``."""
+    """Run the fusion node with ``argv[1:]``, then write the stages to ``argv[0]``; with
+    ``--floor`` first, the node without its fusion step (see the module notes)."""
+    floor = bool(argv) and argv[0] == "--floor"
+    argv = argv[1:] if floor else argv
     out = Path(argv[0])
-    rows = install()
+    rows = install(floor=floor)
     from space.nodes import fusion
 
     code = fusion._cli(argv[1:])
