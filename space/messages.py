@@ -42,6 +42,7 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any, ClassVar, NamedTuple, TypeVar
 
+import msgspec
 import orjson
 
 from space import validate
@@ -530,18 +531,19 @@ def _fast_spot(data: Any) -> Spot | None:
         and (share is None or (_finite(share) and share > 0))
     ):
         return None
+    # Absent: the default (); given: a list, whose form is checked (null, "" or {} included).
     flags, levels, frames = get("flags", ()), get("levels", ()), get("range_frames", ())
-    if flags:
+    if type(flags) is not tuple:
         if type(flags) is not list or not all(type(f) is str and _FLAG.fullmatch(f) for f in flags):
             return None
         flags = tuple(flags)
-    if levels:
+    if type(levels) is not tuple:
         if type(levels) is not list:
             return None
         levels = tuple([_fast_level(item) for item in levels])
         if None in levels:
             return None
-    if frames:
+    if type(frames) is not tuple:
         if type(frames) is not list or not all(type(i) is int and i >= 0 for i in frames):
             return None
         frames = tuple(frames)
@@ -564,6 +566,135 @@ def _fast_spot(data: Any) -> Spot | None:
         model_sigma_px=model_sigma,
         information_share=share,
     )
+    return msg
+
+
+_WIRE_INT_END = 2**64  # the JSON parser of the checks reads larger integers as floats
+
+
+def _read_levels(levels: list) -> tuple[LevelRange, ...] | None:
+    out = []
+    for level in levels:
+        distance, sigma = level.distance_m, level.sigma_m
+        if not (
+            level.current_ma > 0
+            and (sigma is None if distance is None else (distance > 0 and sigma is not None))
+            and (sigma is None or sigma >= 0)
+        ):
+            return None
+        msg = object.__new__(LevelRange)
+        msg.__dict__.update(current_ma=level.current_ma, distance_m=distance, sigma_m=sigma)
+        out.append(msg)
+    return tuple(out)
+
+
+def _read_spot(spot: Any) -> Spot | None:
+    """The :class:`Spot` of ``spot`` if it passes every check of :class:`Spot`'s fields
+    (finite numbers are given: JSON has no others, and an overflowing number is refused by
+    the reader), else None."""
+    a, b, c = spot.ray_world
+    distance, sigma = spot.distance_m, spot.sigma_m
+    sigma_slope, model, share = spot.sigma_slope, spot.model_sigma_px, spot.information_share
+    flags, frames = spot.flags, spot.range_frames
+    if not (
+        spot.sigma_px >= 0
+        and spot.theta_c_rad >= 0
+        and spot.slope_residual >= 0
+        and spot.current_ma >= 0
+        and abs(math.sqrt(a * a + b * b + c * c) - 1.0) <= _UNIT_TOLERANCE
+        and (sigma is None if distance is None else (distance > 0 and sigma is not None))
+        and (sigma is None or sigma >= 0)
+        and (sigma_slope is None or sigma_slope >= 0)
+        and (model is None or model >= 0)
+        and (share is None or share > 0)
+        and (not frames or (min(frames) >= 0 and max(frames) < _WIRE_INT_END))
+        and (not flags or all([_FLAG.fullmatch(f) for f in flags]))
+    ):
+        return None
+    levels = _read_levels(spot.levels) if spot.levels else ()
+    if levels is None:
+        return None
+    msg = object.__new__(Spot)
+    msg.__dict__.update(
+        u_px=spot.u_px,
+        v_px=spot.v_px,
+        sigma_px=spot.sigma_px,
+        ray_world=(a, b, c),
+        theta_c_rad=spot.theta_c_rad,
+        slope=spot.slope,
+        slope_residual=spot.slope_residual,
+        distance_m=distance,
+        sigma_m=sigma,
+        current_ma=spot.current_ma,
+        flags=tuple(flags),
+        sigma_slope=sigma_slope,
+        levels=levels,
+        range_frames=tuple(frames),
+        model_sigma_px=model,
+        information_share=share,
+    )
+    return msg
+
+
+def _uints(*values: int | None) -> bool:
+    """Whether each of ``values`` is None or an integer the checks' parser reads as one."""
+    for value in values:
+        if value is not None and not 0 <= value < _WIRE_INT_END:
+            return False
+    return True
+
+
+def _read_observation(payload: bytes | bytearray | memoryview | str) -> Observation | None:
+    """An :class:`Observation` read straight from its JSON text by a typed reader (msgspec:
+    parsing, types and required fields in one pass of compiled code) and checked field by
+    field in plain floats: the same message, field for field and type for type, that
+    :func:`decode` makes by its checks; None for anything those checks might refuse or read
+    otherwise (another schema or version, a wrong type, a number out of range, a float where
+    an integer is due, an id or flag of the wrong form), which :func:`decode` then reads the
+    long way and, if it is wrong, says why. Half the time of the long way's parse and checks
+    on the example room's and the hall's observations, after the node has been idle too."""
+    try:
+        wire = _WIRE_OBSERVATION.decode(payload)
+    except (msgspec.MsgspecError, TypeError):
+        return None
+    match = _SCHEMA.fullmatch(wire.schema)
+    if match is None or match[1] != _OBSERVATION_TYPE or int(match[2]) != SUPPORTED_MAJOR:
+        return None
+    exposures, frame_exposure = wire.exposures_s, wire.frame_exposure_s
+    if not (
+        wire.reference_exposure_s > 0
+        and exposures
+        and min(exposures) > 0
+        and (frame_exposure is None or frame_exposure > 0)
+        and _uints(wire.sequence, wire.timestamp_ns, wire.span_ns, wire.frame_index,
+                   wire.frame_count, wire.span_start_ns)
+        and validate.known_identifiers((wire.room, wire.camera))
+    ):  # fmt: skip
+        return None
+    spots = tuple([_read_spot(spot) for spot in wire.spots])
+    if None in spots:
+        return None
+    msg = object.__new__(Observation)
+    msg.__dict__.update(
+        room=wire.room,
+        camera=wire.camera,
+        sequence=wire.sequence,
+        timestamp_ns=wire.timestamp_ns,
+        reference_exposure_s=wire.reference_exposure_s,
+        exposures_s=tuple(exposures),
+        adapted=wire.adapted,
+        spots=spots,
+        span_ns=wire.span_ns,
+        frame_index=wire.frame_index,
+        frame_count=wire.frame_count,
+        frame_exposure_s=wire.frame_exposure_s,
+        span_start_ns=wire.span_start_ns,
+        schema=_OBSERVATION_SCHEMA,
+    )
+    try:
+        msg._check_consistency()
+    except MessageError:
+        return None
     return msg
 
 
@@ -674,6 +805,43 @@ class Observation(_Validated):
         if start is None:
             start = self.timestamp_ns - self.span_ns // 2
         return start, start + self.span_ns
+
+
+_OBSERVATION_SCHEMA = Observation.__dataclass_fields__["schema"].default
+_OBSERVATION_TYPE = _OBSERVATION_SCHEMA.split("/")[0]
+
+# The JSON type the typed reader (:func:`_read_observation`) takes for each field annotation of
+# the messages it reads: an array where the message holds a tuple, a nested message's wire form.
+_WIRE_TYPES: dict[str, Any] = {
+    "str": str,
+    "bool": bool,
+    "int": int,
+    "int | None": int | None,
+    "float": float,
+    "float | None": float | None,
+    "tuple[float, float, float]": tuple[float, float, float],
+    "tuple[float, ...]": list[float],
+    "tuple[int, ...]": list[int],
+    "tuple[str, ...]": list[str],
+}
+
+
+def _wire_struct(cls: type, *first: tuple[str, type]) -> type:
+    """A msgspec Struct with the fields ``first`` and then ``cls``'s constructor fields, in
+    JSON types: required where the message requires them, the message's default otherwise."""
+    fields_: list[tuple] = list(first)
+    for f in fields(cls):
+        if f.init:
+            kind = _WIRE_TYPES[f.type]
+            fields_.append((f.name, kind) if f.default is MISSING else (f.name, kind, f.default))
+    return msgspec.defstruct(f"_Wire{cls.__name__}", fields_)
+
+
+_WireLevel = _wire_struct(LevelRange)
+_WIRE_TYPES["tuple[LevelRange, ...]"] = list[_WireLevel]
+_WireSpot = _wire_struct(Spot)
+_WIRE_TYPES["tuple[Spot, ...]"] = list[_WireSpot]
+_WIRE_OBSERVATION = msgspec.json.Decoder(_wire_struct(Observation, ("schema", str)))
 
 
 @dataclass(frozen=True)
@@ -1174,8 +1342,17 @@ def decode(payload: bytes | bytearray | memoryview | str, expected: type[M] | No
 
     Any ``space.<type>/1`` or ``/1.<minor>`` is read as version 1, ignoring unknown fields.
     Raises MessageError with ``reason`` malformed_json, unknown_schema, unsupported_version,
-    invalid_field or non_finite.
+    invalid_field or non_finite. An observation expected as such is first read by the typed
+    reader (:func:`_read_observation`), which gives the same message or leaves it to the
+    checks.
     """
+    if expected is Observation and (fast := _read_observation(payload)) is not None:
+        return fast
+    return _decode_checked(payload, expected)
+
+
+def _decode_checked(payload: bytes | bytearray | memoryview | str, expected: type | None) -> Any:
+    """:func:`decode` the long way: parsed, then every field checked (and the reason given)."""
     data = _parse(payload)
     if not isinstance(data, dict):
         raise MessageError("malformed_json", f"expected a JSON object, got {type(data).__name__}")

@@ -102,6 +102,63 @@ def test_a_valid_message_with_any_part_replaced_decodes_or_raises_a_message_erro
         one_line(exc)
 
 
+def _levelled_observation() -> dict:
+    """An observation as camera nodes write them, with level ranges and frame indices."""
+    from space.messages import LevelRange, Observation, encode
+    from space.messages import Spot as MessageSpot
+
+    levels = (LevelRange(5.0, 3.1, 0.03), LevelRange(3.5, None, None))
+    spot = MessageSpot(
+        631.5, 243.25, 0.1, (-0.6, 0.0, -0.8), 0.28, 120.5, 0.25, 3.9, 0.039, 5.0,
+        ("saturated",), 2.0, levels, (0, 1, 2), 0.05, 0.3,
+    )  # fmt: skip
+    obs = Observation(
+        "hall", "cam03", 6, 1000249080524, 0.002, (0.009, 0.01), True, (spot, spot),
+        40_000_000, 1, 4, 0.009, 1000249000000,
+    )  # fmt: skip
+    return json.loads(encode(obs))
+
+
+LEVELLED = _levelled_observation()
+
+
+@FUZZ
+@given(path=st.lists(st.integers(0, 50), max_size=5), value=json_values, drop=st.booleans())
+def test_the_typed_observation_reader_gives_what_the_checks_give_or_leaves_it_to_them(
+    path: list[int], value: Any, drop: bool
+) -> None:
+    """Any part of an observation replaced (or, with ``drop``, a field left out): the typed
+    reader gives nothing, or the message the field-by-field checks give, type for type; what
+    the checks refuse it never gives."""
+    from space import messages
+
+    data = mutate(LEVELLED, path, value)
+    if drop and isinstance(data, dict) and data:
+        data = {
+            k: v for k, v in data.items() if k != sorted(data)[path[0] % len(data) if path else 0]
+        }
+    payload = json.dumps(data, allow_nan=True).encode()
+    try:
+        checked = messages._decode_checked(payload, messages.Observation)
+    except MessageError:
+        checked = None
+    typed = messages._read_observation(payload)
+    if typed is not None:
+        assert checked is not None
+        assert typed == checked and messages.encode(typed) == messages.encode(checked)
+        assert [type(v) for v in typed.__dict__.values()] == [
+            type(checked.__dict__[k]) for k in typed.__dict__
+        ]
+
+
+def test_the_typed_observation_reader_reads_the_usual_form() -> None:
+    from space import messages
+
+    payload = json.dumps(LEVELLED).encode()
+    checked = messages._decode_checked(payload, messages.Observation)  # the ids become known
+    assert messages._read_observation(payload) == checked
+
+
 @pytest.mark.parametrize(
     "payload",
     [b"[" * 100_000, b'{"a": ' + b"1" * 5000 + b"}", b'{"a": 1e999999}', b"\xef\xbb\xbf{}"],

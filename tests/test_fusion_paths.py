@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from space.fusion.range_model import predict_range, predict_ranges
-from space.messages import MessageError, Position, decode, encode, fused_position
+from space.messages import MessageError, Observation, Position, decode, encode, fused_position
 from space.offaxis import EmitterPattern
 
 COV = [[1e-6, 2e-7, 0.0], [2e-7, 2e-6, 1e-8], [0.0, 1e-8, 3e-6]]
@@ -141,42 +141,138 @@ def _both_ways(obj: dict):
         with pytest.MonkeyPatch.context() as patch:
             patch.setattr(messages.Observation, "_checks", checks)
             try:
-                answers.append(decode(payload, messages.Observation))
+                answers.append(messages._decode_checked(payload, messages.Observation))
             except MessageError as error:
                 answers.append((error.reason, error.field, str(error)))
     return answers
 
 
-@pytest.mark.parametrize(
-    "changes",
-    [
-        {},
-        {"flags": ["saturated", "crowded"]},
-        {"sigma_slope": 3.5, "levels": [], "range_frames": []},
-        {"distance_m": None, "sigma_m": None},
-        {"flags": _ABSENT, "levels": _ABSENT, "range_frames": _ABSENT, "sigma_slope": _ABSENT},
-        {"slope": 0, "current_ma": 5},  # integers: the long way, to the same floats
-        {"range_frames": [0.0, 1.0]},
-        {"extra_field_of_a_later_version": [1, 2]},
-        # refused, with the same error either way
-        {"u_px": float("nan")},
-        {"ray_world": [1.0, 0.0, 0.1]},
-        {"ray_world": [1.0, 0.0]},
-        {"sigma_px": -0.1},
-        {"distance_m": 0.0},
-        {"distance_m": 3.0, "sigma_m": None},
-        {"flags": ["Bad flag"]},
-        {"levels": [{"current_ma": 0.0, "distance_m": 1.0, "sigma_m": 0.1}]},
-        {"levels": [{"current_ma": 5.0, "distance_m": 1.0}]},
-        {"range_frames": [-1]},
-        {"range_frames": [True]},
-        {"theta_c_rad": "0.3"},
-        {"current_ma": _ABSENT},
-    ],
-)
+SPOT_CHANGES = [
+    {},
+    {"flags": ["saturated", "crowded"]},
+    {"sigma_slope": 3.5, "levels": [], "range_frames": []},
+    {"distance_m": None, "sigma_m": None},
+    {"flags": _ABSENT, "levels": _ABSENT, "range_frames": _ABSENT, "sigma_slope": _ABSENT},
+    {"slope": 0, "current_ma": 5},  # integers: the long way, to the same floats
+    {"range_frames": [0.0, 1.0]},
+    {"extra_field_of_a_later_version": [1, 2]},
+    # refused, with the same error either way
+    {"u_px": float("nan")},
+    {"ray_world": [1.0, 0.0, 0.1]},
+    {"ray_world": [1.0, 0.0]},
+    {"sigma_px": -0.1},
+    {"distance_m": 0.0},
+    {"distance_m": 3.0, "sigma_m": None},
+    {"flags": ["Bad flag"]},
+    {"levels": [{"current_ma": 0.0, "distance_m": 1.0, "sigma_m": 0.1}]},
+    {"levels": [{"current_ma": 5.0, "distance_m": 1.0}]},
+    {"range_frames": [-1]},
+    {"range_frames": [True]},
+    {"theta_c_rad": "0.3"},
+    {"current_ma": _ABSENT},
+    {"flags": None},  # null, "" or {} where a list is due: refused, not read as empty
+    {"levels": None},
+    {"range_frames": None},
+    {"flags": ""},
+    {"levels": {}},
+]
+
+
+@pytest.mark.parametrize("changes", SPOT_CHANGES)
 def test_spots_read_in_one_pass_are_those_the_field_checks_read(changes):
     fast, slow = _both_ways(_observation(**changes))
     assert fast == slow
+
+
+def _typed_and_checked(payload: bytes):
+    """The typed reader's observation (None: it left it to the checks) and the checks' answer
+    (the observation, or the error's reason, field and text)."""
+    import space.messages as messages
+
+    try:
+        checked = messages._decode_checked(payload, messages.Observation)
+    except MessageError as error:
+        checked = (error.reason, error.field, str(error))
+    return messages._read_observation(payload), checked
+
+
+def _same_message(typed, checked) -> None:
+    """The typed reader gave nothing, or exactly what the checks gave, type for type."""
+    if typed is None:
+        return
+    assert isinstance(checked, Observation), f"the checks refused what was read: {checked}"
+    assert typed == checked and encode(typed) == encode(checked)
+    assert [type(v) for v in typed.__dict__.values()] == [
+        type(checked.__dict__[k]) for k in typed.__dict__
+    ]
+
+
+TOP_CHANGES = [
+    {},
+    {"schema": "space.observation/1"},
+    {"schema": "space.observation/1.9", "a_field_of_a_later_version": {"x": [1, None]}},
+    {"span_ns": 40_000_000, "frame_index": 1, "frame_count": 4, "frame_exposure_s": 0.009},
+    {"span_start_ns": 1000249000000, "span_ns": 20_000_000},
+    {"reference_exposure_s": 2},  # an integer: the same float
+    {"exposures_s": [9, 10, 11]},
+    # refused by the checks; the typed reader leaves them to them
+    {"schema": "space.observation/2"},
+    {"schema": "space.position/1"},
+    {"schema": 7},
+    {"room": "bad room"},
+    {"camera": ""},
+    {"sequence": -1},
+    {"sequence": 6.0},  # a float with an integral value: the checks take it, the long way
+    {"sequence": True},
+    {"timestamp_ns": 2**70},
+    {"reference_exposure_s": 0.0},
+    {"exposures_s": []},
+    {"exposures_s": [0.009, -0.01]},
+    {"adapted": 1},
+    {"frame_index": 4, "frame_count": 4},
+    {"frame_count": 4},
+    {"span_ns": None, "frame_exposure_s": -0.1, "frame_index": 0, "frame_count": 2},
+    {"spots": "none"},
+    {"spots": [None]},
+]
+
+
+# Read by the checks alone: an integral float for an integer, an integer beyond 64 bits (which
+# the checks' parser reads as a float).
+LONG_WAY = [{"sequence": 6.0}, {"timestamp_ns": 2**70}]
+
+
+@pytest.mark.parametrize("changes", TOP_CHANGES)
+def test_the_typed_reader_reads_observations_as_the_checks_do(changes):
+    obj = {k: v for k, v in {**_observation(), **changes}.items() if v is not _ABSENT}
+    typed, checked = _typed_and_checked(json.dumps(obj).encode())
+    _same_message(typed, checked)
+    if isinstance(checked, Observation) and changes not in LONG_WAY:
+        assert typed is not None  # the usual forms go the typed way
+
+
+@pytest.mark.parametrize("changes", SPOT_CHANGES)
+def test_the_typed_reader_reads_spots_as_the_checks_do(changes):
+    obj = _observation(**changes)
+    text = json.dumps(obj)  # NaN written as the standard library writes it
+    typed, checked = _typed_and_checked(text.encode())
+    _same_message(typed, checked)
+
+
+def test_the_typed_reader_takes_what_json_text_can_hold_as_the_checks_do():
+    base = json.dumps(_observation())
+    for text in (
+        base.replace('"u_px": 631.59', '"u_px": 1e999'),  # out of range: the checks say why
+        base.replace('"u_px": 631.59', '"u_px": 631.59, "u_px": 7.25'),  # the last one counts
+        base.replace('"sequence": 6', '"sequence": 123456789012345678901234567890'),
+        base + " ",
+        base + " x",
+        base.replace('"room": "hall"', '"room": "h\u0061ll"'),
+    ):
+        typed, checked = _typed_and_checked(text.encode())
+        _same_message(typed, checked)
+    with pytest.raises(MessageError, match="non_finite"):
+        decode(base.replace('"u_px": 631.59', '"u_px": 1e999'), Observation)
 
 
 def test_the_usual_spot_is_read_in_one_pass():
