@@ -1033,6 +1033,7 @@ class FusionStatus(_Validated):
     queued: int = 0
     range_ratios: Mapping[str, float] | None = None
     range_samples: Mapping[str, int] | None = None
+    load: float | None = None
     schema: str = field(default="space.fusion_status/1", init=False)
 
     _description: ClassVar[str] = (
@@ -1065,6 +1066,13 @@ class FusionStatus(_Validated):
         "range_samples": (
             "Per camera id, the samples range_ratios took since start. Optional (null)."
         ),
+        "load": (
+            "The node's mean time fusing an observation over the mean time between their "
+            "arrivals, over the last some twenty (0.2: busy a fifth of the time; above 1: they "
+            "come faster than it fuses them, and the oldest waiting are dropped as overload). "
+            "Above 0.75 every observation goes through the input queue. Optional (null: not "
+            "given)."
+        ),
     }
     _checks: ClassVar[dict[str, _Check]] = {
         "room": _id,
@@ -1079,6 +1087,7 @@ class FusionStatus(_Validated):
         "queued": _uint,
         "range_ratios": _optional(validate.mapping(_positive_float, "an object of ratios")),
         "range_samples": _optional(_count_map),
+        "load": _optional(_non_negative_float),
     }
 
 

@@ -17,6 +17,7 @@ import shutil
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -45,7 +46,7 @@ from space.fusion.step import camera_models
 from space.messages import MessageError, Position, decode, encode, observations_key
 from space.nodes.fusion import QUEUE_SIZE, FusionNode
 from space.nodes.fusion_snapshot import SnapshotError, read_snapshot
-from space.nodes.inbox import Inbox
+from space.nodes.inbox import MAX_INLINE_LOAD, Inbox
 from space.nodes.recorder import FileWatch, Recorder
 from space.sources.clock import SimulatedClock
 from space.transport import LocalBus
@@ -240,7 +241,8 @@ def test_an_idle_inbox_handles_an_offered_item_here_and_a_busy_one_queues_it() -
     gate = threading.Event()
     handled: list[tuple[int, str]] = []
     running = threading.Semaphore(1)  # never two items handled at once
-    inbox = Inbox(8, lambda item: None, lambda item: None, min_gap_s=0.0)
+    inbox = Inbox(8, lambda item: None, lambda item: None, min_gap_s=0.0,
+                  max_inline_load=math.inf)  # fmt: skip
 
     def handle(item: int) -> None:
         assert running.acquire(blocking=False), "two items handled at once"
@@ -284,6 +286,47 @@ def test_an_item_offered_at_once_after_the_callers_previous_one_goes_to_the_work
     assert threads == [threading.current_thread().name, "worker"] and dropped == [2]
 
 
+def _spin(seconds: float) -> None:
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        pass
+
+
+def test_a_loaded_inbox_stops_handling_on_the_caller_so_its_backlog_is_bounded_and_counted():
+    """Items handled in 5 ms come 0.2 ms apart once the caller is free: a caller that kept
+    handling them would hear each only after the one before (a backlog in the network,
+    uncounted); the inbox sees its load and queues them, the worker drops what overflows."""
+    threads: list[str] = []
+    dropped: list[int] = []
+    handled: list[int] = []
+
+    def handle(item: int) -> None:
+        time.sleep(0.005)
+        handled.append(item)
+        threads.append(threading.current_thread().name)
+
+    inbox = Inbox(4, handle, dropped.append, name="worker")  # the node's gap and load bound
+    for item in range(60):
+        _spin(0.0002)  # a slow network thread: never at once after the previous item
+        inbox.offer(item)
+    assert inbox.load > MAX_INLINE_LOAD
+    inbox.close()
+    assert inbox.handled_by_callers <= 2 and threads.count("worker") >= len(handled) - 2
+    assert dropped and handled == sorted(handled) and sorted(handled + dropped) == list(range(60))
+
+
+def test_a_lightly_loaded_inbox_handles_every_item_on_the_caller() -> None:
+    threads: list[str] = []
+    inbox = Inbox(4, lambda item: (_spin(0.0005), threads.append(threading.current_thread().name)),
+                  lambda item: None, name="worker")  # fmt: skip
+    for item in range(20):
+        time.sleep(0.005)
+        inbox.offer(item)
+    assert inbox.load < MAX_INLINE_LOAD
+    inbox.close()
+    assert inbox.handled_by_callers == 20 and "worker" not in threads
+
+
 @pytest.mark.parametrize("max_wait_s", [60.0, 0.0])
 def test_an_overloaded_fusion_node_drops_the_oldest_as_overload_and_says_so_in_status(
     synthetic_room, max_wait_s: float
@@ -324,6 +367,7 @@ def test_an_overloaded_fusion_node_drops_the_oldest_as_overload_and_says_so_in_s
     node.stop()
     assert node.stats.observations + node.stats.dropped["overload"] == 40
     assert node.status().queued == 0
+    assert node.status().load > MAX_INLINE_LOAD  # it came faster than it was fused
     if max_wait_s:
         assert node.stats.observations >= 8
     else:  # all but the one held waited too long
