@@ -30,15 +30,15 @@ Overload: :func:`main` gives the node a bounded input queue (:class:`~space.node
 ``QUEUE_SIZE`` observations). An observation heard while the node is idle is fused at once on
 the receiving thread (no wake-up of another thread on its way: :meth:`Inbox.offer`); one heard
 while another is being fused, or at once after one (it was waiting in the network), is queued
-for the node's worker thread, and so is every one while the node's load (its mean time fusing
-over the mean time between observations, ``load`` in its status) is above
-``inbox.MAX_INLINE_LOAD``: a thread that fuses what it hears does not hear the next until it
-is done, so a backlog would wait in the network, unbounded and uncounted. When observations
-come faster than it fuses, the oldest waiting is dropped (``overload``), and so is one that
-waited longer than ``MAX_QUEUE_WAIT_S`` of the node's clock (a machine too busy to give the
-node its share), so memory stays flat and no position waits for more than that. A node made
-without a queue (``queue_size=0``, as tests on the in-process bus do) fuses every observation
-in the callback itself.
+for the node's worker thread, and so is every one while the node's load (the share of its
+recent time spent fusing, ``load`` in its status) is above ``inbox.MAX_INLINE_LOAD``: a
+thread that fuses what it hears does not hear the next until it is done, so a backlog would
+wait in the network, unbounded and uncounted. When observations come faster than it fuses,
+the oldest waiting is dropped (``overload``), and so is one that waited longer than
+``MAX_QUEUE_WAIT_S`` of the node's clock (a machine too busy to give the node its share), so
+memory stays flat and no position waits for more than that. A node made without a queue
+(``queue_size=0``, as tests on the in-process bus do) fuses every observation in the callback
+itself.
 
 With a snapshot file (``snapshot``, ``space fusion --snapshot FILE``) the node keeps which
 robot each track was across a restart (:mod:`space.nodes.fusion_snapshot`): written once per

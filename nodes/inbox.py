@@ -17,20 +17,21 @@ one came: a message that was waiting in the network's buffers comes at once afte
 the caller hears while it handles one waits in the network for that one handling only; a
 backlog goes to the worker as before, bounded and counted.
 
-Nor does it while the node is loaded: the inbox keeps a running estimate of the share of the
-time spent handling (:attr:`Inbox.load`: the mean handling time over the mean time between
-arrivals, over the last some twenty messages) and above ``max_inline_load`` every message
-goes to the worker. A caller that handles what it hears does not hear the next message until
-it is done, so where messages come faster than they are handled the backlog would build up in
-the network's buffers, unseen, unbounded and uncounted (on a slow machine the next waiting
-message can take longer than ``min_gap_s`` to be delivered, so the gap alone does not show
-it); handed to the worker, it waits here instead, where the bound and the count hold.
+Nor does it while the node is loaded: the inbox keeps the share of the recent time spent
+handling (:attr:`Inbox.load`, over about the last ``LOAD_WINDOW_S``, older time weighing
+exponentially less) and above ``max_inline_load`` every message goes to the worker. A caller
+that handles what it hears does not hear the next message until it is done, so where
+messages come faster than they are handled the backlog would build up in the network's
+buffers, unseen, unbounded and uncounted (on a slow machine the next waiting message can take
+longer than ``min_gap_s`` to be delivered, so the gap alone does not show it); handed to the
+worker, it waits here instead, where the bound and the count hold.
 """
 
 from __future__ import annotations
 
 import collections
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -40,7 +41,7 @@ log = logging.getLogger(__name__)
 T = TypeVar("T")
 MIN_GAP_S = 100e-6  # a message heard sooner after the caller's previous one was waiting
 MAX_INLINE_LOAD = 0.75  # share of the time handling above which callers only queue
-LOAD_WEIGHT = 0.05  # weight of the newest message in the load's running means
+LOAD_WINDOW_S = 0.05  # the load's time constant: the share of about the last 50 ms busy
 
 
 class Inbox(Generic[T]):
@@ -74,9 +75,9 @@ class Inbox(Generic[T]):
         self._min_gap_ns = round(min_gap_s * 1e9)
         self._offered_end_ns = -(2**62)  # when the last item handled by a caller ended
         self.max_inline_load = max_inline_load
-        self._arrived_ns: int | None = None  # monotonic time the last item came
-        self._mean_gap_ns: float | None = None  # running mean of the time between arrivals
-        self._mean_busy_ns: float | None = None  # running mean of an item's handling time
+        self._window_ns = LOAD_WINDOW_S * 1e9
+        self._busy_ns = 0.0  # time spent handling, weighted by exp(-age / window)
+        self._busy_at_ns = time.monotonic_ns()  # the moment _busy_ns is weighted to
         self.high_water = 0
         self.handled_by_callers = 0
         self._worker = threading.Thread(target=self._work, name=name, daemon=True)
@@ -87,36 +88,32 @@ class Inbox(Generic[T]):
 
     @property
     def load(self) -> float:
-        """The share of the time spent handling items, from running means over the last some
-        twenty: mean handling time over mean time between arrivals (0 until both are known;
-        above 1 when items come faster than they are handled)."""
+        """The share of the recent time spent handling items, 0 to 1: each moment of the past
+        weighs ``exp(-age / LOAD_WINDOW_S)`` (an item being handled counts once it ends)."""
         with self._ready:
-            return self._load()
+            return self._load(time.monotonic_ns())
 
-    def _load(self) -> float:
-        if not self._mean_gap_ns or self._mean_busy_ns is None:
-            return 0.0
-        return self._mean_busy_ns / self._mean_gap_ns
+    def _load(self, now_ns: int) -> float:
+        return self._weighted_busy_ns(now_ns) / self._window_ns
 
-    def _arrive(self, now_ns: int) -> None:
-        if self._arrived_ns is not None:
-            self._mean_gap_ns = _mean(self._mean_gap_ns, now_ns - self._arrived_ns)
-        self._arrived_ns = now_ns
+    def _weighted_busy_ns(self, now_ns: int) -> float:
+        return self._busy_ns * math.exp(-max(now_ns - self._busy_at_ns, 0) / self._window_ns)
 
     def _handled(self, began_ns: int) -> int:
+        """Add the handling from ``began_ns`` to now to the load; returns now."""
         now_ns = time.monotonic_ns()
-        self._mean_busy_ns = _mean(self._mean_busy_ns, now_ns - began_ns)
+        spent_ns = max(now_ns - began_ns, 0)
+        # exactly that interval's weight: the integral of exp(-age / window) over it
+        self._busy_ns = self._weighted_busy_ns(now_ns) + self._window_ns * -math.expm1(
+            -spent_ns / self._window_ns
+        )
+        self._busy_at_ns = now_ns
         return now_ns
 
     def put(self, item: T) -> None:
         """Queue ``item``; drop the oldest waiting one if full (told to ``on_drop``)."""
-        self._queue(item, time.monotonic_ns())
-
-    def _queue(self, item: T, arrived_ns: int | None) -> None:
         dropped = None
         with self._ready:
-            if arrived_ns is not None:
-                self._arrive(arrived_ns)
             if self._closed:
                 dropped = item
             else:
@@ -139,13 +136,12 @@ class Inbox(Generic[T]):
                 and not self._busy
                 and not self._items
                 and now_ns - self._offered_end_ns >= self._min_gap_ns
-                and self._load() <= self.max_inline_load
+                and self._load(now_ns) <= self.max_inline_load
             )
-            self._arrive(now_ns)
             if run:
                 self._busy = True
         if not run:
-            self._queue(item, None)
+            self.put(item)
             return
         try:
             self._handle(item)
@@ -190,8 +186,3 @@ class Inbox(Generic[T]):
             self._closed = True
             self._ready.notify()
         self._worker.join(timeout_s)
-
-
-def _mean(mean: float | None, value: float) -> float:
-    """A running (exponentially weighted) mean with ``value`` added; the first value as is."""
-    return float(value) if mean is None else mean + LOAD_WEIGHT * (value - mean)

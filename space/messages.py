@@ -1067,11 +1067,11 @@ class FusionStatus(_Validated):
             "Per camera id, the samples range_ratios took since start. Optional (null)."
         ),
         "load": (
-            "The node's mean time fusing an observation over the mean time between their "
-            "arrivals, over the last some twenty (0.2: busy a fifth of the time; above 1: they "
-            "come faster than it fuses them, and the oldest waiting are dropped as overload). "
-            "Above 0.75 every observation goes through the input queue. Optional (null: not "
-            "given)."
+            "The share of the node's recent time spent fusing, 0 to 1 (each moment weighted by "
+            "exp(-age / 50 ms); 0.2: busy a fifth of the time; near 1: observations come as "
+            "fast as it fuses them or faster, and those that no longer fit its input queue "
+            "are dropped as overload). Above 0.75 every observation goes through the input "
+            "queue. Optional (null: not given)."
         ),
     }
     _checks: ClassVar[dict[str, _Check]] = {
