@@ -42,6 +42,7 @@ T = TypeVar("T")
 MIN_GAP_S = 100e-6  # a message heard sooner after the caller's previous one was waiting
 MAX_INLINE_LOAD = 0.75  # share of the time handling above which callers only queue
 LOAD_WINDOW_S = 0.05  # the load's time constant: the share of about the last 50 ms busy
+_LOAD_WINDOW_NS = LOAD_WINDOW_S * 1e9
 
 
 class Inbox(Generic[T]):
@@ -75,7 +76,6 @@ class Inbox(Generic[T]):
         self._min_gap_ns = round(min_gap_s * 1e9)
         self._offered_end_ns = -(2**62)  # when the last item handled by a caller ended
         self.max_inline_load = max_inline_load
-        self._window_ns = LOAD_WINDOW_S * 1e9
         self._busy_ns = 0.0  # time spent handling, weighted by exp(-age / window)
         self._busy_at_ns = time.monotonic_ns()  # the moment _busy_ns is weighted to
         self.high_water = 0
@@ -94,18 +94,18 @@ class Inbox(Generic[T]):
             return self._load(time.monotonic_ns())
 
     def _load(self, now_ns: int) -> float:
-        return self._weighted_busy_ns(now_ns) / self._window_ns
+        return self._weighted_busy_ns(now_ns) / _LOAD_WINDOW_NS
 
     def _weighted_busy_ns(self, now_ns: int) -> float:
-        return self._busy_ns * math.exp(-max(now_ns - self._busy_at_ns, 0) / self._window_ns)
+        return self._busy_ns * math.exp(-max(now_ns - self._busy_at_ns, 0) / _LOAD_WINDOW_NS)
 
     def _handled(self, began_ns: int) -> int:
         """Add the handling from ``began_ns`` to now to the load; returns now."""
         now_ns = time.monotonic_ns()
         spent_ns = max(now_ns - began_ns, 0)
         # exactly that interval's weight: the integral of exp(-age / window) over it
-        self._busy_ns = self._weighted_busy_ns(now_ns) + self._window_ns * -math.expm1(
-            -spent_ns / self._window_ns
+        self._busy_ns = self._weighted_busy_ns(now_ns) + _LOAD_WINDOW_NS * -math.expm1(
+            -spent_ns / _LOAD_WINDOW_NS
         )
         self._busy_at_ns = now_ns
         return now_ns

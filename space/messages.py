@@ -576,11 +576,7 @@ def _read_levels(levels: list) -> tuple[LevelRange, ...] | None:
     out = []
     for level in levels:
         distance, sigma = level.distance_m, level.sigma_m
-        if not (
-            level.current_ma > 0
-            and (sigma is None if distance is None else (distance > 0 and sigma is not None))
-            and (sigma is None or sigma >= 0)
-        ):
+        if not (level.current_ma > 0 and _range_pair(distance, sigma)):
             return None
         msg = object.__new__(LevelRange)
         msg.__dict__.update(current_ma=level.current_ma, distance_m=distance, sigma_m=sigma)
@@ -602,8 +598,7 @@ def _read_spot(spot: Any) -> Spot | None:
         and spot.slope_residual >= 0
         and spot.current_ma >= 0
         and abs(math.sqrt(a * a + b * b + c * c) - 1.0) <= _UNIT_TOLERANCE
-        and (sigma is None if distance is None else (distance > 0 and sigma is not None))
-        and (sigma is None or sigma >= 0)
+        and _range_pair(distance, sigma)
         and (sigma_slope is None or sigma_slope >= 0)
         and (model is None or model >= 0)
         and (share is None or share > 0)
