@@ -459,9 +459,12 @@ def test_overload_a_clock_offset_and_a_full_disk_over_real_processes(tmp_path: P
     last = over.details["last_lines"]
     assert all("exit status 0" in line for line in last.values()), last
     if "skipped" not in disk.details:  # needs root and mount
-        assert disk.survived and disk.details["file_valid"], disk.details  # its last line says why
+        assert disk.survived and disk.details["file_valid"], (
+            f"{disk.details['last_line']}: {disk.details}"
+        )
         assert disk.details["lines_saying_so"] == 1 and disk.details["lines_writing_again"] == 1
-        assert disk.recover_s is not None and disk.details["messages_kept"]["after"] > 0
+        kept = disk.details["messages_kept"]
+        assert disk.recover_s is not None and kept["before"] > 0 and kept["after"] > 0, kept
 
 
 # ----------------------------------------------------------------------------- disk full

@@ -4,7 +4,9 @@ A room of its own: the router and the fusion node as real processes on loopback,
 process publishing the four synthetic cameras' observations (``space.apps.bench.recorder``:
 projected IREDs with noise, no images; 25 brackets a second per camera, the room's rate) at
 the wall-clock pace of their capture times, restamped onto the current clock by a whole number
-of identity code periods, as ``space replay --publish`` does. No renderer competes with the
+of identity code periods, as ``space replay --publish`` does; each scenario (and the recorder's, once its process has
+started) goes on with the traffic from the current time, however long what came before took,
+instead of skipping what it missed. No renderer competes with the
 fusion node for the machine, so the figures are the fusion node's own.
 
 - ``overload``: ``baseline_s`` at the room's rate, then ``overload_s`` at ``factor`` times it
@@ -53,6 +55,7 @@ from space.messages import Position, encode
 SYNTHETIC_START_S = 1000.0
 ROOM_RATE_HZ = 25.0
 LAG_S = 0.1
+DISK_FULL_WAIT_S = 20.0  # longest the full disk lasts past fault_s, until the recorder says so
 
 
 @dataclass(frozen=True)
@@ -110,6 +113,18 @@ class SyntheticRoom:
         # the first capture time must not lie in the past: start a period later if it does
         while first + self.shift_ns < time.time_ns():
             self.shift_ns += self.period_ns
+
+    def resume(self) -> None:
+        """Stamp the rest of the traffic later by whole code periods, so that its next
+        observation is not in the past: a scenario starts from now, however long what came
+        before it took (a process's start on a slow machine), instead of skipping the traffic
+        it missed. Positions made before are then scored against the wrong truth: call it
+        only between scenarios' phases that are scored apart."""
+        if self._next >= len(self.traffic):
+            return
+        late_ns = time.time_ns() - (self.traffic[self._next][1].timestamp_ns + self.shift_ns)
+        if late_ns > 0:
+            self.shift_ns += -(-late_ns // self.period_ns) * self.period_ns
 
     def publish_for(
         self, duration_s: float, *, dense: bool = False, offset_ns: dict[str, int] | None = None
@@ -325,6 +340,7 @@ def recorder_disk_full(sr: SyntheticRoom, opts: LoadOptions) -> ScenarioResult:
                             "--flush-s", "0.5", ready_text="recording room")  # fmt: skip
         if not child.ready.wait(120.0):
             raise FaultBenchError(f"the recorder did not start: {child.error_line()}")
+        sr.resume()
         t0_ns, published = time.time_ns(), sr.published
         sr.publish_for(opts.baseline_s)
         fault_ns, fault = time.time_ns(), time.monotonic()
@@ -332,7 +348,7 @@ def recorder_disk_full(sr: SyntheticRoom, opts: LoadOptions) -> ScenarioResult:
         said = _when(lambda: any("cannot write" in line for line in list(child.lines)))
         # at least fault_s, and on until the recorder had something to write and said so
         while time.monotonic() - fault < opts.fault_s or (
-            said.at is None and time.monotonic() - fault < opts.fault_s + 20.0
+            said.at is None and time.monotonic() - fault < opts.fault_s + DISK_FULL_WAIT_S
         ):
             sr.publish_for(0.5)
         size_full = rrd.stat().st_size
@@ -349,7 +365,11 @@ def recorder_disk_full(sr: SyntheticRoom, opts: LoadOptions) -> ScenarioResult:
         messages = read_raw(rrd)
         valid = True
     except Exception as exc:
-        lines, messages, valid = [f"{type(exc).__name__}: {exc}"], [], False
+        import traceback
+
+        where = traceback.extract_tb(exc.__traceback__)[-1]
+        error = f"{type(exc).__name__}: {exc} (at {Path(where.filename).name}:{where.lineno})"
+        lines, messages, valid = [error], [], False
         alive, said_at, grown = sr.fr.survivors(), None, None
         t0_ns = fault_ns = back_ns = end_ns = published = 0
         back = fault = time.monotonic()
@@ -440,6 +460,8 @@ def run_load(
     for name in names:
         duration_s += opts.baseline_s + opts.after_s
         duration_s += opts.overload_s if name == "overload" else opts.fault_s
+        if name == "recorder_disk_full":
+            duration_s += DISK_FULL_WAIT_S
     factor = opts.factor if "overload" in names else 1
     progress(f"synthetic traffic: {duration_s:.0f} s of four cameras at {ROOM_RATE_HZ:g} Hz"
              + (f" and {factor} times that" if factor > 1 else ""))  # fmt: skip
@@ -451,6 +473,7 @@ def run_load(
             sr.publish_for(2.0)  # warm up: the first tracks
         for name in names:
             progress(f"scenario {name}")
+            sr.resume()
             results.append(LOAD_RUNNERS[name](sr, opts))
     finally:
         last = sr.close()
