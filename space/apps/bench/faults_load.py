@@ -4,10 +4,10 @@ A room of its own: the router and the fusion node as real processes on loopback,
 process publishing the four synthetic cameras' observations (``space.apps.bench.recorder``:
 projected IREDs with noise, no images; 25 brackets a second per camera, the room's rate) at
 the wall-clock pace of their capture times, restamped onto the current clock by a whole number
-of identity code periods, as ``space replay --publish`` does; each scenario (and the recorder's, once its process has
-started) goes on with the traffic from the current time, however long what came before took,
-instead of skipping what it missed. No renderer competes with the
-fusion node for the machine, so the figures are the fusion node's own.
+of identity code periods, as ``space replay --publish`` does; each scenario (and the
+recorder's, once its process has started) goes on with the traffic from the current time,
+however long what came before took, instead of skipping what it missed. No renderer competes
+with the fusion node for the machine, so the figures are the fusion node's own.
 
 - ``overload``: ``baseline_s`` at the room's rate, then ``overload_s`` at ``factor`` times it
   (the cameras' traffic is made at ``factor`` times the room's rate, of which the room's rate
