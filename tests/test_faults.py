@@ -327,6 +327,20 @@ def test_a_lightly_loaded_inbox_handles_every_item_on_the_caller() -> None:
     assert inbox.handled_by_callers == 20 and "worker" not in threads
 
 
+def test_the_status_load_field_states_the_inbox_window_and_bound_it_uses() -> None:
+    # The messages layer cannot import the node's constants, so its text repeats them.
+    from space.messages import FusionStatus
+    from space.nodes.inbox import LOAD_WINDOW_S
+
+    text = FusionStatus._docs["load"]
+    schema = json.loads(
+        (Path(__file__).parents[1] / "space/schemas/fusion_status.json").read_text()
+    )
+    assert schema["properties"]["load"]["description"] == text
+    assert f"exp(-age / {LOAD_WINDOW_S * 1e3:g} ms)" in text
+    assert f"Above {MAX_INLINE_LOAD:g} every observation" in text
+
+
 @pytest.mark.parametrize("max_wait_s", [60.0, 0.0])
 def test_an_overloaded_fusion_node_drops_the_oldest_as_overload_and_says_so_in_status(
     synthetic_room, max_wait_s: float
