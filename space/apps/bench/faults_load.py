@@ -38,6 +38,7 @@ import dataclasses
 import math
 import statistics
 import time
+import traceback
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -110,9 +111,7 @@ class SyntheticRoom:
         self.fr.start_fusion()
         first = self.traffic[0][1].timestamp_ns
         self.shift_ns = restamp_shift_ns(first, time.time_ns() + 500_000_000, self.period_ns)
-        # the first capture time must not lie in the past: start a period later if it does
-        while first + self.shift_ns < time.time_ns():
-            self.shift_ns += self.period_ns
+        self.resume()  # the first capture time must not lie in the past
 
     def resume(self) -> None:
         """Stamp the rest of the traffic later by whole code periods, so that its next
@@ -365,8 +364,6 @@ def recorder_disk_full(sr: SyntheticRoom, opts: LoadOptions) -> ScenarioResult:
         messages = read_raw(rrd)
         valid = True
     except Exception as exc:
-        import traceback
-
         where = traceback.extract_tb(exc.__traceback__)[-1]
         error = f"{type(exc).__name__}: {exc} (at {Path(where.filename).name}:{where.lineno})"
         lines, messages, valid = [error], [], False
