@@ -332,11 +332,7 @@ def test_the_status_load_field_states_the_inbox_window_and_bound_it_uses() -> No
     from space.messages import FusionStatus
     from space.nodes.inbox import LOAD_WINDOW_S
 
-    text = FusionStatus._docs["load"]
-    schema = json.loads(
-        (Path(__file__).parents[1] / "space/schemas/fusion_status.json").read_text()
-    )
-    assert schema["properties"]["load"]["description"] == text
+    text = FusionStatus._docs["load"]  # the shipped schema is generated from it (test_messages)
     assert f"exp(-age / {LOAD_WINDOW_S * 1e3:g} ms)" in text
     assert f"Above {MAX_INLINE_LOAD:g} every observation" in text
 
