@@ -212,7 +212,10 @@ class BracketSpots:
     change is needed; ``suggestion``: ``""``, ``"shorter"`` (a spot saturates or would) or
     ``"longer"`` (every spot is dim). ``detection_index``: the frame spots were found on (the
     longest exposure); ``peaks``: the brightest pixels (u, v) detection found there, brightest
-    first (:func:`measure_frame` of that frame can start from them instead of detecting again).
+    first (:func:`measure_frame` of that frame can start from them instead of detecting again);
+    ``alone``: per peak, that frame's own centroid in its first window, which the bracket's
+    window measured on the way (u, v, σ px (NaN: no spot), half-size px, shot px²), where it
+    is the one :func:`measure_frame` finds, else None (measured there again).
     """
 
     spots: tuple[MeasuredSpot, ...]
@@ -225,6 +228,7 @@ class BracketSpots:
     suggestion: str = ""
     detection_index: int = -1
     peaks: tuple[tuple[int, int], ...] = ()
+    alone: tuple[_Alone | None, ...] = ()
 
     @property
     def adapted(self) -> bool:
@@ -400,6 +404,11 @@ def _window(shape: tuple[int, int], u: int, v: int, radius: int) -> tuple[int, i
     return max(v - radius, 0), min(v + radius + 1, h), max(u - radius, 0), min(u + radius + 1, w)
 
 
+# A frame's centroid as :func:`measure_frame` finds it: (u px, v px, sigma px (NaN: no spot),
+# window half-size px, shot px² per linear unit).
+_Alone = tuple[float, float, float, int, float]
+
+
 @dataclass(frozen=True)
 class _Centroid:
     u_px: float
@@ -410,6 +419,7 @@ class _Centroid:
     peak_linear: np.ndarray  # (M,) brightest linear value in the window per frame
     window_saturated: np.ndarray  # (M,) saturated pixels in the window per frame
     shot_px2: float = 0.0  # centroid variance per axis per unit of shot-noise variance (px²/linear)
+    alone: _Alone | None = None  # the detection frame's own centroid, if the window is its own
 
 
 def _radius(raw: np.ndarray, table: np.ndarray, bg_linear: float, settings: SpotSettings) -> int:
@@ -447,7 +457,8 @@ def _centroid_in(
     box: Sequence[int],
     threshold_sigmas: float,
     times_s: np.ndarray | None = None,
-) -> tuple[float, float, float, np.ndarray, np.ndarray]:
+    alone: int | None = None,
+) -> tuple[float, float, float, np.ndarray, np.ndarray, float, tuple[float, ...] | None]:
     """Weighted centroid over the frames of a raw window stack ``raw`` (h, w, M) at ``box``.
 
     Each frame's window border gives its background and noise; pixels count by how far their
@@ -464,8 +475,13 @@ def _centroid_in(
     centroid is that line at time 0, its σ grown by the extrapolation; otherwise it is the
     weighted mean of the frames, which lies at their weighted mean time.
 
+    ``alone``: the index of a frame whose centroid in this window by itself is wanted as
+    well, as the same window of that frame alone would give it (each frame's weights and sums
+    are its own: the other frames only join them afterwards).
+
     Returns (u, v, sigma_px, peak linear value per frame (M,), saturated pixels per frame
-    (M,), shot); sigma is NaN when no pixel rises above the threshold. ``shot`` (px² per
+    (M,), shot, that frame's (u, v, sigma_px, shot) or None); sigma is NaN when no pixel
+    rises above the threshold. ``shot`` (px² per
     linear unit): Σ w (x − u)² / (Σ w)² per axis over the weights w, the centroid's variance
     per axis for a pixel variance of one linear unit per linear unit of signal (shot noise,
     whose variance grows with the light): times the sensor's variance per unit of light it
@@ -487,6 +503,7 @@ def _centroid_in(
         nsat = np.zeros(m, dtype=np.intp)
     if chosen is not None and times_s is None:
         flat = flat[:, chosen]
+        alone = None  # that frame may be among those left out
     lin = _linearise(flat, response)  # (h·w, k)
     k = lin.shape[1]
     bg, sd = cv2.meanStdDev(lin.reshape(h, w, k), mask=_ring((h, w)))  # (k, 1), float64
@@ -498,17 +515,22 @@ def _centroid_in(
     totals, ufs, vfs = (grid[:3] @ wts).tolist()
     counts = (grid @ (wts > 0)).tolist()  # per frame: n, Σc, Σr, Σc², Σr² above threshold
     noise2 = [x * x for x in sd.ravel().tolist()]
+    wcc, wrr = (grid[3:5] @ wts).tolist()
+    single = None
+    if alone is not None:  # the frame alone, in the same operations as one frame's window
+        single = _one_frame(alone, totals, ufs, vfs, counts, noise2, wcc, wrr)
+        if single is not None:
+            single = (c0 + single[0] - 0.0, r0 + single[1] - 0.0, single[2], single[3])
     use = list(range(k)) if chosen is None or times_s is None else np.flatnonzero(chosen).tolist()
     big = sum(totals[i] for i in use)
     if big <= 0:
-        return c0 + 0.5 * (w - 1), r0 + 0.5 * (h - 1), math.nan, peak, nsat, 0.0
+        return c0 + 0.5 * (w - 1), r0 + 0.5 * (h - 1), math.nan, peak, nsat, 0.0, single
     u, v = sum(ufs[i] for i in use) / big, sum(vfs[i] for i in use) / big
     # Σ over pixels above threshold (counted per frame) of the squared distance to (u, v).
     n1, sc, sr, scc, srr = (sum(counts[j][i] for i in use) for j in range(5))
     spread = (srr - 2 * v * sr + v * v * n1) + (scc - 2 * u * sc + u * u * n1)
     var = sum(noise2[i] for i in use) / len(use) * spread / (2 * big**2)
     # The same for weights w: Σ w (x − u)², halved per axis, over (Σ w)².
-    wcc, wrr = (grid[3:5] @ wts).tolist()
     moment = sum(wrr[i] + wcc[i] for i in use) - (u * u + v * v) * big
     shot = max(moment, 0.0) / (2 * big**2)
     frames = [
@@ -537,7 +559,34 @@ def _centroid_in(
             (fw / big) ** 2 * ((uc - uc0) ** 2 + (vc - vc0) ** 2) for _, fw, uc, vc in chosen_frames
         )
         var = max(var, scatter / 2 * n / (n - 1))
-    return c0 + u - du, r0 + v - dv, math.sqrt(var), peak, nsat, shot
+    return c0 + u - du, r0 + v - dv, math.sqrt(var), peak, nsat, shot, single
+
+
+def _one_frame(
+    i: int,
+    totals: list[float],
+    ufs: list[float],
+    vfs: list[float],
+    counts: list[list[float]],
+    noise2: list[float],
+    wcc: list[float],
+    wrr: list[float],
+) -> tuple[float, float, float, float] | None:
+    """Frame ``i``'s centroid (window coordinates), σ and shot from its own sums, in the
+    operations :func:`_centroid_in` does for a window of that frame alone (so the same floats):
+    σ NaN when it has no weight, None when its variance is not a number >= 0 (left to that
+    window itself)."""
+    big = 0 + totals[i]
+    if big <= 0:
+        return math.nan, math.nan, math.nan, 0.0
+    u, v = (0 + ufs[i]) / big, (0 + vfs[i]) / big
+    n1, sc, sr, scc, srr = (0 + counts[j][i] for j in range(5))
+    spread = (srr - 2 * v * sr + v * v * n1) + (scc - 2 * u * sc + u * u * n1)
+    var = (0 + noise2[i]) / 1 * spread / (2 * big**2)
+    if not var >= 0:
+        return None
+    moment = (0 + (wrr[i] + wcc[i])) - (u * u + v * v) * big
+    return u, v, math.sqrt(var), max(moment, 0.0) / (2 * big**2)
 
 
 @functools.lru_cache(maxsize=8)
@@ -611,17 +660,40 @@ def _measure_centroid(
     r0, r1, c0, c1 = _window(shape, u0, v0, reach)
     radius = _radius(frames[detect][r0:r1, c0:c1], response.inverse, bg_linear, settings) + 1
     cu, cv = u0, v0
-    for _ in range(2):
+    alone: _Alone | None = None
+    for moved in range(2):
         box = _window(shape, cu, cv, radius)
         if not patch.holds(box):
             patch = _Patch.cut(frames, _window(shape, cu, cv, half))
-        u, v, sigma, peak_linear, nsat, shot = _centroid_in(
-            patch.view(box), response, box, settings.centroid_threshold_sigmas, times_s
+        u, v, sigma, peak_linear, nsat, shot, single = _centroid_in(
+            patch.view(box),
+            response,
+            box,
+            settings.centroid_threshold_sigmas,
+            times_s,
+            alone=detect if moved == 0 and len(frames) > 1 else None,
         )
+        if moved == 0 and len(frames) > 1:
+            alone = _alone(single, radius, u0, v0)
         if not math.isfinite(sigma) or (abs(round(u) - cu) <= 1 and abs(round(v) - cv) <= 1):
             break
         cu, cv = round(u), round(v)
-    return _Centroid(u, v, sigma, radius, (cu, cv), peak_linear, nsat, shot), patch
+    return _Centroid(u, v, sigma, radius, (cu, cv), peak_linear, nsat, shot, alone), patch
+
+
+def _alone(
+    single: tuple[float, float, float, float] | None, radius: int, u0: int, v0: int
+) -> _Alone | None:
+    """The detection frame's centroid (``single``: (u, v, sigma, shot) in its first window,
+    centred on the peak ``u0``, ``v0``) as the frame alone gives it (σ NaN: no spot); None
+    where that is not known (``single`` None) or it lands more than a pixel from the peak,
+    where the frame alone would move its window."""
+    if single is None:
+        return None
+    u, v, sigma, shot = single
+    if math.isfinite(sigma) and (abs(round(u) - u0) > 1 or abs(round(v) - v0) > 1):
+        return None
+    return (u, v, sigma, radius, shot)
 
 
 # --- E_r over the ROI -----------------------------------------------------------------------
@@ -906,8 +978,10 @@ def measure_bracket(
     peaks = find_peaks(image, table, threshold, bg_linear, max_spots, s)
 
     found: list[tuple[tuple[int, int], _Centroid, _Patch]] = []
+    alone: list[_Alone | None] = []
     for peak in peaks:
         c, patch = _measure_centroid(frames, response, peak, detect, bg_linear, roi_px, s, times)
+        alone.append(c.alone)
         if not math.isfinite(c.sigma_px):
             continue  # nothing in the window rises above its border's noise: not a spot
         if all(
@@ -993,6 +1067,7 @@ def measure_bracket(
         suggestion=reason,
         detection_index=detect,
         peaks=tuple(peaks),
+        alone=tuple(alone),
     )
 
 
@@ -1040,7 +1115,8 @@ def measure_frame(
     alone has no ΔE_r). ``min_signal``: as there, a fraction of full scale (scale it down
     for a short exposure). ``detected``: a bracket measured with this frame as its detection
     frame (the same ``max_spots``, ``min_signal`` and ``settings``); its background and peaks
-    are then this frame's, and the frame is not searched again."""
+    are then this frame's, and the frame is not searched again, nor are the centroids the
+    bracket's windows measured on the way (``BracketSpots.alone``) measured again."""
     s = settings or SpotSettings()
     if not isinstance(frame, np.ndarray) or frame.ndim != 2 or frame.size == 0:
         raise BracketError(
@@ -1057,20 +1133,17 @@ def measure_frame(
     else:
         bg_linear = float(table[min(round(detected.background_grey), table.size - 1)])
         peaks = detected.peaks
+    known = detected.alone if detected is not None else ()
+    if len(known) != len(peaks):
+        known = (None,) * len(peaks)
     found: list[FrameCentroid] = []
-    for peak in peaks:
-        c, _ = _measure_centroid([frame], response, peak, 0, bg_linear, 4, s)
-        if not math.isfinite(c.sigma_px):
+    for peak, alone in zip(peaks, known, strict=True):
+        if alone is None:
+            c, _ = _measure_centroid([frame], response, peak, 0, bg_linear, 4, s)
+            alone = (c.u_px, c.v_px, c.sigma_px, c.radius_px, c.shot_px2)
+        u, v, sigma, radius, shot = alone
+        if not math.isfinite(sigma):
             continue
-        if all(math.hypot(c.u_px - o.u_px, c.v_px - o.v_px) >= s.min_separation_px for o in found):
-            found.append(
-                FrameCentroid(
-                    c.u_px,
-                    c.v_px,
-                    c.sigma_px,
-                    int(frame[peak[1], peak[0]]),
-                    c.radius_px,
-                    c.shot_px2,
-                )
-            )
+        if all(math.hypot(u - o.u_px, v - o.v_px) >= s.min_separation_px for o in found):
+            found.append(FrameCentroid(u, v, sigma, int(frame[peak[1], peak[0]]), radius, shot))
     return tuple(found)

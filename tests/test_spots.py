@@ -29,6 +29,7 @@ from space.spots import (
     BracketError,
     block_max,
     measure_bracket,
+    measure_frame,
     separate_boxes,
     spot_distance,
 )
@@ -496,3 +497,51 @@ def test_the_brackets_slope_on_floats_is_the_radiometry_modules(dt, slope, noise
     got = slope_shared_reference(dt, de, var_n[:n], var_r)
     want = _slope_shared_reference_arrays(np.array(dt), np.array(de), np.array(var_n[:n]), var_r)
     assert got == pytest.approx(want, rel=1e-9, abs=1e-12)
+
+
+@pytest.mark.parametrize("timed", [False, True])
+def test_a_detection_frame_takes_its_centroids_from_the_brackets_windows(response, timed):
+    """measure_frame of a bracket's detection frame, given that bracket, reads the centroids
+    the bracket's windows measured of that frame on the way and gives exactly the spots of its
+    own search; a spot whose centroid lands more than a pixel from its peak (a saturated
+    plateau) is measured again there, as is every spot of a frame the bracket may leave out
+    (saturated, without frame times)."""
+    rng = np.random.default_rng(21)
+    truth = [
+        SyntheticSpot(150.3, 110.8, flux_for(20.0, 3.0), 3.0),  # a wide saturated plateau
+        SyntheticSpot(60.6, 60.2, flux_for(0.3, 1.2), 1.2),
+        SyntheticSpot(250.2, 180.7, flux_for(0.6, 1.6), 1.6),
+    ]
+    frames = CAMERA.bracket(truth, BRACKET_S, rng)
+    times = [-0.015, -0.005, 0.005, 0.015] if timed else None
+    bracket = measure(frames, response, frame_times_s=times)
+    image = frames[bracket.detection_index]
+    searched = measure_frame(image, response)
+    assert len(searched) == 3
+    assert measure_frame(image, response, detected=bracket) == searched
+    known = dict(zip(bracket.peaks, bracket.alone, strict=True))
+    plateau = min(known, key=lambda p: math.hypot(p[0] - 150.3, p[1] - 110.8))
+    assert known.pop(plateau) is None
+    assert all(alone is not None for alone in known.values())
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    seed=st.integers(0, 2**16),
+    spots=st.lists(
+        st.tuples(st.floats(20.0, 300.0), st.floats(20.0, 236.0), st.floats(0.05, 3.0),
+                  st.floats(0.8, 2.5)),
+        min_size=1,
+        max_size=5,
+    ),
+    timed=st.booleans(),
+)  # fmt: skip
+def test_centroids_read_from_the_brackets_windows_are_the_frames_own(response, seed, spots, timed):
+    """Whatever the scene, a detection frame given its bracket gives the spots a search of
+    that frame alone gives, float for float."""
+    truth = [SyntheticSpot(u, v, flux_for(peak, sigma), sigma) for u, v, peak, sigma in spots]
+    frames = CAMERA.bracket(truth, BRACKET_S, np.random.default_rng(seed))
+    times = [-0.015, -0.005, 0.005, 0.015] if timed else None
+    bracket = measure(frames, response, frame_times_s=times)
+    image = frames[bracket.detection_index]
+    assert measure_frame(image, response, detected=bracket) == measure_frame(image, response)
