@@ -353,8 +353,7 @@ class CameraStep:
 
     def spots_at(self, measured: Sequence[MeasuredSpot], pixels: np.ndarray) -> tuple[Spot, ...]:
         """The message spots of ``measured`` at ``pixels`` (S, 2): rays, θc, σ, distances."""
-        rays = self.camera.rays_world(pixels)
-        thetas = np.asarray(self.camera.off_axis_angle(pixels), dtype=np.float64)
+        rays, thetas = self.camera.rays_and_off_axis(pixels)
         ranges = self._ranges(measured, thetas)
         return tuple(
             self._spot(s, ray, float(th), r)

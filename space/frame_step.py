@@ -232,8 +232,7 @@ class FrameStep:
         step, noise = self.step, self.noise
         share = noise.information_share(exposure_s, cycle.exposures_s)
         pixels = np.array([[c.u_px, c.v_px] for c in found])
-        rays = step.camera.rays_world(pixels)
-        thetas = step.camera.off_axis_angle(pixels)
+        rays, thetas = step.camera.rays_and_off_axis(pixels)
         saturation = step.response.saturation_level
         out = []
         for c, ray, theta in zip(found, rays, thetas, strict=True):

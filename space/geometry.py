@@ -334,3 +334,10 @@ class CameraModel:
     def off_axis_angle(self, points_px: np.ndarray) -> np.ndarray:
         """(N, 2) px -> (N,) θc rad, the angle between each pixel's ray and the optical axis."""
         return np.arccos(np.clip(self.rays_cam(points_px)[:, 2], -1.0, 1.0))
+
+    def rays_and_off_axis(self, points_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 2) px -> ((N, 3) unit rays in the room frame, (N,) θc rad): :meth:`rays_world`
+        and :meth:`off_axis_angle` from one undistortion of the pixels."""
+        rays = self.rays_cam(points_px)
+        theta = np.arccos(np.clip(rays[:, 2], -1.0, 1.0))
+        return rays @ self.pose.R_world_from_cam.T, theta

@@ -225,6 +225,20 @@ def test_off_axis_angle():
     np.testing.assert_allclose(angles, [0.0, math.pi / 4, math.atan(0.5)], atol=1e-9)
 
 
+def test_rays_and_off_axis_angles_from_one_undistortion_are_the_two_calls():
+    """The rays and θc of one pass over the pixels are exactly what rays_world and
+    off_axis_angle give apart (a distorted lens, a rotated pose)."""
+    camera = CameraModel(
+        "c", simple_camera(distortion=[-0.3, 0.1, 1e-3, -2e-3, 0.0]).intrinsics,
+        Pose.look_at(np.array([1.0, -2.0, 2.5]), np.array([2.0, 1.0, 0.5])),
+    )  # fmt: skip
+    pixels = np.random.default_rng(4).uniform([0.0, 0.0], [1280.0, 1024.0], (50, 2))
+    rays, angles = camera.rays_and_off_axis(pixels)
+    assert np.array_equal(rays, camera.rays_world(pixels))
+    assert np.array_equal(angles, camera.off_axis_angle(pixels))
+    assert not np.array_equal(rays, camera.rays_cam(pixels))  # the room frame, not the camera's
+
+
 def test_bad_input_is_reported():
     k = simple_camera().intrinsics
     with pytest.raises(CalibrationError, match="distortion"):
