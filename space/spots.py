@@ -516,23 +516,18 @@ def _centroid_in(
     counts = (grid @ (wts > 0)).tolist()  # per frame: n, Σc, Σr, Σc², Σr² above threshold
     noise2 = [x * x for x in sd.ravel().tolist()]
     wcc, wrr = (grid[3:5] @ wts).tolist()
+    sums = (totals, ufs, vfs, counts, noise2, wcc, wrr)
     single = None
-    if alone is not None:  # the frame alone, in the same operations as one frame's window
-        single = _one_frame(alone, totals, ufs, vfs, counts, noise2, wcc, wrr)
-        if single is not None:
-            single = (c0 + single[0] - 0.0, r0 + single[1] - 0.0, single[2], single[3])
+    if alone is not None:  # that frame's sums alone: what a window of that frame alone gives
+        big, u, v, var, shot = _pooled([alone], *sums)
+        if big <= 0:
+            single = (math.nan, math.nan, math.nan, 0.0)
+        elif var >= 0:  # else left to a window of that frame itself
+            single = (c0 + u, r0 + v, math.sqrt(var), shot)
     use = list(range(k)) if chosen is None or times_s is None else np.flatnonzero(chosen).tolist()
-    big = sum(totals[i] for i in use)
+    big, u, v, var, shot = _pooled(use, *sums)
     if big <= 0:
         return c0 + 0.5 * (w - 1), r0 + 0.5 * (h - 1), math.nan, peak, nsat, 0.0, single
-    u, v = sum(ufs[i] for i in use) / big, sum(vfs[i] for i in use) / big
-    # Σ over pixels above threshold (counted per frame) of the squared distance to (u, v).
-    n1, sc, sr, scc, srr = (sum(counts[j][i] for i in use) for j in range(5))
-    spread = (srr - 2 * v * sr + v * v * n1) + (scc - 2 * u * sc + u * u * n1)
-    var = sum(noise2[i] for i in use) / len(use) * spread / (2 * big**2)
-    # The same for weights w: Σ w (x − u)², halved per axis, over (Σ w)².
-    moment = sum(wrr[i] + wcc[i] for i in use) - (u * u + v * v) * big
-    shot = max(moment, 0.0) / (2 * big**2)
     frames = [
         (i, totals[i], ufs[i] / totals[i], vfs[i] / totals[i]) for i in range(k) if totals[i] > 0
     ]
@@ -562,8 +557,8 @@ def _centroid_in(
     return c0 + u - du, r0 + v - dv, math.sqrt(var), peak, nsat, shot, single
 
 
-def _one_frame(
-    i: int,
+def _pooled(
+    use: list[int],
     totals: list[float],
     ufs: list[float],
     vfs: list[float],
@@ -571,22 +566,21 @@ def _one_frame(
     noise2: list[float],
     wcc: list[float],
     wrr: list[float],
-) -> tuple[float, float, float, float] | None:
-    """Frame ``i``'s centroid (window coordinates), σ and shot from its own sums, in the
-    operations :func:`_centroid_in` does for a window of that frame alone (so the same floats):
-    σ NaN when it has no weight, None when its variance is not a number >= 0 (left to that
-    window itself)."""
-    big = 0 + totals[i]
+) -> tuple[float, float, float, float, float]:
+    """The frames ``use`` of a window together, from their per-frame sums (see
+    :func:`_centroid_in`): total weight, centroid u, v (window coordinates), its
+    background-limited variance per axis and its shot (NaN and 0 without weight)."""
+    big = sum(totals[i] for i in use)
     if big <= 0:
-        return math.nan, math.nan, math.nan, 0.0
-    u, v = (0 + ufs[i]) / big, (0 + vfs[i]) / big
-    n1, sc, sr, scc, srr = (0 + counts[j][i] for j in range(5))
+        return big, math.nan, math.nan, math.nan, 0.0
+    u, v = sum(ufs[i] for i in use) / big, sum(vfs[i] for i in use) / big
+    # Σ over pixels above threshold (counted per frame) of the squared distance to (u, v).
+    n1, sc, sr, scc, srr = (sum(counts[j][i] for i in use) for j in range(5))
     spread = (srr - 2 * v * sr + v * v * n1) + (scc - 2 * u * sc + u * u * n1)
-    var = (0 + noise2[i]) / 1 * spread / (2 * big**2)
-    if not var >= 0:
-        return None
-    moment = (0 + (wrr[i] + wcc[i])) - (u * u + v * v) * big
-    return u, v, math.sqrt(var), max(moment, 0.0) / (2 * big**2)
+    var = sum(noise2[i] for i in use) / len(use) * spread / (2 * big**2)
+    # The same for weights w: Σ w (x − u)², halved per axis, over (Σ w)².
+    moment = sum(wrr[i] + wcc[i] for i in use) - (u * u + v * v) * big
+    return big, u, v, var, max(moment, 0.0) / (2 * big**2)
 
 
 @functools.lru_cache(maxsize=8)
@@ -673,7 +667,7 @@ def _measure_centroid(
             times_s,
             alone=detect if moved == 0 and len(frames) > 1 else None,
         )
-        if moved == 0 and len(frames) > 1:
+        if moved == 0:
             alone = _alone(single, radius, u0, v0)
         if not math.isfinite(sigma) or (abs(round(u) - cu) <= 1 and abs(round(v) - cv) <= 1):
             break
